@@ -1,0 +1,91 @@
+"""Shared fixtures: free loopback ports and process cleanup for network tests."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_udp_ports(count: int) -> list[int]:
+    """Return ``count`` consecutive free UDP ports on 127.0.0.1 (a block, for ``--port-base``)."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + count >= 65535:
+            continue
+        socks = []
+        try:
+            for i in range(count):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + i))
+            return list(range(base, base + count))
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no block of free UDP ports")
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def udp_ports():
+    return free_udp_ports
+
+
+class ProcessGroup:
+    """Starts processes in their own session and kills them all at teardown, even on failure."""
+
+    def __init__(self, tmp_path: Path):
+        self.procs: list[subprocess.Popen] = []
+        self.tmp_path = tmp_path
+
+    def start(self, args: list[str], name: str, **kw) -> subprocess.Popen:
+        log = open(self.tmp_path / f"{name}.log", "wb")
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        env.update(kw.pop("env", {}))
+        p = subprocess.Popen([sys.executable, *args], stdout=log, stderr=subprocess.STDOUT,
+                             cwd=ROOT, env=env, start_new_session=True, **kw)
+        p.log_path = self.tmp_path / f"{name}.log"  # type: ignore[attr-defined]
+        self.procs.append(p)
+        return p
+
+    def stop(self, p: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) -> int:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+        return p.returncode
+
+    def stop_all(self):
+        for p in reversed(self.procs):
+            self.stop(p)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    group = ProcessGroup(tmp_path)
+    try:
+        yield group
+    finally:
+        group.stop_all()
