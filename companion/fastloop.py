@@ -1,0 +1,442 @@
+"""The fast closed loop: the whole formation flown without MAVLink, many times faster than real time.
+
+What it models
+--------------
+- Simulated time advances in steps of ``min(leader_period, follower_period)``. Every vehicle *executes its
+  current plan exactly*: its state at time ``t`` is its plan sampled at ``t`` (the plant is replaced by a
+  perfect tracker of the element model; the SITL loop is where the real dynamics live). Optional
+  ``tracking_noise_m``: the state handed to a planner at a re-plan gets a Gaussian position error (seeded),
+  and the new plan starts from that perturbed state, so the flown path carries a bounded, random tracking
+  error of that size. Zero by default.
+- The leader re-plans every ``leader_period_s`` (``LeaderPlanner.replan`` from its state sampled on its
+  own plan); once within ``goal.radius_m`` of the goal it brakes to a hover there and stops re-planning.
+- Every follower solves its MPC every ``follower_period_s`` with the leader's latest plan and the other
+  active followers' latest predicted trajectories (as published at the *start* of the step: all followers
+  plan concurrently, as on separate computers), stopped vehicles' positions as obstacles.
+- Faults: ``stop`` freezes the vehicle where it is at ``at_s`` (hover in place); from then on it publishes
+  no plan and the others see it only as a stopped obstacle (thesis 7.3).
+- Failed solves: a leader/follower result that is not ``usable`` keeps the previous plan (its tail); a
+  plan that has run out is replaced by a stop-and-hover.
+- Start: every vehicle hovers at its start position lifted to the formation's start altitude (followers
+  ``+ r`` of their slot), yaw ``[formation].start_yaw_deg``. Take-off is the SITL loop's job.
+- End: the leader is within ``goal.radius_m`` of the goal and every active follower within
+  ``goal.follower_tolerance_m`` of its slot target, continuously for ``goal.settle_s``; or the time limit.
+
+Pure code: simulated time is a variable here; the wall clock is read only to measure solve times and the
+real-time factor. Progress goes to an optional callback (the CLI draws it).
+"""
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from companion.elements import Trajectory, TrajState
+from companion.results import SolveStatus
+from companion.scenario import FaultKind, Role, Scenario, Slot
+
+log = logging.getLogger(__name__)
+
+_HOVER_S = 1.0e4  # hover plans last "for ever" (longer than any flight)
+
+
+class LoopOutcome(enum.Enum):
+    """How a fast-loop flight ended."""
+
+    REACHED = "reached"          # leader at the goal, followers in their slots, settled
+    TIME_LIMIT = "time_limit"    # simulated time ran out first
+    NO_PATH = "no_path"          # the leader found no initial plan: nothing flew
+
+
+@dataclass(frozen=True)
+class FastLoopSettings:
+    """Knobs of the fast loop (``None``: take the scenario's value).
+
+    Attributes
+    ----------
+    leader_period_s, follower_period_s : float or None
+        Re-plan periods, s (default ``[planner]`` of the scenario).
+    record_dt_s : float
+        Sampling of the recorded time series, s.
+    tracking_noise_m : float
+        Standard deviation of the position error injected at each re-plan, m (0: perfect tracking).
+    seed : int
+        Seed of the noise generator.
+    time_limit_s : float or None
+        Simulated flight-time limit, s (default ``goal.time_limit_s``).
+    """
+
+    leader_period_s: float | None = None
+    follower_period_s: float | None = None
+    record_dt_s: float = 0.05
+    tracking_noise_m: float = 0.0
+    seed: int = 0
+    time_limit_s: float | None = None
+
+    def __post_init__(self):
+        for name in ("leader_period_s", "follower_period_s", "time_limit_s"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"FastLoopSettings.{name} must be > 0, got {v}")
+        if not self.record_dt_s > 0 or self.tracking_noise_m < 0:
+            raise ValueError("FastLoopSettings: record_dt_s must be > 0 and tracking_noise_m >= 0")
+
+
+@dataclass(frozen=True)
+class VehicleTrack:
+    """Recorded time series of one vehicle (NED metres, seconds, radians)."""
+
+    name: str
+    t_s: np.ndarray          # (n,)
+    pos_ned_m: np.ndarray    # (n, 3)
+    vel_ned_mps: np.ndarray  # (n, 3)
+    yaw_rad: np.ndarray      # (n,)
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """A plan a vehicle adopted (published) at ``t_s``."""
+
+    vehicle: str
+    t_s: float
+    trajectory: Trajectory
+
+
+@dataclass(frozen=True)
+class SolveRecord:
+    """Statistics of one planner/MPC solve."""
+
+    vehicle: str
+    t_s: float
+    status: SolveStatus
+    solve_time_s: float
+    iterations: int
+    min_clearance_m: float
+
+
+@dataclass(frozen=True)
+class FlightRecord:
+    """Everything a flight produced; ``companion.report`` turns it into ``flight.png``/``metrics.json``.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    loop : str
+        ``"fast"`` here (the SITL loop produces the same record).
+    outcome : LoopOutcome
+    tracks : tuple of VehicleTrack
+        In the scenario's vehicle order.
+    plans, solves : tuple
+        Every adopted plan and every solve, in time order.
+    leader_initial : Trajectory or None
+        The leader's initial trajectory (thesis figures' "Initial trajectory").
+    leader_path_ned_m : np.ndarray or None
+        The leader's visibility-graph path, (k, 3).
+    stop_times_s : mapping
+        Vehicle name -> time of its ``stop`` fault.
+    duration_s : float
+        Simulated flight time, s.
+    wall_time_s : float
+        Wall-clock time of the loop, s.
+    settings : FastLoopSettings
+    """
+
+    scenario: Scenario
+    loop: str
+    outcome: LoopOutcome
+    tracks: tuple[VehicleTrack, ...]
+    plans: tuple[PlanRecord, ...]
+    solves: tuple[SolveRecord, ...]
+    leader_initial: Trajectory | None
+    leader_path_ned_m: np.ndarray | None
+    stop_times_s: Mapping[str, float]
+    duration_s: float
+    wall_time_s: float
+    settings: FastLoopSettings = FastLoopSettings()
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall-clock second."""
+        return self.duration_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
+
+    def track(self, name: str) -> VehicleTrack:
+        return next(t for t in self.tracks if t.name == name)
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the loop reports to its progress callback after each step."""
+
+    t_s: float
+    time_limit_s: float
+    leader_goal_distance_m: float
+    n_solves: int
+    n_failed: int
+
+
+# ----------------------------------------------------------------------------------------------------
+# slot targets from a flown path (independent of the follower MPC's own implementation)
+
+
+def slot_target_from_track(t_hist: np.ndarray, pos_hist: np.ndarray, yaw_hist: np.ndarray, slot: Slot,
+                           t_s: float) -> np.ndarray:
+    """Desired follower position (thesis eq. 6.1) from the leader's *flown* history, NED metres.
+
+    The leader state is taken where its travelled 3D arc length was ``p`` metres less than at ``t_s``
+    (linear interpolation of the recorded samples); before the start, the path is extended straight back
+    from the start along the start heading. Offset ``q`` to the right of that heading, ``r`` up.
+    """
+    t_hist = np.asarray(t_hist, float)
+    pos_hist = np.asarray(pos_hist, float)
+    yaw_hist = np.asarray(yaw_hist, float)
+    seg = np.linalg.norm(np.diff(pos_hist, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s_now = float(np.interp(t_s, t_hist, s))
+    s_back = s_now - slot.p_m
+    if s_back >= 0.0:
+        k = int(np.clip(np.searchsorted(s, s_back, side="right") - 1, 0, len(s) - 2)) if len(s) > 1 else 0
+        if len(s) > 1 and s[k + 1] > s[k]:
+            w = (s_back - s[k]) / (s[k + 1] - s[k])
+        else:
+            w = 0.0
+        k1 = min(k + 1, len(s) - 1)
+        base = (1 - w) * pos_hist[k] + w * pos_hist[k1]
+        yaw = (1 - w) * yaw_hist[k] + w * yaw_hist[k1]
+    else:
+        yaw = float(yaw_hist[0])
+        base = pos_hist[0] + s_back * np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    return base + np.array([-slot.q_m * math.sin(yaw), slot.q_m * math.cos(yaw), -slot.r_m])
+
+
+# ----------------------------------------------------------------------------------------------------
+# the loop
+
+
+@dataclass
+class _Vehicle:
+    name: str
+    role: Role
+    plan: Trajectory
+    slot: Slot | None = None
+    mpc: object = None
+    previous: object = None
+    stopped: bool = False
+    hovering_at_goal: bool = False
+    samples: list = field(default_factory=list)
+
+
+def _start_states(scenario: Scenario) -> dict[str, tuple[np.ndarray, float]]:
+    out = {}
+    for v in scenario.vehicles:
+        p = scenario.hover_start_ned_m(v.name)
+        out[v.name] = (p, scenario.start_yaw_rad)
+    return out
+
+
+def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
+        progress: Callable[[Progress], None] | None = None,
+        leader_settings=None, follower_settings=None) -> FlightRecord:
+    """Fly ``scenario`` in the fast loop and return the ``FlightRecord``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    settings : FastLoopSettings
+    progress : callable, optional
+        Called with a ``Progress`` after every step.
+    leader_settings, follower_settings : optional
+        Override the settings built from the scenario's ``[planner.*]`` tables.
+    """
+    from companion.follower import FollowerMPC
+    from companion.follower import Slot as MpcSlot
+    from companion.leader import LeaderPlanner
+
+    wall0 = time.perf_counter()
+    rng = np.random.default_rng(settings.seed)
+    lp = settings.leader_period_s or scenario.leader_period_s
+    fp = settings.follower_period_s or scenario.follower_period_s
+    t_limit = settings.time_limit_s or scenario.goal.time_limit_s
+    step = min(lp, fp)
+    goal = np.asarray(scenario.goal.pos_ned_m, float)
+    ls = leader_settings if leader_settings is not None else scenario.leader_settings()
+    fs = follower_settings if follower_settings is not None else scenario.follower_settings()
+
+    starts = _start_states(scenario)
+    vehicles: dict[str, _Vehicle] = {}
+    for v in scenario.vehicles:
+        p, yaw = starts[v.name]
+        vehicles[v.name] = _Vehicle(v.name, v.role, Trajectory.hover(0.0, p, yaw, _HOVER_S), v.slot)
+
+    plans: list[PlanRecord] = []
+    solves: list[SolveRecord] = []
+    stop_times: dict[str, float] = {}
+
+    def record_solve(name, t, res):
+        solves.append(SolveRecord(name, t, res.status, float(res.solve_time_s), int(res.iterations),
+                                  float(getattr(res, "min_clearance_m", math.nan))))
+
+    def perturbed(st: TrajState) -> TrajState:
+        if settings.tracking_noise_m <= 0:
+            return st
+        return TrajState(st.t_s, st.pos_ned_m + rng.normal(0.0, settings.tracking_noise_m, 3),
+                         st.vel_ned_mps, st.acc_ned_mps2, st.yaw_rad, st.yaw_rate_radps)
+
+    # -- leader's initial plan --------------------------------------------------------------------
+    leader_name = scenario.leader.name
+    leader = vehicles[leader_name]
+    planner = LeaderPlanner(ls, scenario.obstacles)
+    p0, yaw0 = starts[leader_name]
+    res = planner.initial_plan(0.0, p0, yaw0, goal)
+    record_solve(leader_name, 0.0, res)
+    leader_initial = getattr(res, "initial_trajectory", None)
+    leader_path = getattr(res, "path_ned_m", None)
+    if not res.status.usable:
+        log.error("leader found no initial plan: %s %s", res.status, getattr(res, "message", ""))
+        tracks = tuple(_finish_track(v.name, [(0.0, *_sample_row(vehicles[v.name].plan, 0.0))])
+                       for v in scenario.vehicles)
+        return FlightRecord(scenario, "fast", LoopOutcome.NO_PATH, tracks, tuple(plans), tuple(solves),
+                            leader_initial, leader_path, {}, 0.0, time.perf_counter() - wall0, settings)
+    leader.plan = res.trajectory
+    leader.previous = res
+    plans.append(PlanRecord(leader_name, 0.0, res.trajectory))
+
+    for v in scenario.followers:
+        veh = vehicles[v.name]
+        veh.mpc = FollowerMPC(fs, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.obstacles)
+
+    faults = sorted((f for f in scenario.faults if f.kind is FaultKind.STOP), key=lambda f: f.at_s)
+    t = 0.0
+    next_leader = lp
+    next_follower = 0.0
+    arrived_since: float | None = None
+    outcome = LoopOutcome.TIME_LIMIT
+    n_failed = 0
+    # recording grid: every record_dt, sampled from the plan that was current then
+    rec_dt = settings.record_dt_s
+    next_rec = 0.0
+
+    def leader_hist():
+        s = leader.samples
+        return (np.array([r[0] for r in s]), np.array([r[1] for r in s]), np.array([r[3] for r in s]))
+
+    while True:
+        # -- faults due now ---------------------------------------------------------------------------
+        while faults and faults[0].at_s <= t + 1e-9:
+            f = faults.pop(0)
+            veh = vehicles[f.vehicle]
+            if not veh.stopped:
+                st = veh.plan.sample(t)
+                veh.plan = Trajectory.hover(t, st.pos_ned_m, st.yaw_rad, _HOVER_S)
+                veh.stopped = True
+                stop_times[veh.name] = t
+                log.info("t=%.2f s: %s stopped (fault)", t, veh.name)
+
+        # -- leader -----------------------------------------------------------------------------------
+        if not leader.stopped and not leader.hovering_at_goal:
+            st = leader.plan.sample(t)
+            if np.linalg.norm(st.pos_ned_m - goal) <= scenario.goal.radius_m:
+                leader.plan = Trajectory.stop_from_state(st, _HOVER_S, leader.plan.limits)
+                leader.hovering_at_goal = True
+                plans.append(PlanRecord(leader_name, t, leader.plan))
+            elif t >= next_leader - 1e-9:
+                next_leader += lp
+                res = planner.replan(t, perturbed(st), leader.previous, goal)
+                record_solve(leader_name, t, res)
+                if res.status.usable:
+                    leader.plan = res.trajectory
+                    leader.previous = res
+                    plans.append(PlanRecord(leader_name, t, res.trajectory))
+                else:
+                    n_failed += 1
+                    leader.plan = _keep_or_hover(leader.plan, st)
+
+        # -- followers (concurrently: all see the plans published before this step) ------------------
+        if t >= next_follower - 1e-9:
+            next_follower += fp
+            published = {n: v.plan for n, v in vehicles.items() if not v.stopped}
+            stopped_pos = [vehicles[n].plan.sample(t).pos_ned_m for n in vehicles if vehicles[n].stopped]
+            leader_plan = leader.plan
+            new_plans = {}
+            for v in scenario.followers:
+                veh = vehicles[v.name]
+                if veh.stopped:
+                    continue
+                st = veh.plan.sample(t)
+                neigh = [p for n, p in published.items() if n != v.name and n != leader_name]
+                res = veh.mpc.solve(t, perturbed(st), leader_plan, neigh, stopped_pos, veh.previous)
+                record_solve(v.name, t, res)
+                if res.status.usable:
+                    new_plans[v.name] = res.trajectory
+                    veh.previous = res
+                else:
+                    n_failed += 1
+                    new_plans[v.name] = _keep_or_hover(veh.plan, st)
+            for n, p in new_plans.items():
+                vehicles[n].plan = p
+                plans.append(PlanRecord(n, t, p))
+
+        # -- record up to the next step ----------------------------------------------------------------
+        t_next = t + step
+        while next_rec < t_next - 1e-9:
+            for veh in vehicles.values():
+                veh.samples.append((next_rec, *_sample_row(veh.plan, next_rec)))
+            next_rec += rec_dt
+
+        # -- end conditions ----------------------------------------------------------------------------
+        lst = leader.plan.sample(t)
+        d_goal = float(np.linalg.norm(lst.pos_ned_m - goal))
+        if progress is not None:
+            progress(Progress(t, t_limit, d_goal, len(solves), n_failed))
+        if _all_arrived(scenario, vehicles, leader_hist, t, d_goal):
+            arrived_since = t if arrived_since is None else arrived_since
+            if t - arrived_since >= scenario.goal.settle_s - 1e-9:
+                outcome = LoopOutcome.REACHED
+                break
+        else:
+            arrived_since = None
+        if t_next > t_limit + 1e-9:
+            break
+        t = t_next
+
+    tracks = tuple(_finish_track(v.name, vehicles[v.name].samples) for v in scenario.vehicles)
+    return FlightRecord(scenario, "fast", outcome, tracks, tuple(plans), tuple(solves), leader_initial,
+                        None if leader_path is None else np.asarray(leader_path, float),
+                        dict(stop_times), float(tracks[0].t_s[-1]), time.perf_counter() - wall0, settings)
+
+
+def _all_arrived(scenario: Scenario, vehicles, leader_hist, t: float, d_goal: float) -> bool:
+    if d_goal > scenario.goal.radius_m:
+        return False
+    th, ph, yh = leader_hist()
+    if len(th) < 2:
+        return False
+    for v in scenario.followers:
+        veh = vehicles[v.name]
+        if veh.stopped:
+            continue
+        target = slot_target_from_track(th, ph, yh, v.slot, t)
+        if np.linalg.norm(veh.plan.sample(t).pos_ned_m - target) > scenario.goal.follower_tolerance_m:
+            return False
+    return True
+
+
+def _keep_or_hover(plan: Trajectory, st: TrajState) -> Trajectory:
+    """Keep flying ``plan`` if it still has a future; otherwise brake to a hover."""
+    if plan.t_end_s > st.t_s + 1e-6:
+        return plan
+    return Trajectory.stop_from_state(st, _HOVER_S, plan.limits)
+
+
+def _sample_row(plan: Trajectory, t: float):
+    st = plan.sample(t)
+    return st.pos_ned_m, st.vel_ned_mps, st.yaw_rad
+
+
+def _finish_track(name: str, rows: Sequence) -> VehicleTrack:
+    return VehicleTrack(name, np.array([r[0] for r in rows], float), np.array([r[1] for r in rows], float),
+                        np.array([r[2] for r in rows], float), np.array([r[3] for r in rows], float))

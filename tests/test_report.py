@@ -1,0 +1,140 @@
+"""report.py on a synthetic FlightRecord whose metrics are known in closed form."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from companion.elements import Element, Trajectory
+from companion.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, SolveRecord, VehicleTrack,
+                                slot_target_from_track)
+from companion.report import check_expectations, compute_metrics, write_report
+from companion.results import SolveStatus
+from companion.scenario import Slot, loads
+
+SCENARIO = """
+[scenario]
+name = "synthetic"
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.3
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-2.0, 1.0, 0.0]
+radius_m = 0.3
+slot = [2.0, 1.0, 0.0]
+[[vehicle]]
+name = "f2"
+role = "follower"
+start = [-2.0, -1.0, 0.0]
+radius_m = 0.3
+slot = [2.0, -1.0, 0.0]
+[[obstacle]]
+name = "post"
+min = [4.0, {ylo}, 0.0]
+max = [5.0, {yhi}, 4.0]
+[formation]
+start_alt_m = 2.0
+[goal]
+position = [10.0, 0.0, 2.0]
+radius_m = 0.5
+[expect]
+formation_error_rms_max_m = 0.25
+"""
+
+
+def _record(ylo=-3.0, yhi=-2.0, stop_f2_at=None) -> FlightRecord:
+    sc = loads(SCENARIO.format(ylo=ylo, yhi=yhi), "synthetic.toml", check_settings=False)
+    t = np.arange(0.0, 10.0 + 1e-9, 0.05)
+    z = np.zeros_like(t)
+    alt = np.full_like(t, -2.0)  # NED down
+    # leader: north at 1 m/s, 2 m up; f1 0.3 m east of its slot target; f2 exactly in its slot
+    lead = np.stack([t, z, alt], 1)
+    f1 = np.stack([t - 2.0, z + 1.3, alt], 1)
+    f2 = np.stack([t - 2.0, z - 1.0, alt], 1)
+    if stop_f2_at is not None:
+        k = int(np.searchsorted(t, stop_f2_at))
+        f2[k:] = f2[k]
+    vel = np.tile([1.0, 0.0, 0.0], (len(t), 1))
+    tracks = tuple(VehicleTrack(n, t, p, vel, np.zeros_like(t)) for n, p in
+                   (("leader", lead), ("f1", f1), ("f2", f2)))
+    solves = tuple(SolveRecord("f1", 0.1 * i, SolveStatus.OK, (i + 1) * 1e-3, 5, 1.0) for i in range(100))
+    init = Trajectory(0.0, (0.0, 0.0, -2.0), 0.0, (Element(1.0, 0.0, 0.0, 10.0),))
+    return FlightRecord(sc, "fast", LoopOutcome.REACHED, tracks, (), solves, init, None,
+                        {} if stop_f2_at is None else {"f2": stop_f2_at}, 10.0, 0.5, FastLoopSettings())
+
+
+def test_slot_target_from_track_straight_line_and_before_start():
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    pos = np.stack([t, 0 * t, 0 * t - 2.0], 1)
+    yaw = np.zeros(4)
+    # 1 m of arc flown, p = 2: one metre behind the start, extended along the start heading
+    tgt = slot_target_from_track(t, pos, yaw, Slot(2.0, 1.0, 0.5), 1.0)
+    np.testing.assert_allclose(tgt, [-1.0, 1.0, -2.5])
+    tgt = slot_target_from_track(t, pos, yaw, Slot(0.5, -1.0, 0.0), 3.0)
+    np.testing.assert_allclose(tgt, [2.5, -1.0, -2.0])
+
+
+def test_slot_target_heading_east_puts_positive_q_south():
+    # heading east (yaw = +pi/2): the right-hand side is south (-x)
+    t = np.array([0.0, 1.0])
+    pos = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    tgt = slot_target_from_track(t, pos, np.full(2, math.pi / 2), Slot(0.0, 2.0, 0.0), 1.0)
+    np.testing.assert_allclose(tgt, [-2.0, 1.0, 0.0], atol=1e-12)
+
+
+def test_metrics_match_synthetic_flight(tmp_path):
+    rec = _record()
+    m = write_report(rec, tmp_path)
+    assert (tmp_path / "flight.png").stat().st_size > 20_000
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk == json.loads(json.dumps(m))
+    for key in ("scenario", "loop", "collisions", "min_separation_m", "min_obstacle_clearance_m",
+                "all_reached_goal", "formation_error_rms_m", "formation_error_max_m", "duration_s",
+                "real_time_factor", "solve_ms_p50", "solve_ms_p99"):
+        assert key in on_disk, key
+    assert m["scenario"] == "synthetic" and m["loop"] == "fast"
+    assert m["collisions"] == []
+    # closest pair: leader-f2, centres sqrt(2^2 + 1^2) apart, radii 0.3 + 0.3 (f1-f2: 2.3 m, f1: 0.3 m further)
+    assert m["min_separation_m"] == pytest.approx(math.sqrt(5.0) - 0.6)
+    assert sorted(m["min_separation_pair"]) == ["f2", "leader"]
+    # f2 at y = -1 passes the post (y in [-3, -2]) at 1.0 m
+    assert m["min_obstacle_clearance_m"] == pytest.approx(1.0)
+    assert m["min_leader_obstacle_clearance_m"] == pytest.approx(2.0)
+    # f1 0.3 m off, f2 on its slot: pooled RMS 0.3 / sqrt(2), max 0.3
+    assert m["formation_error_rms_m"] == pytest.approx(0.3 / math.sqrt(2), rel=1e-6)
+    assert m["formation_error_max_m"] == pytest.approx(0.3, rel=1e-6)
+    assert m["cruise_end_s"] == pytest.approx(9.5)
+    assert m["all_reached_goal"] is True
+    assert m["duration_s"] == 10.0 and m["real_time_factor"] == pytest.approx(20.0)
+    assert m["solve_ms_p50"] == pytest.approx(50.5)
+    assert m["solve_ms_p99"] == pytest.approx(np.percentile(np.arange(1, 101), 99))
+    assert check_expectations(rec, m, unseen_margin_m=1.0) == []
+
+
+def test_box_contact_is_a_collision_and_negative_clearance(tmp_path):
+    rec = _record(ylo=-1.2, yhi=-0.5)  # f2 (y = -1) flies through the post
+    m = compute_metrics(rec)
+    kinds = {(c["kind"], c["a"], c["b"]) for c in m["collisions"]}
+    assert ("obstacle", "f2", "post") in kinds
+    assert m["obstacle_clearance_by_vehicle_m"]["f2"] == pytest.approx(-0.2)
+    # leader at y = 0 is 0.5 m from the post: closer than nothing, but not a contact (radius 0.3)
+    assert ("obstacle", "leader", "post") not in kinds
+    assert any("collision" in s for s in check_expectations(rec, m, 1.0))
+
+
+def test_stopped_follower_excluded_from_goal_and_formation():
+    rec = _record(stop_f2_at=3.0)
+    m = compute_metrics(rec)
+    assert m["stopped"] == {"f2": 3.0}
+    assert "f2" not in m["reached_goal"] and m["all_reached_goal"] is True
+    # f2's errors only count before its stop (0 there), f1 contributes 0.3 for the whole cruise
+    e = m["formation_error_rms_by_follower_m"]
+    assert e["f2"] == pytest.approx(0.0, abs=1e-9) and e["f1"] == pytest.approx(0.3)
+    # the stopped f2 only falls behind: the closest approach is still before its stop
+    assert m["min_separation_m"] == pytest.approx(math.sqrt(5.0) - 0.6)
