@@ -1,0 +1,810 @@
+"""Leader planner (thesis ch. 5): visibility graph, Thales conversion, receding-horizon optimisation.
+
+All coordinates are NED metres, times in seconds, angles in radians (yaw 0 = north, positive turns
+right). Pure module: time is an argument; ``time.perf_counter`` is read only as instrumentation of the
+solve time.
+
+Pipeline
+--------
+1. ``initial_plan``: the known boxes (``known_to_leader=True`` only; the others are for the followers'
+   short-horizon sensing) are inflated by the formation radius ``r_f`` and a 3D visibility graph plus
+   Dijkstra gives a polyline (``companion.visgraph``).
+2. The polyline becomes control elements by the Thales-circle construction (thesis §5.1.2, fig. 5.2;
+   :func:`thales_elements`), split into elements of at most ``t_max``.
+3. The whole trajectory is optimised (thesis §5.2, N = 0, M variable-time elements).
+4. ``replan``: only the first ``k_near`` elements from the current state are re-optimised; they must
+   join the previous plan's remainder at the same position, heading and speeds, so the far part stays
+   where it was (the thesis' suggestion at the end of ch. 7). Near the goal the near part simply ends
+   within ``r_goal_max`` of the goal. A failed or rejected solve returns the previous plan's tail with
+   ``SolveStatus.FALLBACK``.
+
+The optimisation model (CasADi)
+-------------------------------
+Variables per element ``(v_tau, v_nu, omega, t)`` plus one epigraph variable for the max-penalty term.
+The element model is the transition model of ``companion.elements``: at the start of each element the
+speeds ramp linearly from the previous speeds over ``T_r = max(|dv_tau|/a_tau, |dv_nu|/a_nu)``
+(smoothed), here approximated by the ramp's mean speed (exact vertically and in arc length, and within
+millimetres horizontally for the turn rates used); the ramp must fit inside the element.
+
+Objective (thesis §5.2.1, weights in :class:`LeaderSettings`)::
+
+    J = w_o F_o + w_g F_g + w_a sum |omega_i| + w_l sum L_i + w_t sum t_i
+
+with ``F_o = max_samples pen(r)`` as an epigraph bound. The thesis penalty
+``ro = [min(0, (r - r_s)/(r - r_a))]^2`` has a pole at ``r = r_a``; we use its bounded monotone image
+``ro / (1 + ro)``, computed pole-free as ``u^2 / (u^2 + (1 - u)^2)`` with
+``u = (r_s - r)/(r_s - r_a)`` smoothly clipped to [0, 1]: 0 beyond ``r_s``, 1/2 half-way, 1 at ``r_a``
+and below. ``|.|`` and norms are smoothed with ``eps`` of 1-3 cm (MPC.md: 1 mm makes interior-point
+solvers cycle).
+
+Constraints (thesis §5.2.2): ``r >= r_a + margin + (sample gap)/2`` at every sample for every box
+(smoothed true box distance, never spheres; the half sample gap makes the samples conservative for the
+continuous path), end within the terminal radius of the target, altitude band, ``|v_tau omega| <=
+a_lat``, ramp inside its element, and simple bounds on the controls and durations.
+
+Every returned trajectory is checked independently with the exact box distance at dense samples of
+``companion.elements.Trajectory`` (:meth:`LeaderPlanner.check`).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+
+from companion.elements import Element, TrajState, Trajectory, TransitionLimits
+from companion.obstacles import Box
+from companion.results import SolveStatus
+from companion.visgraph import shortest_path
+
+log = logging.getLogger(__name__)
+
+_FAR_M = 1.0e4          # centre of an unused obstacle slot (its constraint is then inactive)
+
+
+# ----------------------------------------------------------------------------------------------
+# Settings and results
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LeaderSettings:
+    """Leader planner settings (validated on construction).
+
+    Attributes
+    ----------
+    r_f_m : float
+        Formation radius ``r_max + r_uav`` (m) by which the boxes are inflated for the graph.
+    r_t_m : float
+        Turn radius of the Thales construction, m.
+    t_max_s, t_min_s : float
+        Longest / shortest element duration, s.
+    r_a_m : float
+        Hard clearance of the leader's centre from every box surface, m (thesis ``r_a``).
+    r_s_m : float
+        Soft safety radius where the penalty starts, m (``r_s > r_a``).
+    r_goal_max_m : float
+        The plan must end within this distance of the goal, m.
+    v_cruise_mps : float
+        Horizontal speed of the initial (Thales) trajectory, m/s.
+    v_tau_min_mps, v_tau_max_mps : float
+        Horizontal speed bounds in the optimisation, m/s (the minimum keeps the heading defined).
+    v_nu_max_mps : float
+        Largest vertical speed, m/s.
+    omega_max_radps : float
+        Largest yaw rate, rad/s.
+    a_lat_max_mps2 : float
+        Largest centripetal acceleration ``|v_tau omega|``, m/s^2 (tilt limit).
+    limits : TransitionLimits
+        Speed-transition limits, the same as the trajectories carry.
+    alt_min_m, alt_max_m : float, float or None
+        Altitude band (m, up): the plan stays at or above ``alt_min_m`` (NED ``z <= -alt_min``) and
+        below ``alt_max_m`` when given. A start below the floor relaxes the floor to the start altitude.
+    k_near : int
+        Elements re-optimised by ``replan`` (the rest of the previous plan is kept).
+    samples_per_element : int
+        Obstacle samples per element after its speed ramp (plus one at the ramp's end).
+    max_boxes : int
+        Obstacle slots in the built problems; more known boxes than this -> the nearest are used.
+    clearance_margin_m : float
+        Extra clearance in the optimisation above ``r_a`` (covers the smoothing ``eps``), m.
+    eps_m : float
+        Smoothing of |.|, max and norms, m (1-3 cm).
+    w_obstacle, w_goal, w_omega, w_length, w_time : float
+        Objective weights of F_o (-), F_g (per m), sum |omega| (per rad/s), length (per m), time (per s).
+    join_tol_m, join_tol_rad : float
+        How exactly the re-optimised near part must meet the kept remainder (position, heading).
+    solver : str
+        ``"ipopt"`` (default), ``"fatrop"`` or ``"slsqp"`` (scipy, on exact CasADi derivatives).
+    max_iter : int
+        Iteration cap of a re-plan solve.
+    max_iter_initial : int
+        Iteration cap of the whole-trajectory solve of ``initial_plan``.
+    max_solve_time_s : float
+        Wall-time cap of a re-plan solve (instrumentation, IPOPT ``max_wall_time``), s.
+    tol : float
+        Solver tolerance.
+    check_dt_s : float
+        Sample spacing of the independent check, s.
+    check_tol_m : float
+        Slack of the independent clearance/goal check, m.
+    edge_spacing_m : float or None
+        Optional subdivision of inflated box edges in the visibility graph, m.
+    """
+
+    r_f_m: float = 0.9
+    r_t_m: float = 0.8
+    t_max_s: float = 1.5
+    t_min_s: float = 0.1
+    r_a_m: float = 0.5
+    r_s_m: float = 1.0
+    r_goal_max_m: float = 0.3
+    v_cruise_mps: float = 1.0
+    v_tau_min_mps: float = 0.05
+    v_tau_max_mps: float = 1.5
+    v_nu_max_mps: float = 0.6
+    omega_max_radps: float = 1.5
+    a_lat_max_mps2: float = 2.0
+    limits: TransitionLimits = TransitionLimits()
+    alt_min_m: float = 0.5
+    alt_max_m: float | None = None
+    k_near: int = 5
+    samples_per_element: int = 4
+    max_boxes: int = 8
+    clearance_margin_m: float = 0.03
+    eps_m: float = 0.02
+    w_obstacle: float = 5.0
+    w_goal: float = 2.0
+    w_omega: float = 0.2
+    w_length: float = 0.3
+    w_time: float = 0.3
+    join_tol_m: float = 0.01
+    join_tol_rad: float = 0.002
+    solver: str = "ipopt"
+    max_iter: int = 60
+    max_iter_initial: int = 300
+    max_solve_time_s: float = 0.25
+    tol: float = 1e-4
+    check_dt_s: float = 0.02
+    check_tol_m: float = 1e-3
+    edge_spacing_m: float | None = None
+
+    def __post_init__(self):
+        pos = ("r_f_m", "r_t_m", "t_max_s", "t_min_s", "r_a_m", "r_goal_max_m", "v_cruise_mps",
+               "v_tau_max_mps", "v_nu_max_mps", "omega_max_radps", "a_lat_max_mps2", "eps_m",
+               "max_solve_time_s", "tol", "check_dt_s", "join_tol_m", "join_tol_rad")
+        for k in pos:
+            if not getattr(self, k) > 0:
+                raise ValueError(f"LeaderSettings.{k} = {getattr(self, k)} must be > 0")
+        if not self.r_s_m > self.r_a_m:
+            raise ValueError(f"LeaderSettings: r_s_m ({self.r_s_m}) must be > r_a_m ({self.r_a_m})")
+        if not self.t_min_s < self.t_max_s:
+            raise ValueError("LeaderSettings: t_min_s must be < t_max_s")
+        if not 0 <= self.v_tau_min_mps < self.v_cruise_mps <= self.v_tau_max_mps:
+            raise ValueError("LeaderSettings: need 0 <= v_tau_min < v_cruise <= v_tau_max")
+        if self.k_near < 2 or self.samples_per_element < 1 or self.max_boxes < 1:
+            raise ValueError("LeaderSettings: k_near >= 2, samples_per_element >= 1, max_boxes >= 1")
+        if self.solver not in ("ipopt", "fatrop", "slsqp"):
+            raise ValueError(f"LeaderSettings.solver {self.solver!r}: use 'ipopt', 'fatrop' or 'slsqp'")
+        if self.alt_max_m is not None and not self.alt_max_m > self.alt_min_m:
+            raise ValueError("LeaderSettings: alt_max_m must be > alt_min_m")
+
+
+@dataclass(frozen=True)
+class LeaderResult:
+    """Outcome of one leader planning call.
+
+    Attributes
+    ----------
+    status : SolveStatus
+        ``status.usable`` says whether ``trajectory`` may be flown.
+    trajectory : Trajectory or None
+        The plan (None only for NO_PATH / INFEASIBLE).
+    path_ned_m : ndarray, shape (k, 3)
+        The visibility-graph polyline (empty for a re-plan that kept the previous path).
+    initial_trajectory : Trajectory or None
+        The Thales trajectory before optimisation (the thesis figures draw it).
+    solve_time_s : float
+        Wall time of the optimisation, s (``perf_counter``; instrumentation only).
+    iterations : int
+        Solver iterations.
+    objective : float
+        Objective value of the returned near part (nan when not optimised).
+    min_clearance_m : float
+        Smallest exact distance of the trajectory from a known box, m (inf without boxes).
+    message : str
+    """
+
+    status: SolveStatus
+    trajectory: Trajectory | None
+    path_ned_m: np.ndarray = field(repr=False)
+    initial_trajectory: Trajectory | None = field(default=None, repr=False)
+    solve_time_s: float = 0.0
+    iterations: int = 0
+    objective: float = float("nan")
+    min_clearance_m: float = float("inf")
+    message: str = ""
+
+
+# ----------------------------------------------------------------------------------------------
+# Thales-circle conversion (thesis §5.1.2, fig. 5.2)
+# ----------------------------------------------------------------------------------------------
+def _heading(psi: float) -> np.ndarray:
+    return np.array([math.cos(psi), math.sin(psi)])
+
+
+def _right(psi: float) -> np.ndarray:
+    # NED x north, y east: the right-hand side of heading psi.
+    return np.array([-math.sin(psi), math.cos(psi)])
+
+
+def thales_turn(p_xy, psi_rad: float, q_xy, r_t_m: float) -> tuple[int, float, float, float]:
+    """Turn-then-straight from ``p`` with heading ``psi`` to ``q`` in the horizontal plane.
+
+    The turn circle of radius ``r_t`` touches the heading line at ``p`` on the side of ``q``; the
+    tangent point ``T`` from ``q`` is an intersection of the turn circle with the Thales circle over
+    ``[S_t, q]`` (the angle at ``T`` subtended by that diameter is a right angle, so ``qT`` is tangent);
+    of the two intersections the one whose tangent direction points at ``q`` is taken (the thesis'
+    angle comparison). If ``q`` lies inside the turn circle there is no tangent: the circle through
+    ``p`` tangent to the heading and through ``q`` is used instead (a tighter turn ending at ``q``).
+
+    Parameters
+    ----------
+    p_xy, q_xy : array_like, shape (2,)
+        NED north/east, m.
+    psi_rad : float
+        Heading at ``p``, rad.
+    r_t_m : float
+        Turn radius, m.
+
+    Returns
+    -------
+    side : int
+        +1 right turn, -1 left, 0 straight.
+    radius_m : float
+        Radius of the arc actually flown (inf when straight).
+    dpsi_rad : float
+        Signed heading change along the arc.
+    straight_m : float
+        Length of the straight piece after the arc.
+    """
+    p = np.asarray(p_xy, float)
+    q = np.asarray(q_xy, float)
+    d = q - p
+    L = float(np.hypot(*d))
+    h, n = _heading(psi_rad), _right(psi_rad)
+    lon, lat = float(d @ h), float(d @ n)
+    if L == 0.0:
+        return 0, math.inf, 0.0, 0.0
+    if abs(lat) <= 1e-9 * L and lon > 0:
+        return 0, math.inf, 0.0, L
+    s = 1 if lat >= 0 else -1
+    centre = p + s * r_t_m * n
+    rel = q - centre
+    D = float(np.hypot(*rel))
+    if D > r_t_m * (1 + 1e-9):
+        # Thales circle: centre (S_t + q)/2, radius D/2; its intersections with the turn circle lie at
+        # distance r_t^2/D from S_t along S_t->q, offset by +-sqrt(r_t^2 - a^2) across.
+        u = rel / D
+        a = r_t_m * r_t_m / D
+        off = math.sqrt(max(r_t_m * r_t_m - a * a, 0.0))
+        perp = np.array([-u[1], u[0]])
+        best = None
+        for sign in (1.0, -1.0):
+            T = centre + a * u + sign * off * perp
+            right_T = s * (centre - T) / r_t_m
+            head_T = np.array([right_T[1], -right_T[0]])
+            score = float((q - T) @ head_T)
+            if best is None or score > best[0]:
+                best = (score, T, head_T)
+        _, T, head_T = best
+        psi_T = math.atan2(head_T[1], head_T[0])
+        dpsi = s * ((s * (psi_T - psi_rad)) % (2 * math.pi))
+        return s, r_t_m, dpsi, float(np.hypot(*(q - T)))
+    # q inside the turn circle: arc through q (chord angle doubled), no straight part.
+    R = L * L / (2 * abs(lat))
+    dpsi = s * 2 * math.atan2(abs(lat), lon)
+    return s, R, dpsi, 0.0
+
+
+def split_elements(elements: Sequence[Element], t_max_s: float) -> tuple[Element, ...]:
+    """Split every element into equal pieces of at most ``t_max_s`` (s)."""
+    out = []
+    for e in elements:
+        k = max(1, int(math.ceil(e.duration_s / t_max_s - 1e-9)))
+        out += [Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s / k)] * k
+    return tuple(out)
+
+
+def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings) -> tuple[Element, ...]:
+    """Convert a polyline into control elements (thesis §5.1.2), split to at most ``t_max``.
+
+    Each segment is flown as an arc (turn radius ``r_t``, see :func:`thales_turn`) then a straight
+    line, at ``v_cruise`` reduced where the yaw-rate, lateral-acceleration or vertical-speed limits
+    need it; the vertical speed is the altitude change divided by the segment's time, so the climb is
+    spread over the whole segment. A purely vertical segment is a vertical element at ``v_nu_max``.
+    In the ideal model (no speed ramps) the result passes exactly through every waypoint; the speed
+    ramps of ``companion.elements`` shift it by at most about ``dv^2 / (2 a)`` where speeds change.
+
+    Parameters
+    ----------
+    path_ned_m : array_like, shape (k, 3)
+        Waypoints, NED m.
+    yaw0_rad : float
+        Heading at the first waypoint, rad.
+    settings : LeaderSettings
+
+    Returns
+    -------
+    tuple of Element
+    """
+    pts = np.asarray(path_ned_m, float).reshape(-1, 3)
+    st = settings
+    psi = float(yaw0_rad)
+    out: list[Element] = []
+    for p, q in zip(pts[:-1], pts[1:]):
+        dz_up = -(q[2] - p[2])
+        side, R, dpsi, straight = thales_turn(p[:2], psi, q[:2], st.r_t_m)
+        arc = 0.0 if side == 0 else R * abs(dpsi)
+        horiz = arc + straight
+        if horiz < 1e-9:
+            if abs(dz_up) > 1e-9:
+                out.append(Element(0.0, math.copysign(st.v_nu_max_mps, dz_up), 0.0,
+                                   abs(dz_up) / st.v_nu_max_mps))
+            continue
+        v = st.v_cruise_mps
+        if side != 0:
+            v = min(v, st.omega_max_radps * R, math.sqrt(st.a_lat_max_mps2 * R))
+        t_seg = horiz / v
+        if abs(dz_up) / t_seg > st.v_nu_max_mps:
+            t_seg = abs(dz_up) / st.v_nu_max_mps
+            v = horiz / t_seg
+        v_nu = dz_up / t_seg
+        if arc > 1e-12:
+            out.append(Element(v, v_nu, side * v / R, arc / v))
+            psi += dpsi
+        if straight > 1e-12:
+            out.append(Element(v, v_nu, 0.0, straight / v))
+    return split_elements(out, st.t_max_s)
+
+
+# ----------------------------------------------------------------------------------------------
+# The optimisation problem (built once per element count, parameters for what changes)
+# ----------------------------------------------------------------------------------------------
+class _LeaderNlp:
+    """Single-shooting NLP over ``n`` elements; see the module docstring for the equations.
+
+    Decision vector ``w = [v_tau(n), v_nu(n), omega(n), t(n), s_pen]``. Parameter vector ``p``:
+    start ``pos(3), psi, v_tau_in, v_nu_in``, target ``pos(3), psi, r_target, dpsi_max``, band
+    ``z_floor, z_ceil``, then ``max_boxes`` slots of ``centre(3), half(3)``.
+    """
+
+    def __init__(self, n: int, st: LeaderSettings, solver: str, max_iter: int, n_slots: int):
+        import casadi as ca
+
+        self.n, self.st, self.solver_name = n, st, solver
+        B, S = n_slots, st.samples_per_element
+        self.n_slots = B
+        eps = st.eps_m
+        # SX: the expressions are scalar-heavy; SX evaluates them several times faster than MX.
+        w = ca.SX.sym("w", 4 * n + 1)
+        p = ca.SX.sym("p", 15 + 6 * B)
+        vt, vn, om, dt = w[0:n], w[n:2 * n], w[2 * n:3 * n], w[3 * n:4 * n]
+        s_pen = w[4 * n]
+        pos0, psi0, vt_in, vn_in = p[0:3], p[3], p[4], p[5]
+        tgt, psi_tgt, r_tgt, dpsi_max = p[6:9], p[9], p[10], p[11]
+        z_floor, z_ceil = p[12], p[13]
+        # p[14] is spare (keeps the layout stable for a later term).
+        boxes = [(p[15 + 6 * b:18 + 6 * b], p[18 + 6 * b:21 + 6 * b]) for b in range(B)]
+        a_tau = st.limits.a_tau_max_mps2
+        a_nu = st.limits.a_vert_max_mps2
+
+        def sabs(x):
+            return ca.sqrt(x * x + eps * eps) - eps
+
+        def smax(a, b):
+            return 0.5 * (a + b + ca.sqrt((a - b) ** 2 + eps * eps))
+
+        def chord(v, w_, tau, psi):
+            # Horizontal displacement of a constant-speed arc: v tau sinc(w tau/2) e^{i(psi + w tau/2)}.
+            x = w_ * tau / 2
+            small = ca.fabs(x) < 1e-3
+            xs = ca.if_else(small, 1.0, x)
+            sinc = ca.if_else(small, 1 - x * x / 6, ca.sin(xs) / xs)
+            ang = psi + x
+            return ca.vertcat(v * tau * sinc * ca.cos(ang), v * tau * sinc * ca.sin(ang))
+
+        def dist(pt, c, h):
+            # Parametric twin of companion.obstacles.box_distance_smooth_casadi (same formula).
+            diff = pt - c
+            ad = ca.sqrt(diff * diff + eps * eps) - eps
+            d = ad - h
+            pos = 0.5 * (d + ca.sqrt(d * d + eps * eps))
+            return ca.sqrt(ca.sumsqr(pos) + eps * eps) - eps
+
+        D = st.r_s_m - st.r_a_m
+        ue = eps / D
+
+        def pen(r):
+            a = (st.r_s_m - r) / D
+            sp = 0.5 * (a + ca.sqrt(a * a + ue * ue))
+            sm = 0.5 * ((1 - a) + ca.sqrt((1 - a) ** 2 + ue * ue))
+            return sp * sp / (sp * sp + sm * sm)
+
+        g_clear, g_pen, g_zf, g_zc, g_lat, g_ramp = [], [], [], [], [], []
+        xy = pos0[0:2]
+        z = pos0[2]
+        psi = psi0
+        v_prev, vn_prev = vt_in, vn_in
+        length = 0
+        self._f_samples_parts = []
+        for i in range(n):
+            # -- transition ramp (companion.elements): linear, both components together
+            tr = smax(sabs(vt[i] - v_prev) / a_tau, sabs(vn[i] - vn_prev) / a_nu)
+            g_ramp.append(dt[i] - tr)
+            vm, vnm = 0.5 * (vt[i] + v_prev), 0.5 * (vn[i] + vn_prev)
+            L_ramp = ca.sqrt(vm * vm + vnm * vnm + eps * eps) * tr
+            xy_r = xy + chord(vm, om[i], tr, psi)
+            z_r = z - vnm * tr
+            psi_r = psi + om[i] * tr
+            rest = dt[i] - tr
+            L_rest = ca.sqrt(vt[i] ** 2 + vn[i] ** 2 + eps * eps) * rest
+            gap = 0.5 * (L_ramp + L_rest / S)  # bounds half of the largest gap between samples
+            pts = [ca.vertcat(xy_r, z_r)]
+            for j in range(1, S + 1):
+                tau = rest * j / S
+                pts.append(ca.vertcat(xy_r + chord(vt[i], om[i], tau, psi_r), z_r - vn[i] * tau))
+            for pt in pts:
+                self._f_samples_parts.append(pt)
+                for (c, h) in boxes:
+                    r = dist(pt, c, h)
+                    g_clear.append(r - gap)
+                    g_pen.append(s_pen - pen(r))
+                g_zf.append(z_floor - pt[2])
+                g_zc.append(pt[2] - z_ceil)
+            g_lat.append(vt[i] * om[i])
+            length = length + L_ramp + L_rest
+            xy, z, psi = pts[-1][0:2], pts[-1][2], psi_r + om[i] * rest
+            v_prev, vn_prev = vt[i], vn[i]
+        end = ca.vertcat(xy, z)
+        F_g = ca.sqrt(ca.sumsqr(end - tgt) + eps * eps)
+        F_a = ca.sum1(ca.sqrt(om * om + eps * eps))
+        F_t = ca.sum1(dt)
+        J = (st.w_obstacle * s_pen + st.w_goal * F_g + st.w_omega * F_a + st.w_length * length
+             + st.w_time * F_t)
+        g_term = ca.vertcat(r_tgt * r_tgt - ca.sumsqr(end - tgt), dpsi_max * dpsi_max - (psi - psi_tgt) ** 2)
+        g = ca.vertcat(*g_clear, *g_pen, *g_zf, *g_zc, *g_lat, *g_ramp, g_term)
+        n_s = n * (S + 1)
+        r_min = st.r_a_m + st.clearance_margin_m
+        lbg = np.concatenate([np.full(n_s * B, r_min), np.zeros(n_s * B), np.zeros(2 * n_s),
+                              np.full(n, -st.a_lat_max_mps2), np.zeros(n), np.zeros(2)])
+        ubg = np.concatenate([np.full(n_s * B, np.inf), np.full(n_s * B, np.inf), np.full(2 * n_s, np.inf),
+                              np.full(n, st.a_lat_max_mps2), np.full(n, np.inf), np.full(2, np.inf)])
+        self.lbg, self.ubg = lbg, ubg
+        self.lbx = np.concatenate([np.full(n, st.v_tau_min_mps), np.full(n, -st.v_nu_max_mps),
+                                   np.full(n, -st.omega_max_radps), np.full(n, st.t_min_s), [0.0]])
+        self.ubx = np.concatenate([np.full(n, st.v_tau_max_mps), np.full(n, st.v_nu_max_mps),
+                                   np.full(n, st.omega_max_radps), np.full(n, st.t_max_s), [1.0]])
+        self.n_g = g.shape[0]
+        self._w, self._p, self._J, self._g = w, p, J, g
+        self.f_end = ca.Function("end", [w, p], [end, psi])
+        nlp = {"x": w, "p": p, "f": J, "g": g}
+        if solver == "ipopt":
+            opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                    "ipopt.max_iter": max_iter, "ipopt.tol": st.tol, "ipopt.acceptable_tol": 10 * st.tol,
+                    "ipopt.acceptable_iter": 3, "ipopt.mu_init": 1e-2, "ipopt.warm_start_init_point": "yes",
+                    "ipopt.max_wall_time": float(st.max_solve_time_s) if max_iter <= st.max_iter else 60.0,
+                    "ipopt.constr_viol_tol": 1e-4, "ipopt.bound_relax_factor": 1e-9}
+            self.solver = ca.nlpsol("leader", "ipopt", nlp, opts)
+        elif solver == "fatrop":
+            opts = {"print_time": False, "structure_detection": "none",
+                    "fatrop.print_level": 0, "fatrop.max_iter": max_iter, "fatrop.tol": st.tol,
+                    "fatrop.mu_init": 1e-2}
+            self.solver = ca.nlpsol("leader", "fatrop", nlp, opts)
+        else:
+            self.solver = None
+        # exact derivatives for the scipy SLSQP path (and the baseline benchmark)
+        self._fg = ca.Function("fg", [w, p], [J, ca.gradient(J, w), g, ca.jacobian(g, w)])
+
+    # -- parameters -------------------------------------------------------------------------------
+    def params(self, pos0, psi0, vt_in, vn_in, tgt, psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil,
+               boxes: Sequence[Box]) -> np.ndarray:
+        B = self.n_slots
+        slots = np.zeros((B, 6))
+        slots[:, 0:3] = _FAR_M
+        for b, box in enumerate(boxes[:B]):
+            slots[b, 0:3] = box.center
+            slots[b, 3:6] = box.half_extent
+        return np.concatenate([np.asarray(pos0, float), [psi0, vt_in, vn_in], np.asarray(tgt, float),
+                               [psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil, 0.0], slots.ravel()])
+
+    def pack(self, elements: Sequence[Element]) -> np.ndarray:
+        arr = np.array([[e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s] for e in elements], float)
+        w0 = np.concatenate([arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], [0.5]])
+        return np.clip(w0, self.lbx, self.ubx)
+
+    def unpack(self, w) -> tuple[Element, ...]:
+        n = self.n
+        w = np.asarray(w, float).ravel()
+        return tuple(Element(float(w[i]), float(w[n + i]), float(w[2 * n + i]), float(w[3 * n + i]))
+                     for i in range(n))
+
+    # -- solve ------------------------------------------------------------------------------------
+    def solve(self, w0, p, lbx=None, ubx=None, solver: str | None = None, max_iter: int | None = None):
+        """Returns ``(w, success, iterations, objective, message)``."""
+        lbx = self.lbx if lbx is None else lbx
+        ubx = self.ubx if ubx is None else ubx
+        solver = solver or self.solver_name
+        if solver == "slsqp" or self.solver is None:
+            return self._solve_slsqp(w0, p, lbx, ubx, max_iter or self.st.max_iter)
+        sol = self.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        stats = self.solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        return (w, bool(stats.get("success", False)), int(stats.get("iter_count", 0)),
+                float(sol["f"]), str(stats.get("return_status", "")))
+
+    def _solve_slsqp(self, w0, p, lbx, ubx, max_iter):
+        from scipy.optimize import minimize
+
+        cache = {}
+
+        def ev(x):
+            key = x.tobytes()
+            if key not in cache:
+                cache.clear()
+                f, gr, g, jg = self._fg(x, p)
+                cache[key] = (float(f), np.asarray(gr).ravel(), np.asarray(g).ravel(),
+                              np.asarray(jg.full() if hasattr(jg, "full") else jg))
+            return cache[key]
+
+        lo_fin, up_fin = np.isfinite(self.lbg), np.isfinite(self.ubg)
+
+        def cons(x):
+            g = ev(x)[2]
+            return np.concatenate([g[lo_fin] - self.lbg[lo_fin], self.ubg[up_fin] - g[up_fin]])
+
+        def cons_jac(x):
+            jg = ev(x)[3]
+            return np.vstack([jg[lo_fin], -jg[up_fin]])
+
+        res = minimize(lambda x: ev(x)[0], np.clip(w0, lbx, ubx), jac=lambda x: ev(x)[1], method="SLSQP",
+                       bounds=list(zip(lbx, ubx)), constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                       options={"maxiter": max_iter, "ftol": self.st.tol})
+        return np.asarray(res.x), bool(res.success), int(res.nit), float(res.fun), str(res.message)
+
+
+# ----------------------------------------------------------------------------------------------
+# The planner
+# ----------------------------------------------------------------------------------------------
+class LeaderPlanner:
+    """Leader trajectory planner over static box obstacles (thesis ch. 5).
+
+    Parameters
+    ----------
+    settings : LeaderSettings
+    obstacles : sequence of Box
+        All obstacles of the scenario; only those with ``known_to_leader=True`` are planned around
+        (the others are found by the followers' short-horizon sensing, thesis figs. 7.7-7.9).
+    """
+
+    def __init__(self, settings: LeaderSettings, obstacles: Sequence[Box]):
+        self.settings = settings
+        self.boxes: tuple[Box, ...] = tuple(b for b in obstacles if b.known_to_leader)
+        # The obstacle set is fixed for a planner, so the slots are sized to it (unused slots cost time).
+        self._n_slots = max(1, min(settings.max_boxes, len(self.boxes)))
+        self._nlps: dict = {}
+
+    # -- problems, built once per size --------------------------------------------------------------
+    def _nlp(self, n: int, initial: bool, solver: str | None = None) -> _LeaderNlp:
+        st = self.settings
+        solver = solver or st.solver
+        key = (n, initial, solver)
+        if key not in self._nlps:
+            t0 = time.perf_counter()
+            self._nlps[key] = _LeaderNlp(n, st, solver, st.max_iter_initial if initial else st.max_iter,
+                                         self._n_slots)
+            log.debug("leader NLP n=%d (%s) built in %.2f s", n, solver, time.perf_counter() - t0)
+        return self._nlps[key]
+
+    def _nearest_boxes(self, pts: np.ndarray) -> list[Box]:
+        """At most ``max_boxes`` known boxes, nearest to the points first."""
+        if len(self.boxes) <= self._n_slots:
+            return list(self.boxes)
+        dmin = [float(np.min(b.distance(pts))) for b in self.boxes]
+        return [self.boxes[i] for i in np.argsort(dmin)[: self._n_slots]]
+
+    def _band(self, z_start: float) -> tuple[float, float]:
+        st = self.settings
+        z_floor = max(-st.alt_min_m, z_start)
+        z_ceil = -st.alt_max_m if st.alt_max_m is not None else -_FAR_M
+        return z_floor, min(z_ceil, z_start)
+
+    # -- checks ------------------------------------------------------------------------------------
+    def check(self, traj: Trajectory, goal_ned_m, t_from_s: float | None = None) -> tuple[bool, float, str]:
+        """Independent check of a trajectory: finite, clearance, limits, band and goal.
+
+        Samples every ``check_dt_s`` with the exact box distance (``Box.distance``) against every
+        known box. Returns ``(ok, min_clearance_m, reason)``.
+        """
+        st = self.settings
+        t0 = traj.t0_s if t_from_s is None else t_from_s
+        n = max(2, int(math.ceil((traj.t_end_s - t0) / st.check_dt_s)) + 1)
+        ts = np.linspace(t0, traj.t_end_s, n)
+        pos, vel, acc, yaw, yr = traj.sample_many(ts)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(yaw))):
+            return False, float("nan"), "not finite"
+        clear = min((float(np.min(b.distance(pos))) for b in self.boxes), default=float("inf"))
+        if clear < st.r_a_m - st.check_tol_m:
+            return False, clear, f"clearance {clear:.3f} m < r_a {st.r_a_m} m"
+        z_floor, z_ceil = self._band(float(pos[0, 2]))
+        if np.max(pos[:, 2]) > z_floor + st.check_tol_m + 0.02:
+            return False, clear, f"below the altitude floor ({-np.max(pos[:, 2]):.2f} m)"
+        if np.min(pos[:, 2]) < z_ceil - st.check_tol_m - 0.02:
+            return False, clear, "above the altitude ceiling"
+        tol = 1e-6
+        for e in traj.elements:
+            if (abs(e.v_tau_mps) > st.v_tau_max_mps + tol or abs(e.v_nu_mps) > st.v_nu_max_mps + tol
+                    or abs(e.omega_radps) > st.omega_max_radps + tol
+                    or abs(e.v_tau_mps * e.omega_radps) > st.a_lat_max_mps2 + 1e-3):
+                return False, clear, f"element {e} outside the limits"
+        end = traj.sample(traj.t_end_s).pos_ned_m
+        dg = float(np.linalg.norm(end - np.asarray(goal_ned_m, float)))
+        if dg > st.r_goal_max_m + st.check_tol_m:
+            return False, clear, f"ends {dg:.3f} m from the goal (> r_goal_max {st.r_goal_max_m} m)"
+        return True, clear, "ok"
+
+    # -- initial plan --------------------------------------------------------------------------------
+    def initial_plan(self, t_s: float, pos_ned_m, yaw_rad: float, goal_ned_m,
+                     v0_tau_mps: float = 0.0, v0_nu_mps: float = 0.0) -> LeaderResult:
+        """Graph path, Thales trajectory and whole-trajectory optimisation from a state.
+
+        Parameters
+        ----------
+        t_s : float
+            Absolute time at which the plan starts, s.
+        pos_ned_m : array_like, shape (3,)
+        yaw_rad : float
+        goal_ned_m : array_like, shape (3,)
+        v0_tau_mps, v0_nu_mps : float
+            Current horizontal / vertical (up) speed, m/s.
+        """
+        st = self.settings
+        pos = np.asarray(pos_ned_m, float).reshape(3)
+        goal = np.asarray(goal_ned_m, float).reshape(3)
+        inflated = [b.inflated(st.r_f_m) for b in self.boxes]
+        z_floor, _ = self._band(pos[2])
+        gp = shortest_path(pos, goal, inflated, alt_min_m=-z_floor, alt_max_m=st.alt_max_m,
+                           edge_spacing_m=st.edge_spacing_m)
+        if not gp.found:
+            return LeaderResult(SolveStatus.NO_PATH, None, gp.path_ned_m, message=gp.message)
+        els = thales_elements(gp.path_ned_m, yaw_rad, st)
+        if not els:  # already at the goal
+            traj = Trajectory.hover(t_s, pos, yaw_rad, 1.0, v0_tau_mps, v0_nu_mps, st.limits)
+            return LeaderResult(SolveStatus.OK, traj, gp.path_ned_m, traj, message="already at the goal")
+        init = Trajectory(t_s, pos, yaw_rad, els, v0_tau_mps, v0_nu_mps, st.limits)
+        nlp = self._nlp(len(els), True)
+        samples = init.sample_many(np.linspace(t_s, init.t_end_s, 50))[0]
+        z_floor, z_ceil = self._band(pos[2])
+        p = nlp.params(pos, yaw_rad, v0_tau_mps, v0_nu_mps, goal, 0.0, st.r_goal_max_m, 1e3,
+                       z_floor, z_ceil, self._nearest_boxes(samples))
+        t0 = time.perf_counter()
+        try:
+            w, success, it, obj, msg = nlp.solve(nlp.pack(els), p)
+        except Exception as exc:  # a solver crash must not take the service down
+            log.warning("leader initial solve raised %r", exc)
+            w, success, it, obj, msg = None, False, 0, float("nan"), f"solver error: {exc}"
+        dt = time.perf_counter() - t0
+        if w is not None and np.all(np.isfinite(w)):
+            traj = Trajectory(t_s, pos, yaw_rad, nlp.unpack(w), v0_tau_mps, v0_nu_mps, st.limits)
+            ok, clear, why = self.check(traj, goal)
+            if ok:
+                status = SolveStatus.OK if success else SolveStatus.SUBOPTIMAL
+                return LeaderResult(status, traj, gp.path_ned_m, init, dt, it, obj, clear, msg)
+        else:
+            why = "solver returned non-finite values"
+        # The Thales trajectory itself, if it passes the check, is a usable (if unoptimised) plan.
+        ok, clear, why_init = self.check(init, goal)
+        if ok:
+            return LeaderResult(SolveStatus.SUBOPTIMAL, init, gp.path_ned_m, init, dt, it, float("nan"), clear,
+                                f"optimisation rejected ({why}); flying the initial trajectory")
+        return LeaderResult(SolveStatus.INFEASIBLE, None, gp.path_ned_m, init, dt, it, float("nan"), clear,
+                            f"optimisation rejected ({why}); initial trajectory rejected ({why_init})")
+
+    # -- receding horizon --------------------------------------------------------------------------
+    def replan(self, t_s: float, state: TrajState, previous: Trajectory, goal_ned_m,
+               solver: str | None = None) -> LeaderResult:
+        """Re-optimise the near part of the plan from the current state (receding horizon).
+
+        The first ``k_near`` elements of ``previous`` from ``t_s`` are re-optimised from ``state`` and
+        must rejoin the rest of ``previous`` (same position, heading, speeds) or, when fewer elements
+        remain, end within ``r_goal_max`` of the goal. If the solve fails or its result does not pass
+        :meth:`check`, the tail of ``previous`` from ``t_s`` is returned with ``SolveStatus.FALLBACK``.
+
+        Parameters
+        ----------
+        t_s : float
+            Absolute time of the new plan's start, s.
+        state : TrajState
+            Current (measured or predicted) state: position, velocity, yaw.
+        previous : Trajectory
+            The plan being flown.
+        goal_ned_m : array_like, shape (3,)
+        solver : str, optional
+            Override of ``settings.solver`` for this call (benchmarks).
+        """
+        st = self.settings
+        goal = np.asarray(goal_ned_m, float).reshape(3)
+        tail = previous.shifted_tail(t_s)
+        empty = np.zeros((0, 3))
+
+        def fallback(why: str, dt: float = 0.0, it: int = 0) -> LeaderResult:
+            ok, clear, _ = self.check(tail, goal)
+            return LeaderResult(SolveStatus.FALLBACK, tail, empty, None, dt, it, float("nan"), clear,
+                                f"{why}; flying the previous plan's tail")
+
+        pos = np.asarray(state.pos_ned_m, float)
+        if not (np.all(np.isfinite(pos)) and math.isfinite(state.yaw_rad)):
+            return fallback("state not finite")
+        els = list(tail.elements)
+        if previous.t_end_s - t_s < st.k_near * st.t_min_s * 2:
+            # Arriving: keep the rest of the plan, then brake and hold (within the transition limits).
+            rest = tuple(els) if previous.t_end_s - t_s > 1e-9 else ()
+            hold = Trajectory(tail.t0_s, tail.pos0_ned_m, tail.yaw0_rad, rest + (Element(0.0, 0.0, 0.0, 2.0),),
+                              tail.v0_tau_mps, tail.v0_nu_mps, st.limits)
+            ok, clear, why = self.check(hold, goal)
+            return LeaderResult(SolveStatus.OK if ok else SolveStatus.FALLBACK, hold, empty, None, 0.0, 0,
+                                float("nan"), clear, "arriving: rest of the plan, then hold"
+                                + ("" if ok else f" ({why})"))
+        end_prev = tail.sample(tail.t_end_s).pos_ned_m
+        if np.linalg.norm(end_prev - goal) > st.r_goal_max_m + st.check_tol_m:
+            # the goal moved: a new global plan is needed
+            res = self.initial_plan(t_s, pos, state.yaw_rad, goal, state.v_tau_mps, state.v_nu_mps)
+            return res if res.status.usable else fallback(f"goal moved and re-planning failed: {res.message}")
+        K = st.k_near
+        while len(els) < K:  # split the longest element so that K near elements exist
+            i = int(np.argmax([e.duration_s for e in els]))
+            e = els[i]
+            half = Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s / 2)
+            els[i:i + 1] = [half, half]
+        near, far = els[:K], els[K:]
+        t_join = t_s + sum(e.duration_s for e in near)
+        nlp = self._nlp(K, False, solver)
+        samples = tail.sample_many(np.linspace(t_s, min(t_join + 1.0, tail.t_end_s), 30))[0]
+        samples = np.vstack([samples, pos])
+        z_floor, z_ceil = self._band(pos[2])
+        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+        if far:
+            js = tail.sample(t_join)
+            # The near part must end where the kept remainder starts, with its heading and speeds.
+            tgt, psi_tgt, r_tgt, dpsi = js.pos_ned_m, js.yaw_rad, st.join_tol_m, st.join_tol_rad
+            last = near[-1]
+            for off, val in ((0, last.v_tau_mps), (1, last.v_nu_mps)):
+                lbx[off * K + K - 1] = ubx[off * K + K - 1] = val
+            # unwrap the target heading to the branch nearest to the warm start's end heading
+            psi_w = state.yaw_rad + sum(e.omega_radps * e.duration_s for e in near)
+            psi_tgt = psi_tgt + 2 * math.pi * round((psi_w - psi_tgt) / (2 * math.pi))
+        else:
+            tgt, psi_tgt, r_tgt, dpsi = goal, 0.0, st.r_goal_max_m, 1e3
+        p = nlp.params(pos, state.yaw_rad, state.v_tau_mps, state.v_nu_mps, tgt, psi_tgt, r_tgt, dpsi,
+                       z_floor, z_ceil, self._nearest_boxes(samples))
+        w0 = np.clip(nlp.pack(near), lbx, ubx)
+        t0 = time.perf_counter()
+        try:
+            w, success, it, obj, msg = nlp.solve(w0, p, lbx, ubx, solver=solver)
+        except Exception as exc:  # a solver crash must not take the service down
+            log.warning("leader replan solve raised %r", exc)
+            return fallback(f"solver error: {exc}", time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        if not np.all(np.isfinite(w)):
+            return fallback("solver returned non-finite values", dt, it)
+        try:
+            traj = Trajectory(t_s, pos, state.yaw_rad, nlp.unpack(w) + tuple(far), state.v_tau_mps,
+                              state.v_nu_mps, st.limits)
+        except ValueError as exc:
+            return fallback(f"solution not a valid trajectory ({exc})", dt, it)
+        ok, clear, why = self.check(traj, goal)
+        if not ok:
+            return fallback(f"solution rejected by the check: {why} (solver: {msg})", dt, it)
+        status = SolveStatus.OK if success else SolveStatus.SUBOPTIMAL
+        return LeaderResult(status, traj, empty, None, dt, it, obj, clear, msg)
