@@ -1,0 +1,392 @@
+"""Emulated PX4 flight stack for one vehicle (pure code): modes, arming, offboard, failsafe, landing.
+
+Inputs are the vehicle's true state and the setpoints/commands the MAVLink layer decoded; the output of
+:meth:`FlightStack.control` is an attitude (or body-rate) command and a normalised thrust for the
+inner loop. Time ``t_s`` is always sim time, an argument. Behaviour follows PX4 as described in
+MAVLINK.md (sections A.8, A.9 and C):
+
+- boot disarmed in AUTO.LOITER; home and the prearm bit become valid ``home_delay_s`` after boot;
+- OFFBOARD is accepted only while setpoints arrived within COM_OF_LOSS_T; when the stream stops for
+  longer than COM_OF_LOSS_T the COM_OBL_RC_ACT failsafe engages (no RC: 0-3 end in RTL, 4 LAND, 5 HOLD,
+  6 and 7 disarm);
+- landed detection from ground contact; auto-disarm COM_DISARM_LAND after landing and
+  COM_DISARM_PRFLT after arming without taking off.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .autopilot import (PositionControllerState, PositionGains, attitude_thrust_from_acc,
+                        quat_to_rotmat, thrust_from_velocity, velocity_setpoint)
+
+
+class Mode(enum.Enum):
+    """PX4 modes as (main_mode, sub_mode); custom_mode = (sub << 24) | (main << 16)."""
+
+    POSCTL = (3, 0)
+    LOITER = (4, 3)
+    TAKEOFF = (4, 2)
+    LAND = (4, 6)
+    RTL = (4, 5)
+    OFFBOARD = (6, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.value
+        return (sub << 24) | (main << 16)
+
+    @staticmethod
+    def from_px4(main: int, sub: int) -> "Mode | None":
+        for m in Mode:
+            if m.value == (main, sub):
+                return m
+        if main == 4 and sub == 0:
+            return None
+        return None
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE."""
+
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Verdict(enum.Enum):
+    """Outcome of a command, mapped to MAV_RESULT by the MAVLink layer."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+REAL32, INT32 = "REAL32", "INT32"
+
+
+def default_params(sysid: int, hover_frac: float) -> dict[str, tuple[float, str]]:
+    """The parameter set (name -> (value, type)). Every one of them changes behaviour."""
+    return {
+        "MAV_SYS_ID": (float(sysid), INT32),
+        "MIS_TAKEOFF_ALT": (2.5, REAL32),
+        "MPC_TKO_SPEED": (1.5, REAL32),
+        "MPC_LAND_SPEED": (0.7, REAL32),
+        "MPC_XY_VEL_MAX": (5.0, REAL32),
+        "MPC_Z_VEL_MAX_UP": (3.0, REAL32),
+        "MPC_Z_VEL_MAX_DN": (1.5, REAL32),
+        "MPC_THR_HOVER": (round(hover_frac, 4), REAL32),
+        "MPC_TILTMAX_AIR": (35.0, REAL32),
+        "COM_OF_LOSS_T": (1.0, REAL32),
+        "COM_OBL_RC_ACT": (0.0, INT32),
+        "COM_DISARM_LAND": (2.0, REAL32),
+        "COM_DISARM_PRFLT": (10.0, REAL32),
+        "RTL_RETURN_ALT": (5.0, REAL32),
+        "NAV_ACC_RAD": (0.3, REAL32),
+    }
+
+
+@dataclass
+class AttitudeSetpoint:
+    """Decoded SET_ATTITUDE_TARGET: NED->body quaternion, body rates, which fields count."""
+
+    t_s: float
+    quat_wxyz: np.ndarray | None      # None: attitude ignored (type_mask bit 7)
+    rates_radps: np.ndarray           # zero where ignored
+    rates_used: bool
+    thrust: float | None              # None: thrust ignored (bit 6): keep the previous one
+
+
+@dataclass
+class PositionSetpoint:
+    """Decoded SET_POSITION_TARGET_LOCAL_NED: NaN fields are unused."""
+
+    t_s: float
+    pos_ned_m: np.ndarray
+    vel_ned_mps: np.ndarray
+    yaw_rad: float
+
+
+@dataclass
+class Command:
+    """What the inner loop gets for one tick."""
+
+    R_des: np.ndarray
+    rates_des: np.ndarray
+    use_rates: bool
+    thrust: float
+
+
+@dataclass
+class FlightStack:
+    sysid: int
+    home_ned_m: np.ndarray
+    hover_frac: float
+    home_delay_s: float = 2.0
+    params: dict = field(default_factory=dict)
+    gains: PositionGains = field(default_factory=PositionGains)
+
+    def __post_init__(self):
+        if not self.params:
+            self.params = default_params(self.sysid, self.hover_frac)
+        self.mode = Mode.LOITER
+        self.armed = False
+        self.landed = True
+        self.landed_since_s = 0.0
+        self.armed_at_s = None
+        self.has_flown_since_arm = False
+        self.home_valid = False
+        self.att_sp: AttitudeSetpoint | None = None
+        self.pos_sp: PositionSetpoint | None = None
+        self.last_setpoint_s = -math.inf
+        self.last_thrust = 0.0
+        self.hold_target: np.ndarray | None = None
+        self.hold_yaw = 0.0
+        self.takeoff_target: np.ndarray | None = None
+        self.rtl_phase = "climb"
+        self.pc_state = PositionControllerState.zero()
+        self.failsafe = False
+        self.events: list[str] = []   # STATUSTEXT-worthy events for the MAVLink layer to send
+        self.mode_changes = 0
+
+    # -- parameters --------------------------------------------------------------------------
+    def param(self, name: str) -> float:
+        return self.params[name][0]
+
+    def set_param(self, name: str, value: float) -> bool:
+        if name not in self.params or not math.isfinite(value):
+            return False
+        kind = self.params[name][1]
+        if kind == INT32:
+            value = float(int(round(value)))
+        self.params[name] = (float(value), kind)
+        return True
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def prearm_ok(self) -> bool:
+        return self.home_valid
+
+    def landed_state(self) -> LandedState:
+        if self.landed:
+            return LandedState.ON_GROUND
+        if self.mode == Mode.TAKEOFF:
+            return LandedState.TAKEOFF
+        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self.rtl_phase == "land"):
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def _set_mode(self, mode: Mode, pos_ned_m, yaw_rad, t_s: float) -> None:
+        if mode != self.mode:
+            self.mode_changes += 1
+        self.mode = mode
+        self.pc_state = PositionControllerState(self.pc_state.integ_ned_mps2.copy())
+        if mode in (Mode.LOITER, Mode.POSCTL):
+            self.hold_target = np.array(pos_ned_m, float)
+            self.hold_yaw = yaw_rad
+        elif mode == Mode.RTL:
+            self.rtl_phase = "climb"
+        elif mode == Mode.LAND:
+            self.hold_target = np.array(pos_ned_m, float)
+            self.hold_yaw = yaw_rad
+
+    # -- commands ----------------------------------------------------------------------------
+    def request_arm(self, arm: bool, force: bool, t_s: float) -> Verdict:
+        if arm:
+            if self.armed:
+                return Verdict.ACCEPTED
+            if not force:
+                if not self.prearm_ok:
+                    self.events.append("Arming denied: prearm checks (home not set)")
+                    return Verdict.TEMPORARILY_REJECTED
+                if not self.landed:
+                    return Verdict.TEMPORARILY_REJECTED
+                if self.mode in (Mode.LAND, Mode.RTL):
+                    self.events.append(f"Arming denied: not in {self.mode.name}")
+                    return Verdict.TEMPORARILY_REJECTED
+                if self.mode == Mode.OFFBOARD and not self.offboard_stream_ok(t_s):
+                    return Verdict.TEMPORARILY_REJECTED
+            self.armed = True
+            self.armed_at_s = t_s
+            self.has_flown_since_arm = False
+            self.failsafe = False
+            self.pc_state = PositionControllerState.zero()
+            return Verdict.ACCEPTED
+        if not self.armed:
+            return Verdict.ACCEPTED
+        if not self.landed and not force:
+            self.events.append("Disarming denied: not landed")
+            return Verdict.TEMPORARILY_REJECTED
+        self._disarm()
+        return Verdict.ACCEPTED
+
+    def _disarm(self) -> None:
+        self.armed = False
+        self.armed_at_s = None
+        self.last_thrust = 0.0
+
+    def offboard_stream_ok(self, t_s: float) -> bool:
+        return t_s - self.last_setpoint_s <= self.param("COM_OF_LOSS_T")
+
+    def request_mode(self, mode: Mode, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
+        if mode == self.mode:
+            return Verdict.ACCEPTED
+        if mode == Mode.OFFBOARD and not self.offboard_stream_ok(t_s):
+            self.events.append("Offboard denied: no setpoint stream")
+            return Verdict.TEMPORARILY_REJECTED
+        if mode in (Mode.TAKEOFF,) and not self.armed:
+            return Verdict.TEMPORARILY_REJECTED
+        if mode == Mode.TAKEOFF:
+            return self.request_takeoff(math.nan, pos_ned_m, yaw_rad, t_s)
+        self.failsafe = False
+        self._set_mode(mode, pos_ned_m, yaw_rad, t_s)
+        return Verdict.ACCEPTED
+
+    def request_takeoff(self, alt_above_home_m: float, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
+        if not self.armed:
+            self.events.append("Takeoff denied: disarmed")
+            return Verdict.TEMPORARILY_REJECTED
+        if not math.isfinite(alt_above_home_m):
+            alt_above_home_m = self.param("MIS_TAKEOFF_ALT")
+        alt_above_home_m = max(alt_above_home_m, 0.5)
+        self._set_mode(Mode.TAKEOFF, pos_ned_m, yaw_rad, t_s)
+        self.takeoff_target = np.array([pos_ned_m[0], pos_ned_m[1], self.home_ned_m[2] - alt_above_home_m])
+        self.hold_yaw = yaw_rad
+        return Verdict.ACCEPTED
+
+    def on_attitude_setpoint(self, sp: AttitudeSetpoint) -> None:
+        self.att_sp = sp
+        self.pos_sp = None
+        self.last_setpoint_s = sp.t_s
+
+    def on_position_setpoint(self, sp: PositionSetpoint) -> None:
+        self.pos_sp = sp
+        self.last_setpoint_s = sp.t_s
+
+    # -- the periodic update -----------------------------------------------------------------
+    def update(self, t_s: float, dt_s: float, pos_ned_m, vel_ned_mps, quat_wxyz, on_ground: bool) -> Command:
+        """Advance the state machine by one control tick and return the inner-loop command."""
+        if not self.home_valid and t_s >= self.home_delay_s:
+            self.home_valid = True
+        R = quat_to_rotmat(quat_wxyz)
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        self._landed_detector(t_s, on_ground)
+        self._auto_disarm(t_s)
+        # offboard loss failsafe
+        if self.armed and self.mode == Mode.OFFBOARD and not self.offboard_stream_ok(t_s):
+            act = int(self.param("COM_OBL_RC_ACT"))
+            self.failsafe = True
+            if act in (6, 7):
+                self.events.append("Failsafe: offboard lost, disarming")
+                self._disarm()
+            else:
+                target = {4: Mode.LAND, 5: Mode.LOITER}.get(act, Mode.RTL)
+                self.events.append(f"Failsafe: offboard lost, switching to {target.name}")
+                self._set_mode(target, pos_ned_m, yaw, t_s)
+        if not self.armed:
+            return self._idle(yaw)
+        if self.landed and self.mode in (Mode.LOITER, Mode.POSCTL, Mode.LAND, Mode.RTL):
+            # on the ground, spinning at idle: PX4 does not take off from hold
+            return self._idle(yaw, thrust=0.05)
+        if self.mode == Mode.OFFBOARD:
+            return self._offboard(t_s, dt_s, pos_ned_m, vel_ned_mps, yaw)
+        return self._auto(t_s, dt_s, pos_ned_m, vel_ned_mps, yaw)
+
+    def _landed_detector(self, t_s: float, on_ground: bool) -> None:
+        if on_ground:
+            if not self.landed:
+                self.landed = True
+                self.landed_since_s = t_s
+        elif self.landed:
+            self.landed = False
+            self.has_flown_since_arm = True
+
+    def _auto_disarm(self, t_s: float) -> None:
+        if not self.armed or not self.landed:
+            return
+        if self.has_flown_since_arm:
+            if t_s - self.landed_since_s >= self.param("COM_DISARM_LAND") > 0:
+                self.events.append("Landing detected, disarming")
+                self._disarm()
+        elif self.armed_at_s is not None and t_s - self.armed_at_s >= self.param("COM_DISARM_PRFLT") > 0:
+            self.events.append("Disarmed: no takeoff after arming")
+            self._disarm()
+
+    def _idle(self, yaw: float, thrust: float = 0.0) -> Command:
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return Command(R, np.zeros(3), False, thrust)
+
+    def _offboard(self, t_s, dt_s, pos, vel, yaw) -> Command:
+        if self.pos_sp is not None:
+            sp = self.pos_sp
+            target = np.where(np.isfinite(sp.pos_ned_m), sp.pos_ned_m, pos)
+            vff = np.where(np.isfinite(sp.vel_ned_mps), sp.vel_ned_mps, 0.0)
+            if not np.all(np.isfinite(sp.pos_ned_m)):
+                vel_sp = vff
+            else:
+                vel_sp = self._vel_sp(pos, target, vff)
+            yaw_sp = sp.yaw_rad if math.isfinite(sp.yaw_rad) else yaw
+            R_des, thr = thrust_from_velocity(vel, vel_sp, yaw_sp, self.param("MPC_THR_HOVER"), dt_s,
+                                              self.pc_state, self._gains())
+            return Command(R_des, np.zeros(3), False, thr)
+        sp = self.att_sp
+        if sp.thrust is not None:
+            self.last_thrust = sp.thrust
+        if sp.quat_wxyz is None:
+            return Command(np.eye(3), sp.rates_radps, True, self.last_thrust)
+        return Command(quat_to_rotmat(sp.quat_wxyz), sp.rates_radps if sp.rates_used else np.zeros(3),
+                       False, self.last_thrust)
+
+    def _gains(self) -> PositionGains:
+        tilt = math.radians(min(max(self.param("MPC_TILTMAX_AIR"), 5.0), 70.0))
+        if tilt != self.gains.tilt_max_rad:
+            from dataclasses import replace
+            self.gains = replace(self.gains, tilt_max_rad=tilt)
+        return self.gains
+
+    def _vel_sp(self, pos, target, vff, vz_dn=None):
+        return velocity_setpoint(pos, target, vff, self.param("MPC_XY_VEL_MAX"), self.param("MPC_Z_VEL_MAX_UP"),
+                                 self.param("MPC_Z_VEL_MAX_DN") if vz_dn is None else vz_dn, self._gains())
+
+    def _auto(self, t_s, dt_s, pos, vel, yaw) -> Command:
+        hover = self.param("MPC_THR_HOVER")
+        yaw_sp = self.hold_yaw
+        if self.mode == Mode.TAKEOFF:
+            target = self.takeoff_target
+            vel_sp = self._vel_sp(pos, target, np.zeros(3))
+            vel_sp[2] = max(vel_sp[2], -self.param("MPC_TKO_SPEED"))
+            if abs(pos[2] - target[2]) < 0.15:
+                self.events.append("Takeoff complete, holding")
+                self._set_mode(Mode.LOITER, target, yaw_sp, t_s)
+        elif self.mode in (Mode.LOITER, Mode.POSCTL):
+            vel_sp = self._vel_sp(pos, self.hold_target, np.zeros(3))
+        elif self.mode == Mode.LAND:
+            vel_sp = self._vel_sp(pos, self.hold_target, np.zeros(3))
+            vel_sp[2] = self.param("MPC_LAND_SPEED")
+        else:  # RTL: climb to the return altitude, fly home, land
+            ret_z = min(self.home_ned_m[2] - self.param("RTL_RETURN_ALT"), pos[2])
+            home_xy = self.home_ned_m[:2]
+            if self.rtl_phase == "climb":
+                target = np.array([pos[0], pos[1], ret_z])
+                if pos[2] <= ret_z + 0.2:
+                    self.rtl_phase = "return"
+                    self.rtl_z = ret_z
+            elif self.rtl_phase == "return":
+                target = np.array([home_xy[0], home_xy[1], self.rtl_z])
+                if np.hypot(*(pos[:2] - home_xy)) < self.param("NAV_ACC_RAD"):
+                    self.rtl_phase = "land"
+            if self.rtl_phase == "land":
+                target = np.array([home_xy[0], home_xy[1], pos[2]])
+                vel_sp = self._vel_sp(pos, target, np.zeros(3))
+                vel_sp[2] = self.param("MPC_LAND_SPEED")
+            else:
+                vel_sp = self._vel_sp(pos, target, np.zeros(3))
+        R_des, thr = thrust_from_velocity(vel, vel_sp, yaw_sp, hover, dt_s, self.pc_state, self._gains())
+        return Command(R_des, np.zeros(3), False, thr)

@@ -1,0 +1,556 @@
+"""One simulated vehicle on the wire: a PX4-style MAVLink 2 endpoint (MAVLINK.md section A).
+
+Every vehicle owns its UDP sockets (API link, optional GCS link), sends from the socket it receives on,
+and answers the sender's address, like PX4 SITL. Decoding and validation happen here; the behaviour
+lives in :class:`sim.flightstack.FlightStack`. Anything malformed, non-finite, out of range, addressed
+to another system, or beyond the per-tick flood cap is dropped and counted (``stats``), logged, and
+summarised in a STATUSTEXT at most every few seconds; nothing from the wire reaches the physics
+unchecked.
+"""
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import socket
+import struct
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from .flightstack import (INT32, AttitudeSetpoint, FlightStack, Mode, PositionSetpoint, Verdict)
+
+log = logging.getLogger(__name__)
+
+MAX_DATAGRAMS_PER_TICK = 200      # flood cap per link and control tick; the rest is drained and counted
+STATUS_REPORT_PERIOD_S = 5.0
+
+#: default telemetry rates [Hz] (MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
+DEFAULT_RATES_HZ = {
+    mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    mav.MAVLINK_MSG_ID_ATTITUDE: 50.0,
+    mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 30.0,
+    mav.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    mav.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    mav.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mav.MAVLINK_MSG_ID_VFR_HUD: 4.0,
+    mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+    mav.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+#: messages that may be requested or given an interval but are not streamed by default
+ON_REQUEST = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mav.MAVLINK_MSG_ID_HOME_POSITION,
+              mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE}
+
+SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+           | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+           | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+           | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS
+           | mav.MAV_SYS_STATUS_SENSOR_BATTERY)
+
+CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+
+FORCE_MAGIC = 21196
+FTP_OPCODE_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+
+
+def encode_param_value(value: float, kind: str) -> float:
+    """PX4 bytewise encoding: an INT32 travels as the float whose bytes are the integer's bytes."""
+    if kind == INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def decode_param_value(raw: float, param_type: int, kind: str) -> float:
+    if param_type in (mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_UINT32) or (
+            kind == INT32 and param_type != mav.MAV_PARAM_TYPE_REAL32):
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)
+
+
+def _finite(*xs) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+class Link:
+    """One UDP endpoint of a vehicle: socket, MAVLink codec, telemetry schedule."""
+
+    def __init__(self, name: str, sysid: int, bind: tuple[str, int], remote: tuple[str, int]):
+        self.name = name
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind(bind)
+        self.sock.setblocking(False)
+        self.remote = remote
+        self.tx = mav.MAVLink(self, srcSystem=sysid, srcComponent=1)
+        self.rx = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.rx.robust_parsing = True
+        self.intervals_s = {mid: 1.0 / hz for mid, hz in DEFAULT_RATES_HZ.items()}
+        self.next_due = {mid: 0.0 for mid in self.intervals_s}
+        self.sent = 0
+        self.send_errors = 0
+
+    @property
+    def local_port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def write(self, buf: bytes) -> None:  # file-like sink for pymavlink's send()
+        try:
+            self.sock.sendto(buf, self.remote)
+            self.sent += 1
+        except OSError:
+            self.send_errors += 1  # no listener yet (ECONNREFUSED) or buffer full: telemetry is lossy
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@dataclass
+class TelemetryState:
+    """The vehicle state the MAVLink layer reports (true state plus optional sensor noise)."""
+
+    t_s: float
+    pos_ned_m: np.ndarray
+    vel_ned_mps: np.ndarray
+    quat_wxyz: np.ndarray
+    omega_radps: np.ndarray
+    thrust: float
+
+
+class MavlinkVehicle:
+    """A PX4-like vehicle: heartbeat, commands, parameters, offboard, telemetry, failsafes."""
+
+    def __init__(self, index: int, sysid: int, stack: FlightStack, world, links: list[Link],
+                 epoch_unix_s: float):
+        self.index = index
+        self.sysid = sysid
+        self.stack = stack
+        self.world = world
+        self.links = links
+        self.epoch_unix_s = epoch_unix_s
+        self.stats: Counter = Counter()
+        self._reported_drops = 0
+        self._next_status_s = STATUS_REPORT_PERIOD_S
+        self.telemetry: TelemetryState | None = None
+        self.home_geo = world.ned_to_geodetic(stack.home_ned_m)
+
+    # -- receiving ---------------------------------------------------------------------------
+    def poll(self, t_s: float) -> None:
+        """Drain every link's socket; handle at most MAX_DATAGRAMS_PER_TICK per link."""
+        for link in self.links:
+            handled = 0
+            while True:
+                try:
+                    data, addr = link.sock.recvfrom(65535)
+                except BlockingIOError:
+                    break
+                except OSError as exc:  # ICMP port unreachable from an earlier send: not an input
+                    if exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
+                        continue
+                    raise
+                if handled >= MAX_DATAGRAMS_PER_TICK:
+                    self.stats["dropped_flood"] += 1
+                    continue
+                handled += 1
+                self._on_datagram(link, data, addr, t_s)
+
+    def _on_datagram(self, link: Link, data: bytes, addr, t_s: float) -> None:
+        try:
+            msgs = link.rx.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink raises on some corrupt input even in robust mode
+            self.stats["dropped_malformed"] += 1
+            log.debug("sysid %d: unparseable datagram (%s)", self.sysid, exc)
+            link.rx.buf = bytearray()
+            link.rx.buf_index = 0
+            return
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.stats["dropped_malformed"] += 1
+                continue
+            if link.remote != addr:
+                log.info("sysid %d %s link: partner is now %s:%d", self.sysid, link.name, *addr)
+                link.remote = addr
+            self.stats["rx_messages"] += 1
+            try:
+                self._dispatch(link, msg, t_s)
+            except Exception:  # a bug in one handler must not take the vehicle down
+                self.stats["dropped_handler_error"] += 1
+                log.exception("sysid %d: error handling %s", self.sysid, msg.get_type())
+
+    def _for_me(self, msg, comp_ok=(0, 1)) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.sysid) or tc not in comp_ok:
+            self.stats["ignored_other_target"] += 1
+            return False
+        return True
+
+    def _dispatch(self, link: Link, msg, t_s: float) -> None:
+        mid = msg.get_msgId()
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            self.stats["rx_heartbeats"] += 1
+        elif mid in (mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT):
+            if self._for_me(msg):
+                self._on_command(link, msg, t_s)
+        elif mid == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            if self._for_me(msg):
+                self._on_attitude_target(msg, t_s)
+        elif mid == mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            if self._for_me(msg):
+                self._on_position_target(msg, t_s)
+        elif mid == mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            if self._for_me(msg):
+                for i, name in enumerate(self.stack.params):
+                    self._send_param(link, name, i)
+        elif mid == mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
+            if self._for_me(msg):
+                self._on_param_read(link, msg)
+        elif mid == mav.MAVLINK_MSG_ID_PARAM_SET:
+            if self._for_me(msg):
+                self._on_param_set(link, msg)
+        elif mid == mav.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
+            if self._for_me(msg):
+                link.tx.send(link.tx.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                                         getattr(msg, "mission_type", 0)))
+        elif mid == mav.MAVLINK_MSG_ID_MISSION_CLEAR_ALL:
+            if self._for_me(msg):
+                self._mission_ack(link, msg, mav.MAV_MISSION_ACCEPTED)
+        elif mid == mav.MAVLINK_MSG_ID_MISSION_COUNT:
+            if self._for_me(msg):
+                self._mission_ack(link, msg, mav.MAV_MISSION_ACCEPTED if msg.count == 0
+                                  else mav.MAV_MISSION_UNSUPPORTED)
+        elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.tc1 == 0:
+                link.tx.send(link.tx.timesync_encode(int(t_s * 1e9), msg.ts1))
+        elif mid == mav.MAVLINK_MSG_ID_PING:
+            if msg.target_system == 0:
+                link.tx.send(link.tx.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                 msg.get_srcComponent()))
+        elif mid == mav.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
+            if msg.target_system in (0, self.sysid):
+                self._ftp_nak(link, msg)
+        else:
+            self.stats["rx_unhandled"] += 1
+
+    # -- commands ----------------------------------------------------------------------------
+    def _ack(self, link: Link, msg, command: int, verdict: Verdict) -> None:
+        result = {Verdict.ACCEPTED: mav.MAV_RESULT_ACCEPTED,
+                  Verdict.TEMPORARILY_REJECTED: mav.MAV_RESULT_TEMPORARILY_REJECTED,
+                  Verdict.DENIED: mav.MAV_RESULT_DENIED, Verdict.UNSUPPORTED: mav.MAV_RESULT_UNSUPPORTED,
+                  Verdict.FAILED: mav.MAV_RESULT_FAILED}[verdict]
+        link.tx.send(link.tx.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+                                                msg.get_srcComponent()))
+        self.stats[f"cmd_{command}_{verdict.name.lower()}"] += 1
+
+    def _on_command(self, link: Link, msg, t_s: float) -> None:
+        cmd = msg.command
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        if msg.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_INT:
+            p += [msg.x * 1e-7, msg.y * 1e-7, msg.z]
+        else:
+            p += [msg.param5, msg.param6, msg.param7]
+        tel = self.telemetry
+        pos, yaw = tel.pos_ned_m, _yaw(tel.quat_wxyz)
+        st = self.stack
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p[0]) or p[0] not in (0.0, 1.0):
+                verdict = Verdict.DENIED
+            else:
+                verdict = st.request_arm(p[0] == 1.0, p[1] == FORCE_MAGIC, t_s)
+        elif cmd == mav.MAV_CMD_DO_SET_MODE:
+            mode = None
+            if _finite(p[0], p[1]) and int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                sub = int(p[2]) if math.isfinite(p[2]) else 0
+                main = int(p[1])
+                if main == 4 and sub == 0:
+                    sub = 3  # AUTO with no sub mode: PX4 holds
+                mode = Mode.from_px4(main, sub)
+            if mode is None:
+                st.events.append(f"Mode change denied: unsupported mode {p[1]}/{p[2]}")
+                verdict = Verdict.DENIED
+            else:
+                verdict = st.request_mode(mode, pos, yaw, t_s)
+        elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
+            alt_amsl = p[6]
+            alt_rel = alt_amsl - self.home_geo[2] if math.isfinite(alt_amsl) else math.nan
+            verdict = st.request_takeoff(alt_rel, pos, yaw, t_s)
+        elif cmd == mav.MAV_CMD_NAV_LAND:
+            verdict = st.request_mode(Mode.LAND, pos, yaw, t_s) if st.armed else Verdict.TEMPORARILY_REJECTED
+        elif cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            verdict = st.request_mode(Mode.RTL, pos, yaw, t_s) if st.armed else Verdict.TEMPORARILY_REJECTED
+        elif cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
+            verdict = st.request_mode(Mode.LOITER, pos, yaw, t_s)
+        elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            verdict = self._set_interval(link, p[0], p[1])
+        elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
+            verdict = Verdict.ACCEPTED if math.isfinite(p[0]) and self._can_send(int(p[0])) else Verdict.DENIED
+            self._ack(link, msg, cmd, verdict)
+            if verdict == Verdict.ACCEPTED:
+                self._send_message(link, int(p[0]), t_s)
+            return
+        elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(link, msg, cmd, Verdict.ACCEPTED)
+            self._send_message(link, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t_s)
+            return
+        elif cmd == mav.MAV_CMD_GET_HOME_POSITION:
+            self._ack(link, msg, cmd, Verdict.ACCEPTED)
+            self._send_message(link, mav.MAVLINK_MSG_ID_HOME_POSITION, t_s)
+            return
+        else:
+            verdict = Verdict.UNSUPPORTED
+        self._ack(link, msg, cmd, verdict)
+
+    def _can_send(self, mid: int) -> bool:
+        return mid in DEFAULT_RATES_HZ or mid in ON_REQUEST
+
+    def _set_interval(self, link: Link, mid_f: float, interval_us: float) -> Verdict:
+        if not _finite(mid_f, interval_us):
+            return Verdict.DENIED
+        mid = int(mid_f)
+        if not self._can_send(mid) or mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return Verdict.UNSUPPORTED
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            return Verdict.DENIED  # as PX4: the heartbeat stays at 1 Hz
+        if interval_us < 0:
+            link.intervals_s.pop(mid, None)
+        elif interval_us == 0:
+            if mid in DEFAULT_RATES_HZ:
+                link.intervals_s[mid] = 1.0 / DEFAULT_RATES_HZ[mid]
+            else:
+                link.intervals_s.pop(mid, None)
+        else:
+            link.intervals_s[mid] = max(interval_us * 1e-6, 1.0 / 250.0)
+            link.next_due[mid] = 0.0
+        return Verdict.ACCEPTED
+
+    # -- setpoints ---------------------------------------------------------------------------
+    def _on_attitude_target(self, msg, t_s: float) -> None:
+        mask = msg.type_mask
+        q = np.array(msg.q, float)
+        rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], float)
+        att_ignored = bool(mask & 0x80)
+        thrust_ignored = bool(mask & 0x40)
+        rate_used = np.array([not (mask & 1), not (mask & 2), not (mask & 4)])
+        if not att_ignored:
+            n = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
+            if not (0.9 < n < 1.1):
+                self.stats["dropped_invalid_setpoint"] += 1
+                return
+            q = q / n
+        if not np.all(np.isfinite(rates[rate_used])) or (not thrust_ignored and not (
+                math.isfinite(msg.thrust) and -1e-3 <= msg.thrust <= 1.0 + 1e-3)):
+            self.stats["dropped_invalid_setpoint"] += 1
+            return
+        if att_ignored and not np.all(rate_used):
+            self.stats["dropped_invalid_setpoint"] += 1  # neither attitude nor full rates: meaningless
+            return
+        rates = np.where(rate_used, np.nan_to_num(rates), 0.0)
+        self.stack.on_attitude_setpoint(AttitudeSetpoint(
+            t_s, None if att_ignored else q, rates, bool(np.any(rate_used)),
+            None if thrust_ignored else float(np.clip(msg.thrust, 0.0, 1.0))))
+        self.stats["rx_setpoints"] += 1
+
+    def _on_position_target(self, msg, t_s: float) -> None:
+        if msg.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
+            self.stats["dropped_invalid_setpoint"] += 1
+            return
+        m = msg.type_mask
+        pos = np.array([msg.x, msg.y, msg.z], float)
+        vel = np.array([msg.vx, msg.vy, msg.vz], float)
+        pos_used = not (m & 0b111)
+        vel_used = not (m & 0b111000)
+        yaw_used = not (m & 0x400)
+        if (pos_used and not np.all(np.isfinite(pos))) or (vel_used and not np.all(np.isfinite(vel))) or (
+                yaw_used and not math.isfinite(msg.yaw)) or not (pos_used or vel_used):
+            self.stats["dropped_invalid_setpoint"] += 1
+            return
+        # setpoints are in the vehicle's local frame (origin at home), like PX4
+        home = self.stack.home_ned_m
+        self.stack.on_position_setpoint(PositionSetpoint(
+            t_s, pos + home if pos_used else np.full(3, np.nan), vel if vel_used else np.full(3, np.nan),
+            msg.yaw if yaw_used else math.nan))
+        self.stats["rx_setpoints"] += 1
+
+    # -- parameters --------------------------------------------------------------------------
+    def _send_param(self, link: Link, name: str, index: int) -> None:
+        value, kind = self.stack.params[name]
+        ptype = mav.MAV_PARAM_TYPE_INT32 if kind == INT32 else mav.MAV_PARAM_TYPE_REAL32
+        link.tx.send(link.tx.param_value_encode(name.encode(), encode_param_value(value, kind), ptype,
+                                                len(self.stack.params), index))
+
+    def _param_error(self, link: Link, msg, name: bytes, index: int) -> None:
+        link.tx.send(link.tx.param_error_encode(msg.get_srcSystem(), msg.get_srcComponent(), name, index,
+                                                mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+
+    def _on_param_read(self, link: Link, msg) -> None:
+        names = list(self.stack.params)
+        pid = _param_id(msg.param_id)
+        if msg.param_index >= 0:
+            if msg.param_index < len(names):
+                self._send_param(link, names[msg.param_index], msg.param_index)
+            else:
+                self._param_error(link, msg, b"", msg.param_index)
+        elif pid in self.stack.params:
+            self._send_param(link, pid, names.index(pid))
+        else:
+            self._param_error(link, msg, pid.encode(), -1)
+
+    def _on_param_set(self, link: Link, msg) -> None:
+        pid = _param_id(msg.param_id)
+        if pid not in self.stack.params:
+            self._param_error(link, msg, pid.encode(), -1)
+            return
+        kind = self.stack.params[pid][1]
+        value = decode_param_value(msg.param_value, msg.param_type, kind)
+        if self.stack.set_param(pid, value):
+            log.info("sysid %d: %s = %s", self.sysid, pid, value)
+        else:
+            self.stats["dropped_invalid_param"] += 1
+        self._send_param(link, pid, list(self.stack.params).index(pid))
+
+    def _mission_ack(self, link: Link, msg, result: int) -> None:
+        link.tx.send(link.tx.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result,
+                                                getattr(msg, "mission_type", 0)))
+
+    def _ftp_nak(self, link: Link, msg) -> None:
+        req = bytes(msg.payload)
+        seq = struct.unpack_from("<H", req, 0)[0] if len(req) >= 2 else 0
+        session = req[2] if len(req) > 2 else 0
+        opcode = req[3] if len(req) > 3 else 0
+        payload = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_OPCODE_NAK, 1, opcode, 0, 0, 0)
+        payload += bytes([FTP_ERR_UNKNOWN_COMMAND])
+        payload = payload.ljust(251, b"\0")
+        link.tx.send(link.tx.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                           list(payload)))
+
+    # -- telemetry ---------------------------------------------------------------------------
+    def send_telemetry(self, t_s: float) -> None:
+        """Send every stream whose interval has elapsed (sim time), on every link."""
+        for link in self.links:
+            for mid, interval in link.intervals_s.items():
+                if t_s + 1e-9 >= link.next_due.get(mid, 0.0):
+                    nd = link.next_due.get(mid, 0.0) + interval
+                    link.next_due[mid] = nd if nd > t_s else t_s + interval
+                    self._send_message(link, mid, t_s)
+        events = self.stack.events
+        if events:
+            for text in events:
+                log.info("sysid %d: %s", self.sysid, text)
+                self.statustext(text, mav.MAV_SEVERITY_INFO)
+            events.clear()
+        if t_s >= self._next_status_s:
+            self._next_status_s = t_s + STATUS_REPORT_PERIOD_S
+            drops = sum(v for k, v in self.stats.items() if k.startswith("dropped") or k.startswith("ignored"))
+            if drops > self._reported_drops:
+                detail = ", ".join(f"{k}={v}" for k, v in sorted(self.stats.items())
+                                   if k.startswith("dropped") or k.startswith("ignored"))
+                log.warning("sysid %d: dropped input so far: %s", self.sysid, detail)
+                self.statustext(f"Dropped {drops - self._reported_drops} bad/foreign msgs", mav.MAV_SEVERITY_WARNING)
+                self._reported_drops = drops
+
+    def statustext(self, text: str, severity: int) -> None:
+        for link in self.links:
+            link.tx.send(link.tx.statustext_encode(severity, text.encode()[:50]))
+
+    def _send_message(self, link: Link, mid: int, t_s: float) -> None:
+        tel, st, tx = self.telemetry, self.stack, link.tx
+        tb = int(t_s * 1000) & 0xFFFFFFFF
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if st.armed else 0)
+            status = mav.MAV_STATE_ACTIVE if st.armed else mav.MAV_STATE_STANDBY
+            if st.failsafe and st.armed:
+                status = mav.MAV_STATE_CRITICAL
+            tx.send(tx.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
+                                        st.mode.custom_mode, status))
+        elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            health = SENSORS | (mav.MAV_SYS_STATUS_PREARM_CHECK if st.prearm_ok else 0)
+            present = SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK
+            tx.send(tx.sys_status_encode(present, present, health, 200, 16200, 120 if st.armed else 5, 95,
+                                         0, 0, 0, 0, 0, 0))
+        elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            tx.send(tx.extended_sys_state_encode(mav.MAV_VTOL_STATE_UNDEFINED, int(st.landed_state())))
+        elif mid == mav.MAVLINK_MSG_ID_ATTITUDE:
+            r, p, y = _euler(tel.quat_wxyz)
+            w = tel.omega_radps
+            tx.send(tx.attitude_encode(tb, r, p, y, w[0], w[1], w[2]))
+        elif mid == mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            q, w = tel.quat_wxyz, tel.omega_radps
+            tx.send(tx.attitude_quaternion_encode(tb, q[0], q[1], q[2], q[3], w[0], w[1], w[2]))
+        elif mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            p = tel.pos_ned_m - st.home_ned_m  # PX4: local frame origin at the vehicle's home
+            v = tel.vel_ned_mps
+            tx.send(tx.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
+        elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            lat, lon, alt = self.world.ned_to_geodetic(tel.pos_ned_m)
+            v = tel.vel_ned_mps
+            hdg = int((math.degrees(_yaw(tel.quat_wxyz)) % 360.0) * 100)
+            tx.send(tx.global_position_int_encode(tb, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
+                                                  int((st.home_ned_m[2] - tel.pos_ned_m[2]) * 1000),
+                                                  _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), hdg))
+        elif mid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
+            lat, lon, alt = self.world.ned_to_geodetic(tel.pos_ned_m)
+            spd = int(np.hypot(tel.vel_ned_mps[0], tel.vel_ned_mps[1]) * 100)
+            tx.send(tx.gps_raw_int_encode(int(t_s * 1e6), mav.GPS_FIX_TYPE_3D_FIX, int(lat * 1e7), int(lon * 1e7),
+                                          int(alt * 1000), 80, 120, spd, 65535, 14))
+        elif mid == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
+            tx.send(tx.battery_status_encode(0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500,
+                                             [4050] * 4 + [65535] * 6, 1200 if st.armed else 50, -1, -1, 95))
+        elif mid == mav.MAVLINK_MSG_ID_SYSTEM_TIME:
+            tx.send(tx.system_time_encode(int((self.epoch_unix_s + t_s) * 1e6), tb))
+        elif mid == mav.MAVLINK_MSG_ID_VFR_HUD:
+            lat, lon, alt = self.world.ned_to_geodetic(tel.pos_ned_m)
+            spd = float(np.hypot(tel.vel_ned_mps[0], tel.vel_ned_mps[1]))
+            hdg = int(math.degrees(_yaw(tel.quat_wxyz)) % 360.0)
+            tx.send(tx.vfr_hud_encode(spd, spd, hdg, int(tel.thrust * 100), alt, -tel.vel_ned_mps[2]))
+        elif mid == mav.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            sp = st.att_sp
+            if st.mode == Mode.OFFBOARD and sp is not None:
+                q = sp.quat_wxyz if sp.quat_wxyz is not None else np.array([1.0, 0, 0, 0])
+                mask = 0 if sp.rates_used else 7
+                if sp.quat_wxyz is None:
+                    mask |= 0x80
+                tx.send(tx.attitude_target_encode(tb, mask, q.tolist(), *sp.rates_radps.tolist(), st.last_thrust))
+        elif mid == mav.MAVLINK_MSG_ID_HOME_POSITION:
+            if st.home_valid:
+                lat, lon, alt = self.home_geo
+                tx.send(tx.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0,
+                                                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(t_s * 1e6)))
+        elif mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            tx.send(tx.autopilot_version_encode(CAPABILITIES, (1 << 24) | (15 << 16) | (0 << 8) | 0xFF, 0, 0, 0,
+                                                [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 0x5F1E0000 + self.sysid))
+
+
+def _param_id(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode(errors="replace")
+    return raw.split("\0", 1)[0]
+
+
+def _i16(v: float) -> int:
+    return int(max(-32768, min(32767, v)))
+
+
+def _yaw(q) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _euler(q):
+    w, x, y, z = q
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
