@@ -317,15 +317,43 @@ def split_elements(elements: Sequence[Element], t_max_s: float) -> tuple[Element
     return tuple(out)
 
 
-def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings) -> tuple[Element, ...]:
+def _vertical_speed(dz_up_m: float, t_s: float, v_in_mps: float, st: LeaderSettings) -> float:
+    """Vertical speed that climbs ``dz_up_m`` in ``t_s`` including the ramp from ``v_in_mps``.
+
+    The ramp of ``companion.elements`` (rate ``a_vert_max``) loses ``(v - v_in)|v - v_in| / (2 a)``
+    of altitude against an instant change; solving for ``v`` keeps the waypoints' altitudes exact
+    (the thesis: "the time required for reaching the speed in the next interval has to be taken into
+    account"). Falls back to ``dz/t`` when the ramp would not fit.
+    """
+    from scipy.optimize import brentq
+
+    a = st.limits.a_vert_max_mps2
+    vmax = st.v_nu_max_mps
+
+    def f(v):
+        return v * t_s - (v - v_in_mps) * abs(v - v_in_mps) / (2 * a) - dz_up_m
+
+    plain = dz_up_m / t_s
+    lo, hi = -vmax, vmax
+    if f(lo) > 0 or f(hi) < 0:
+        return float(np.clip(plain, lo, hi))
+    v = brentq(f, lo, hi, xtol=1e-12)
+    if abs(v - v_in_mps) / a > t_s:  # the ramp would not finish inside the segment
+        return float(np.clip(plain, lo, hi))
+    return float(v)
+
+
+def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings,
+                    v0_nu_mps: float | None = None) -> tuple[Element, ...]:
     """Convert a polyline into control elements (thesis §5.1.2), split to at most ``t_max``.
 
     Each segment is flown as an arc (turn radius ``r_t``, see :func:`thales_turn`) then a straight
     line, at ``v_cruise`` reduced where the yaw-rate, lateral-acceleration or vertical-speed limits
-    need it; the vertical speed is the altitude change divided by the segment's time, so the climb is
-    spread over the whole segment. A purely vertical segment is a vertical element at ``v_nu_max``.
-    In the ideal model (no speed ramps) the result passes exactly through every waypoint; the speed
-    ramps of ``companion.elements`` shift it by at most about ``dv^2 / (2 a)`` where speeds change.
+    need it; the vertical speed is the altitude change divided by the segment's time (corrected for the
+    vertical speed ramp, :func:`_vertical_speed`), so the climb is spread over the whole segment. A
+    purely vertical segment is a vertical element at ``v_nu_max``. With a constant horizontal speed the
+    result passes through every waypoint (exactly in the ideal model, to solver precision with the
+    ramps); where the horizontal speed changes, the ramps shift it by about ``dv^2 / (2 a)``.
 
     Parameters
     ----------
@@ -334,6 +362,8 @@ def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings) -> tu
     yaw0_rad : float
         Heading at the first waypoint, rad.
     settings : LeaderSettings
+    v0_nu_mps : float or None
+        Vertical speed at the start, m/s (``None``: already at the first element's, as ``Trajectory``).
 
     Returns
     -------
@@ -342,6 +372,7 @@ def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings) -> tu
     pts = np.asarray(path_ned_m, float).reshape(-1, 3)
     st = settings
     psi = float(yaw0_rad)
+    v_nu_in = v0_nu_mps
     out: list[Element] = []
     for p, q in zip(pts[:-1], pts[1:]):
         dz_up = -(q[2] - p[2])
@@ -350,8 +381,8 @@ def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings) -> tu
         horiz = arc + straight
         if horiz < 1e-9:
             if abs(dz_up) > 1e-9:
-                out.append(Element(0.0, math.copysign(st.v_nu_max_mps, dz_up), 0.0,
-                                   abs(dz_up) / st.v_nu_max_mps))
+                v_nu_in = math.copysign(st.v_nu_max_mps, dz_up)
+                out.append(Element(0.0, v_nu_in, 0.0, abs(dz_up) / st.v_nu_max_mps))
             continue
         v = st.v_cruise_mps
         if side != 0:
@@ -360,7 +391,8 @@ def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings) -> tu
         if abs(dz_up) / t_seg > st.v_nu_max_mps:
             t_seg = abs(dz_up) / st.v_nu_max_mps
             v = horiz / t_seg
-        v_nu = dz_up / t_seg
+        v_nu = _vertical_speed(dz_up, t_seg, dz_up / t_seg if v_nu_in is None else v_nu_in, st)
+        v_nu_in = v_nu
         if arc > 1e-12:
             out.append(Element(v, v_nu, side * v / R, arc / v))
             psi += dpsi
@@ -384,6 +416,7 @@ class _LeaderNlp:
         import casadi as ca
 
         self.n, self.st, self.solver_name = n, st, solver
+        self._lam = None
         B, S = n_slots, st.samples_per_element
         self.n_slots = B
         eps = st.eps_m
@@ -493,7 +526,8 @@ class _LeaderNlp:
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                     "ipopt.max_iter": max_iter, "ipopt.tol": st.tol, "ipopt.acceptable_tol": 10 * st.tol,
-                    "ipopt.acceptable_iter": 3, "ipopt.mu_init": 1e-2, "ipopt.warm_start_init_point": "yes",
+                    "ipopt.acceptable_iter": 3, "ipopt.mu_init": 1e-3, "ipopt.warm_start_init_point": "yes",
+                    "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
                     "ipopt.max_wall_time": float(st.max_solve_time_s) if max_iter <= st.max_iter else 60.0,
                     "ipopt.constr_viol_tol": 1e-4, "ipopt.bound_relax_factor": 1e-9}
             self.solver = ca.nlpsol("leader", "ipopt", nlp, opts)
@@ -538,9 +572,16 @@ class _LeaderNlp:
         solver = solver or self.solver_name
         if solver == "slsqp" or self.solver is None:
             return self._solve_slsqp(w0, p, lbx, ubx, max_iter or self.st.max_iter)
-        sol = self.solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+        if self._lam is not None:  # dual warm start from the previous solve of this problem
+            args["lam_x0"], args["lam_g0"] = self._lam
+        sol = self.solver(**args)
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
+        if stats.get("success", False):
+            self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+        else:
+            self._lam = None
         return (w, bool(stats.get("success", False)), int(stats.get("iter_count", 0)),
                 float(sol["f"]), str(stats.get("return_status", "")))
 
@@ -678,7 +719,7 @@ class LeaderPlanner:
                            edge_spacing_m=st.edge_spacing_m)
         if not gp.found:
             return LeaderResult(SolveStatus.NO_PATH, None, gp.path_ned_m, message=gp.message)
-        els = thales_elements(gp.path_ned_m, yaw_rad, st)
+        els = thales_elements(gp.path_ned_m, yaw_rad, st, v0_nu_mps)
         if not els:  # already at the goal
             traj = Trajectory.hover(t_s, pos, yaw_rad, 1.0, v0_tau_mps, v0_nu_mps, st.limits)
             return LeaderResult(SolveStatus.OK, traj, gp.path_ned_m, traj, message="already at the goal")
