@@ -46,15 +46,18 @@ def attitude_control(R: np.ndarray, omega: np.ndarray, R_des: np.ndarray, rates_
     kR = inertia * wn ** 2
     kW = inertia * 2.0 * np.asarray(gains.zeta) * wn
     kRate = inertia * np.asarray(gains.rate_omega_radps)
-    Rt = np.transpose(R, (0, 2, 1))
-    Rdt = np.transpose(R_des, (0, 2, 1))
-    eR = 0.5 * _vee(Rdt @ R - Rt @ R_des)
-    RtRd = Rt @ R_des
-    om_des_body = np.einsum("nij,nj->ni", RtRd, rates_des)
-    eW = omega - om_des_body
-    gyro = np.cross(omega, inertia * omega)
-    M_att = -kR * eR - kW * eW + gyro
-    M_rate = -kRate * (omega - rates_des) + gyro
+    E = np.matmul(np.swapaxes(R_des, 1, 2), R)          # Rd^T R
+    # vee(E - E^T) / 2
+    eR = 0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], axis=1)
+    om_des_body = np.matmul(rates_des[:, None, :], E)[:, 0, :]   # (R^T Rd) rates = E^T rates
+    Jw = inertia * omega
+    gyro = np.stack([omega[:, 1] * Jw[:, 2] - omega[:, 2] * Jw[:, 1],
+                     omega[:, 2] * Jw[:, 0] - omega[:, 0] * Jw[:, 2],
+                     omega[:, 0] * Jw[:, 1] - omega[:, 1] * Jw[:, 0]], axis=1)
+    M_att = gyro - kR * eR - kW * (omega - om_des_body)
+    if not use_rates.any():
+        return M_att
+    M_rate = gyro - kRate * (omega - rates_des)
     return np.where(use_rates[:, None], M_rate, M_att)
 
 
@@ -124,11 +127,11 @@ def attitude_thrust_from_acc(acc_ned_mps2, yaw_rad, hover_frac, tilt_max_rad, g=
     if F[2] > -0.1 * g:                                             # never ask for downward thrust
         F[2] = -0.1 * g
     b3 = -F / np.linalg.norm(F)
-    tilt = np.arccos(np.clip(-b3[2], -1.0, 1.0))
+    tilt = np.arccos(np.clip(b3[2], -1.0, 1.0))     # angle between body z (down) and NED down
     if tilt > tilt_max_rad:
         horiz = np.hypot(b3[0], b3[1])
         s = np.sin(tilt_max_rad) / horiz
-        b3 = np.array([b3[0] * s, b3[1] * s, -np.cos(tilt_max_rad)])
+        b3 = np.array([b3[0] * s, b3[1] * s, np.cos(tilt_max_rad)])
     c = np.array([np.cos(yaw_rad), np.sin(yaw_rad), 0.0])
     b2 = np.cross(b3, c)
     b2 /= np.linalg.norm(b2)

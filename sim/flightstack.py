@@ -69,6 +69,8 @@ class Verdict(enum.Enum):
 
 
 REAL32, INT32 = "REAL32", "INT32"
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 
 
 def default_params(sysid: int, hover_frac: float) -> dict[str, tuple[float, str]]:
@@ -274,8 +276,8 @@ class FlightStack:
         """Advance the state machine by one control tick and return the inner-loop command."""
         if not self.home_valid and t_s >= self.home_delay_s:
             self.home_valid = True
-        R = quat_to_rotmat(quat_wxyz)
-        yaw = math.atan2(R[1, 0], R[0, 0])
+        w, x, y, z = quat_wxyz
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         self._landed_detector(t_s, on_ground)
         self._auto_disarm(t_s)
         # offboard loss failsafe
@@ -321,7 +323,7 @@ class FlightStack:
     def _idle(self, yaw: float, thrust: float = 0.0) -> Command:
         c, s = math.cos(yaw), math.sin(yaw)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        return Command(R, np.zeros(3), False, thrust)
+        return Command(R, _ZERO3, False, thrust)
 
     def _offboard(self, t_s, dt_s, pos, vel, yaw) -> Command:
         if self.pos_sp is not None:

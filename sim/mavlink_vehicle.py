@@ -100,6 +100,7 @@ class Link:
         self.rx.robust_parsing = True
         self.intervals_s = {mid: 1.0 / hz for mid, hz in DEFAULT_RATES_HZ.items()}
         self.next_due = {mid: 0.0 for mid in self.intervals_s}
+        self.next_any_due = 0.0   # earliest next_due: lets most ticks skip the schedule
         self.sent = 0
         self.send_errors = 0
 
@@ -334,6 +335,7 @@ class MavlinkVehicle:
         else:
             link.intervals_s[mid] = max(interval_us * 1e-6, 1.0 / 250.0)
             link.next_due[mid] = 0.0
+        link.next_any_due = 0.0
         return Verdict.ACCEPTED
 
     # -- setpoints ---------------------------------------------------------------------------
@@ -440,11 +442,19 @@ class MavlinkVehicle:
     def send_telemetry(self, t_s: float) -> None:
         """Send every stream whose interval has elapsed (sim time), on every link."""
         for link in self.links:
+            if t_s + 1e-9 < link.next_any_due:
+                continue
+            soonest = math.inf
             for mid, interval in link.intervals_s.items():
-                if t_s + 1e-9 >= link.next_due.get(mid, 0.0):
-                    nd = link.next_due.get(mid, 0.0) + interval
-                    link.next_due[mid] = nd if nd > t_s else t_s + interval
+                due = link.next_due.get(mid, 0.0)
+                if t_s + 1e-9 >= due:
+                    due += interval
+                    if due <= t_s:
+                        due = t_s + interval
+                    link.next_due[mid] = due
                     self._send_message(link, mid, t_s)
+                soonest = min(soonest, due)
+            link.next_any_due = soonest
         events = self.stack.events
         if events:
             for text in events:

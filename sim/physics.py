@@ -195,6 +195,8 @@ class Plant:
         self.on_ground = self.X[:, 2] >= -1e-9
         self.touchdown_speed_mps = np.zeros(self.n)
         self.max_touchdown_speed_mps = np.zeros(self.n)
+        self._mmax = np.asarray(params.max_moment_nm, float)
+        self._zero_f = np.zeros((self.n, 3))
 
     @staticmethod
     def at_rest(positions_ned_m, yaws_rad=None) -> np.ndarray:
@@ -208,9 +210,12 @@ class Plant:
     def step(self, dt_s: float, thrust_frac: np.ndarray, moment_cmd_nm: np.ndarray) -> None:
         """Advance every vehicle by ``dt_s`` with the commanded normalised thrust and body moments."""
         p = self.p
-        f_cmd = np.clip(np.nan_to_num(thrust_frac, nan=0.0), 0.0, 1.0) * p.max_thrust_n
-        m_cmd = np.clip(np.nan_to_num(moment_cmd_nm, nan=0.0), -np.asarray(p.max_moment_nm),
-                        np.asarray(p.max_moment_nm))
+        # inputs are validated upstream; NaN would still be caught here and treated as zero
+        f_cmd = np.clip(thrust_frac, 0.0, 1.0) * p.max_thrust_n
+        m_cmd = np.clip(moment_cmd_nm, -self._mmax, self._mmax)
+        if not (np.isfinite(f_cmd).all() and np.isfinite(m_cmd).all()):
+            f_cmd = np.where(np.isfinite(f_cmd), f_cmd, 0.0)
+            m_cmd = np.where(np.isfinite(m_cmd), m_cmd, 0.0)
         if p.motor_tau_s > 0:
             a = 1.0 - np.exp(-dt_s / p.motor_tau_s)
             self.thrust_act_n += a * (f_cmd - self.thrust_act_n)
@@ -221,7 +226,7 @@ class Plant:
             wind = self.dist.wind(self.n, dt_s) if self.dist.enabled else 0.0
             f_ext = p.drag_nspm * (wind - self.X[:, 3:6])
         else:
-            f_ext = np.zeros((self.n, 3))
+            f_ext = self._zero_f
         self.X = rk4_step(self.X, dt_s, self.thrust_act_n, self.moment_act_nm, f_ext, p.mass_kg,
                           self.inertia, p.g_mps2)
         self._ground_contact()
@@ -229,10 +234,12 @@ class Plant:
     def _ground_contact(self) -> None:
         pos, vel, q, om = unpack(self.X)
         below = pos[:, 2] >= 0.0
-        if not np.any(below) and not np.any(self.on_ground):
+        if not below.any():
+            if self.on_ground.any():
+                self.on_ground = below
             return
-        R = quat_to_rotmat_batch(q)
-        lift = self.thrust_act_n * R[:, 2, 2]  # upward component of thrust
+        R33 = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+        lift = self.thrust_act_n * R33  # upward component of thrust
         rests = below & (lift <= self.p.mass_kg * self.p.g_mps2)
         hit = below & ~self.on_ground
         self.touchdown_speed_mps[hit] = np.linalg.norm(vel[hit], axis=1)
@@ -243,6 +250,7 @@ class Plant:
         if np.any(rests):
             vel[rests] = 0.0
             om[rests] = 0.0
-            yaw = np.arctan2(R[rests, 1, 0], R[rests, 0, 0])
+            qr = q[rests]
+            yaw = np.arctan2(2 * (qr[:, 0] * qr[:, 3] + qr[:, 1] * qr[:, 2]), 1 - 2 * (qr[:, 2] ** 2 + qr[:, 3] ** 2))
             q[rests] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
         self.on_ground = rests

@@ -128,6 +128,10 @@ class Simulation:
             tel = v.telemetry
             c = v.stack.update(self.t_s, dt, tel.pos_ned_m, tel.vel_ned_mps, tel.quat_wxyz,
                                bool(self.plant.on_ground[i]))
+            if not (np.isfinite(c.R_des).all() and np.isfinite(c.rates_des).all() and math.isfinite(c.thrust)):
+                # defensive: a non-finite command never reaches the physics; hold level at hover
+                v.stats["nonfinite_command"] += 1
+                c.R_des, c.rates_des, c.thrust = np.eye(3), np.zeros(3), cfg.params.hover_thrust_fraction
             R_des[i], rates[i], use_rates[i], thrust[i] = c.R_des, c.rates_des, c.use_rates, c.thrust
         R = quat_to_rotmat_batch(X[:, 6:10])
         M = attitude_control(R, X[:, 10:13], R_des, rates, use_rates, self.plant.inertia, cfg.attitude_gains)
