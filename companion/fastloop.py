@@ -9,7 +9,9 @@ What it models
   and the new plan starts from that perturbed state, so the flown path carries a bounded, random tracking
   error of that size. Zero by default.
 - The leader re-plans every ``leader_period_s`` (``LeaderPlanner.replan`` from its state sampled on its
-  own plan); once within ``goal.radius_m`` of the goal it brakes to a hover there and stops re-planning.
+  own plan). Its plans end at the goal at cruise speed, so as soon as braking (within the acceleration
+  limits) would stop it inside ``goal.radius_m`` of the goal (or it is inside, or its plan ran out) it
+  brakes to a hover and stops re-planning.
 - Every follower solves its MPC every ``follower_period_s`` with the leader's latest plan and the other
   active followers' latest predicted trajectories (as published at the *start* of the step: all followers
   plan concurrently, as on separate computers), stopped vehicles' positions as obstacles.
@@ -27,6 +29,7 @@ real-time factor. Progress goes to an optional callback (the CLI draws it).
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
@@ -36,7 +39,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from companion.elements import Trajectory, TrajState
+from companion.elements import Element, Trajectory, TrajState
 from companion.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario, Slot
 
@@ -142,8 +145,10 @@ class FlightRecord:
     duration_s : float
         Simulated flight time, s.
     wall_time_s : float
-        Wall-clock time of the loop, s.
+        Wall-clock time of the flight loop, s (after the set-up).
     settings : FastLoopSettings
+    setup_time_s : float
+        Wall-clock time of the set-up: building the solvers and the leader's initial plan, s.
     """
 
     scenario: Scenario
@@ -158,10 +163,11 @@ class FlightRecord:
     duration_s: float
     wall_time_s: float
     settings: FastLoopSettings = FastLoopSettings()
+    setup_time_s: float = 0.0
 
     @property
     def real_time_factor(self) -> float:
-        """Simulated seconds per wall-clock second."""
+        """Simulated seconds per wall-clock second of the flight loop (set-up excluded)."""
         return self.duration_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
 
     def track(self, name: str) -> VehicleTrack:
@@ -302,13 +308,24 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         return FlightRecord(scenario, "fast", LoopOutcome.NO_PATH, tracks, tuple(plans), tuple(solves),
                             leader_initial, leader_path, {}, 0.0, time.perf_counter() - wall0, settings)
     leader.plan = res.trajectory
-    leader.previous = res
     plans.append(PlanRecord(leader_name, 0.0, res.trajectory))
 
+    radii = {v.name: v.radius_m for v in scenario.vehicles}
     for v in scenario.followers:
         veh = vehicles[v.name]
-        veh.mpc = FollowerMPC(fs, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.obstacles)
+        # each follower knows its own size; the others are assumed as large as the largest of them
+        others = max((r for n, r in radii.items() if n != v.name), default=v.radius_m)
+        fs_v = dataclasses.replace(fs, radius_m=v.radius_m, neighbour_radius_m=others) \
+            if hasattr(fs, "radius_m") else fs
+        veh.mpc = FollowerMPC(fs_v, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.obstacles)
 
+    # The followers need the leader's trajectory over the last p metres it flew (slot_target), not only
+    # its plan from now on: ``history`` holds the executed elements since t = 0, spliced exactly (the new
+    # plan starts from the state and speeds the old one had at the splice time).
+    history = _History(leader.plan)
+
+    setup_s = time.perf_counter() - wall0
+    wall1 = time.perf_counter()
     faults = sorted((f for f in scenario.faults if f.kind is FaultKind.STOP), key=lambda f: f.at_s)
     t = 0.0
     next_leader = lp
@@ -339,17 +356,23 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         # -- leader -----------------------------------------------------------------------------------
         if not leader.stopped and not leader.hovering_at_goal:
             st = leader.plan.sample(t)
-            if np.linalg.norm(st.pos_ned_m - goal) <= scenario.goal.radius_m:
-                leader.plan = Trajectory.stop_from_state(st, _HOVER_S, leader.plan.limits)
+            # brake so that the *stopping point* lies in the goal zone (the plan ends at cruise speed)
+            brake = Trajectory.stop_from_state(st, _HOVER_S, leader.plan.limits)
+            stop_at = brake.sample(t + 30.0).pos_ned_m
+            if (np.linalg.norm(stop_at - goal) <= scenario.goal.radius_m
+                    or np.linalg.norm(st.pos_ned_m - goal) <= scenario.goal.radius_m
+                    or t >= leader.plan.t_end_s):
+                leader.plan = brake
+                history.adopt(t, leader.plan)
                 leader.hovering_at_goal = True
                 plans.append(PlanRecord(leader_name, t, leader.plan))
             elif t >= next_leader - 1e-9:
                 next_leader += lp
-                res = planner.replan(t, perturbed(st), leader.previous, goal)
+                res = planner.replan(t, perturbed(st), leader.plan, goal)
                 record_solve(leader_name, t, res)
-                if res.status.usable:
+                if res.status.usable and res.trajectory is not None:
                     leader.plan = res.trajectory
-                    leader.previous = res
+                    history.adopt(t, leader.plan)
                     plans.append(PlanRecord(leader_name, t, res.trajectory))
                 else:
                     n_failed += 1
@@ -360,7 +383,7 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
             next_follower += fp
             published = {n: v.plan for n, v in vehicles.items() if not v.stopped}
             stopped_pos = [vehicles[n].plan.sample(t).pos_ned_m for n in vehicles if vehicles[n].stopped]
-            leader_plan = leader.plan
+            leader_plan = history.composite()
             new_plans = {}
             for v in scenario.followers:
                 veh = vehicles[v.name]
@@ -375,7 +398,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                     veh.previous = res
                 else:
                     n_failed += 1
-                    new_plans[v.name] = _keep_or_hover(veh.plan, st)
+                    # INFEASIBLE carries a stop-and-hover from the current state: fly it
+                    new_plans[v.name] = res.trajectory if res.trajectory is not None \
+                        else _keep_or_hover(veh.plan, st)
             for n, p in new_plans.items():
                 vehicles[n].plan = p
                 plans.append(PlanRecord(n, t, p))
@@ -406,7 +431,47 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     tracks = tuple(_finish_track(v.name, vehicles[v.name].samples) for v in scenario.vehicles)
     return FlightRecord(scenario, "fast", outcome, tracks, tuple(plans), tuple(solves), leader_initial,
                         None if leader_path is None else np.asarray(leader_path, float),
-                        dict(stop_times), float(tracks[0].t_s[-1]), time.perf_counter() - wall0, settings)
+                        dict(stop_times), float(tracks[0].t_s[-1]), time.perf_counter() - wall1, settings,
+                        setup_s)
+
+
+class _History:
+    """The leader's executed elements since its first plan, plus its current plan, as one Trajectory."""
+
+    def __init__(self, first: Trajectory):
+        self.first = first
+        self.done: list[Element] = []
+        self.plan = first
+        self._cache: Trajectory | None = first
+
+    def adopt(self, t_s: float, plan: Trajectory) -> None:
+        """The leader switched to ``plan`` at ``t_s``: keep the old plan's elements up to ``t_s``."""
+        self.done.extend(_elements_until(self.plan, t_s))
+        self.plan = plan
+        self._cache = None
+
+    def composite(self) -> Trajectory:
+        if self._cache is None:
+            f = self.first
+            self._cache = Trajectory(f.t0_s, f.pos0_ned_m, f.yaw0_rad, tuple(self.done) + self.plan.elements,
+                                     f.v0_tau_mps, f.v0_nu_mps, f.limits)
+        return self._cache
+
+
+def _elements_until(plan: Trajectory, t_s: float) -> list[Element]:
+    """``plan``'s elements from its start to ``t_s`` (the last one cut at ``t_s``; extended past the end)."""
+    out, t = [], plan.t0_s
+    for e in plan.elements:
+        if t + e.duration_s >= t_s - 1e-12:
+            if t_s - t > 1e-9:
+                out.append(Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, t_s - t))
+            return out
+        out.append(e)
+        t += e.duration_s
+    if t_s - t > 1e-9 and plan.elements:
+        last = plan.elements[-1]
+        out.append(Element(last.v_tau_mps, last.v_nu_mps, last.omega_radps, t_s - t))
+    return out
 
 
 def _all_arrived(scenario: Scenario, vehicles, leader_hist, t: float, d_goal: float) -> bool:

@@ -22,7 +22,8 @@ Metrics (all from the recorded tracks, independent of what the planners believed
     phase*: from the start until the leader first enters the goal zone (the final settling is excluded;
     a stopped follower is excluded from its stop on). RMS and maximum.
 ``duration_s``, ``real_time_factor``
-    Simulated flight time and simulated seconds per wall-clock second.
+    Simulated flight time, and simulated seconds per wall-clock second of the flight loop (solver
+    building and the leader's initial plan, ``setup_time_s``, excluded).
 ``solve_ms_p50`` / ``solve_ms_p99``
     Percentiles of all planner solve times (leader and followers pooled), ms; the per-role split is in
     ``solve_ms_by_role``.
@@ -168,6 +169,7 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         "cruise_end_s": _leader_arrival_time(rec),
         "duration_s": float(rec.duration_s),
         "wall_time_s": float(rec.wall_time_s),
+        "setup_time_s": float(rec.setup_time_s),
         "real_time_factor": _num(rec.real_time_factor),
         "solve_ms_p50": float(np.percentile(st, 50)) if len(st) else None,
         "solve_ms_p99": float(np.percentile(st, 99)) if len(st) else None,
@@ -336,14 +338,16 @@ def plot_flight(rec: FlightRecord, path: Path, safety_radius_m: float | None = N
     for ax in (axz, axy):
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True, lw=0.3)
+    # 3D view: equal scale on all axes, limits from the flown paths (and the obstacles near them)
     allp = np.concatenate(list(cfg.values()))
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    ctr, half = 0.5 * (lo + hi), 0.5 * max(float(np.max(hi - lo)), 1.0) + 0.5
-    ax3.set_xlim(ctr[0] - half, ctr[0] + half)
-    ax3.set_ylim(ctr[1] - half, ctr[1] + half)
-    ax3.set_zlim(max(0.0, ctr[2] - half), max(0.0, ctr[2] - half) + 2 * half)
+    lo, hi = allp.min(axis=0) - 1.0, allp.max(axis=0) + 1.0
+    lo[2] = 0.0
+    hi[2] = max(hi[2], 1.0)
+    ax3.set_xlim(lo[0], hi[0])
+    ax3.set_ylim(lo[1], hi[1])
+    ax3.set_zlim(lo[2], hi[2])
     try:
-        ax3.set_box_aspect((1, 1, 1))
+        ax3.set_box_aspect(tuple(np.maximum(hi - lo, 0.35 * float(np.max(hi - lo)))))
     except AttributeError:  # old matplotlib
         pass
     axl.legend([h for h, _ in handles], [s for _, s in handles], loc="upper left", frameon=False)

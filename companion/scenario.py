@@ -195,9 +195,13 @@ class Scenario:
         raise KeyError(name)
 
     def hover_start_ned_m(self, name: str) -> np.ndarray:
-        """Start position of ``name`` lifted to the formation's start altitude, NED metres."""
-        p = np.array(self.vehicle(name).start_ned_m, float)
-        p[2] = -(self.ground_alt_m + self.start_alt_m)
+        """Start position of ``name`` lifted to the formation's start altitude, NED metres.
+
+        Followers hover ``r`` of their slot above the formation's altitude, so they start in their slot.
+        """
+        v = self.vehicle(name)
+        p = np.array(v.start_ned_m, float)
+        p[2] = -(self.ground_alt_m + self.start_alt_m + (v.slot.r_m if v.slot is not None else 0.0))
         return p
 
     def leader_settings(self):
