@@ -1,11 +1,151 @@
-"""Companion benchmark sections (see ``scripts/bench.py``): ``section(quick) -> dict``."""
+"""Benchmarks of the planning core: ``SECTIONS = {"follower": fn, ...}``, ``fn(quick) -> dict``.
+
+Each section prints a table and returns JSON-able numbers (collected by ``scripts/bench.py``).
+This module is an adapter (it prints and reads clocks); the planners it measures are pure.
+"""
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
+from companion.elements import Element, Trajectory, TrajState
+from companion.follower import FollowerMPC, FollowerSettings, Slot, _objects_at, seed_elements, slot_target, \
+    solve_instance_slsqp
+from companion.obstacles import Box
+from companion.results import SolveStatus
 
+
+# ----------------------------------------------------------------------------------------------
+# A closed-loop follower scenario
+# ----------------------------------------------------------------------------------------------
+def leader_with_turn(t0_s: float = 0.0) -> Trajectory:
+    """Leader plan: 4 s straight north at 1 m/s, a 90 deg right turn (r = 2.5 m), then east, 2 m up."""
+    om = 1.0 / 2.5
+    return Trajectory(t0_s, (0.0, 0.0, -2.0), 0.0,
+                      [Element(1.0, 0.0, 0.0, 6.0), Element(1.0, 0.0, om, (math.pi / 2) / om),
+                       Element(1.0, 0.0, 0.0, 20.0)], 1.0, 0.0)
+
+
+def _obstacles(n: int, rng: np.random.Generator, leader: Trajectory, slot: Slot) -> list[Box]:
+    """``n`` boxes scattered around the formation's path, never on the slot path itself."""
+    boxes = []
+    ts = np.linspace(0.0, 20.0, 400)
+    path = np.array([slot_target(leader, slot, t).pos_ned_m for t in ts[::8]])
+    tries = 0
+    while len(boxes) < n and tries < 5000:
+        tries += 1
+        t = rng.uniform(2.0, 18.0)
+        c = slot_target(leader, slot, t).pos_ned_m + rng.normal(0, 1.6, 3) * np.array([1, 1, 0.3])
+        h = rng.uniform(0.15, 0.4, 3)
+        b = Box(tuple(c - h), tuple(c + h), f"b{len(boxes)}")
+        d = b.distance(path).min()
+        # near enough to matter (inside the penalty zone sometimes), never blocking the slot
+        if 0.55 < d < 2.5:
+            boxes.append(b)
+    return boxes
+
+
+def closed_loop(settings: FollowerSettings, n_steps: int, n_neigh: int, n_obs: int, seed: int = 0,
+                baseline: bool = False, exec_s: float | None = None):
+    """Follower re-planning every ``exec_s`` behind ``leader_with_turn``; returns per-solve records."""
+    rng = np.random.default_rng(seed)
+    leader = leader_with_turn()
+    slot = Slot(1.5, 1.0, 0.0)
+    boxes = _obstacles(n_obs, rng, leader, slot)
+    # neighbours: other formation members flying their own slots (predicted plans, moving)
+    nslots = [Slot(1.5, -1.0, 0.0), Slot(3.0, 0.0, 0.0), Slot(0.0, 1.4, 0.5), Slot(3.0, 1.6, -0.4),
+              Slot(1.5, 0.0, 1.2), Slot(4.0, -1.2, 0.3)][:n_neigh]
+    mpc = FollowerMPC(settings, slot, boxes)
+    exec_s = settings.dt_s if exec_s is None else exec_s
+    t = 2.0
+    st0 = slot_target(leader, slot, t)
+    state = TrajState(t, st0.pos_ned_m + np.array([-0.3, 0.2, 0.1]), st0.vel_ned_mps, np.zeros(3), st0.yaw_rad, 0.0)
+    prev = None
+    rec = []
+    for _ in range(n_steps):
+        neigh = []
+        for ns in nslots:
+            st = slot_target(leader, ns, t)
+            els = seed_elements(leader, ns, t, settings.n_elements, settings.dt_s)
+            neigh.append(Trajectory(t, st.pos_ned_m, st.yaw_rad, els, None, None, settings.limits))
+        res = mpc.solve(t, state, leader, neigh, (), prev)
+        item = {"t": t, "status": res.status, "time_s": res.solve_time_s, "obj": res.objective,
+                "iters": res.iterations, "clear": res.min_clearance_m,
+                "dev": float(np.linalg.norm(state.pos_ned_m - slot_target(leader, slot, t).pos_ned_m))}
+        if baseline:
+            # the same instance our returned plan solved (after any slot refill)
+            inst = mpc.last_instances[-1] if mpc.last_instances else None
+            good_b, f_b, wall_b = False, math.nan, math.nan
+            if inst is not None:
+                els_b, f_b, ok_b, it_b, wall_b = solve_instance_slsqp(mpc, inst, max_iter=100)
+                try:
+                    tr_b = Trajectory(t, state.pos_ned_m, state.yaw_rad, els_b, inst.p[4], inst.p[5],
+                                      settings.limits)
+                    objs_fn = lambda ts: _objects_at(np.asarray(ts), boxes, neigh, (), settings)
+                    good_b = ok_b and mpc.check(tr_b, objs_fn, t, settings.r_a_m)[0]
+                except ValueError:
+                    pass
+            item.update({"base_time_s": wall_b, "base_obj": f_b if good_b else math.nan, "base_ok": good_b,
+                         "ours_obj": res.objective, "n_solves": len(mpc.last_instances)})
+        rec.append(item)
+        prev = res
+        t = t + exec_s
+        state = res.trajectory.sample(t)
+    return rec
+
+
+def _pct(a, q):
+    a = np.asarray([x for x in a if np.isfinite(x)])
+    return float(np.percentile(a, q)) if a.size else math.nan
+
+
+def follower_section(quick: bool) -> dict:
+    """Follower solve times over closed-loop re-plans, and the SLSQP baseline on the same instances."""
+    out = {}
+    steps = 16 if quick else 40
+    grid = [(10, 3, 10), (5, 3, 10), (3, 3, 10)] if quick else \
+        [(n, nb, no) for n in (3, 5, 10) for nb, no in ((0, 3), (3, 10), (6, 30), (3, 30), (0, 10))]
+    print(f"{'N':>3} {'nbr':>3} {'obs':>3} | {'p50 ms':>7} {'p90':>7} {'p99':>7} {'max':>7} {'feas':>5} |"
+          f" {'SLSQP p50':>9} {'ratio':>6} {'obj ours/base (median)':>22} {'base feas':>9}")
+    for n, nb, no in grid:
+        s = FollowerSettings(n_elements=n)
+        baseline = (nb, no) == (3, 10)
+        rec = closed_loop(s, steps, nb, no, seed=n * 100 + nb * 10 + no, baseline=baseline)
+        ts = [r["time_s"] * 1e3 for r in rec]
+        feas = float(np.mean([r["status"] in (SolveStatus.OK, SolveStatus.SUBOPTIMAL) for r in rec]))
+        key = f"follower_n{n}_nb{nb}_obs{no}"
+        row = {f"{key}_p50_ms": _pct(ts, 50), f"{key}_p90_ms": _pct(ts, 90), f"{key}_p99_ms": _pct(ts, 99),
+               f"{key}_max_ms": float(np.max(ts)), f"{key}_feasible_fraction": feas,
+               f"{key}_mean_slot_dev_m": float(np.mean([r["dev"] for r in rec]))}
+        line = (f"{n:>3} {nb:>3} {no:>3} | {row[key + '_p50_ms']:7.1f} {row[key + '_p90_ms']:7.1f} "
+                f"{row[key + '_p99_ms']:7.1f} {row[key + '_max_ms']:7.1f} {feas:5.2f} |")
+        if baseline:
+            bt = [r["base_time_s"] * 1e3 for r in rec]
+            ratio_obj = [r["ours_obj"] / r["base_obj"] for r in rec
+                         if np.isfinite(r["base_obj"]) and np.isfinite(r["ours_obj"]) and r["base_obj"] > 0]
+            bfeas = float(np.mean([r["base_ok"] for r in rec]))
+            row.update({f"{key}_baseline_p50_ms": _pct(bt, 50), f"{key}_baseline_p99_ms": _pct(bt, 99),
+                        f"{key}_speedup_p50": _pct(bt, 50) / row[key + "_p50_ms"],
+                        f"{key}_obj_ratio_median": _pct(ratio_obj, 50),
+                        f"{key}_baseline_feasible_fraction": bfeas})
+            line += (f" {row[key + '_baseline_p50_ms']:9.1f} {row[key + '_speedup_p50']:6.1f}"
+                     f" {row[key + '_obj_ratio_median']:22.3f} {bfeas:9.2f}")
+            out.update({f"follower_n{n}_p50_ms": row[key + "_p50_ms"], f"follower_n{n}_p99_ms": row[key + "_p99_ms"],
+                        f"follower_n{n}_baseline_p50_ms": row[key + "_baseline_p50_ms"],
+                        f"follower_n{n}_feasible_fraction": feas,
+                        f"follower_n{n}_speedup_p50": row[key + "_speedup_p50"],
+                        f"follower_n{n}_obj_ratio_median": row[key + "_obj_ratio_median"]})
+        print(line, flush=True)
+        out.update(row)
+    return out
+
+
+SECTIONS = {"follower": follower_section}
+
+
+# -- leader planner (companion/leader.py owner) ------------------------------------------------------
 def leader_section(quick: bool) -> dict:
     """Leader planner: initial plan and receding-horizon re-plan times, IPOPT vs scipy SLSQP baseline.
 
@@ -107,4 +247,4 @@ def leader_section(quick: bool) -> dict:
     return out
 
 
-SECTIONS = {"leader": leader_section}
+SECTIONS["leader"] = leader_section

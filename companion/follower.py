@@ -1,0 +1,974 @@
+"""Follower formation MPC (thesis ch. 6): slot (eq. 6.1), seeding (eq. 6.2), short-horizon optimisation.
+
+Frames and conventions: local NED, metres, seconds, radians; yaw 0 = north, positive yaw rate turns right.
+A formation slot ``(p, q, r)`` is ``p`` metres of arc length behind the leader along its path, ``q``
+metres to the **right** of the leader's heading (q < 0: left) and ``r`` metres **above** it.
+
+Problem (one solve)
+-------------------
+Decision: ``N`` elements of fixed duration ``dt`` with controls ``u_k = (v_tau, v_nu, omega)``.
+Multiple shooting: the state at each element start is ``x_k = (n, e, d, psi, v_tau_in, v_nu_in, m_o,
+m_fd)``: position, heading, the speeds entering the element (they drive the linear speed ramp of
+``companion.elements``), and two epigraph variables held constant along the horizon (max obstacle
+penalty, max slot deviation). The element map is the closed form of ``companion.elements`` (ramp, then
+cruise) with the power series of ``E1``/``E2`` so it is smooth at ``omega = 0``; the speed change
+between elements is bounded by ``a * dt`` so the ramp always ends inside its element (the model is then
+the exact trajectory model up to a 1e-4 m smoothing of the ramp length).
+
+Each element is sampled at ``samples_per_element`` equally spaced times (element start included) plus
+the horizon end. Objective (weighted sum, thesis 6.3.1):
+
+- ``w_obstacle * max penalty``: ``pen(r) = [sp(r_s - r) / (delta + sp(r - r_a))]^2`` with the smooth
+  positive part ``sp``; this is the thesis' ``[min(0, (r - r_s)/(r - r_a))]^2`` with its pole replaced by
+  a bounded positive denominator: monotone, finite everywhere, ~0 beyond ``r_s``;
+- slot deviation: ``w_fd_mean * mean |p - p_slot|``, ``w_fd_max * max``, ``w_fd_xy * mean xy``,
+  ``w_fd_z * mean |z|`` (smoothed norms, eps ``eps_m``);
+- ``w_omega * sum |omega|`` (smoothed) and ``w_control * sum ||u_k - u_seed_k||^2`` (the difference from
+  the leader's corrected controls; squared rather than absolute for conditioning).
+
+Constraints (thesis 6.3.2): clearance ``r >= r_a`` becomes ``pen <= m_o <= pen(r_a + margin)`` (exact
+equivalence because ``pen`` is strictly decreasing); slot region ``|p - p_slot| <= m_fd <= r_fd_max``
+(relaxed to the current deviation + ``fd_relax_m`` when the follower starts outside it). ``margin`` covers
+the gap between samples: a 1-Lipschitz distance can drop by at most ``v_rel * h / 2`` between two samples
+``h`` apart, plus the smoothing error. Only the ``n_object_slots`` nearest objects (boxes, neighbours'
+predicted positions at the same times — eq. 6.3 —, stopped vehicles) are in the NLP per element; if
+anything else comes near the solution, the slots are refilled and the problem is re-solved once.
+
+Solver: CasADi ``nlpsol('fatrop')`` with automatic OCP structure detection, warm-started from the
+previous plan shifted by the elapsed elements; built once per settings and object-slot count and reused
+through parameters. Every returned plan is checked independently with ``companion.elements`` and exact
+distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
+(``INFEASIBLE``).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from companion.elements import Element, Trajectory, TrajState, TransitionLimits
+from companion.obstacles import Box
+from companion.results import SolveStatus
+
+log = logging.getLogger(__name__)
+
+_FAR_M = 1.0e3   # unused object slots are parked this far away (penalty and constraint inactive)
+_NX = 8          # n, e, d, psi, v_tau_in, v_nu_in, m_o, m_fd
+_NC = 3          # controls proper: v_tau, v_nu, omega (then the lifted sample positions)
+
+
+# ----------------------------------------------------------------------------------------------
+# Formation slot (eq. 6.1)
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Slot:
+    """Formation slot of a follower relative to the leader (thesis 6.1).
+
+    Attributes
+    ----------
+    p_m : float
+        Arc length behind the leader along its path, m (>= 0).
+    q_m : float
+        Offset across the leader's heading, m; **positive to the right**.
+    r_m : float
+        Offset above the leader, m; positive up.
+    """
+
+    p_m: float
+    q_m: float
+    r_m: float
+
+    def __post_init__(self):
+        if not all(math.isfinite(v) for v in (self.p_m, self.q_m, self.r_m)):
+            raise ValueError(f"slot {self}: must be finite")
+        if self.p_m < 0:
+            raise ValueError(f"slot p = {self.p_m} m must be >= 0 (behind the leader)")
+
+
+def _slot_one(leader: Trajectory, slot: Slot, t_s: float):
+    """Desired position, velocity, acceleration, yaw, yaw rate at ``t_s`` (see ``slot_target``)."""
+    s_now = float(leader.arc_length_at(t_s))
+    s_p = s_now - slot.p_m
+    v_now = leader.sample(t_s)
+    speed_now = float(np.linalg.norm(v_now.vel_ned_mps))
+    if s_p < 0.0:
+        # The leader has not yet flown p metres: the slot runs on a straight line extending the leader's
+        # start backwards along its initial heading, at the leader's current speed (thesis 6.2).
+        psi = leader.yaw0_rad
+        h = np.array([math.cos(psi), math.sin(psi), 0.0])
+        base = np.asarray(leader.pos0_ned_m) + s_p * h
+        vel = speed_now * h
+        acc = np.zeros(3)
+        yaw_rate = 0.0
+    else:
+        t_p = leader.time_at_arc_length(s_p) if s_p > 0 else min(leader.t0_s, t_s)
+        st = leader.sample(t_p)
+        psi = st.yaw_rad
+        base = st.pos_ned_m
+        sp_p = float(np.linalg.norm(st.vel_ned_mps))
+        ratio = speed_now / sp_p if sp_p > 1e-9 else 0.0  # dt_p/dt: the slot moves at the leader's speed
+        vel = st.vel_ned_mps * ratio
+        acc = st.acc_ned_mps2 * ratio * ratio  # approximate: ignores the change of the ratio
+        yaw_rate = st.yaw_rate_radps * ratio
+    right = np.array([-math.sin(psi), math.cos(psi), 0.0])
+    pos = base + slot.q_m * right + np.array([0.0, 0.0, -slot.r_m])
+    # the offset rotates with the heading: d/dt(q * right) = -q * psi_dot * heading
+    vel = vel - slot.q_m * yaw_rate * np.array([math.cos(psi), math.sin(psi), 0.0])
+    acc = acc - slot.q_m * yaw_rate * yaw_rate * right
+    return pos, vel, acc, psi, yaw_rate
+
+
+def slot_target(leader: Trajectory, slot: Slot, t_s: float) -> TrajState:
+    """Desired follower state at ``t_s`` (thesis eq. 6.1, NED).
+
+    ``t_p`` is the time at which the leader was (or will be) ``p`` metres of arc length behind its state
+    at ``t_s``; the desired position is ``x_L(t_p) + q * right(psi_L(t_p)) + r * up`` and the yaw is the
+    leader's yaw at ``t_p``. When the leader has flown less than ``p`` metres since its ``t0_s``, the path
+    is extended backwards from its start along its initial heading (horizontally). Velocity is exact;
+    acceleration ignores the change of ``dt_p/dt`` (approximate during leader speed changes).
+
+    The leader trajectory must cover the last ``p`` metres it flew (e.g. its whole mission plan, or the
+    executed elements plus the plan); otherwise the backward extension is used.
+    """
+    pos, vel, acc, psi, yr = _slot_one(leader, slot, float(t_s))
+    return TrajState(float(t_s), pos, vel, acc, float(psi), float(yr))
+
+
+def slot_positions(leader: Trajectory, slot: Slot, ts) -> np.ndarray:
+    """Desired positions ``[n, 3]`` (NED m) at times ``ts`` (s); vectorised ``slot_target`` positions."""
+    ts = np.atleast_1d(np.asarray(ts, float))
+    s_p = np.asarray(leader.arc_length_at(ts)) - slot.p_m
+    back = s_p < 0.0
+    t_p = np.array([leader.time_at_arc_length(v) if v > 0 else leader.t0_s for v in s_p])
+    pos, _, _, yaw, _ = leader.sample_many(t_p)
+    if np.any(back):
+        psi0 = leader.yaw0_rad
+        h = np.array([math.cos(psi0), math.sin(psi0), 0.0])
+        pos[back] = np.asarray(leader.pos0_ned_m) + s_p[back, None] * h
+        yaw[back] = psi0
+    right = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], axis=1)
+    return pos + slot.q_m * right + np.array([0.0, 0.0, -slot.r_m])
+
+
+def seed_elements(leader: Trajectory, slot: Slot, t_s: float, n: int, dt_s: float) -> list[Element]:
+    """Initial follower elements from the leader's plan (thesis 6.2, eq. 6.2).
+
+    Element ``k`` copies the leader's element active at ``t_p`` of the element's midpoint, with the
+    tangential speed corrected for the lateral offset: ``v_tau = v_tau_L - q * omega`` (q > 0 right and
+    omega > 0 turning right: the right-hand follower is on the inside of a right turn). While the
+    leader has not yet flown ``p`` metres the seed is a straight line at the leader's current speed.
+    """
+    out = []
+    for k in range(n):
+        tm = t_s + (k + 0.5) * dt_s
+        s_p = float(leader.arc_length_at(tm)) - slot.p_m
+        if s_p < 0.0 or not leader.elements:
+            v = leader.sample(tm)
+            out.append(Element(float(np.linalg.norm(v.vel_ned_mps[:2])), v.v_nu_mps, 0.0, dt_s))
+            continue
+        t_p = leader.time_at_arc_length(s_p)
+        e = leader.elements[leader.element_index_at(t_p)] if t_p < leader.t_end_s else leader.elements[-1]
+        out.append(Element(e.v_tau_mps - slot.q_m * e.omega_radps, e.v_nu_mps, e.omega_radps, dt_s))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Settings and result
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FollowerSettings:
+    """Follower MPC settings (defaults: metre-scale formations of 4.34 kg quadrotors).
+
+    Attributes
+    ----------
+    n_elements : int
+        Horizon ``N`` (thesis: 3, 5, 10).
+    dt_s : float
+        Duration of every element, s.
+    samples_per_element : int
+        Constraint/objective samples per element (element start included), plus the horizon end.
+    n_object_slots : int
+        Objects (boxes, vehicles) considered per element in the NLP: the nearest ones.
+    radius_m : float
+        This vehicle's radius, m (eq. 6.3).
+    neighbour_radius_m : float
+        Radius assumed for other vehicles, m.
+    r_a_m : float
+        Hard minimum clearance, m (surface to surface).
+    r_s_m : float
+        Safety radius where the obstacle penalty starts, m (> r_a).
+    r_fd_max_m : float
+        Slot region radius, m: max distance from the slot along the horizon.
+    fd_relax_m : float
+        When starting outside the slot region, the bound becomes the current deviation + this, m.
+    v_tau_max_mps, v_nu_max_mps, omega_max_radps : float
+        Control bounds (v_tau in [0, max]).
+    limits : TransitionLimits
+        Ramp model of the trajectories (acceleration/tilt); also bounds ``|v_tau * omega|``.
+    neighbour_speed_max_mps : float
+        Used for the sample-gap margin against moving vehicles, m/s.
+    w_obstacle, w_fd_mean, w_fd_max, w_fd_xy, w_fd_z, w_omega, w_control : float
+        Objective weights (thesis 6.3.1).
+    eps_m : float
+        Smoothing of norms/abs/max (1-3 cm per MPC.md).
+    max_iter : int
+        Solver iteration cap (0 forces a fallback; used in tests).
+    time_budget_s : float
+        Soft budget: a re-solve for refilled object slots is skipped when the first solve used it up.
+    mu_init, tol : float
+        fatrop barrier start and tolerance.
+    check_samples_per_element : int
+        Density of the independent feasibility check.
+    interp_margin_m : float
+        Margin for the cubic-Hermite interpolation of the interior samples, m.
+    """
+
+    n_elements: int = 10
+    dt_s: float = 0.5
+    samples_per_element: int = 4
+    n_object_slots: int = 3
+    radius_m: float = 0.3
+    neighbour_radius_m: float = 0.3
+    r_a_m: float = 0.2
+    r_s_m: float = 0.8
+    r_fd_max_m: float = 2.0
+    fd_relax_m: float = 0.5
+    v_tau_max_mps: float = 1.5
+    v_nu_max_mps: float = 0.8
+    omega_max_radps: float = 1.2
+    limits: TransitionLimits = TransitionLimits()
+    neighbour_speed_max_mps: float = 1.5
+    w_obstacle: float = 1.0
+    w_fd_mean: float = 1.0
+    w_fd_max: float = 0.5
+    w_fd_xy: float = 0.5
+    w_fd_z: float = 0.5
+    w_omega: float = 0.05
+    w_control: float = 0.1
+    eps_m: float = 0.02
+    max_iter: int = 200
+    time_budget_s: float = 0.1
+    mu_init: float = 1e-3
+    tol: float = 1e-4
+    check_samples_per_element: int = 10
+    interp_margin_m: float = 0.02
+
+    def __post_init__(self):
+        problems = []
+        if self.n_elements < 1:
+            problems.append("n_elements must be >= 1")
+        if not self.dt_s > 0:
+            problems.append("dt_s must be > 0")
+        if self.samples_per_element < 1 or self.n_object_slots < 1:
+            problems.append("samples_per_element and n_object_slots must be >= 1")
+        if not (0 <= self.r_a_m < self.r_s_m):
+            problems.append("need 0 <= r_a_m < r_s_m")
+        if self.omega_max_radps * self.dt_s > 1.5:
+            problems.append("omega_max_radps * dt_s must be <= 1.5 rad (series accuracy of the element map)")
+        if min(self.v_tau_max_mps, self.v_nu_max_mps, self.omega_max_radps, self.r_fd_max_m) <= 0:
+            problems.append("limits and r_fd_max_m must be > 0")
+        if self.max_iter < 0:
+            problems.append("max_iter must be >= 0")
+        if problems:
+            raise ValueError("FollowerSettings: " + "; ".join(problems))
+
+    @property
+    def sample_gap_s(self) -> float:
+        return self.dt_s / self.samples_per_element
+
+    @property
+    def static_margin_m(self) -> float:
+        """Tightening against static objects: own max speed * half a sample gap + smoothing, m."""
+        v = math.hypot(self.v_tau_max_mps, self.v_nu_max_mps)
+        return 0.5 * v * self.sample_gap_s + self.eps_m + self.interp_margin_m
+
+    @property
+    def moving_margin_m(self) -> float:
+        """Tightening against moving vehicles (relative speed), m."""
+        v = math.hypot(self.v_tau_max_mps, self.v_nu_max_mps) + self.neighbour_speed_max_mps
+        return 0.5 * v * self.sample_gap_s + self.eps_m + self.interp_margin_m
+
+
+@dataclass(frozen=True)
+class FollowerResult:
+    """One follower solve.
+
+    Attributes
+    ----------
+    status : SolveStatus
+    trajectory : Trajectory
+        The plan to fly (from ``t_s``): the solution, or the fallback.
+    elements : tuple of Element
+    solve_time_s : float
+        Wall time of the whole ``solve`` call (instrumentation only), s.
+    iterations : int
+        Solver iterations (summed over a re-solve).
+    objective : float
+        NLP objective of the returned solution (nan for fallbacks).
+    min_clearance_m : float
+        Exact minimum clearance of the returned plan at the check samples, m.
+    message : str
+    t_s : float
+        Time of the solve, s.
+    """
+
+    status: SolveStatus
+    trajectory: Trajectory
+    elements: tuple
+    solve_time_s: float
+    iterations: int
+    objective: float
+    min_clearance_m: float
+    message: str
+    t_s: float = 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Objects the follower must keep clear of
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Objects:
+    """All objects of one solve, evaluated at given times: centres [n_obj, n_t, 3], half, radius."""
+
+    centres: np.ndarray
+    half: np.ndarray
+    radius: np.ndarray
+    moving: np.ndarray
+
+    def clearance(self, pos: np.ndarray) -> np.ndarray:
+        """Exact clearances ``[n_obj, n_t]`` of positions ``pos [n_t, 3]`` (surface to surface), m."""
+        if self.centres.shape[0] == 0:
+            return np.full((0, pos.shape[0]), np.inf)
+        d = np.abs(pos[None, :, :] - self.centres) - self.half[:, None, :]
+        outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+        inside = np.minimum(np.max(d, axis=-1), 0.0)
+        return outside + inside - self.radius[:, None]
+
+
+def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Trajectory],
+                stopped: Sequence[np.ndarray], s: FollowerSettings) -> _Objects:
+    n_t = len(ts)
+    cen, half, rad, mov = [], [], [], []
+    for b in boxes:
+        cen.append(np.tile(b.center, (n_t, 1)))
+        half.append(b.half_extent)
+        rad.append(s.radius_m)
+        mov.append(False)
+    for tr in neighbours:
+        cen.append(tr.sample_many(ts)[0])
+        half.append(np.zeros(3))
+        rad.append(s.radius_m + s.neighbour_radius_m)
+        mov.append(True)
+    for p in stopped:
+        cen.append(np.tile(np.asarray(p, float).reshape(3), (n_t, 1)))
+        half.append(np.zeros(3))
+        rad.append(s.radius_m + s.neighbour_radius_m)
+        mov.append(False)
+    if not cen:
+        return _Objects(np.zeros((0, n_t, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool))
+    return _Objects(np.array(cen), np.array(half), np.array(rad), np.array(mov))
+
+
+# ----------------------------------------------------------------------------------------------
+# The NLP (CasADi), built once per settings
+# ----------------------------------------------------------------------------------------------
+def _series_e1_e2(ca, x):
+    """Real/imaginary parts of E1(x), E2(x) (see ``companion.elements``) as Horner polynomials.
+
+    ``E1 = sum (ix)^n/(n+1)!``, ``E2 = sum (ix)^n/(n!(n+2))`` up to n = 11: error < 1e-7 at |x| = 1.5,
+    smooth and branch-free at x = 0 (the closed forms divide by x).
+    """
+    y = x * x
+    terms = 6
+
+    def horner(coefs):
+        acc = coefs[-1]
+        for c in reversed(coefs[:-1]):
+            acc = c + y * acc
+        return acc
+
+    e1r = horner([(-1) ** m / math.factorial(2 * m + 1) for m in range(terms)])
+    e1i = x * horner([(-1) ** m / math.factorial(2 * m + 2) for m in range(terms)])
+    e2r = horner([(-1) ** m / (math.factorial(2 * m) * (2 * m + 2)) for m in range(terms)])
+    e2i = x * horner([(-1) ** m / (math.factorial(2 * m + 1) * (2 * m + 3)) for m in range(terms)])
+    return e1r, e1i, e2r, e2i
+
+
+def _displacement(ca, psi, v0, a, om, tau):
+    """Horizontal displacement (north, east) of a constant-omega, linear-speed piece."""
+    e1r, e1i, e2r, e2i = _series_e1_e2(ca, om * tau)
+    re = v0 * tau * e1r + a * tau * tau * e2r
+    im = v0 * tau * e1i + a * tau * tau * e2i
+    c, s = ca.cos(psi), ca.sin(psi)
+    return c * re - s * im, s * re + c * im
+
+
+@dataclass
+class _Problem:
+    """Built NLP: solver, functions for the baseline, layout of variables and parameters."""
+
+    solver: object
+    nlp_f: object
+    nlp_g: object
+    n_x: int
+    n_g: int
+    n_p: int
+    lbg: np.ndarray
+    ubg: np.ndarray
+    x_index: list          # per stage: slice of the state in the decision vector
+    u_index: list          # per stage: slice of the control
+    p_layout: dict
+    build_time_s: float
+    f_fun: object = None
+    sample_pos_fun: object = None
+
+
+_CACHE: dict = {}
+
+
+def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
+    import casadi as ca
+
+    t_build = time.perf_counter()
+    N, S, M, dt = s.n_elements, s.samples_per_element, s.n_object_slots, s.dt_s
+    eps = s.eps_m
+    a_t, a_n = s.limits.a_tau_max_mps2, s.limits.a_vert_max_mps2
+    a_lat = s.limits.a_horizontal_max_mps2
+    delta = 0.25 * (s.r_s_m - s.r_a_m)
+
+    def sp(x):  # smooth positive part
+        return 0.5 * (x + ca.sqrt(x * x + eps * eps))
+
+    def sabs(x):
+        return ca.sqrt(x * x + eps * eps) - eps
+
+    def pen(r):
+        return (sp(s.r_s_m - r) / (delta + sp(r - s.r_a_m))) ** 2
+
+    def clearance(p, c, h, rad):
+        diff = p - c
+        d = (ca.sqrt(diff * diff + eps * eps) - eps) - h
+        pos = 0.5 * (d + ca.sqrt(d * d + eps * eps))
+        return ca.sqrt(ca.sumsqr(pos) + eps * eps) - eps - rad
+
+    # parameters
+    P_x0 = ca.SX.sym("x0", 6)
+    P_tgt = [ca.SX.sym(f"tgt{k}", 3, S) for k in range(N)] + [ca.SX.sym("tgtN", 3, 1)]
+    P_seed = [ca.SX.sym(f"seed{k}", 3) for k in range(N)]
+    P_obj_c = [ca.SX.sym(f"oc{k}", 3 * S, M) for k in range(N)] + [ca.SX.sym("ocN", 3, M)]
+    P_obj_h = [ca.SX.sym(f"oh{k}", 3, M) for k in range(N + 1)]
+    P_obj_r = [ca.SX.sym(f"or{k}", 1, M) for k in range(N + 1)]
+    p_parts = [P_x0] + [ca.vec(v) for v in P_tgt] + P_seed + [ca.vec(v) for v in P_obj_c] \
+        + [ca.vec(v) for v in P_obj_h] + [ca.vec(v) for v in P_obj_r]
+    P = ca.vertcat(*p_parts)
+    layout, off = {}, 0
+    names = ["x0"] + [f"tgt{k}" for k in range(N + 1)] + [f"seed{k}" for k in range(N)] \
+        + [f"oc{k}" for k in range(N + 1)] + [f"oh{k}" for k in range(N + 1)] + [f"or{k}" for k in range(N + 1)]
+    for nm, part in zip(names, p_parts):
+        layout[nm] = (off, part.numel())
+        off += part.numel()
+
+    X = [ca.SX.sym(f"x{k}", _NX) for k in range(N + 1)]
+    nu = _NC + 3 * (S - 1)  # controls + lifted interior sample positions
+    U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+    w, x_index, u_index = [], [], []
+    pos_w = 0
+    for k in range(N + 1):
+        w.append(X[k]); x_index.append(slice(pos_w, pos_w + _NX)); pos_w += _NX
+        if k < N:
+            w.append(U[k]); u_index.append(slice(pos_w, pos_w + nu)); pos_w += nu
+    W = ca.vertcat(*w)
+
+    g, lbg, ubg, eq = [], [], [], []
+
+    def add(expr, lo, hi, is_eq=False):
+        n = expr.numel()
+        g.append(expr); lbg.extend([lo] * n); ubg.extend([hi] * n); eq.extend([is_eq] * n)
+
+    n_samples = N * S  # samples with deviation terms (stage-0 start excluded, horizon end included)
+    J = 0
+    sample_pos = []
+    for k in range(N):
+        xk, uk = X[k], U[k]
+        pn, pe, pd, psi, vt_in, vn_in, m_o, m_fd = (xk[i] for i in range(_NX))
+        vt, vn, om = uk[0], uk[1], uk[2]
+        dvt, dvn = vt - vt_in, vn - vn_in
+        # ramp duration: smooth max of |dv|/a (exact model up to ~1e-4 m); >= ~eps/a > 0
+        t1 = sabs(dvt) / a_t + 0.5 * eps / a_t
+        t2 = sabs(dvn) / a_n + 0.5 * eps / a_n
+        tr = 0.5 * (t1 + t2 + ca.sqrt((t1 - t2) ** 2 + (0.1 * eps) ** 2))
+        at_, an_ = dvt / tr, dvn / tr
+
+        # element end in closed form: ramp of length tr, then cruise (tr <= dt by the constraint below)
+        dn1, de1 = _displacement(ca, psi, vt_in, at_, om, tr)
+        dn2, de2 = _displacement(ca, psi + om * tr, vt, 0, om, dt - tr)
+        dz = -(vn_in * tr + 0.5 * an_ * tr * tr + vn * (dt - tr))
+        p_end = ca.vertcat(pn + dn1 + dn2, pe + de1 + de2, pd + dz)
+        v_start = ca.vertcat(vt_in * ca.cos(psi), vt_in * ca.sin(psi), -vn_in)
+        v_end = ca.vertcat(vt * ca.cos(psi + om * dt), vt * ca.sin(psi + om * dt), -vn)
+
+        def hermite(tau):
+            # interior samples: cubic Hermite between the exact end points and velocities (cheap
+            # derivatives; its error against the ramp/arc model is covered by interp_margin_m)
+            r = tau / dt
+            h00, h10 = 2 * r ** 3 - 3 * r ** 2 + 1, r ** 3 - 2 * r ** 2 + r
+            h01, h11 = -2 * r ** 3 + 3 * r ** 2, r ** 3 - r ** 2
+            return h00 * xk[:3] + h10 * dt * v_start + h01 * p_end + h11 * dt * v_end
+
+        # -- gap-closing constraint first (fatrop structure): x_{k+1} - F(x_k, u_k) = 0
+        F = ca.vertcat(p_end, psi + om * dt, vt, vn, m_o, m_fd)
+        add(X[k + 1] - F, 0.0, 0.0, True)
+        # -- path constraints of stage k
+        if k == 0:
+            add(xk[:6] - P_x0, 0.0, 0.0, True)
+        # lifted sample positions: the obstacle terms then only differentiate w.r.t. 3 variables
+        for j in range(1, S):
+            add(uk[_NC + 3 * (j - 1):_NC + 3 * j] - hermite(j * dt / S), 0.0, 0.0, True)
+        lim_t, lim_n = 0.98 * a_t * dt, 0.98 * a_n * dt
+        add(dvt, -lim_t, lim_t)
+        add(dvn, -lim_n, lim_n)
+        add(vt * om, -a_lat, a_lat)
+        for j in range(S):
+            if k == 0 and j == 0:
+                continue  # the current position is fixed: nothing to decide there
+            tau = j * dt / S
+            p = xk[:3] if j == 0 else uk[_NC + 3 * (j - 1):_NC + 3 * j]
+            sample_pos.append(p)
+            for o in range(M):
+                c = P_obj_c[k][3 * j:3 * j + 3, o]
+                r = clearance(p, c, P_obj_h[k][:, o], P_obj_r[k][0, o])
+                add(pen(r) - m_o, -ca.inf, 0.0)
+            dv = p - P_tgt[k][:, j]
+            dist = ca.sqrt(ca.sumsqr(dv) + eps * eps) - eps
+            add(dist - m_fd, -ca.inf, 0.0)
+            dxy = ca.sqrt(dv[0] ** 2 + dv[1] ** 2 + eps * eps) - eps
+            J += (s.w_fd_mean * dist + s.w_fd_xy * dxy + s.w_fd_z * sabs(dv[2])) / n_samples
+        J += s.w_omega * sabs(om)
+        J += s.w_control * ca.sumsqr(uk[:_NC] - P_seed[k])
+        if k == 0:
+            J += s.w_obstacle * m_o + s.w_fd_max * m_fd
+    # terminal stage
+    xN = X[N]
+    pN = xN[:3]
+    sample_pos.append(pN)
+    for o in range(M):
+        r = clearance(pN, P_obj_c[N][:, o], P_obj_h[N][:, o], P_obj_r[N][0, o])
+        add(pen(r) - xN[6], -ca.inf, 0.0)
+    dv = pN - P_tgt[N]
+    dist = ca.sqrt(ca.sumsqr(dv) + eps * eps) - eps
+    add(dist - xN[7], -ca.inf, 0.0)
+    dxy = ca.sqrt(dv[0] ** 2 + dv[1] ** 2 + eps * eps) - eps
+    J += (s.w_fd_mean * dist + s.w_fd_xy * dxy + s.w_fd_z * sabs(dv[2])) / n_samples
+
+    G = ca.vertcat(*g)
+    nlp = {"x": W, "p": P, "f": J, "g": G}
+    opts = {"print_time": False}
+    if solver_name == "fatrop":
+        opts.update({"structure_detection": "auto", "equality": eq, "expand": True,
+                     "fatrop": {"print_level": 0, "mu_init": s.mu_init, "tol": s.tol,
+                                "max_iter": int(s.max_iter)}})
+    elif solver_name == "ipopt":
+        opts.update({"ipopt": {"print_level": 0, "sb": "yes", "tol": s.tol, "mu_init": s.mu_init,
+                               "max_iter": int(s.max_iter)}})
+    solver = ca.nlpsol("follower", solver_name, nlp, opts)
+    f_fun = ca.Function("f", [W, P], [J])
+    g_fun = ca.Function("g", [W, P], [G])
+    spf = ca.Function("sample_pos", [W], [ca.horzcat(*sample_pos).T])
+    build = time.perf_counter() - t_build
+    log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s", N, W.numel(), G.numel(), build)
+    return _Problem(solver, f_fun, g_fun, W.numel(), G.numel(), P.numel(), np.array(lbg), np.array(ubg),
+                    x_index, u_index, layout, build, f_fun, spf)
+
+
+def get_problem(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
+    """The built NLP for these settings (cached: built once per process and settings)."""
+    key = (s, solver_name)
+    if key not in _CACHE:
+        _CACHE[key] = _build(s, solver_name)
+    return _CACHE[key]
+
+
+# ----------------------------------------------------------------------------------------------
+# The controller
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Instance:
+    """Everything numeric one NLP solve needs (also reused by the SLSQP baseline)."""
+
+    p: np.ndarray
+    w0: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    slots: np.ndarray   # chosen object indices per stage [N + 1, M]
+
+
+class FollowerMPC:
+    """Follower formation MPC (thesis ch. 6).
+
+    Parameters
+    ----------
+    settings : FollowerSettings
+    slot : Slot
+        This follower's slot.
+    obstacles : sequence of Box
+        Static obstacles this follower knows (NED).
+    solver_name : str
+        ``"fatrop"`` (default) or ``"ipopt"`` (for comparisons).
+    """
+
+    def __init__(self, settings: FollowerSettings, slot: Slot, obstacles: Sequence[Box] = (),
+                 solver_name: str = "fatrop"):
+        self.settings = settings
+        self.slot = slot
+        self.obstacles = tuple(obstacles)
+        self.solver_name = solver_name
+        self.problem = get_problem(settings, solver_name)
+        self.last_instances: list = []  # NLP instances of the last solve (for baselines/diagnostics)
+
+    # -- times ---------------------------------------------------------------------------------
+    def _sample_times(self, t_s: float) -> np.ndarray:
+        """Absolute times of the NLP samples per stage: [N + 1, S] (terminal row: only column 0)."""
+        s = self.settings
+        k = np.arange(s.n_elements + 1)[:, None]
+        j = np.arange(s.samples_per_element)[None, :]
+        return t_s + k * s.dt_s + j * s.sample_gap_s
+
+    # -- warm start ------------------------------------------------------------------------------
+    def _initial_elements(self, t_s, leader_plan, previous) -> list[Element]:
+        s = self.settings
+        seed = seed_elements(leader_plan, self.slot, t_s, s.n_elements, s.dt_s)
+        if previous is None or not previous.status.usable or previous.status is SolveStatus.FALLBACK:
+            return seed
+        shift = int(round((t_s - previous.trajectory.t0_s) / s.dt_s))
+        prev = list(previous.elements)[max(shift, 0):]
+        if not prev or shift < 0:
+            return seed
+        els = [Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, s.dt_s) for e in prev[:s.n_elements]]
+        return els + seed[len(els):]
+
+    def _clip(self, e: Element) -> Element:
+        s = self.settings
+        return Element(float(np.clip(e.v_tau_mps, 0.0, s.v_tau_max_mps)),
+                       float(np.clip(e.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)),
+                       float(np.clip(e.omega_radps, -s.omega_max_radps, s.omega_max_radps)), s.dt_s)
+
+    # -- instance --------------------------------------------------------------------------------
+    def _instance(self, t_s, state, leader_plan, objs_fn, guess: list[Element], slots=None,
+                  w_guess=None) -> _Instance:
+        s, pr = self.settings, self.problem
+        N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
+        ts = self._sample_times(t_s)
+        v0t = float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps))
+        v0n = float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps))
+        x0 = np.array([*state.pos_ned_m, state.yaw_rad, v0t, v0n])
+        guess = [self._clip(e) for e in guess]
+        g_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, guess, v0t, v0n, s.limits)
+        flat_t = np.concatenate([ts[:N].ravel(), ts[N, :1]])
+        objs = objs_fn(flat_t)
+        # -- choose the nearest objects per stage (from the guess, or given)
+        if slots is None:
+            g_pos = g_traj.sample_many(flat_t)[0]
+            slots = self._nearest(objs, g_pos)
+        p = np.zeros(pr.n_p)
+
+        def put(name, val):
+            o, n = pr.p_layout[name]
+            p[o:o + n] = np.asarray(val, float).ravel(order="F")
+
+        put("x0", x0)
+        tgt = slot_positions(leader_plan, self.slot, flat_t)
+        seed = seed_elements(leader_plan, self.slot, t_s, N, s.dt_s)
+        n_obj = objs.centres.shape[0]
+        for k in range(N + 1):
+            cols = range(k * S, k * S + S) if k < N else range(N * S, N * S + 1)
+            put(f"tgt{k}", tgt[list(cols)].T)
+            if k < N:
+                put(f"seed{k}", [seed[k].v_tau_mps, seed[k].v_nu_mps, seed[k].omega_radps])
+            oc = np.full((3 * len(cols), M), _FAR_M)
+            oh = np.zeros((3, M))
+            orr = np.zeros((1, M))
+            for m, oi in enumerate(slots[k]):
+                if oi < 0 or oi >= n_obj:
+                    continue
+                oc[:, m] = objs.centres[oi, list(cols), :].ravel()
+                oh[:, m] = objs.half[oi]
+                margin = s.moving_margin_m if objs.moving[oi] else s.static_margin_m
+                orr[0, m] = objs.radius[oi] + margin
+            put(f"oc{k}", oc)
+            put(f"oh{k}", oh)
+            put(f"or{k}", orr)
+        # -- bounds
+        lbx = np.full(pr.n_x, -np.inf)
+        ubx = np.full(pr.n_x, np.inf)
+        r_now = float(np.min(objs.clearance(np.asarray(state.pos_ned_m)[None, :]), initial=np.inf))
+        r_need = s.r_a_m + s.static_margin_m
+        r_bound = r_need if r_now >= r_need + s.moving_margin_m else max(min(r_need, r_now - s.moving_margin_m),
+                                                                          -1.0)
+        pen_max = self._pen(r_bound)
+        d_now = float(np.linalg.norm(np.asarray(state.pos_ned_m) - tgt[0]))
+        fd_bound = max(s.r_fd_max_m, d_now + s.fd_relax_m)
+        for k in range(N + 1):
+            xi = pr.x_index[k]
+            lbx[xi.start + 6], ubx[xi.start + 6] = 0.0, pen_max
+            lbx[xi.start + 7], ubx[xi.start + 7] = 0.0, fd_bound
+            if k < N:
+                ui = pr.u_index[k]
+                lbx[ui.start:ui.start + _NC] = [0.0, -s.v_nu_max_mps, -s.omega_max_radps]
+                ubx[ui.start:ui.start + _NC] = [s.v_tau_max_mps, s.v_nu_max_mps, s.omega_max_radps]
+        # -- initial guess: rolled-out states of the guess elements
+        if w_guess is None:
+            w0 = np.zeros(pr.n_x)
+            starts = t_s + np.arange(N + 1) * s.dt_s
+            pos, _, _, yaw, _ = g_traj.sample_many(starts)
+            g_pos_all = g_traj.sample_many(flat_t)[0]
+            clr = objs.clearance(g_pos_all)
+            pen0 = min(float(np.max(self._pen(clr), initial=0.0)), pen_max) if clr.size else 0.0
+            dev0 = min(float(np.max(np.linalg.norm(g_traj.sample_many(flat_t)[0] - tgt, axis=1))), fd_bound)
+            prev_v = [(v0t, v0n)] + [(e.v_tau_mps, e.v_nu_mps) for e in guess]
+            for k in range(N + 1):
+                w0[pr.x_index[k]] = [*pos[k], yaw[k], *prev_v[k], pen0, dev0]
+                if k < N:
+                    ui = pr.u_index[k]
+                    w0[ui.start:ui.start + _NC] = [guess[k].v_tau_mps, guess[k].v_nu_mps, guess[k].omega_radps]
+                    w0[ui.start + _NC:ui.stop] = g_pos_all[k * S + 1:k * S + S].ravel()
+        else:
+            w0 = np.clip(w_guess, lbx, ubx)
+        return _Instance(p, w0, lbx, ubx, pr.lbg, pr.ubg, np.asarray(slots))
+
+    def _pen(self, r):
+        """The NLP's penalty in numpy (smoothing included), for bounds and diagnostics."""
+        s = self.settings
+        eps = s.eps_m
+        delta = 0.25 * (s.r_s_m - s.r_a_m)
+        r = np.asarray(r, float)
+
+        def sp(x):
+            return 0.5 * (x + np.sqrt(x * x + eps * eps))
+
+        return (sp(s.r_s_m - r) / (delta + sp(r - s.r_a_m))) ** 2
+
+    def _nearest(self, objs: _Objects, pos: np.ndarray) -> np.ndarray:
+        """Indices of the nearest ``M`` objects per stage (-1 = empty slot): [N + 1, M]."""
+        s = self.settings
+        N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
+        out = np.full((N + 1, M), -1, int)
+        if objs.centres.shape[0] == 0:
+            return out
+        clr = objs.clearance(pos)  # [n_obj, N*S + 1]
+        for k in range(N + 1):
+            cols = slice(k * S, k * S + S) if k < N else slice(N * S, N * S + 1)
+            # the stage's samples plus its end, so the object closest at the boundary is kept
+            cend = slice(cols.start, min(cols.stop + 1, clr.shape[1]))
+            dmin = clr[:, cend].min(axis=1)
+            order = np.argsort(dmin)[:M]
+            out[k, :len(order)] = order
+        return out
+
+    # -- solve -------------------------------------------------------------------------------------
+    def _run(self, inst: _Instance):
+        pr = self.problem
+        sol = pr.solver(x0=inst.w0, p=inst.p, lbx=inst.lbx, ubx=inst.ubx, lbg=inst.lbg, ubg=inst.ubg)
+        st = pr.solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        return w, float(sol["f"]), bool(st.get("success", False)), int(st.get("iter_count", 0) or 0), \
+            str(st.get("return_status", ""))
+
+    def elements_from_w(self, w: np.ndarray) -> list[Element]:
+        s, pr = self.settings, self.problem
+        return [Element(float(w[ui.start]), float(w[ui.start + 1]), float(w[ui.start + 2]), s.dt_s)
+                for ui in pr.u_index]
+
+    def solve(self, t_s: float, state: TrajState, leader_plan: Trajectory,
+              neighbours: Sequence[Trajectory] = (), stopped: Sequence[np.ndarray] = (),
+              previous: FollowerResult | None = None) -> FollowerResult:
+        """Plan the next ``N`` elements from ``state`` at time ``t_s`` (s).
+
+        Parameters
+        ----------
+        t_s : float
+            Absolute time of the plan start, s.
+        state : TrajState
+            Current state (NED); its position, yaw and speeds start the plan.
+        leader_plan : Trajectory
+            The leader's trajectory covering its last ``p`` metres and the horizon.
+        neighbours : sequence of Trajectory
+            Other vehicles' predicted plans (absolute times).
+        stopped : sequence of positions (3,)
+            Stopped/failed vehicles (NED m): static obstacles of radius ``neighbour_radius_m``.
+        previous : FollowerResult or None
+            Last result: warm start, and the fallback tail.
+        """
+        t_start = time.perf_counter()
+        s = self.settings
+        t_s = float(t_s)
+        nbrs, stp = tuple(neighbours), tuple(stopped)
+
+        def objs_fn(ts):
+            return _objects_at(np.asarray(ts), self.obstacles, nbrs, stp, s)
+
+        try:
+            guess = self._initial_elements(t_s, leader_plan, previous)
+            inst = self._instance(t_s, state, leader_plan, objs_fn, guess)
+            self.last_instances = [inst]
+            w, f, ok, iters, msg = self._run(inst)
+            els = self.elements_from_w(w)
+            # refill the object slots once if the solution went near an object outside them
+            if np.all(np.isfinite(w)) and (time.perf_counter() - t_start) < s.time_budget_s:
+                new_slots = self._refill(objs_fn, t_s, state, els, inst.slots)
+                if new_slots is not None:
+                    inst2 = self._instance(t_s, state, leader_plan, objs_fn, els, slots=new_slots, w_guess=w)
+                    self.last_instances.append(inst2)
+                    w2, f2, ok2, it2, msg2 = self._run(inst2)
+                    iters += it2
+                    w, f, ok, msg, els = w2, f2, ok2, msg2 + " (slots refilled)", self.elements_from_w(w2)
+        except Exception as exc:  # the solver must never take the vehicle down: fall back
+            log.exception("follower solve raised")
+            w, f, ok, iters, msg, els = None, math.nan, False, 0, f"exception: {exc}", None
+        return self._finish(t_start, t_s, state, els, f, ok, iters, msg, objs_fn, previous)
+
+    def _refill(self, objs_fn, t_s, state, els, slots):
+        s = self.settings
+        objs = objs_fn(np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(),
+                                       [t_s + s.n_elements * s.dt_s]]))
+        if objs.centres.shape[0] <= s.n_object_slots:
+            return None
+        try:
+            tr = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
+                            float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
+                            float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
+        except ValueError:
+            return None
+        ts = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
+        new = self._nearest(objs, tr.sample_many(ts)[0])
+        clr = objs.clearance(tr.sample_many(ts)[0])
+        S = s.samples_per_element
+        for k in range(s.n_elements + 1):
+            cols = slice(k * S, min(k * S + S + 1, clr.shape[1]))
+            near = np.nonzero(clr[:, cols].min(axis=1) < s.r_s_m + s.moving_margin_m)[0]
+            if any(o not in slots[k] for o in near):
+                return new
+        return None
+
+    # -- independent check and fallback ----------------------------------------------------------
+    def check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
+        """Independent feasibility check of a plan with ``companion.elements`` and exact distances."""
+        s = self.settings
+        n = max(1, len(traj.elements)) * s.check_samples_per_element + 1
+        ts = np.linspace(t_s, max(traj.t_end_s, t_s + 1e-6), n)
+        pos, vel, acc, yaw, yr = traj.sample_many(ts)
+        if not all(np.all(np.isfinite(a)) for a in (pos, vel, acc, yaw, yr)):
+            return False, math.nan, "non-finite plan"
+        objs = objs_fn(ts)
+        clr = objs.clearance(pos)
+        rmin = float(clr.min()) if clr.size else math.inf
+        tol = 1e-6
+        for e in traj.elements:
+            if not (-tol <= e.v_tau_mps <= s.v_tau_max_mps + tol and abs(e.v_nu_mps) <= s.v_nu_max_mps + tol
+                    and abs(e.omega_radps) <= s.omega_max_radps + tol):
+                return False, rmin, f"control out of bounds: {e}"
+        if rmin < r_required - 1e-3:
+            return False, rmin, f"clearance {rmin:.3f} m < required {r_required:.3f} m"
+        return True, rmin, "ok"
+
+    def _finish(self, t_start, t_s, state, els, f, ok, iters, msg, objs_fn, previous) -> FollowerResult:
+        s = self.settings
+        r_now = float(np.min(objs_fn(np.array([t_s])).clearance(np.asarray(state.pos_ned_m)[None, :]),
+                             initial=np.inf))
+        r_required = min(s.r_a_m, r_now)
+        if els is not None and all(math.isfinite(v) for e in els for v in (e.v_tau_mps, e.v_nu_mps,
+                                                                             e.omega_radps)):
+            try:
+                traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
+                                  float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
+                                  float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
+                good, rmin, why = self.check(traj, objs_fn, t_s, r_required)
+            except ValueError as exc:
+                good, rmin, why = False, math.nan, str(exc)
+            if good:
+                status = SolveStatus.OK if ok else SolveStatus.SUBOPTIMAL
+                if not ok and iters >= s.max_iter and s.max_iter == 0:
+                    good = False  # a zero-iteration "solve" is the guess, not a plan
+                    why = "no iterations"
+                if good:
+                    return FollowerResult(status, traj, tuple(els), time.perf_counter() - t_start, iters, f,
+                                          rmin, msg, t_s)
+            msg = f"{msg}; check failed: {why}"
+        return self._fallback(t_start, t_s, state, iters, msg, objs_fn, previous)
+
+    def _fallback(self, t_start, t_s, state, iters, msg, objs_fn, previous) -> FollowerResult:
+        s = self.settings
+        if previous is not None and previous.status.usable and previous.trajectory.t_end_s > t_s:
+            tail = previous.trajectory.shifted_tail(t_s)
+            _, rmin, _ = self.check(tail, objs_fn, t_s, -math.inf)
+            log.warning("follower fallback to the previous plan's tail: %s", msg)
+            return FollowerResult(SolveStatus.FALLBACK, tail, tail.elements, time.perf_counter() - t_start,
+                                  iters, math.nan, rmin, msg, t_s)
+        hov = Trajectory.stop_from_state(TrajState(t_s, np.asarray(state.pos_ned_m, float),
+                                                   np.asarray(state.vel_ned_mps, float), np.zeros(3),
+                                                   float(state.yaw_rad), 0.0),
+                                         duration_s=s.n_elements * s.dt_s, limits=s.limits)
+        _, rmin, _ = self.check(hov, objs_fn, t_s, -math.inf)
+        log.warning("follower infeasible, no previous plan: stop and hover (%s)", msg)
+        return FollowerResult(SolveStatus.INFEASIBLE, hov, hov.elements, time.perf_counter() - t_start,
+                              iters, math.nan, rmin, msg, t_s)
+
+
+# ----------------------------------------------------------------------------------------------
+# Baseline: the same NLP solved the thesis' way (SQP), with scipy SLSQP and exact CasADi derivatives
+# ----------------------------------------------------------------------------------------------
+def solve_instance_slsqp(mpc: FollowerMPC, inst, max_iter: int = 200):
+    """Solve one recorded NLP instance with ``scipy.optimize.minimize(method='SLSQP')``.
+
+    Returns ``(elements, objective, success, iterations, wall_time_s)``.
+    """
+    import casadi as ca
+    from scipy.optimize import minimize
+
+    pr = mpc.problem
+    if not hasattr(pr, "_slsqp"):
+        W = ca.SX.sym("w", pr.n_x)
+        Pp = ca.SX.sym("p", pr.n_p)
+        f = pr.nlp_f(W, Pp)
+        g = pr.nlp_g(W, Pp)
+        funs = (ca.Function("f", [W, Pp], [f]), ca.Function("df", [W, Pp], [ca.gradient(f, W)]),
+                ca.Function("g", [W, Pp], [g]), ca.Function("dg", [W, Pp], [ca.jacobian(g, W)]))
+        pr._slsqp = funs
+    ff, df, gf, dg = pr._slsqp
+    p = inst.p
+    lbg, ubg = inst.lbg, inst.ubg
+    eq = np.isfinite(lbg) & np.isfinite(ubg) & (lbg == ubg)
+    lo = ~eq & np.isfinite(lbg)
+    hi = ~eq & np.isfinite(ubg)
+
+    cache: dict = {}
+
+    def g_all(w):  # cached: SLSQP asks for the equality and inequality parts separately
+        key = ("g", w.tobytes())
+        if key not in cache:
+            cache[key] = np.asarray(gf(w, p)).ravel()
+        return cache[key]
+
+    def jac_all(w):
+        key = ("j", w.tobytes())
+        if key not in cache:
+            cache[key] = np.asarray(ca.densify(dg(w, p)))
+        return cache[key]
+
+    cons = [
+        {"type": "eq", "fun": lambda w: g_all(w)[eq] - lbg[eq], "jac": lambda w: jac_all(w)[eq]},
+        {"type": "ineq", "fun": lambda w: np.concatenate([g_all(w)[lo] - lbg[lo], ubg[hi] - g_all(w)[hi]]),
+         "jac": lambda w: np.vstack([jac_all(w)[lo], -jac_all(w)[hi]])},
+    ]
+    bounds = list(zip(np.where(np.isfinite(inst.lbx), inst.lbx, None), np.where(np.isfinite(inst.ubx), inst.ubx, None)))
+    t0 = time.perf_counter()
+    res = minimize(lambda w: float(ff(w, p)), inst.w0, jac=lambda w: np.asarray(df(w, p)).ravel(),
+                   bounds=bounds, constraints=cons, method="SLSQP",
+                   options={"maxiter": max_iter, "ftol": 1e-6})
+    wall = time.perf_counter() - t0
+    return mpc.elements_from_w(res.x), float(res.fun), bool(res.success), int(res.nit), wall
