@@ -671,6 +671,9 @@ class FollowerMPC:
         g_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, guess, v0t, v0n, s.limits)
         flat_t = np.concatenate([ts[:N].ravel(), ts[N, :1]])
         objs = objs_fn(flat_t)
+        if w_guess is None and slots is None:
+            guess, g_traj = self._break_symmetry(t_s, state, guess, g_traj, objs, flat_t, v0t, v0n,
+                                                 leader_plan)
         # -- choose the nearest objects per stage (from the guess, or given)
         if slots is None:
             g_pos = g_traj.sample_many(flat_t)[0]
@@ -740,6 +743,40 @@ class FollowerMPC:
         else:
             w0 = np.clip(w_guess, lbx, ubx)
         return _Instance(p, w0, lbx, ubx, pr.lbg, pr.ubg, np.asarray(slots))
+
+    def _break_symmetry(self, t_s, state, guess, g_traj, objs, flat_t, v0t, v0n, leader_plan):
+        """Bend a guess that runs into an object so the solver does not sit on the symmetric saddle.
+
+        An object dead ahead on the guess (e.g. a stopped vehicle on the slot path) makes the straight
+        guess a stationary point of the NLP by symmetry: the solver then brakes instead of passing. We
+        turn the guess away from the object's side before the closest approach (dead ahead: to the right,
+        as the rules of the air do).
+        """
+        s = self.settings
+        if objs.centres.shape[0] == 0:
+            return guess, g_traj
+        # detect on the leader-derived seed flown from here (the previous plan may already be braking)
+        seed = [self._clip(e) for e in seed_elements(leader_plan, self.slot, t_s, s.n_elements, s.dt_s)]
+        s_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
+        pos = s_traj.sample_many(flat_t)[0]
+        clr = objs.clearance(pos)
+        o, j = np.unravel_index(np.argmin(clr), clr.shape)
+        if clr[o, j] >= s.r_a_m + s.moving_margin_m or j == 0:
+            return guess, g_traj
+        if any(abs(e.omega_radps) > 0.1 * s.omega_max_radps for e in guess[:2]):
+            return guess, g_traj  # already turning: keep the warm start
+        guess = seed
+        yaw = s_traj.sample_many([flat_t[j]])[3][0]
+        right = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        lateral = float((objs.centres[o, j] - pos[j]) @ right)
+        turn = 1.0 if abs(lateral) < 0.05 else -math.copysign(1.0, lateral)
+        k_close = min(int((flat_t[j] - t_s) // s.dt_s), len(guess) - 1)
+        n_turn = max(1, (k_close + 1) // 2)
+        om = 0.5 * s.omega_max_radps * turn
+        new = [Element(e.v_tau_mps, e.v_nu_mps, om if k < n_turn else (-om if k < 2 * n_turn else e.omega_radps),
+                       e.duration_s) for k, e in enumerate(guess)]
+        new = [self._clip(e) for e in new]
+        return new, Trajectory(t_s, state.pos_ned_m, state.yaw_rad, new, v0t, v0n, s.limits)
 
     def _pen(self, r):
         """The NLP's penalty in numpy (smoothing included), for bounds and diagnostics."""
