@@ -120,6 +120,7 @@ class SolveRecord:
     solve_time_s: float
     iterations: int
     min_clearance_m: float
+    message: str = ""
 
 
 @dataclass(frozen=True)
@@ -284,7 +285,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
     def record_solve(name, t, res):
         solves.append(SolveRecord(name, t, res.status, float(res.solve_time_s), int(res.iterations),
-                                  float(getattr(res, "min_clearance_m", math.nan))))
+                                  float(getattr(res, "min_clearance_m", math.nan)),
+                                  str(getattr(res, "message", ""))))
 
     def perturbed(st: TrajState) -> TrajState:
         if settings.tracking_noise_m <= 0:

@@ -188,6 +188,13 @@ class Scenario:
     def followers(self) -> tuple[VehicleSpec, ...]:
         return tuple(v for v in self.vehicles if v.role is Role.FOLLOWER)
 
+    @property
+    def formation_radius_m(self) -> float:
+        """Thesis r_f = r_max + r_uav: the largest follower offset across the leader's heading
+        (``hypot(q, r)``) plus the largest vehicle radius, m."""
+        r_max = max((math.hypot(v.slot.q_m, v.slot.r_m) for v in self.followers), default=0.0)
+        return r_max + max(v.radius_m for v in self.vehicles)
+
     def vehicle(self, name: str) -> VehicleSpec:
         for v in self.vehicles:
             if v.name == name:

@@ -1,0 +1,191 @@
+"""``./scripts/fly``: fly a scenario and write ``flight.png`` and ``metrics.json``.
+
+Usage::
+
+    ./scripts/fly [SCENARIO] [--loop fast|sitl] [--out DIR] [--time-limit S] [--leader-period S]
+                  [--follower-period S] [--noise M] [--seed N] [--quiet]
+
+``SCENARIO`` is a name from ``config/scenarios`` (default ``leader_avoidance``) or a path to a TOML file.
+The default output directory is ``runs/<scenario>-<YYYYmmdd-HHMMSS>/`` in the repository.
+
+Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
+2 usage error or the requested loop is not available; 3 the scenario file is invalid.
+
+This is the only module of the flight path that prints; the library modules log.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import logging
+import os
+import shutil
+import sys
+from pathlib import Path
+
+from companion import scenario as scenario_mod
+
+ROOT = Path(__file__).resolve().parent.parent
+
+DEFAULT_SCENARIO = "leader_avoidance"
+#: The one place that picks the default loop. Switch to "sitl" when the SITL loop lands.
+DEFAULT_LOOP = "fast"
+LOOPS = ("fast", "sitl")
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BAD_SCENARIO = 0, 1, 2, 3
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fly", description="Fly a formation scenario and report it "
+                                "(thesis-style figure flight.png and metrics.json).")
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO,
+                   help=f"scenario name ({', '.join(scenario_mod.available()) or 'none found'}) or a path "
+                        f"to a .toml file (default: {DEFAULT_SCENARIO})")
+    p.add_argument("--loop", choices=LOOPS, default=DEFAULT_LOOP,
+                   help=f"closed loop to fly in (default: {DEFAULT_LOOP})")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default: runs/<scenario>-<timestamp>/)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="simulated flight-time limit, s (default: the scenario's goal.time_limit_s)")
+    p.add_argument("--leader-period", type=float, default=None, metavar="S", help="leader re-plan period, s")
+    p.add_argument("--follower-period", type=float, default=None, metavar="S", help="follower MPC period, s")
+    p.add_argument("--noise", type=float, default=0.0, metavar="M",
+                   help="fast loop: std of the tracking error injected at each re-plan, m (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected noise")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from rich.console import Console
+
+    console = Console(stderr=False)
+    err = Console(stderr=True)
+    base = Path(os.environ.get("FLY_CWD", os.getcwd()))
+
+    try:
+        sc = scenario_mod.load(args.scenario, base_dir=base)
+    except scenario_mod.ScenarioError as exc:
+        err.print(f"[bold red]fly: bad scenario:[/] {exc}", highlight=False, soft_wrap=True)
+        return EXIT_BAD_SCENARIO
+
+    if args.loop == "sitl":
+        err.print("[bold red]fly: --loop sitl is not available yet[/] (the SITL closed loop is another "
+                  "issue); use --loop fast", highlight=False)
+        return EXIT_USAGE
+
+    for name in ("time_limit", "leader_period", "follower_period"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            err.print(f"[bold red]fly: --{name.replace('_', '-')} must be > 0, got {v}[/]")
+            return EXIT_USAGE
+    if args.noise < 0:
+        err.print(f"[bold red]fly: --noise must be >= 0, got {args.noise}[/]")
+        return EXIT_USAGE
+
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = args.out if args.out is not None else ROOT / "runs" / f"{sc.name}-{stamp}"
+    if not out.is_absolute():
+        out = base / out
+    out.mkdir(parents=True, exist_ok=True)
+    if sc.path is not None:
+        shutil.copyfile(sc.path, out / "scenario.toml")
+    _log_to(out / "fly.log")
+
+    from companion import fastloop, report
+
+    settings = fastloop.FastLoopSettings(leader_period_s=args.leader_period,
+                                         follower_period_s=args.follower_period,
+                                         tracking_noise_m=args.noise, seed=args.seed,
+                                         time_limit_s=args.time_limit)
+    console.print(f"[bold]fly[/] {sc.name} ({args.loop} loop): {sc.description}", highlight=False)
+    rec = _fly_fast(sc, settings, console, quiet=args.quiet)
+
+    fs = sc.follower_settings()
+    safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
+    m = report.write_report(rec, out, safety_radius_m=safety)
+    problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
+    _summary(console, m, problems, out)
+    ok = rec.outcome is fastloop.LoopOutcome.REACHED and not problems
+    return EXIT_OK if ok else EXIT_FAILED
+
+
+def _log_to(path: Path) -> None:
+    """Library logs (solver fallbacks...) go to the run's log file, only errors to the terminal."""
+    root = logging.getLogger()
+    root.setLevel(logging.INFO)
+    fh = logging.FileHandler(path)
+    fh.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root.addHandler(fh)
+    sh = logging.StreamHandler(sys.stderr)
+    sh.setLevel(logging.ERROR)
+    root.addHandler(sh)
+
+
+def _fly_fast(sc, settings, console, quiet: bool):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from companion import fastloop
+
+    if quiet:
+        return fastloop.run(sc, settings)
+    with Progress(TextColumn("[bold blue]{task.description}"), BarColumn(),
+                  TextColumn("t = {task.completed:5.1f} / {task.total:.0f} s"),
+                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                  transient=False) as bar:
+        task = bar.add_task("setting up", total=settings.time_limit_s or sc.goal.time_limit_s, info="")
+
+        def on_progress(p: "fastloop.Progress"):
+            bar.update(task, completed=p.t_s, total=p.time_limit_s, description="flying",
+                       info=f"leader {p.leader_goal_distance_m:5.1f} m from goal, {p.n_solves} solves, "
+                            f"{p.n_failed} failed")
+
+        rec = fastloop.run(sc, settings, progress=on_progress)
+        bar.update(task, description=rec.outcome.value)
+    return rec
+
+
+def _fmt(v, unit="", digits=2):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}{unit}"
+    return f"{v}{unit}"
+
+
+def _summary(console, m: dict, problems: list[str], out: Path) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"{m['scenario']} ({m['loop']} loop): {m['outcome']}", show_header=True)
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    rows = [
+        ("collisions", str(len(m["collisions"]))),
+        ("all reached goal", _fmt(m["all_reached_goal"])),
+        ("min separation (surface gap)", _fmt(m["min_separation_m"], " m")),
+        ("min obstacle clearance (centre)", _fmt(m["min_obstacle_clearance_m"], " m")),
+        ("formation error RMS (cruise)", _fmt(m["formation_error_rms_m"], " m")),
+        ("formation error max (cruise)", _fmt(m["formation_error_max_m"], " m")),
+        ("duration (simulated)", _fmt(m["duration_s"], " s", 1)),
+        ("real-time factor", _fmt(m["real_time_factor"], "x", 1)),
+        ("solve p50 / p99", f"{_fmt(m['solve_ms_p50'], '', 1)} / {_fmt(m['solve_ms_p99'], ' ms', 1)}"),
+        ("solves (status counts)", ", ".join(f"{k} {v}" for k, v in m["solve_status_counts"].items())),
+    ]
+    if m["stopped"]:
+        rows.append(("stopped (fault)", ", ".join(f"{k} at {v:.1f} s" for k, v in m["stopped"].items())))
+    for r in rows:
+        t.add_row(*r)
+    console.print(t)
+    if problems:
+        for p in problems:
+            console.print(f"[bold red]expectation not met:[/] {p}", highlight=False)
+    else:
+        console.print("[green]all scenario expectations met[/]")
+    console.print(f"wrote {out / 'flight.png'} and {out / 'metrics.json'}", highlight=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

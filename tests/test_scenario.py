@@ -1,0 +1,251 @@
+"""Scenario files: the loader's validation, and the six shipped scenarios flown in the fast loop.
+
+The flights are slow (seconds to a minute each); they assert the outcomes each scenario promises in its
+``[expect]`` table plus the behaviour the thesis figure shows (fig. 7.10: clearance from the stopped
+vehicle; figs. 7.7-7.9: the followers, not the leader, avoid the unseen obstacles).
+"""
+from __future__ import annotations
+
+import math
+import textwrap
+
+import numpy as np
+import pytest
+
+from companion import scenario as sm
+from companion.frames import cfg_to_ned
+from companion.scenario import FaultKind, Role, ScenarioError, load, loads
+
+GOOD = """
+[scenario]
+name = "tiny"
+description = "two vehicles"
+scale = "1:1"
+
+[[vehicle]]
+name = "lead"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.3
+
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-2.0, 1.0, 0.0]
+radius_m = 0.3
+slot = [2.0, 1.0, 0.5]
+
+[[obstacle]]
+name = "box"
+min = [4.0, -1.0, 0.0]
+max = [5.0, 1.0, 3.0]
+known_to_leader = false
+
+[formation]
+start_alt_m = 2.0
+
+[goal]
+position = [10.0, 0.0, 2.0]
+radius_m = 0.5
+
+[planner]
+leader_period_s = 1.0
+[planner.follower]
+n_elements = 3
+
+[[fault]]
+vehicle = "f1"
+kind = "stop"
+at_s = 3.0
+"""
+
+
+def _bad(old: str, new: str) -> str:
+    assert old in GOOD, old
+    return GOOD.replace(old, new, 1)
+
+
+def test_good_file_is_converted_to_ned_and_frozen():
+    sc = loads(GOOD, "tiny.toml", check_settings=False)
+    assert sc.name == "tiny" and sc.leader.name == "lead" and [f.name for f in sc.followers] == ["f1"]
+    f1 = sc.vehicle("f1")
+    assert f1.role is Role.FOLLOWER and f1.sysid == 2
+    assert (f1.slot.p_m, f1.slot.q_m, f1.slot.r_m) == (2.0, 1.0, 0.5)
+    np.testing.assert_allclose(f1.start_ned_m, [-2.0, 1.0, 0.0])
+    box = sc.obstacles[0]
+    # altitude 0..3 m up is NED z -3..0
+    np.testing.assert_allclose(box.lo_ned_m, [4.0, -1.0, -3.0])
+    np.testing.assert_allclose(box.hi_ned_m, [5.0, 1.0, 0.0])
+    assert box.known_to_leader is False
+    np.testing.assert_allclose(sc.goal.pos_ned_m, cfg_to_ned([10.0, 0.0, 2.0]))
+    # defaults
+    assert sc.goal.follower_tolerance_m == 1.0 and sc.follower_period_s == 0.5 and sc.leader_period_s == 1.0
+    # no start_yaw_deg: heading from the leader's start to the goal (north)
+    assert sc.start_yaw_rad == pytest.approx(0.0)
+    # followers hover r above the formation altitude, so they start in their slot
+    np.testing.assert_allclose(sc.hover_start_ned_m("f1"), [-2.0, 1.0, -2.5])
+    np.testing.assert_allclose(sc.hover_start_ned_m("lead"), [0.0, 0.0, -2.0])
+    assert sc.faults[0].kind is FaultKind.STOP and sc.faults[0].at_s == 3.0
+    assert dict(sc.follower_overrides) == {"n_elements": 3}
+    assert sc.formation_radius_m == pytest.approx(math.hypot(1.0, 0.5) + 0.3)
+    with pytest.raises(AttributeError):
+        sc.name = "x"  # frozen
+
+
+@pytest.mark.parametrize("old,new,expect", [
+    ("slot = [2.0, 1.0, 0.5]", "slot = [2.0, 1.0]", "vehicle[1].slot: expected 3 numbers [p, q, r], got 2"),
+    ("radius_m = 0.3\n\n[[vehicle]]", "radius_m = -0.3\n\n[[vehicle]]", "vehicle[0].radius_m: must be > 0"),
+    ('role = "leader"', 'role = "boss"', "vehicle[0].role: unknown role 'boss'"),
+    ('role = "leader"', 'role = "follower"\nslot = [1.0, 0.0, 0.0]', "expected exactly one leader, got 0"),
+    ("start_alt_m = 2.0", "start_altitude_m = 2.0", "formation.start_altitude_m: unknown key"),
+    ("known_to_leader = false", "known_to_leadr = false", "obstacle[0].known_to_leadr: unknown key"),
+    ("known_to_leader = false", 'known_to_leader = "no"', "obstacle[0].known_to_leader: expected true/false"),
+    ("max = [5.0, 1.0, 3.0]", "max = [3.0, 1.0, 3.0]", "obstacle[0].max: max [3.0, 1.0, 3.0] must exceed min"),
+    ('vehicle = "f1"', 'vehicle = "f9"', "fault[0].vehicle: no vehicle named 'f9'"),
+    ('kind = "stop"', 'kind = "explode"', "fault[0].kind: unknown fault kind 'explode'; fix: use one of: stop"),
+    ("at_s = 3.0", "at_s = -1.0", "fault[0].at_s: must be >= 0"),
+    ("start = [-2.0, 1.0, 0.0]", "start = [-2.0, 1.0, 1.0]", "vehicle[1].start: vehicles start on the ground"),
+    ("start = [-2.0, 1.0, 0.0]", "start = [0.2, 0.0, 0.0]", "vehicle[1].start: 'f1' overlaps 'lead'"),
+    ("radius_m = 0.5\n", "", "goal.radius_m: missing"),
+    ("[formation]\nstart_alt_m = 2.0\n", "", "formation: missing table"),
+    ("[planner]", "[plannr]", "plannr: unknown table"),
+    ('name = "lead"', 'name = "f1"', "vehicle[1].name: duplicate name 'f1'"),
+    ("position = [10.0, 0.0, 2.0]", "position = [4.5, 0.0, 2.0]", "goal.position: inside obstacle 'box'"),
+    ("leader_period_s = 1.0", "leader_period_s = 0", "planner.leader_period_s: must be > 0"),
+    ("[planner.follower]", "[planner.follower.x]", "planner.follower.x: nested tables are not settings"),
+], ids=lambda v: v if len(v) < 30 else None)
+def test_bad_files_name_file_key_and_fix(old, new, expect):
+    with pytest.raises(ScenarioError) as ei:
+        loads(_bad(old, new), "config/scenarios/x.toml", check_settings=False)
+    msg = str(ei.value)
+    assert msg.startswith("config/scenarios/x.toml: ")
+    assert expect in msg
+    assert "fix:" in msg
+
+
+def test_invalid_toml_and_missing_file():
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        loads("[scenario\nname=1", "x.toml")
+    with pytest.raises(ScenarioError, match="unknown scenario name.*leader_avoidance"):
+        load("no_such_scenario")
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load("nowhere/x.toml")
+
+
+def test_unknown_planner_setting_is_an_error_naming_the_valid_ones():
+    pytest.importorskip("companion.follower")
+    with pytest.raises(ScenarioError) as ei:
+        loads(_bad("n_elements = 3", "n_elemnts = 3"), "x.toml")
+    assert "planner.follower.n_elemnts: unknown setting" in str(ei.value)
+    assert "n_elements" in str(ei.value)
+    with pytest.raises(ScenarioError, match="planner.follower: invalid settings"):
+        loads(_bad("n_elements = 3", "n_elements = 0"), "x.toml")
+
+
+def test_path_relative_to_base_dir(tmp_path):
+    (tmp_path / "mine.toml").write_text(GOOD)
+    sc = load("mine.toml", base_dir=tmp_path, check_settings=False)
+    assert sc.name == "tiny" and sc.path == tmp_path / "mine.toml"
+
+
+SHIPPED = ["formation_keeping", "leader_avoidance", "unseen_obstacles", "unseen_obstacles_keep_formation",
+           "follower_failure", "big_obstacle"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_scenarios_load_and_describe_their_scale(name):
+    sc = load(name)
+    assert sc.name == name and sc.scale and sc.description
+    assert "radius" in sc.scale  # the safety radii are stated
+    sc.leader_settings(), sc.follower_settings()
+    assert all(v.start_ned_m[2] == 0.0 for v in sc.vehicles)  # on the ground
+    assert set(sm.available()) >= set(SHIPPED)
+
+
+def test_shipped_scenarios_match_the_thesis_experiments():
+    assert load("formation_keeping").follower_settings().n_elements == 10
+    assert load("unseen_obstacles").follower_settings().n_elements == 3
+    assert load("big_obstacle").follower_settings().n_elements == 5
+    assert len(load("big_obstacle").followers) >= 5
+    assert len(load("leader_avoidance").followers) == 3
+    for n in ("unseen_obstacles", "unseen_obstacles_keep_formation"):
+        sc = load(n)
+        assert any(not b.known_to_leader for b in sc.obstacles)
+    fk = load("unseen_obstacles_keep_formation").follower_settings()
+    av = load("unseen_obstacles").follower_settings()
+    assert fk.w_obstacle < av.w_obstacle  # fig. 7.9: formation keeping preferred
+    ff = load("follower_failure")
+    assert [(f.vehicle, f.kind) for f in ff.faults] == [("f2", FaultKind.STOP)]
+
+
+# ----------------------------------------------------------------------------------------------------
+# flights (slow)
+
+
+def _fly(name):
+    from companion import fastloop, report
+
+    sc = load(name)
+    rec = fastloop.run(sc)
+    m = report.compute_metrics(rec)
+    return sc, rec, m
+
+
+def _assert_expectations(sc, rec, m):
+    from companion import report
+    from companion.fastloop import LoopOutcome
+
+    assert rec.outcome is LoopOutcome.REACHED, (rec.outcome, m["reached_goal"], m["final_slot_error_m"])
+    problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
+    assert problems == [], problems
+    assert m["collisions"] == [] and m["all_reached_goal"]
+    # every follower kept the clearance it plans with (surface to surface, small tolerance for sampling)
+    fs = sc.follower_settings()
+    for v in sc.followers:
+        assert m["obstacle_clearance_by_vehicle_m"][v.name] is None or \
+            m["obstacle_clearance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["formation_keeping", "leader_avoidance", "big_obstacle"])
+def test_flight_reaches_goal_in_formation(name):
+    sc, rec, m = _fly(name)
+    _assert_expectations(sc, rec, m)
+
+
+@pytest.mark.slow
+def test_follower_failure_others_keep_clear_of_the_stopped_vehicle():
+    sc, rec, m = _fly("follower_failure")
+    _assert_expectations(sc, rec, m)
+    t_stop = rec.stop_times_s["f2"]
+    f2 = rec.track("f2")
+    k = int(np.searchsorted(f2.t_s, t_stop))
+    stopped_at = f2.pos_ned_m[k]
+    assert np.allclose(f2.pos_ned_m[k:], stopped_at)  # it really stays put
+    fs = sc.follower_settings()
+    for other in ("f1", "f3"):
+        tr = rec.track(other)
+        after = tr.t_s >= t_stop
+        gap = np.linalg.norm(tr.pos_ned_m[after] - stopped_at, axis=1) - 2 * 0.35
+        assert gap.min() >= fs.r_a_m - 0.05, (other, gap.min())
+    # f1 flew in f2's line: it had to leave it to get past (the thesis' under-flight)
+    f1 = rec.track("f1")
+    near = np.abs(f1.pos_ned_m[:, 0] - stopped_at[0]) < 0.5
+    off_line = np.linalg.norm(f1.pos_ned_m[near][:, 1:] - stopped_at[1:], axis=1)
+    assert off_line.min() > 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["unseen_obstacles", "unseen_obstacles_keep_formation"])
+def test_unseen_obstacles_followers_not_leader_avoid(name):
+    sc, rec, m = _fly(name)
+    _assert_expectations(sc, rec, m)
+    # the leader's path passes inside the formation radius of an obstacle it did not know ...
+    assert m["leader_min_distance_to_unseen_m"] < sc.formation_radius_m
+    # ... and it did not avoid it: its flown path is the straight line of its plan
+    lt = rec.track(sc.leader.name)
+    assert np.max(np.abs(lt.pos_ned_m[:, 1])) < 0.3
+    # while some follower's slot path crossed an unseen obstacle and the follower kept r_a from it
+    from companion.report import formation_errors
+
+    assert max(e.max() for e in formation_errors(rec).values()) > 0.3  # someone had to leave its slot
