@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAMS_PER_TICK = 200      # flood cap per link and control tick; the rest is drained and counted
 STATUS_REPORT_PERIOD_S = 5.0
+PARTNER_TIMEOUT_S = 5.0           # a link's telemetry moves to a new sender after this much silence
 
 #: default telemetry rates [Hz] (MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
 DEFAULT_RATES_HZ = {
@@ -95,6 +96,9 @@ class Link:
         self.sock.bind(bind)
         self.sock.setblocking(False)
         self.remote = remote
+        self.remote_heard_s = -math.inf   # sim time the current partner was last heard from
+        self.reply_to = None              # while handling a message: its sender (replies go there)
+        self.refused = False              # the remote answered "port unreachable"
         self.tx = mav.MAVLink(self, srcSystem=sysid, srcComponent=1)
         self.rx = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.rx.robust_parsing = True
@@ -110,10 +114,13 @@ class Link:
 
     def write(self, buf: bytes) -> None:  # file-like sink for pymavlink's send()
         try:
-            self.sock.sendto(buf, self.remote)
+            self.sock.sendto(buf, self.reply_to or self.remote)
             self.sent += 1
+        except ConnectionRefusedError:
+            self.send_errors += 1
+            self.refused = True    # nobody listens at the remote (ICMP port unreachable)
         except OSError:
-            self.send_errors += 1  # no listener yet (ECONNREFUSED) or buffer full: telemetry is lossy
+            self.send_errors += 1  # buffer full: telemetry is lossy
 
     def close(self) -> None:
         self.sock.close()
@@ -146,6 +153,7 @@ class MavlinkVehicle:
         self._reported_drops = 0
         self._next_status_s = STATUS_REPORT_PERIOD_S
         self.telemetry: TelemetryState | None = None
+        self._last_shown = (stack.mode, stack.armed)
         self.home_geo = world.ned_to_geodetic(stack.home_ned_m)
 
     # -- receiving ---------------------------------------------------------------------------
@@ -160,6 +168,7 @@ class MavlinkVehicle:
                     break
                 except OSError as exc:  # ICMP port unreachable from an earlier send: not an input
                     if exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
+                        link.refused = True
                         continue
                     raise
                 if handled >= MAX_DATAGRAMS_PER_TICK:
@@ -169,6 +178,14 @@ class MavlinkVehicle:
                 self._on_datagram(link, data, addr, t_s)
 
     def _on_datagram(self, link: Link, data: bytes, addr, t_s: float) -> None:
+        # over UDP a frame never spans datagrams: parse each on its own, so that a truncated or
+        # corrupt datagram cannot poison the next one
+        if len(link.rx.buf) - link.rx.buf_index > 0:
+            self.stats["dropped_malformed"] += 1
+        link.rx.buf = bytearray()
+        link.rx.buf_index = 0
+        link.rx.expected_length = mav.HEADER_LEN_V1 + 2
+        link.rx.have_prefix_error = False
         try:
             msgs = link.rx.parse_buffer(data) or []
         except Exception as exc:  # pymavlink raises on some corrupt input even in robust mode
@@ -181,15 +198,25 @@ class MavlinkVehicle:
             if msg.get_type() == "BAD_DATA":
                 self.stats["dropped_malformed"] += 1
                 continue
-            if link.remote != addr:
+            if msg.get_type().startswith("UNKNOWN"):
+                self.stats["ignored_unknown_msgid"] += 1  # id not in the dialect: CRC cannot be checked
+                continue
+            if link.remote == addr:
+                link.remote_heard_s = t_s
+            elif link.refused and t_s - link.remote_heard_s > PARTNER_TIMEOUT_S:
+                # telemetry follows a new partner only when nobody listens at the current remote
+                # and it has been quiet (the configured port stays the partner otherwise, like PX4)
                 log.info("sysid %d %s link: partner is now %s:%d", self.sysid, link.name, *addr)
-                link.remote = addr
+                link.remote, link.remote_heard_s, link.refused = addr, t_s, False
             self.stats["rx_messages"] += 1
+            link.reply_to = addr
             try:
                 self._dispatch(link, msg, t_s)
             except Exception:  # a bug in one handler must not take the vehicle down
                 self.stats["dropped_handler_error"] += 1
                 log.exception("sysid %d: error handling %s", self.sysid, msg.get_type())
+            finally:
+                link.reply_to = None
 
     def _for_me(self, msg, comp_ok=(0, 1)) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -440,7 +467,17 @@ class MavlinkVehicle:
 
     # -- telemetry ---------------------------------------------------------------------------
     def send_telemetry(self, t_s: float) -> None:
-        """Send every stream whose interval has elapsed (sim time), on every link."""
+        """Send every stream whose interval has elapsed (sim time), on every link.
+
+        A mode or arming change is announced by an extra heartbeat at once (clients such as MAVSDK
+        give up on offboard if the heartbeat does not show it within a few seconds).
+        """
+        st = self.stack
+        shown = (st.mode, st.armed)
+        if shown != self._last_shown:
+            self._last_shown = shown
+            for link in self.links:
+                self._send_message(link, mav.MAVLINK_MSG_ID_HEARTBEAT, t_s)
         for link in self.links:
             if t_s + 1e-9 < link.next_any_due:
                 continue
