@@ -765,10 +765,12 @@ class FollowerMPC:
             return guess, g_traj
         if any(abs(e.omega_radps) > 0.1 * s.omega_max_radps for e in guess[:2]):
             return guess, g_traj  # already turning: keep the warm start
-        guess = seed
         yaw = s_traj.sample_many([flat_t[j]])[3][0]
         right = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
         lateral = float((objs.centres[o, j] - pos[j]) @ right)
+        if abs(lateral) > 0.1:
+            return guess, g_traj  # not a symmetric blockage: the solver picks the side itself
+        guess = seed
         turn = 1.0 if abs(lateral) < 0.05 else -math.copysign(1.0, lateral)
         k_close = min(int((flat_t[j] - t_s) // s.dt_s), len(guess) - 1)
         n_turn = max(1, (k_close + 1) // 2)
@@ -818,7 +820,9 @@ class FollowerMPC:
 
     def elements_from_w(self, w: np.ndarray) -> list[Element]:
         s, pr = self.settings, self.problem
-        return [Element(float(w[ui.start]), float(w[ui.start + 1]), float(w[ui.start + 2]), s.dt_s)
+        # interior-point iterates may sit a solver tolerance outside the bounds: clip (the check then
+        # verifies the clipped plan)
+        return [self._clip(Element(float(w[ui.start]), float(w[ui.start + 1]), float(w[ui.start + 2]), s.dt_s))
                 for ui in pr.u_index]
 
     def solve(self, t_s: float, state: TrajState, leader_plan: Trajectory,
