@@ -43,6 +43,7 @@ extrapolated with the last element's yaw rate at the speeds reached at the end, 
 from __future__ import annotations
 
 import bisect
+import cmath
 import math
 import struct
 from dataclasses import dataclass, field
@@ -209,6 +210,36 @@ def _arc_kernel(tau: np.ndarray, vt0, at, vn0, an) -> np.ndarray:
     return out
 
 
+def _e1_e2_scalar(x: float) -> tuple[complex, complex]:
+    """Scalar ``_e1_e2`` (construction of trajectories calls it per piece; numpy is slow for one value)."""
+    if abs(x) < _SERIES_X:
+        e1 = e2 = 0j
+        term = 1 + 0j
+        for n in range(_SERIES_TERMS):
+            e1 += term / (n + 1)
+            e2 += term / (n + 2)
+            term *= 1j * x / (n + 1)
+        return e1, e2
+    ex = cmath.exp(1j * x)
+    return (ex - 1.0) / (1j * x), ex / (1j * x) + (ex - 1.0) / (x * x)
+
+
+def _arc_scalar(tau: float, vt0: float, at: float, vn0: float, an: float) -> float:
+    """Scalar ``_arc_kernel``."""
+    a2 = at * at + an * an
+    if a2 <= 1e-24:
+        return math.hypot(vt0, vn0) * tau
+    A = math.sqrt(a2)
+    u0 = (vt0 * at + vn0 * an) / a2
+    c = abs(vt0 * an - vn0 * at) / A / A
+
+    def prim(u):
+        f = math.sqrt(u * u + c * c)
+        return 0.5 * A * (u * f + (c * c * math.asinh(u / c) if c > 0 else 0.0))
+
+    return prim(u0 + tau) - prim(u0)
+
+
 @dataclass(frozen=True)
 class _Pieces:
     """Flat arrays of the constant-omega, linear-speed pieces (one or two per element)."""
@@ -328,10 +359,10 @@ class Trajectory:
                 cols[k].append(v)
             if not math.isfinite(dur):
                 return
-            e1, e2 = _e1_e2(np.array([om * dur]))
-            xy = xy + complex(np.exp(1j * psi) * (vt * dur * e1[0] + at * dur * dur * e2[0]))
+            e1, e2 = _e1_e2_scalar(om * dur)
+            xy = xy + cmath.exp(1j * psi) * (vt * dur * e1 + at * dur * dur * e2)
             z = z - (vn * dur + 0.5 * an * dur * dur)
-            s = s + float(_arc_kernel(np.array([dur]), vt, at, vn, an)[0])
+            s = s + _arc_scalar(dur, vt, at, vn, an)
             psi = psi + om * dur
             vt, vn = vt + at * dur, vn + an * dur
             t = t + dur
@@ -443,7 +474,7 @@ class Trajectory:
         lo, hi = 0.0, float(dur)
         tau = 0.5 * (lo + hi)
         for _ in range(100):
-            f = float(_arc_kernel(np.array([tau]), vt0, at, vn0, an)[0]) - target
+            f = _arc_scalar(tau, vt0, at, vn0, an) - target
             if f > 0:
                 hi = tau
             else:
