@@ -59,6 +59,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from rich.console import Console
+    from rich.markup import escape
 
     console = Console(stderr=False)
     err = Console(stderr=True)
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sc = scenario_mod.load(args.scenario, base_dir=base)
     except scenario_mod.ScenarioError as exc:
-        err.print(f"[bold red]fly: bad scenario:[/] {exc}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]fly: bad scenario:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return EXIT_BAD_SCENARIO
 
     if args.loop == "sitl":
@@ -157,6 +158,7 @@ def _fmt(v, unit="", digits=2):
 
 
 def _summary(console, m: dict, problems: list[str], out: Path) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
     t = Table(title=f"{m['scenario']} ({m['loop']} loop): {m['outcome']}", show_header=True)
@@ -181,7 +183,7 @@ def _summary(console, m: dict, problems: list[str], out: Path) -> None:
     console.print(t)
     if problems:
         for p in problems:
-            console.print(f"[bold red]expectation not met:[/] {p}", highlight=False)
+            console.print(f"[bold red]expectation not met:[/] {escape(p)}", highlight=False)
     else:
         console.print("[green]all scenario expectations met[/]")
     console.print(f"wrote {out / 'flight.png'} and {out / 'metrics.json'}", highlight=False)

@@ -263,14 +263,22 @@ def plot_flight(rec: FlightRecord, path: Path, safety_radius_m: float | None = N
     cfg = {tr.name: ned_to_cfg(tr.pos_ned_m) for tr in rec.tracks}
     z_top = max(float(c[:, 2].max()) for c in cfg.values()) if cfg else 0.0
 
+    # 3D view limits: the flown paths plus a margin; boxes are cut to them (mplot3d does not clip)
+    allp = np.concatenate(list(cfg.values()))
+    lim_lo, lim_hi = allp.min(axis=0) - 1.0, allp.max(axis=0) + 1.0
+    lim_lo[2] = 0.0
+    lim_hi[2] = max(lim_hi[2], 1.0)
+
     # obstacles
     for b in sc.obstacles:
         lo = ned_to_cfg(b.lo_ned_m)
         hi = ned_to_cfg(b.hi_ned_m)
         lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
         col = "0.55" if b.known_to_leader else "tab:orange"
-        ax3.add_collection3d(Poly3DCollection(_box_faces(lo, hi), facecolor=col, edgecolor="0.3",
-                                              alpha=0.25, linewidths=0.5))
+        lo3, hi3 = np.maximum(lo, lim_lo), np.minimum(hi, lim_hi)
+        if np.all(hi3 > lo3):
+            ax3.add_collection3d(Poly3DCollection(_box_faces(lo3, hi3), facecolor=col, edgecolor="0.3",
+                                                  alpha=0.25, linewidths=0.5))
         axz.add_patch(Rectangle((lo[0], lo[2]), hi[0] - lo[0], hi[2] - lo[2], facecolor=col, alpha=0.35,
                                 edgecolor="0.3", lw=0.6))
         if lo[2] <= z_top:
@@ -339,10 +347,7 @@ def plot_flight(rec: FlightRecord, path: Path, safety_radius_m: float | None = N
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(True, lw=0.3)
     # 3D view: equal scale on all axes, limits from the flown paths (and the obstacles near them)
-    allp = np.concatenate(list(cfg.values()))
-    lo, hi = allp.min(axis=0) - 1.0, allp.max(axis=0) + 1.0
-    lo[2] = 0.0
-    hi[2] = max(hi[2], 1.0)
+    lo, hi = lim_lo, lim_hi
     ax3.set_xlim(lo[0], hi[0])
     ax3.set_ylim(lo[1], hi[1])
     ax3.set_zlim(lo[2], hi[2])

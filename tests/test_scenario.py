@@ -249,3 +249,27 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
     from companion.report import formation_errors
 
     assert max(e.max() for e in formation_errors(rec).values()) > 0.3  # someone had to leave its slot
+
+
+# ----------------------------------------------------------------------------------------------------
+# the fly CLI's error paths (no flight)
+
+
+def test_fly_cli_bad_scenario_exits_3_with_the_message(tmp_path, capsys):
+    from companion import fly
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text(_bad("slot = [2.0, 1.0, 0.5]", "slot = [2.0, 1.0]"))
+    assert fly.main([str(bad), "--out", str(tmp_path / "out")]) == fly.EXIT_BAD_SCENARIO
+    err = capsys.readouterr().err
+    assert "vehicle[1].slot: expected 3 numbers [p, q, r], got 2" in err and "fix:" in err
+    assert not (tmp_path / "out").exists()  # nothing flew
+    assert fly.main(["no_such_scenario"]) == fly.EXIT_BAD_SCENARIO
+
+
+def test_fly_cli_sitl_not_available_yet_exits_2(capsys):
+    from companion import fly
+
+    assert fly.DEFAULT_LOOP == "fast"
+    assert fly.main(["leader_avoidance", "--loop", "sitl"]) == 2
+    assert "not available yet" in capsys.readouterr().err

@@ -1,0 +1,117 @@
+"""The fast loop's own mechanics: the leader history splice, settings checks, and one small flight."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.elements import Element, Trajectory
+from companion.fastloop import (FastLoopSettings, LoopOutcome, _elements_until, _History, run)
+from companion.scenario import loads
+
+
+def _replan_from(plan: Trajectory, t_s: float, elements) -> Trajectory:
+    """A new plan that starts exactly where/how ``plan`` is at ``t_s`` (what the planners return)."""
+    tail = plan.shifted_tail(t_s)
+    return Trajectory(tail.t0_s, tail.pos0_ned_m, tail.yaw0_rad, tuple(elements), tail.v0_tau_mps,
+                      tail.v0_nu_mps, plan.limits)
+
+
+def test_history_composite_reproduces_every_plan_in_force():
+    # accelerate from rest, then a right turn; re-plans at 1.3 s (mid speed ramp) and 4.1 s
+    a = Trajectory(0.0, (0.0, 0.0, -2.0), 0.0, (Element(1.5, 0.2, 0.0, 3.0), Element(1.5, 0.0, 0.3, 4.0)),
+                   0.0, 0.0)
+    b = _replan_from(a, 1.3, [Element(1.5, 0.2, 0.0, 1.0), Element(1.2, 0.0, -0.2, 5.0)])
+    c = _replan_from(b, 4.1, [Element(0.8, -0.1, 0.1, 3.0)])
+    h = _History(a)
+    h.adopt(1.3, b)
+    h.adopt(4.1, c)
+    comp = h.composite()
+    for plan, ts in ((a, np.linspace(0.0, 1.3, 14)), (b, np.linspace(1.3, 4.1, 15)),
+                     (c, np.linspace(4.1, 7.0, 15))):
+        np.testing.assert_allclose(comp.sample_many(ts)[0], plan.sample_many(ts)[0], atol=1e-9)
+        np.testing.assert_allclose(comp.sample_many(ts)[3], plan.sample_many(ts)[3], atol=1e-9)
+    # arc length is continuous across the splices: the slot target p metres back is well defined
+    assert comp.arc_length_at(7.0) == pytest.approx(
+        a.arc_length_at(1.3) + b.arc_length_at(4.1) + c.arc_length_at(7.0), rel=1e-9)
+
+
+def test_elements_until_cuts_and_extends():
+    p = Trajectory(2.0, (0, 0, 0), 0.0, (Element(1.0, 0.0, 0.0, 1.0), Element(1.0, 0.0, 0.5, 1.0)))
+    els = _elements_until(p, 3.25)
+    assert [e.duration_s for e in els] == [1.0, pytest.approx(0.25)]
+    assert els[1].omega_radps == 0.5
+    ext = _elements_until(p, 5.0)  # past the end: the last controls continue (the extrapolation)
+    assert sum(e.duration_s for e in ext) == pytest.approx(3.0) and ext[-1].omega_radps == 0.5
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError):
+        FastLoopSettings(leader_period_s=0.0)
+    with pytest.raises(ValueError):
+        FastLoopSettings(tracking_noise_m=-1.0)
+
+
+PAIR = """
+[scenario]
+name = "pair"
+description = "leader and one follower, straight 8 m; the follower stops at 4 s"
+scale = "1:1; vehicle radius 0.35 m"
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.35
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-2.0, 1.5, 0.0]
+radius_m = 0.35
+slot = [2.0, 1.5, 0.5]
+[formation]
+start_alt_m = 2.0
+start_yaw_deg = 0.0
+[goal]
+position = [8.0, 0.0, 2.0]
+radius_m = 0.5
+time_limit_s = 30.0
+settle_s = 1.0
+[planner.leader]
+r_f_m = 2.0
+r_a_m = 0.6
+r_s_m = 1.2
+v_cruise_mps = 1.2
+[planner.follower]
+n_elements = 3
+radius_m = 0.35
+r_a_m = 0.25
+r_s_m = 0.9
+v_tau_max_mps = 2.0
+"""
+
+
+@pytest.mark.slow
+def test_small_flight_hovers_at_start_reaches_goal_and_applies_the_stop_fault():
+    sc = loads(PAIR + '[[fault]]\nvehicle = "f1"\nkind = "stop"\nat_s = 4.0\n', "pair.toml")
+    progress = []
+    rec = run(sc, FastLoopSettings(record_dt_s=0.1), progress=progress.append)
+    assert rec.outcome is LoopOutcome.REACHED
+    lt, ft = rec.track("leader"), rec.track("f1")
+    # starts hovering at the formation altitude (followers r higher), heading north
+    np.testing.assert_allclose(lt.pos_ned_m[0], [0.0, 0.0, -2.0], atol=1e-9)
+    np.testing.assert_allclose(ft.pos_ned_m[0], [-2.0, 1.5, -2.5], atol=1e-9)
+    # the leader ends in the goal zone, at rest
+    assert np.linalg.norm(lt.pos_ned_m[-1] - np.array(sc.goal.pos_ned_m)) <= sc.goal.radius_m
+    assert np.linalg.norm(lt.vel_ned_mps[-1]) < 1e-6
+    # the follower froze at 4 s and published nothing afterwards
+    assert rec.stop_times_s == {"f1": pytest.approx(4.0)}
+    k = int(np.searchsorted(ft.t_s, 4.0 - 1e-9))
+    assert np.allclose(ft.pos_ned_m[k:], ft.pos_ned_m[k])
+    assert all(s.t_s < 4.0 for s in rec.solves if s.vehicle == "f1")
+    assert all(p.t_s < 4.0 for p in rec.plans if p.vehicle == "f1")
+    # progress is reported in simulated time; the loop is faster than real time
+    assert progress[-1].t_s == pytest.approx(rec.duration_s, abs=0.5)
+    assert rec.real_time_factor > 1.0
+    # record spacing
+    assert np.allclose(np.diff(lt.t_s), 0.1)
