@@ -1,0 +1,446 @@
+"""Payloads shared between vehicles over Zenoh: versioned, compact, strictly validated codecs (pure).
+
+Key space and cadence are in ``docs/ARCHITECTURE.md`` ("Zenoh key space"); this module owns the bytes.
+
+Wire format (all little-endian)
+-------------------------------
+Every payload starts with the envelope ``b"FM"``, a format version (u8, currently 1) and a kind (u8:
+1 state, 2 plan, 3 status), then the sender's name (u8 length + UTF-8, 1-32 characters of
+``[A-Za-z0-9_-]``, so it is also a valid Zenoh key chunk), then the kind's body:
+
+``StateMsg`` (73 bytes + the name)
+    ``t_s`` f64, ``pos_ned_m`` 3 f64, ``vel_ned_mps`` 3 f64, ``yaw_rad`` f64, then u8 codes for ``role``,
+    ``mode``, ``armed`` (0/1) and ``phase``.
+``PlanMsg``
+    ``t_s`` f64, ``seq`` u32, trajectory length u32, then ``Trajectory.to_bytes()`` (its own magic and
+    version; ``t0_s`` inside is absolute vehicle time).
+``StatusMsg``
+    UTF-8 JSON object (at most 4 kB) with exactly the fields of ``StatusMsg`` (enums by value); it is sent
+    at 1-2 Hz, so readability beats size there.
+
+Enum codes in the struct bodies are positions in the ``_CODES`` tuples below: append new members at the
+end, never reorder. Any change that old decoders cannot read bumps ``VERSION``; decoders reject every
+other version, unknown kinds, unknown enum codes, non-finite numbers, bad lengths, trailing bytes and
+unknown JSON fields with ``MessageError`` (and never raise anything else).
+"""
+from __future__ import annotations
+
+import enum
+import json
+import math
+import numbers
+import re
+import struct
+from dataclasses import dataclass, field, fields
+
+from companion.elements import Trajectory
+from companion.results import SolveStatus
+from companion.scenario import Role
+
+MAGIC = b"FM"
+VERSION = 1
+NAME_MAX_CHARS = 32
+STATUS_JSON_MAX_BYTES = 4096
+_NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,%d}" % NAME_MAX_CHARS)
+
+
+class MessageError(ValueError):
+    """A payload could not be encoded or decoded (wrong magic/version/kind, bad value or length)."""
+
+
+class MsgKind(enum.IntEnum):
+    STATE = 1
+    PLAN = 2
+    STATUS = 3
+
+
+class FlightMode(enum.Enum):
+    """The autopilot's flight mode as the companion sees it (from HEARTBEAT custom_mode)."""
+
+    UNKNOWN = "unknown"
+    MANUAL = "manual"
+    POSITION = "position"
+    HOLD = "hold"
+    TAKEOFF = "takeoff"
+    OFFBOARD = "offboard"
+    LAND = "land"
+    RTL = "rtl"
+    OTHER = "other"
+
+
+class Phase(enum.Enum):
+    """Where the companion service is in its flight sequence."""
+
+    INIT = "init"                # loading, connecting to the autopilot
+    READY = "ready"              # link up, on the ground, waiting to start
+    TAKEOFF = "takeoff"          # arming, climbing to the formation's start altitude
+    HOVER_START = "hover_start"  # hovering at the start position, waiting for the formation
+    FORMATION = "formation"      # flying its plan (leader) / its MPC (follower)
+    HOLD = "hold"                # hovering in place (failsafe or arrival)
+    LANDING = "landing"
+    LANDED = "landed"
+    STOPPED = "stopped"          # stopped commanding (link loss, fault); the autopilot's failsafe rules
+
+
+class Failsafe(enum.Enum):
+    """The failsafe currently driving the vehicle (``NONE`` in normal flight)."""
+
+    NONE = "none"
+    LEADER_LOST = "leader_lost"    # follower: leader state/plan stale or dead
+    LINK_LOST = "link_lost"        # companion <-> autopilot link lost: commanding stopped
+    MPC_TAIL = "mpc_tail"          # solves failing: flying the tail of the last good plan
+    MPC_HOVER = "mpc_hover"        # ... then hovering
+    MPC_LAND = "mpc_land"          # ... then landing
+    AUTOPILOT = "autopilot"        # the autopilot left offboard on its own (its failsafe or the pilot)
+
+
+# Code tables of the struct bodies: append only (see the module docstring).
+_ROLE_CODES: tuple[Role, ...] = (Role.LEADER, Role.FOLLOWER)
+_MODE_CODES: tuple[FlightMode, ...] = tuple(FlightMode)
+_PHASE_CODES: tuple[Phase, ...] = tuple(Phase)
+
+_ENVELOPE = struct.Struct("<2sBBB")         # magic, version, kind, name length
+_STATE_BODY = struct.Struct("<8dBBBB")      # t, pos[3], vel[3], yaw, role, mode, armed, phase
+_PLAN_BODY = struct.Struct("<dII")          # t, seq, trajectory length
+_U32_MAX = 2**32 - 1
+
+
+# ----------------------------------------------------------------------------------------------------
+# validation helpers (raise MessageError)
+
+
+def check_name(name: object) -> str:
+    """Return ``name`` if it is a valid vehicle name (1-32 of ``[A-Za-z0-9_-]``), else raise."""
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
+        raise MessageError(f"vehicle name {name!r} must be 1-{NAME_MAX_CHARS} characters of A-Z a-z 0-9 _ -")
+    return name
+
+
+def _finite(what: str, x: object) -> float:
+    if isinstance(x, bool) or not isinstance(x, numbers.Real):
+        raise MessageError(f"{what} must be a finite number, got {x!r}")
+    try:
+        val = float(x)
+    except (OverflowError, ValueError):  # e.g. a 400-digit JSON integer
+        raise MessageError(f"{what} must be a finite number, got {x!r}") from None
+    if not math.isfinite(val):
+        raise MessageError(f"{what} must be a finite number, got {x!r}")
+    return val
+
+
+def _vec3(what: str, v: object) -> tuple[float, float, float]:
+    if isinstance(v, (str, bytes)):
+        raise MessageError(f"{what} must be 3 numbers, got {v!r}")
+    try:
+        items = tuple(v)  # type: ignore[arg-type]
+    except TypeError:
+        raise MessageError(f"{what} must be 3 numbers, got {v!r}") from None
+    if len(items) != 3:
+        raise MessageError(f"{what} must be 3 numbers, got {len(items)}")
+    return (_finite(what, items[0]), _finite(what, items[1]), _finite(what, items[2]))
+
+
+def _enum(what: str, cls: type[enum.Enum], x: object):
+    if isinstance(x, cls):
+        return x
+    raise MessageError(f"{what} must be a {cls.__name__}, got {x!r}")
+
+
+def _set(obj, **vals):
+    # frozen dataclasses: normalise fields once in __post_init__
+    for k, v in vals.items():
+        object.__setattr__(obj, k, v)
+
+
+def _envelope(kind: MsgKind, name: str) -> bytes:
+    raw = name.encode("ascii")
+    return _ENVELOPE.pack(MAGIC, VERSION, int(kind), len(raw)) + raw
+
+
+def _open_envelope(b: object, expect: MsgKind | None = None) -> tuple[MsgKind, str, memoryview]:
+    if not isinstance(b, (bytes, bytearray, memoryview)):
+        raise MessageError(f"payload must be bytes, got {type(b).__name__}")
+    mv = memoryview(b).cast("B") if isinstance(b, memoryview) else memoryview(bytes(b))
+    if len(mv) < _ENVELOPE.size:
+        raise MessageError(f"payload too short ({len(mv)} bytes)")
+    magic, ver, kind_code, n = _ENVELOPE.unpack_from(mv, 0)
+    if magic != MAGIC:
+        raise MessageError(f"not a formation message (magic {bytes(magic)!r})")
+    if ver != VERSION:
+        raise MessageError(f"message version {ver} unsupported (this build reads version {VERSION})")
+    try:
+        kind = MsgKind(kind_code)
+    except ValueError:
+        raise MessageError(f"unknown message kind {kind_code}") from None
+    if expect is not None and kind is not expect:
+        raise MessageError(f"expected a {expect.name.lower()} message, got {kind.name.lower()}")
+    end = _ENVELOPE.size + n
+    if len(mv) < end:
+        raise MessageError("payload ends inside the vehicle name")
+    try:
+        name = bytes(mv[_ENVELOPE.size:end]).decode("ascii")
+    except UnicodeDecodeError:
+        raise MessageError("vehicle name is not ASCII") from None
+    return kind, check_name(name), mv[end:]
+
+
+def _code(what: str, table: tuple, code: int):
+    if code >= len(table):
+        raise MessageError(f"unknown {what} code {code}")
+    return table[code]
+
+
+# ----------------------------------------------------------------------------------------------------
+# messages
+
+
+@dataclass(frozen=True)
+class StateMsg:
+    """A vehicle's latest state, published at >= 10 Hz on ``formation/<fleet>/<vehicle>/state``.
+
+    Attributes
+    ----------
+    vehicle : str
+        Sender's name (1-32 of ``[A-Za-z0-9_-]``).
+    t_s : float
+        Vehicle time of the measurement, unix seconds (shared clock, see ARCHITECTURE "Frames and time").
+    pos_ned_m : tuple of 3 floats
+        Position in the shared world NED frame (home offset already added), m.
+    vel_ned_mps : tuple of 3 floats
+        Velocity, world NED, m/s.
+    yaw_rad : float
+        Yaw, rad (0 north, +pi/2 east).
+    role : Role
+    mode : FlightMode
+        The autopilot's mode.
+    armed : bool
+    phase : Phase
+        The companion service's phase.
+    v : int
+        Format version (always ``VERSION`` for messages built here).
+    """
+
+    vehicle: str
+    t_s: float
+    pos_ned_m: tuple[float, float, float]
+    vel_ned_mps: tuple[float, float, float]
+    yaw_rad: float
+    role: Role
+    mode: FlightMode
+    armed: bool
+    phase: Phase
+    v: int = VERSION
+
+    def __post_init__(self):
+        check_name(self.vehicle)
+        if not isinstance(self.armed, bool):
+            raise MessageError(f"armed must be a bool, got {self.armed!r}")
+        _enum("role", Role, self.role)
+        _enum("mode", FlightMode, self.mode)
+        _enum("phase", Phase, self.phase)
+        if self.v != VERSION:
+            raise MessageError(f"version {self.v} cannot be built (this build writes {VERSION})")
+        _set(self, t_s=_finite("t_s", self.t_s), pos_ned_m=_vec3("pos_ned_m", self.pos_ned_m),
+             vel_ned_mps=_vec3("vel_ned_mps", self.vel_ned_mps), yaw_rad=_finite("yaw_rad", self.yaw_rad))
+
+    def encode(self) -> bytes:
+        return _envelope(MsgKind.STATE, self.vehicle) + _STATE_BODY.pack(
+            self.t_s, *self.pos_ned_m, *self.vel_ned_mps, self.yaw_rad, _ROLE_CODES.index(self.role),
+            _MODE_CODES.index(self.mode), int(self.armed), _PHASE_CODES.index(self.phase))
+
+    @staticmethod
+    def decode(b: bytes) -> "StateMsg":
+        """Decode ``encode()``'s bytes; raises ``MessageError`` on anything malformed."""
+        _, name, body = _open_envelope(b, MsgKind.STATE)
+        if len(body) != _STATE_BODY.size:
+            raise MessageError(f"state body must be {_STATE_BODY.size} bytes, got {len(body)}")
+        t, x, y, z, vx, vy, vz, yaw, role, mode, armed, phase = _STATE_BODY.unpack_from(body, 0)
+        if armed > 1:
+            raise MessageError(f"armed flag {armed} is not 0/1")
+        return StateMsg(name, t, (x, y, z), (vx, vy, vz), yaw, _code("role", _ROLE_CODES, role),
+                        _code("mode", _MODE_CODES, mode), bool(armed), _code("phase", _PHASE_CODES, phase))
+
+
+@dataclass(frozen=True)
+class PlanMsg:
+    """A vehicle's current plan, published after every re-plan on ``formation/<fleet>/<vehicle>/plan``.
+
+    Attributes
+    ----------
+    vehicle : str
+    t_s : float
+        Vehicle time at which the plan was made, unix seconds.
+    seq : int
+        Plan sequence number (0 .. 2**32-1), increasing per sender.
+    trajectory_bytes : bytes
+        ``Trajectory.to_bytes()``; ``t0_s`` inside is absolute vehicle time. Validated on construction.
+    trajectory : Trajectory
+        The decoded trajectory (derived, not compared).
+    """
+
+    vehicle: str
+    t_s: float
+    seq: int
+    trajectory_bytes: bytes
+    v: int = VERSION
+    trajectory: Trajectory = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        check_name(self.vehicle)
+        if isinstance(self.seq, bool) or not isinstance(self.seq, int) or not 0 <= self.seq <= _U32_MAX:
+            raise MessageError(f"seq must be an integer in 0..{_U32_MAX}, got {self.seq!r}")
+        if self.v != VERSION:
+            raise MessageError(f"version {self.v} cannot be built (this build writes {VERSION})")
+        if not isinstance(self.trajectory_bytes, (bytes, bytearray, memoryview)):
+            raise MessageError("trajectory_bytes must be bytes")
+        raw = bytes(self.trajectory_bytes)
+        try:
+            traj = Trajectory.from_bytes(raw)
+        except Exception as exc:  # noqa: BLE001 - any failure of foreign bytes is a malformed message
+            raise MessageError(f"bad trajectory: {exc}") from None
+        if not traj.elements:
+            raise MessageError("plan trajectory has no elements")
+        _set(self, t_s=_finite("t_s", self.t_s), trajectory_bytes=raw, trajectory=traj)
+
+    @staticmethod
+    def from_trajectory(vehicle: str, t_s: float, seq: int, trajectory: Trajectory) -> "PlanMsg":
+        """Build from a ``Trajectory`` (serialises it)."""
+        return PlanMsg(vehicle, t_s, seq, trajectory.to_bytes())
+
+    def encode(self) -> bytes:
+        return (_envelope(MsgKind.PLAN, self.vehicle)
+                + _PLAN_BODY.pack(self.t_s, self.seq, len(self.trajectory_bytes)) + self.trajectory_bytes)
+
+    @staticmethod
+    def decode(b: bytes) -> "PlanMsg":
+        """Decode ``encode()``'s bytes; raises ``MessageError`` on anything malformed."""
+        _, name, body = _open_envelope(b, MsgKind.PLAN)
+        if len(body) < _PLAN_BODY.size:
+            raise MessageError("plan body too short")
+        t, seq, n = _PLAN_BODY.unpack_from(body, 0)
+        if len(body) != _PLAN_BODY.size + n:
+            raise MessageError(f"plan trajectory length {n} does not match the payload")
+        return PlanMsg(name, t, seq, bytes(body[_PLAN_BODY.size:]))
+
+
+@dataclass(frozen=True)
+class StatusMsg:
+    """Health of a vehicle's companion, published at 1-2 Hz on ``formation/<fleet>/<vehicle>/status``.
+
+    Attributes
+    ----------
+    vehicle : str
+    t_s : float
+        Vehicle time, unix seconds.
+    phase : Phase
+    failsafe : Failsafe
+        The failsafe in force (``NONE`` normally).
+    solve_ms : float or None
+        Wall time of the last planner/MPC solve, ms (>= 0); None before the first.
+    solve_status : SolveStatus or None
+        Status of the last solve; None before the first.
+    link_age_s : float or None
+        Time since the last autopilot message, s (>= 0); None if never heard.
+    setpoint_rate_hz : float
+        Measured setpoint stream rate over the last second, Hz (>= 0).
+    overruns : int
+        Streamer deadline overruns since start (>= 0).
+    detail : str
+        Free text for humans (<= 200 characters), e.g. why a failsafe started.
+    """
+
+    vehicle: str
+    t_s: float
+    phase: Phase
+    failsafe: Failsafe = Failsafe.NONE
+    solve_ms: float | None = None
+    solve_status: SolveStatus | None = None
+    link_age_s: float | None = None
+    setpoint_rate_hz: float = 0.0
+    overruns: int = 0
+    detail: str = ""
+    v: int = VERSION
+
+    def __post_init__(self):
+        check_name(self.vehicle)
+        _enum("phase", Phase, self.phase)
+        _enum("failsafe", Failsafe, self.failsafe)
+        if self.solve_status is not None:
+            _enum("solve_status", SolveStatus, self.solve_status)
+        if self.v != VERSION:
+            raise MessageError(f"version {self.v} cannot be built (this build writes {VERSION})")
+        if isinstance(self.overruns, bool) or not isinstance(self.overruns, int) or self.overruns < 0:
+            raise MessageError(f"overruns must be an integer >= 0, got {self.overruns!r}")
+        if not isinstance(self.detail, str) or len(self.detail) > 200:
+            raise MessageError("detail must be a string of at most 200 characters")
+        vals = {"t_s": _finite("t_s", self.t_s),
+                "setpoint_rate_hz": _finite("setpoint_rate_hz", self.setpoint_rate_hz)}
+        for k in ("solve_ms", "link_age_s"):
+            x = getattr(self, k)
+            vals[k] = None if x is None else _finite(k, x)
+        for k in ("solve_ms", "link_age_s", "setpoint_rate_hz"):
+            if vals[k] is not None and vals[k] < 0:
+                raise MessageError(f"{k} must be >= 0, got {vals[k]}")
+        _set(self, **vals)
+
+    def encode(self) -> bytes:
+        doc = {}
+        for f in fields(self):
+            if f.name in ("vehicle", "v"):
+                continue
+            x = getattr(self, f.name)
+            doc[f.name] = x.value if isinstance(x, enum.Enum) else x
+        body = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+        if len(body) > STATUS_JSON_MAX_BYTES:
+            raise MessageError(f"status JSON {len(body)} bytes exceeds {STATUS_JSON_MAX_BYTES}")
+        return _envelope(MsgKind.STATUS, self.vehicle) + body
+
+    @staticmethod
+    def decode(b: bytes) -> "StatusMsg":
+        """Decode ``encode()``'s bytes; raises ``MessageError`` on anything malformed."""
+        _, name, body = _open_envelope(b, MsgKind.STATUS)
+        if len(body) > STATUS_JSON_MAX_BYTES:
+            raise MessageError("status JSON too long")
+        try:
+            doc = json.loads(bytes(body).decode("utf-8"), parse_constant=_reject_constant)
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+            raise MessageError(f"status body is not JSON ({exc})") from None
+        if not isinstance(doc, dict):
+            raise MessageError("status body must be a JSON object")
+        allowed = {f.name for f in fields(StatusMsg)} - {"vehicle", "v"}
+        unknown = set(doc) - allowed
+        if unknown:
+            raise MessageError(f"unknown status fields {sorted(unknown)}")
+        kw = dict(doc)
+        for k, cls in (("phase", Phase), ("failsafe", Failsafe), ("solve_status", SolveStatus)):
+            if k in kw and kw[k] is not None:
+                try:
+                    kw[k] = cls(kw[k])
+                except (ValueError, TypeError):
+                    raise MessageError(f"unknown {k} {kw[k]!r}") from None
+        if "phase" not in kw or "t_s" not in kw:
+            raise MessageError("status needs t_s and phase")
+        try:
+            return StatusMsg(name, **kw)
+        except TypeError as exc:  # e.g. a JSON value of the wrong type that the checks let through
+            raise MessageError(f"bad status fields ({exc})") from None
+
+
+def _reject_constant(c: str):
+    raise MessageError(f"non-finite number {c} in status JSON")
+
+
+Message = StateMsg | PlanMsg | StatusMsg
+_DECODERS = {MsgKind.STATE: StateMsg.decode, MsgKind.PLAN: PlanMsg.decode, MsgKind.STATUS: StatusMsg.decode}
+
+
+def decode(b: bytes) -> Message:
+    """Decode any of the three messages by its envelope kind; raises ``MessageError``."""
+    kind, _, _ = _open_envelope(b)
+    return _DECODERS[kind](b)
+
+
+def peek_kind(b: bytes) -> tuple[MsgKind, str]:
+    """Kind and sender name from the envelope only (cheap); raises ``MessageError``."""
+    kind, name, _ = _open_envelope(b)
+    return kind, name
