@@ -1,0 +1,423 @@
+"""Reference state -> attitude quaternion + normalised collective thrust (pure code, DESIGN §5).
+
+The desired acceleration is the reference acceleration (the feed-forward; for control elements it holds
+the tangential ``a_tau`` and the centripetal ``v_tau*omega``) plus a PD term on the position and velocity
+errors and a small integral on the vertical position error (it absorbs the hover-thrust error that PX4
+leaves to us in attitude mode, MAVLINK.md C). The specific force the rotors must produce is
+``f = a - g e3`` (NED, so ``-g e3`` points up); its direction is the body z axis (FRD: z down, so
+``b3 = -f/|f|``), its magnitude the collective thrust. With the hover thrust fraction ``h`` (normalised
+thrust that balances ``m g``) the normalised thrust is ``h |f| / g``.
+
+For zero tracking errors this reduces to the thesis' closed forms: a straight acceleration ``a_tau``
+gives pitch ``-atan(a_tau/g)`` (nose down, FRD), a steady turn of radius ``r`` at speed ``v_tau`` gives
+roll ``atan(v_tau^2/(r g))`` and both give thrust ``h / cos(tilt)`` (``m g / cos`` in newtons).
+
+When the tilt limit binds the vertical component is kept (thrust ``= -f_z / cos(tilt_max)``): altitude
+matters more than horizontal tracking near obstacles and the ground. Every output is finite: a
+non-finite input yields a level hover setpoint flagged ``saturated``.
+
+Nothing here reads a clock: time and the step length are arguments.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .elements import TrajState
+from .frames import quat_to_rotmat, rotmat_to_quat
+
+log = logging.getLogger(__name__)
+
+G_MPS2 = 9.81
+_E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SetpointGains:
+    """Feedback gains of the outer loop (acceleration per unit error).
+
+    Attributes
+    ----------
+    kp_xy_ps2, kp_z_ps2 : float
+        Position error -> acceleration, 1/s^2 (m/s^2 per m).
+    kv_xy_ps, kv_z_ps : float
+        Velocity error -> acceleration, 1/s (m/s^2 per m/s).
+    ki_z_ps3 : float
+        Integral of the vertical position error -> acceleration, 1/s^3. Small: it only has to absorb
+        a hover-thrust error of a few percent.
+    int_z_limit_mps2 : float
+        Bound of the integral term, m/s^2.
+    """
+
+    kp_xy_ps2: float = 2.0
+    kp_z_ps2: float = 3.0
+    kv_xy_ps: float = 2.5
+    kv_z_ps: float = 3.5
+    ki_z_ps3: float = 0.6
+    int_z_limit_mps2: float = 1.5
+
+    def __post_init__(self):
+        for name in ("kp_xy_ps2", "kp_z_ps2", "kv_xy_ps", "kv_z_ps", "ki_z_ps3", "int_z_limit_mps2"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"SetpointGains.{name}={v}: must be finite and >= 0")
+
+
+@dataclass(frozen=True)
+class SetpointLimits:
+    """Output limits.
+
+    Attributes
+    ----------
+    tilt_max_rad : float
+        Largest angle between body z and the vertical, rad (PX4 MPC_TILTMAX_AIR is 35 deg).
+    thrust_min, thrust_max : float
+        Normalised collective thrust bounds, 0..1. A minimum above 0 keeps attitude authority.
+    acc_xy_max_mps2 : float
+        Horizontal acceleration cap applied to the total (feed-forward + feedback), m/s^2.
+    acc_down_max_mps2 : float
+        Largest commanded downward acceleration, m/s^2 (< g: the rotors never push down).
+    """
+
+    tilt_max_rad: float = math.radians(35.0)
+    thrust_min: float = 0.08
+    thrust_max: float = 0.95
+    acc_xy_max_mps2: float = 5.0
+    acc_down_max_mps2: float = 0.7 * G_MPS2
+
+    def __post_init__(self):
+        if not 0.0 < self.tilt_max_rad < math.radians(80.0):
+            raise ValueError(f"SetpointLimits.tilt_max_rad={self.tilt_max_rad}: must be in (0, 80 deg)")
+        if not 0.0 <= self.thrust_min < self.thrust_max <= 1.0:
+            raise ValueError(f"SetpointLimits thrust range [{self.thrust_min}, {self.thrust_max}]: "
+                             "need 0 <= min < max <= 1")
+        if not self.acc_xy_max_mps2 > 0:
+            raise ValueError("SetpointLimits.acc_xy_max_mps2: must be > 0")
+        if not 0.0 <= self.acc_down_max_mps2 < G_MPS2:
+            raise ValueError("SetpointLimits.acc_down_max_mps2: must be in [0, g)")
+
+
+@dataclass(frozen=True)
+class AttitudeThrust:
+    """One attitude/thrust setpoint (what SET_ATTITUDE_TARGET carries).
+
+    Attributes
+    ----------
+    quat_wxyz : np.ndarray, shape (4,)
+        Desired attitude, unit quaternion body FRD -> NED, ``w >= 0``.
+    thrust : float
+        Normalised collective thrust, within the limits' [thrust_min, thrust_max].
+    body_rates_radps : np.ndarray, shape (3,)
+        Feed-forward body rates (roll, pitch, yaw), rad/s, from the reference yaw rate.
+    tilt_rad : float
+        Angle between the desired body z axis and the vertical, rad.
+    saturated : bool
+        A limit bound (tilt, thrust, horizontal acceleration) or the input was not finite.
+    acc_cmd_ned_mps2 : np.ndarray, shape (3,)
+        The desired acceleration after the limits, m/s^2 (for logs and tests).
+    """
+
+    quat_wxyz: np.ndarray
+    thrust: float
+    body_rates_radps: np.ndarray
+    tilt_rad: float
+    saturated: bool
+    acc_cmd_ned_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def body_rates(self) -> np.ndarray:
+        """Alias of ``body_rates_radps``."""
+        return self.body_rates_radps
+
+
+def attitude_from_acc(acc_ned_mps2, yaw_rad: float, hover_thrust_frac: float,
+                      limits: SetpointLimits = SetpointLimits(), g: float = G_MPS2):
+    """Desired acceleration (NED) and yaw -> (R body->NED, thrust, tilt, saturated). Pure, no state.
+
+    Parameters
+    ----------
+    acc_ned_mps2 : array (3,)
+        Desired acceleration of the vehicle, NED, m/s^2 (finite).
+    yaw_rad : float
+        Desired heading, rad.
+    hover_thrust_frac : float
+        Normalised thrust that balances gravity.
+    """
+    a = np.array(acc_ned_mps2, float)
+    saturated = False
+    h = math.hypot(a[0], a[1])
+    if h > limits.acc_xy_max_mps2:
+        a[:2] *= limits.acc_xy_max_mps2 / h
+        saturated = True
+    if a[2] > limits.acc_down_max_mps2:
+        a[2] = limits.acc_down_max_mps2
+        saturated = True
+    f = a - g * _E3                    # specific force, NED; f[2] < 0 (up) by the clip above
+    b3 = -f / np.linalg.norm(f)
+    tilt = math.acos(min(1.0, max(-1.0, b3[2])))
+    if tilt > limits.tilt_max_rad:
+        horiz = math.hypot(b3[0], b3[1])
+        s = math.sin(limits.tilt_max_rad) / horiz
+        b3 = np.array([b3[0] * s, b3[1] * s, math.cos(limits.tilt_max_rad)])
+        tilt = limits.tilt_max_rad
+        # keep the vertical acceleration: the thrust that gives -f_z along the limited axis
+        f_along = -f[2] / b3[2]
+        saturated = True
+    else:
+        f_along = float(np.linalg.norm(f))
+    c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
+    b2 = np.cross(b3, c)
+    b2 /= np.linalg.norm(b2)        # |b3 x c| >= cos(tilt_max) > 0: never degenerate
+    b1 = np.cross(b2, b3)
+    R = np.column_stack([b1, b2, b3])
+    thrust = hover_thrust_frac * f_along / g
+    if thrust < limits.thrust_min or thrust > limits.thrust_max:
+        thrust = min(limits.thrust_max, max(limits.thrust_min, thrust))
+        saturated = True
+    return R, float(thrust), float(tilt), saturated
+
+
+class SetpointController:
+    """Tracks a reference state with attitude + thrust setpoints (stateful: the z integrator).
+
+    Parameters
+    ----------
+    gains : SetpointGains
+    hover_thrust_frac : float
+        Normalised thrust that balances gravity (PX4: MPC_THR_HOVER, refined online by
+        :class:`HoverThrustEstimator`; update with :meth:`set_hover_thrust`).
+    limits : SetpointLimits
+    """
+
+    def __init__(self, gains: SetpointGains = SetpointGains(), hover_thrust_frac: float = 0.5,
+                 limits: SetpointLimits = SetpointLimits()):
+        self.gains = gains
+        self.limits = limits
+        self.hover_thrust_frac = 0.5
+        self.set_hover_thrust(hover_thrust_frac)
+        self.integ_z_mps2 = 0.0
+        self.nonfinite_inputs = 0
+        self._last_yaw_rad = 0.0
+
+    def set_hover_thrust(self, hover_thrust_frac: float) -> None:
+        """Change the hover thrust fraction (0.05..0.95; anything else is refused with ValueError)."""
+        if not (math.isfinite(hover_thrust_frac) and 0.05 <= hover_thrust_frac <= 0.95):
+            raise ValueError(f"hover thrust fraction {hover_thrust_frac}: must be in [0.05, 0.95]")
+        self.hover_thrust_frac = float(hover_thrust_frac)
+
+    def reset(self) -> None:
+        """Forget the integrator (call when control is (re)taken)."""
+        self.integ_z_mps2 = 0.0
+
+    def hover_setpoint(self, yaw_rad: float | None = None) -> AttitudeThrust:
+        """Level attitude at the hover thrust, flagged saturated (the safe output for bad input)."""
+        yaw = yaw_rad if yaw_rad is not None and math.isfinite(yaw_rad) else self._last_yaw_rad
+        R, thrust, tilt, _ = attitude_from_acc(np.zeros(3), yaw, self.hover_thrust_frac, self.limits)
+        return AttitudeThrust(rotmat_to_quat(R), thrust, np.zeros(3), tilt, True, np.zeros(3))
+
+    def step(self, t_s: float, dt_s: float, ref: TrajState, meas_pos_ned_m, meas_vel_ned_mps,
+             meas_quat_wxyz=None) -> AttitudeThrust:
+        """One control step.
+
+        Parameters
+        ----------
+        t_s : float
+            Time of the step, s (only for logs; the reference is already sampled at it).
+        dt_s : float
+            Time since the previous step, s (integrator); clipped to [0, 0.1].
+        ref : TrajState
+            Reference position/velocity/acceleration (NED, m, m/s, m/s^2), yaw (rad), yaw rate (rad/s).
+        meas_pos_ned_m, meas_vel_ned_mps : array (3,)
+            Measured position and velocity in the reference's frame.
+        meas_quat_wxyz : array (4,), optional
+            Measured attitude; used for the body-rate feed-forward when finite.
+
+        Returns
+        -------
+        AttitudeThrust
+            Always finite.
+        """
+        try:
+            p_ref = np.asarray(ref.pos_ned_m, float).reshape(3)
+            v_ref = np.asarray(ref.vel_ned_mps, float).reshape(3)
+            a_ref = np.asarray(ref.acc_ned_mps2, float).reshape(3)
+            p = np.asarray(meas_pos_ned_m, float).reshape(3)
+            v = np.asarray(meas_vel_ned_mps, float).reshape(3)
+            yaw, yaw_rate = float(ref.yaw_rad), float(ref.yaw_rate_radps)
+            dt = float(dt_s)
+        except (TypeError, ValueError, AttributeError):
+            return self._bad_input(t_s, None)
+        if not (np.isfinite(p_ref).all() and np.isfinite(v_ref).all() and np.isfinite(a_ref).all()
+                and np.isfinite(p).all() and np.isfinite(v).all() and math.isfinite(yaw)
+                and math.isfinite(yaw_rate) and math.isfinite(dt)):
+            return self._bad_input(t_s, yaw if math.isfinite(yaw) else None)
+        dt = min(max(dt, 0.0), 0.1)
+        gn = self.gains
+        e_p, e_v = p_ref - p, v_ref - v
+        kp = np.array([gn.kp_xy_ps2, gn.kp_xy_ps2, gn.kp_z_ps2])
+        kv = np.array([gn.kv_xy_ps, gn.kv_xy_ps, gn.kv_z_ps])
+        acc = a_ref + kp * e_p + kv * e_v
+        acc[2] += self.integ_z_mps2
+        R, thrust, tilt, saturated = attitude_from_acc(acc, yaw, self.hover_thrust_frac, self.limits)
+        if not saturated:
+            # conditional integration: no wind-up while a limit binds
+            lim = gn.int_z_limit_mps2
+            self.integ_z_mps2 = min(lim, max(-lim, self.integ_z_mps2 + gn.ki_z_ps3 * e_p[2] * dt))
+        self._last_yaw_rad = yaw
+        # feed-forward body rates: the reference yaw rate about NED down, seen in the body frame
+        R_body = R
+        if meas_quat_wxyz is not None:
+            q = np.asarray(meas_quat_wxyz, float)
+            if q.shape == (4,) and np.isfinite(q).all() and 0.5 < np.linalg.norm(q) < 1.5:
+                R_body = quat_to_rotmat(q)
+        rates = R_body.T @ np.array([0.0, 0.0, yaw_rate])
+        f_cmd = acc.copy()
+        return AttitudeThrust(rotmat_to_quat(R), thrust, rates, tilt, saturated, f_cmd)
+
+    def _bad_input(self, t_s, yaw) -> AttitudeThrust:
+        self.nonfinite_inputs += 1
+        log.warning("setpoint: non-finite input at t=%s s; level hover setpoint", t_s)
+        return self.hover_setpoint(yaw)
+
+
+@dataclass(frozen=True)
+class HoverEstimatorSettings:
+    """Settings of :class:`HoverThrustEstimator`.
+
+    Attributes
+    ----------
+    initial : float
+        Starting estimate (PX4: MPC_THR_HOVER).
+    min_frac, max_frac : float
+        Hard bounds of the estimate.
+    max_dev : float
+        Largest deviation from ``initial`` the estimate may take (real PX4: 0.486-0.493 vs 0.5).
+    tau_s : float
+        Forgetting time constant of the least squares, s (slow: many seconds).
+    window_s : float
+        Length of the integration windows that form one measurement, s.
+    max_tilt_rad : float
+        Samples at larger tilt are skipped (the thrust model is least reliable there).
+    max_acc_mps2 : float
+        Windows whose mean vertical acceleration exceeds this are skipped (manoeuvres, ground contact).
+    """
+
+    initial: float = 0.5
+    min_frac: float = 0.1
+    max_frac: float = 0.9
+    max_dev: float = 0.1
+    tau_s: float = 8.0
+    window_s: float = 0.5
+    max_tilt_rad: float = math.radians(30.0)
+    max_acc_mps2: float = 3.0
+
+    def __post_init__(self):
+        if not 0.0 < self.min_frac <= self.initial <= self.max_frac < 1.0:
+            raise ValueError("HoverEstimatorSettings: need 0 < min_frac <= initial <= max_frac < 1")
+        if not (self.tau_s > 0 and self.window_s > 0 and self.max_dev > 0):
+            raise ValueError("HoverEstimatorSettings: tau_s, window_s and max_dev must be > 0")
+
+
+class HoverThrustEstimator:
+    """Online hover thrust from commanded thrust and measured vertical velocity (pure, time as argument).
+
+    Model: along the vertical, ``dv_down/dt = g - g * (T cos(tilt)) / h`` with ``T`` the commanded
+    normalised thrust and ``h`` the hover fraction. Integrating over a window of length ``W`` avoids
+    differentiating noisy velocity: ``Y := g W - delta v_down = (1/h) * X`` with ``X := integral of
+    g T cos(tilt) dt``. The estimate is the exponentially weighted least squares ``h = sum(X Y)/sum(Y^2)``
+    seeded with ``initial`` (so it starts there and moves slowly), then clipped to its bounds.
+
+    Feed it only while airborne; ``update`` takes an ``in_air`` flag and drops the window otherwise.
+    """
+
+    def __init__(self, settings: HoverEstimatorSettings = HoverEstimatorSettings()):
+        self.s = settings
+        h0 = settings.initial
+        # the prior: tau's worth of hover windows that agree with the initial value; it fades with the
+        # same forgetting as the data, so the estimate needs about tau seconds of flight to move
+        y0 = G_MPS2 * settings.window_s
+        n0 = settings.tau_s / settings.window_s
+        self._sxy = n0 * h0 * y0 * y0
+        self._syy = n0 * y0 * y0
+        self._estimate = h0
+        self.accepted_windows = 0
+        self.rejected_windows = 0
+        self._reset_window()
+
+    def _reset_window(self) -> None:
+        self._w_t0 = None
+        self._w_v0 = 0.0
+        self._w_x = 0.0
+        self._w_tlast = None
+        self._w_force = 0.0
+
+    @property
+    def hover_thrust(self) -> float:
+        """Current estimate, normalised thrust (within the bounds)."""
+        return self._estimate
+
+    def update(self, t_s: float, thrust_cmd: float, quat_wxyz, vel_down_mps: float, in_air: bool) -> float:
+        """Add one sample; returns the (possibly unchanged) estimate.
+
+        Parameters
+        ----------
+        t_s : float
+            Sample time, s (monotonic; a step back restarts the window).
+        thrust_cmd : float
+            Normalised thrust commanded at ``t_s`` (it acts from then until the next sample).
+        quat_wxyz : array (4,)
+            Measured attitude (body FRD -> NED).
+        vel_down_mps : float
+            Measured vertical velocity, NED down, m/s.
+        in_air : bool
+            Only airborne samples are used.
+        """
+        try:
+            q = np.asarray(quat_wxyz, float).reshape(4)
+            t, T, vz = float(t_s), float(thrust_cmd), float(vel_down_mps)
+        except (TypeError, ValueError):
+            self._reset_window()
+            return self._estimate
+        if not (in_air and np.isfinite(q).all() and math.isfinite(t) and math.isfinite(T)
+                and math.isfinite(vz) and 0.0 < T <= 1.0):
+            self._reset_window()
+            return self._estimate
+        n = float(np.linalg.norm(q))
+        if not 0.5 < n < 1.5:
+            self._reset_window()
+            return self._estimate
+        w, x, y, z = q / n
+        cos_tilt = 1.0 - 2.0 * (x * x + y * y)      # R[2,2]: body z projected on the vertical
+        if cos_tilt < math.cos(self.s.max_tilt_rad):
+            self._reset_window()
+            return self._estimate
+        if self._w_t0 is None or self._w_tlast is None or t <= self._w_tlast or t - self._w_tlast > 0.2:
+            self._w_t0, self._w_tlast, self._w_v0, self._w_x = t, t, vz, 0.0
+            self._w_force = G_MPS2 * T * cos_tilt
+            return self._estimate
+        # the previous command acted over (t_last, t]; the velocity now shows its effect
+        self._w_x += self._w_force * (t - self._w_tlast)
+        self._w_force = G_MPS2 * T * cos_tilt
+        self._w_tlast = t
+        W = t - self._w_t0
+        if W < self.s.window_s:
+            return self._estimate
+        dv = vz - self._w_v0
+        X = self._w_x
+        Y = G_MPS2 * W - dv
+        self._w_t0, self._w_v0, self._w_x = t, vz, 0.0
+        if abs(dv) / W > self.s.max_acc_mps2 or Y <= 0.3 * G_MPS2 * W:
+            self.rejected_windows += 1
+            return self._estimate
+        keep = math.exp(-W / self.s.tau_s)
+        self._sxy = keep * self._sxy + X * Y
+        self._syy = keep * self._syy + Y * Y
+        raw = self._sxy / self._syy
+        lo = max(self.s.min_frac, self.s.initial - self.s.max_dev)
+        hi = min(self.s.max_frac, self.s.initial + self.s.max_dev)
+        self._estimate = float(min(hi, max(lo, raw)))
+        self.accepted_windows += 1
+        return self._estimate
