@@ -68,6 +68,7 @@ class Verdict(enum.Enum):
     FAILED = 4
 
 
+POS_CTRL_PERIOD_S = 0.02
 REAL32, INT32 = "REAL32", "INT32"
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
@@ -156,6 +157,9 @@ class FlightStack:
         self.failsafe = False
         self.events: list[str] = []   # STATUSTEXT-worthy events for the MAVLink layer to send
         self.mode_changes = 0
+        self._pos_cmd: Command | None = None
+        self._pos_next_s = 0.0
+        self._pos_key = None
 
     # -- parameters --------------------------------------------------------------------------
     def param(self, name: str) -> float:
@@ -296,9 +300,19 @@ class FlightStack:
         if self.landed and self.mode in (Mode.LOITER, Mode.POSCTL, Mode.LAND, Mode.RTL):
             # on the ground, spinning at idle: PX4 does not take off from hold
             return self._idle(yaw, thrust=0.05)
-        if self.mode == Mode.OFFBOARD:
+        if self.mode == Mode.OFFBOARD and self.pos_sp is None:
             return self._offboard(t_s, dt_s, pos_ned_m, vel_ned_mps, yaw)
-        return self._auto(t_s, dt_s, pos_ned_m, vel_ned_mps, yaw)
+        # the position controller runs at POS_CTRL_PERIOD_S (50 Hz, like PX4's), the attitude loop every tick
+        key = (self.mode, self.rtl_phase)
+        if self._pos_cmd is None or t_s >= self._pos_next_s - 1e-9 or key != self._pos_key:
+            period = POS_CTRL_PERIOD_S
+            if self.mode == Mode.OFFBOARD:
+                self._pos_cmd = self._offboard(t_s, period, pos_ned_m, vel_ned_mps, yaw)
+            else:
+                self._pos_cmd = self._auto(t_s, period, pos_ned_m, vel_ned_mps, yaw)
+            self._pos_next_s = t_s + period
+            self._pos_key = (self.mode, self.rtl_phase)
+        return self._pos_cmd
 
     def _landed_detector(self, t_s: float, on_ground: bool) -> None:
         if on_ground:
