@@ -72,6 +72,10 @@ class FastLoopSettings:
         Seed of the noise generator.
     time_limit_s : float or None
         Simulated flight-time limit, s (default ``goal.time_limit_s``).
+    reproducible : bool
+        Lift the planners' wall-clock budgets (leader ``max_solve_time_s``, follower ``time_budget_s``)
+        so that only their iteration caps bound a solve: the flight is then the same on a loaded and on
+        an idle machine (the budgets otherwise make solves, hence flights, depend on CPU load).
     """
 
     leader_period_s: float | None = None
@@ -80,6 +84,7 @@ class FastLoopSettings:
     tracking_noise_m: float = 0.0
     seed: int = 0
     time_limit_s: float | None = None
+    reproducible: bool = True
 
     def __post_init__(self):
         for name in ("leader_period_s", "follower_period_s", "time_limit_s"):
@@ -272,6 +277,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     goal = np.asarray(scenario.goal.pos_ned_m, float)
     ls = leader_settings if leader_settings is not None else scenario.leader_settings()
     fs = follower_settings if follower_settings is not None else scenario.follower_settings()
+    if settings.reproducible:
+        ls = _without_wall_budget(ls, "max_solve_time_s")
+        fs = _without_wall_budget(fs, "time_budget_s")
 
     starts = _start_states(scenario)
     vehicles: dict[str, _Vehicle] = {}
@@ -435,6 +443,12 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                         None if leader_path is None else np.asarray(leader_path, float),
                         dict(stop_times), float(tracks[0].t_s[-1]), time.perf_counter() - wall1, settings,
                         setup_s)
+
+
+def _without_wall_budget(settings, name: str, budget_s: float = 1.0e3):
+    if dataclasses.is_dataclass(settings) and hasattr(settings, name):
+        return dataclasses.replace(settings, **{name: budget_s})
+    return settings
 
 
 class _History:
