@@ -258,9 +258,13 @@ class FlightStack:
         if not self.armed:
             self.events.append("Takeoff denied: disarmed")
             return Verdict.TEMPORARILY_REJECTED
+        min_alt = self.param("MIS_TAKEOFF_ALT")
         if not math.isfinite(alt_above_home_m):
-            alt_above_home_m = self.param("MIS_TAKEOFF_ALT")
-        alt_above_home_m = max(alt_above_home_m, 0.5)
+            alt_above_home_m = min_alt
+        elif alt_above_home_m < min_alt:
+            # as PX4: a takeoff altitude (AMSL) below home + MIS_TAKEOFF_ALT is raised to it
+            self.events.append(f"Using minimum takeoff altitude: {min_alt:.1f} m")
+            alt_above_home_m = min_alt
         self._set_mode(Mode.TAKEOFF, pos_ned_m, yaw_rad, t_s)
         self.takeoff_target = np.array([pos_ned_m[0], pos_ned_m[1], self.home_ned_m[2] - alt_above_home_m])
         self.hold_yaw = yaw_rad
