@@ -1,0 +1,980 @@
+"""Per-vehicle deployment configuration: layered TOML files -> one frozen ``VehicleConfig``.
+
+Layering (like Crazyswarm2's all / robot_types / robots): a **fleet file** holds defaults for every
+vehicle and per-type overrides, a **vehicle file** names its fleet file and type and overrides anything.
+Precedence: vehicle file > ``[types.<type>]`` > ``[all]`` > built-in defaults. Tables merge key by key.
+
+Fleet file (``config/fleets/<fleet>/fleet.toml``)::
+
+    [fleet]
+    name = "sitl_demo"            # Zenoh key prefix: formation/<name>/<vehicle>/...
+    description = "..."           # optional
+    [all]                         # any vehicle-file key below except name/fleet_file/type
+    scenario = "../../scenarios/leader_avoidance.toml"
+    [all.zenoh]
+    lease_ms = 1000
+    [types.sitl_quad]             # the same keys again, for vehicles with type = "sitl_quad"
+    [types.sitl_quad.limits]
+    tilt_max_deg = 25.0
+
+Vehicle file (``config/fleets/<fleet>/f1.toml``)::
+
+    fleet_file = "fleet.toml"     # relative to this file
+    type = "sitl_quad"            # optional; must be a [types.*] table of the fleet file
+    name = "f1"                   # must be a vehicle of the scenario, with the same role
+    role = "follower"
+    slot = [2.0, -2.0, 0.0]       # optional: default from the scenario
+    home = [-2.0, -2.0, 0.0]      # world position of the vehicle's home (its local-frame origin)
+    [mavlink]
+    url = "udpin:127.0.0.1:14541"
+
+The tables and their keys are the fields of the dataclasses below (``[mavlink]`` -> ``MavlinkConfig``,
+``[limits]`` -> ``LimitsConfig`` with ``[limits.geofence]``, ``[mpc]`` with ``[mpc.leader]`` /
+``[mpc.follower]`` / their ``.limits`` sub-tables, ``[stream]``, ``[zenoh]``, ``[timeouts]``,
+``[failsafe]``, ``[logging]``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
+exposed in radians. Relative paths (``scenario``, ``logging.run_dir``, ``fleet_file``) are relative to
+the file that sets them.
+
+Every problem raises ``ConfigError`` naming the file where the bad value is (fleet or vehicle file), the
+dotted key as written in that file, and the fix::
+
+    config/fleets/x/f1.toml: stream.rate_hz: 20 is below the minimum 50 Hz; fix: set stream.rate_hz >= 50
+
+Unknown keys are errors, so typos never pass.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import logging
+import math
+import os
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Iterable, Mapping
+
+from companion.elements import TransitionLimits
+from companion.frames import cfg_to_ned, ned_to_cfg
+from companion.scenario import Role, Scenario, ScenarioError, Slot
+
+log = logging.getLogger(__name__)
+
+FLEET_DIR = Path(__file__).resolve().parent.parent / "config" / "fleets"
+MIN_SETPOINT_RATE_HZ = 50.0  # PX4/ArduPilot offboard attitude control wants a steady >= 50 Hz stream
+_NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,32}")
+_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream|serial)/\S+")
+
+
+class ConfigError(ValueError):
+    """A deployment config file is missing, unreadable or invalid; the message names file, key, fix."""
+
+
+class Autopilot(enum.Enum):
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+
+
+class ZenohMode(enum.Enum):
+    PEER = "peer"
+    CLIENT = "client"
+
+
+class LeaderLostAction(enum.Enum):
+    """What a follower does when the leader's state/plan is stale or its liveliness is gone."""
+
+    HOLD = "hold"  # hover in place; land after ``FailsafeConfig.leader_lost_land_after_s``
+    LAND = "land"  # land at once
+
+
+class LinkLossAction(enum.Enum):
+    """Companion <-> autopilot link lost: the companion must stop commanding (it cannot do anything else).
+
+    The vehicle is then in the hands of the autopilot's own failsafe, which must be configured: PX4
+    ``COM_OF_LOSS_T`` (offboard loss timeout, s) and ``COM_OBL_RC_ACT`` (action: hold/land/RTL);
+    ArduPilot ``FS_GCS_ENABLE`` / guided timeout. ``FailsafeConfig.autopilot_expectation`` documents
+    the expected behaviour for the operator.
+    """
+
+    STOP_COMMANDING = "stop_commanding"
+
+
+class MpcFailureAction(enum.Enum):
+    """Solves failing or too slow: fly the last plan's tail, then hover, then land (DESIGN §7)."""
+
+    TAIL_THEN_HOVER_THEN_LAND = "tail_then_hover_then_land"
+
+
+class PeerLostAction(enum.Enum):
+    """A peer's state is stale or its liveliness is gone: it stays in the world as a stopped obstacle at
+    its last known position (thesis 7.3 failure tolerance)."""
+
+    STOPPED_OBSTACLE = "stopped_obstacle"
+
+
+# ----------------------------------------------------------------------------------------------------
+# the config tree
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """How the companion talks to its autopilot.
+
+    Attributes
+    ----------
+    url : str
+        pymavlink connection string: ``udpin:127.0.0.1:14540`` (SITL), ``udpout:192.168.1.5:14550``,
+        ``/dev/ttyAMA0`` (serial; see ``baud``).
+    baud : int
+        Serial baud rate (ignored for UDP/TCP), default 921600.
+    source_system : int
+        Our MAVLink system id, 1-255 (companions share the autopilot's id), default 1.
+    source_component : int
+        Our component id, 1-255, default 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
+    autopilot : Autopilot
+        ``"px4"`` | ``"ardupilot"``: thrust semantics and mode numbers depend on it.
+    target_system : int or None
+        The autopilot's system id; None (default): the first autopilot heard.
+    target_component : int
+        Default 1 (MAV_COMP_ID_AUTOPILOT1).
+    """
+
+    url: str
+    baud: int = 921600
+    source_system: int = 1
+    source_component: int = 191
+    autopilot: Autopilot = Autopilot.PX4
+    target_system: int | None = None
+    target_component: int = 1
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """World box the vehicle must stay in, NED metres (given as config-frame corners ``min``/``max``)."""
+
+    min_ned_m: tuple[float, float, float]
+    max_ned_m: tuple[float, float, float]
+
+    def contains(self, pos_ned_m) -> bool:
+        return all(lo <= float(p) <= hi for lo, p, hi in zip(self.min_ned_m, pos_ned_m, self.max_ned_m))
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Hard limits the setpoint layer enforces whatever the planner says.
+
+    Attributes
+    ----------
+    v_xy_max_mps : float
+        Horizontal speed, m/s (default 3).
+    v_up_max_mps, v_down_max_mps : float
+        Climb / descent rate, m/s, both > 0 (defaults 1.5 / 1.0).
+    tilt_max_rad : float
+        Tilt of the attitude setpoint, rad (file: ``tilt_max_deg``, 0 < . < 60, default 30).
+    yaw_rate_max_radps : float
+        Yaw rate, rad/s (file: ``yaw_rate_max_degps``, default 90).
+    geofence : Geofence or None
+        Optional ``[limits.geofence]`` with ``min``/``max = [x_north_m, y_east_m, alt_up_m]`` (world).
+    """
+
+    v_xy_max_mps: float = 3.0
+    v_up_max_mps: float = 1.5
+    v_down_max_mps: float = 1.0
+    tilt_max_rad: float = math.radians(30.0)
+    yaw_rate_max_radps: float = math.radians(90.0)
+    geofence: Geofence | None = None
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Planner overrides on top of the scenario's ``[planner]`` table.
+
+    Attributes
+    ----------
+    replan_period_s : float or None
+        Re-plan / MPC period, s; None: the scenario's ``leader_period_s`` / ``follower_period_s``.
+    leader, follower : Mapping
+        Field overrides of ``companion.leader.LeaderSettings`` / ``companion.follower.FollowerSettings``
+        (names checked; a ``limits`` sub-table becomes ``TransitionLimits``). They win over the scenario's.
+    """
+
+    replan_period_s: float | None = None
+    leader: Mapping[str, Any] = dataclasses.field(default_factory=lambda: MappingProxyType({}))
+    follower: Mapping[str, Any] = dataclasses.field(default_factory=lambda: MappingProxyType({}))
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """The setpoint stream and its feedback on the measured state.
+
+    Attributes
+    ----------
+    rate_hz : float
+        SET_ATTITUDE_TARGET rate, Hz, 50-500 (default 50).
+    kp_xy_1ps2, kp_z_1ps2 : float
+        Position error -> acceleration gains, 1/s^2 (horizontal, vertical), >= 0.
+    kv_xy_1ps, kv_z_1ps : float
+        Velocity error -> acceleration gains, 1/s, >= 0.
+    """
+
+    rate_hz: float = 50.0
+    kp_xy_1ps2: float = 1.0
+    kp_z_1ps2: float = 2.0
+    kv_xy_1ps: float = 2.0
+    kv_z_1ps: float = 3.0
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """The Zenoh session of the bus (see /work/shared/ZENOH.md for why these defaults).
+
+    Attributes
+    ----------
+    mode : ZenohMode
+        ``"peer"`` (default) or ``"client"`` (then ``connect`` must name a router).
+    listen, connect : tuple of str
+        Endpoints like ``tcp/127.0.0.1:7447`` or ``tcp/0.0.0.0:0``. Peers must be able to link
+        directly: with gossip on, each peer listens and connects to one rendezvous and the mesh forms.
+    lease_ms : int
+        ``transport/link/tx/lease``, ms (100-60000, default 1000): a frozen vehicle is seen dead after
+        about 0.75 of this.
+    multicast : bool
+        Multicast scouting (default false: it floods every interface).
+    gossip : bool
+        Gossip scouting (default true: it completes the peer mesh).
+    shm : bool
+        Shared-memory transport (default false: it leaves files in /dev/shm).
+    """
+
+    mode: ZenohMode = ZenohMode.PEER
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    lease_ms: int = 1000
+    multicast: bool = False
+    gossip: bool = True
+    shm: bool = False
+
+
+@dataclass(frozen=True)
+class TimeoutsConfig:
+    """Ages after which data counts as lost, s (local monotonic receive time unless stated).
+
+    Attributes
+    ----------
+    link_loss_s : float
+        No autopilot message for this long -> link lost (3-5 s, MAVLINK.md B.2; default 3).
+    peer_stale_s : float
+        A peer's state older than this is not used (default 1.0, as CTU MRS).
+    leader_lost_s : float
+        Leader state/plan missing this long (or liveliness gone) -> ``on_leader_lost`` (default 1.5,
+        >= peer_stale_s).
+    plan_stale_s : float
+        A peer's plan older than this is not used (default 2.0).
+    offboard_confirm_s : float
+        Wait this long for the autopilot's HEARTBEAT to show offboard after the command (default 2.0).
+    max_solve_s : float
+        A solve taking longer than this counts as a failure (default 0.4; <= the re-plan period).
+    """
+
+    link_loss_s: float = 3.0
+    peer_stale_s: float = 1.0
+    leader_lost_s: float = 1.5
+    plan_stale_s: float = 2.0
+    offboard_confirm_s: float = 2.0
+    max_solve_s: float = 0.4
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """Failure reactions (DESIGN §7).
+
+    Attributes
+    ----------
+    on_leader_lost : LeaderLostAction
+        ``"hold"`` (default) or ``"land"``.
+    leader_lost_land_after_s : float
+        With ``hold``: land after holding this long without the leader, s (default 10).
+    on_link_loss : LinkLossAction
+        Always ``"stop_commanding"``.
+    autopilot_expectation : str
+        What the autopilot's own failsafe is expected to do then (documentation for the operator).
+    on_mpc_failure : MpcFailureAction
+        ``"tail_then_hover_then_land"``.
+    mpc_tail_max_s : float
+        Fly the last good plan's tail at most this long, s (default 2.0).
+    mpc_hover_s : float
+        Then hover this long before landing, s (default 5.0).
+    on_peer_lost : PeerLostAction
+        ``"stopped_obstacle"``.
+    """
+
+    on_leader_lost: LeaderLostAction = LeaderLostAction.HOLD
+    leader_lost_land_after_s: float = 10.0
+    on_link_loss: LinkLossAction = LinkLossAction.STOP_COMMANDING
+    autopilot_expectation: str = ("PX4: offboard loss after COM_OF_LOSS_T, then COM_OBL_RC_ACT "
+                                  "(hold/land); ArduPilot: guided timeout / FS_GCS action")
+    on_mpc_failure: MpcFailureAction = MpcFailureAction.TAIL_THEN_HOVER_THEN_LAND
+    mpc_tail_max_s: float = 2.0
+    mpc_hover_s: float = 5.0
+    on_peer_lost: PeerLostAction = PeerLostAction.STOPPED_OBSTACLE
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """Attributes
+    ----------
+    run_dir : Path
+        Directory for this vehicle's logs (default ``runs/<fleet>/<name>`` under the working directory).
+    level : str
+        ``"DEBUG"`` | ``"INFO"`` (default) | ``"WARNING"`` | ``"ERROR"``.
+    """
+
+    run_dir: Path
+    level: str = "INFO"
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """One vehicle's validated deployment config.
+
+    Attributes
+    ----------
+    fleet : str
+        Zenoh key prefix (``formation/<fleet>/...``), from the fleet file's ``[fleet].name``.
+    name : str
+        The vehicle's name (a scenario vehicle; also its Zenoh key chunk).
+    role : Role
+    type : str or None
+        The ``[types.*]`` entry used.
+    slot : Slot or None
+        Followers: ``(p, q, r)`` m: p behind the leader along its path, q > 0 to its right, r > 0 above.
+    mavlink : MavlinkConfig
+    home_cfg : tuple of 3 floats
+        World position of the vehicle's home (its autopilot's local-frame origin),
+        ``[x_north_m, y_east_m, alt_up_m]``.
+    scenario_path : Path
+        The fleet's scenario (obstacles, goal, formation, planner settings).
+    limits, mpc, stream, zenoh, timeouts, failsafe, logging
+        See the classes.
+    files : tuple of Path
+        The files this config was read from (vehicle file first).
+    """
+
+    fleet: str
+    name: str
+    role: Role
+    type: str | None
+    slot: Slot | None
+    mavlink: MavlinkConfig
+    home_cfg: tuple[float, float, float]
+    scenario_path: Path
+    limits: LimitsConfig
+    mpc: MpcConfig
+    stream: StreamConfig
+    zenoh: ZenohConfig
+    timeouts: TimeoutsConfig
+    failsafe: FailsafeConfig
+    logging: LoggingConfig
+    files: tuple[Path, ...] = ()
+
+    @property
+    def home_ned_m(self) -> tuple[float, float, float]:
+        """World NED position of the home, m (add to LOCAL_POSITION_NED to get world NED)."""
+        return tuple((cfg_to_ned(self.home_cfg) + 0.0).tolist())  # + 0.0: no -0.0 altitudes
+
+    @property
+    def key_prefix(self) -> str:
+        return f"formation/{self.fleet}"
+
+    def load_scenario(self) -> Scenario:
+        from companion import scenario
+
+        return scenario.load(self.scenario_path)
+
+    def replan_period_s(self, sc: Scenario) -> float:
+        if self.mpc.replan_period_s is not None:
+            return self.mpc.replan_period_s
+        return sc.leader_period_s if self.role is Role.LEADER else sc.follower_period_s
+
+    def leader_settings(self, sc: Scenario):
+        """``LeaderSettings``: defaults < scenario ``[planner.leader]`` < ``[mpc.leader]``."""
+        from companion.leader import LeaderSettings
+
+        return _settings(LeaderSettings, {**sc.leader_overrides, **self.mpc.leader}, self.files[0],
+                         "mpc.leader")
+
+    def follower_settings(self, sc: Scenario):
+        """``FollowerSettings``: defaults < scenario ``[planner.follower]`` < ``[mpc.follower]``."""
+        from companion.follower import FollowerSettings
+
+        return _settings(FollowerSettings, {**sc.follower_overrides, **self.mpc.follower}, self.files[0],
+                         "mpc.follower")
+
+
+# ----------------------------------------------------------------------------------------------------
+# schema: which keys exist (sections are tables; everything else is a leaf value)
+
+_SECTIONS = {"mavlink", "limits", "limits.geofence", "mpc", "stream", "zenoh", "timeouts", "failsafe",
+             "logging"}
+_OPEN_SECTIONS = ("mpc.leader", "mpc.follower")  # keys checked against the settings dataclasses
+_TOP_LEAVES = {"name", "role", "slot", "home", "scenario"}
+_LEAVES = _TOP_LEAVES | {
+    *(f"mavlink.{k}" for k in ("url", "baud", "source_system", "source_component", "autopilot",
+                                "target_system", "target_component")),
+    *(f"limits.{k}" for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "tilt_max_deg",
+                               "yaw_rate_max_degps")),
+    "limits.geofence.min", "limits.geofence.max", "mpc.replan_period_s",
+    *(f"stream.{f.name}" for f in dataclasses.fields(StreamConfig)),
+    *(f"zenoh.{f.name}" for f in dataclasses.fields(ZenohConfig)),
+    *(f"timeouts.{f.name}" for f in dataclasses.fields(TimeoutsConfig)),
+    *(f"failsafe.{f.name}" for f in dataclasses.fields(FailsafeConfig)),
+    "logging.run_dir", "logging.level",
+}
+
+
+@dataclass(frozen=True)
+class _Val:
+    value: Any
+    file: str   # file name as shown in messages
+    key: str    # dotted key as written in that file
+    base: Path  # directory relative paths in this value are taken from
+
+
+_MISSING = object()
+
+
+def _show(path: Path) -> str:
+    """A path as the user would type it: relative to the working directory when below it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def _fail(file: str, key: str, problem: str, fix: str):
+    raise ConfigError(f"{file}: {key}: {problem}; fix: {fix}")
+
+
+def _read_toml(path: Path, shown: str, what: str, referrer: tuple[str, str] | None = None) -> dict:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        if referrer is not None:
+            _fail(referrer[0], referrer[1], f"{what} {shown} does not exist",
+                  f"give the path of an existing {what}, relative to {referrer[0]}")
+        raise ConfigError(f"{shown}: no such {what}; fix: give the path of an existing file") from None
+    except OSError as exc:
+        raise ConfigError(f"{shown}: cannot read ({exc}); fix: check the path and permissions") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{shown}: not valid TOML ({exc}); fix: correct the syntax") from None
+
+
+def _flatten(t: Mapping, prefix: str, shown_prefix: str, file: str, base: Path, out: dict[str, _Val]):
+    """Flatten a layer into dotted keys; unknown keys and tables-for-values are errors here."""
+    for k, v in t.items():
+        key = f"{prefix}{k}"
+        shown = f"{shown_prefix}{key}"
+        open_sec = next((s for s in _OPEN_SECTIONS if key == s or key.startswith(s + ".")), None)
+        if key in _SECTIONS or open_sec is not None:
+            if not isinstance(v, dict):
+                if open_sec is not None and key != open_sec and key != open_sec + ".limits":
+                    out[key] = _Val(v, file, shown, base)  # a settings field
+                    continue
+                _fail(file, shown, f"expected a table, got {v!r}", f"write [{shown}] with key = value lines")
+            _flatten(v, key + ".", shown_prefix, file, base, out)
+        elif key in _LEAVES:
+            out[key] = _Val(v, file, shown, base)
+        else:
+            parent = prefix[:-1]
+            known = sorted({x[len(prefix):].split(".")[0] for x in _LEAVES | _SECTIONS if x.startswith(prefix)}
+                           if prefix else _TOP_LEAVES | {s for s in _SECTIONS if "." not in s})
+            _fail(file, shown, "unknown key", f"remove it or use one of: {', '.join(known)}"
+                  + (f" (in [{shown_prefix}{parent}])" if parent else ""))
+
+
+class _Layers:
+    """Merged view of the layers; ``get`` returns the winning value with its origin."""
+
+    def __init__(self, vehicle_file: str):
+        self.vals: dict[str, _Val] = {}
+        self.vehicle_file = vehicle_file
+
+    def add(self, layer: dict[str, _Val]):
+        self.vals.update(layer)
+
+    def get(self, key: str) -> _Val | None:
+        return self.vals.get(key)
+
+    def under(self, section: str) -> dict[str, _Val]:
+        p = section + "."
+        return {k[len(p):]: v for k, v in self.vals.items() if k.startswith(p)}
+
+    # -- typed getters -----------------------------------------------------------------------------
+    def missing(self, key: str, example: str):
+        where = f" ([{key.rsplit('.', 1)[0]}])" if "." in key else ""
+        also = "" if key == "name" else " or to the fleet file's [all]"
+        _fail(self.vehicle_file, key, "missing",
+              f"add {key.split('.')[-1]} = {example} to the vehicle file{where}{also}")
+
+    def string(self, key: str, default: Any = _MISSING, example: str = '"..."') -> str:
+        v = self.get(key)
+        if v is None:
+            if default is _MISSING:
+                self.missing(key, example)
+            return default
+        if not isinstance(v.value, str) or not v.value:
+            _fail(v.file, v.key, f"expected a non-empty string, got {v.value!r}",
+                  f"write {v.key.split('.')[-1]} = {example}")
+        return v.value
+
+    def number(self, key: str, default: Any = _MISSING, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False, unit: str = "", integer: bool = False) -> Any:
+        v = self.get(key)
+        if v is None:
+            if default is _MISSING:
+                self.missing(key, "<number>")
+            return default
+        x = v.value
+        name = v.key.split(".")[-1]
+        ok_type = isinstance(x, int) if integer else isinstance(x, (int, float))
+        if isinstance(x, bool) or not ok_type or (isinstance(x, float) and not math.isfinite(x)):
+            what = "an integer" if integer else "a finite number"
+            _fail(v.file, v.key, f"expected {what}, got {x!r}", f"write {name} = <{what.split()[-1]}>")
+        u = f" {unit}" if unit else ""
+        if lo is not None and (x <= lo if lo_open else x < lo):
+            _fail(v.file, v.key, f"{x} is below the minimum {lo:g}{u}" if not lo_open else
+                  f"{x} must be above {lo:g}{u}", f"set {v.key} {'>' if lo_open else '>='} {lo:g}")
+        if hi is not None and x > hi:
+            _fail(v.file, v.key, f"{x} is above the maximum {hi:g}{u}", f"set {v.key} <= {hi:g}")
+        return int(x) if integer else float(x)
+
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self.get(key)
+        if v is None:
+            return default
+        if not isinstance(v.value, bool):
+            _fail(v.file, v.key, f"expected true/false, got {v.value!r}",
+                  f"write {v.key.split('.')[-1]} = true or false")
+        return v.value
+
+    def choice(self, key: str, cls: type[enum.Enum], default: Any = _MISSING):
+        v = self.get(key)
+        if v is None:
+            if default is _MISSING:
+                self.missing(key, " | ".join(f'"{m.value}"' for m in cls))
+            return default
+        try:
+            return cls(v.value)
+        except (ValueError, TypeError):
+            _fail(v.file, v.key, f"unknown value {v.value!r}",
+                  f"use one of: {', '.join(repr(m.value) for m in cls)}")
+
+    def vec3(self, key: str, what: str, default: Any = _MISSING) -> tuple[float, float, float]:
+        v = self.get(key)
+        if v is None:
+            if default is _MISSING:
+                self.missing(key, what)
+            return default
+        x = v.value
+        good = (isinstance(x, list) and len(x) == 3 and all(
+            isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(e) for e in x))
+        if not good:
+            _fail(v.file, v.key, f"expected 3 finite numbers {what}, got {x!r}",
+                  f"write {v.key.split('.')[-1]} = {what}")
+        return (float(x[0]), float(x[1]), float(x[2]))
+
+    def endpoints(self, key: str) -> tuple[str, ...]:
+        v = self.get(key)
+        if v is None:
+            return ()
+        if not isinstance(v.value, list) or not all(isinstance(e, str) for e in v.value):
+            _fail(v.file, v.key, f"expected a list of endpoint strings, got {v.value!r}",
+                  f'write {v.key.split(".")[-1]} = ["tcp/127.0.0.1:7447"]')
+        for e in v.value:
+            if not _ENDPOINT_RE.fullmatch(e):
+                _fail(v.file, v.key, f"{e!r} is not a Zenoh endpoint",
+                      'write "<protocol>/<address>", e.g. "tcp/192.168.10.2:7447"')
+        return tuple(v.value)
+
+    def path(self, key: str, default: Any = _MISSING) -> Path:
+        v = self.get(key)
+        if v is None:
+            if default is _MISSING:
+                self.missing(key, '"path/relative/to/this/file"')
+            return default
+        s = self.string(key)
+        p = Path(os.path.expanduser(s))
+        return (p if p.is_absolute() else v.base / p).resolve()
+
+
+# ----------------------------------------------------------------------------------------------------
+# loading
+
+
+def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> VehicleConfig:
+    """Load, layer and validate a vehicle file (and its fleet file).
+
+    Parameters
+    ----------
+    path : str or Path
+        The vehicle file.
+    check_scenario : bool
+        Also load the scenario and check that it exists, names this vehicle with the same role (and take
+        the slot from it when the files give none).
+
+    Raises
+    ------
+    ConfigError
+    """
+    vpath = Path(path)
+    vfile = _show(vpath)
+    vdoc = _read_toml(vpath, vfile, "vehicle file")
+
+    ff = vdoc.pop("fleet_file", _MISSING)
+    if ff is _MISSING:
+        _fail(vfile, "fleet_file", "missing", 'add fleet_file = "fleet.toml" (path relative to this file)')
+    if not isinstance(ff, str) or not ff:
+        _fail(vfile, "fleet_file", f"expected a path string, got {ff!r}", 'write fleet_file = "fleet.toml"')
+    fpath = (vpath.parent / ff) if not Path(ff).is_absolute() else Path(ff)
+    ffile = _show(fpath)
+    fdoc = _read_toml(fpath, ffile, "fleet file", referrer=(vfile, "fleet_file"))
+
+    for k in fdoc:
+        if k not in ("fleet", "all", "types"):
+            _fail(ffile, k, "unknown table", "use [fleet], [all] and [types.<name>] only")
+    meta = fdoc.get("fleet")
+    if not isinstance(meta, dict):
+        _fail(ffile, "fleet", "missing table", 'add [fleet] with name = "<fleet name>"')
+    for k in meta:
+        if k not in ("name", "description"):
+            _fail(ffile, f"fleet.{k}", "unknown key", "use name or description")
+    fleet = meta.get("name")
+    if not isinstance(fleet, str) or not _NAME_RE.fullmatch(fleet):
+        _fail(ffile, "fleet.name", f"expected 1-32 characters of A-Z a-z 0-9 _ -, got {fleet!r}",
+              'write name = "my_fleet" (it becomes the Zenoh key prefix)')
+
+    type_name = vdoc.pop("type", None)
+    types = fdoc.get("types", {})
+    if not isinstance(types, dict) or not all(isinstance(t, dict) for t in types.values()):
+        _fail(ffile, "types", "expected tables [types.<name>]", "write each type as [types.<name>]")
+    if type_name is not None:
+        if not isinstance(type_name, str) or type_name not in types:
+            _fail(vfile, "type", f"unknown vehicle type {type_name!r}",
+                  f"use one of the fleet file's types: {', '.join(sorted(types)) or '(none defined)'}")
+
+    all_t = fdoc.get("all", {})
+    if not isinstance(all_t, dict):
+        _fail(ffile, "all", "expected a table", "write [all] with key = value lines")
+    layers = _Layers(vfile)
+    for layer_doc, prefix in ((all_t, "all."), (types.get(type_name, {}), f"types.{type_name}.")):
+        if "name" in layer_doc:
+            _fail(ffile, prefix + "name", "a vehicle's name belongs in its vehicle file",
+                  "move it to the vehicle file")
+        flat: dict[str, _Val] = {}
+        _flatten(layer_doc, "", prefix, ffile, fpath.parent, flat)
+        layers.add(flat)
+    flat = {}
+    _flatten(vdoc, "", "", vfile, vpath.parent, flat)
+    layers.add(flat)
+
+    return _build(layers, fleet, type_name, vpath, fpath, check_scenario)
+
+
+def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Path,
+           check_scenario: bool) -> VehicleConfig:
+    name = L.string("name", example='"f1"')
+    if not _NAME_RE.fullmatch(name):
+        v = L.get("name")
+        _fail(v.file, v.key, f"{name!r} is not 1-32 characters of A-Z a-z 0-9 _ -",
+              "rename the vehicle (the name is a Zenoh key chunk)")
+    role = L.choice("role", Role)
+    slot_v = L.vec3("slot", "[p_m, q_m, r_m]", None)
+    if slot_v is not None and role is Role.LEADER:
+        v = L.get("slot")
+        _fail(v.file, v.key, "the leader has no slot", "remove slot")
+    home = L.vec3("home", "[x_north_m, y_east_m, alt_up_m]")
+    scenario_path = L.path("scenario")
+
+    mav = MavlinkConfig(
+        url=L.string("mavlink.url", example='"udpin:127.0.0.1:14540"'),
+        baud=L.number("mavlink.baud", 921600, lo=1200, integer=True),
+        source_system=L.number("mavlink.source_system", 1, lo=1, hi=255, integer=True),
+        source_component=L.number("mavlink.source_component", 191, lo=1, hi=255, integer=True),
+        autopilot=L.choice("mavlink.autopilot", Autopilot, Autopilot.PX4),
+        target_system=L.number("mavlink.target_system", None, lo=1, hi=255, integer=True),
+        target_component=L.number("mavlink.target_component", 1, lo=0, hi=255, integer=True))
+
+    fence = None
+    if L.get("limits.geofence.min") is not None or L.get("limits.geofence.max") is not None:
+        lo_c = L.vec3("limits.geofence.min", "[x_north_m, y_east_m, alt_up_m]")
+        hi_c = L.vec3("limits.geofence.max", "[x_north_m, y_east_m, alt_up_m]")
+        if any(a >= b for a, b in zip(lo_c, hi_c)):
+            v = L.get("limits.geofence.max")
+            _fail(v.file, v.key, f"max {list(hi_c)} must exceed min {list(lo_c)} in every axis",
+                  "swap or correct the corners")
+        a, b = cfg_to_ned(lo_c), cfg_to_ned(hi_c)
+        fence = Geofence(tuple(map(float, (min(a[i], b[i]) for i in range(3)))),
+                         tuple(map(float, (max(a[i], b[i]) for i in range(3)))))
+    limits = LimitsConfig(
+        v_xy_max_mps=L.number("limits.v_xy_max_mps", 3.0, lo=0, lo_open=True, hi=20, unit="m/s"),
+        v_up_max_mps=L.number("limits.v_up_max_mps", 1.5, lo=0, lo_open=True, hi=10, unit="m/s"),
+        v_down_max_mps=L.number("limits.v_down_max_mps", 1.0, lo=0, lo_open=True, hi=10, unit="m/s"),
+        tilt_max_rad=math.radians(L.number("limits.tilt_max_deg", 30.0, lo=0, lo_open=True, hi=60,
+                                           unit="deg")),
+        yaw_rate_max_radps=math.radians(L.number("limits.yaw_rate_max_degps", 90.0, lo=0, lo_open=True,
+                                                 hi=360, unit="deg/s")),
+        geofence=fence)
+
+    period = L.number("mpc.replan_period_s", None, lo=0, lo_open=True, hi=10, unit="s")
+    mpc = MpcConfig(period, _overrides(L, "mpc.leader", "companion.leader:LeaderSettings"),
+                    _overrides(L, "mpc.follower", "companion.follower:FollowerSettings"))
+
+    stream = StreamConfig(
+        rate_hz=L.number("stream.rate_hz", 50.0, lo=MIN_SETPOINT_RATE_HZ, hi=500, unit="Hz"),
+        **{k: L.number(f"stream.{k}", d, lo=0) for k, d in
+           (("kp_xy_1ps2", 1.0), ("kp_z_1ps2", 2.0), ("kv_xy_1ps", 2.0), ("kv_z_1ps", 3.0))})
+
+    zmode = L.choice("zenoh.mode", ZenohMode, ZenohMode.PEER)
+    zen = ZenohConfig(mode=zmode, listen=L.endpoints("zenoh.listen"), connect=L.endpoints("zenoh.connect"),
+                      lease_ms=L.number("zenoh.lease_ms", 1000, lo=100, hi=60000, unit="ms", integer=True),
+                      multicast=L.boolean("zenoh.multicast", False), gossip=L.boolean("zenoh.gossip", True),
+                      shm=L.boolean("zenoh.shm", False))
+    if zmode is ZenohMode.CLIENT and not zen.connect:
+        _fail(L.vehicle_file, "zenoh.connect", "a client needs a router to connect to",
+              'add connect = ["tcp/<router>:7447"] or use mode = "peer"')
+
+    to = {f.name: L.number(f"timeouts.{f.name}", f.default, lo=0, lo_open=True, hi=60, unit="s")
+          for f in dataclasses.fields(TimeoutsConfig)}
+    lk = L.get("timeouts.link_loss_s")
+    if not 3.0 <= to["link_loss_s"] <= 5.0:
+        _fail(lk.file, lk.key, f"{to['link_loss_s']} s is outside 3-5 s (MAVLink heartbeat loss)",
+              "set timeouts.link_loss_s between 3 and 5")
+    if to["leader_lost_s"] < to["peer_stale_s"]:
+        v = L.get("timeouts.leader_lost_s") or L.get("timeouts.peer_stale_s")
+        _fail(v.file, v.key, f"leader_lost_s {to['leader_lost_s']} s is below peer_stale_s "
+              f"{to['peer_stale_s']} s", "set timeouts.leader_lost_s >= timeouts.peer_stale_s")
+    if period is not None and to["max_solve_s"] > period:
+        v = L.get("timeouts.max_solve_s") or L.get("mpc.replan_period_s")
+        _fail(v.file, v.key, f"max_solve_s {to['max_solve_s']} s exceeds the re-plan period {period} s",
+              "set timeouts.max_solve_s <= mpc.replan_period_s")
+    timeouts = TimeoutsConfig(**to)
+
+    fs_defaults = FailsafeConfig()
+    failsafe = FailsafeConfig(
+        on_leader_lost=L.choice("failsafe.on_leader_lost", LeaderLostAction, fs_defaults.on_leader_lost),
+        leader_lost_land_after_s=L.number("failsafe.leader_lost_land_after_s", 10.0, lo=0, unit="s"),
+        on_link_loss=L.choice("failsafe.on_link_loss", LinkLossAction, fs_defaults.on_link_loss),
+        autopilot_expectation=L.string("failsafe.autopilot_expectation", fs_defaults.autopilot_expectation),
+        on_mpc_failure=L.choice("failsafe.on_mpc_failure", MpcFailureAction, fs_defaults.on_mpc_failure),
+        mpc_tail_max_s=L.number("failsafe.mpc_tail_max_s", 2.0, lo=0, hi=60, unit="s"),
+        mpc_hover_s=L.number("failsafe.mpc_hover_s", 5.0, lo=0, hi=600, unit="s"),
+        on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost))
+
+    level = L.string("logging.level", "INFO").upper()
+    if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+        v = L.get("logging.level")
+        _fail(v.file, v.key, f"unknown level {v.value!r}", 'use "DEBUG", "INFO", "WARNING" or "ERROR"')
+    logcfg = LoggingConfig(run_dir=L.path("logging.run_dir", Path("runs") / fleet / name), level=level)
+
+    slot = Slot(*slot_v) if slot_v is not None else None
+    if check_scenario:
+        slot = _check_against_scenario(L, scenario_path, name, role, slot)
+    elif role is Role.FOLLOWER and slot is None:
+        L.missing("slot", "[p_m, q_m, r_m]")
+
+    return VehicleConfig(fleet=fleet, name=name, role=role, type=type_name, slot=slot, mavlink=mav,
+                         home_cfg=home, scenario_path=scenario_path, limits=limits, mpc=mpc, stream=stream,
+                         zenoh=zen, timeouts=timeouts, failsafe=failsafe, logging=logcfg,
+                         files=(vpath, fpath))
+
+
+def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot: Slot | None):
+    from companion import scenario
+
+    sv = L.get("scenario")
+    if not path.is_file():
+        _fail(sv.file, sv.key, f"scenario file {_show(path)} does not exist",
+              f"give the path of a scenario file relative to {sv.file}")
+    try:
+        sc = scenario.load(path, check_settings=False)
+    except ScenarioError as exc:
+        _fail(sv.file, sv.key, f"the scenario is invalid ({exc})", "correct the scenario file")
+    try:
+        spec = sc.vehicle(name)
+    except KeyError:
+        v = L.get("name")
+        _fail(v.file, v.key, f"no vehicle {name!r} in scenario {sc.name!r}",
+              f"use one of: {', '.join(x.name for x in sc.vehicles)}")
+    if spec.role is not role:
+        v = L.get("role")
+        _fail(v.file, v.key, f"{name!r} is a {spec.role.value} in scenario {sc.name!r}",
+              f'write role = "{spec.role.value}"')
+    return slot if slot is not None else spec.slot
+
+
+def _overrides(L: _Layers, section: str, cls_path: str) -> Mapping[str, Any]:
+    """Collect ``[mpc.leader]``-style overrides; check names (and values, if the planner imports)."""
+    raw = L.under(section)
+    mod, _, cls_name = cls_path.partition(":")
+    try:
+        cls = getattr(__import__(mod, fromlist=[cls_name]), cls_name)
+    except (ImportError, AttributeError):  # planner module absent: keys are checked by the planner later
+        log.info("%s not importable; [%s] names not checked", cls_path, section)
+        cls = None
+    names = {f.name: f for f in dataclasses.fields(cls)} if cls is not None else None
+    out: dict[str, Any] = {}
+    lim: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k.startswith("limits."):
+            sub = k.split(".", 1)[1]
+            lim_fields = {f.name for f in dataclasses.fields(TransitionLimits)}
+            if sub not in lim_fields:
+                _fail(v.file, v.key, "unknown key", f"use one of: {', '.join(sorted(lim_fields))}")
+            if isinstance(v.value, bool) or not isinstance(v.value, (int, float)):
+                _fail(v.file, v.key, f"expected a number, got {v.value!r}", f"write {sub} = <number>")
+            lim[sub] = float(v.value)
+            continue
+        if names is not None and k not in names:
+            _fail(v.file, v.key, "unknown setting", f"use one of: {', '.join(sorted(names))}")
+        val = tuple(v.value) if isinstance(v.value, list) else v.value
+        if names is not None:
+            d = names[k].default
+            if isinstance(d, bool) != isinstance(val, bool) and (isinstance(d, bool) or isinstance(val, bool)):
+                _fail(v.file, v.key, f"expected {'true/false' if isinstance(d, bool) else 'a value'}, "
+                      f"got {val!r}", f"write {k} = {str(d).lower() if isinstance(d, bool) else d!r}")
+            if isinstance(d, float) and isinstance(val, int) and not isinstance(val, bool):
+                val = float(val)
+            if isinstance(d, (int, float)) and not isinstance(d, bool) and not isinstance(val, (int, float)):
+                _fail(v.file, v.key, f"expected a number, got {val!r}", f"write {k} = <number>")
+            if isinstance(d, int) and not isinstance(d, bool) and isinstance(val, float):
+                _fail(v.file, v.key, f"expected an integer, got {val!r}", f"write {k} = <integer>")
+        out[k] = val
+    if lim:
+        try:
+            out["limits"] = TransitionLimits(**lim)
+        except (TypeError, ValueError) as exc:
+            v = next(iter(L.under(section + ".limits").values()))
+            _fail(v.file, f"{v.key.rsplit('.', 1)[0]}", f"invalid ({exc})", "correct the values")
+    if cls is not None and out:
+        first = next(iter(raw.values()))
+        try:
+            cls(**out)
+        except (TypeError, ValueError) as exc:
+            _fail(first.file, first.key.rsplit(".", 1)[0], f"invalid settings ({exc})", "correct the values")
+    return MappingProxyType(out)
+
+
+def _settings(cls, overrides: Mapping[str, Any], file: Path, key: str):
+    try:
+        return cls(**overrides)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{_show(file)}: {key}: invalid settings with the scenario's ({exc}); fix: "
+                          "correct [mpc] or the scenario's [planner]") from exc
+
+
+# ----------------------------------------------------------------------------------------------------
+# writing SITL fleets
+
+
+def _toml_value(x: Any) -> str:
+    if isinstance(x, bool):
+        return "true" if x else "false"
+    if isinstance(x, (int, float)):
+        return repr(float(x)) if isinstance(x, float) else str(x)
+    if isinstance(x, (str, Path)):
+        return json.dumps(str(x))  # a JSON string is a valid TOML basic string for our paths and names
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join(_toml_value(e) for e in x) + "]"
+    raise TypeError(f"cannot write {x!r} as TOML")
+
+
+def _toml_doc(top: Mapping[str, Any], tables: Iterable[tuple[str, Mapping[str, Any]]], header: str) -> str:
+    lines = [f"# {line}" for line in header.splitlines()]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in top.items()]
+    for name, t in tables:
+        lines += ["", f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in t.items()]
+    return "\n".join(lines) + "\n"
+
+
+def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int = 14540,
+                               zenoh_endpoint: str = "tcp/127.0.0.1:7447", fleet_name: str | None = None,
+                               lease_ms: int = 1000, run_dir: str | Path | None = None,
+                               stream_rate_hz: float = 50.0) -> dict[str, Path]:
+    """Write a fleet file and one vehicle file per scenario vehicle for a SITL run.
+
+    Vehicle ``i`` (scenario order, MAVLink system id ``i + 1``) gets ``udpin:127.0.0.1:<port_base + i>``,
+    ``source_system = target_system = i + 1``, and its scenario start as home. Zenoh: every vehicle is a
+    peer on loopback with multicast scouting and shared memory off; the first vehicle listens on
+    ``zenoh_endpoint`` (the rendezvous), the others listen on ``tcp/127.0.0.1:0`` and connect to it
+    (gossip completes the mesh).
+
+    Parameters
+    ----------
+    sc : Scenario
+        A loaded scenario (``sc.path`` must be set).
+    out_dir : path
+        Created if needed; receives ``fleet.toml`` and ``<vehicle>.toml``.
+    port_base : int
+        UDP port of vehicle 0's MAVLink endpoint.
+    zenoh_endpoint : str
+        Rendezvous endpoint, e.g. ``tcp/127.0.0.1:7447``.
+    fleet_name : str, optional
+        Zenoh key prefix (default ``sitl_<scenario name>``).
+    lease_ms : int
+        Zenoh lease, ms.
+    run_dir : path, optional
+        Parent of the per-vehicle log directories (default ``<out_dir>/logs``).
+    stream_rate_hz : float
+        Setpoint rate, Hz.
+
+    Returns
+    -------
+    dict
+        ``{vehicle name: vehicle file path}`` (insertion order = scenario order).
+    """
+    if sc.path is None:
+        raise ValueError("the scenario has no file path; load it from a file")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fleet = fleet_name or re.sub(r"[^A-Za-z0-9_\-]", "_", f"sitl_{sc.name}")[:32]
+    logs = Path(run_dir) if run_dir is not None else out / "logs"
+    fleet_text = _toml_doc({}, [
+        ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)"}),
+        ("all", {"scenario": Path(sc.path).resolve()}),
+        ("all.mavlink", {"autopilot": "px4", "source_component": 191}),
+        ("all.stream", {"rate_hz": stream_rate_hz}),
+        ("all.zenoh", {"mode": "peer", "lease_ms": lease_ms, "multicast": False, "gossip": True,
+                       "shm": False}),
+    ], "Generated by companion.config.fleet_configs_for_scenario; edits are overwritten.")
+    (out / "fleet.toml").write_text(fleet_text)
+    paths: dict[str, Path] = {}
+    for i, v in enumerate(sc.vehicles):
+        top: dict[str, Any] = {"fleet_file": "fleet.toml", "name": v.name, "role": v.role.value}
+        if v.slot is not None:
+            top["slot"] = [v.slot.p_m, v.slot.q_m, v.slot.r_m]
+        top["home"] = [float(x) for x in ned_to_cfg(v.start_ned_m)]
+        zen = ({"listen": [zenoh_endpoint]} if i == 0 else
+               {"listen": ["tcp/127.0.0.1:0"], "connect": [zenoh_endpoint]})
+        text = _toml_doc(top, [
+            ("mavlink", {"url": f"udpin:127.0.0.1:{port_base + i}", "source_system": v.sysid,
+                         "target_system": v.sysid}),
+            ("zenoh", zen),
+            ("logging", {"run_dir": (logs / v.name).resolve()}),
+        ], f"Vehicle {v.name} of scenario {sc.name} (generated).")
+        p = out / f"{v.name}.toml"
+        p.write_text(text)
+        paths[v.name] = p
+    log.info("wrote fleet %s (%d vehicles) to %s", fleet, len(paths), out)
+    return paths
+
+
+def load_fleet_dir(directory: str | Path, check_scenario: bool = True) -> dict[str, VehicleConfig]:
+    """Load every vehicle file (``*.toml`` except ``fleet.toml``) of a fleet directory, by name."""
+    d = Path(directory)
+    cfgs = [load_vehicle_config(p, check_scenario) for p in sorted(d.glob("*.toml")) if p.name != "fleet.toml"]
+    return {c.name: c for c in cfgs}
