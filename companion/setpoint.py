@@ -29,6 +29,10 @@ import numpy as np
 from .elements import TrajState
 from .frames import quat_to_rotmat, rotmat_to_quat
 
+# frames.rotmat_to_quat imports scipy lazily; that first import takes ~0.5 s on a busy core, which
+# must not happen inside the first tick of a 50 Hz setpoint stream, so pay for it at import time
+import scipy.spatial.transform  # noqa: E402,F401  (side effect: warm import)
+
 log = logging.getLogger(__name__)
 
 G_MPS2 = 9.81

@@ -1,0 +1,1026 @@
+"""The companion's MAVLink link to its autopilot (MAVLINK.md section B, coping with section C).
+
+:class:`MavlinkLink` owns one UDP socket and two threads:
+
+- a receive thread that parses every datagram on its own (pymavlink robust parsing; a frame never spans
+  datagrams over UDP, so a corrupt datagram cannot poison the next), counts what it drops, keeps the
+  latest telemetry of the target vehicle and collects COMMAND_ACK / PARAM_VALUE replies;
+- a heartbeat thread that sends the companion HEARTBEAT at 1 Hz, only while :attr:`healthy` is set.
+
+Commands wait for the *final* COMMAND_ACK (PX4 acks DO_SET_MODE twice: ACCEPTED from the receiver, then
+the commander's verdict) and mode changes are confirmed with the heartbeat's custom_mode.
+:meth:`MavlinkLink.start_offboard` refuses unless the attitude stream has run long enough, and the link
+remembers that we are in control so that a mode taken away by someone else (pilot, failsafe, another
+GCS) is detected: :attr:`MavlinkLink.offboard_lost_to_other`.
+
+:class:`SetpointStreamer` calls a user callback on deadlines and sends what it returns; it stops for good
+the moment the link is lost or control was taken away (never fight the pilot).
+
+All MAVLink time fields come from one monotonic clock (``time_boot_ms`` since the link was created).
+Only this module (and the service) read clocks and open sockets; the maths is in ``setpoint.py``.
+"""
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import socket
+import struct
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Callable, Iterable, Mapping
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+log = logging.getLogger(__name__)
+
+AUTOPILOT_COMPID = 1
+TYPE_MASK_ATTITUDE_THRUST = 0b0000_0111     # ignore the three body rates: attitude + thrust
+TYPE_MASK_ATTITUDE_RATES_THRUST = 0
+_HEARTBEAT_PERIOD_S = 1.0
+
+
+# --------------------------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------------------------
+class LinkError(Exception):
+    """Base of every error this module raises."""
+
+
+class ConnectTimeout(LinkError):
+    """No heartbeat from the autopilot (compid 1) within the timeout."""
+
+
+class CommandTimeout(LinkError):
+    """No COMMAND_ACK (after the retries)."""
+
+
+class CommandRejected(LinkError):
+    """The autopilot answered with something other than ACCEPTED."""
+
+    def __init__(self, command: int, result: "MavResult", text: str = ""):
+        super().__init__(f"command {command} answered {result.name}{': ' + text if text else ''}")
+        self.command = command
+        self.result = result
+
+
+class ModeNotConfirmed(LinkError):
+    """The command was accepted but the heartbeat did not show the expected state in time."""
+
+
+class OffboardNotReady(LinkError):
+    """start_offboard refused: the attitude setpoint stream is not running long or fast enough."""
+
+
+class ParamError(LinkError):
+    """Some parameters could not be read (unknown or no answer)."""
+
+    def __init__(self, missing: Iterable[str], got: Mapping[str, float]):
+        self.missing = sorted(missing)
+        self.got = dict(got)
+        super().__init__(f"parameters not read: {', '.join(self.missing)}")
+
+
+class SetpointInvalid(LinkError, ValueError):
+    """send_attitude_target refused a setpoint (non-finite, not unit, thrust out of 0..1)."""
+
+
+class LinkLost(LinkError):
+    """The link is lost (no heartbeat for link_loss_s)."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Decoded enums
+# --------------------------------------------------------------------------------------------------
+class MavResult(enum.IntEnum):
+    """MAV_RESULT."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+    CANCELLED = 6
+    UNKNOWN = 255
+
+    @classmethod
+    def of(cls, v: int) -> "MavResult":
+        try:
+            return cls(v)
+        except ValueError:
+            return cls.UNKNOWN
+
+
+class Autopilot(enum.Enum):
+    """MAV_AUTOPILOT of the vehicle (only PX4 is tested)."""
+
+    PX4 = mav.MAV_AUTOPILOT_PX4
+    ARDUPILOT = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+    OTHER = -1
+    UNKNOWN = -2
+
+
+class Px4MainMode(enum.IntEnum):
+    """PX4 custom main mode (custom_mode bits 16..23)."""
+
+    UNKNOWN = 0
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+    RATTITUDE = 8
+
+
+class FlightMode(enum.Enum):
+    """What the vehicle is doing, independent of the autopilot's encoding."""
+
+    MANUAL = "MANUAL"
+    ALTCTL = "ALTCTL"
+    POSCTL = "POSCTL"
+    OFFBOARD = "OFFBOARD"
+    HOLD = "HOLD"          # PX4 AUTO.LOITER, ArduPilot LOITER/BRAKE
+    TAKEOFF = "TAKEOFF"
+    LAND = "LAND"
+    RTL = "RTL"
+    MISSION = "MISSION"
+    GUIDED = "GUIDED"      # ArduPilot GUIDED / GUIDED_NOGPS (its "offboard")
+    OTHER = "OTHER"
+    UNKNOWN = "UNKNOWN"
+
+
+_PX4_AUTO_SUB = {2: FlightMode.TAKEOFF, 3: FlightMode.HOLD, 4: FlightMode.MISSION, 5: FlightMode.RTL,
+                 6: FlightMode.LAND}
+_PX4_MAIN = {Px4MainMode.MANUAL: FlightMode.MANUAL, Px4MainMode.ALTCTL: FlightMode.ALTCTL,
+             Px4MainMode.POSCTL: FlightMode.POSCTL, Px4MainMode.OFFBOARD: FlightMode.OFFBOARD}
+# ArduCopter custom_mode numbers (MAVLINK.md A.10); the personality is not flown in the tests
+_ARDUCOPTER = {0: FlightMode.MANUAL, 2: FlightMode.ALTCTL, 4: FlightMode.GUIDED, 5: FlightMode.HOLD,
+               6: FlightMode.RTL, 9: FlightMode.LAND, 16: FlightMode.POSCTL, 17: FlightMode.HOLD,
+               20: FlightMode.GUIDED}
+
+
+def decode_px4_mode(custom_mode: int) -> tuple[Px4MainMode, int, FlightMode]:
+    """PX4 ``custom_mode = (sub << 24) | (main << 16)`` -> (main, sub, FlightMode)."""
+    main_raw = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    try:
+        main = Px4MainMode(main_raw)
+    except ValueError:
+        return Px4MainMode.UNKNOWN, sub, FlightMode.UNKNOWN
+    if main == Px4MainMode.AUTO:
+        return main, sub, _PX4_AUTO_SUB.get(sub, FlightMode.OTHER)
+    return main, sub, _PX4_MAIN.get(main, FlightMode.OTHER)
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE (EXTENDED_SYS_STATE)."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Personality:
+    """What differs between autopilots. PX4 is implemented and tested; ArduPilot is a marked stub."""
+
+    autopilot = Autopilot.PX4
+    #: DO_SET_MODE params (p1, p2, p3) for the mode that accepts SET_ATTITUDE_TARGET
+    offboard_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 6.0, 0.0)
+    hold_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 3.0)
+    #: PX4 refuses OFFBOARD without a running stream (and drops it after COM_OF_LOSS_T)
+    needs_stream_before_offboard = True
+    control_mode = FlightMode.OFFBOARD
+
+    def decode_mode(self, custom_mode: int) -> tuple[Px4MainMode, int, FlightMode]:
+        return decode_px4_mode(custom_mode)
+
+    def decode_param(self, raw: float, param_type: int) -> float:
+        # PX4 encodes integers bytewise: the float's bytes are the integer's bytes
+        if param_type in (mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_INT8):
+            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+        if param_type in (mav.MAV_PARAM_TYPE_UINT32, mav.MAV_PARAM_TYPE_UINT16, mav.MAV_PARAM_TYPE_UINT8):
+            return float(struct.unpack("<I", struct.pack("<f", raw))[0])
+        return float(raw)
+
+
+class ArduPilotPersonality(Personality):
+    """ArduCopter (optional, untested): GUIDED_NOGPS takes SET_ATTITUDE_TARGET, no stream-before-switch
+    rule, parameters travel as C-cast floats. Thrust semantics: unless GUID_OPTIONS bit 3 (8) is set,
+    "thrust" is a climb rate (0.5 = hold altitude); the service must read GUID_OPTIONS and either set the
+    bit or convert, and stream well inside GUID_TIMEOUT.
+    """
+
+    autopilot = Autopilot.ARDUPILOT
+    offboard_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 20.0, 0.0)
+    hold_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 5.0, 0.0)
+    needs_stream_before_offboard = False
+    control_mode = FlightMode.GUIDED
+
+    def decode_mode(self, custom_mode: int) -> tuple[Px4MainMode, int, FlightMode]:
+        return Px4MainMode.UNKNOWN, 0, _ARDUCOPTER.get(custom_mode, FlightMode.OTHER)
+
+    def decode_param(self, raw: float, param_type: int) -> float:
+        return float(raw)
+
+
+# --------------------------------------------------------------------------------------------------
+# Telemetry snapshot
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class VehicleTelemetry:
+    """The latest state of the vehicle, as one consistent snapshot.
+
+    Attributes
+    ----------
+    time_boot_s : float or None
+        Latest autopilot ``time_boot_ms`` seen, s.
+    vehicle_time_unix_s : float or None
+        Vehicle time: boot epoch (SYSTEM_TIME ``time_unix_usec - time_boot_ms``) + ``time_boot_s``; None
+        until a SYSTEM_TIME arrived. This is the shared clock between vehicles (ARCHITECTURE.md).
+    pos_ned_m, vel_ned_mps : np.ndarray (3,) or None
+        LOCAL_POSITION_NED (origin at the vehicle's home), m and m/s.
+    pos_time_boot_s : float or None
+        ``time_boot_ms`` of that position, s.
+    quat_wxyz : np.ndarray (4,) or None
+        ATTITUDE_QUATERNION, body FRD -> NED.
+    body_rates_radps : np.ndarray (3,) or None
+        Roll, pitch, yaw rates, rad/s.
+    armed : bool
+    mode : FlightMode
+    px4_main_mode : Px4MainMode
+    px4_sub_mode : int
+    custom_mode, base_mode, system_status : int
+        Raw heartbeat fields.
+    landed_state : LandedState
+    heartbeat_age_s, pos_age_s : float
+        Local monotonic seconds since the last heartbeat / position (inf if never).
+    autopilot : Autopilot
+    """
+
+    time_boot_s: float | None
+    vehicle_time_unix_s: float | None
+    pos_ned_m: np.ndarray | None
+    vel_ned_mps: np.ndarray | None
+    pos_time_boot_s: float | None
+    quat_wxyz: np.ndarray | None
+    body_rates_radps: np.ndarray | None
+    armed: bool
+    mode: FlightMode
+    px4_main_mode: Px4MainMode
+    px4_sub_mode: int
+    custom_mode: int
+    base_mode: int
+    system_status: int
+    landed_state: LandedState
+    heartbeat_age_s: float
+    pos_age_s: float
+    autopilot: Autopilot
+
+
+class _State:
+    """Mutable latest values, written by the receive thread under the link's lock."""
+
+    def __init__(self):
+        self.time_boot_s = None
+        self.boot_epoch_unix_s = None
+        self.pos = None
+        self.vel = None
+        self.pos_tb = None
+        self.pos_rx = -math.inf
+        self.quat = None
+        self.rates = None
+        self.base_mode = 0
+        self.custom_mode = 0
+        self.system_status = 0
+        self.hb_rx = -math.inf
+        self.heartbeats = 0
+        self.landed = LandedState.UNDEFINED
+        self.home_amsl_m = None
+        self.home_from_gpi_amsl_m = None
+        self.autopilot = Autopilot.UNKNOWN
+
+
+@dataclass(frozen=True)
+class _Ack:
+    seq: int
+    rx_s: float
+    command: int
+    result: MavResult
+    text: str
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """``udpin:HOST:PORT`` (listen, answer the vehicle's address) or ``udpout:HOST:PORT`` (send there)."""
+    for prefix in ("udpin:", "udpout:", "udp:"):
+        if url.startswith(prefix):
+            rest = url[len(prefix):].lstrip("/")
+            host, _, port = rest.rpartition(":")
+            try:
+                p = int(port)
+            except ValueError:
+                break
+            if not (0 <= p <= 65535) or not host:
+                break
+            return ("udpout" if prefix == "udpout:" else "udpin"), host, p
+    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+
+
+# --------------------------------------------------------------------------------------------------
+# The link
+# --------------------------------------------------------------------------------------------------
+class MavlinkLink:
+    """One companion <-> autopilot MAVLink 2 link over UDP.
+
+    Parameters
+    ----------
+    url : str
+        ``udpin:127.0.0.1:14540`` (PX4 SITL sends its API link there) or ``udpout:HOST:PORT``.
+    source_system, source_component : int
+        Our own ids (compid 191 = MAV_COMP_ID_ONBOARD_COMPUTER); never the autopilot's.
+    target_system : int or None
+        Vehicle sysid; None: the first heartbeat from a compid-1 sender decides.
+    link_loss_s : float
+        Heartbeat silence that counts as link loss (MAVLINK.md B.2: 3-5 s).
+    clock : callable
+        Monotonic clock in seconds (injected for tests); also the source of ``time_boot_ms``.
+    """
+
+    def __init__(self, url: str, source_system: int, source_component: int = 191,
+                 target_system: int | None = None, link_loss_s: float = 3.0,
+                 clock: Callable[[], float] = time.monotonic, personality: Personality | None = None):
+        if not 1 <= source_system <= 255 or not 1 <= source_component <= 255:
+            raise ValueError("source_system/source_component must be 1..255")
+        if source_component == AUTOPILOT_COMPID:
+            raise ValueError("source_component 1 is the autopilot's: a companion uses e.g. 191")
+        if not link_loss_s > 0:
+            raise ValueError("link_loss_s must be > 0")
+        self.url = url
+        self._kind, host, port = parse_url(url)
+        self.source_system, self.source_component = source_system, source_component
+        self.target_system = target_system
+        self.link_loss_s = float(link_loss_s)
+        self.clock = clock
+        self.personality = personality
+        self._t0 = clock()
+        self.stats: Counter = Counter()
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._send_lock = threading.Lock()
+        self._cmd_lock = threading.Lock()
+        self._s = _State()
+        self._acks: deque[_Ack] = deque(maxlen=64)
+        self._ack_seq = 0
+        self._params: dict[str, tuple[float, int, float]] = {}   # name -> (raw, type, rx time)
+        self._param_errors: dict[str, float] = {}
+        self._sp_times: deque[float] = deque(maxlen=400)
+        self._sp_run_start = None
+        self._in_control = False
+        self._control_taken = False
+        self.healthy = threading.Event()
+        self._stop = threading.Event()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if self._kind == "udpin":
+            self.sock.bind((host, port))
+            self._peer = None
+        else:
+            self.sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
+            self._peer = (socket.gethostbyname(host), port)
+        self.sock.settimeout(0.1)
+        self._tx = mav.MAVLink(self, srcSystem=source_system, srcComponent=source_component)
+        self._rx = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self._rx.robust_parsing = True
+        self._rx_thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
+        self._hb_thread = threading.Thread(target=self._hb_loop, name="mavlink-heartbeat", daemon=True)
+        self._rx_thread.start()
+        self._hb_thread.start()
+
+    # -- plumbing ----------------------------------------------------------------------------------
+    def time_boot_ms(self) -> int:
+        """Milliseconds since this link was created, from the one monotonic clock (wraps at 2^32)."""
+        return int((self.clock() - self._t0) * 1000.0) & 0xFFFFFFFF
+
+    def write(self, buf: bytes) -> None:  # file-like sink for pymavlink's encoder
+        peer = self._peer
+        if peer is None:
+            self.stats["tx_no_peer"] += 1
+            return
+        try:
+            self.sock.sendto(buf, peer)
+            self.stats["tx_datagrams"] += 1
+        except OSError as exc:
+            self.stats["tx_errors"] += 1
+            log.debug("send failed: %s", exc)
+
+    def _send(self, msg) -> None:
+        with self._send_lock:  # the encoder's sequence counter is shared by every sending thread
+            self._tx.send(msg)
+
+    def close(self) -> None:
+        """Stop the threads and close the socket (idempotent)."""
+        self._stop.set()
+        self.healthy.clear()
+        for t in (self._rx_thread, self._hb_thread):
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(2.0)
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+    def __enter__(self) -> "MavlinkLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- receive thread ----------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except socket.timeout:
+                continue
+            except OSError as exc:
+                if self._stop.is_set():
+                    return
+                self.stats["rx_socket_errors"] += 1   # e.g. ICMP port unreachable after a send
+                log.debug("recv: %s", exc)
+                time.sleep(0.01)
+                continue
+            try:
+                self._on_datagram(data, addr)
+            except Exception:  # never let one bad datagram or a handler bug end the thread
+                self.stats["rx_handler_errors"] += 1
+                log.exception("error handling a datagram")
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        rx = self._rx
+        rx.buf, rx.buf_index = bytearray(), 0
+        rx.expected_length = mav.HEADER_LEN_V1 + 2
+        rx.have_prefix_error = False
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some corrupt input even in robust mode
+            self.stats["rx_malformed"] += 1
+            return
+        if len(rx.buf) - rx.buf_index > 0:
+            self.stats["rx_malformed"] += 1   # a truncated frame left behind
+        now = self.clock()
+        for msg in msgs:
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                self.stats["rx_malformed"] += 1
+                continue
+            if mtype.startswith("UNKNOWN"):
+                self.stats["rx_unknown_msgid"] += 1
+                continue
+            src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+            if comp != AUTOPILOT_COMPID or (self.target_system is not None and src != self.target_system):
+                self.stats["rx_other_source"] += 1
+                continue
+            if self.target_system is None:
+                if mtype != "HEARTBEAT":
+                    self.stats["rx_before_heartbeat"] += 1
+                    continue
+                self.target_system = src
+                log.info("vehicle sysid %d found at %s:%d", src, *addr)
+            if self._kind == "udpin":
+                self._peer = addr  # answer the vehicle's address, as PX4 clients do
+            self.stats["rx_messages"] += 1
+            self._handle(msg, mtype, now)
+
+    def _handle(self, msg, mtype: str, now: float) -> None:
+        s = self._s
+        with self._cond:
+            tb = getattr(msg, "time_boot_ms", None)
+            if tb is not None and mtype != "SYSTEM_TIME":
+                s.time_boot_s = tb / 1000.0
+            if mtype == "HEARTBEAT":
+                if msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER):
+                    return
+                s.base_mode, s.custom_mode, s.system_status = msg.base_mode, msg.custom_mode, msg.system_status
+                s.hb_rx = now
+                s.heartbeats += 1
+                if s.autopilot == Autopilot.UNKNOWN or self.personality is None:
+                    try:
+                        s.autopilot = Autopilot(msg.autopilot)
+                    except ValueError:
+                        s.autopilot = Autopilot.OTHER
+                    if self.personality is None:
+                        self.personality = (ArduPilotPersonality() if s.autopilot == Autopilot.ARDUPILOT
+                                            else Personality())
+                self._check_control_locked()
+                self._cond.notify_all()
+            elif mtype == "LOCAL_POSITION_NED":
+                s.pos = np.array([msg.x, msg.y, msg.z], float)
+                s.vel = np.array([msg.vx, msg.vy, msg.vz], float)
+                s.pos_tb, s.pos_rx = msg.time_boot_ms / 1000.0, now
+            elif mtype == "ATTITUDE_QUATERNION":
+                s.quat = np.array([msg.q1, msg.q2, msg.q3, msg.q4], float)
+                s.rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], float)
+            elif mtype == "EXTENDED_SYS_STATE":
+                try:
+                    s.landed = LandedState(msg.landed_state)
+                except ValueError:
+                    s.landed = LandedState.UNDEFINED
+                self._check_control_locked()
+            elif mtype == "SYSTEM_TIME":
+                if msg.time_unix_usec > 0:
+                    s.boot_epoch_unix_s = msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3
+                s.time_boot_s = msg.time_boot_ms / 1000.0
+            elif mtype == "HOME_POSITION":
+                s.home_amsl_m = msg.altitude / 1000.0
+                self._cond.notify_all()
+            elif mtype == "GLOBAL_POSITION_INT":
+                s.home_from_gpi_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+            elif mtype == "COMMAND_ACK":
+                ts = getattr(msg, "target_system", 0)
+                tc = getattr(msg, "target_component", 0)
+                if ts in (0, self.source_system) and tc in (0, self.source_component):
+                    self._ack_seq += 1
+                    self._acks.append(_Ack(self._ack_seq, now, msg.command, MavResult.of(msg.result), ""))
+                    self._cond.notify_all()
+                else:
+                    self.stats["rx_ack_for_other"] += 1
+            elif mtype == "PARAM_VALUE":
+                self._params[msg.param_id] = (msg.param_value, msg.param_type, now)
+                self._cond.notify_all()
+            elif mtype == "PARAM_ERROR":
+                pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+                self._param_errors[pid.split("\0", 1)[0]] = now
+                self._cond.notify_all()
+            elif mtype == "STATUSTEXT":
+                log.info("vehicle %s: %s", self.target_system, msg.text)
+
+    # -- heartbeat thread --------------------------------------------------------------------------
+    def _hb_loop(self) -> None:
+        next_s = self.clock()
+        while not self._stop.is_set():
+            if self.healthy.is_set() and self._peer is not None:
+                self._send(self._tx.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
+                                                     0, 0, mav.MAV_STATE_ACTIVE))
+                self.stats["tx_heartbeats"] += 1
+            next_s += _HEARTBEAT_PERIOD_S
+            now = self.clock()
+            if next_s < now:
+                next_s = now + _HEARTBEAT_PERIOD_S
+            self._stop.wait(max(0.0, next_s - now))
+
+    # -- state -------------------------------------------------------------------------------------
+    def telemetry(self) -> VehicleTelemetry:
+        """A consistent snapshot of the latest telemetry (ages measured now)."""
+        now = self.clock()
+        s = self._s
+        pers = self.personality or Personality()
+        with self._lock:
+            main, sub, mode = pers.decode_mode(s.custom_mode) if s.heartbeats else (
+                Px4MainMode.UNKNOWN, 0, FlightMode.UNKNOWN)
+            vt = (s.boot_epoch_unix_s + s.time_boot_s
+                  if s.boot_epoch_unix_s is not None and s.time_boot_s is not None else None)
+            return VehicleTelemetry(
+                s.time_boot_s, vt, None if s.pos is None else s.pos.copy(),
+                None if s.vel is None else s.vel.copy(), s.pos_tb,
+                None if s.quat is None else s.quat.copy(), None if s.rates is None else s.rates.copy(),
+                bool(s.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), mode, main, sub, s.custom_mode,
+                s.base_mode, s.system_status, s.landed, now - s.hb_rx, now - s.pos_rx, s.autopilot)
+
+    @property
+    def autopilot(self) -> Autopilot:
+        return self._s.autopilot
+
+    @property
+    def link_lost(self) -> bool:
+        """True when no vehicle heartbeat arrived for ``link_loss_s`` (or never)."""
+        return self.clock() - self._s.hb_rx > self.link_loss_s
+
+    @property
+    def in_control(self) -> bool:
+        """We engaged OFFBOARD (or GUIDED) and nobody has taken it away since."""
+        return self._in_control and not self._control_taken
+
+    @property
+    def offboard_lost_to_other(self) -> bool:
+        """Control was taken away: the mode left OFFBOARD or the vehicle disarmed while we were in control.
+
+        Latched until the next successful :meth:`start_offboard`. PX4 shows OFFBOARD again after a
+        disarm (the intended mode is restored), so the armed flag counts as much as the mode.
+        """
+        return self._control_taken
+
+    def _check_control_locked(self) -> None:
+        if not self._in_control or self._control_taken:
+            return
+        s = self._s
+        pers = self.personality or Personality()
+        mode = pers.decode_mode(s.custom_mode)[2]
+        armed = bool(s.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        if mode != pers.control_mode or not armed:
+            self._control_taken = True
+            log.warning("control taken away: mode %s, armed %s, landed %s: stop commanding",
+                        mode.name, armed, s.landed.name)
+
+    def wait_for(self, predicate: Callable[[VehicleTelemetry], bool], timeout_s: float) -> VehicleTelemetry | None:
+        """Wait (at most ``timeout_s``) until ``predicate(telemetry())`` holds; re-checked on heartbeats."""
+        deadline = self.clock() + timeout_s
+        while True:
+            tel = self.telemetry()
+            if predicate(tel):
+                return tel
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                return None
+            with self._cond:
+                self._cond.wait(min(remaining, 0.1))
+
+    # -- connect, intervals, params ----------------------------------------------------------------
+    def connect(self, timeout_s: float = 10.0) -> VehicleTelemetry:
+        """Wait for a heartbeat from the autopilot (compid 1); returns the first snapshot."""
+        tel = self.wait_for(lambda t: t.heartbeat_age_s < self.link_loss_s, timeout_s)
+        if tel is None:
+            raise ConnectTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s} s")
+        log.info("connected to sysid %s: %s, mode %s", self.target_system, tel.autopilot.name, tel.mode.name)
+        return tel
+
+    def _require_target(self) -> int:
+        if self.target_system is None:
+            raise LinkLost("no vehicle yet: call connect() first")
+        return self.target_system
+
+    def command_long(self, command: int, params: Iterable[float] = (), timeout_s: float = 3.0,
+                     retries: int = 3, settle_s: float | None = None) -> MavResult:
+        """Send COMMAND_LONG and return the FINAL ack's result.
+
+        Retransmits (confirmation 0, 1, ...) every ``timeout_s / (retries + 1)`` until an ack arrives.
+        After the first ack it keeps listening for ``settle_s`` (default 0.4 s for DO_SET_MODE, whose
+        ACCEPTED from PX4's receiver may be followed by the commander's real verdict, else 0) and
+        returns the last; IN_PROGRESS waits on until the end of ``timeout_s``. Raises CommandTimeout.
+        """
+        target = self._require_target()
+        p = [float(x) for x in params]
+        if len(p) > 7:
+            raise ValueError("at most 7 params")
+        p += [0.0] * (7 - len(p))
+        if settle_s is None:
+            settle_s = 0.4 if command == mav.MAV_CMD_DO_SET_MODE else 0.0
+        with self._cmd_lock:
+            with self._lock:
+                seen = self._ack_seq
+            start = self.clock()
+            deadline = start + timeout_s
+            resend_period = timeout_s / (retries + 1)
+            attempt = 0
+            last: _Ack | None = None
+            next_send = start
+            while True:
+                now = self.clock()
+                if last is None and attempt <= retries and now >= next_send:
+                    self._send(self._tx.command_long_encode(target, AUTOPILOT_COMPID, command, min(attempt, 255),
+                                                            *p))
+                    self.stats[f"tx_cmd_{command}"] += 1
+                    attempt += 1
+                    next_send = now + resend_period
+                with self._cond:
+                    for a in self._acks:
+                        if a.seq > seen and a.command == command:
+                            last, seen = a, a.seq
+                if last is not None and last.result != MavResult.IN_PROGRESS and (
+                        now - last.rx_s >= settle_s or now >= deadline):
+                    return last.result
+                if now >= deadline:
+                    if last is not None:
+                        return last.result
+                    raise CommandTimeout(f"no COMMAND_ACK for command {command} in {timeout_s} s "
+                                         f"({attempt} sends)")
+                with self._cond:
+                    self._cond.wait(min(0.05, max(0.0, deadline - now)))
+
+    def request_intervals(self, rates_hz: Mapping[int, float], timeout_s: float = 2.0,
+                          strict: bool = True) -> dict[int, MavResult]:
+        """SET_MESSAGE_INTERVAL per message id (Hz; 0 stops, negative restores the default).
+
+        Returns the result per id; with ``strict`` a non-ACCEPTED result raises CommandRejected.
+        """
+        out = {}
+        for mid, hz in rates_hz.items():
+            if not math.isfinite(hz):
+                raise ValueError(f"rate for message {mid}: {hz} is not finite")
+            # MAVLink: interval -1 disables the stream, 0 restores the default
+            interval_us = -1.0 if hz == 0 else (0.0 if hz < 0 else 1e6 / hz)
+            res = self.command_long(mav.MAV_CMD_SET_MESSAGE_INTERVAL, (mid, interval_us), timeout_s)
+            out[mid] = res
+            if strict and res != MavResult.ACCEPTED:
+                raise CommandRejected(mav.MAV_CMD_SET_MESSAGE_INTERVAL, res, f"message {mid} at {hz} Hz")
+        return out
+
+    def read_params(self, names: Iterable[str], timeout_s: float = 1.0, retries: int = 3) -> dict[str, float]:
+        """Read parameters by name (PARAM_REQUEST_READ with retries); INT32 decoded bytewise (PX4).
+
+        Raises ParamError naming the ones that are unknown (PARAM_ERROR) or never answered.
+        """
+        target = self._require_target()
+        names = list(names)
+        pers = self.personality or Personality()
+        got: dict[str, float] = {}
+        unknown: set[str] = set()
+        with self._lock:
+            for n in names:
+                self._params.pop(n, None)
+                self._param_errors.pop(n, None)
+        for _attempt in range(retries + 1):
+            todo = [n for n in names if n not in got and n not in unknown]
+            if not todo:
+                break
+            for n in todo:
+                self._send(self._tx.param_request_read_encode(target, AUTOPILOT_COMPID, n.encode(), -1))
+            deadline = self.clock() + timeout_s
+            with self._cond:
+                while True:
+                    for n in todo:
+                        if n in self._params and n not in got:
+                            raw, ptype, _ = self._params[n]
+                            got[n] = pers.decode_param(raw, ptype)
+                        elif n in self._param_errors:
+                            unknown.add(n)
+                    if all(n in got or n in unknown for n in todo):
+                        break
+                    remaining = deadline - self.clock()
+                    if remaining <= 0:
+                        break
+                    self._cond.wait(min(remaining, 0.1))
+        missing = [n for n in names if n not in got]
+        if missing:
+            raise ParamError(missing, got)
+        return got
+
+    # -- flight commands ---------------------------------------------------------------------------
+    def _command_ok(self, command: int, params, timeout_s: float = 3.0) -> None:
+        res = self.command_long(command, params, timeout_s)
+        if res != MavResult.ACCEPTED:
+            raise CommandRejected(command, res)
+
+    def _confirm(self, predicate, timeout_s: float, what: str) -> VehicleTelemetry:
+        tel = self.wait_for(predicate, timeout_s)
+        if tel is None:
+            t = self.telemetry()
+            raise ModeNotConfirmed(f"{what} not shown by the heartbeat within {timeout_s} s "
+                                   f"(mode {t.mode.name}, armed {t.armed})")
+        return tel
+
+    def arm(self, timeout_s: float = 3.0) -> None:
+        """Arm (400, p1 = 1) and wait for the heartbeat to show it."""
+        self._command_ok(mav.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s)
+        self._confirm(lambda t: t.armed, timeout_s, "armed")
+
+    def disarm(self, force: bool = False, timeout_s: float = 3.0) -> None:
+        """Disarm (force uses PX4's magic 21196) and wait for the heartbeat to show it."""
+        self._in_control = False
+        self._command_ok(mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else 0.0), timeout_s)
+        self._confirm(lambda t: not t.armed, timeout_s, "disarmed")
+
+    def home_amsl_m(self, timeout_s: float = 2.0) -> float | None:
+        """Home altitude above mean sea level, m (HOME_POSITION, else GLOBAL_POSITION_INT alt - relative)."""
+        if self._s.home_amsl_m is None:
+            try:
+                self.command_long(mav.MAV_CMD_REQUEST_MESSAGE, (mav.MAVLINK_MSG_ID_HOME_POSITION,), timeout_s)
+            except CommandTimeout:
+                pass
+            self.wait_for(lambda t: self._s.home_amsl_m is not None, 0.5)
+        return self._s.home_amsl_m if self._s.home_amsl_m is not None else self._s.home_from_gpi_amsl_m
+
+    def takeoff(self, alt_above_home_m: float | None = None, timeout_s: float = 3.0) -> None:
+        """NAV_TAKEOFF; param 7 is AMSL (home + ``alt_above_home_m``) or NaN (PX4: MIS_TAKEOFF_ALT)."""
+        alt = math.nan
+        if alt_above_home_m is not None:
+            home = self.home_amsl_m()
+            if home is None:
+                raise LinkError("home altitude unknown: cannot convert the takeoff altitude to AMSL")
+            alt = home + float(alt_above_home_m)
+        nan = math.nan
+        self._command_ok(mav.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, nan, nan, nan, alt), timeout_s)
+
+    def attitude_stream_ok(self, min_duration_s: float = 1.0, min_rate_hz: float = 20.0) -> bool:
+        """The SET_ATTITUDE_TARGET stream has run without a gap for ``min_duration_s`` at ``min_rate_hz``."""
+        now = self.clock()
+        with self._lock:
+            times = list(self._sp_times)
+            run_start = self._sp_run_start
+        if not times or run_start is None or now - times[-1] > 2.0 / min_rate_hz:
+            return False
+        if times[-1] - run_start < min_duration_s:
+            return False
+        recent = [t for t in times if t >= now - min_duration_s]
+        return len(recent) >= min_rate_hz * min_duration_s * 0.95
+
+    def start_offboard(self, timeout_s: float = 3.0, min_stream_s: float = 1.0, min_rate_hz: float = 20.0) -> None:
+        """Enter OFFBOARD (PX4: DO_SET_MODE p1 = 1, p2 = 6) and return once ACCEPTED and shown.
+
+        Refuses (OffboardNotReady, nothing sent) unless the attitude stream has been running for
+        ``min_stream_s`` at ``min_rate_hz``. Raises CommandRejected / ModeNotConfirmed otherwise.
+        """
+        pers = self.personality or Personality()
+        if self.link_lost:
+            raise LinkLost("no heartbeat: not starting offboard")
+        if pers.needs_stream_before_offboard and not self.attitude_stream_ok(min_stream_s, min_rate_hz):
+            raise OffboardNotReady(f"the attitude setpoint stream must run >= {min_stream_s} s at >= "
+                                   f"{min_rate_hz} Hz before asking for offboard")
+        self._command_ok(mav.MAV_CMD_DO_SET_MODE, pers.offboard_mode_params, timeout_s)
+        self._confirm(lambda t: t.mode == pers.control_mode and t.armed, timeout_s, pers.control_mode.name)
+        with self._lock:
+            self._in_control = True
+            self._control_taken = False
+        log.info("in control (%s)", pers.control_mode.name)
+
+    def hold(self, timeout_s: float = 3.0) -> None:
+        """Leave control deliberately through HOLD (PX4 AUTO.LOITER) and confirm it."""
+        pers = self.personality or Personality()
+        self._in_control = False
+        self._command_ok(mav.MAV_CMD_DO_SET_MODE, pers.hold_mode_params, timeout_s)
+        self._confirm(lambda t: t.mode == FlightMode.HOLD, timeout_s, "HOLD")
+
+    def land(self, timeout_s: float = 3.0) -> None:
+        """Leave control deliberately through LAND (NAV_LAND) and confirm the mode."""
+        self._in_control = False
+        nan = math.nan
+        self._command_ok(mav.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan), timeout_s)
+        self._confirm(lambda t: t.mode == FlightMode.LAND, timeout_s, "LAND")
+
+    # -- setpoints ---------------------------------------------------------------------------------
+    def send_attitude_target(self, quat_wxyz, thrust: float, body_rates=None) -> None:
+        """SET_ATTITUDE_TARGET: attitude + thrust (type_mask 7), or + body rates when given (mask 0).
+
+        Validates first and raises SetpointInvalid (sending nothing) for non-finite values, a
+        quaternion whose norm is not 1 (within 1e-3) or thrust outside 0..1. The quaternion is sent
+        normalised. Raises LinkLost when there is no vehicle.
+        """
+        q = np.asarray(quat_wxyz, float).reshape(-1)
+        if q.shape != (4,) or not np.isfinite(q).all() or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            self.stats["tx_setpoints_refused"] += 1
+            raise SetpointInvalid(f"quaternion {quat_wxyz!r} is not a finite unit quaternion")
+        thrust = float(thrust)
+        if not (math.isfinite(thrust) and 0.0 <= thrust <= 1.0):
+            self.stats["tx_setpoints_refused"] += 1
+            raise SetpointInvalid(f"thrust {thrust!r} is not in 0..1")
+        mask = TYPE_MASK_ATTITUDE_THRUST
+        rates = (0.0, 0.0, 0.0)
+        if body_rates is not None:
+            r = np.asarray(body_rates, float).reshape(-1)
+            if r.shape != (3,) or not np.isfinite(r).all():
+                self.stats["tx_setpoints_refused"] += 1
+                raise SetpointInvalid(f"body rates {body_rates!r} are not 3 finite values")
+            rates = tuple(float(x) for x in r)
+            mask = TYPE_MASK_ATTITUDE_RATES_THRUST
+        target = self._require_target()
+        q = q / np.linalg.norm(q)
+        self._send(self._tx.set_attitude_target_encode(self.time_boot_ms(), target, AUTOPILOT_COMPID, mask,
+                                                       [float(x) for x in q], *rates, thrust))
+        now = self.clock()
+        with self._lock:
+            if not self._sp_times or now - self._sp_times[-1] > 0.2:
+                self._sp_run_start = now   # a gap longer than 0.2 s starts a new run
+            self._sp_times.append(now)
+        self.stats["tx_setpoints"] += 1
+
+
+# --------------------------------------------------------------------------------------------------
+# The setpoint streamer
+# --------------------------------------------------------------------------------------------------
+class StopReason(enum.Enum):
+    RUNNING = "running"
+    STOPPED = "stopped"                 # stop() was called
+    LINK_LOST = "link_lost"
+    CONTROL_TAKEN = "control_taken"     # the mode was taken away: never fight the pilot
+
+
+@dataclass(frozen=True)
+class StreamerStats:
+    """Timing of the streamer.
+
+    Attributes
+    ----------
+    ticks, sent, skipped, errors, overruns : int
+        Deadlines served, setpoints sent, callback returned None, callback/send errors, deadlines
+        missed by more than a period.
+    rate_hz : float
+        Achieved send rate over the run, Hz.
+    jitter_p50_ms, jitter_p99_ms, jitter_max_ms : float
+        Lateness of the wake-ups against their deadlines, ms (last few thousand ticks).
+    stop_reason : StopReason
+    """
+
+    ticks: int
+    sent: int
+    skipped: int
+    errors: int
+    overruns: int
+    rate_hz: float
+    jitter_p50_ms: float
+    jitter_p99_ms: float
+    jitter_max_ms: float
+    stop_reason: StopReason
+
+
+class SetpointStreamer:
+    """Calls ``callback(t_monotonic_s)`` at ``rate_hz`` on deadlines and sends what it returns.
+
+    The callback returns an object with ``quat_wxyz`` and ``thrust`` (e.g. ``setpoint.AttitudeThrust``)
+    or None (send nothing this tick). Body rates are sent only with ``send_body_rates``. The streamer
+    stops for good (see :attr:`stop_reason`) the moment the link is lost or control was taken away.
+    """
+
+    def __init__(self, link: MavlinkLink, rate_hz: float, callback: Callable[[float], object],
+                 send_body_rates: bool = False, on_stop: Callable[[StopReason], None] | None = None):
+        if not 2.0 < rate_hz <= 500.0:
+            raise ValueError("rate_hz must be in (2, 500]")
+        self.link = link
+        self.period_s = 1.0 / rate_hz
+        self.callback = callback
+        self.send_body_rates = send_body_rates
+        self.on_stop = on_stop
+        self._stop = threading.Event()
+        self._reason = StopReason.RUNNING
+        self._jitter: deque[float] = deque(maxlen=5000)
+        self._ticks = self._sent = self._skipped = self._errors = self._overruns = 0
+        self._t_first = self._t_last = None
+        self._thread = threading.Thread(target=self._run, name="setpoint-streamer", daemon=True)
+
+    def start(self) -> "SetpointStreamer":
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive() and self._reason == StopReason.RUNNING
+
+    @property
+    def stop_reason(self) -> StopReason:
+        return self._reason
+
+    def _halt(self, reason: StopReason) -> None:
+        self._reason = reason
+        log.warning("setpoint streamer stopped: %s", reason.value)
+        if self.on_stop is not None:
+            try:
+                self.on_stop(reason)
+            except Exception:
+                log.exception("on_stop callback failed")
+
+    def _run(self) -> None:
+        link, clock, period = self.link, self.link.clock, self.period_s
+        next_s = clock()
+        while not self._stop.is_set():
+            if link.link_lost:
+                self._halt(StopReason.LINK_LOST)
+                return
+            if link.offboard_lost_to_other:
+                self._halt(StopReason.CONTROL_TAKEN)
+                return
+            now = clock()
+            self._jitter.append(max(0.0, now - next_s))
+            self._ticks += 1
+            try:
+                sp = self.callback(now)
+                # re-check right before sending: the callback may have taken a while
+                if sp is not None and not (link.link_lost or link.offboard_lost_to_other):
+                    link.send_attitude_target(sp.quat_wxyz, sp.thrust,
+                                              getattr(sp, "body_rates_radps", None) if self.send_body_rates else None)
+                    self._sent += 1
+                    self._t_last = clock()
+                    if self._t_first is None:
+                        self._t_first = self._t_last
+                elif sp is None:
+                    self._skipped += 1
+            except Exception as exc:  # a bad setpoint or callback bug: count it, keep the deadline
+                self._errors += 1
+                if self._errors <= 5 or self._errors % 100 == 0:
+                    log.warning("setpoint streamer tick failed (%d so far): %s", self._errors, exc)
+            next_s += period
+            now = clock()
+            if now > next_s + period:
+                self._overruns += 1
+                if now > next_s + 5 * period:
+                    next_s = now   # far behind: drop the backlog rather than burst
+            self._stop.wait(max(0.0, next_s - clock()))
+        self._reason = StopReason.STOPPED
+
+    def stats(self) -> StreamerStats:
+        j = np.array(self._jitter, float) * 1000.0
+        p50, p99, jmax = (float(np.percentile(j, 50)), float(np.percentile(j, 99)), float(j.max())) if len(j) else (
+            math.nan, math.nan, math.nan)
+        rate = 0.0
+        if self._t_first is not None and self._t_last is not None and self._t_last > self._t_first:
+            rate = (self._sent - 1) / (self._t_last - self._t_first)
+        return StreamerStats(self._ticks, self._sent, self._skipped, self._errors, self._overruns, rate,
+                             p50, p99, jmax, self._reason)
