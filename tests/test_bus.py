@@ -67,7 +67,8 @@ def test_two_buses_in_one_process_with_an_injected_clock_respect_staleness():
         assert b.peer_state("leader", now=100.9, max_age_s=1.0) == msg
         assert b.peer_state("leader", now=101.1, max_age_s=1.0) is None
         assert b.peer_state("f2", now=100.0, max_age_s=1.0) is None
-        assert a.stats.dropped_own >= 1 and a.peer_state("leader", 0.0, 1e9) is None  # own echo ignored
+        assert a.wait_for(lambda bus: bus.stats.dropped_own >= 1, 2.0)  # own echo arrives, is ignored
+        assert a.peer_state("leader", 0.0, 1e9) is None
         with pytest.raises(ValueError):
             b.publish_state(msg)  # a bus only publishes its own vehicle's messages
         assert b.stats.accepted >= 1 and b.stats.dropped_malformed == 0
