@@ -35,6 +35,8 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from .vehicle_clock import VehicleClock
+
 log = logging.getLogger(__name__)
 
 AUTOPILOT_COMPID = 1
@@ -384,6 +386,7 @@ class MavlinkLink:
         self._sp_run_start = None
         self._in_control = False
         self._control_taken = False
+        self.vehicle_clock = VehicleClock()
         self.healthy = threading.Event()
         self._stop = threading.Event()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -503,6 +506,7 @@ class MavlinkLink:
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype != "SYSTEM_TIME":
                 s.time_boot_s = tb / 1000.0
+                self.vehicle_clock.add(now, s.time_boot_s)
             if mtype == "HEARTBEAT":
                 if msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER):
                     return
@@ -535,6 +539,7 @@ class MavlinkLink:
             elif mtype == "SYSTEM_TIME":
                 if msg.time_unix_usec > 0:
                     s.boot_epoch_unix_s = msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3
+                    self.vehicle_clock.set_boot_epoch(msg.time_unix_usec * 1e-6, msg.time_boot_ms * 1e-3)
                 s.time_boot_s = msg.time_boot_ms / 1000.0
             elif mtype == "HOME_POSITION":
                 s.home_amsl_m = msg.altitude / 1000.0
@@ -592,6 +597,12 @@ class MavlinkLink:
                 bool(s.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), mode, main, sub, s.custom_mode,
                 s.base_mode, s.system_status, s.landed, now - s.hb_rx, now - s.pos_rx, s.autopilot)
 
+    def vehicle_time_unix_s(self, local_s: float | None = None) -> float | None:
+        """Vehicle time now (or at local monotonic ``local_s``), unix s, extrapolated between messages
+        at the fitted rate (a sim may run faster than real time); None before SYSTEM_TIME."""
+        with self._lock:
+            return self.vehicle_clock.unix_s(self.clock() if local_s is None else local_s)
+
     @property
     def autopilot(self) -> Autopilot:
         return self._s.autopilot
@@ -614,6 +625,12 @@ class MavlinkLink:
         disarm (the intended mode is restored), so the armed flag counts as much as the mode.
         """
         return self._control_taken
+
+    def reset_control(self) -> None:
+        """Forget that control was taken (after the service handled it), so a new stream may start."""
+        with self._lock:
+            self._in_control = False
+            self._control_taken = False
 
     def _check_control_locked(self) -> None:
         if not self._in_control or self._control_taken:

@@ -232,6 +232,10 @@ def test_connect_intervals_params_and_garbage(simlink):
     assert tel.landed_state == LandedState.ON_GROUND and tel.pos_age_s < 0.2
     assert np.linalg.norm(tel.quat_wxyz) == pytest.approx(1.0, abs=1e-6)
     assert abs(tel.vehicle_time_unix_s - time.time()) < 1.0
+    # between messages the vehicle clock extrapolates: within a few ms of the snapshot's own value
+    now_vt = link.vehicle_time_unix_s()
+    assert abs(now_vt - time.time()) < 0.5
+    assert link.vehicle_clock.rate == pytest.approx(1.0, abs=0.05)
     # malformed input from someone on our port: counted, never a crash
     g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     port = link.sock.getsockname()[1]
@@ -389,6 +393,12 @@ def test_mode_taken_by_someone_else_stops_commanding(simlink):
         time.sleep(0.5)
         assert streamer.stats().sent == sent
         assert link.telemetry().mode == FlightMode.HOLD   # nobody fought the pilot
+        # a new streamer would stop at once until the service acknowledges the loss
+        again = SetpointStreamer(link, 50.0, lambda t: SetpointController().hover_setpoint(0.0)).start()
+        time.sleep(0.1)
+        assert again.stop_reason == StopReason.CONTROL_TAKEN and again.stats().sent == 0
+        link.reset_control()
+        assert not link.offboard_lost_to_other and not link.in_control
     finally:
         gcs.close()
     data = stop_and_read_truth(procs, proc, truth)
