@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import time
 from pathlib import Path
 
@@ -31,6 +32,7 @@ class Client:
 
     def __init__(self, port: int, sysid: int = 1, timeout: float = 10.0):
         self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=245, source_component=190)
+        self.m.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.sysid = sysid
         hb = self.m.wait_heartbeat(timeout=timeout)
         assert hb is not None, f"no heartbeat on port {port}"
@@ -47,12 +49,21 @@ class Client:
                 return msg
         return None
 
-    def command(self, cmd, *params, timeout=3.0):
+    def drain(self):
+        """Drop what queued up while the test looked elsewhere (a full socket buffer drops new datagrams)."""
+        while self.m.recv_match(blocking=False) is not None:
+            pass
+
+    def command(self, cmd, *params, timeout=3.0, retries=3):
+        """COMMAND_LONG with retransmission, as MAVSDK and MAVProxy do (the vehicle is idempotent)."""
         p = list(params) + [0.0] * (7 - len(params))
-        self.m.mav.command_long_send(self.sysid, 1, cmd, 0, *p)
-        ack = self.recv("COMMAND_ACK", timeout, cond=lambda a: a.command == cmd)
-        assert ack is not None, f"no COMMAND_ACK for {cmd}"
-        return ack.result
+        self.drain()
+        for attempt in range(retries):
+            self.m.mav.command_long_send(self.sysid, 1, cmd, attempt, *p)
+            ack = self.recv("COMMAND_ACK", timeout / retries, cond=lambda a: a.command == cmd)
+            if ack is not None:
+                return ack.result
+        raise AssertionError(f"no COMMAND_ACK for {cmd}")
 
     def heartbeat(self, timeout=3.0):
         return self.recv("HEARTBEAT", timeout)
@@ -95,5 +106,8 @@ def takeoff(c: Client, alt=None, timeout=20.0):
     assert c.command(400, 1) == mavutil.mavlink.MAV_RESULT_ACCEPTED
     assert c.command(22, 0, 0, 0, math.nan, math.nan, math.nan,
                      math.nan if alt is None else alt) == mavutil.mavlink.MAV_RESULT_ACCEPTED
+    # boot mode is LOITER too: first see TAKEOFF, then the LOITER it ends in
+    assert c.wait_until("HEARTBEAT", lambda h: px4_mode(h) == (4, 2), timeout) is not None, "no AUTO.TAKEOFF"
     hb = c.wait_until("HEARTBEAT", lambda h: px4_mode(h) == (4, 3), timeout)
     assert hb is not None, "takeoff did not end in AUTO.LOITER"
+    c.drain()
