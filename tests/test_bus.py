@@ -164,3 +164,21 @@ def test_a_peer_that_stops_publishing_but_stays_alive_goes_stale(procs):
         assert "p1" in bus.alive_peers()
         assert bus.peer_state("p1", last.recv_s + 0.29, 0.3) is not None
         assert bus.peer_state("p1", last.recv_s + 0.31, 0.3) is None
+
+
+@pytest.mark.slow
+def test_a_frozen_peer_is_declared_dead_when_its_lease_expires(procs):
+    """A frozen process keeps its sockets open: only its 500 ms lease reveals it (ZENOH.md: ~0.4 s)."""
+    port = free_tcp_port()
+    with ZenohBus(FLEET, "leader", _cfg(port, True)) as bus:
+        p = _peer(procs, port, "p1")
+        assert bus.wait_for(lambda b: b.peer_state("p1", time.monotonic(), 0.5) is not None, 20.0)
+        os.killpg(p.pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            assert bus.wait_for(lambda b: "p1" not in b.alive_peers(), 2.0)
+            print(f"frozen peer (lease 500 ms) declared dead after {1e3 * (time.monotonic() - t0):.0f} ms")
+            assert bus.peer_state("p1", time.monotonic(), 10.0) is None
+        finally:
+            os.killpg(p.pid, signal.SIGKILL)  # also ends a stopped process at once
+            p.wait(5)
