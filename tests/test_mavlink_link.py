@@ -272,7 +272,7 @@ def hover_callback(link, ctrl, target_ned, yaw, log=None):
     return cb
 
 
-def fly_to_hover(link, timeout_s=20.0):
+def fly_to_hover(link, alt_m=None, timeout_s=20.0):
     link.request_intervals(NEEDED)
     deadline = time.monotonic() + 10
     while True:   # prearm (home) becomes valid shortly after boot
@@ -282,10 +282,13 @@ def fly_to_hover(link, timeout_s=20.0):
         except CommandRejected:
             assert time.monotonic() < deadline
             time.sleep(0.3)
-    link.takeoff(None)   # NaN: MIS_TAKEOFF_ALT
+    link.takeoff(alt_m)   # None: NaN, PX4 uses MIS_TAKEOFF_ALT (2.5 m)
+    alt = 2.5 if alt_m is None else alt_m
+    assert link.wait_for(lambda t: t.mode == FlightMode.TAKEOFF, 2.0) is not None
     tel = link.wait_for(lambda t: t.mode == FlightMode.HOLD and t.landed_state == LandedState.IN_AIR
-                        and t.pos_ned_m is not None and t.pos_ned_m[2] < -2.2, timeout_s)
-    assert tel is not None, "takeoff did not end in hold at altitude"
+                        and t.pos_ned_m is not None, timeout_s)
+    assert tel is not None, "takeoff did not end in hold in the air"
+    assert -tel.pos_ned_m[2] == pytest.approx(alt, abs=0.25)
     return tel
 
 
@@ -374,7 +377,7 @@ def test_link_loss_stops_the_streamer(simlink):
 @pytest.mark.slow
 def test_mode_taken_by_someone_else_stops_commanding(simlink):
     link, proc, truth, procs, sim_port = simlink
-    tel = fly_to_hover(link)
+    tel = fly_to_hover(link, alt_m=3.2)   # param 7 = home AMSL + 3.2 m
     ctrl = SetpointController(hover_thrust_frac=0.5)
     streamer = SetpointStreamer(link, 50.0, hover_callback(link, ctrl, tel.pos_ned_m.copy(), 0.0)).start()
     time.sleep(1.2)
