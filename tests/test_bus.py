@@ -11,7 +11,6 @@ import zenoh
 
 from companion.bus import Kind, ZenohBus, key, zenoh_config
 from companion.config import ZenohConfig
-from companion.elements import Element, Trajectory
 from companion.messages import FlightMode, Phase, PlanMsg, StateMsg
 from companion.scenario import Role
 from tests.conftest import free_tcp_port
