@@ -783,7 +783,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
 
     slot = Slot(*slot_v) if slot_v is not None else None
     if check_scenario:
-        slot = _check_against_scenario(L, scenario_path, name, role, slot)
+        slot = _check_against_scenario(L, scenario_path, name, role, slot, period, to["max_solve_s"])
     elif role is Role.FOLLOWER and slot is None:
         L.missing("slot", "[p_m, q_m, r_m]")
 
@@ -793,7 +793,8 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
                          files=(vpath, fpath))
 
 
-def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot: Slot | None):
+def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot: Slot | None,
+                            period_s: float | None, max_solve_s: float):
     from companion import scenario
 
     sv = L.get("scenario")
@@ -814,6 +815,14 @@ def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot:
         v = L.get("role")
         _fail(v.file, v.key, f"{name!r} is a {spec.role.value} in scenario {sc.name!r}",
               f'write role = "{spec.role.value}"')
+    if period_s is None:
+        period_s = sc.leader_period_s if role is Role.LEADER else sc.follower_period_s
+        if max_solve_s > period_s:
+            v = L.get("timeouts.max_solve_s")
+            where = (v.file, v.key) if v is not None else (L.vehicle_file, "timeouts.max_solve_s")
+            _fail(*where, f"{max_solve_s} s (default) exceeds the scenario's {role.value} period {period_s} s"
+                  if v is None else f"{max_solve_s} s exceeds the scenario's {role.value} period {period_s} s",
+                  f"set timeouts.max_solve_s <= {period_s} or mpc.replan_period_s")
     return slot if slot is not None else spec.slot
 
 

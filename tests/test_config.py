@@ -124,6 +124,8 @@ BAD = [
      "types.heavy.stream.rate_hz", "above the maximum 500"),
     ("link loss outside 3-5 s", FLEET, F1 + "[timeouts]\nlink_loss_s = 10.0\n", "f1", "timeouts.link_loss_s",
      "3-5 s"),
+    ("solve budget above the scenario period", FLEET, F1 + "[timeouts]\nmax_solve_s = 0.6\n", "f1",
+     "timeouts.max_solve_s", "follower period 0.5"),
     ("unknown key", FLEET, F1.replace("rate_hz", "rate_hzz"), "f1", "stream.rate_hzz", "unknown key"),
     ("unknown table", FLEET, F1 + "[streem]\nrate_hz = 50\n", "f1", "streem", "unknown key"),
     ("unknown key in the fleet", FLEET.replace("[all.stream]", "[all.stream]\nkp = 1"), F1, "fleet",
