@@ -41,6 +41,8 @@ MAGIC = b"FM"
 VERSION = 1
 NAME_MAX_CHARS = 32
 STATUS_JSON_MAX_BYTES = 4096
+PLAN_MAX_ELEMENTS = 4096  # a whole leader plan is ~100 elements; the cap bounds decode time per sample
+_TRAJ_MAX_BYTES = 3 + 1 + 4 + 10 * 8 + PLAN_MAX_ELEMENTS * 4 * 8  # Trajectory.to_bytes() layout
 _NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,%d}" % NAME_MAX_CHARS)
 
 
@@ -294,6 +296,8 @@ class PlanMsg:
         if not isinstance(self.trajectory_bytes, (bytes, bytearray, memoryview)):
             raise MessageError("trajectory_bytes must be bytes")
         raw = bytes(self.trajectory_bytes)
+        if len(raw) > _TRAJ_MAX_BYTES:
+            raise MessageError(f"plan trajectory of {len(raw)} bytes exceeds {PLAN_MAX_ELEMENTS} elements")
         try:
             traj = Trajectory.from_bytes(raw)
         except Exception as exc:  # noqa: BLE001 - any failure of foreign bytes is a malformed message
@@ -318,6 +322,8 @@ class PlanMsg:
         if len(body) < _PLAN_BODY.size:
             raise MessageError("plan body too short")
         t, seq, n = _PLAN_BODY.unpack_from(body, 0)
+        if n > _TRAJ_MAX_BYTES:
+            raise MessageError(f"plan trajectory of {n} bytes exceeds {PLAN_MAX_ELEMENTS} elements")
         if len(body) != _PLAN_BODY.size + n:
             raise MessageError(f"plan trajectory length {n} does not match the payload")
         return PlanMsg(name, t, seq, bytes(body[_PLAN_BODY.size:]))

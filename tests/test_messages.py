@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.elements import Element, Trajectory
-from companion.messages import (MAGIC, VERSION, Failsafe, FlightMode, MessageError, MsgKind, Phase,
+from companion.messages import (MAGIC, PLAN_MAX_ELEMENTS, VERSION, Failsafe, FlightMode, MessageError, MsgKind, Phase,
                                 PlanMsg, StateMsg, StatusMsg, decode, peek_kind)
 from companion.results import SolveStatus
 from companion.scenario import Role
@@ -88,6 +88,11 @@ def test_plan_refuses_bad_trajectory_and_seq():
         PlanMsg("leader", 1.0, 0, good[:-3])
     with pytest.raises(MessageError):
         PlanMsg("leader", 1.0, 0, b"TRJ\x09" + good[4:])  # unknown trajectory version
+    many = Trajectory(0.0, (0.0, 0.0, -1.0), 0.0, (Element(1.0, 0.0, 0.0, 0.1),) * (PLAN_MAX_ELEMENTS + 1))
+    with pytest.raises(MessageError, match="exceeds"):
+        PlanMsg.from_trajectory("leader", 1.0, 0, many)
+    ok = Trajectory(0.0, (0.0, 0.0, -1.0), 0.0, (Element(1.0, 0.0, 0.0, 0.1),) * PLAN_MAX_ELEMENTS)
+    assert len(decode(PlanMsg.from_trajectory("leader", 1.0, 0, ok).encode()).trajectory.elements) == 4096
 
 
 def test_status_refuses_unknown_fields_enums_and_non_finite_json():
