@@ -839,12 +839,16 @@ class MavlinkLink:
     def start_offboard(self, timeout_s: float = 3.0, min_stream_s: float = 1.0, min_rate_hz: float = 20.0) -> None:
         """Enter OFFBOARD (PX4: DO_SET_MODE p1 = 1, p2 = 6) and return once ACCEPTED and shown.
 
-        Refuses (OffboardNotReady, nothing sent) unless the attitude stream has been running for
-        ``min_stream_s`` at ``min_rate_hz``. Raises CommandRejected / ModeNotConfirmed otherwise.
+        Refuses (OffboardNotReady, nothing sent) unless the vehicle is armed and the attitude stream has
+        been running for ``min_stream_s`` at ``min_rate_hz``. Raises CommandRejected (e.g. PX4's
+        TEMPORARILY_REJECTED) or ModeNotConfirmed (heartbeat not OFFBOARD + armed in ``timeout_s``).
         """
         pers = self.personality or Personality()
         if self.link_lost:
             raise LinkLost("no heartbeat: not starting offboard")
+        if not self.telemetry().armed:
+            # MAVLINK.md B.4: stream, arm, then ask; our control check needs the armed flag anyway
+            raise OffboardNotReady("the vehicle is not armed")
         if pers.needs_stream_before_offboard and not self.attitude_stream_ok(min_stream_s, min_rate_hz):
             raise OffboardNotReady(f"the attitude setpoint stream must run >= {min_stream_s} s at >= "
                                    f"{min_rate_hz} Hz before asking for offboard")

@@ -12,7 +12,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from companion.elements import TrajState
-from companion.mavlink_link import (Autopilot, CommandRejected, FlightMode, LandedState, MavlinkLink, MavResult,
+from companion.mavlink_link import (Autopilot, CommandRejected, FlightMode, LandedState, MavlinkLink,
+                                    ModeNotConfirmed, MavResult,
                                     OffboardNotReady, ParamError, Px4MainMode, SetpointInvalid, SetpointStreamer,
                                     StopReason, decode_px4_mode, parse_url)
 from companion.setpoint import SetpointController
@@ -116,14 +117,16 @@ def test_final_ack_wins_for_set_mode_like_px4(fake):
     assert link.command_long(mav.MAV_CMD_DO_SET_MODE, (1, 4, 3)) == MavResult.TEMPORARILY_REJECTED
     assert link.command_long(mav.MAV_CMD_COMPONENT_ARM_DISARM, (1,)) == MavResult.ACCEPTED
     # accepted but the heartbeat never shows OFFBOARD: not counted as done
-    for _ in range(25):
-        link.send_attitude_target([1, 0, 0, 0], 0.5)
-        time.sleep(0.02)
     ap.on_command = lambda m: ap.ack(m.command, mav.MAV_RESULT_ACCEPTED, m)
     ap.base_mode |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-    with pytest.raises(Exception) as err:
-        link.start_offboard(timeout_s=0.6, min_stream_s=0.3)
-    assert "OFFBOARD" in str(err.value)
+    assert link.wait_for(lambda t: t.armed, 1.0) is not None
+    streamer = SetpointStreamer(link, 50.0, lambda t: SetpointController().hover_setpoint(0.0)).start()
+    time.sleep(0.5)
+    try:
+        with pytest.raises(ModeNotConfirmed, match="OFFBOARD"):
+            link.start_offboard(timeout_s=0.6, min_stream_s=0.3)
+    finally:
+        streamer.stop()
     assert not link.in_control
 
 
@@ -295,12 +298,22 @@ def fly_to_hover(link, alt_m=None, timeout_s=20.0):
 @pytest.mark.network
 def test_offboard_refused_before_the_stream_and_nothing_sent(simlink):
     link, proc, truth, procs, _ = simlink
-    with pytest.raises(OffboardNotReady):
+    with pytest.raises(OffboardNotReady, match="not armed"):
+        link.start_offboard()
+    deadline = time.monotonic() + 10
+    while True:   # prearm (home) becomes valid shortly after boot
+        try:
+            link.arm()
+            break
+        except CommandRejected:
+            assert time.monotonic() < deadline
+            time.sleep(0.3)
+    with pytest.raises(OffboardNotReady, match="stream"):
         link.start_offboard()
     # half a second of stream is not enough either
     streamer = SetpointStreamer(link, 50.0, lambda t: SetpointController().hover_setpoint(0.0)).start()
     time.sleep(0.5)
-    with pytest.raises(OffboardNotReady):
+    with pytest.raises(OffboardNotReady, match="stream"):
         link.start_offboard()
     streamer.stop()
     assert streamer.stop_reason == StopReason.STOPPED, streamer.stats()
