@@ -59,6 +59,7 @@ log = logging.getLogger(__name__)
 _FAR_M = 1.0e3   # unused object slots are parked this far away (penalty and constraint inactive)
 _NX = 8          # n, e, d, psi, v_tau_in, v_nu_in, m_o, m_fd
 _NC = 3          # controls proper: v_tau, v_nu, omega (then the lifted sample positions)
+_DETOUR_MIN_ALT_M = 0.5  # detour guesses never pass under an object lower than this (m above ground)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -660,7 +661,7 @@ class FollowerMPC:
 
     # -- instance --------------------------------------------------------------------------------
     def _instance(self, t_s, state, leader_plan, objs_fn, guess: list[Element], slots=None,
-                  w_guess=None) -> _Instance:
+                  w_guess=None, bend=True, pos_guess=None, tgt=None) -> _Instance:
         s, pr = self.settings, self.problem
         N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
         ts = self._sample_times(t_s)
@@ -671,7 +672,7 @@ class FollowerMPC:
         g_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, guess, v0t, v0n, s.limits)
         flat_t = np.concatenate([ts[:N].ravel(), ts[N, :1]])
         objs = objs_fn(flat_t)
-        if w_guess is None and slots is None:
+        if w_guess is None and slots is None and bend:
             guess, g_traj = self._break_symmetry(t_s, state, guess, g_traj, objs, flat_t, v0t, v0n,
                                                  leader_plan)
         # -- choose the nearest objects per stage (from the guess, or given)
@@ -685,7 +686,7 @@ class FollowerMPC:
             p[o:o + n] = np.asarray(val, float).ravel(order="F")
 
         put("x0", x0)
-        tgt = slot_positions(leader_plan, self.slot, flat_t)
+        tgt = slot_positions(leader_plan, self.slot, flat_t) if tgt is None else np.asarray(tgt, float)
         seed = seed_elements(leader_plan, self.slot, t_s, N, s.dt_s)
         n_obj = objs.centres.shape[0]
         for k in range(N + 1):
@@ -730,9 +731,12 @@ class FollowerMPC:
             starts = t_s + np.arange(N + 1) * s.dt_s
             pos, _, _, yaw, _ = g_traj.sample_many(starts)
             g_pos_all = g_traj.sample_many(flat_t)[0]
+            if pos_guess is not None:  # positions given (a detour): the states start there
+                g_pos_all = np.asarray(pos_guess, float)
+                pos = g_pos_all[::S]
             clr = objs.clearance(g_pos_all)
             pen0 = min(float(np.max(self._pen(clr), initial=0.0)), pen_max) if clr.size else 0.0
-            dev0 = min(float(np.max(np.linalg.norm(g_traj.sample_many(flat_t)[0] - tgt, axis=1))), fd_bound)
+            dev0 = min(float(np.max(np.linalg.norm(g_pos_all - tgt, axis=1))), fd_bound)
             prev_v = [(v0t, v0n)] + [(e.v_tau_mps, e.v_nu_mps) for e in guess]
             for k in range(N + 1):
                 w0[pr.x_index[k]] = [*pos[k], yaw[k], *prev_v[k], pen0, dev0]
@@ -779,6 +783,102 @@ class FollowerMPC:
                        e.duration_s) for k, e in enumerate(guess)]
         new = [self._clip(e) for e in new]
         return new, Trajectory(t_s, state.pos_ned_m, state.yaw_rad, new, v0t, v0n, s.limits)
+
+    # -- detour guesses round a blocking object --------------------------------------------------
+    def _detour_elements(self, t_s, state, leader_plan, objs, flat_t, tgt, previous):
+        """A way ``(elements, sample positions [N*S + 1, 3])`` round a static object blocking the
+        way to the slot, or None.
+
+        Head-on to a box face the clearance has no sideways gradient and the plan that brakes in front
+        of it is a stationary point of the NLP (the stall of issue 3): the solver never finds the way
+        round from there. The way the follower wants to go is the line from its position towards the
+        slot targets at ``v_tau_max``; if it comes within the clearance of a static object, the samples
+        are shifted out of the object (inflated by the clearance) across that line: left, right, over
+        or under, whichever is shortest and clear of the other static objects (the side the previous
+        plan already took is kept). The shifted points are the warm start's positions (multiple shooting
+        lets the guess have gaps) and fix its controls.
+        """
+        s = self.settings
+        static = np.nonzero(~objs.moving)[0]
+        if static.size == 0:
+            return None
+        pos0 = np.asarray(state.pos_ned_m, float)
+        tau = flat_t - t_s
+        d = tgt - pos0
+        dn = np.linalg.norm(d, axis=1)
+        reach = s.v_tau_max_mps * 0.8 * tau
+        q = pos0 + d * np.minimum(1.0, reach / np.maximum(dn, 1e-9))[:, None]
+        need = s.r_a_m + s.static_margin_m + 0.1
+        clr = objs.clearance(q)[static]
+        blocked = clr < need
+        if not blocked.any():
+            return None
+        o_rows, j_idx = np.nonzero(blocked)
+        first = int(j_idx.min())
+        o = int(static[o_rows[np.argmin(j_idx)]])
+        cols = blocked[np.nonzero(static == o)[0][0]]
+        # the object, inflated by the clearance plus a little room
+        c = objs.centres[o, 0]
+        h = objs.half[o] + objs.radius[o] + need + 0.15
+        heading = q[-1] - pos0
+        heading[2] = 0.0
+        if np.linalg.norm(heading) < 1e-6:
+            heading = np.array([math.cos(state.yaw_rad), math.sin(state.yaw_rad), 0.0])
+        heading /= np.linalg.norm(heading)
+        right = np.array([-heading[1], heading[0], 0.0])
+        dirs = {"right": right, "left": -right, "over": np.array([0.0, 0.0, -1.0]),
+                "under": np.array([0.0, 0.0, 1.0])}
+        # ramp the shift in from the start (0 now, full at the first blocked sample), then hold it
+        t_first = max(tau[first], s.dt_s)
+        ramp = np.clip(tau / t_first, 0.0, 1.0)[:, None]
+        prev_pos = None
+        if previous is not None and previous.status.usable:
+            prev_pos = previous.trajectory.sample_many(flat_t)[0]
+        best = None
+        for name, u in dirs.items():
+            # distance along u to leave the inflated box, from every blocked sample
+            shift = 0.0
+            for j in np.nonzero(cols)[0]:
+                rel = q[j] - c
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t_exit = np.where(np.abs(u) > 1e-9, (np.sign(u) * h - rel) / u, np.inf)
+                shift = max(shift, float(np.min(np.where(t_exit > 0, t_exit, np.inf))))
+            if not math.isfinite(shift):
+                continue
+            cand = q + ramp * shift * u
+            if -cand[:, 2].max() < _DETOUR_MIN_ALT_M:
+                continue  # not under it: too near the ground
+            others = [i for i in static if i != o]
+            if others and objs.clearance(cand)[others].min() < s.r_a_m + s.static_margin_m:
+                continue
+            cost = shift
+            if prev_pos is not None and float(np.mean((prev_pos - q) @ u)) > 0.2:
+                cost -= 100.0  # the previous plan already goes this way: keep the side
+            if best is None or cost < best[0]:
+                best = (cost, name, cand, shift)
+        if best is None:
+            return None
+        return self._elements_through(state, best[2]), best[2]
+
+    def _elements_through(self, state, pts) -> list[Element]:
+        """Elements whose chords pass (roughly) through ``pts`` at the element boundaries."""
+        s = self.settings
+        S, N = s.samples_per_element, s.n_elements
+        bound = [pts[k * S] for k in range(N + 1)]  # pts[m]: flat sample m; element k starts at k * S
+        psi = float(state.yaw_rad)
+        out = []
+        for k in range(N):
+            chord = bound[k + 1] - bound[k]
+            lxy = float(np.hypot(chord[0], chord[1]))
+            if lxy > 1e-3:
+                turn = (math.atan2(chord[1], chord[0]) - psi + math.pi) % (2 * math.pi) - math.pi
+                om = 2.0 * turn / s.dt_s  # an arc's chord points half the turn ahead
+            else:
+                om = 0.0
+            e = self._clip(Element(lxy / s.dt_s, -chord[2] / s.dt_s, om, s.dt_s))
+            out.append(e)
+            psi += e.omega_radps * s.dt_s
+        return out
 
     def _pen(self, r):
         """The NLP's penalty in numpy (smoothing included), for bounds and diagnostics."""
@@ -854,11 +954,29 @@ class FollowerMPC:
             return _objects_at(np.asarray(ts), self.obstacles, nbrs, stp, s)
 
         try:
-            guess = self._initial_elements(t_s, leader_plan, previous)
-            inst = self._instance(t_s, state, leader_plan, objs_fn, guess)
+            flat_t = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
+            detour = self._detour_elements(t_s, state, leader_plan, objs_fn(flat_t), flat_t,
+                                           slot_positions(leader_plan, self.slot, flat_t), previous)
+            w = None
+            iters = 0
+            if detour is not None:
+                # a static object on the way to the slot: track the way round it instead of the slot for
+                # this horizon (a virtual slot). Head-on to a box face the slot pulls straight into the
+                # face and the best short-horizon plan is to wait in front of it (the stall of issue 3).
+                inst = self._instance(t_s, state, leader_plan, objs_fn, detour[0], bend=False,
+                                      pos_guess=detour[1], tgt=detour[1])
+                w, f, ok, iters, msg = self._run(inst)
+                els = self.elements_from_w(w)
+                msg += " (detour)"
+                if not self._checks(t_s, state, objs_fn, els, f):
+                    w = None
+            if w is None:
+                guess = self._initial_elements(t_s, leader_plan, previous)
+                inst = self._instance(t_s, state, leader_plan, objs_fn, guess)
+                w, f, ok, it1, msg = self._run(inst)
+                iters += it1
+                els = self.elements_from_w(w)
             self.last_instances = [inst]
-            w, f, ok, iters, msg = self._run(inst)
-            els = self.elements_from_w(w)
             # refill the object slots once if the solution went near an object outside them
             if np.all(np.isfinite(w)) and (time.perf_counter() - t_start) < s.time_budget_s:
                 new_slots = self._refill(objs_fn, t_s, state, els, inst.slots)
@@ -872,6 +990,24 @@ class FollowerMPC:
             log.exception("follower solve raised")
             w, f, ok, iters, msg, els = None, math.nan, False, 0, f"exception: {exc}", None
         return self._finish(t_start, t_s, state, els, f, ok, iters, msg, objs_fn, previous)
+
+    def _checks(self, t_s, state, objs_fn, els, f) -> bool:
+        """Does a solution pass the independent check (as ``_finish`` will apply it)?"""
+        s = self.settings
+        if not math.isfinite(f):
+            return False
+        r_now = float(np.min(objs_fn(np.array([t_s])).clearance(np.asarray(state.pos_ned_m)[None, :]),
+                             initial=np.inf))
+        try:
+            return self.check(self._trajectory(t_s, state, els), objs_fn, t_s, min(s.r_a_m, r_now))[0]
+        except ValueError:
+            return False
+
+    def _trajectory(self, t_s, state, els) -> Trajectory:
+        s = self.settings
+        return Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
+                          float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
+                          float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
 
     def _refill(self, objs_fn, t_s, state, els, slots):
         s = self.settings
