@@ -6,6 +6,7 @@ rotate body vectors into NED (MAVLink convention). Config files and plots use ``
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation  # imported here: a first-call import stalls a 50 Hz loop
 
 _FLIP = np.array([1.0, 1.0, -1.0])
 
@@ -59,8 +60,6 @@ def quat_to_rotmat(q_wxyz) -> np.ndarray:
 
 def rotmat_to_quat(R) -> np.ndarray:
     """Rotation matrix (body -> NED) -> unit quaternion ``[w, x, y, z]`` with w >= 0."""
-    from scipy.spatial.transform import Rotation
-
     x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
     q = np.array([w, x, y, z])
     return q if q[0] >= 0 else -q

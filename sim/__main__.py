@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--noise", type=float, default=0.0, help="telemetry position noise std [m] (velocity/attitude scaled)")
     ap.add_argument("--seed", type=int, default=0, help="seed for wind and noise")
     ap.add_argument("--home-delay", type=float, default=2.0, help="sim seconds until home/prearm are valid")
+    ap.add_argument("--thr-hover-param", type=float, default=None,
+                    help="report this MPC_THR_HOVER instead of the true hover fraction (real PX4 is off by ~2 %%)")
+    ap.add_argument("--single-mode-ack", action="store_true",
+                    help="answer DO_SET_MODE with one ack (PX4 sends ACCEPTED, then the verdict)")
     ap.add_argument("--duration", type=_positive(float), default=math.inf, help="stop after this many sim seconds")
     ap.add_argument("--truth", type=Path, help="write the ground truth JSON here on exit")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -78,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
                                  f"{len(world.vehicles)} vehicles; fix: drop --vehicles or edit the file")
         else:
             world = World.default(args.vehicles or 1)
+        if args.thr_hover_param is not None and not 0.05 <= args.thr_hover_param <= 0.95:
+            raise ValueError("--thr-hover-param: must be within 0.05..0.95")
         windy = args.gust > 0 or any(args.wind)
         drag = args.drag if args.drag is not None else (0.3 if windy else 0.0)
         params = QuadParams(**({"max_thrust_n": args.max_thrust} if args.max_thrust else {}),
@@ -89,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                         home_delay_s=args.home_delay, params=params, noise_pos_std_m=args.noise,
                         noise_vel_std_mps=args.noise * 0.5, noise_att_std_rad=args.noise * 0.02,
                         wind_mean_ned_mps=tuple(args.wind), gust_std_mps=args.gust, seed=args.seed,
-                        truth_path=args.truth, duration_s=args.duration)
+                        truth_path=args.truth, duration_s=args.duration, thr_hover_param=args.thr_hover_param,
+                        double_mode_ack=not args.single_mode_ack)
         sim = Simulation(world, cfg)
     except (WorldError, ValueError) as exc:
         print(f"sim: error: {exc}", file=sys.stderr)

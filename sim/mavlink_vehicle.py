@@ -26,7 +26,8 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAMS_PER_TICK = 200      # flood cap per link and control tick; the rest is drained and counted
 STATUS_REPORT_PERIOD_S = 5.0
-PARTNER_TIMEOUT_S = 5.0           # a link's telemetry moves to a new sender after this much silence
+PARTNER_TIMEOUT_S = 5.0
+MODE_VERDICT_DELAY_S = 0.02       # PX4's commander answers DO_SET_MODE a little after the receiver           # a link's telemetry moves to a new sender after this much silence
 
 #: default telemetry rates [Hz] (MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
 DEFAULT_RATES_HZ = {
@@ -142,7 +143,7 @@ class MavlinkVehicle:
     """A PX4-like vehicle: heartbeat, commands, parameters, offboard, telemetry, failsafes."""
 
     def __init__(self, index: int, sysid: int, stack: FlightStack, world, links: list[Link],
-                 epoch_unix_s: float):
+                 epoch_unix_s: float, double_mode_ack: bool = True):
         self.index = index
         self.sysid = sysid
         self.stack = stack
@@ -154,6 +155,8 @@ class MavlinkVehicle:
         self._next_status_s = STATUS_REPORT_PERIOD_S
         self.telemetry: TelemetryState | None = None
         self._last_shown = (stack.mode, stack.armed)
+        self.double_mode_ack = double_mode_ack
+        self._deferred_acks: list = []
         self.home_geo = world.ned_to_geodetic(stack.home_ned_m)
 
     # -- receiving ---------------------------------------------------------------------------
@@ -274,14 +277,15 @@ class MavlinkVehicle:
             self.stats["rx_unhandled"] += 1
 
     # -- commands ----------------------------------------------------------------------------
-    def _ack(self, link: Link, msg, command: int, verdict: Verdict) -> None:
+    def _ack(self, link: Link, msg, command: int, verdict: Verdict, count: bool = True) -> None:
         result = {Verdict.ACCEPTED: mav.MAV_RESULT_ACCEPTED,
                   Verdict.TEMPORARILY_REJECTED: mav.MAV_RESULT_TEMPORARILY_REJECTED,
                   Verdict.DENIED: mav.MAV_RESULT_DENIED, Verdict.UNSUPPORTED: mav.MAV_RESULT_UNSUPPORTED,
                   Verdict.FAILED: mav.MAV_RESULT_FAILED}[verdict]
         link.tx.send(link.tx.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
                                                 msg.get_srcComponent()))
-        self.stats[f"cmd_{command}_{verdict.name.lower()}"] += 1
+        if count:
+            self.stats[f"cmd_{command}_{verdict.name.lower()}"] += 1
 
     def _on_command(self, link: Link, msg, t_s: float) -> None:
         cmd = msg.command
@@ -299,6 +303,9 @@ class MavlinkVehicle:
             else:
                 verdict = st.request_arm(p[0] == 1.0, p[1] == FORCE_MAGIC, t_s)
         elif cmd == mav.MAV_CMD_DO_SET_MODE:
+            if self.double_mode_ack:
+                # PX4: the MAVLink receiver acks at once, the commander's verdict follows as a second ack
+                self._ack(link, msg, cmd, Verdict.ACCEPTED, count=False)
             mode = None
             if _finite(p[0], p[1]) and int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 sub = int(p[2]) if math.isfinite(p[2]) else 0
@@ -311,6 +318,10 @@ class MavlinkVehicle:
                 verdict = Verdict.DENIED
             else:
                 verdict = st.request_mode(mode, pos, yaw, t_s)
+            if self.double_mode_ack:
+                self._deferred_acks.append((t_s + MODE_VERDICT_DELAY_S, link, link.reply_to, msg, cmd, verdict))
+                self.stats[f"cmd_{cmd}_{verdict.name.lower()}"] += 1
+                return
         elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
             alt_amsl = p[6]
             alt_rel = alt_amsl - self.home_geo[2] if math.isfinite(alt_amsl) else math.nan
@@ -473,6 +484,13 @@ class MavlinkVehicle:
         give up on offboard if the heartbeat does not show it within a few seconds).
         """
         st = self.stack
+        while self._deferred_acks and self._deferred_acks[0][0] <= t_s:
+            _, link, addr, msg, cmd, verdict = self._deferred_acks.pop(0)
+            link.reply_to = addr
+            try:
+                self._ack(link, msg, cmd, verdict, count=False)
+            finally:
+                link.reply_to = None
         shown = (st.mode, st.armed)
         if shown != self._last_shown:
             self._last_shown = shown

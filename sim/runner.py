@@ -48,6 +48,8 @@ class SimConfig:
     seed: int = 0
     truth_path: Path | None = None
     duration_s: float = math.inf           # stop after this much sim time
+    thr_hover_param: float | None = None   # reported MPC_THR_HOVER; None: the physics' true hover fraction
+    double_mode_ack: bool = True           # DO_SET_MODE acked twice (ACCEPTED, then the verdict), as PX4
 
     def __post_init__(self):
         if not (self.speedup > 0 and math.isfinite(self.speedup)):
@@ -85,7 +87,9 @@ class Simulation:
                     links.append(Link("gcs", sysid, (cfg.bind_host, 0), (cfg.target_host, cfg.gcs_port)))
                 stack = FlightStack(sysid, np.array(spec.start_ned_m), cfg.params.hover_thrust_fraction,
                                     home_delay_s=cfg.home_delay_s)
-                self.vehicles.append(MavlinkVehicle(i, sysid, stack, world, links, epoch))
+                if cfg.thr_hover_param is not None:
+                    stack.set_param("MPC_THR_HOVER", cfg.thr_hover_param)
+                self.vehicles.append(MavlinkVehicle(i, sysid, stack, world, links, epoch, cfg.double_mode_ack))
         except OSError:
             self.close()
             raise

@@ -62,6 +62,10 @@ class Client:
             self.m.mav.command_long_send(self.sysid, 1, cmd, attempt, *p)
             ack = self.recv("COMMAND_ACK", timeout / retries, cond=lambda a: a.command == cmd)
             if ack is not None:
+                if cmd == 176:  # PX4 acks DO_SET_MODE twice: ACCEPTED at once, then the verdict
+                    later = self.recv("COMMAND_ACK", 0.3, cond=lambda a: a.command == cmd)
+                    if later is not None:
+                        ack = later
                 return ack.result
         raise AssertionError(f"no COMMAND_ACK for {cmd}")
 

@@ -214,3 +214,19 @@ def test_bad_arguments_exit_nonzero_with_a_message(args):
     r = run_cli(*args, "--duration", "1")
     assert r.returncode == 2
     assert "error" in r.stderr
+
+
+def test_do_set_mode_is_acked_twice_like_px4_and_hover_param_can_differ_from_physics(procs):
+    proc, ports, truth = start_sim(procs, 1, "--thr-hover-param", "0.52")
+    c = Client(ports[0])
+    try:
+        c.m.mav.param_request_read_send(1, 1, b"MPC_THR_HOVER", -1)
+        assert c.recv("PARAM_VALUE", cond=lambda p: p.param_id == "MPC_THR_HOVER").param_value == pytest.approx(0.52)
+        c.drain()
+        c.m.mav.command_long_send(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0)   # OFFBOARD without a stream
+        first = c.recv("COMMAND_ACK", cond=lambda a: a.command == 176)
+        second = c.recv("COMMAND_ACK", cond=lambda a: a.command == 176)
+        assert (first.result, second.result) == (ACCEPTED, TEMP_REJECTED)
+        assert px4_mode(c.heartbeat()) == (4, 3)
+    finally:
+        c.close()
