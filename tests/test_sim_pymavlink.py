@@ -230,3 +230,23 @@ def test_do_set_mode_is_acked_twice_like_px4_and_hover_param_can_differ_from_phy
         assert px4_mode(c.heartbeat()) == (4, 3)
     finally:
         c.close()
+
+
+def test_speedup_runs_sim_time_faster_and_every_time_field_follows_it(procs):
+    proc, ports, truth = start_sim(procs, 1, speedup=5.0)
+    c = Client(ports[0])
+    try:
+        a0 = c.recv("ATTITUDE")
+        s0 = c.recv("SYSTEM_TIME")
+        w0 = time.monotonic()
+        time.sleep(2.0)
+        c.drain()
+        a1 = c.recv("ATTITUDE")
+        s1 = c.recv("SYSTEM_TIME")
+        wall = time.monotonic() - w0
+        ratio = (a1.time_boot_ms - a0.time_boot_ms) / 1000.0 / wall
+        assert 3.5 < ratio < 5.5
+        # SYSTEM_TIME's unix time advances with sim time too
+        assert (s1.time_unix_usec - s0.time_unix_usec) / 1e3 == pytest.approx(s1.time_boot_ms - s0.time_boot_ms, abs=2)
+    finally:
+        c.close()
