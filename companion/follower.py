@@ -60,6 +60,7 @@ _FAR_M = 1.0e3   # unused object slots are parked this far away (penalty and con
 _NX = 8          # n, e, d, psi, v_tau_in, v_nu_in, m_o, m_fd
 _NC = 3          # controls proper: v_tau, v_nu, omega (then the lifted sample positions)
 _DETOUR_MIN_ALT_M = 0.5  # detour guesses never pass under an object lower than this (m above ground)
+_REFILL_ROOM_M = 0.2  # re-solve with refilled object slots when an unconsidered object is this near the clearance
 
 
 # ----------------------------------------------------------------------------------------------
@@ -251,9 +252,9 @@ class FollowerSettings:
     w_omega: float = 0.05
     w_control: float = 0.1
     eps_m: float = 0.02
-    max_iter: int = 200
+    max_iter: int = 60
     time_budget_s: float = 0.1
-    mu_init: float = 1e-3
+    mu_init: float = 1e-4
     tol: float = 1e-4
     check_samples_per_element: int = 10
     interp_margin_m: float = 0.02
@@ -1027,7 +1028,7 @@ class FollowerMPC:
         S = s.samples_per_element
         for k in range(s.n_elements + 1):
             cols = slice(k * S, min(k * S + S + 1, clr.shape[1]))
-            near = np.nonzero(clr[:, cols].min(axis=1) < s.r_s_m + s.moving_margin_m)[0]
+            near = np.nonzero(clr[:, cols].min(axis=1) < s.r_a_m + s.moving_margin_m + _REFILL_ROOM_M)[0]
             if any(o not in slots[k] for o in near):
                 return new
         return None
