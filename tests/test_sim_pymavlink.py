@@ -250,3 +250,20 @@ def test_speedup_runs_sim_time_faster_and_every_time_field_follows_it(procs):
         assert (s1.time_unix_usec - s0.time_unix_usec) / 1e3 == pytest.approx(s1.time_boot_ms - s0.time_boot_ms, abs=2)
     finally:
         c.close()
+
+
+def test_gcs_link_carries_every_vehicle_to_one_ground_station_port(procs):
+    from conftest import free_udp_ports
+    gcs = free_udp_ports(1)[0]
+    proc, ports, truth = start_sim(procs, 2, "--gcs-port", str(gcs))
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255)
+    try:
+        seen = set()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and seen != {1, 2}:
+            hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            if hb is not None:
+                seen.add(hb.get_srcSystem())
+        assert seen == {1, 2}
+    finally:
+        m.close()
