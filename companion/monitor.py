@@ -451,18 +451,24 @@ class Monitor:
             trails = {r.name: self.trails.get(r.name) for r in snap.vehicles}
         return payload(snap, trails, self.scenario, self.bus.stats)
 
-    def wait_for_data(self, wait_s: float) -> bool:
-        """Block (real time) up to ``wait_s`` until every alive vehicle has sent a state and at least one
-        vehicle is known; True if so. Returns early as soon as that holds (plus 0.2 s so late joiners of
-        the same instant are seen)."""
-        def ready(b: ZenohBus) -> bool:
-            alive = b.alive_peers()
-            return bool(alive) and all(b.last_received(n, Kind.STATE) is not None for n in alive)
+    def wait_for_data(self, wait_s: float, settle_s: float = 0.5) -> bool:
+        """Block (real time) until some vehicle's state arrived, then until every alive vehicle has sent a
+        state but at most ``settle_s`` longer (a silent vehicle must not hold ``--once`` up); never longer
+        than ``wait_s`` in all. True if any state arrived."""
+        t_end = time.monotonic() + wait_s
 
-        ok = self.bus.wait_for(ready, wait_s)
-        if ok:
-            time.sleep(min(0.2, wait_s))
-        return ok
+        def any_state(b: ZenohBus) -> bool:
+            return any(b.last_received(n, Kind.STATE) is not None for n in b.known_peers())
+
+        def all_alive_have_state(b: ZenohBus) -> bool:
+            return all(b.last_received(n, Kind.STATE) is not None for n in b.alive_peers())
+
+        if not self.bus.wait_for(any_state, wait_s):
+            return False
+        self.bus.wait_for(all_alive_have_state, max(0.0, min(settle_s, t_end - time.monotonic())))
+        # liveliness history and the other peers' first samples arrive over a few ms: let them in
+        time.sleep(max(0.0, min(0.2, t_end - time.monotonic())))
+        return True
 
 
 # ----------------------------------------------------------------------------------------------------
