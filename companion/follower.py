@@ -809,9 +809,9 @@ class FollowerMPC:
         dn = np.linalg.norm(d, axis=1)
         reach = s.v_tau_max_mps * 0.8 * tau
         q = pos0 + d * np.minimum(1.0, reach / np.maximum(dn, 1e-9))[:, None]
-        need = s.r_a_m + s.static_margin_m + 0.1
+        # blocked: the straight way would break the clearance itself (passing near is the NLP's job)
         clr = objs.clearance(q)[static]
-        blocked = clr < need
+        blocked = clr < s.r_a_m
         if not blocked.any():
             return None
         o_rows, j_idx = np.nonzero(blocked)
@@ -820,7 +820,7 @@ class FollowerMPC:
         cols = blocked[np.nonzero(static == o)[0][0]]
         # the object, inflated by the clearance plus a little room
         c = objs.centres[o, 0]
-        h = objs.half[o] + objs.radius[o] + need + 0.15
+        h = objs.half[o] + objs.radius[o] + s.r_a_m + s.static_margin_m + 0.25
         heading = q[-1] - pos0
         heading[2] = 0.0
         if np.linalg.norm(heading) < 1e-6:
