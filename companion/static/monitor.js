@@ -138,6 +138,7 @@ function drawTable(doc) {
 }
 
 async function poll() {
+  const started = performance.now();
   try {
     const r = await fetch("api/snapshot", { cache: "no-store" });
     if (!r.ok) throw new Error("HTTP " + r.status);
@@ -156,6 +157,6 @@ async function poll() {
   } catch (e) {
     document.getElementById("meta").textContent = "no data: " + e;
   }
-  setTimeout(poll, PERIOD_MS);
+  setTimeout(poll, Math.max(0, PERIOD_MS - (performance.now() - started)));  // ~5 Hz, not 5 Hz minus the fetch
 }
 poll();
