@@ -183,10 +183,19 @@ def read_truth(path: Path) -> TruthTracks:
 # figures
 
 
+def _unwrap(x: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` over the finite samples only (a NaN would poison every later sample)."""
+    out = np.array(x, float)
+    ok = np.isfinite(out)
+    out[ok] = np.unwrap(out[ok])
+    return out
+
+
 def plot_controls(cs: ControlSeries, path: Path | None = None):
     """Thrust, Euler angles and body rates of one vehicle (thesis figs. 7.3-7.5) in one figure.
 
-    Returns the matplotlib ``Figure`` (axes in order thrust, angles [deg], rates [deg/s]; each line's
+    Yaw is unwrapped (continuous through +-180 deg). Returns the matplotlib ``Figure`` (axes in order
+    thrust, angles [deg], rates [deg/s]; each line's
     label says what it is: ``"thrust setpoint"``, ``"roll"``, ``"roll setpoint"``, ``"p"`` ...). Saved
     to ``path`` if given. The caller closes it (``matplotlib.pyplot.close(fig)``).
     """
@@ -200,8 +209,9 @@ def plot_controls(cs: ControlSeries, path: Path | None = None):
     ax_t.set_ylabel("thrust [0..1]")
     colours = ("tab:red", "tab:green", "tab:blue")
     for i, nm in enumerate(("roll", "pitch", "yaw")):
-        ax_a.plot(cs.att_t_s, np.degrees(cs.euler_rad[:, i]), color=colours[i], lw=1.2, label=nm)
-        ax_a.plot(cs.tgt_t_s, np.degrees(cs.tgt_euler_rad[:, i]), color=colours[i], lw=1.0, ls="--",
+        fix = _unwrap if i == 2 else np.asarray  # yaw is continuous through +-180 deg
+        ax_a.plot(cs.att_t_s, np.degrees(fix(cs.euler_rad[:, i])), color=colours[i], lw=1.2, label=nm)
+        ax_a.plot(cs.tgt_t_s, np.degrees(fix(cs.tgt_euler_rad[:, i])), color=colours[i], lw=1.0, ls="--",
                   label=f"{nm} setpoint")
     ax_a.set_ylabel("Euler angles [deg]")
     for i, nm in enumerate(("p", "q", "r")):

@@ -40,8 +40,12 @@ class _TlogWriter:
 
 
 def _signals(t):
-    roll, pitch, yaw = 0.1 * np.sin(t), -0.05 + 0.02 * t, 0.3 * t
-    return roll, pitch, yaw, 0.1 * np.cos(t), 0.02, 0.3
+    roll, pitch, yaw = 0.1 * np.sin(t), -0.05 + 0.02 * t, 0.5 * t  # yaw passes +180 deg at 6.3 s
+    return roll, pitch, yaw, 0.1 * np.cos(t), 0.02, 0.5
+
+
+def _wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def _write_tlog(path, sysid: int, offset_n: float):
@@ -51,6 +55,7 @@ def _write_tlog(path, sysid: int, offset_n: float):
             t = k / 20.0
             tb = int(round(t * 1000))
             roll, pitch, yaw, p, q, r = _signals(t)
+            yaw = _wrap(yaw)  # as an autopilot sends it
             w.send(t, w.mav.attitude_encode(tb, roll, pitch, yaw, p, q, r))
             qs = quat_from_euler(roll + 0.01, pitch, yaw)
             w.send(t, w.mav.attitude_target_encode(tb, 0, qs.tolist(), p, q, r, 0.5 + 0.1 * math.sin(t)))
@@ -95,7 +100,7 @@ def test_controls_series_decode_angles_rates_thrust_and_the_ignore_mask(run_dir,
     t = np.arange(int(T_END * 20) + 1) / 20.0
     roll, pitch, yaw, p, q, r = _signals(t)
     assert cs.vehicle == "f1" and np.allclose(cs.att_t_s, t)
-    assert np.allclose(cs.euler_rad, np.c_[roll, pitch, yaw], atol=1e-6)
+    assert np.allclose(cs.euler_rad, np.c_[roll, pitch, _wrap(yaw)], atol=1e-6)
     assert np.allclose(cs.tgt_euler_rad[:, 0], roll + 0.01, atol=1e-5)  # quaternion -> Euler
     assert np.allclose(cs.tgt_thrust, 0.5 + 0.1 * np.sin(t), atol=1e-6)
     assert np.allclose(cs.pos_local_ned_m[:, 0], 1.0 + t, atol=1e-5)  # f1 is vehicle index 1
@@ -116,15 +121,16 @@ def test_control_figure_lines_carry_the_run_data(run_dir):
         x, y = lines["thrust setpoint"].get_data()
         assert x[0] == 0.0 and x[-1] == pytest.approx(T_END)
         assert min(y) == pytest.approx(0.4, abs=2e-3) and max(y) == pytest.approx(0.6, abs=2e-3)
-        _, yaw_deg = lines["yaw"].get_data()
-        assert yaw_deg[-1] == pytest.approx(math.degrees(0.3 * T_END), abs=1e-3)
+        _, yaw_deg = lines["yaw"].get_data()  # 0.5 rad/s for 8 s wraps past 180 deg: drawn unwrapped
+        assert np.all(np.diff(yaw_deg) > 0)
+        assert yaw_deg[-1] == pytest.approx(math.degrees(0.5 * T_END), abs=1e-3)
         _, roll_sp = lines["roll setpoint"].get_data()
         assert max(roll_sp) == pytest.approx(math.degrees(0.11), abs=0.05)
         _, p_deg = lines["p"].get_data()
         assert max(p_deg) == pytest.approx(math.degrees(0.1), abs=1e-3)
         assert lines["p"] in ax_r.get_lines() and lines["roll"] in ax_a.get_lines()
         lo, hi = ax_a.get_ylim()  # the axis range covers the data
-        assert lo <= math.degrees(-0.1) and hi >= math.degrees(0.3 * T_END)
+        assert lo <= math.degrees(-0.1) and hi >= math.degrees(0.5 * T_END)
     finally:
         plt.close(fig)
 
@@ -136,7 +142,7 @@ def test_truth_tracks_become_the_flight_record_of_the_report(run_dir):
     rec = flight_record(truth, sc, {"leader": read_controls(run_dir / "leader.tlog")})
     lt = rec.track("leader")
     assert np.allclose(lt.pos_ned_m[-1], [1.5 * T_END, 0.2 * T_END, -2.5])
-    assert np.allclose(lt.vel_ned_mps[5:, 0], 1.5) and lt.yaw_rad[-1] == pytest.approx(0.3 * T_END, abs=1e-6)
+    assert np.allclose(lt.vel_ned_mps[5:, 0], 1.5) and lt.yaw_rad[-1] == pytest.approx(0.5 * T_END, abs=1e-6)
     assert np.all(rec.track("f1").yaw_rad == 0.0)  # no tlog given for f1
     assert rec.duration_s == pytest.approx(T_END)
     with pytest.raises(PlotError, match="track_columns"):
