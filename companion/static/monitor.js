@@ -4,12 +4,14 @@
 const NS = "http://www.w3.org/2000/svg";
 const PERIOD_MS = 200;
 const PAD = 30;
-const COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2"];
+const LEADER_COLOUR = "#1f77b4";  // thesis figures: leader blue, followers red, green, ...
+const COLOURS = ["#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2"];
 const colourOf = {};
 let bounds = null;  // per view {x0,x1,y0,y1}: only grows, so the picture does not jump
 let polls = 0;
 
-function colour(name) {
+function colour(name, role) {
+  if (role === "leader") return LEADER_COLOUR;
   if (!(name in colourOf)) colourOf[name] = COLOURS[Object.keys(colourOf).length % COLOURS.length];
   return colourOf[name];
 }
@@ -92,7 +94,7 @@ function drawView(svg, doc, view) {
   }
   const line = (pts) => pts.map((p) => pr.px(p[0]).toFixed(1) + "," + pr.py(p[j]).toFixed(1)).join(" ");
   for (const v of doc.vehicles) {
-    const c = colour(v.name);
+    const c = colour(v.name, v.role);
     if (v.trail.length > 1)
       svg.appendChild(el("polyline", { class: "trail", "data-vehicle": v.name, points: line(v.trail),
                                        fill: "none", stroke: c, "stroke-width": 1.5, "stroke-opacity": 0.6 }));
@@ -106,7 +108,7 @@ function drawView(svg, doc, view) {
     const cx = pr.px(v.pos_cfg_m[0]), cy = pr.py(v.pos_cfg_m[j]);
     svg.appendChild(el("circle", { class: "veh " + v.health, "data-vehicle": v.name, "data-view": view,
       "data-x": v.pos_cfg_m[0], "data-y": v.pos_cfg_m[j], cx: cx.toFixed(2), cy: cy.toFixed(2), r: 6,
-      fill: bad ? "#fff" : colour(v.name), stroke: bad ? "#c62828" : "#222", "stroke-width": bad ? 2.5 : 1 }));
+      fill: bad ? "#fff" : colour(v.name, v.role), stroke: bad ? "#c62828" : "#222", "stroke-width": bad ? 2.5 : 1 }));
     svg.appendChild(el("text", { x: cx + 8, y: cy - 6, "font-size": 11, fill: bad ? "#c62828" : "#222" },
                        v.name + (bad ? " " + v.health.toUpperCase() : "")));
   }
