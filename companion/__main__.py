@@ -1,0 +1,91 @@
+"""``python -m companion --config FILE [--log-dir DIR]`` (console script ``formation-companion``).
+
+Runs one vehicle's companion service (``companion/service.py``). The config is loaded and validated
+before anything opens a socket: a bad file prints one message naming the file, the key and the fix and
+exits 2.
+
+Exit codes
+----------
+0  flew its part and landed (or executed the scenario's stop fault and landed with the fleet)
+1  the flight ended in a failsafe: link lost (commanding stopped, the autopilot's failsafe flies), mode
+   taken by someone else, landed by a failsafe, or landing failed
+2  usage or configuration error (nothing connected, nothing flew)
+3  the vehicle could not be made ready (no autopilot, fleet incomplete, arming/takeoff/offboard refused)
+130 interrupted (SIGINT/SIGTERM: left control through HOLD)
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILSAFE, EXIT_CONFIG, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="formation-companion", description="Formation companion service of one "
+                                "vehicle: MAVLink to its autopilot, Zenoh to the other vehicles.")
+    p.add_argument("--config", type=Path, required=True, help="the vehicle's deployment TOML file")
+    p.add_argument("--log-dir", type=Path, default=None,
+                   help="directory for <name>.log and <name>.jsonl (default: the config's logging.run_dir)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from companion.config import ConfigError, load_vehicle_config
+    from companion.scenario import ScenarioError
+
+    try:
+        cfg = load_vehicle_config(args.config)
+        sc = cfg.load_scenario()
+    except (ConfigError, ScenarioError) as exc:
+        print(f"formation-companion: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    log_dir = args.log_dir if args.log_dir is not None else cfg.logging.run_dir
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"formation-companion: cannot create the log directory {log_dir}: {exc}; fix: pass a writable "
+              "--log-dir", file=sys.stderr)
+        return EXIT_CONFIG
+
+    root = logging.getLogger()
+    root.setLevel(getattr(logging, cfg.logging.level))
+    fh = logging.FileHandler(log_dir / f"{cfg.name}.log")
+    fh.setFormatter(logging.Formatter(f"%(asctime)s {cfg.name} %(threadName)s %(levelname)s %(name)s: %(message)s"))
+    root.addHandler(fh)
+    sh = logging.StreamHandler(sys.stderr)
+    sh.setLevel(logging.WARNING)
+    sh.setFormatter(logging.Formatter(f"{cfg.name}: %(levelname)s %(message)s"))
+    root.addHandler(sh)
+
+    from companion.mavlink_link import LinkError
+    from companion.service import CompanionService, Outcome, ServiceOptions, StartupError
+
+    # the setpoint streamer shares the interpreter with the planner: hand the GIL over every 1 ms
+    # (default 5 ms) so that a planner thread busy in Python delays a 50 Hz tick by at most that
+    sys.setswitchinterval(0.001)
+    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir))
+
+    def on_signal(signum, _frame):
+        logging.getLogger("companion").warning("signal %d: stopping", signum)
+        service.request_stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        outcome = service.run()
+    except (StartupError, LinkError) as exc:
+        logging.getLogger("companion").error("not ready to fly: %s", exc)
+        return EXIT_STARTUP
+    logging.getLogger("companion").info("outcome: %s", outcome.value)
+    if outcome.ok:
+        return EXIT_OK
+    return EXIT_INTERRUPTED if outcome is Outcome.INTERRUPTED else EXIT_FAILSAFE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

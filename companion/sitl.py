@@ -1,0 +1,457 @@
+"""The SITL loop (``./scripts/fly SCENARIO --loop sitl``): the simulator plus one companion process per vehicle.
+
+``run(scenario, out_dir)``:
+
+1. picks a free block of UDP ports (one per vehicle) and a free TCP port for the Zenoh rendezvous;
+2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K``;
+3. writes the fleet configs with ``config.fleet_configs_for_scenario`` into ``<out>/fleet/`` (re-plan
+   periods appended as ``[mpc] replan_period_s`` when overridden);
+4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v>`` per vehicle
+   (stdout/stderr in ``<out>/logs/<v>.out``), follows their JSONL event logs for progress, and waits for
+   all of them to exit (they land and disarm by themselves) or for the wall-clock limit;
+5. stops everything it started, in every case (normal end, error, Ctrl-C): companions SIGTERM then
+   SIGKILL, the sim SIGINT (it writes the ground truth) then SIGKILL;
+6. builds a ``FlightRecord`` from the sim's ground-truth track (10 Hz, true positions) and the companions'
+   JSONL (plans, solves, the leader's initial plan, faults), on the formation's flight-time axis (0 = the
+   leader's initial plan start; the record ends when the leader starts landing).
+
+``sitl_metrics`` adds the SITL-only metrics to ``report.compute_metrics``' dictionary: ``collisions``,
+``min_separation_m`` and ``min_obstacle_clearance_m`` recomputed from the sim's ground truth (every
+physics tick of the whole run, take-off and landing included; same definitions as the report: surface
+gap between vehicles, centre-to-box distance), ``setpoint_rate_min_hz`` (the lowest 1-second setpoint
+rate of any vehicle while it streamed), jitter, offboard rejections and the companions' exit codes.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from companion.config import fleet_configs_for_scenario
+from companion.elements import Trajectory
+from companion.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
+                                VehicleTrack)
+from companion.results import SolveStatus
+from companion.scenario import Role, Scenario
+from companion.service import restamp, traj_from_b64
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class SitlError(RuntimeError):
+    """The SITL loop could not run (the sim or a companion failed to start, no flight happened)."""
+
+
+@dataclass(frozen=True)
+class SitlSettings:
+    """Attributes
+    ----------
+    speedup : float
+        Simulator speed-up (``--speedup``); the companions follow vehicle time.
+    stream_rate_hz : float
+        Setpoint rate of every companion, Hz.
+    leader_period_s, follower_period_s : float or None
+        Re-plan periods (None: the scenario's).
+    setup_timeout_s : float
+        Wall seconds allowed before the formation starts (solver builds, take-off, offboard).
+    landing_margin_s : float
+        Wall seconds allowed after the flight-time limit for the landing.
+    sim_args : tuple of str
+        Extra simulator arguments (e.g. ``("--noise", "0.02")``).
+    lease_ms : int
+        Zenoh lease of every vehicle.
+    """
+
+    speedup: float = 1.0
+    stream_rate_hz: float = 50.0
+    leader_period_s: float | None = None
+    follower_period_s: float | None = None
+    setup_timeout_s: float = 120.0
+    landing_margin_s: float = 90.0
+    sim_args: tuple[str, ...] = ()
+    lease_ms: int = 1000
+
+
+@dataclass(frozen=True)
+class SitlProgress:
+    """What the loop reports while it runs."""
+
+    wall_s: float
+    flight_t_s: float | None
+    time_limit_s: float
+    phases: dict
+    leader_goal_distance_m: float | None
+    n_solves: int
+    n_failed: int
+
+
+@dataclass(frozen=True)
+class SitlRun:
+    """The result of ``run``: the record plus what only SITL knows."""
+
+    record: FlightRecord
+    truth: dict
+    exit_codes: dict
+    events: dict = field(repr=False)
+    out_dir: Path = Path(".")
+
+
+def free_udp_block(n: int) -> int:
+    """First port of ``n`` consecutive free UDP ports on 127.0.0.1."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n > 65535:
+            continue
+        held = []
+        try:
+            for i in range(n):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                held.append(t)
+                t.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in held:
+                t.close()
+    raise SitlError("no block of free UDP ports")
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Procs:
+    """Processes started in their own sessions; ``stop_all`` ends every one of them."""
+
+    def __init__(self):
+        self.items: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, name: str, args: list[str], out_path: Path) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   PYTHONUNBUFFERED="1")
+        f = open(out_path, "wb")
+        try:
+            p = subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
+                                 start_new_session=True)
+        finally:
+            f.close()
+        self.items.append((name, p))
+        return p
+
+    @staticmethod
+    def stop(p: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(5.0)
+        return p.returncode
+
+    def stop_all(self, sim_name: str = "sim") -> None:
+        for name, p in self.items:          # companions first: they leave control through HOLD
+            if name != sim_name:
+                self.stop(p, signal.SIGTERM, 10.0)
+        for name, p in self.items:
+            if name == sim_name:
+                self.stop(p, signal.SIGINT, 15.0)
+
+
+class _Tail:
+    """Follows a JSONL file that another process appends to."""
+
+    def __init__(self, path: Path):
+        self.path, self.pos, self.buf = path, 0, ""
+        self.events: list[dict] = []
+
+    def poll(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        with open(self.path, encoding="utf-8") as f:
+            f.seek(self.pos)
+            chunk = f.read()
+            self.pos = f.tell()
+        self.buf += chunk
+        lines = self.buf.split("\n")
+        self.buf = lines[-1]
+        new = []
+        for line in lines[:-1]:
+            if line.strip():
+                try:
+                    new.append(json.loads(line))
+                except json.JSONDecodeError:
+                    log.warning("bad JSONL line in %s", self.path)
+        self.events.extend(new)
+        return new
+
+
+def _append_period(path: Path, period_s: float) -> None:
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(f"\n[mpc]\nreplan_period_s = {float(period_s)!r}\n[timeouts]\nmax_solve_s = {min(0.4, period_s)!r}\n")
+
+
+def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings(),
+        progress: Callable[[SitlProgress], None] | None = None) -> SitlRun:
+    """Fly ``sc`` in SITL; every process started is stopped before this returns or raises."""
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    if sc.path is None:
+        raise SitlError("the scenario must come from a file (the simulator reads it)")
+    n = len(sc.vehicles)
+    port_base = free_udp_block(n)
+    zport = free_tcp_port()
+    cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=port_base,
+                                      zenoh_endpoint=f"tcp/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
+                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz)
+    for v in sc.vehicles:
+        per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
+        if per is not None:
+            _append_period(cfgs[v.name], per)
+    truth_path = out / "truth.json"
+    procs = _Procs()
+    tails = {v.name: _Tail(logs / v.name / f"{v.name}.jsonl") for v in sc.vehicles}
+    exit_codes: dict[str, int | None] = {}
+    wall0 = time.monotonic()
+    try:
+        sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
+                                  "--truth", str(truth_path), "--speedup", str(settings.speedup),
+                                  *settings.sim_args], out / "sim.log")
+        comp = {v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
+                                             str(logs / v.name)], logs / f"{v.name}.out")
+                for v in sc.vehicles}
+        t_formation0_wall = None
+        limit_wall = settings.setup_timeout_s
+        while True:
+            time.sleep(0.5)
+            for t in tails.values():
+                t.poll()
+            if sim.poll() is not None:
+                raise SitlError(f"the simulator exited with {sim.returncode}: see {out / 'sim.log'}")
+            done = {name: p.poll() for name, p in comp.items()}
+            snap = _progress(sc, tails, time.monotonic() - wall0, settings)
+            if t_formation0_wall is None and snap.flight_t_s is not None:
+                t_formation0_wall = time.monotonic()
+                limit_wall = (time.monotonic() - wall0 + sc.goal.time_limit_s / settings.speedup
+                              + settings.landing_margin_s)
+            if progress is not None:
+                progress(snap)
+            if all(rc is not None for rc in done.values()):
+                break
+            if t_formation0_wall is None and any(rc is not None and rc != 0 for rc in done.values()):
+                bad = {k: v for k, v in done.items() if v is not None}
+                raise SitlError(f"companion(s) exited before the formation started: {bad}; see {logs}")
+            if time.monotonic() - wall0 > limit_wall:
+                log.error("wall-clock limit reached: stopping the companions")
+                break
+    finally:
+        procs.stop_all()
+        for name, p in procs.items:
+            if name != "sim":
+                exit_codes[name] = p.returncode
+        for t in tails.values():
+            t.poll()
+    if not truth_path.exists():
+        raise SitlError(f"the simulator wrote no ground truth ({truth_path}); see {out / 'sim.log'}")
+    truth = json.loads(truth_path.read_text())
+    events = {n_: t.events for n_, t in tails.items()}
+    rec = build_record(sc, truth, events, time.monotonic() - wall0)
+    return SitlRun(rec, truth, exit_codes, events, out)
+
+
+def _progress(sc: Scenario, tails: dict, wall_s: float, settings: SitlSettings) -> SitlProgress:
+    phases, n_solves, n_failed = {}, 0, 0
+    flight_t = None
+    d_goal = None
+    for name, t in tails.items():
+        ph = next((e["phase"] for e in reversed(t.events) if e["ev"] == "phase"), "starting")
+        phases[name] = ph
+        for e in t.events:
+            if e["ev"] == "solve":
+                n_solves += 1
+                n_failed += not e["used"]
+    lead = tails[sc.leader.name].events
+    t0 = next((e["t0_v"] for e in lead if e["ev"] == "formation_start"), None)
+    last = next((e for e in reversed(lead) if e["ev"] == "status" and e.get("t_v") is not None), None)
+    if t0 is not None and last is not None:
+        flight_t = last["t_v"] - t0
+        if last.get("pos") is not None:
+            d_goal = float(np.linalg.norm(np.asarray(last["pos"], float) - np.asarray(sc.goal.pos_ned_m)))
+    return SitlProgress(wall_s, flight_t, sc.goal.time_limit_s, phases, d_goal, n_solves, n_failed)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the record
+
+
+def _first(evts, ev):
+    return next((e for e in evts if e["ev"] == ev), None)
+
+
+def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> FlightRecord:
+    """FlightRecord on the formation's flight-time axis from the ground truth and the companions' JSONL."""
+    lead = events[sc.leader.name]
+    clock = next((_first(e, "clock") for e in events.values() if _first(e, "clock")), None)
+    start = _first(lead, "formation_start")
+    if clock is None or start is None:
+        raise SitlError("the formation never started (no leader formation_start event); see the companion logs")
+    epoch = clock["boot_epoch_unix_s"]
+    t0_v = start["t0_v"]
+    t0_sim = t0_v - epoch
+    landing = _first(lead, "landing")
+    end_v = landing["t_v"] if landing is not None and landing.get("t_v") is not None else None
+    track = np.asarray(truth["track"], float)
+    if end_v is None:
+        end_sim = float(track[-1, 0])
+    else:
+        end_sim = end_v - epoch
+    keep = (track[:, 0] >= t0_sim - 1e-6) & (track[:, 0] <= end_sim + 1e-6)
+    tr = track[keep]
+    if len(tr) < 2:
+        raise SitlError("the ground-truth track does not cover the formation flight")
+    names = [c[:-2] for c in truth["track_columns"][1::3]]
+    t = tr[:, 0] - t0_sim
+    tracks = []
+    for i, v in enumerate(sc.vehicles):
+        k = names.index(v.name)
+        pos = tr[:, 1 + 3 * k: 4 + 3 * k]
+        vel = np.gradient(pos, t, axis=0)
+        yaw = np.empty(len(t))
+        last = sc.start_yaw_rad
+        for j in range(len(t)):
+            if math.hypot(vel[j, 0], vel[j, 1]) > 0.2:
+                last = math.atan2(vel[j, 1], vel[j, 0])
+            yaw[j] = last
+        yaw = np.unwrap(yaw)
+        tracks.append(VehicleTrack(v.name, t.copy(), pos.copy(), vel, yaw))
+
+    plans, solves, stops = [], [], {}
+    for name, evts in events.items():
+        for e in evts:
+            if e["ev"] == "plan":
+                tr_ = traj_from_b64(e["traj"])
+                plans.append(PlanRecord(name, e["t_plan"] - t0_v, restamp(tr_, tr_.t0_s - t0_v)))
+            elif e["ev"] == "solve" and e.get("t_v") is not None:
+                ts = e["t_v"] - t0_v if e["t_v"] > 1e6 else 0.0   # the leader's initial plan is solved at 0
+                solves.append(SolveRecord(name, ts, SolveStatus(e["status"]), e["solve_ms"] / 1e3, e["iterations"],
+                                          math.nan if e.get("min_clearance_m") is None else e["min_clearance_m"],
+                                          e.get("message", "")))
+            elif e["ev"] == "fault":
+                stops[name] = e["t_v"] - t0_v
+    plans.sort(key=lambda p: p.t_s)
+    solves.sort(key=lambda s: s.t_s)
+    li = _first(lead, "leader_initial")
+    initial = path = None
+    if li is not None:
+        if li.get("initial"):
+            x = traj_from_b64(li["initial"])
+            initial = restamp(x, x.t0_s - t0_v)
+        path = np.asarray(li.get("path_ned_m") or np.zeros((0, 3)), float)
+    fin = _first(lead, "finish")
+    outcome = LoopOutcome.REACHED if fin is not None and fin.get("reason") == "reached" else LoopOutcome.TIME_LIMIT
+    duration = float(t[-1])
+    rtf = float(truth.get("run", {}).get("real_time_factor") or 1.0)
+    setup = (start["t_wall"] - next(e["t_wall"] for e in lead if e["ev"] == "start"))
+    return FlightRecord(sc, "sitl", outcome, tuple(tracks), tuple(plans), tuple(solves), initial, path, stops,
+                        duration, duration / rtf if rtf > 0 else wall_s, FastLoopSettings(reproducible=False), setup)
+
+
+def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
+    """``metrics`` (from ``report.compute_metrics``) with the ground-truth and setpoint-stream metrics."""
+    sc, truth = run_.record.scenario, run_.truth
+    m = dict(metrics)
+    t0_v = _first(run_.events[sc.leader.name], "formation_start")["t0_v"]
+    epoch = next(_first(e, "clock") for e in run_.events.values() if _first(e, "clock"))["boot_epoch_unix_s"]
+    t0_sim = t0_v - epoch
+    radius = {v.name: v.radius_m for v in sc.vehicles}
+    role = {v.name: v.role for v in sc.vehicles}
+    m["collisions_track_10hz"] = m["collisions"]
+    coll = []
+    for c in truth.get("contacts", []):
+        item = {"kind": c["kind"], "a": c["a"], "b": c["b"], "t_s": round(c["t_start_s"] - t0_sim, 3),
+                "duration_s": round(c["t_end_s"] - c["t_start_s"], 3)}
+        if c["kind"] == "vehicle":
+            item["worst_gap_m"] = c["min_distance_m"] - radius[c["a"]] - radius[c["b"]]
+        else:
+            item["worst_clearance_m"] = c["min_distance_m"]
+        coll.append(item)
+    m["collisions"] = coll
+    best, pair = math.inf, None
+    for key, d in truth.get("min_separation_by_pair_m", {}).items():
+        a, b = _split_pair(key, radius)
+        gap = d - radius[a] - radius[b]
+        if gap < best:
+            best, pair = gap, [a, b]
+    m["min_separation_m"] = best if math.isfinite(best) else None
+    m["min_separation_pair"] = pair
+    clear: dict[str, float] = {n: math.inf for n in radius}
+    for key, c in truth.get("min_obstacle_clearance_by_pair_m", {}).items():
+        name = next(n for n in sorted(radius, key=len, reverse=True) if key.startswith(n + "-"))
+        clear[name] = min(clear[name], c + radius[name])   # the sim reports the surface gap
+    fin = [v for v in clear.values() if math.isfinite(v)]
+    m["min_obstacle_clearance_m"] = min(fin) if fin else None
+    lc = [clear[n] for n in clear if role[n] is Role.LEADER and math.isfinite(clear[n])]
+    fc = [clear[n] for n in clear if role[n] is Role.FOLLOWER and math.isfinite(clear[n])]
+    m["min_leader_obstacle_clearance_m"] = min(lc) if lc else None
+    m["min_follower_obstacle_clearance_m"] = min(fc) if fc else None
+    m["obstacle_clearance_by_vehicle_m"] = {k: (v if math.isfinite(v) else None) for k, v in clear.items()}
+    m["ground_truth_scope"] = "whole run (take-off to landing), every physics tick"
+    # setpoint stream
+    rates, per = [], {}
+    for name, evts in run_.events.items():
+        r = [e["sp_rate_hz"] for e in evts if e["ev"] == "status" and e.get("sp_window_full")
+             and e.get("phase") in ("hover_start", "formation")]
+        st = next((e for e in reversed(evts) if e["ev"] == "stream"), None)
+        per[name] = {"rate_min_hz": min(r) if r else None, "windows": len(r),
+                     "rate_hz": st.get("rate_hz") if st else None,
+                     "jitter_p50_ms": st.get("jitter_p50_ms") if st else None,
+                     "jitter_p99_ms": st.get("jitter_p99_ms") if st else None,
+                     "jitter_max_ms": st.get("jitter_max_ms") if st else None,
+                     "overruns": st.get("overruns") if st else None,
+                     "track_err_rms_m": st.get("track_err_rms_m") if st else None,
+                     "track_err_max_m": st.get("track_err_max_m") if st else None,
+                     "hover_thrust": st.get("hover_thrust") if st else None}
+        rates += r
+    m["setpoint_rate_min_hz"] = min(rates) if rates else None
+    m["setpoint_jitter_p99_ms_max"] = max((p["jitter_p99_ms"] for p in per.values()
+                                           if p["jitter_p99_ms"] is not None), default=None)
+    m["setpoint_by_vehicle"] = per
+    det = truth.get("vehicles_detail", [])
+    m["offboard_rejected"] = {d["name"]: d["stats"].get("cmd_176_temporarily_rejected", 0) for d in det}
+    m["final_modes"] = {d["name"]: {"mode": d["final_mode"], "armed": d["armed"]} for d in det}
+    m["companion_exit_codes"] = dict(run_.exit_codes)
+    m["sim_run"] = truth.get("run", {})
+    return m
+
+
+def _split_pair(key: str, radius: dict) -> tuple[str, str]:
+    for a in sorted(radius, key=len, reverse=True):
+        if key.startswith(a + "-") and key[len(a) + 1:] in radius:
+            return a, key[len(a) + 1:]
+    raise ValueError(f"cannot split the pair {key!r}")
