@@ -254,8 +254,6 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
     assert np.max(np.abs(lt.pos_ned_m[:, 1])) < 0.3
     # the followers did: someone left its slot by more than the clearance
     assert max(e.max() for e in formation_errors(rec).values()) > 0.6
-    if rec.outcome is not LoopOutcome.REACHED or not m["all_reached_goal"]:
-        # Known weakness of companion.follower (reported): a follower that meets an unseen box head-on
-        # on its slot path can end INFEASIBLE in front of it and hover there for good.
-        pytest.xfail(f"follower stalled at an unseen obstacle: final slot errors {m['final_slot_error_m']}")
+    # a follower meeting an unseen box head-on must go round it, not hover in front of it
+    assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"], m["final_slot_error_m"]
     assert check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m) == []
