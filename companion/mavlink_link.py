@@ -353,11 +353,16 @@ class MavlinkLink:
         Heartbeat silence that counts as link loss (MAVLINK.md B.2: 3-5 s).
     clock : callable
         Monotonic clock in seconds (injected for tests); also the source of ``time_boot_ms``.
+    tlog_path : path or None
+        Record every frame received from the vehicle and every frame sent to it as a standard telemetry
+        log (8-byte big-endian microsecond unix timestamp, then the raw frame; readable by pymavlink's
+        ``mavutil.mavlink_connection(path)`` and ``mavlogdump.py``).
     """
 
     def __init__(self, url: str, source_system: int, source_component: int = 191,
                  target_system: int | None = None, link_loss_s: float = 3.0,
-                 clock: Callable[[], float] = time.monotonic, personality: Personality | None = None):
+                 clock: Callable[[], float] = time.monotonic, personality: Personality | None = None,
+                 tlog_path=None):
         if not 1 <= source_system <= 255 or not 1 <= source_component <= 255:
             raise ValueError("source_system/source_component must be 1..255")
         if source_component == AUTOPILOT_COMPID:
@@ -389,6 +394,8 @@ class MavlinkLink:
         self.vehicle_clock = VehicleClock()
         self.healthy = threading.Event()
         self._stop = threading.Event()
+        self._tlog_lock = threading.Lock()
+        self._tlog = open(tlog_path, "ab") if tlog_path is not None else None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         if self._kind == "udpin":
             self.sock.bind((host, port))
@@ -410,6 +417,14 @@ class MavlinkLink:
         """Milliseconds since this link was created, from the one monotonic clock (wraps at 2^32)."""
         return int((self.clock() - self._t0) * 1000.0) & 0xFFFFFFFF
 
+    def _record(self, frame: bytes) -> None:
+        if self._tlog is None:
+            return
+        stamp = struct.pack(">Q", int(time.time() * 1e6))  # tlog convention: wall-clock unix microseconds
+        with self._tlog_lock:
+            if not self._tlog.closed:
+                self._tlog.write(stamp + bytes(frame))
+
     def write(self, buf: bytes) -> None:  # file-like sink for pymavlink's encoder
         peer = self._peer
         if peer is None:
@@ -418,6 +433,7 @@ class MavlinkLink:
         try:
             self.sock.sendto(buf, peer)
             self.stats["tx_datagrams"] += 1
+            self._record(buf)
         except OSError as exc:
             self.stats["tx_errors"] += 1
             log.debug("send failed: %s", exc)
@@ -437,6 +453,9 @@ class MavlinkLink:
             self.sock.close()
         except OSError:
             pass
+        with self._tlog_lock:
+            if self._tlog is not None and not self._tlog.closed:
+                self._tlog.close()
 
     def __enter__(self) -> "MavlinkLink":
         return self
@@ -498,6 +517,7 @@ class MavlinkLink:
             if self._kind == "udpin":
                 self._peer = addr  # answer the vehicle's address, as PX4 clients do
             self.stats["rx_messages"] += 1
+            self._record(msg.get_msgbuf())
             self._handle(msg, mtype, now)
 
     def _handle(self, msg, mtype: str, now: float) -> None:

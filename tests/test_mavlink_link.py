@@ -419,3 +419,28 @@ def test_mode_taken_by_someone_else_stops_commanding(simlink):
         gcs.close()
     data = stop_and_read_truth(procs, proc, truth)
     assert data["vehicles_detail"][0]["final_mode"] == "LOITER"
+
+
+@pytest.mark.network
+def test_tlog_records_both_directions_and_pymavlink_reads_it(procs, tmp_path):
+    from pymavlink import mavutil as _mu
+    proc, ports, truth = start_sim(procs, 1, speedup=1.0)
+    tlog = tmp_path / "uav1.tlog"
+    link = MavlinkLink(f"udpin:127.0.0.1:{ports[0]}", source_system=201, tlog_path=tlog)
+    try:
+        link.connect(10.0)
+        link.read_params(["MPC_THR_HOVER"])
+        time.sleep(0.5)
+    finally:
+        link.close()
+    log_reader = _mu.mavlink_connection(str(tlog))
+    types, sources = set(), set()
+    while True:
+        m = log_reader.recv_match()
+        if m is None:
+            break
+        types.add(m.get_type())
+        sources.add((m.get_srcSystem(), m.get_srcComponent()))
+    log_reader.close()
+    assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "PARAM_VALUE", "PARAM_REQUEST_READ"} <= types
+    assert (1, 1) in sources and (201, 191) in sources   # vehicle's frames and ours
