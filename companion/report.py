@@ -358,6 +358,7 @@ def plot_flight(rec: FlightRecord, path: Path, safety_radius_m: float | None = N
     axl.legend([h for h, _ in handles], [s for _, s in handles], loc="upper left", frameon=False)
     fig.suptitle(title or f"{sc.name} ({rec.loop} loop, {rec.outcome.value}, {rec.duration_s:.1f} s)")
     fig.tight_layout()
+    fig.subplots_adjust(wspace=0.35)   # room between the 3D view's z label and the xz view's y label
     fig.savefig(path)
     plt.close(fig)
 
