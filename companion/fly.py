@@ -2,11 +2,19 @@
 
 Usage::
 
-    ./scripts/fly [SCENARIO] [--loop fast|sitl] [--out DIR] [--time-limit S] [--leader-period S]
-                  [--follower-period S] [--noise M] [--seed N] [--quiet]
+    ./scripts/fly [SCENARIO] [--loop sitl|fast] [--out DIR] [--time-limit S] [--leader-period S]
+                  [--follower-period S] [--noise M] [--seed N] [--speedup K] [--quiet]
 
 ``SCENARIO`` is a name from ``config/scenarios`` (default ``leader_avoidance``) or a path to a TOML file.
 The default output directory is ``runs/<scenario>-<YYYYmmdd-HHMMSS>/`` in the repository.
+
+Loops: ``sitl`` (default, ``companion/sitl.py``): the simulator and one ``python -m companion`` process
+per vehicle over real UDP MAVLink and Zenoh; the run directory also holds ``truth.json`` (the sim's
+ground truth), ``fleet/`` (the generated configs), ``logs/`` (per-vehicle logs and JSONL) and
+``metrics.json`` gets the ground-truth collisions/separations/clearances and ``setpoint_rate_min_hz``.
+``--noise``/``--seed`` become the simulator's sensor noise there, ``--time-limit`` is not used (the
+scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/fastloop.py``): the closed loop without
+MAVLink, faster than real time.
 
 Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
 2 usage error or the requested loop is not available; 3 the scenario file is invalid.
@@ -28,9 +36,9 @@ from companion import scenario as scenario_mod
 ROOT = Path(__file__).resolve().parent.parent
 
 DEFAULT_SCENARIO = "leader_avoidance"
-#: The one place that picks the default loop. Switch to "sitl" when the SITL loop lands.
-DEFAULT_LOOP = "fast"
-LOOPS = ("fast", "sitl")
+#: The one place that picks the default loop.
+DEFAULT_LOOP = "sitl"
+LOOPS = ("sitl", "fast")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BAD_SCENARIO = 0, 1, 2, 3
 
@@ -52,6 +60,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, metavar="M",
                    help="fast loop: std of the tracking error injected at each re-plan, m (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="K",
+                   help="sitl loop: run the simulator K times faster than real time (default 1; 2 works on 2 cores)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return p
 
@@ -71,16 +81,14 @@ def main(argv: list[str] | None = None) -> int:
         err.print(f"[bold red]fly: bad scenario:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return EXIT_BAD_SCENARIO
 
-    if args.loop == "sitl":
-        err.print("[bold red]fly: --loop sitl is not available yet[/] (the SITL closed loop is another "
-                  "issue); use --loop fast", highlight=False)
-        return EXIT_USAGE
-
     for name in ("time_limit", "leader_period", "follower_period"):
         v = getattr(args, name)
         if v is not None and not v > 0:
             err.print(f"[bold red]fly: --{name.replace('_', '-')} must be > 0, got {v}[/]")
             return EXIT_USAGE
+    if not (args.speedup > 0 and args.speedup <= 10):
+        err.print(f"[bold red]fly: --speedup must be in (0, 10], got {args.speedup}[/]")
+        return EXIT_USAGE
     if args.noise < 0:
         err.print(f"[bold red]fly: --noise must be >= 0, got {args.noise}[/]")
         return EXIT_USAGE
@@ -101,11 +109,29 @@ def main(argv: list[str] | None = None) -> int:
                                          tracking_noise_m=args.noise, seed=args.seed,
                                          time_limit_s=args.time_limit)
     console.print(f"[bold]fly[/] {sc.name} ({args.loop} loop): {sc.description}", highlight=False)
-    rec = _fly_fast(sc, settings, console, quiet=args.quiet)
-
     fs = sc.follower_settings()
     safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
-    m = report.write_report(rec, out, safety_radius_m=safety)
+    if args.loop == "sitl":
+        from companion import sitl
+
+        extra = ("--noise", str(args.noise), "--seed", str(args.seed)) if args.noise > 0 else ()
+        st = sitl.SitlSettings(speedup=args.speedup, leader_period_s=args.leader_period,
+                               follower_period_s=args.follower_period, sim_args=extra)
+        try:
+            run = _fly_sitl(sc, out, st, console, quiet=args.quiet)
+        except sitl.SitlError as exc:
+            err.print(f"[bold red]fly: the SITL flight failed:[/] {escape(str(exc))}", highlight=False)
+            return EXIT_FAILED
+        except KeyboardInterrupt:   # sitl.run has stopped every process it started
+            err.print("[bold red]fly: interrupted[/]; every process was stopped", highlight=False)
+            return 130
+        rec = run.record
+        m = report.write_report(rec, out, safety_radius_m=safety)
+        m = sitl.sitl_metrics(run, m)
+        report.write_metrics(m, out / "metrics.json")
+    else:
+        rec = _fly_fast(sc, settings, console, quiet=args.quiet)
+        m = report.write_report(rec, out, safety_radius_m=safety)
     problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
     _summary(console, m, problems, out)
     ok = rec.outcome is fastloop.LoopOutcome.REACHED and not problems
@@ -147,6 +173,31 @@ def _fly_fast(sc, settings, console, quiet: bool):
     return rec
 
 
+def _fly_sitl(sc, out: Path, st, console, quiet: bool):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from companion import sitl
+
+    if quiet:
+        return sitl.run(sc, out, st)
+    with Progress(TextColumn("[bold blue]{task.description}"), BarColumn(),
+                  TextColumn("t = {task.completed:5.1f} / {task.total:.0f} s"),
+                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                  transient=False) as bar:
+        task = bar.add_task("starting", total=sc.goal.time_limit_s, info="")
+
+        def on_progress(p: "sitl.SitlProgress"):
+            phases = " ".join(f"{k}:{v}" for k, v in p.phases.items())
+            d = "-" if p.leader_goal_distance_m is None else f"{p.leader_goal_distance_m:4.1f} m"
+            bar.update(task, completed=max(0.0, p.flight_t_s or 0.0),
+                       description="flying" if p.flight_t_s is not None else "setting up",
+                       info=f"goal {d}, {p.n_solves} solves ({p.n_failed} not used) | {phases}")
+
+        run = sitl.run(sc, out, st, progress=on_progress)
+        bar.update(task, description=run.record.outcome.value)
+    return run
+
+
 def _fmt(v, unit="", digits=2):
     if v is None:
         return "-"
@@ -176,6 +227,10 @@ def _summary(console, m: dict, problems: list[str], out: Path) -> None:
         ("solve p50 / p99", f"{_fmt(m['solve_ms_p50'], '', 1)} / {_fmt(m['solve_ms_p99'], ' ms', 1)}"),
         ("solves (status counts)", ", ".join(f"{k} {v}" for k, v in m["solve_status_counts"].items())),
     ]
+    if m.get("setpoint_rate_min_hz") is not None:
+        rows.append(("setpoint rate min (1 s windows)", _fmt(m["setpoint_rate_min_hz"], " Hz", 1)))
+        rows.append(("setpoint jitter p99 (worst vehicle)", _fmt(m["setpoint_jitter_p99_ms_max"], " ms", 1)))
+        rows.append(("companion exit codes", ", ".join(f"{k} {v}" for k, v in m["companion_exit_codes"].items())))
     if m["stopped"]:
         rows.append(("stopped (fault)", ", ".join(f"{k} at {v:.1f} s" for k, v in m["stopped"].items())))
     for r in rows:
