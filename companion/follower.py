@@ -427,6 +427,8 @@ class _Problem:
     build_time_s: float
     f_fun: object = None
     sample_pos_fun: object = None
+    g_kind: np.ndarray = None   # per constraint: "gap", "x0", "lift", "dv", "pen", "fd"
+    lift_x: np.ndarray = None   # decision indices of the lifted sample positions (order of the "lift" rows)
 
 
 _CACHE: dict = {}
@@ -485,11 +487,12 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
             w.append(U[k]); u_index.append(slice(pos_w, pos_w + nu)); pos_w += nu
     W = ca.vertcat(*w)
 
-    g, lbg, ubg, eq = [], [], [], []
+    g, lbg, ubg, eq, kind = [], [], [], [], []
 
-    def add(expr, lo, hi, is_eq=False):
+    def add(expr, lo, hi, is_eq=False, what="dv"):
         n = expr.numel()
         g.append(expr); lbg.extend([lo] * n); ubg.extend([hi] * n); eq.extend([is_eq] * n)
+        kind.extend([what] * n)
 
     n_samples = N * S  # samples with deviation terms (stage-0 start excluded, horizon end included)
     J = 0
@@ -523,13 +526,13 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
 
         # -- gap-closing constraint first (fatrop structure): x_{k+1} - F(x_k, u_k) = 0
         F = ca.vertcat(p_end, psi + om * dt, vt, vn, m_o, m_fd)
-        add(X[k + 1] - F, 0.0, 0.0, True)
+        add(X[k + 1] - F, 0.0, 0.0, True, "gap")
         # -- path constraints of stage k
         if k == 0:
-            add(xk[:6] - P_x0, 0.0, 0.0, True)
+            add(xk[:6] - P_x0, 0.0, 0.0, True, "x0")
         # lifted sample positions: the obstacle terms then only differentiate w.r.t. 3 variables
         for j in range(1, S):
-            add(uk[_NC + 3 * (j - 1):_NC + 3 * j] - hermite(j * dt / S), 0.0, 0.0, True)
+            add(uk[_NC + 3 * (j - 1):_NC + 3 * j] - hermite(j * dt / S), 0.0, 0.0, True, "lift")
         lim_t, lim_n = 0.98 * a_t * dt, 0.98 * a_n * dt
         add(dvt, -lim_t, lim_t)
         add(dvn, -lim_n, lim_n)
@@ -543,10 +546,10 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
             for o in range(M):
                 c = P_obj_c[k][3 * j:3 * j + 3, o]
                 r = clearance(p, c, P_obj_h[k][:, o], P_obj_r[k][0, o])
-                add(pen(r) - m_o, -ca.inf, 0.0)
+                add(pen(r) - m_o, -ca.inf, 0.0, what="pen")
             dv = p - P_tgt[k][:, j]
             dist = ca.sqrt(ca.sumsqr(dv) + eps * eps) - eps
-            add(dist - m_fd, -ca.inf, 0.0)
+            add(dist - m_fd, -ca.inf, 0.0, what="fd")
             dxy = ca.sqrt(dv[0] ** 2 + dv[1] ** 2 + eps * eps) - eps
             J += (s.w_fd_mean * dist + s.w_fd_xy * dxy + s.w_fd_z * sabs(dv[2])) / n_samples
         J += s.w_omega * sabs(om)
@@ -559,10 +562,10 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     sample_pos.append(pN)
     for o in range(M):
         r = clearance(pN, P_obj_c[N][:, o], P_obj_h[N][:, o], P_obj_r[N][0, o])
-        add(pen(r) - xN[6], -ca.inf, 0.0)
+        add(pen(r) - xN[6], -ca.inf, 0.0, what="pen")
     dv = pN - P_tgt[N]
     dist = ca.sqrt(ca.sumsqr(dv) + eps * eps) - eps
-    add(dist - xN[7], -ca.inf, 0.0)
+    add(dist - xN[7], -ca.inf, 0.0, what="fd")
     dxy = ca.sqrt(dv[0] ** 2 + dv[1] ** 2 + eps * eps) - eps
     J += (s.w_fd_mean * dist + s.w_fd_xy * dxy + s.w_fd_z * sabs(dv[2])) / n_samples
 
@@ -582,8 +585,9 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     spf = ca.Function("sample_pos", [W], [ca.horzcat(*sample_pos).T])
     build = time.perf_counter() - t_build
     log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s", N, W.numel(), G.numel(), build)
+    lift_x = np.array([ui.start + _NC + i for ui in u_index for i in range(3 * (S - 1))], int)
     return _Problem(solver, f_fun, g_fun, W.numel(), G.numel(), P.numel(), np.array(lbg), np.array(ubg),
-                    x_index, u_index, layout, build, f_fun, spf)
+                    x_index, u_index, layout, build, f_fun, spf, np.array(kind), lift_x)
 
 
 def get_problem(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
@@ -747,7 +751,29 @@ class FollowerMPC:
                     w0[ui.start + _NC:ui.stop] = g_pos_all[k * S + 1:k * S + S].ravel()
         else:
             w0 = np.clip(w_guess, lbx, ubx)
+        w0 = self._consistent_guess(w0, p, lbx, ubx)
         return _Instance(p, w0, lbx, ubx, pr.lbg, pr.ubg, np.asarray(slots))
+
+    def _consistent_guess(self, w0, p, lbx, ubx) -> np.ndarray:
+        """Make the warm start satisfy the constraints it can satisfy by construction.
+
+        The lifted samples are set to the NLP's own interpolation of the guessed states (an exact
+        update: the interpolation does not depend on them), and the epigraph variables to the largest
+        penalty / slot deviation the NLP itself sees at the guess (its object radii include the sample-
+        gap margins, which an estimate from exact distances misses). Without this the interior point
+        starts up to several penalty units infeasible and spends 10-40 iterations on short steps.
+        """
+        pr = self.problem
+        kind = pr.g_kind
+        w = np.array(w0, float)
+        g = np.asarray(pr.nlp_g(w, p)).ravel()
+        w[pr.lift_x] -= g[kind == "lift"]
+        g = np.asarray(pr.nlp_g(w, p)).ravel()
+        mo = np.array([xi.start + 6 for xi in pr.x_index])
+        for col, what in ((mo, "pen"), (mo + 1, "fd")):
+            need = float(np.max(g[kind == what] + w[col[0]], initial=0.0))  # constraint rows: value - m
+            w[col] = np.clip(need, lbx[col], ubx[col])
+        return w
 
     def _break_symmetry(self, t_s, state, guess, g_traj, objs, flat_t, v0t, v0n, leader_plan):
         """Bend a guess that runs into an object so the solver does not sit on the symmetric saddle.
