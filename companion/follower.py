@@ -636,6 +636,8 @@ class FollowerMPC:
         self.solver_name = solver_name
         self.problem = get_problem(settings, solver_name)
         self.last_instances: list = []  # NLP instances of the last solve (for baselines/diagnostics)
+        self._seed_memo = None
+        self._slot_memo = None
 
     # -- times ---------------------------------------------------------------------------------
     def _sample_times(self, t_s: float) -> np.ndarray:
@@ -645,10 +647,25 @@ class FollowerMPC:
         j = np.arange(s.samples_per_element)[None, :]
         return t_s + k * s.dt_s + j * s.sample_gap_s
 
+    # -- per-solve memos (several steps of one solve need the same leader-derived data) ----------
+    def _seed(self, leader_plan, t_s) -> list[Element]:
+        key = (leader_plan, float(t_s))
+        if self._seed_memo is None or self._seed_memo[0][0] is not leader_plan or self._seed_memo[0][1] != key[1]:
+            s = self.settings
+            self._seed_memo = (key, seed_elements(leader_plan, self.slot, t_s, s.n_elements, s.dt_s))
+        return list(self._seed_memo[1])
+
+    def _slot_positions(self, leader_plan, ts) -> np.ndarray:
+        ts = np.asarray(ts, float)
+        m = self._slot_memo
+        if m is None or m[0] is not leader_plan or m[1].shape != ts.shape or not np.array_equal(m[1], ts):
+            self._slot_memo = m = (leader_plan, ts.copy(), slot_positions(leader_plan, self.slot, ts))
+        return m[2].copy()
+
     # -- warm start ------------------------------------------------------------------------------
     def _initial_elements(self, t_s, leader_plan, previous) -> list[Element]:
         s = self.settings
-        seed = seed_elements(leader_plan, self.slot, t_s, s.n_elements, s.dt_s)
+        seed = self._seed(leader_plan, t_s)
         if previous is None or not previous.status.usable or previous.status is SolveStatus.FALLBACK:
             return seed
         shift = int(round((t_s - previous.trajectory.t0_s) / s.dt_s))
@@ -691,8 +708,8 @@ class FollowerMPC:
             p[o:o + n] = np.asarray(val, float).ravel(order="F")
 
         put("x0", x0)
-        tgt = slot_positions(leader_plan, self.slot, flat_t) if tgt is None else np.asarray(tgt, float)
-        seed = seed_elements(leader_plan, self.slot, t_s, N, s.dt_s)
+        tgt = self._slot_positions(leader_plan, flat_t) if tgt is None else np.asarray(tgt, float)
+        seed = self._seed(leader_plan, t_s)
         n_obj = objs.centres.shape[0]
         for k in range(N + 1):
             cols = range(k * S, k * S + S) if k < N else range(N * S, N * S + 1)
@@ -787,7 +804,7 @@ class FollowerMPC:
         if objs.centres.shape[0] == 0:
             return guess, g_traj
         # detect on the leader-derived seed flown from here (the previous plan may already be braking)
-        seed = [self._clip(e) for e in seed_elements(leader_plan, self.slot, t_s, s.n_elements, s.dt_s)]
+        seed = [self._clip(e) for e in self._seed(leader_plan, t_s)]
         s_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
         pos = s_traj.sample_many(flat_t)[0]
         clr = objs.clearance(pos)
@@ -977,13 +994,19 @@ class FollowerMPC:
         t_s = float(t_s)
         nbrs, stp = tuple(neighbours), tuple(stopped)
 
-        def objs_fn(ts):
-            return _objects_at(np.asarray(ts), self.obstacles, nbrs, stp, s)
+        memo: dict = {}
+
+        def objs_fn(ts):  # memoised: the same sample times are asked for by several steps below
+            ts = np.asarray(ts, float)
+            key = ts.tobytes()
+            if key not in memo:
+                memo[key] = _objects_at(ts, self.obstacles, nbrs, stp, s)
+            return memo[key]
 
         try:
             flat_t = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
             detour = self._detour_elements(t_s, state, leader_plan, objs_fn(flat_t), flat_t,
-                                           slot_positions(leader_plan, self.slot, flat_t), previous)
+                                           self._slot_positions(leader_plan, flat_t), previous)
             w = None
             iters = 0
             if detour is not None:
@@ -1049,8 +1072,9 @@ class FollowerMPC:
         except ValueError:
             return None
         ts = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
-        new = self._nearest(objs, tr.sample_many(ts)[0])
-        clr = objs.clearance(tr.sample_many(ts)[0])
+        pos = tr.sample_many(ts)[0]
+        new = self._nearest(objs, pos)
+        clr = objs.clearance(pos)
         S = s.samples_per_element
         for k in range(s.n_elements + 1):
             cols = slice(k * S, min(k * S + S + 1, clr.shape[1]))

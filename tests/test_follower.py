@@ -207,3 +207,58 @@ def test_impossible_clearance_is_never_returned_as_ok():
     assert np.all(np.isfinite(pos))
     clr = np.min([w.distance(pos) for w in walls], axis=0) - S3.radius_m
     assert clr.min() >= min(S3.r_a_m, 0.05) - 2e-3
+
+
+# ----------------------------------------------------------------------------------------------
+# detour "virtual slot" round a static object blocking the way (issue 3: the head-on stall)
+# ----------------------------------------------------------------------------------------------
+def _fly_past(box, slot, steps, settings=S5, t=3.0):
+    """Fly the follower behind a straight leader at 0.8 m/s north (alt 2 m) towards ``box``."""
+    leader = straight_leader(v=0.8)
+    mpc = FollowerMPC(settings, slot, [box])
+    st = slot_target(leader, slot, t)
+    state = TrajState(t, st.pos_ned_m, st.vel_ned_mps, np.zeros(3), 0.0, 0.0)
+    results, _, _ = _fly(mpc, leader, state, t, steps)
+    ts = np.concatenate([np.linspace(r.t_s, r.t_s + 0.5, 20) for r in results])
+    return results, ts, _flown(results)
+
+
+def _assert_passes_with_clearance(box, results, ts, flown, settings, by_s):
+    clearance = box.distance(flown) - settings.radius_m  # r_a is surface to surface
+    assert clearance.min() >= settings.r_a_m - 1e-3
+    assert min(r.min_clearance_m for r in results) >= settings.r_a_m - 1e-3
+    beyond = box.hi_ned_m[0] + settings.radius_m + settings.r_a_m
+    past = np.nonzero(flown[:, 0] > beyond)[0]
+    assert past.size, f"never got past the box (max x {flown[:, 0].max():.2f} m, box ends at {beyond:.2f} m)"
+    assert ts[past[0]] <= by_s, f"passed the box only at t = {ts[past[0]]:.1f} s"
+    # never stalled in front of it: at least 0.4 m flown in every 2 s until past (the slot moves 1.6 m)
+    seg = np.linalg.norm(np.diff(flown, axis=0), axis=1)
+    travelled = np.concatenate([[0.0], np.cumsum(seg)])
+    for i in range(0, past[0], 10):
+        j = np.searchsorted(ts, ts[i] + 2.0)
+        if j < len(ts):
+            assert travelled[j] - travelled[i] >= 0.4, f"stalled near t = {ts[i]:.1f} s"
+
+
+def test_detour_passes_a_box_met_head_on_at_slot_height():
+    # a 1.6 m wide, 1.2 m high box square across the straight slot path, centred at the slot height:
+    # the clearance has no sideways gradient there, the detour virtual slot must lead round it
+    slot = Slot(2.0, 0.0, 0.0)
+    box = Box((5.0, -0.8, -2.6), (5.6, 0.8, -1.4), "face")
+    results, ts, flown = _fly_past(box, slot, 26)
+    assert any("(detour)" in r.message for r in results)
+    # the slot itself is past the box at t = 9.5 s; allow the way round
+    _assert_passes_with_clearance(box, results, ts, flown, S5, by_s=14.0)
+
+
+def test_detour_goes_over_or_under_a_thin_plate_at_the_followers_height():
+    # 6 m wide, 10 cm thick, edge-on at exactly the follower's height: over or under is the short way
+    slot = Slot(2.0, 0.0, 0.0)
+    box = Box((5.0, -3.0, -2.05), (6.5, 3.0, -1.95), "plate")
+    results, ts, flown = _fly_past(box, slot, 26)
+    _assert_passes_with_clearance(box, results, ts, flown, S5, by_s=14.0)
+    over_plate = (flown[:, 0] > box.lo_ned_m[0]) & (flown[:, 0] < box.hi_ned_m[0])
+    assert over_plate.any()
+    dz = np.abs(flown[over_plate, 2] - (-2.0))
+    assert dz.min() >= 0.05 + S5.radius_m + S5.r_a_m - 1e-3  # vertically clear of it all along
+    assert np.all(np.abs(flown[over_plate, 1]) < 3.0)  # not round its sides
