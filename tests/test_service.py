@@ -170,3 +170,42 @@ def test_link_loss_stops_commanding_and_the_autopilot_failsafe_takes_over(procs,
     assert veh["final_mode"] in ("RTL", "LAND", "LOITER") and veh["final_mode"] != "OFFBOARD", veh
     assert veh["stats"].get("cmd_176_temporarily_rejected", 0) == 0
     assert data["collisions"] == 0
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp_path):
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as mav
+
+    sc = scenario.load(DATA / "sitl_solo.toml")
+    cfgs, port_base = _fleet(tmp_path, "sitl_solo")
+    truth = tmp_path / "truth.json"
+    sim_port = free_udp_ports(1)[0]
+    sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), "--truth", str(truth),
+                       "--home-delay", "0.5", "--local-port-base", str(sim_port)], "sim")
+    logs = tmp_path / "logs" / "leader"
+    comp = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader")
+    jl = logs / "leader.jsonl"
+    assert _wait(lambda: any(e["ev"] == "phase" and e["phase"] == "formation" for e in _events(jl)), 60.0), \
+        comp.log_path.read_text()[-3000:]
+    time.sleep(1.5)
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{sim_port}", source_system=250, source_component=190)
+    try:
+        gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)   # AUTO.LOITER
+        assert _wait(lambda: any(e["ev"] == "decision" and e["failsafe"] == "autopilot" for e in _events(jl)), 3.0)
+    finally:
+        gcs.close()
+    dec = next(e for e in _events(jl) if e["ev"] == "decision" and e["failsafe"] == "autopilot")
+    assert dec["action"] == "stop_commanding"
+    time.sleep(2.0)      # it keeps quiet (no new OFFBOARD request) while the pilot holds
+    assert comp.poll() is None   # still publishing its state (an obstacle to the others)
+    assert procs.stop(comp, signal.SIGTERM) == 1
+    ev = _events(jl)
+    assert next(e for e in ev if e["ev"] == "end")["outcome"] == "control_taken"
+    assert next(e for e in ev if e["ev"] == "stream")["stop_reason"] == "control_taken"
+    assert procs.stop(sim) == 0
+    veh = json.loads(truth.read_text())["vehicles_detail"][0]
+    assert veh["final_mode"] == "LOITER" and veh["armed"], veh
+    # one OFFBOARD from the companion, one LOITER from the "pilot": nothing else was asked
+    assert veh["stats"].get("cmd_176_accepted") == 2, veh["stats"]
