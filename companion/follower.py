@@ -60,6 +60,7 @@ _FAR_M = 1.0e3   # unused object slots are parked this far away (penalty and con
 _NX = 8          # n, e, d, psi, v_tau_in, v_nu_in, m_o, m_fd
 _NC = 3          # controls proper: v_tau, v_nu, omega (then the lifted sample positions)
 _DETOUR_MIN_ALT_M = 0.5  # detour guesses never pass under an object lower than this (m above ground)
+_LIFT_SAMPLES = True  # interior samples as lifted variables (see the module docstring for the measurements)
 _REFILL_ROOM_M = 0.2  # re-solve with refilled object slots when an unconsidered object is this near the clearance
 
 
@@ -477,7 +478,8 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
         off += part.numel()
 
     X = [ca.SX.sym(f"x{k}", _NX) for k in range(N + 1)]
-    nu = _NC + 3 * (S - 1)  # controls + lifted interior sample positions
+    lift = _LIFT_SAMPLES
+    nu = _NC + (3 * (S - 1) if lift else 0)  # controls (+ lifted interior sample positions)
     U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
     w, x_index, u_index = [], [], []
     pos_w = 0
@@ -531,7 +533,7 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
         if k == 0:
             add(xk[:6] - P_x0, 0.0, 0.0, True, "x0")
         # lifted sample positions: the obstacle terms then only differentiate w.r.t. 3 variables
-        for j in range(1, S):
+        for j in range(1, S if lift else 1):
             add(uk[_NC + 3 * (j - 1):_NC + 3 * j] - hermite(j * dt / S), 0.0, 0.0, True, "lift")
         lim_t, lim_n = 0.98 * a_t * dt, 0.98 * a_n * dt
         add(dvt, -lim_t, lim_t)
@@ -541,7 +543,7 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
             if k == 0 and j == 0:
                 continue  # the current position is fixed: nothing to decide there
             tau = j * dt / S
-            p = xk[:3] if j == 0 else uk[_NC + 3 * (j - 1):_NC + 3 * j]
+            p = xk[:3] if j == 0 else (uk[_NC + 3 * (j - 1):_NC + 3 * j] if lift else hermite(tau))
             sample_pos.append(p)
             for o in range(M):
                 c = P_obj_c[k][3 * j:3 * j + 3, o]
@@ -585,14 +587,14 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     spf = ca.Function("sample_pos", [W], [ca.horzcat(*sample_pos).T])
     build = time.perf_counter() - t_build
     log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s", N, W.numel(), G.numel(), build)
-    lift_x = np.array([ui.start + _NC + i for ui in u_index for i in range(3 * (S - 1))], int)
+    lift_x = np.array([ui.start + _NC + i for ui in u_index for i in range(nu - _NC)], int)
     return _Problem(solver, f_fun, g_fun, W.numel(), G.numel(), P.numel(), np.array(lbg), np.array(ubg),
                     x_index, u_index, layout, build, f_fun, spf, np.array(kind), lift_x)
 
 
 def get_problem(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     """The built NLP for these settings (cached: built once per process and settings)."""
-    key = (s, solver_name)
+    key = (s, solver_name, _LIFT_SAMPLES)
     if key not in _CACHE:
         _CACHE[key] = _build(s, solver_name)
     return _CACHE[key]
@@ -638,6 +640,7 @@ class FollowerMPC:
         self.last_instances: list = []  # NLP instances of the last solve (for baselines/diagnostics)
         self._seed_memo = None
         self._slot_memo = None
+        self._traj_memo: dict = {}
 
     # -- times ---------------------------------------------------------------------------------
     def _sample_times(self, t_s: float) -> np.ndarray:
@@ -732,7 +735,7 @@ class FollowerMPC:
         # -- bounds
         lbx = np.full(pr.n_x, -np.inf)
         ubx = np.full(pr.n_x, np.inf)
-        r_now = float(np.min(objs.clearance(np.asarray(state.pos_ned_m)[None, :]), initial=np.inf))
+        r_now = self._r_now(objs, state)
         r_need = s.r_a_m + s.static_margin_m
         r_bound = r_need if r_now >= r_need + s.moving_margin_m else max(min(r_need, r_now - s.moving_margin_m),
                                                                           -1.0)
@@ -765,7 +768,8 @@ class FollowerMPC:
                 if k < N:
                     ui = pr.u_index[k]
                     w0[ui.start:ui.start + _NC] = [guess[k].v_tau_mps, guess[k].v_nu_mps, guess[k].omega_radps]
-                    w0[ui.start + _NC:ui.stop] = g_pos_all[k * S + 1:k * S + S].ravel()
+                    if ui.stop > ui.start + _NC:
+                        w0[ui.start + _NC:ui.stop] = g_pos_all[k * S + 1:k * S + S].ravel()
         else:
             w0 = np.clip(w_guess, lbx, ubx)
         w0 = self._consistent_guess(w0, p, lbx, ubx)
@@ -993,6 +997,7 @@ class FollowerMPC:
         s = self.settings
         t_s = float(t_s)
         nbrs, stp = tuple(neighbours), tuple(stopped)
+        self._traj_memo = {}
 
         memo: dict = {}
 
@@ -1046,18 +1051,35 @@ class FollowerMPC:
         s = self.settings
         if not math.isfinite(f):
             return False
-        r_now = float(np.min(objs_fn(np.array([t_s])).clearance(np.asarray(state.pos_ned_m)[None, :]),
-                             initial=np.inf))
+        r_now = self._r_now(objs_fn(self._flat_times(t_s)), state)
         try:
             return self.check(self._trajectory(t_s, state, els), objs_fn, t_s, min(s.r_a_m, r_now))[0]
         except ValueError:
             return False
 
     def _trajectory(self, t_s, state, els) -> Trajectory:
+        """The plan of ``els`` from ``state`` (memoised within one solve; raises ValueError)."""
         s = self.settings
-        return Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
-                          float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
-                          float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
+        key = (float(t_s), tuple(np.asarray(state.pos_ned_m, float)), float(state.yaw_rad),
+               float(state.v_tau_mps), float(state.v_nu_mps), tuple(els))
+        tr = self._traj_memo.get(key)
+        if tr is None:
+            tr = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
+                            float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
+                            float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
+            self._traj_memo[key] = tr
+        return tr
+
+    def _flat_times(self, t_s) -> np.ndarray:
+        """The NLP's sample times flattened: ``[N * S + 1]`` (the first is ``t_s``)."""
+        s = self.settings
+        return np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
+
+    @staticmethod
+    def _r_now(objs: _Objects, state) -> float:
+        """Current clearance (m) from objects evaluated at sample times whose first one is now."""
+        now = _Objects(objs.centres[:, :1], objs.half, objs.radius, objs.moving)
+        return float(np.min(now.clearance(np.asarray(state.pos_ned_m, float)[None, :]), initial=np.inf))
 
     def _refill(self, objs_fn, t_s, state, els, slots):
         s = self.settings
@@ -1066,9 +1088,7 @@ class FollowerMPC:
         if objs.centres.shape[0] <= s.n_object_slots:
             return None
         try:
-            tr = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
-                            float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
-                            float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
+            tr = self._trajectory(t_s, state, els)
         except ValueError:
             return None
         ts = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
@@ -1086,6 +1106,15 @@ class FollowerMPC:
     # -- independent check and fallback ----------------------------------------------------------
     def check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
         """Independent feasibility check of a plan with ``companion.elements`` and exact distances."""
+        key = ("check", id(traj), id(objs_fn), float(t_s), float(r_required))
+        hit = self._traj_memo.get(key)
+        if hit is not None and hit[0] is traj and hit[1] is objs_fn:  # the same plan checked twice in a solve
+            return hit[2]
+        out = self._check(traj, objs_fn, t_s, r_required)
+        self._traj_memo[key] = (traj, objs_fn, out)
+        return out
+
+    def _check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
         s = self.settings
         n = max(1, len(traj.elements)) * s.check_samples_per_element + 1
         ts = np.linspace(t_s, max(traj.t_end_s, t_s + 1e-6), n)
@@ -1106,15 +1135,12 @@ class FollowerMPC:
 
     def _finish(self, t_start, t_s, state, els, f, ok, iters, msg, objs_fn, previous) -> FollowerResult:
         s = self.settings
-        r_now = float(np.min(objs_fn(np.array([t_s])).clearance(np.asarray(state.pos_ned_m)[None, :]),
-                             initial=np.inf))
+        r_now = self._r_now(objs_fn(self._flat_times(t_s)), state)
         r_required = min(s.r_a_m, r_now)
         if els is not None and all(math.isfinite(v) for e in els for v in (e.v_tau_mps, e.v_nu_mps,
                                                                              e.omega_radps)):
             try:
-                traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, els,
-                                  float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps)),
-                                  float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)), s.limits)
+                traj = self._trajectory(t_s, state, els)
                 good, rmin, why = self.check(traj, objs_fn, t_s, r_required)
             except ValueError as exc:
                 good, rmin, why = False, math.nan, str(exc)
