@@ -203,7 +203,8 @@ def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp
     assert procs.stop(comp, signal.SIGTERM) == 1
     ev = _events(jl)
     assert next(e for e in ev if e["ev"] == "end")["outcome"] == "control_taken"
-    assert next(e for e in ev if e["ev"] == "stream")["stop_reason"] == "control_taken"
+    # the streamer halts itself on the mode change, or the service stops it first (same tick): either way
+    assert next(e for e in ev if e["ev"] == "stream")["stop_reason"] in ("control_taken", "stopped")
     assert procs.stop(sim) == 0
     veh = json.loads(truth.read_text())["vehicles_detail"][0]
     assert veh["final_mode"] == "LOITER" and veh["armed"], veh
