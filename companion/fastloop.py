@@ -332,7 +332,7 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     # The followers need the leader's trajectory over the last p metres it flew (slot_target), not only
     # its plan from now on: ``history`` holds the executed elements since t = 0, spliced exactly (the new
     # plan starts from the state and speeds the old one had at the splice time).
-    history = _History(leader.plan)
+    history = History(leader.plan)
 
     setup_s = time.perf_counter() - wall0
     wall1 = time.perf_counter()
@@ -451,7 +451,7 @@ def _without_wall_budget(settings, name: str, budget_s: float = 1.0e3):
     return settings
 
 
-class _History:
+class History:
     """The leader's executed elements since its first plan, plus its current plan, as one Trajectory."""
 
     def __init__(self, first: Trajectory):

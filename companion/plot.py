@@ -297,7 +297,8 @@ def plot_run(run_dir: Path, out_dir: Path | None = None, vehicles: Sequence[str]
         raise PlotError(f"{run_dir}: no such run folder")
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "plots"
     out_dir.mkdir(parents=True, exist_ok=True)
-    tlogs = {p.stem: p for p in sorted(run_dir.glob("*.tlog"))}
+    # tlogs at the top of the run folder or anywhere below it (./scripts/fly puts them in logs/<vehicle>/)
+    tlogs = {p.stem: p for p in sorted(run_dir.rglob("*.tlog"))}
     names = list(vehicles) if vehicles else list(tlogs)
     missing = [n for n in names if n not in tlogs]
     if missing:

@@ -30,7 +30,7 @@ The leader's flown history (design choice)
 -------------------------------------------
 The followers' slot targets (eq. 6.1) need the leader's path over its last ``p`` metres. The leader
 publishes, on its ``plan`` key, the *composite* trajectory: the elements it has executed since the
-formation start spliced exactly with its current plan (``fastloop``'s ``_History``). Its ``t0_s`` is the
+formation start spliced exactly with its current plan (``fastloop.History``). Its ``t0_s`` is the
 formation start; sampling it at future times gives the current plan, so neighbours use it unchanged. It
 grows by one or two elements per re-plan (~250 elements for a minute, far below ``PLAN_MAX_ELEMENTS``).
 If the leader's tracking error ever exceeds ``reset_m``, its next plan starts from the measured state and
@@ -50,7 +50,8 @@ plan's tail, then hover, then land. Geofence: HOLD, then LAND. A ``stop`` fault:
 stops planning and publishing plans, switches to HOLD, publishes its state (phase STOPPED) until it has
 come to rest and then nothing at all; it lands with the fleet.
 
-Logs: ``<log_dir>/<name>.log`` (the logging output) and ``<log_dir>/<name>.jsonl``: one JSON object per
+Logs: ``<log_dir>/<name>.log`` (the logging output), ``<log_dir>/<name>.tlog`` (every MAVLink frame both ways,
+standard tlog) and ``<log_dir>/<name>.jsonl``: one JSON object per
 line with ``ev`` (start, clock, phase, leader_initial, formation_start, plan, solve, decision, status,
 stream_started, offboard_requested, offboard, fault, stream, end) and ``t_mono`` (local monotonic s);
 vehicle times are ``t_v`` (unix s); plans carry ``traj`` = base64 of ``Trajectory.to_bytes()``.
@@ -287,7 +288,8 @@ class CompanionService:
         self.goal = np.asarray(scenario.goal.pos_ned_m, float)
         self._link_factory = link_factory or (lambda: MavlinkLink(
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
-            cfg.timeouts.link_loss_s, clock=clock))
+            cfg.timeouts.link_loss_s, clock=clock,
+            tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog"))
         self._bus_factory = bus_factory or (lambda: ZenohBus(cfg.fleet, cfg.name, cfg.zenoh, clock=clock))
         self.events = EventLog(Path(options.log_dir) / f"{cfg.name}.jsonl", clock)
         self.link: MavlinkLink | None = None
@@ -660,7 +662,7 @@ class CompanionService:
 
     # leader
     def _leader_tick(self, vt: float, t_plan: float) -> None:
-        from companion.fastloop import _History
+        from companion.fastloop import History
 
         cur = self._plans[1]
         if t_plan < cur.t0_s:
@@ -685,7 +687,7 @@ class CompanionService:
                     self._last_good = self.clock()
                     self._new_plan(vt, t_plan, res.trajectory, "replan")
                     if reset:
-                        self._history = _History(res.trajectory)
+                        self._history = History(res.trajectory)
                         self.events.write("history_restart", t_v=vt)
                     else:
                         self._history.adopt(t_plan, res.trajectory)
@@ -794,7 +796,7 @@ class CompanionService:
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
         t_wait0 = self.clock()
         if self.is_leader:
-            from companion.fastloop import _History
+            from companion.fastloop import History
 
             def ready():
                 for n in self.followers:
@@ -813,7 +815,7 @@ class CompanionService:
             res = self.leader_initial
             plan = restamp(res.trajectory, t0)
             self.t_formation0 = t0
-            self._history = _History(plan)
+            self._history = History(plan)
             self._last_good = self.clock()
             self.events.write("leader_initial", t0_v=t0, traj=traj_b64(plan),
                               initial=traj_b64(restamp(res.initial_trajectory, t0))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from companion.elements import Element, Trajectory
-from companion.fastloop import (FastLoopSettings, LoopOutcome, _elements_until, _History, run)
+from companion.fastloop import (FastLoopSettings, LoopOutcome, _elements_until, History, run)
 from companion.scenario import loads
 
 
@@ -24,7 +24,7 @@ def test_history_composite_reproduces_every_plan_in_force():
                    0.0, 0.0)
     b = _replan_from(a, 1.3, [Element(1.5, 0.2, 0.0, 1.0), Element(1.2, 0.0, -0.2, 5.0)])
     c = _replan_from(b, 4.1, [Element(0.8, -0.1, 0.1, 3.0)])
-    h = _History(a)
+    h = History(a)
     h.adopt(1.3, b)
     h.adopt(4.1, c)
     comp = h.composite()
