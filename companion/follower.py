@@ -165,17 +165,19 @@ def seed_elements(leader: Trajectory, slot: Slot, t_s: float, n: int, dt_s: floa
     omega > 0 turning right: the right-hand follower is on the inside of a right turn). While the
     leader has not yet flown ``p`` metres the seed is a straight line at the leader's current speed.
     """
-    out = []
-    for k in range(n):
-        tm = t_s + (k + 0.5) * dt_s
-        s_p = float(leader.arc_length_at(tm)) - slot.p_m
-        if s_p < 0.0 or not leader.elements:
-            v = leader.sample(tm)
-            out.append(Element(float(np.linalg.norm(v.vel_ned_mps[:2])), v.v_nu_mps, 0.0, dt_s))
-            continue
-        t_p = leader.time_at_arc_length(s_p)
+    tm = t_s + (np.arange(n) + 0.5) * dt_s
+    s_p = np.atleast_1d(np.asarray(leader.arc_length_at(tm), float)) - slot.p_m
+    back = (s_p < 0.0) | (not leader.elements)
+    out: list = [None] * n
+    if np.any(back):
+        _, vel, _, _, _ = leader.sample_many(tm[back])
+        for k, v in zip(np.nonzero(back)[0], vel):
+            # TrajState.v_nu_mps is climb (positive up): -vel_d
+            out[k] = Element(float(np.linalg.norm(v[:2])), float(-v[2]), 0.0, dt_s)
+    for k in np.nonzero(~back)[0]:
+        t_p = leader.time_at_arc_length(float(s_p[k]))
         e = leader.elements[leader.element_index_at(t_p)] if t_p < leader.t_end_s else leader.elements[-1]
-        out.append(Element(e.v_tau_mps - slot.q_m * e.omega_radps, e.v_nu_mps, e.omega_radps, dt_s))
+        out[k] = Element(e.v_tau_mps - slot.q_m * e.omega_radps, e.v_nu_mps, e.omega_radps, dt_s)
     return out
 
 
@@ -228,6 +230,10 @@ class FollowerSettings:
         Density of the independent feasibility check.
     interp_margin_m : float
         Margin for the cubic-Hermite interpolation of the interior samples, m.
+    jit : bool
+        Opt-in: compile the NLP's functions to C (CasADi ``jit``, gcc -O1) when the problem is built.
+        About 1.5x faster solves for a one-off compile of ~40 s (N = 10) in every new process; never
+        the default (tests and short runs would pay the compile).
     """
 
     n_elements: int = 10
@@ -259,6 +265,7 @@ class FollowerSettings:
     tol: float = 1e-4
     check_samples_per_element: int = 10
     interp_margin_m: float = 0.02
+    jit: bool = False
 
     def __post_init__(self):
         problems = []
@@ -574,6 +581,9 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     G = ca.vertcat(*g)
     nlp = {"x": W, "p": P, "f": J, "g": G}
     opts = {"print_time": False}
+    if s.jit:
+        opts.update({"jit": True, "compiler": "shell", "jit_cleanup": True,
+                     "jit_options": {"flags": ["-O1"], "verbose": False}})
     if solver_name == "fatrop":
         opts.update({"structure_detection": "auto", "equality": eq, "expand": True,
                      "fatrop": {"print_level": 0, "mu_init": s.mu_init, "tol": s.tol,
@@ -694,16 +704,18 @@ class FollowerMPC:
         v0n = float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps))
         x0 = np.array([*state.pos_ned_m, state.yaw_rad, v0t, v0n])
         guess = [self._clip(e) for e in guess]
-        g_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, guess, v0t, v0n, s.limits)
         flat_t = np.concatenate([ts[:N].ravel(), ts[N, :1]])
         objs = objs_fn(flat_t)
-        if w_guess is None and slots is None and bend:
-            guess, g_traj = self._break_symmetry(t_s, state, guess, g_traj, objs, flat_t, v0t, v0n,
-                                                 leader_plan)
+        g_traj = g_samples = None
+        if w_guess is None or slots is None:  # (a refill re-solve has both: no guess to roll out)
+            g_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, guess, v0t, v0n, s.limits)
+            if w_guess is None and slots is None and bend:
+                guess, g_traj = self._break_symmetry(t_s, state, guess, g_traj, objs, flat_t, v0t, v0n,
+                                                     leader_plan)
+            g_samples = g_traj.sample_many(flat_t)  # element starts are every S-th sample
         # -- choose the nearest objects per stage (from the guess, or given)
         if slots is None:
-            g_pos = g_traj.sample_many(flat_t)[0]
-            slots = self._nearest(objs, g_pos)
+            slots = self._nearest(objs, g_samples[0])
         p = np.zeros(pr.n_p)
 
         def put(name, val):
@@ -753,9 +765,8 @@ class FollowerMPC:
         # -- initial guess: rolled-out states of the guess elements
         if w_guess is None:
             w0 = np.zeros(pr.n_x)
-            starts = t_s + np.arange(N + 1) * s.dt_s
-            pos, _, _, yaw, _ = g_traj.sample_many(starts)
-            g_pos_all = g_traj.sample_many(flat_t)[0]
+            g_pos_all, yaw = g_samples[0], g_samples[3][::S]
+            pos = g_pos_all[::S]
             if pos_guess is not None:  # positions given (a detour): the states start there
                 g_pos_all = np.asarray(pos_guess, float)
                 pos = g_pos_all[::S]
