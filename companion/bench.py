@@ -118,7 +118,8 @@ def follower_section(quick: bool) -> dict:
         key = f"follower_n{n}_nb{nb}_obs{no}"
         row = {f"{key}_p50_ms": _pct(ts, 50), f"{key}_p90_ms": _pct(ts, 90), f"{key}_p99_ms": _pct(ts, 99),
                f"{key}_max_ms": float(np.max(ts)), f"{key}_feasible_fraction": feas,
-               f"{key}_mean_slot_dev_m": float(np.mean([r["dev"] for r in rec]))}
+               f"{key}_mean_slot_dev_m": float(np.mean([r["dev"] for r in rec])),
+               f"{key}_iters_p50": _pct([r["iters"] for r in rec], 50)}
         line = (f"{n:>3} {nb:>3} {no:>3} | {row[key + '_p50_ms']:7.1f} {row[key + '_p90_ms']:7.1f} "
                 f"{row[key + '_p99_ms']:7.1f} {row[key + '_max_ms']:7.1f} {feas:5.2f} |")
         if baseline:

@@ -39,6 +39,44 @@ previous plan shifted by the elapsed elements; built once per settings and objec
 through parameters. Every returned plan is checked independently with ``companion.elements`` and exact
 distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
 (``INFEASIBLE``).
+
+Performance (issue 3 item 6; measured on the 2-core machine while SITL flights ran, ``nice -n 15``)
+--------------------------------------------------------------------------------------------------
+Case: ``companion.bench`` closed loop, N = 10, 3 neighbours, 10 boxes, 16 re-plans; "replay" = the 16
+recorded NLP instances re-solved in one process (min of 3-5 repetitions). Timing noise is +-30 %
+between batches, so compare within a line.
+
+- Before: bench p50 56 ms / p99 149 ms (brief: ~42 / ~74), SLSQP 1203 ms p50; ~30 fatrop iterations per
+  warm solve (488 for 16, 2 capped at ``max_iter``), ~1 ms/iteration, ~30 % of the time in Python.
+- Kept, consistent warm start (``_consistent_guess``): the epigraph variables started from a penalty
+  estimated with exact distances, but the NLP's radii include the sample-gap margins, so the warm start
+  was up to several penalty units infeasible and the first 10-40 iterations took short steps. Setting
+  them to the NLP's own max (and the lifted samples to its interpolation): 488 -> 172 iterations
+  (epigraph alone 172, lifted samples alone 446), solver time 478 -> 117 ms per 16, no capped solve,
+  objective within 0.3 % (median ratio 1.0000).
+- Kept, Python outside the solver (per-solve memos of the seed, slot targets, objects, plan and check;
+  the guess rolled out once; current clearance from the horizon's first column, which also fixes r_now
+  being taken against the neighbours' whole predicted horizon): ~11 -> ~6 ms per solve.
+- Not possible, multiplier warm start: CasADi 3.8.2's fatrop interface passes only primal initial
+  values (``lam_x0``/``lam_g0`` ignored: garbage multipliers give identical iteration counts) and
+  rejects ``warm_start_init_point``. Even from the exact solution fatrop takes 6-7 iterations. IPOPT
+  with ``warm_start_init_point`` and the *exact* multipliers of the same instance (an upper bound for
+  shifted ones): 126 iterations but p50 8.6 ms vs fatrop 8.3 ms cold-dual: not kept.
+- Not kept, fatrop options (after the warm-start fix, iterations for 16 solves, base 176): mu_init 1e-3
+  279, 1e-2 302, 1e-5 214 with a capped solve (objective +7.9 %); bound_push/bound_frac 1e-3 174, no
+  faster; ``linsol_it_ref`` off: same iterations, no measurable gain.
+- Not kept, smaller problem: no lifted samples (118 variables x 276 constraints instead of 208 x 366):
+  same iterations and objective, 0.8-1.0x the speed (the Hessian through the interpolation costs what
+  the smaller Riccati saves). Fewer samples everywhere (an upper bound for "fewer where nothing is
+  near"): S = 3 / 2 gave p50 -10 % but p99 +60-90 %, +27-32 % iterations and objective +14 % / +45 %
+  (wider gap margins). CSE on the NLP functions: Hessian 90.7k -> 88.4k instructions, no gain. Per
+  iteration the Lagrangian Hessian is ~60 % of the function time (instructions: penalty rows 47.5k,
+  lifted samples 27.5k, element map 26.6k, deviation 2.2k).
+- Opt-in, ``FollowerSettings(jit=True)``: gcc -O1, compile 32-50 s per process (N = 10), solver time
+  1.45-1.65x lower (replay p50 9.1-11.7 -> 5.6-7.8 ms), identical iterates; -O0 compiles in 15 s and
+  gains nothing.
+- After: see ``./scripts/bench --quick --only follower`` (report in the commit history): p50 ~16-22 ms,
+  p99 ~25-27 ms, ~24x SLSQP, objective ratio 1.000, all plans feasible.
 """
 from __future__ import annotations
 
