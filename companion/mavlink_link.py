@@ -954,6 +954,11 @@ class StreamerStats:
     jitter_p50_ms, jitter_p99_ms, jitter_max_ms : float
         Lateness of the wake-ups against their deadlines, ms (last few thousand ticks).
     stop_reason : StopReason
+    rate_min_1s_hz : float
+        Fewest setpoints sent in any 1 s window (trailing window at each send, from the first full second
+        of sending on); NaN before one second of sending. The number the >= 50 Hz requirement is about.
+    max_gap_ms : float
+        Longest interval between two consecutive sends (what COM_OF_LOSS_T is compared with).
     """
 
     ticks: int
@@ -966,6 +971,8 @@ class StreamerStats:
     jitter_p99_ms: float
     jitter_max_ms: float
     stop_reason: StopReason
+    rate_min_1s_hz: float = math.nan
+    max_gap_ms: float = math.nan
 
 
 class SetpointStreamer:
@@ -990,6 +997,9 @@ class SetpointStreamer:
         self._jitter: deque[float] = deque(maxlen=5000)
         self._ticks = self._sent = self._skipped = self._errors = self._overruns = 0
         self._t_first = self._t_last = None
+        self._window: deque[float] = deque()   # send times of the trailing second
+        self._rate_min_1s = math.inf
+        self._max_gap_s = 0.0
         self._thread = threading.Thread(target=self._run, name="setpoint-streamer", daemon=True)
 
     def start(self) -> "SetpointStreamer":
@@ -1038,9 +1048,13 @@ class SetpointStreamer:
                     link.send_attitude_target(sp.quat_wxyz, sp.thrust,
                                               getattr(sp, "body_rates_radps", None) if self.send_body_rates else None)
                     self._sent += 1
-                    self._t_last = clock()
+                    t_sent = clock()
+                    if self._t_last is not None and self._t_first is not None:
+                        self._max_gap_s = max(self._max_gap_s, t_sent - self._t_last)
+                    self._t_last = t_sent
                     if self._t_first is None:
                         self._t_first = self._t_last
+                    self._note_window(t_sent)
                 elif sp is None:
                     self._skipped += 1
             except Exception as exc:  # a bad setpoint or callback bug: count it, keep the deadline
@@ -1056,6 +1070,14 @@ class SetpointStreamer:
             self._stop.wait(max(0.0, next_s - clock()))
         self._reason = StopReason.STOPPED
 
+    def _note_window(self, t_sent: float) -> None:
+        w = self._window
+        w.append(t_sent)
+        while w[0] <= t_sent - 1.0:
+            w.popleft()
+        if t_sent - self._t_first >= 1.0:
+            self._rate_min_1s = min(self._rate_min_1s, float(len(w)))
+
     def stats(self) -> StreamerStats:
         j = np.array(self._jitter, float) * 1000.0
         p50, p99, jmax = (float(np.percentile(j, 50)), float(np.percentile(j, 99)), float(j.max())) if len(j) else (
@@ -1064,4 +1086,6 @@ class SetpointStreamer:
         if self._t_first is not None and self._t_last is not None and self._t_last > self._t_first:
             rate = (self._sent - 1) / (self._t_last - self._t_first)
         return StreamerStats(self._ticks, self._sent, self._skipped, self._errors, self._overruns, rate,
-                             p50, p99, jmax, self._reason)
+                             p50, p99, jmax, self._reason,
+                             self._rate_min_1s if math.isfinite(self._rate_min_1s) else math.nan,
+                             self._max_gap_s * 1000.0 if self._sent > 1 else math.nan)

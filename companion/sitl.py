@@ -428,7 +428,11 @@ def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
         r = [e["sp_rate_hz"] for e in evts if e["ev"] == "status" and e.get("sp_window_full")
              and e.get("phase") in ("hover_start", "formation")]
         st = next((e for e in reversed(evts) if e["ev"] == "stream"), None)
-        per[name] = {"rate_min_hz": min(r) if r else None, "windows": len(r),
+        # the streamer's own count of sends in every trailing 1 s window (exact); the status samples (r)
+        # are only a fallback for logs written before the streamer counted windows
+        rmin = st.get("rate_min_1s_hz") if st else None
+        per[name] = {"rate_min_hz": rmin if rmin is not None else (min(r) if r else None), "windows": len(r),
+                     "max_gap_ms": st.get("max_gap_ms") if st else None,
                      "rate_hz": st.get("rate_hz") if st else None,
                      "jitter_p50_ms": st.get("jitter_p50_ms") if st else None,
                      "jitter_p99_ms": st.get("jitter_p99_ms") if st else None,
@@ -437,7 +441,8 @@ def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
                      "track_err_rms_m": st.get("track_err_rms_m") if st else None,
                      "track_err_max_m": st.get("track_err_max_m") if st else None,
                      "hover_thrust": st.get("hover_thrust") if st else None}
-        rates += r
+        if per[name]["rate_min_hz"] is not None:
+            rates.append(per[name]["rate_min_hz"])
     m["setpoint_rate_min_hz"] = min(rates) if rates else None
     m["setpoint_jitter_p99_ms_max"] = max((p["jitter_p99_ms"] for p in per.values()
                                            if p["jitter_p99_ms"] is not None), default=None)
