@@ -75,8 +75,9 @@ between batches, so compare within a line.
 - Opt-in, ``FollowerSettings(jit=True)``: gcc -O1, compile 32-50 s per process (N = 10), solver time
   1.45-1.65x lower (replay p50 9.1-11.7 -> 5.6-7.8 ms), identical iterates; -O0 compiles in 15 s and
   gains nothing.
-- After: see ``./scripts/bench --quick --only follower`` (report in the commit history): p50 ~16-22 ms,
-  p99 ~25-27 ms, ~24x SLSQP, objective ratio 1.000, all plans feasible.
+- After (``./scripts/bench --quick --only follower``, three runs): p50 22.0 / 27.5 / 22.0 ms, p99
+  26.9 / 49.4 / 37.7 ms, SLSQP 523 / 915 / 815 ms (24-37x), objective ratio 1.000, all plans feasible,
+  11 iterations p50. Closed loops without the interleaved SLSQP solves: p50 15.7-18.6 ms.
 """
 from __future__ import annotations
 
