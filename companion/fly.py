@@ -186,7 +186,12 @@ def _fly_sitl(sc, out: Path, st, console, quiet: bool):
                   transient=False) as bar:
         task = bar.add_task("starting", total=sc.goal.time_limit_s, info="")
 
+        shown = []
+
         def on_progress(p: "sitl.SitlProgress"):
+            if p.monitor_cmd and not shown:
+                shown.append(True)
+                console.print(f"watch live in another terminal: [bold]{p.monitor_cmd}[/] (add --web 8080)")
             phases = " ".join(f"{k}:{v}" for k, v in p.phases.items())
             d = "-" if p.leader_goal_distance_m is None else f"{p.leader_goal_distance_m:4.1f} m"
             bar.update(task, completed=max(0.0, p.flight_t_s or 0.0),

@@ -23,6 +23,8 @@ rate of any vehicle while it streamed), jitter, offboard rejections and the comp
 """
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import logging
 import math
@@ -38,7 +40,7 @@ from typing import Callable
 
 import numpy as np
 
-from companion.config import fleet_configs_for_scenario
+from companion.config import fleet_configs_for_scenario, load_vehicle_config
 from companion.elements import Trajectory
 from companion.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
                                 VehicleTrack)
@@ -96,6 +98,7 @@ class SitlProgress:
     leader_goal_distance_m: float | None
     n_solves: int
     n_failed: int
+    monitor_cmd: str = ""          # how to watch this run live with swarm-monitor
 
 
 @dataclass(frozen=True)
@@ -234,6 +237,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
             _append_period(cfgs[v.name], per)
+    fleet_name = load_vehicle_config(cfgs[sc.leader.name], check_scenario=False).fleet
+    monitor_cmd = f"swarm-monitor --fleet {fleet_name} --connect tcp/127.0.0.1:{zport} --scenario {sc.path}"
+    (out / "monitor.txt").write_text(monitor_cmd + "   # add --web 8080 for the live web view\n")
+    log.info("watch live: %s", monitor_cmd)
     truth_path = out / "truth.json"
     procs = _Procs()
     tails = {v.name: _Tail(logs / v.name / f"{v.name}.jsonl") for v in sc.vehicles}
@@ -255,7 +262,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             if sim.poll() is not None:
                 raise SitlError(f"the simulator exited with {sim.returncode}: see {out / 'sim.log'}")
             done = {name: p.poll() for name, p in comp.items()}
-            snap = _progress(sc, tails, time.monotonic() - wall0, settings)
+            snap = dataclasses.replace(_progress(sc, tails, time.monotonic() - wall0, settings),
+                                       monitor_cmd=monitor_cmd)
             if t_formation0_wall is None and snap.flight_t_s is not None:
                 t_formation0_wall = time.monotonic()
                 limit_wall = (time.monotonic() - wall0 + sc.goal.time_limit_s / settings.speedup
