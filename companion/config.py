@@ -700,8 +700,16 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     home = L.vec3("home", "[x_north_m, y_east_m, alt_up_m]")
     scenario_path = L.path("scenario")
 
+    url = L.string("mavlink.url", example='"udpin:127.0.0.1:14540"')
+    try:
+        from companion.mavlink_link import parse_url
+        parse_url(url)
+    except ValueError:
+        v = L.get("mavlink.url")
+        _fail(v.file, v.key, f"{url!r} is not a MAVLink address this companion can open",
+              'use "udpin:HOST:PORT", "udpout:HOST:PORT", "serial:/dev/ttyX:BAUD" or "/dev/ttyX" (with baud)')
     mav = MavlinkConfig(
-        url=L.string("mavlink.url", example='"udpin:127.0.0.1:14540"'),
+        url=url,
         baud=L.number("mavlink.baud", 921600, lo=1200, integer=True),
         source_system=L.number("mavlink.source_system", 1, lo=1, hi=255, integer=True),
         source_component=L.number("mavlink.source_component", 191, lo=1, hi=255, integer=True),

@@ -319,8 +319,12 @@ class _Ack:
     text: str
 
 
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``udpin:HOST:PORT`` (listen, answer the vehicle's address) or ``udpout:HOST:PORT`` (send there)."""
+def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
+    """Where the autopilot is: ``("udpin"|"udpout", host, port)`` or ``("serial", device, baud)``.
+
+    ``udpin:HOST:PORT`` (listen, answer the vehicle's address), ``udpout:HOST:PORT`` (send there),
+    ``serial:/dev/ttyX:BAUD`` or a bare device path ``/dev/ttyX`` (baud from ``baud``, default 57600).
+    """
     for prefix in ("udpin:", "udpout:", "udp:"):
         if url.startswith(prefix):
             rest = url[len(prefix):].lstrip("/")
@@ -332,7 +336,16 @@ def parse_url(url: str) -> tuple[str, str, int]:
             if not (0 <= p <= 65535) or not host:
                 break
             return ("udpout" if prefix == "udpout:" else "udpin"), host, p
-    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    if url.startswith("serial:") or url.startswith("/dev/"):
+        rest = url[len("serial:"):] if url.startswith("serial:") else url
+        dev, _, b = rest.rpartition(":") if rest.count(":") else (rest, "", "")
+        try:
+            rate = int(b) if b else int(baud or 57600)
+        except ValueError:
+            rate = -1
+        if dev.startswith("/") and rate > 0:
+            return "serial", dev, rate
+    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/X:BAUD or /dev/X")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -362,7 +375,7 @@ class MavlinkLink:
     def __init__(self, url: str, source_system: int, source_component: int = 191,
                  target_system: int | None = None, link_loss_s: float = 3.0,
                  clock: Callable[[], float] = time.monotonic, personality: Personality | None = None,
-                 tlog_path=None):
+                 tlog_path=None, baud: int | None = None):
         if not 1 <= source_system <= 255 or not 1 <= source_component <= 255:
             raise ValueError("source_system/source_component must be 1..255")
         if source_component == AUTOPILOT_COMPID:
@@ -370,7 +383,7 @@ class MavlinkLink:
         if not link_loss_s > 0:
             raise ValueError("link_loss_s must be > 0")
         self.url = url
-        self._kind, host, port = parse_url(url)
+        self._kind, host, port = parse_url(url, baud)
         self.source_system, self.source_component = source_system, source_component
         self.target_system = target_system
         self.link_loss_s = float(link_loss_s)
@@ -396,14 +409,24 @@ class MavlinkLink:
         self._stop = threading.Event()
         self._tlog_lock = threading.Lock()
         self._tlog = open(tlog_path, "ab") if tlog_path is not None else None
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        if self._kind == "udpin":
+        self.sock = None
+        self.ser = None
+        if self._kind == "serial":
+            import serial  # pyserial; only needed for serial links
+
+            # a serial line is a byte stream: frames may span reads (see _rx_loop)
+            self.ser = serial.Serial(host, port, timeout=0.1)
+            self._peer = host
+        elif self._kind == "udpin":
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.sock.bind((host, port))
             self._peer = None
         else:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
             self._peer = (socket.gethostbyname(host), port)
-        self.sock.settimeout(0.1)
+        if self.sock is not None:
+            self.sock.settimeout(0.1)
         self._tx = mav.MAVLink(self, srcSystem=source_system, srcComponent=source_component)
         self._rx = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._rx.robust_parsing = True
@@ -431,7 +454,10 @@ class MavlinkLink:
             self.stats["tx_no_peer"] += 1
             return
         try:
-            self.sock.sendto(buf, peer)
+            if self.ser is not None:
+                self.ser.write(buf)
+            else:
+                self.sock.sendto(buf, peer)
             self.stats["tx_datagrams"] += 1
             self._record(buf)
         except OSError as exc:
@@ -450,7 +476,10 @@ class MavlinkLink:
             if t.is_alive() and t is not threading.current_thread():
                 t.join(2.0)
         try:
-            self.sock.close()
+            if self.sock is not None:
+                self.sock.close()
+            if self.ser is not None:
+                self.ser.close()
         except OSError:
             pass
         with self._tlog_lock:
@@ -466,6 +495,23 @@ class MavlinkLink:
     # -- receive thread ----------------------------------------------------------------------------
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
+            if self.ser is not None:
+                try:
+                    data = self.ser.read(4096)
+                except Exception as exc:  # device unplugged: the heartbeat timeout declares link loss
+                    if self._stop.is_set():
+                        return
+                    self.stats["rx_socket_errors"] += 1
+                    log.debug("serial read: %s", exc)
+                    time.sleep(0.1)
+                    continue
+                if data:
+                    try:
+                        self._on_datagram(data, self._peer, stream=True)
+                    except Exception:
+                        self.stats["rx_handler_errors"] += 1
+                        log.exception("error handling serial data")
+                continue
             try:
                 data, addr = self.sock.recvfrom(65535)
             except socket.timeout:
@@ -483,17 +529,18 @@ class MavlinkLink:
                 self.stats["rx_handler_errors"] += 1
                 log.exception("error handling a datagram")
 
-    def _on_datagram(self, data: bytes, addr) -> None:
+    def _on_datagram(self, data: bytes, addr, stream: bool = False) -> None:
         rx = self._rx
-        rx.buf, rx.buf_index = bytearray(), 0
-        rx.expected_length = mav.HEADER_LEN_V1 + 2
-        rx.have_prefix_error = False
+        if not stream:  # a UDP datagram holds whole frames: parse each on its own
+            rx.buf, rx.buf_index = bytearray(), 0
+            rx.expected_length = mav.HEADER_LEN_V1 + 2
+            rx.have_prefix_error = False
         try:
             msgs = rx.parse_buffer(data) or []
         except Exception:  # pymavlink raises on some corrupt input even in robust mode
             self.stats["rx_malformed"] += 1
             return
-        if len(rx.buf) - rx.buf_index > 0:
+        if not stream and len(rx.buf) - rx.buf_index > 0:
             self.stats["rx_malformed"] += 1   # a truncated frame left behind
         now = self.clock()
         for msg in msgs:

@@ -289,7 +289,7 @@ class CompanionService:
         self._link_factory = link_factory or (lambda: MavlinkLink(
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
             cfg.timeouts.link_loss_s, clock=clock,
-            tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog"))
+            tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud))
         self._bus_factory = bus_factory or (lambda: ZenohBus(cfg.fleet, cfg.name, cfg.zenoh, clock=clock))
         self.events = EventLog(Path(options.log_dir) / f"{cfg.name}.jsonl", clock)
         self.link: MavlinkLink | None = None

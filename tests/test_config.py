@@ -156,6 +156,8 @@ BAD = [
     ("geofence corners", FLEET + "[all.limits.geofence]\nmin = [0.0, 0.0, 0.0]\nmax = [1.0, -1.0, 1.0]\n", F1,
      "fleet", "all.limits.geofence.max", "must exceed"),
     ("client without router", FLEET, F1 + "[zenoh]\nmode = \"client\"\n", "f1", "zenoh.connect", "router"),
+    ("unusable MAVLink address", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', 'url = "tcp:127.0.0.1:5760"'),
+     "f1", "mavlink.url", "serial:/dev/ttyX:BAUD"),
     ("integer expected", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"',
                                            'url = "udpin:127.0.0.1:14541"\nsource_system = 1.5'), "f1",
      "mavlink.source_system", "integer"),

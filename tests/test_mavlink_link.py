@@ -444,3 +444,50 @@ def test_tlog_records_both_directions_and_pymavlink_reads_it(procs, tmp_path):
     log_reader.close()
     assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "PARAM_VALUE", "PARAM_REQUEST_READ"} <= types
     assert (1, 1) in sources and (201, 191) in sources   # vehicle's frames and ours
+
+
+def test_serial_link_over_a_pty_connects_and_sends_our_heartbeat():
+    """A serial line (here a pseudo-terminal pair) is a byte stream: frames split across reads still parse."""
+    master, slave = os.openpty()
+    dev = os.ttyname(slave)
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    stop = threading.Event()
+
+    def autopilot():
+        while not stop.is_set():
+            frame = enc.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                         mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3 << 24 | 4 << 16,
+                                         mav.MAV_STATE_STANDBY).pack(enc)
+            os.write(master, frame[:5])      # split every frame in two writes
+            time.sleep(0.01)
+            os.write(master, frame[5:])
+            time.sleep(0.1)
+
+    t = threading.Thread(target=autopilot, daemon=True)
+    t.start()
+    link = MavlinkLink(f"serial:{dev}:115200", source_system=7)
+    try:
+        tel = link.connect(5.0)
+        assert tel.autopilot == Autopilot.PX4 and tel.mode == FlightMode.HOLD
+        link.healthy.set()
+        rx = mav.MAVLink(None, 255, 0)
+        rx.robust_parsing = True
+        deadline, ours = time.monotonic() + 3.0, None
+        while time.monotonic() < deadline and ours is None:
+            import select as _select
+            if _select.select([master], [], [], 0.2)[0]:
+                for m in rx.parse_buffer(os.read(master, 4096)) or []:
+                    if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191:
+                        ours = m
+        assert ours is not None and ours.type == mav.MAV_TYPE_ONBOARD_CONTROLLER and ours.get_srcSystem() == 7
+    finally:
+        stop.set()
+        link.close()
+        t.join(1)
+        os.close(master)
+        os.close(slave)
+
+
+def test_unsupported_mavlink_url_is_refused():
+    with pytest.raises(ValueError, match="expected udpin"):
+        MavlinkLink("tcp:1.2.3.4", source_system=7)
