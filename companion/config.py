@@ -220,7 +220,7 @@ class StreamConfig:
         Velocity error -> acceleration gains, 1/s, >= 0.
     """
 
-    rate_hz: float = 50.0
+    rate_hz: float = 60.0
     kp_xy_1ps2: float = 1.0
     kp_z_1ps2: float = 2.0
     kv_xy_1ps: float = 2.0
@@ -743,7 +743,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
                     _overrides(L, "mpc.follower", "companion.follower:FollowerSettings"))
 
     stream = StreamConfig(
-        rate_hz=L.number("stream.rate_hz", 50.0, lo=MIN_SETPOINT_RATE_HZ, hi=500, unit="Hz"),
+        rate_hz=L.number("stream.rate_hz", 60.0, lo=MIN_SETPOINT_RATE_HZ, hi=500, unit="Hz"),
         **{k: L.number(f"stream.{k}", d, lo=0) for k, d in
            (("kp_xy_1ps2", 1.0), ("kp_z_1ps2", 2.0), ("kv_xy_1ps", 2.0), ("kv_z_1ps", 3.0))})
 
@@ -921,7 +921,7 @@ def _toml_doc(top: Mapping[str, Any], tables: Iterable[tuple[str, Mapping[str, A
 def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int = 14540,
                                zenoh_endpoint: str = "tcp/127.0.0.1:7447", fleet_name: str | None = None,
                                lease_ms: int = 1000, run_dir: str | Path | None = None,
-                               stream_rate_hz: float = 50.0) -> dict[str, Path]:
+                               stream_rate_hz: float = 60.0) -> dict[str, Path]:
     """Write a fleet file and one vehicle file per scenario vehicle for a SITL run.
 
     Vehicle ``i`` (scenario order, MAVLink system id ``i + 1``) gets ``udpin:127.0.0.1:<port_base + i>``,

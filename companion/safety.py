@@ -120,6 +120,20 @@ def solve_failed(status: SolveStatus, solve_s: float, timeouts: TimeoutsConfig) 
     return (not status.usable) or status is SolveStatus.FALLBACK or not (solve_s <= timeouts.max_solve_s)
 
 
+def leader_solve_failed(status: SolveStatus, solve_s: float, plan_remaining_s: float,
+                        timeouts: TimeoutsConfig, failsafe: FailsafeConfig) -> bool:
+    """The leader's version of :func:`solve_failed`.
+
+    A leader's ``FALLBACK`` is the checked tail of its previous plan, which runs to the goal round obstacles
+    it knows (all static): flying it on is the thesis' way (keep the far part of the path). It counts as a
+    failure only once less than ``failsafe.mpc_tail_max_s`` of it remains. Unusable results and slow solves
+    fail as for a follower.
+    """
+    if status is SolveStatus.FALLBACK and (solve_s <= timeouts.max_solve_s):
+        return not (plan_remaining_s >= failsafe.mpc_tail_max_s)
+    return solve_failed(status, solve_s, timeouts)
+
+
 def mpc_action(last_failed: bool, since_last_good_s: float | None, failsafe: FailsafeConfig) -> MpcAction:
     """Rule 3: escalation after failed solves. ``since_last_good_s``: time since the last good solve
     (``None``: there never was one, so there is no tail to fly)."""

@@ -681,9 +681,12 @@ class CompanionService:
                 self.events.write("leader_arrived", t_v=vt)
             else:
                 res = self.planner.replan(t_plan, st, cur, self.goal)
-                failed = safety.solve_failed(res.status, res.solve_time_s, self.cfg.timeouts)
+                failed = safety.leader_solve_failed(res.status, res.solve_time_s, cur.t_end_s - t_plan,
+                                                    self.cfg.timeouts, self.cfg.failsafe)
                 self._log_solve(t_plan, res, used=not failed)
-                if not failed:
+                if not failed and res.status is SolveStatus.FALLBACK:
+                    self._last_good = self.clock()   # keep flying the checked plan: nothing to adopt
+                elif not failed:
                     self._last_good = self.clock()
                     self._new_plan(vt, t_plan, res.trajectory, "replan")
                     if reset:

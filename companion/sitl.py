@@ -78,7 +78,7 @@ class SitlSettings:
     """
 
     speedup: float = 1.0
-    stream_rate_hz: float = 50.0
+    stream_rate_hz: float = 60.0
     leader_period_s: float | None = None
     follower_period_s: float | None = None
     setup_timeout_s: float = 120.0

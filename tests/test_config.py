@@ -95,7 +95,7 @@ def test_layering_precedence_vehicle_over_type_over_all_over_defaults(fleet):
     c = load_vehicle_config(fleet(vehicle_text=no_type))
     assert c.stream.rate_hz == 60.0 and c.type is None
     assert math.isclose(c.limits.tilt_max_rad, math.radians(30))
-    assert load_vehicle_config(fleet(FLEET.replace("rate_hz = 60.0", ""), no_type)).stream.rate_hz == 50.0
+    assert load_vehicle_config(fleet(FLEET.replace("rate_hz = 60.0", ""), no_type)).stream.rate_hz == 60.0
 
 
 def test_mpc_overrides_are_checked_and_layered_over_the_scenario(fleet):

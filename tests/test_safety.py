@@ -98,3 +98,13 @@ def test_decide_priority_and_reported_failsafe():
     assert (d.action, d.failsafe) == (S.Action.FLY, Failsafe.MPC_TAIL)
     d = S.decide(S.SafetyInputs(0.1), TO)
     assert (d.action, d.failsafe) == (S.Action.FLY, Failsafe.NONE)
+
+
+def test_leader_fallback_keeps_flying_its_checked_plan_while_enough_of_it_remains():
+    leader_solve_failed, to, fs = S.leader_solve_failed, TO, FS
+    long_enough = fs.mpc_tail_max_s + 5.0
+    assert not leader_solve_failed(SolveStatus.FALLBACK, 0.05, long_enough, to, fs)
+    assert leader_solve_failed(SolveStatus.FALLBACK, 0.05, fs.mpc_tail_max_s * 0.5, to, fs)
+    assert leader_solve_failed(SolveStatus.FALLBACK, to.max_solve_s + 1.0, long_enough, to, fs)  # too slow
+    assert leader_solve_failed(SolveStatus.INFEASIBLE, 0.05, long_enough, to, fs)
+    assert not leader_solve_failed(SolveStatus.OK, 0.05, long_enough, to, fs)

@@ -2,7 +2,7 @@
 UDP MAVLink and real Zenoh on loopback (``companion.sitl.run`` starts and always stops them all).
 
 Bounds (documented here and in tests/data/sitl_trio.toml): 0 ground-truth contacts over the whole run,
-formation error RMS <= 0.3 m and max <= 1.0 m over the cruise, every 1-second setpoint window >= 48 sends, no gap >= 250 ms
+formation error RMS <= 0.3 m and max <= 1.0 m over the cruise, every 1-second setpoint window >= 50 sends, no gap >= 250 ms
 while streaming, OFFBOARD requested only after >= 1 s of stream and never rejected.
 """
 from __future__ import annotations
@@ -55,9 +55,9 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
     assert m["min_separation_m"] > 0.25 and m["min_obstacle_clearance_m"] > 0.6
     assert m["all_reached_goal"], m["reached_goal"]
     assert m["formation_error_rms_m"] <= 0.3 and m["formation_error_max_m"] <= 1.0
-    # every trailing 1 s window of sends holds >= 48 setpoints (50 Hz on deadlines; one late tick of slack
-    # for a loaded CI machine), and no gap comes anywhere near COM_OF_LOSS_T (1 s)
-    assert m["setpoint_rate_min_hz"] >= 48.0
+    # every trailing 1 s window of sends holds >= 50 setpoints (the companions stream at 60 Hz on deadlines
+    # so that a loaded machine stays above the requirement), and no gap comes near COM_OF_LOSS_T (1 s)
+    assert m["setpoint_rate_min_hz"] >= 50.0
     assert max(p["max_gap_ms"] for p in m["setpoint_by_vehicle"].values()) < 250.0
     assert all(math.isfinite(p["jitter_p99_ms"]) for p in m["setpoint_by_vehicle"].values())
     _stream_before_offboard(run)
