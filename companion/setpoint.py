@@ -54,6 +54,11 @@ class SetpointGains:
         a hover-thrust error of a few percent.
     int_z_limit_mps2 : float
         Bound of the integral term, m/s^2.
+    ff_tau_s : float
+        Time constant of a first-order low-pass on the reference acceleration feed-forward, s (0: off).
+        A plan's speed changes are ramps at the transition acceleration limit, so every re-plan that changes
+        speed would otherwise step the tilt setpoint by up to atan(a_max/g) for a fraction of a second; the
+        filter turns those steps into smooth bumps and the PD terms absorb the small tracking lag.
     """
 
     kp_xy_ps2: float = 2.0
@@ -62,9 +67,10 @@ class SetpointGains:
     kv_z_ps: float = 3.5
     ki_z_ps3: float = 0.6
     int_z_limit_mps2: float = 1.5
+    ff_tau_s: float = 0.15
 
     def __post_init__(self):
-        for name in ("kp_xy_ps2", "kp_z_ps2", "kv_xy_ps", "kv_z_ps", "ki_z_ps3", "int_z_limit_mps2"):
+        for name in ("kp_xy_ps2", "kp_z_ps2", "kv_xy_ps", "kv_z_ps", "ki_z_ps3", "int_z_limit_mps2", "ff_tau_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"SetpointGains.{name}={v}: must be finite and >= 0")
@@ -205,6 +211,7 @@ class SetpointController:
         self.integ_z_mps2 = 0.0
         self.nonfinite_inputs = 0
         self._last_yaw_rad = 0.0
+        self._a_ff: np.ndarray | None = None   # filtered reference acceleration (None: take the next one)
 
     def set_hover_thrust(self, hover_thrust_frac: float) -> None:
         """Change the hover thrust fraction (0.05..0.95; anything else is refused with ValueError)."""
@@ -213,8 +220,9 @@ class SetpointController:
         self.hover_thrust_frac = float(hover_thrust_frac)
 
     def reset(self) -> None:
-        """Forget the integrator (call when control is (re)taken)."""
+        """Forget the integrator and the feed-forward filter (call when control is (re)taken)."""
         self.integ_z_mps2 = 0.0
+        self._a_ff = None
 
     def hover_setpoint(self, yaw_rad: float | None = None) -> AttitudeThrust:
         """Level attitude at the hover thrust, flagged saturated (the safe output for bad input)."""
@@ -263,7 +271,12 @@ class SetpointController:
         e_p, e_v = p_ref - p, v_ref - v
         kp = np.array([gn.kp_xy_ps2, gn.kp_xy_ps2, gn.kp_z_ps2])
         kv = np.array([gn.kv_xy_ps, gn.kv_xy_ps, gn.kv_z_ps])
-        acc = a_ref + kp * e_p + kv * e_v
+        tau = gn.ff_tau_s
+        if self._a_ff is None or tau <= 0.0:
+            self._a_ff = a_ref.copy()
+        else:
+            self._a_ff = self._a_ff + (1.0 - math.exp(-dt / tau)) * (a_ref - self._a_ff)
+        acc = self._a_ff + kp * e_p + kv * e_v
         acc[2] += self.integ_z_mps2
         R, thrust, tilt, saturated = attitude_from_acc(acc, yaw, self.hover_thrust_frac, self.limits)
         if not saturated:

@@ -102,7 +102,7 @@ def test_position_and_velocity_errors_push_back():
 
 def test_tilt_limit_keeps_vertical_and_thrust_is_clipped():
     lim = SetpointLimits(tilt_max_rad=math.radians(20), thrust_min=0.1, thrust_max=0.8, acc_xy_max_mps2=20.0)
-    ctrl = SetpointController(hover_thrust_frac=HOVER, limits=lim)
+    ctrl = SetpointController(SetpointGains(ff_tau_s=0.0), hover_thrust_frac=HOVER, limits=lim)
     out = track(ctrl, ref_state(acc=(8.0, 0, 0)))
     assert out.saturated and out.tilt_rad == pytest.approx(math.radians(20))
     R = quat_to_rotmat(out.quat_wxyz)
@@ -214,3 +214,19 @@ def test_hover_estimator_ignores_ground_bad_input_and_stays_bounded():
     for t, thr, qq, vz in synthetic_flight(0.3, 60.0, rng, tilt=0.0):
         est.update(t, thr, qq, vz, in_air=True)
     assert est.hover_thrust == pytest.approx(0.45)
+
+
+def test_feed_forward_step_is_smoothed_and_then_reached():
+    """A plan's speed ramp steps the reference acceleration: the tilt setpoint must rise smoothly."""
+    ctrl = SetpointController(SetpointGains(ff_tau_s=0.15), hover_thrust_frac=HOVER)
+    track(ctrl, ref_state(acc=(0.0, 0, 0)))
+    a = 2.0
+    full = math.atan(a / 9.81)
+    first = track(ctrl, ref_state(acc=(a, 0, 0)))
+    assert 0.0 < first.tilt_rad < 0.2 * full
+    for _ in range(2, 60):                       # 1.2 s = 8 time constants
+        out = track(ctrl, ref_state(acc=(a, 0, 0)))
+    assert out.tilt_rad == pytest.approx(full, rel=1e-3)
+    ctrl.reset()                                 # re-taking control starts from the reference itself
+    again = track(ctrl, ref_state(acc=(a, 0, 0)))
+    assert again.tilt_rad == pytest.approx(full, rel=1e-3)
