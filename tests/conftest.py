@@ -3,43 +3,21 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from companion.sitl import free_tcp_port, free_udp_block  # noqa: F401  (one implementation, shared)
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_udp_ports(count: int) -> list[int]:
-    """Return ``count`` consecutive free UDP ports on 127.0.0.1 (a block, for ``--port-base``)."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + count >= 65535:
-            continue
-        socks = []
-        try:
-            for i in range(count):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + i))
-            return list(range(base, base + count))
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no block of free UDP ports")
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """``count`` consecutive free UDP ports on 127.0.0.1 (a block, for ``--port-base``)."""
+    base = free_udp_block(count)
+    return list(range(base, base + count))
 
 
 @pytest.fixture
