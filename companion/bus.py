@@ -146,13 +146,17 @@ class ZenohBus:
         Monotonic seconds used to stamp arrivals (default ``time.monotonic``).
     open_session : callable, optional
         ``zenoh.Config -> session`` (default ``zenoh.open``), injectable for tests.
+    passive : bool
+        Listen only: no publishers and no liveliness token, so the fleet cannot see this session (the
+        swarm monitor); ``publish_*`` raise ``RuntimeError``.
 
     Nothing opens in the constructor: use ``with ZenohBus(...) as bus:`` (or ``open()``/``close()``).
     """
 
     def __init__(self, fleet: str, vehicle: str, zenoh_cfg: ZenohConfig,
                  clock: Callable[[], float] = time.monotonic,
-                 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh.open):
+                 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh.open, passive: bool = False):
+        self.passive = passive
         self.fleet = check_name(fleet)
         self.vehicle = check_name(vehicle)
         self.zenoh_cfg = zenoh_cfg
@@ -174,7 +178,7 @@ class ZenohBus:
         session = self._open_session(zenoh_config(self.zenoh_cfg))
         self._session = session
         try:
-            for kind in Kind:
+            for kind in Kind if not self.passive else ():
                 # express: do not batch, state and plans are latency-sensitive and small
                 self._pubs[kind] = session.declare_publisher(
                     key(self.fleet, self.vehicle, kind), express=True,
@@ -183,7 +187,8 @@ class ZenohBus:
                 session.declare_subscriber(key(self.fleet, "*", kind), self._make_handler(kind))
             lv = session.liveliness()
             lv.declare_subscriber(key(self.fleet, "*", "alive"), self._on_liveliness, history=True)
-            self._token = lv.declare_token(key(self.fleet, self.vehicle, "alive"))
+            if not self.passive:
+                self._token = lv.declare_token(key(self.fleet, self.vehicle, "alive"))
         except BaseException:
             self.close()
             raise
@@ -213,6 +218,8 @@ class ZenohBus:
 
     # -- publishing ----------------------------------------------------------------------------------
     def _put(self, kind: Kind, msg: Message) -> None:
+        if self.passive:
+            raise RuntimeError("this bus is passive: it publishes nothing")
         if msg.vehicle != self.vehicle:
             raise ValueError(f"bus of {self.vehicle!r} cannot publish a message of {msg.vehicle!r}")
         pub = self._pubs.get(kind)

@@ -364,36 +364,14 @@ class Trails:
 
 
 class PassiveBus(ZenohBus):
-    """A ``ZenohBus`` that only listens: subscribers on the fleet's state/plan/status keys and on the
-    liveliness tokens; no publishers, no token. ``publish_*`` raise ``RuntimeError``."""
+    """A ``ZenohBus`` that only listens (``passive=True``): subscribers on the fleet's state/plan/status keys
+    and on the liveliness tokens; no publishers, no token. ``publish_*`` raise ``RuntimeError``."""
 
     def __init__(self, fleet: str, zenoh_cfg: ZenohConfig, clock: Callable[[], float] = time.monotonic,
                  open_session=None):
         kw = {} if open_session is None else {"open_session": open_session}
         # our name only serves to drop "own" echoes: it never appears on the bus
-        super().__init__(fleet, f"_monitor_{os.getpid()}", zenoh_cfg, clock=clock, **kw)
-
-    def open(self) -> "PassiveBus":
-        if self._session is not None:
-            return self
-        from companion.bus import zenoh_config
-
-        session = self._open_session(zenoh_config(self.zenoh_cfg))
-        self._session = session
-        try:
-            for kind in Kind:
-                session.declare_subscriber(key(self.fleet, "*", kind), self._make_handler(kind))
-            session.liveliness().declare_subscriber(key(self.fleet, "*", "alive"), self._on_liveliness,
-                                                    history=True)
-        except BaseException:
-            self.close()
-            raise
-        log.info("monitor joined fleet %s (zid %s, mode %s)", self.fleet, session.zid(),
-                 self.zenoh_cfg.mode.value)
-        return self
-
-    def _put(self, kind, msg):
-        raise RuntimeError("the monitor's bus is passive: it publishes nothing")
+        super().__init__(fleet, f"_monitor_{os.getpid()}", zenoh_cfg, clock=clock, passive=True, **kw)
 
 
 class Monitor:
