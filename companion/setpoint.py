@@ -55,10 +55,12 @@ class SetpointGains:
     int_z_limit_mps2 : float
         Bound of the integral term, m/s^2.
     ff_tau_s : float
-        Time constant of a first-order low-pass on the reference acceleration feed-forward, s (0: off).
+        Time constant of a first-order low-pass on the reference acceleration feed-forward, s (0: off;
+        0.15 s tracked noticeably worse when passing a stopped vehicle in SITL, 0.08 s keeps both).
         A plan's speed changes are ramps at the transition acceleration limit, so every re-plan that changes
         speed would otherwise step the tilt setpoint by up to atan(a_max/g) for a fraction of a second; the
-        filter turns those steps into smooth bumps and the PD terms absorb the small tracking lag.
+        filter turns those steps into smooth bumps and the PD terms absorb the small tracking lag. 0.08 s:
+        0.15 s also removed the chatter but let a follower pass a stopped vehicle closer in SITL.
     """
 
     kp_xy_ps2: float = 2.0
@@ -67,7 +69,7 @@ class SetpointGains:
     kv_z_ps: float = 3.5
     ki_z_ps3: float = 0.6
     int_z_limit_mps2: float = 1.5
-    ff_tau_s: float = 0.15
+    ff_tau_s: float = 0.08
 
     def __post_init__(self):
         for name in ("kp_xy_ps2", "kp_z_ps2", "kv_xy_ps", "kv_z_ps", "ki_z_ps3", "int_z_limit_mps2", "ff_tau_s"):
