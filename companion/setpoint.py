@@ -59,8 +59,7 @@ class SetpointGains:
         0.15 s tracked noticeably worse when passing a stopped vehicle in SITL, 0.08 s keeps both).
         A plan's speed changes are ramps at the transition acceleration limit, so every re-plan that changes
         speed would otherwise step the tilt setpoint by up to atan(a_max/g) for a fraction of a second; the
-        filter turns those steps into smooth bumps and the PD terms absorb the small tracking lag. 0.08 s:
-        0.15 s also removed the chatter but let a follower pass a stopped vehicle closer in SITL.
+        filter turns those steps into smooth bumps and the PD terms absorb the small tracking lag.
     """
 
     kp_xy_ps2: float = 2.0
