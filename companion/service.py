@@ -339,9 +339,11 @@ class CompanionService:
         self._set_phase(Phase.INIT)
         outcome = Outcome.INTERRUPTED
         try:
-            self._build_planner()
             with self._bus_factory() as bus:
+                # on the bus first: the leader is the fleet's Zenoh rendezvous, and its initial plan can take a
+                # minute on a loaded machine; the others must see it alive (and mesh) meanwhile
                 self.bus = bus
+                self._build_planner()
                 link = self._link_factory()
                 self.link = link
                 try:

@@ -161,7 +161,9 @@ def test_link_loss_stops_commanding_and_the_autopilot_failsafe_takes_over(procs,
     assert dec and dec[0]["action"] == "stop_commanding"
     assert next(e for e in ev if e["ev"] == "end")["outcome"] == "link_lost"
     stream = next(e for e in ev if e["ev"] == "stream")
-    assert stream["stop_reason"] == "link_lost"
+    # the streamer notices the silent link itself or is stopped by the supervisor's link-lost decision a
+    # moment earlier (a race with no difference on the wire: either way nothing more is sent)
+    assert stream["stop_reason"] in ("link_lost", "stopped")
     # the sim, resumed, sees no more setpoints: its offboard-loss failsafe (COM_OBL_RC_ACT = 0: RTL) flies
     time.sleep(3.0)
     assert procs.stop(sim) == 0
