@@ -152,7 +152,7 @@ class ServiceOptions:
 
     log_dir: Path
     connect_timeout_s: float = 30.0
-    fleet_timeout_s: float = 60.0
+    fleet_timeout_s: float = 180.0
     ready_timeout_s: float = 90.0
     takeoff_timeout_s: float = 40.0
     landing_timeout_s: float = 60.0
@@ -339,11 +339,11 @@ class CompanionService:
         self._set_phase(Phase.INIT)
         outcome = Outcome.INTERRUPTED
         try:
+            # plan before joining the bus: the others wait on the ground (cheap) until the leader has its
+            # initial plan, which can take a minute for long paths on a loaded machine (fleet_timeout_s)
+            self._build_planner()
             with self._bus_factory() as bus:
-                # on the bus first: the leader is the fleet's Zenoh rendezvous, and its initial plan can take a
-                # minute on a loaded machine; the others must see it alive (and mesh) meanwhile
                 self.bus = bus
-                self._build_planner()
                 link = self._link_factory()
                 self.link = link
                 try:

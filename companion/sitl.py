@@ -81,7 +81,7 @@ class SitlSettings:
     stream_rate_hz: float = 60.0
     leader_period_s: float | None = None
     follower_period_s: float | None = None
-    setup_timeout_s: float = 120.0
+    setup_timeout_s: float = 240.0
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
