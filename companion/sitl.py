@@ -141,6 +141,24 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+def stop_process(p: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
+    """Send ``sig`` to the process group of ``p``; SIGKILL it after ``timeout_s``. Returns the exit code."""
+    if p.poll() is None:
+        try:
+            os.killpg(p.pid, sig)
+        except ProcessLookupError:
+            pass
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(5.0)
+    return p.returncode
+
+
 class _Procs:
     """Processes started in their own sessions; ``stop_all`` ends every one of them."""
 
@@ -159,22 +177,7 @@ class _Procs:
         self.items.append((name, p))
         return p
 
-    @staticmethod
-    def stop(p: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, sig)
-            except ProcessLookupError:
-                pass
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(5.0)
-        return p.returncode
+    stop = staticmethod(stop_process)
 
     def stop_all(self, sim_name: str = "sim") -> None:
         for name, p in self.items:          # companions first: they leave control through HOLD

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.sitl import free_tcp_port, free_udp_block  # noqa: F401  (one implementation, shared)
+from companion.sitl import free_tcp_port, free_udp_block, stop_process  # noqa: F401  (shared helpers)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -43,17 +43,7 @@ class ProcessGroup:
         return p
 
     def stop(self, p: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) -> int:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, sig)
-            except ProcessLookupError:
-                pass
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
-        return p.returncode
+        return stop_process(p, sig, timeout)
 
     def stop_all(self):
         for p in reversed(self.procs):
