@@ -1,6 +1,6 @@
 """``python -m companion --config FILE [--log-dir DIR]`` (console script ``formation-companion``).
 
-Runs one vehicle's companion service (``companion/service.py``). The config is loaded and validated
+Runs one vehicle's companion service (``companion/onboard/service.py``). The config is loaded and validated
 before anything opens a socket: a bad file prints one message naming the file, the key and the fix and
 exits 2.
 
@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from companion.config import ConfigError, load_vehicle_config
+    from companion.onboard.config import ConfigError, load_vehicle_config
     from companion.scenario import ScenarioError
 
     try:
@@ -62,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     sh.setFormatter(logging.Formatter(f"{cfg.name}: %(levelname)s %(message)s"))
     root.addHandler(sh)
 
-    from companion.mavlink_link import LinkError
-    from companion.service import CompanionService, Outcome, ServiceOptions, StartupError
+    from companion.onboard.mavlink_link import LinkError
+    from companion.onboard.service import CompanionService, Outcome, ServiceOptions, StartupError
 
     # the setpoint streamer shares the interpreter with the planner: hand the GIL over every 1 ms
     # (default 5 ms) so that a planner thread busy in Python delays a 50 Hz tick by at most that

@@ -29,7 +29,7 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
 ``[planner]``
     ``leader_period_s`` (> 0, default 0.5): leader re-plan period; ``follower_period_s`` (> 0, default
     0.5): follower MPC period. ``[planner.leader]`` and ``[planner.follower]``: fields of
-    ``companion.leader.LeaderSettings`` / ``companion.follower.FollowerSettings`` (same names; lists become
+    ``companion.core.leader.LeaderSettings`` / ``companion.core.follower.FollowerSettings`` (same names; lists become
     tuples); unknown field names are errors.
 ``[[fault]]``
     ``vehicle`` (a vehicle's name), ``kind`` (``"stop"``: the vehicle stops in place, hovers there and stops
@@ -53,8 +53,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from companion.frames import cfg_to_ned
-from companion.obstacles import Box
+from companion.core.frames import cfg_to_ned
+from companion.core.obstacles import Box
 
 log = logging.getLogger(__name__)
 
@@ -212,14 +212,14 @@ class Scenario:
         return p
 
     def leader_settings(self):
-        """``companion.leader.LeaderSettings`` with this scenario's ``[planner.leader]`` overrides."""
-        from companion.leader import LeaderSettings
+        """``companion.core.leader.LeaderSettings`` with this scenario's ``[planner.leader]`` overrides."""
+        from companion.core.leader import LeaderSettings
 
         return _build_settings(LeaderSettings, self.leader_overrides, self.path, "planner.leader")
 
     def follower_settings(self):
-        """``companion.follower.FollowerSettings`` with this scenario's ``[planner.follower]`` overrides."""
-        from companion.follower import FollowerSettings
+        """``companion.core.follower.FollowerSettings`` with this scenario's ``[planner.follower]`` overrides."""
+        from companion.core.follower import FollowerSettings
 
         return _build_settings(FollowerSettings, self.follower_overrides, self.path, "planner.follower")
 
@@ -272,7 +272,7 @@ def load(name_or_path: str | Path, base_dir: Path | None = None, check_settings:
         Directory relative paths are taken from (default: the process' working directory).
     check_settings : bool
         Also build ``LeaderSettings``/``FollowerSettings`` from ``[planner.*]`` to validate field names and
-        values (needs ``companion.leader``/``companion.follower``; skipped with a log line if missing).
+        values (needs ``companion.core.leader``/``companion.core.follower``; skipped with a log line if missing).
 
     Raises
     ------
@@ -296,9 +296,9 @@ def loads(text: str, path: Path | str | None = None, check_settings: bool = True
     v = _Validator(where)
     sc = v.scenario(doc, Path(path) if path is not None else None)
     if check_settings:
-        for cls_path, key, overrides in (("companion.leader:LeaderSettings", "planner.leader",
+        for cls_path, key, overrides in (("companion.core.leader:LeaderSettings", "planner.leader",
                                           sc.leader_overrides),
-                                         ("companion.follower:FollowerSettings", "planner.follower",
+                                         ("companion.core.follower:FollowerSettings", "planner.follower",
                                           sc.follower_overrides)):
             mod, _, cls_name = cls_path.partition(":")
             try:

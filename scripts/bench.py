@@ -1,4 +1,4 @@
-"""Benchmark driver: collects the sections of ``sim.bench`` and ``companion.bench``.
+"""Benchmark driver: collects the sections of ``sim.bench`` and ``companion.ground.bench``.
 
 Each section is a function ``section(quick: bool) -> dict``: it prints its own table on stdout and
 returns the numbers that go into the JSON file. Sections are listed in each module's ``SECTIONS``.
@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-MODULES = ("sim.bench", "companion.bench")
+MODULES = ("sim.bench", "companion.ground.bench")
 
 
 def _sections() -> dict:

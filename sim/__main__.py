@@ -7,7 +7,6 @@ stop it cleanly and write the ground truth (``--truth FILE``).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys

@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .autopilot import (PositionControllerState, PositionGains, attitude_thrust_from_acc,
-                        quat_to_rotmat, thrust_from_velocity, velocity_setpoint)
+from .autopilot import (PositionControllerState, PositionGains, quat_to_rotmat, thrust_from_velocity, velocity_setpoint)
 
 
 class Mode(enum.Enum):

@@ -36,8 +36,9 @@ class Segment:
     moment_nm: tuple[float, float, float]
 
 
-def accelerate_then_turn(params: QuadParams = QuadParams()) -> list[Segment]:
+def accelerate_then_turn(params: QuadParams | None = None) -> list[Segment]:
     """Input schedule of the manoeuvre: list of segments with constant thrust and body moments."""
+    params = params if params is not None else QuadParams()
     m, g = params.mass_kg, G_MPS2
     Jx, Jy, Jz = params.inertia_kg_m2
     a = V_TAU_MPS ** 2 / (2 * ACCEL_DIST_M)                  # eq. 4.12

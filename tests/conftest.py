@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.sitl import free_tcp_port, free_udp_block, stop_process  # noqa: F401  (shared helpers)
+from companion.ground.sitl import free_tcp_port, free_udp_block, stop_process  # noqa: F401  (shared helpers)
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -89,7 +89,7 @@ def test_roll_step_is_tracked_like_px4():
 def test_commanded_thrust_sets_vertical_acceleration():
     loop = Loop()
     airborne_offboard(loop)
-    z0, vz0 = loop.pos[2], loop.plant.X[0, 5]
+    vz0 = loop.plant.X[0, 5]
     loop.run_for(1.0, lambda lp: lp.stream(quat_roll(0.0), 0.6))
     # thrust 0.6 with hover 0.5: upward acceleration 0.2 g (within the attitude transient)
     assert -(loop.plant.X[0, 5] - vz0) == pytest.approx(0.2 * 9.81, rel=0.05)

@@ -9,9 +9,9 @@ import time
 import pytest
 import zenoh
 
-from companion.bus import Kind, ZenohBus, key, zenoh_config
-from companion.config import ZenohConfig
-from companion.messages import FlightMode, Phase, PlanMsg, StateMsg
+from companion.onboard.bus import Kind, ZenohBus, key, zenoh_config
+from companion.onboard.config import ZenohConfig
+from companion.onboard.messages import FlightMode, Phase, PlanMsg, StateMsg
 from companion.scenario import Role
 from tests.conftest import free_tcp_port
 
@@ -25,7 +25,7 @@ def _cfg(port: int, listen: bool) -> ZenohConfig:
 
 
 def _peer(procs, port: int, name: str, *extra: str):
-    return procs.start(["-m", "companion.bus", "peer", "--fleet", FLEET, "--name", name, "--connect",
+    return procs.start(["-m", "companion.onboard.bus", "peer", "--fleet", FLEET, "--name", name, "--connect",
                         f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--lease-ms", "500",
                         "--rate-hz", "50", "--plan-hz", "5", *extra], name)
 

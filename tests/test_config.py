@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from companion import scenario
-from companion.config import (Autopilot, ConfigError, LeaderLostAction, ZenohMode, fleet_configs_for_scenario,
+from companion.onboard.config import (Autopilot, ConfigError, LeaderLostAction, ZenohMode, fleet_configs_for_scenario,
                               load_fleet_dir, load_vehicle_config)
 from companion.scenario import Role, Slot
 

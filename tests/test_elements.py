@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.elements import Element, TrajState, Trajectory, TransitionLimits, G_MPS2
+from companion.core.elements import Element, TrajState, Trajectory, TransitionLimits, G_MPS2
 
 
 def _traj(elements, **kw):

@@ -1,13 +1,14 @@
 """The fast loop's own mechanics: the leader history splice, settings checks, and one small flight."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
 
-from companion.elements import Element, Trajectory
-from companion.fastloop import (FastLoopSettings, LoopOutcome, _elements_until, History, run)
+from companion.core.elements import Element, Trajectory
+from companion.core.history import History
+from companion.core.history import elements_until as _elements_until
+from companion.ground.fastloop import FastLoopSettings, LoopOutcome, run
 from companion.scenario import loads
 
 

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.elements import Element, Trajectory, TrajState
-from companion.follower import FollowerMPC, FollowerSettings, Slot, seed_elements, slot_positions, slot_target
-from companion.obstacles import Box
-from companion.results import SolveStatus
+from companion.core.elements import Element, Trajectory, TrajState
+from companion.core.follower import FollowerMPC, FollowerSettings, Slot, seed_elements, slot_positions, slot_target
+from companion.core.obstacles import Box
+from companion.core.results import SolveStatus
 
 S3 = FollowerSettings(n_elements=3)        # small and fast; the NLP is built once per settings
 S5 = FollowerSettings(n_elements=5)

@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from companion import leader as leader_mod
-from companion.elements import Element, TrajState, Trajectory, TransitionLimits
-from companion.frames import cfg_to_ned
-from companion.leader import (LeaderPlanner, LeaderSettings, split_elements, thales_elements,
+from companion.core import leader as leader_mod
+from companion.core.elements import Element, TrajState, Trajectory
+from companion.core.frames import cfg_to_ned
+from companion.core.leader import (LeaderPlanner, LeaderSettings, split_elements, thales_elements,
                               thales_turn)
-from companion.obstacles import Box
-from companion.results import SolveStatus
+from companion.core.obstacles import Box
+from companion.core.results import SolveStatus
 
 ST = LeaderSettings()
 GOAL = cfg_to_ned([8.0, 0.0, 1.0])

@@ -11,12 +11,12 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
-from companion.elements import TrajState
-from companion.mavlink_link import (Autopilot, CommandRejected, FlightMode, LandedState, MavlinkLink,
+from companion.core.elements import TrajState
+from companion.onboard.mavlink_link import (Autopilot, CommandRejected, FlightMode, LandedState, MavlinkLink,
                                     ModeNotConfirmed, MavResult,
                                     OffboardNotReady, ParamError, Px4MainMode, SetpointInvalid, SetpointStreamer,
                                     StopReason, decode_px4_mode, parse_url)
-from companion.setpoint import SetpointController
+from companion.onboard.setpoint import SetpointController
 from conftest import free_udp_ports
 from simharness import start_sim, stop_and_read_truth
 

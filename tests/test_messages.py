@@ -8,10 +8,10 @@ import random
 import numpy as np
 import pytest
 
-from companion.elements import Element, Trajectory
-from companion.messages import (MAGIC, PLAN_MAX_ELEMENTS, VERSION, Failsafe, FlightMode, MessageError, MsgKind, Phase,
+from companion.core.elements import Element, Trajectory
+from companion.onboard.messages import (MAGIC, PLAN_MAX_ELEMENTS, VERSION, Failsafe, FlightMode, MessageError, MsgKind, Phase,
                                 PlanMsg, StateMsg, StatusMsg, decode, peek_kind)
-from companion.results import SolveStatus
+from companion.core.results import SolveStatus
 from companion.scenario import Role
 
 

@@ -15,14 +15,14 @@ import time
 import numpy as np
 import pytest
 
-from companion.bus import Kind, Received, ZenohBus
-from companion.config import ZenohConfig
-from companion.elements import Element, Trajectory
-from companion.follower import slot_positions
-from companion.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
-from companion.monitor import (BusView, Health, Monitor, MonitorSettings, PassiveBus, Trails, build_snapshot,
+from companion.onboard.bus import Kind, Received, ZenohBus
+from companion.onboard.config import ZenohConfig
+from companion.core.elements import Element, Trajectory
+from companion.core.follower import slot_positions
+from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
+from companion.ground.monitor import (BusView, Health, Monitor, MonitorSettings, Trails, build_snapshot,
                                render_table)
-from companion.results import SolveStatus
+from companion.core.results import SolveStatus
 from companion.scenario import Role
 from companion import scenario as scenario_mod
 from tests.conftest import ROOT, free_tcp_port
@@ -154,7 +154,7 @@ def test_the_monitor_joins_without_a_token_and_cannot_publish():
 
 
 def _peer(procs, ep: str, name: str, lease_ms: int = 500):
-    return procs.start(["-m", "companion.bus", "peer", "--fleet", FLEET, "--name", name, "--connect", ep,
+    return procs.start(["-m", "companion.onboard.bus", "peer", "--fleet", FLEET, "--name", name, "--connect", ep,
                         "--listen", "tcp/127.0.0.1:0", "--lease-ms", str(lease_ms), "--rate-hz", "50",
                         "--plan-hz", "5"], name)
 
@@ -211,7 +211,7 @@ def test_live_values_then_a_killed_vehicle_is_lost_within_a_second_and_a_frozen_
 
 
 def _monitor_cmd(*args):
-    return [sys.executable, "-m", "companion.monitor", "--fleet", FLEET, *args]
+    return [sys.executable, "-m", "companion.ground.monitor", "--fleet", FLEET, *args]
 
 
 def _env():

@@ -13,10 +13,10 @@ import urllib.request
 import pytest
 
 from companion import scenario as scenario_mod
-from companion.bus import BusStats, Kind, Received
-from companion.messages import FlightMode, Phase, StateMsg
-from companion.monitor import BusView, Trails, build_snapshot
-from companion.monitor_web import WebView, payload
+from companion.onboard.bus import BusStats, Kind, Received
+from companion.onboard.messages import FlightMode, Phase, StateMsg
+from companion.ground.monitor import BusView, Trails, build_snapshot
+from companion.ground.monitor_web import WebView, payload
 from companion.scenario import Role
 from tests.conftest import free_tcp_port
 
@@ -145,9 +145,9 @@ def test_the_page_in_a_headless_browser_draws_every_vehicle_and_follows_it(procs
     names = ["p1", "p2", "p3"]
     for i, n in enumerate(names):
         where = ["--listen", ep] if i == 0 else ["--listen", "tcp/127.0.0.1:0", "--connect", ep]
-        procs.start(["-m", "companion.bus", "peer", "--fleet", FLEET, "--name", n, *where, "--lease-ms", "500",
+        procs.start(["-m", "companion.onboard.bus", "peer", "--fleet", FLEET, "--name", n, *where, "--lease-ms", "500",
                      "--rate-hz", "20", "--plan-hz", "2"], n)
-    mon = procs.start(["-m", "companion.monitor", "--fleet", FLEET, "--connect", ep, "--listen", "tcp/127.0.0.1:0",
+    mon = procs.start(["-m", "companion.ground.monitor", "--fleet", FLEET, "--connect", ep, "--listen", "tcp/127.0.0.1:0",
                        "--web", str(wport), "--no-tui", "--scenario", "leader_avoidance"], "monitor")
     drv_log = open(tmp_path / "chromedriver.log", "wb")
     drv = subprocess.Popen([CHROMEDRIVER, f"--port={dport}"], stdout=drv_log, stderr=subprocess.STDOUT,

@@ -17,8 +17,8 @@ import pytest  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from companion import scenario as scenario_mod  # noqa: E402
-from companion.frames import quat_from_euler  # noqa: E402
-from companion.plot import (PlotError, flight_record, iter_tlog, main, plot_controls, plot_run,  # noqa: E402
+from companion.core.frames import quat_from_euler  # noqa: E402
+from companion.ground.plot import (PlotError, flight_record, iter_tlog, main, plot_controls, plot_run,  # noqa: E402
                             read_controls, read_truth)
 from tests.conftest import ROOT  # noqa: E402
 

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from companion.elements import Element, Trajectory
-from companion.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, SolveRecord, VehicleTrack,
+from companion.core.elements import Element, Trajectory
+from companion.ground.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, SolveRecord, VehicleTrack,
                                 slot_target_from_track)
-from companion.report import check_expectations, compute_metrics, write_report
-from companion.results import SolveStatus
+from companion.ground.report import check_expectations, compute_metrics, write_report
+from companion.core.results import SolveStatus
 from companion.scenario import Slot, loads
 
 SCENARIO = """

@@ -1,14 +1,14 @@
-"""companion.safety: one test per failsafe rule, plus the priority of ``decide``."""
+"""companion.onboard.safety: one test per failsafe rule, plus the priority of ``decide``."""
 from __future__ import annotations
 
 import math
 
 import pytest
 
-from companion import safety as S
-from companion.config import FailsafeConfig, Geofence, LeaderLostAction, TimeoutsConfig
-from companion.messages import Failsafe, Phase
-from companion.results import SolveStatus
+from companion.onboard import safety as S
+from companion.onboard.config import FailsafeConfig, Geofence, LeaderLostAction, TimeoutsConfig
+from companion.onboard.messages import Failsafe, Phase
+from companion.core.results import SolveStatus
 
 TO = TimeoutsConfig(link_loss_s=3.0, peer_stale_s=1.0, leader_lost_s=1.5, plan_stale_s=2.0, max_solve_s=0.4)
 FS = FailsafeConfig(leader_lost_land_after_s=10.0, mpc_tail_max_s=2.0, mpc_hover_s=5.0)

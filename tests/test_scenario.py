@@ -7,13 +7,12 @@ vehicle; figs. 7.7-7.9: the followers, not the leader, avoid the unseen obstacle
 from __future__ import annotations
 
 import math
-import textwrap
 
 import numpy as np
 import pytest
 
 from companion import scenario as sm
-from companion.frames import cfg_to_ned
+from companion.core.frames import cfg_to_ned
 from companion.scenario import FaultKind, Role, ScenarioError, load, loads
 
 GOOD = """
@@ -133,7 +132,7 @@ def test_invalid_toml_and_missing_file():
 
 
 def test_unknown_planner_setting_is_an_error_naming_the_valid_ones():
-    pytest.importorskip("companion.follower")
+    pytest.importorskip("companion.core.follower")
     with pytest.raises(ScenarioError) as ei:
         loads(_bad("n_elements = 3", "n_elemnts = 3"), "x.toml")
     assert "planner.follower.n_elemnts: unknown setting" in str(ei.value)
@@ -183,7 +182,8 @@ def test_shipped_scenarios_match_the_thesis_experiments():
 
 
 def _fly(name):
-    from companion import fastloop, report
+    from companion.ground import fastloop
+    from companion.ground import report
 
     sc = load(name)
     rec = fastloop.run(sc)
@@ -192,8 +192,8 @@ def _fly(name):
 
 
 def _assert_expectations(sc, rec, m):
-    from companion import report
-    from companion.fastloop import LoopOutcome
+    from companion.ground import report
+    from companion.ground.fastloop import LoopOutcome
 
     assert rec.outcome is LoopOutcome.REACHED, (rec.outcome, m["reached_goal"], m["final_slot_error_m"])
     problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
@@ -238,8 +238,8 @@ def test_follower_failure_others_keep_clear_of_the_stopped_vehicle():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["unseen_obstacles", "unseen_obstacles_keep_formation"])
 def test_unseen_obstacles_followers_not_leader_avoid(name):
-    from companion.fastloop import LoopOutcome
-    from companion.report import check_expectations, formation_errors
+    from companion.ground.fastloop import LoopOutcome
+    from companion.ground.report import check_expectations, formation_errors
 
     sc, rec, m = _fly(name)
     # safety holds whatever the followers' route: no contact, every follower kept r_a from every box

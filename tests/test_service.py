@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 
 from companion import scenario
-from companion.bus import ZenohBus
-from companion.config import TimeoutsConfig, ZenohConfig, fleet_configs_for_scenario
-from companion.elements import Trajectory
-from companion.messages import FlightMode, Phase, PlanMsg, StateMsg
-from companion.safety import PeerUse
+from companion.onboard.bus import ZenohBus
+from companion.onboard.config import TimeoutsConfig, ZenohConfig, fleet_configs_for_scenario
+from companion.core.elements import Trajectory
+from companion.onboard.messages import FlightMode, Phase, PlanMsg, StateMsg
+from companion.onboard.safety import PeerUse
 from companion.scenario import Role
-from companion.service import neighbours_from_bus
+from companion.onboard.service import neighbours_from_bus
 from tests.conftest import ROOT, free_tcp_port, free_udp_ports
 
 DATA = Path(__file__).parent / "data"

@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from companion.elements import Element, Trajectory, TrajState
-from companion.frames import euler_from_quat, quat_from_euler, quat_to_rotmat
-from companion.setpoint import (G_MPS2, HoverEstimatorSettings, HoverThrustEstimator, SetpointController,
+from companion.core.elements import Element, Trajectory, TrajState
+from companion.core.frames import euler_from_quat, quat_from_euler, quat_to_rotmat
+from companion.onboard.setpoint import (G_MPS2, HoverEstimatorSettings, HoverThrustEstimator, SetpointController,
                                 SetpointGains, SetpointLimits, attitude_from_acc)
 
 HOVER = 0.5

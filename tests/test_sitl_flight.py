@@ -1,5 +1,5 @@
 """End-to-end SITL flights: the simulator plus one ``python -m companion`` process per vehicle over real
-UDP MAVLink and real Zenoh on loopback (``companion.sitl.run`` starts and always stops them all).
+UDP MAVLink and real Zenoh on loopback (``companion.ground.sitl.run`` starts and always stops them all).
 
 Bounds (documented here and in tests/data/sitl_trio.toml): 0 ground-truth contacts over the whole run,
 formation error RMS <= 0.3 m and max <= 1.0 m over the cruise, every 1-second setpoint window >= 50 sends, no gap >= 250 ms
@@ -12,8 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from companion import report, scenario, sitl
-from companion.fastloop import LoopOutcome
+from companion.ground import report
+from companion import scenario
+from companion.ground import sitl
+from companion.ground.fastloop import LoopOutcome
 
 DATA = Path(__file__).parent / "data"
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from companion.vehicle_clock import VehicleClock
+from companion.onboard.vehicle_clock import VehicleClock
 
 
 @pytest.mark.parametrize("rate", [1.0, 2.0, 0.5], ids=lambda r: f"speedup={r}")

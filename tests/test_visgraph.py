@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.obstacles import Box
-from companion.visgraph import PathStatus, box_nodes, segments_intersect_box, shortest_path
+from companion.core.obstacles import Box
+from companion.core.visgraph import PathStatus, box_nodes, segments_intersect_box, shortest_path
 
 LO, HI = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
 

@@ -22,7 +22,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from companion.frames import ned_to_cfg
+from companion.core.frames import ned_to_cfg
 
 log = logging.getLogger(__name__)
 

@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.fastloop import FlightRecord, slot_target_from_track
-from companion.frames import ned_to_cfg
+from companion.ground.fastloop import FlightRecord, slot_target_from_track
+from companion.core.frames import ned_to_cfg
 from companion.scenario import Role
 
 log = logging.getLogger(__name__)

@@ -1,7 +1,7 @@
 """3D visibility graph over inflated box obstacles and Dijkstra (thesis ch. 3.2 and 5.1.1).
 
 All coordinates are NED metres. The boxes given here are already inflated by the formation radius
-``r_f`` (the caller does that, see ``companion.leader``). Nodes are:
+``r_f`` (the caller does that, see ``companion.core.leader``). Nodes are:
 
 - the start and the goal,
 - the 8 vertices of every box, pushed out by ``push_m`` along each face normal at that corner, so that
@@ -29,7 +29,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from companion.obstacles import Box
+from companion.core.obstacles import Box
 
 log = logging.getLogger(__name__)
 

@@ -40,7 +40,7 @@ Plans start ``lookahead_s`` after the solve starts (from the state the current p
 the measured state when they differ by more than ``reset_m``); until a plan's ``t0_s`` the streamer keeps
 sampling the previous plan, so a plan switch never jumps.
 
-Failures (``companion.safety``)
+Failures (``companion.onboard.safety``)
 -------------------------------
 Link loss: the streamer stops by itself, the service stops commanding, reports LINK_LOST and ends
 (outcome ``LINK_LOST``); the autopilot's offboard-loss failsafe flies the vehicle. Mode taken by someone
@@ -58,10 +58,8 @@ vehicle times are ``t_v`` (unix s); plans carry ``traj`` = base64 of ``Trajector
 """
 from __future__ import annotations
 
-import base64
 import dataclasses
 import enum
-import json
 import logging
 import math
 import threading
@@ -73,17 +71,18 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from companion import safety
-from companion.bus import Kind, ZenohBus
-from companion.config import VehicleConfig
-from companion.elements import Trajectory, TrajState
-from companion.frames import euler_from_quat
-from companion.mavlink_link import (CommandRejected, FlightMode as LinkMode, LandedState, LinkError, MavlinkLink,
+from companion.onboard import safety
+from companion.onboard.bus import Kind, ZenohBus
+from companion.onboard.events import EventLog, _clean, restamp, traj_b64, traj_from_b64  # noqa: F401
+from companion.onboard.config import VehicleConfig
+from companion.core.elements import Trajectory, TrajState
+from companion.core.frames import euler_from_quat
+from companion.onboard.mavlink_link import (CommandRejected, FlightMode as LinkMode, LandedState, LinkError, MavlinkLink,
                                     ParamError, SetpointStreamer, StopReason)
-from companion.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
-from companion.results import SolveStatus
+from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
+from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario
-from companion.setpoint import (HoverEstimatorSettings, HoverThrustEstimator, SetpointController, SetpointGains,
+from companion.onboard.setpoint import (HoverEstimatorSettings, HoverThrustEstimator, SetpointController, SetpointGains,
                                 SetpointLimits)
 
 log = logging.getLogger(__name__)
@@ -163,64 +162,6 @@ class ServiceOptions:
     state_rate_hz: float = 10.0
     status_rate_hz: float = 2.0
     pos_max_age_s: float = 0.5
-
-
-class EventLog:
-    """Thread-safe JSONL writer (one object per line, flushed at once so a monitor can follow it)."""
-
-    def __init__(self, path: Path, clock: Callable[[], float] = time.monotonic):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "a", encoding="utf-8")
-        self._lock = threading.Lock()
-        self._clock = clock
-
-    def write(self, ev: str, **fields) -> None:
-        doc = {"ev": ev, "t_mono": round(self._clock(), 4), "t_wall": round(time.time(), 4)}
-        doc.update(fields)
-        line = json.dumps(doc, default=_json_default, allow_nan=False) + "\n"
-        with self._lock:
-            if not self._f.closed:
-                self._f.write(line)
-                self._f.flush()
-
-    def close(self) -> None:
-        with self._lock:
-            self._f.close()
-
-
-def _json_default(x):
-    if isinstance(x, np.ndarray):
-        return [_finite_or_none(float(v)) for v in x.ravel()]
-    if isinstance(x, (np.floating, np.integer)):
-        return _finite_or_none(float(x))
-    if isinstance(x, enum.Enum):
-        return x.value
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def _finite_or_none(v: float):
-    return v if math.isfinite(v) else None
-
-
-def _clean(v):
-    """JSON-safe float (None for inf/nan)."""
-    return None if v is None or not math.isfinite(float(v)) else float(v)
-
-
-def traj_b64(tr: Trajectory) -> str:
-    return base64.b64encode(tr.to_bytes()).decode("ascii")
-
-
-def traj_from_b64(s: str) -> Trajectory:
-    return Trajectory.from_bytes(base64.b64decode(s))
-
-
-def restamp(tr: Trajectory, t0_s: float) -> Trajectory:
-    """The same trajectory starting at ``t0_s`` instead of ``tr.t0_s``."""
-    return Trajectory(t0_s, tr.pos0_ned_m, tr.yaw0_rad, tr.elements, tr.v0_tau_mps, tr.v0_nu_mps, tr.limits)
 
 
 @dataclass(frozen=True)
@@ -362,7 +303,7 @@ class CompanionService:
         sc, cfg = self.sc, self.cfg
         t0 = time.perf_counter()
         if self.is_leader:
-            from companion.leader import LeaderPlanner
+            from companion.core.leader import LeaderPlanner
 
             ls = cfg.leader_settings(sc)
             self.limits = ls.limits
@@ -373,7 +314,7 @@ class CompanionService:
                 raise StartupError(f"the leader found no initial plan: {res.status.value} {res.message}")
             self.leader_initial = res
         else:
-            from companion.follower import FollowerMPC, Slot as MpcSlot
+            from companion.core.follower import FollowerMPC, Slot as MpcSlot
 
             fs = cfg.follower_settings(sc)
             radii = {v.name: v.radius_m for v in sc.vehicles}
@@ -664,7 +605,7 @@ class CompanionService:
 
     # leader
     def _leader_tick(self, vt: float, t_plan: float) -> None:
-        from companion.fastloop import History
+        from companion.core.history import History
 
         cur = self._plans[1]
         if t_plan < cur.t0_s:
@@ -708,7 +649,7 @@ class CompanionService:
         self._publish_plan(vt, self._history.composite())
 
     def _check_finish(self, vt: float) -> None:
-        from companion.follower import Slot as MpcSlot, slot_target
+        from companion.core.follower import Slot as MpcSlot, slot_target
 
         if self.finish_reason is not None:
             return
@@ -801,7 +742,7 @@ class CompanionService:
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
         t_wait0 = self.clock()
         if self.is_leader:
-            from companion.fastloop import History
+            from companion.core.history import History
 
             def ready():
                 for n in self.followers:

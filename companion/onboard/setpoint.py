@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .elements import TrajState
-from .frames import quat_to_rotmat, rotmat_to_quat
+from companion.core.elements import TrajState
+from companion.core.frames import quat_to_rotmat, rotmat_to_quat
 
 # frames.rotmat_to_quat imports scipy lazily; that first import takes ~0.5 s on a busy core, which
 # must not happen inside the first tick of a 50 Hz setpoint stream, so pay for it at import time

@@ -8,12 +8,12 @@ Usage::
 ``SCENARIO`` is a name from ``config/scenarios`` (default ``leader_avoidance``) or a path to a TOML file.
 The default output directory is ``runs/<scenario>-<YYYYmmdd-HHMMSS>/`` in the repository.
 
-Loops: ``sitl`` (default, ``companion/sitl.py``): the simulator and one ``python -m companion`` process
+Loops: ``sitl`` (default, ``companion/ground/sitl.py``): the simulator and one ``python -m companion`` process
 per vehicle over real UDP MAVLink and Zenoh; the run directory also holds ``truth.json`` (the sim's
 ground truth), ``fleet/`` (the generated configs), ``logs/`` (per-vehicle logs and JSONL) and
 ``metrics.json`` gets the ground-truth collisions/separations/clearances and ``setpoint_rate_min_hz``.
 ``--noise``/``--seed`` become the simulator's sensor noise there, ``--time-limit`` is not used (the
-scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/fastloop.py``): the closed loop without
+scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/ground/fastloop.py``): the closed loop without
 MAVLink, faster than real time.
 
 Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copyfile(sc.path, out / "scenario.toml")
     _log_to(out / "fly.log")
 
-    from companion import fastloop, report
+    from companion.ground import fastloop
+    from companion.ground import report
 
     settings = fastloop.FastLoopSettings(leader_period_s=args.leader_period,
                                          follower_period_s=args.follower_period,
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     fs = sc.follower_settings()
     safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
     if args.loop == "sitl":
-        from companion import sitl
+        from companion.ground import sitl
 
         extra = ("--noise", str(args.noise), "--seed", str(args.seed)) if args.noise > 0 else ()
         st = sitl.SitlSettings(speedup=args.speedup, leader_period_s=args.leader_period,
@@ -153,7 +154,7 @@ def _log_to(path: Path) -> None:
 def _fly_fast(sc, settings, console, quiet: bool):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from companion import fastloop
+    from companion.ground import fastloop
 
     if quiet:
         return fastloop.run(sc, settings)
@@ -176,7 +177,7 @@ def _fly_fast(sc, settings, console, quiet: bool):
 def _fly_sitl(sc, out: Path, st, console, quiet: bool):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from companion import sitl
+    from companion.ground import sitl
 
     if quiet:
         return sitl.run(sc, out, st)

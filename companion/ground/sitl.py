@@ -40,13 +40,12 @@ from typing import Callable
 
 import numpy as np
 
-from companion.config import fleet_configs_for_scenario, load_vehicle_config
-from companion.elements import Trajectory
-from companion.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
+from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config
+from companion.ground.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
                                 VehicleTrack)
-from companion.results import SolveStatus
+from companion.core.results import SolveStatus
 from companion.scenario import Role, Scenario
-from companion.service import restamp, traj_from_b64
+from companion.onboard.events import restamp, traj_from_b64
 
 log = logging.getLogger(__name__)
 

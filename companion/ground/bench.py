@@ -10,11 +10,11 @@ import time
 
 import numpy as np
 
-from companion.elements import Element, Trajectory, TrajState
-from companion.follower import FollowerMPC, FollowerSettings, Slot, _objects_at, seed_elements, slot_target, \
+from companion.core.elements import Element, Trajectory, TrajState
+from companion.core.follower import FollowerMPC, FollowerSettings, Slot, _objects_at, seed_elements, slot_target, \
     solve_instance_slsqp
-from companion.obstacles import Box
-from companion.results import SolveStatus
+from companion.core.obstacles import Box
+from companion.core.results import SolveStatus
 
 
 # ----------------------------------------------------------------------------------------------
@@ -146,7 +146,7 @@ def follower_section(quick: bool) -> dict:
 SECTIONS = {"follower": follower_section}
 
 
-# -- leader planner (companion/leader.py owner) ------------------------------------------------------
+# -- leader planner (companion/core/leader.py owner) ------------------------------------------------------
 def leader_section(quick: bool) -> dict:
     """Leader planner: initial plan and receding-horizon re-plan times, IPOPT vs scipy SLSQP baseline.
 
@@ -156,10 +156,10 @@ def leader_section(quick: bool) -> dict:
     (seeded); at every step the same problem is also solved with SLSQP (exact CasADi derivatives),
     which does not drive the sequence. Times are ``perf_counter`` around the whole call.
     """
-    from companion.elements import TrajState
-    from companion.frames import cfg_to_ned
-    from companion.leader import LeaderPlanner, LeaderSettings
-    from companion.obstacles import Box
+    from companion.core.elements import TrajState
+    from companion.core.frames import cfg_to_ned
+    from companion.core.leader import LeaderPlanner, LeaderSettings
+    from companion.core.obstacles import Box
 
     layouts = {
         "wall": (LeaderSettings(), [Box.from_corners(cfg_to_ned([3, -1, 0]), cfg_to_ned([5, 1, 2]), "wall")],

@@ -39,8 +39,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from companion.elements import Element, Trajectory, TrajState
-from companion.results import SolveStatus
+from companion.core.elements import Trajectory, TrajState
+from companion.core.history import History
+from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario, Slot
 
 log = logging.getLogger(__name__)
@@ -130,7 +131,7 @@ class SolveRecord:
 
 @dataclass(frozen=True)
 class FlightRecord:
-    """Everything a flight produced; ``companion.report`` turns it into ``flight.png``/``metrics.json``.
+    """Everything a flight produced; ``companion.ground.report`` turns it into ``flight.png``/``metrics.json``.
 
     Attributes
     ----------
@@ -264,9 +265,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     leader_settings, follower_settings : optional
         Override the settings built from the scenario's ``[planner.*]`` tables.
     """
-    from companion.follower import FollowerMPC
-    from companion.follower import Slot as MpcSlot
-    from companion.leader import LeaderPlanner
+    from companion.core.follower import FollowerMPC
+    from companion.core.follower import Slot as MpcSlot
+    from companion.core.leader import LeaderPlanner
 
     wall0 = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
@@ -449,45 +450,6 @@ def _without_wall_budget(settings, name: str, budget_s: float = 1.0e3):
     if dataclasses.is_dataclass(settings) and hasattr(settings, name):
         return dataclasses.replace(settings, **{name: budget_s})
     return settings
-
-
-class History:
-    """The leader's executed elements since its first plan, plus its current plan, as one Trajectory."""
-
-    def __init__(self, first: Trajectory):
-        self.first = first
-        self.done: list[Element] = []
-        self.plan = first
-        self._cache: Trajectory | None = first
-
-    def adopt(self, t_s: float, plan: Trajectory) -> None:
-        """The leader switched to ``plan`` at ``t_s``: keep the old plan's elements up to ``t_s``."""
-        self.done.extend(_elements_until(self.plan, t_s))
-        self.plan = plan
-        self._cache = None
-
-    def composite(self) -> Trajectory:
-        if self._cache is None:
-            f = self.first
-            self._cache = Trajectory(f.t0_s, f.pos0_ned_m, f.yaw0_rad, tuple(self.done) + self.plan.elements,
-                                     f.v0_tau_mps, f.v0_nu_mps, f.limits)
-        return self._cache
-
-
-def _elements_until(plan: Trajectory, t_s: float) -> list[Element]:
-    """``plan``'s elements from its start to ``t_s`` (the last one cut at ``t_s``; extended past the end)."""
-    out, t = [], plan.t0_s
-    for e in plan.elements:
-        if t + e.duration_s >= t_s - 1e-12:
-            if t_s - t > 1e-9:
-                out.append(Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, t_s - t))
-            return out
-        out.append(e)
-        t += e.duration_s
-    if t_s - t > 1e-9 and plan.elements:
-        last = plan.elements[-1]
-        out.append(Element(last.v_tau_mps, last.v_nu_mps, last.omega_radps, t_s - t))
-    return out
 
 
 def _all_arrived(scenario: Scenario, vehicles, leader_hist, t: float, d_goal: float) -> bool:

@@ -2,7 +2,7 @@
 
 Every rule is a small function from what the service measured (ages in seconds of local monotonic time,
 liveliness, solve outcomes) and the vehicle's configuration (``TimeoutsConfig``, ``FailsafeConfig``) to
-an Enum decision. The service (``companion/service.py``) reads the clocks, calls these functions and acts;
+an Enum decision. The service (``companion/onboard/service.py``) reads the clocks, calls these functions and acts;
 nothing here reads a clock, logs or raises for a decision.
 
 Rules (DESIGN §7, ARCHITECTURE "Companion service")
@@ -38,9 +38,9 @@ import enum
 import math
 from dataclasses import dataclass
 
-from companion.config import FailsafeConfig, Geofence, LeaderLostAction, TimeoutsConfig
-from companion.messages import Failsafe, Phase
-from companion.results import SolveStatus
+from companion.onboard.config import FailsafeConfig, Geofence, LeaderLostAction, TimeoutsConfig
+from companion.onboard.messages import Failsafe, Phase
+from companion.core.results import SolveStatus
 
 
 class LinkAction(enum.Enum):

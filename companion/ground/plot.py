@@ -16,7 +16,7 @@ Inputs (what the service and the simulator write into a run folder)
 Outputs (``--out``, default ``RUN_DIR/plots``)
 --------------------------------------------
 ``trajectory.png``
-    The thesis-style figure of ``companion.report.plot_flight`` from the true tracks (truth.json).
+    The thesis-style figure of ``companion.ground.report.plot_flight`` from the true tracks (truth.json).
 ``<vehicle>_controls.png``
     Thesis figs. 7.3-7.5 for one vehicle: normalised thrust, Euler angles roll/pitch/yaw (measured solid,
     setpoint dashed), body rates (same) over vehicle time since boot (``time_boot_ms``), s.
@@ -123,7 +123,7 @@ def read_controls(path: Path, vehicle: str | None = None) -> ControlSeries:
 
     Raises ``PlotError`` when the file cannot be read.
     """
-    from companion.frames import euler_from_quat
+    from companion.core.frames import euler_from_quat
 
     path = Path(path)
     att, tgt, pos = [], [], []
@@ -232,13 +232,13 @@ def plot_controls(cs: ControlSeries, path: Path | None = None):
 
 
 def flight_record(truth: TruthTracks, scenario, controls: dict[str, ControlSeries] | None = None):
-    """A ``companion.fastloop.FlightRecord`` of the true tracks (loop ``"sitl"``), for ``report``.
+    """A ``companion.ground.fastloop.FlightRecord`` of the true tracks (loop ``"sitl"``), for ``report``.
 
     Velocities are finite differences of the positions; yaw is the tlog's ATTITUDE yaw interpolated at
     the track times when the vehicle's tlog is given (its ``time_boot_ms`` is sim time in the SITL), else 0.
     Vehicles of the scenario missing from the track raise ``PlotError``.
     """
-    from companion.fastloop import FlightRecord, LoopOutcome, VehicleTrack
+    from companion.ground.fastloop import FlightRecord, LoopOutcome, VehicleTrack
 
     controls = controls or {}
     tracks = []
@@ -326,7 +326,7 @@ def plot_run(run_dir: Path, out_dir: Path | None = None, vehicles: Sequence[str]
         for n, p in tlogs.items():  # yaw for every vehicle with a log, not only the plotted ones
             if n not in controls:
                 controls[n] = read_controls(p, n)
-        from companion.report import plot_flight
+        from companion.ground.report import plot_flight
 
         rec = flight_record(truth, scenario, controls)
         path = out_dir / "trajectory.png"

@@ -20,7 +20,7 @@ monotonic seconds, injectable for tests) under a lock. A peer counts as alive wh
 token exists (a killed process vanishes in milliseconds, a frozen one after ~0.75 of its lease); data of
 a peer that is not alive is never returned by ``peer_state``/``peer_plan``/``peer_status``.
 
-``python -m companion.bus peer ...`` runs a small demo/test peer (see ``main``); ``benchmark`` measures
+``python -m companion.onboard.bus peer ...`` runs a small demo/test peer (see ``main``); ``benchmark`` measures
 latency and CPU cost on loopback.
 """
 from __future__ import annotations
@@ -41,8 +41,8 @@ from typing import Callable
 
 import zenoh
 
-from companion.config import ZenohConfig, ZenohMode
-from companion.messages import (FlightMode, Message, MessageError, Phase, PlanMsg, StateMsg, StatusMsg, check_name,
+from companion.onboard.config import ZenohConfig, ZenohMode
+from companion.onboard.messages import (FlightMode, Message, MessageError, Phase, PlanMsg, StateMsg, StatusMsg, check_name,
                                 decode)
 
 log = logging.getLogger(__name__)
@@ -377,7 +377,7 @@ def _demo_state(name: str, t_s: float, role) -> StateMsg:
 
 
 def _demo_plan(name: str, t_s: float, seq: int) -> PlanMsg:
-    from companion.elements import Element, Trajectory
+    from companion.core.elements import Element, Trajectory
 
     els = tuple(Element(1.0, 0.0, 0.1 * (i % 3), 0.5) for i in range(10))
     return PlanMsg.from_trajectory(name, t_s, seq, Trajectory(t_s, (0.0, 0.0, -2.5), 0.0, els))
@@ -478,9 +478,9 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI: ``python -m companion.bus peer --fleet F --name N [--listen EP] [--connect EP] ...`` runs a
-    demo peer until SIGINT/SIGTERM; ``python -m companion.bus bench`` prints the benchmark as JSON."""
-    ap = argparse.ArgumentParser(prog="python -m companion.bus", description=__doc__.splitlines()[0])
+    """CLI: ``python -m companion.onboard.bus peer --fleet F --name N [--listen EP] [--connect EP] ...`` runs a
+    demo peer until SIGINT/SIGTERM; ``python -m companion.onboard.bus bench`` prints the benchmark as JSON."""
+    ap = argparse.ArgumentParser(prog="python -m companion.onboard.bus", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("peer", help="run a demo peer publishing state and plans")
     p.add_argument("--fleet", required=True)

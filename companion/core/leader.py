@@ -8,7 +8,7 @@ Pipeline
 --------
 1. ``initial_plan``: the known boxes (``known_to_leader=True`` only; the others are for the followers'
    short-horizon sensing) are inflated by the formation radius ``r_f`` and a 3D visibility graph plus
-   Dijkstra gives a polyline (``companion.visgraph``).
+   Dijkstra gives a polyline (``companion.core.visgraph``).
 2. The polyline becomes control elements by the Thales-circle construction (thesis §5.1.2, fig. 5.2;
    :func:`thales_elements`), split into elements of at most ``t_max``.
 3. The whole trajectory is optimised (thesis §5.2, N = 0, M variable-time elements).
@@ -21,7 +21,7 @@ Pipeline
 The optimisation model (CasADi)
 -------------------------------
 Variables per element ``(v_tau, v_nu, omega, t)`` plus one epigraph variable for the max-penalty term.
-The element model is the transition model of ``companion.elements``: at the start of each element the
+The element model is the transition model of ``companion.core.elements``: at the start of each element the
 speeds ramp linearly from the previous speeds over ``T_r = max(|dv_tau|/a_tau, |dv_nu|/a_nu)``
 (smoothed), here approximated by the ramp's mean speed (exact vertically and in arc length, and within
 millimetres horizontally for the turn rates used); the ramp must fit inside the element.
@@ -43,22 +43,22 @@ continuous path), end within the terminal radius of the target, altitude band, `
 a_lat``, ramp inside its element, and simple bounds on the controls and durations.
 
 Every returned trajectory is checked independently with the exact box distance at dense samples of
-``companion.elements.Trajectory`` (:meth:`LeaderPlanner.check`).
+``companion.core.elements.Trajectory`` (:meth:`LeaderPlanner.check`).
 """
 from __future__ import annotations
 
 import logging
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
-from companion.elements import Element, TrajState, Trajectory, TransitionLimits
-from companion.obstacles import Box
-from companion.results import SolveStatus
-from companion.visgraph import shortest_path
+from companion.core.elements import Element, TrajState, Trajectory, TransitionLimits
+from companion.core.obstacles import Box
+from companion.core.results import SolveStatus
+from companion.core.visgraph import shortest_path
 
 log = logging.getLogger(__name__)
 
@@ -320,7 +320,7 @@ def split_elements(elements: Sequence[Element], t_max_s: float) -> tuple[Element
 def _vertical_speed(dz_up_m: float, t_s: float, v_in_mps: float, st: LeaderSettings) -> float:
     """Vertical speed that climbs ``dz_up_m`` in ``t_s`` including the ramp from ``v_in_mps``.
 
-    The ramp of ``companion.elements`` (rate ``a_vert_max``) loses ``(v - v_in)|v - v_in| / (2 a)``
+    The ramp of ``companion.core.elements`` (rate ``a_vert_max``) loses ``(v - v_in)|v - v_in| / (2 a)``
     of altitude against an instant change; solving for ``v`` keeps the waypoints' altitudes exact
     (the thesis: "the time required for reaching the speed in the next interval has to be taken into
     account"). Falls back to ``dz/t`` when the ramp would not fit.
@@ -449,7 +449,7 @@ class _LeaderNlp:
             return ca.vertcat(v * tau * sinc * ca.cos(ang), v * tau * sinc * ca.sin(ang))
 
         def dist(pt, c, h):
-            # Parametric twin of companion.obstacles.box_distance_smooth_casadi (same formula).
+            # Parametric twin of companion.core.obstacles.box_distance_smooth_casadi (same formula).
             diff = pt - c
             ad = ca.sqrt(diff * diff + eps * eps) - eps
             d = ad - h
@@ -473,7 +473,7 @@ class _LeaderNlp:
         length = 0
         self._f_samples_parts = []
         for i in range(n):
-            # -- transition ramp (companion.elements): linear, both components together
+            # -- transition ramp (companion.core.elements): linear, both components together
             tr = smax(sabs(vt[i] - v_prev) / a_tau, sabs(vn[i] - vn_prev) / a_nu)
             g_ramp.append(dt[i] - tr)
             vm, vnm = 0.5 * (vt[i] + v_prev), 0.5 * (vn[i] + vn_prev)

@@ -15,7 +15,7 @@ Layers
 ``Monitor``
     Owns the passive bus, the trails (``Trails``) and the latest snapshot (thread-safe for the web view).
 ``main``
-    The CLI (``python -m companion.monitor`` / ``swarm-monitor``).
+    The CLI (``python -m companion.ground.monitor`` / ``swarm-monitor``).
 
 Health rules (``flag_row``, first match wins)
 ----------------------------------------------
@@ -45,10 +45,10 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from companion.bus import Kind, Received, ZenohBus, key
-from companion.config import ZenohConfig, ZenohMode
-from companion.frames import ned_to_cfg
-from companion.messages import Failsafe, PlanMsg, StateMsg, StatusMsg, check_name
+from companion.onboard.bus import Kind, Received, ZenohBus
+from companion.onboard.config import ZenohConfig, ZenohMode
+from companion.core.frames import ned_to_cfg
+from companion.onboard.messages import Failsafe, PlanMsg, StateMsg, StatusMsg, check_name
 from companion.scenario import Role, Scenario
 
 log = logging.getLogger(__name__)
@@ -278,7 +278,7 @@ def _slot_error(state: StateMsg, vehicle_t_s: float, scenario: Scenario | None,
         return None
     if spec.slot is None:
         return None
-    from companion.follower import slot_positions  # casadi is heavy: only with a scenario
+    from companion.core.follower import slot_positions  # casadi is heavy: only with a scenario
 
     tgt = slot_positions(leader_plan.trajectory, spec.slot, [vehicle_t_s])[0]
     return float(np.linalg.norm(np.asarray(state.pos_ned_m) - tgt))
@@ -421,8 +421,8 @@ class Monitor:
             return self._snap
 
     def web_payload(self) -> dict[str, Any]:
-        """The web view's JSON (see ``companion.monitor_web.payload``)."""
-        from companion.monitor_web import payload
+        """The web view's JSON (see ``companion.ground.monitor_web.payload``)."""
+        from companion.ground.monitor_web import payload
 
         with self._lock:
             snap = self._snap
@@ -568,7 +568,7 @@ def _run_live(mon: Monitor, args) -> int:
         signal.signal(sig, lambda *_: stop.set())
     web = None
     if args.web is not None:
-        from companion.monitor_web import WebView
+        from companion.ground.monitor_web import WebView
 
         web = WebView(mon.web_payload, host=args.web_host, port=args.web)
         web.start()

@@ -9,8 +9,8 @@ Problem (one solve)
 Decision: ``N`` elements of fixed duration ``dt`` with controls ``u_k = (v_tau, v_nu, omega)``.
 Multiple shooting: the state at each element start is ``x_k = (n, e, d, psi, v_tau_in, v_nu_in, m_o,
 m_fd)``: position, heading, the speeds entering the element (they drive the linear speed ramp of
-``companion.elements``), and two epigraph variables held constant along the horizon (max obstacle
-penalty, max slot deviation). The element map is the closed form of ``companion.elements`` (ramp, then
+``companion.core.elements``), and two epigraph variables held constant along the horizon (max obstacle
+penalty, max slot deviation). The element map is the closed form of ``companion.core.elements`` (ramp, then
 cruise) with the power series of ``E1``/``E2`` so it is smooth at ``omega = 0``; the speed change
 between elements is bounded by ``a * dt`` so the ramp always ends inside its element (the model is then
 the exact trajectory model up to a 1e-4 m smoothing of the ramp length).
@@ -36,13 +36,13 @@ anything else comes near the solution, the slots are refilled and the problem is
 
 Solver: CasADi ``nlpsol('fatrop')`` with automatic OCP structure detection, warm-started from the
 previous plan shifted by the elapsed elements; built once per settings and object-slot count and reused
-through parameters. Every returned plan is checked independently with ``companion.elements`` and exact
+through parameters. Every returned plan is checked independently with ``companion.core.elements`` and exact
 distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
 (``INFEASIBLE``).
 
 Performance (issue 3 item 6; measured on the 2-core machine while SITL flights ran, ``nice -n 15``)
 --------------------------------------------------------------------------------------------------
-Case: ``companion.bench`` closed loop, N = 10, 3 neighbours, 10 boxes, 16 re-plans; "replay" = the 16
+Case: ``companion.ground.bench`` closed loop, N = 10, 3 neighbours, 10 boxes, 16 re-plans; "replay" = the 16
 recorded NLP instances re-solved in one process (min of 3-5 repetitions). Timing noise is +-30 %
 between batches, so compare within a line.
 
@@ -84,14 +84,14 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
-from companion.elements import Element, Trajectory, TrajState, TransitionLimits
-from companion.obstacles import Box
-from companion.results import SolveStatus
+from companion.core.elements import Element, Trajectory, TrajState, TransitionLimits
+from companion.core.obstacles import Box
+from companion.core.results import SolveStatus
 
 log = logging.getLogger(__name__)
 
@@ -426,7 +426,7 @@ def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Traje
 # The NLP (CasADi), built once per settings
 # ----------------------------------------------------------------------------------------------
 def _series_e1_e2(ca, x):
-    """Real/imaginary parts of E1(x), E2(x) (see ``companion.elements``) as Horner polynomials.
+    """Real/imaginary parts of E1(x), E2(x) (see ``companion.core.elements``) as Horner polynomials.
 
     ``E1 = sum (ix)^n/(n+1)!``, ``E2 = sum (ix)^n/(n!(n+2))`` up to n = 11: error < 1e-7 at |x| = 1.5,
     smooth and branch-free at x = 0 (the closed forms divide by x).
@@ -1155,7 +1155,7 @@ class FollowerMPC:
 
     # -- independent check and fallback ----------------------------------------------------------
     def check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
-        """Independent feasibility check of a plan with ``companion.elements`` and exact distances."""
+        """Independent feasibility check of a plan with ``companion.core.elements`` and exact distances."""
         key = ("check", id(traj), id(objs_fn), float(t_s), float(r_required))
         hit = self._traj_memo.get(key)
         if hit is not None and hit[0] is traj and hit[1] is objs_fn:  # the same plan checked twice in a solve

@@ -33,8 +33,8 @@ import re
 import struct
 from dataclasses import dataclass, field, fields
 
-from companion.elements import Trajectory
-from companion.results import SolveStatus
+from companion.core.elements import Trajectory
+from companion.core.results import SolveStatus
 from companion.scenario import Role
 
 MAGIC = b"FM"
