@@ -33,7 +33,7 @@ from pathlib import Path
 
 from companion import scenario as scenario_mod
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]    # the repository
 
 DEFAULT_SCENARIO = "leader_avoidance"
 #: The one place that picks the default loop.

@@ -49,7 +49,7 @@ from companion.onboard.events import restamp, traj_from_b64
 
 log = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]    # the repository
 
 
 class SitlError(RuntimeError):
@@ -74,6 +74,9 @@ class SitlSettings:
         Extra simulator arguments (e.g. ``("--noise", "0.02")``).
     lease_ms : int
         Zenoh lease of every vehicle.
+    mavlink_proxy : bool
+        Put an impairing UDP proxy (``companion.ground.netem``) between the simulator and each companion,
+        so a fault injector can drop, delay, duplicate or black out that vehicle's MAVLink traffic.
     """
 
     speedup: float = 1.0
@@ -84,6 +87,26 @@ class SitlSettings:
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
+    mavlink_proxy: bool = False
+
+
+@dataclass
+class SitlContext:
+    """What a fault injector (``run``'s ``hook``) can reach while the loop runs.
+
+    ``companions`` maps each vehicle to its current process (``restart`` replaces it); ``proxies`` holds
+    each vehicle's MAVLink proxy when ``SitlSettings.mavlink_proxy`` is set; ``extra`` is the injector's.
+    """
+
+    scenario: Scenario
+    out_dir: Path
+    sim: subprocess.Popen
+    companions: dict
+    configs: dict
+    proxies: dict
+    restart: Callable[..., subprocess.Popen]
+    start_aux: Callable[..., subprocess.Popen]
+    extra: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -221,8 +244,13 @@ def _append_period(path: Path, period_s: float) -> None:
 
 
 def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings(),
-        progress: Callable[[SitlProgress], None] | None = None) -> SitlRun:
-    """Fly ``sc`` in SITL; every process started is stopped before this returns or raises."""
+        progress: Callable[[SitlProgress], None] | None = None,
+        hook: Callable[[SitlContext, SitlProgress], None] | None = None) -> SitlRun:
+    """Fly ``sc`` in SITL; every process started is stopped before this returns or raises.
+
+    ``hook(ctx, progress)`` is called every loop tick (0.5 s) with the running processes: fault
+    injectors freeze, kill or restart companions, impair links, or start extra processes through it.
+    """
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
@@ -230,9 +258,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     if sc.path is None:
         raise SitlError("the scenario must come from a file (the simulator reads it)")
     n = len(sc.vehicles)
-    port_base = free_udp_block(n)
+    port_base = free_udp_block(n)              # where the simulator sends vehicle i's link
+    comp_base = free_udp_block(n) if settings.mavlink_proxy else port_base   # where companion i listens
     zport = free_tcp_port()
-    cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=port_base,
+    cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=comp_base,
                                       zenoh_endpoint=f"tcp/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
                                       run_dir=logs, stream_rate_hz=settings.stream_rate_hz)
     for v in sc.vehicles:
@@ -247,14 +276,36 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     procs = _Procs()
     tails = {v.name: _Tail(logs / v.name / f"{v.name}.jsonl") for v in sc.vehicles}
     exit_codes: dict[str, int | None] = {}
+    proxies: dict = {}
+    comp: dict[str, subprocess.Popen] = {}
     wall0 = time.monotonic()
     try:
+        if settings.mavlink_proxy:
+            from companion.ground.netem import UdpProxy
+            for i, v in enumerate(sc.vehicles):
+                proxies[v.name] = UdpProxy(("127.0.0.1", port_base + i), ("127.0.0.1", comp_base + i),
+                                           seed=i).start()
         sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
                                   "--truth", str(truth_path), "--speedup", str(settings.speedup),
                                   *settings.sim_args], out / "sim.log")
-        comp = {v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
+        comp.update({v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
                                              str(logs / v.name)], logs / f"{v.name}.out")
-                for v in sc.vehicles}
+                     for v in sc.vehicles})
+        restarts = {v.name: 0 for v in sc.vehicles}
+
+        def restart(name: str, *extra_args: str) -> subprocess.Popen:
+            """Start vehicle ``name``'s companion again (same config and log folder)."""
+            restarts[name] += 1
+            comp[name] = procs.start(f"{name}#{restarts[name]}", ["-m", "companion", "--config", str(cfgs[name]),
+                                     "--log-dir", str(logs / name), *extra_args],
+                                     logs / f"{name}.restart{restarts[name]}.out")
+            return comp[name]
+
+        def start_aux(name: str, args: list[str]) -> subprocess.Popen:
+            """Start a helper process (stopped with everything else); ``args`` follow ``python``."""
+            return procs.start(name, args, out / f"{name}.log")
+
+        ctx = SitlContext(sc, out, sim, comp, cfgs, proxies, restart, start_aux)
         t_formation0_wall = None
         limit_wall = settings.setup_timeout_s
         while True:
@@ -272,6 +323,9 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                               + settings.landing_margin_s)
             if progress is not None:
                 progress(snap)
+            if hook is not None:
+                hook(ctx, snap)
+                done = {name: p.poll() for name, p in comp.items()}
             if all(rc is not None for rc in done.values()):
                 break
             if t_formation0_wall is None and any(rc is not None and rc != 0 for rc in done.values()):
@@ -282,9 +336,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 break
     finally:
         procs.stop_all()
-        for name, p in procs.items:
-            if name != "sim":
-                exit_codes[name] = p.returncode
+        for px in proxies.values():
+            px.close()
+        for name, p in comp.items():          # each vehicle's last companion process
+            exit_codes[name] = p.returncode
         for t in tails.values():
             t.poll()
     if not truth_path.exists():

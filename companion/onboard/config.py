@@ -63,7 +63,7 @@ from companion.scenario import Role, Scenario, ScenarioError, Slot
 
 log = logging.getLogger(__name__)
 
-FLEET_DIR = Path(__file__).resolve().parent.parent / "config" / "fleets"
+FLEET_DIR = Path(__file__).resolve().parents[2] / "config" / "fleets"
 MIN_SETPOINT_RATE_HZ = 50.0  # PX4/ArduPilot offboard attitude control wants a steady >= 50 Hz stream
 _NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,32}")
 _ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream|serial)/\S+")
