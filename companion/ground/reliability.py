@@ -405,16 +405,19 @@ def print_table(rows: list[dict]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title="Reliability (SITL, ground truth)")
-    for col in ("fault", "action", "runs", "detected_s", "collisions", "min_separation_m", "landed_safely",
-                "data_lost", "passed"):
-        t.add_column(col, overflow="fold", max_width=48 if col == "action" else None)
+    t = Table(title="Reliability (SITL, ground truth; expected actions: --list)")
+    for col in ("fault", "runs", "detected_s", "collisions", "min_separation_m", "landed_safely", "data_lost",
+                "passed"):
+        t.add_column(col, overflow="fold", max_width=60 if col == "passed" else None)
     for r in rows:
-        t.add_row(r["fault"], r["action"], str(r["runs"]), "-" if r["detected_s"] is None else f"{r['detected_s']:.2f}",
+        t.add_row(r["fault"], str(r["runs"]), "-" if r["detected_s"] is None else f"{r['detected_s']:.2f}",
                   str(r["collisions"]), "-" if r["min_separation_m"] is None else f"{r['min_separation_m']:.2f}",
                   "yes" if r["landed_safely"] else "NO", str(r["data_lost"]),
                   "[green]pass[/]" if r["passed"] else f"[red]FAIL[/] {r['why']}")
-    Console().print(t)
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=140)
+    console.print(t)
 
 
 def main(argv: list[str] | None = None) -> int:
