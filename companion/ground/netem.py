@@ -128,6 +128,9 @@ class UdpProxy:
         Where the vehicle sends (port 0: any free port; see ``listen_addr``).
     target : (host, port)
         Where the companion listens.
+    back_bind : str, optional
+        Local address of the companion-facing socket (default: the listen address); set it when the
+        companion is on another host than the vehicle (a relay between network namespaces).
     up, down : ImpairmentSettings
         Impairment towards the companion and towards the vehicle.
     seed : int
@@ -137,7 +140,8 @@ class UdpProxy:
     """
 
     def __init__(self, listen: tuple[str, int], target: tuple[str, int], up: ImpairmentSettings | None = None,
-                 down: ImpairmentSettings | None = None, seed: int = 0, clock=time.monotonic):
+                 down: ImpairmentSettings | None = None, seed: int = 0, clock=time.monotonic,
+                 back_bind: str | None = None):
         self._clock = clock
         self._rng = random.Random(seed)
         self._imp = {UP: Impairment(up or ImpairmentSettings()), DOWN: Impairment(down or ImpairmentSettings())}
@@ -146,7 +150,7 @@ class UdpProxy:
         self._front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)   # faces the vehicle
         self._front.bind(listen)
         self._back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)    # faces the companion
-        self._back.bind((listen[0], 0))
+        self._back.bind((back_bind or listen[0], 0))   # another address when the target is on another host
         self._heap: list[tuple[float, int, str, bytes]] = []
         self._seq = 0
         self._lock = threading.Lock()
@@ -301,6 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duplicate", type=float, default=0.0)
     ap.add_argument("--reorder", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--back-bind", default=None, help="local address towards the target (default: --listen's)")
     ap.add_argument("--control-port", type=int, default=None, help="UDP port on 127.0.0.1 for commands (0: any)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s netem %(levelname)s %(message)s")
@@ -311,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with UdpProxy(args.listen, args.target, s, s, seed=args.seed) as proxy:
+    with UdpProxy(args.listen, args.target, s, s, seed=args.seed, back_bind=args.back_bind) as proxy:
         ctl = None
         if args.control_port is not None:
             ctl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

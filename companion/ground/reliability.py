@@ -213,6 +213,26 @@ class CpuHogs(Injector):
             ctx.start_aux(f"hog{i}", ["-c", "while True: pass"])
 
 
+class LinkCut(Injector):
+    """Unplugs one of a vehicle's links in the multi-host lab for ``duration_s``, then plugs it back.
+
+    ``iface`` ``eth0`` is its radio (Zenoh: a partition from the fleet), ``ap`` its autopilot link.
+    The lab is set by ``fly_fault`` (``self.lab``)."""
+
+    def __init__(self, vehicle: str, duration_s: float, iface: str = "eth0"):
+        super().__init__()
+        self.vehicle, self.duration_s, self.iface, self._restored = vehicle, duration_s, iface, False
+        self.lab = None
+
+    def inject(self, ctx) -> None:
+        self.lab.set_link(self.vehicle, up=False, iface=self.iface)
+
+    def follow_up(self, ctx, since_s: float) -> None:
+        if not self._restored and since_s >= self.duration_s:
+            self.lab.set_link(self.vehicle, up=True, iface=self.iface)
+            self._restored = True
+
+
 class Nothing(Injector):
     """For faults set up before the flight (wind): only marks the injection time."""
 
@@ -280,6 +300,7 @@ class Fault:
     vehicle: str | None = None                # the faulted vehicle (exit-code rule), if one
     proxy: bool = False
     sim_args: tuple[str, ...] = ()
+    multihost: bool = False                   # every vehicle and the simulator in a network namespace
 
 
 def _follower(sc, k: int = 0) -> str:
@@ -317,6 +338,14 @@ def faults_for(sc) -> list[Fault]:
         Fault("mavlink_blackout_5s", f"{f1}'s MAVLink link blacked out for 5 s", dataclasses.replace(
             ap_failsafe, action="its autopilot's failsafe lands it; its companion declares the link lost and "
             "stops commanding; the others avoid it"), lambda s: Impair(f1, blackout_s=5.0), f1, proxy=True),
+        Fault("zenoh_partition_3s", f"{f1}'s radio (Zenoh) cut for 3 s, its autopilot link kept (each vehicle "
+              "in its own network namespace)", Expectation(
+                  f"{f1} loses the fleet: its leader-lost failsafe (hold, then land); the others see it stale "
+                  "and avoid it as an obstacle", faulted_exit=(0, 1), detect_within_s=5.0),
+              lambda s: LinkCut(f1, 3.0, "eth0"), f1, multihost=True),
+        Fault("multi_host_autopilot_link_cut", f"{f1}'s autopilot link cut for 3 s across hosts", dataclasses.replace(
+            ap_failsafe, action="its autopilot's offboard-loss failsafe lands it; its companion stops commanding; "
+            "the others avoid it"), lambda s: LinkCut(f1, 3.0, "ap"), f1, multihost=True),
         Fault("wind_gusts", "mean wind 3 m/s from the west-south-west plus 1.5 m/s gusts (the simulator's "
               "documented envelope)", dataclasses.replace(keep, faulted_exit=None), lambda s: Nothing(),
               None, sim_args=("--wind", "1.0", "2.8", "0.0", "--gust", "1.5")),
@@ -386,13 +415,25 @@ def fly_fault(sc, fault: Fault, out_dir: Path, speedup: float = 1.0) -> RunOutco
 
     inj = fault.make(sc)
     settings = sitl.SitlSettings(speedup=speedup, mavlink_proxy=fault.proxy, sim_args=fault.sim_args)
+    lab = None
     try:
+        if fault.multihost:
+            from companion.ground.multihost import HostPlacement, NetnsLab
+
+            names = [v.name for v in sc.vehicles]
+            lab = NetnsLab(["sim", *names]).__enter__()
+            inj.lab = lab
+            settings = dataclasses.replace(settings, placement=HostPlacement(lab, leader=sc.leader.name,
+                                                                            vehicles=names))
         res = sitl.run(sc, out_dir, settings, hook=inj.tick)
     except sitl.SitlError as e:
         log.error("%s: %s", fault.name, e)
         truth_path = out_dir / "truth.json"
         truth = json.loads(truth_path.read_text()) if truth_path.exists() else {}
         return outcome_from_run(sc, out_dir, truth, {}, inj.t_inject_mono, set())
+    finally:
+        if lab is not None:
+            lab.close()
     killed = {fault.vehicle} if isinstance(inj, (Kill, Freeze)) and fault.vehicle else set()
     return outcome_from_run(sc, out_dir, res.truth, res.exit_codes, inj.t_inject_mono, killed)
 
@@ -413,7 +454,8 @@ def print_table(rows: list[dict]) -> None:
         t.add_row(r["fault"], str(r["runs"]), "-" if r["detected_s"] is None else f"{r['detected_s']:.2f}",
                   str(r["collisions"]), "-" if r["min_separation_m"] is None else f"{r['min_separation_m']:.2f}",
                   "yes" if r["landed_safely"] else "NO", str(r["data_lost"]),
-                  "[green]pass[/]" if r["passed"] else f"[red]FAIL[/] {r['why']}")
+                  "[green]pass[/]" if r["passed"] else (f"[yellow]{r['why']}[/]" if r["passed"] is None
+                                                          else f"[red]FAIL[/] {r['why']}"))
     console = Console()
     if not console.is_terminal:
         console = Console(width=140)
@@ -459,7 +501,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     base = ROOT / "runs" / f"reliability-{time.strftime('%Y%m%d-%H%M%S')}"
     rows = []
+    from companion.ground.multihost import NetnsLab
+
+    why_no_netns = NetnsLab.available()
     for f in faults:
+        if f.multihost and why_no_netns is not None:
+            rows.append(dict(summarise(f, []), passed=None, landed_safely=None, why=f"skipped: {why_no_netns}"))
+            log.warning("%s skipped: %s", f.name, why_no_netns)
+            continue
         outcomes = [fly_fault(sc, f, base / f"{f.name}-{k + 1}", args.speedup) for k in range(args.runs)]
         rows.append(summarise(f, outcomes))
         log.info("%s: %s", f.name, "pass" if rows[-1]["passed"] else f"FAIL {rows[-1]['why']}")
@@ -469,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(json.dumps([dict(r, **stamp) for r in rows], indent=1))
     print_table(rows)
     print(f"written: {out}")
-    return 0 if all(r["passed"] for r in rows) else 1
+    return 0 if all(r["passed"] is not False for r in rows) else 1
 
 
 def _commit() -> str | None:

@@ -74,6 +74,13 @@ class SitlSettings:
         Extra simulator arguments (e.g. ``("--noise", "0.02")``).
     lease_ms : int
         Zenoh lease of every vehicle.
+    placement : HostPlacement or None
+        Run the simulator and every companion in hosts of their own (``companion.ground.multihost``):
+        vehicles then talk only over the lab network's links.
+    wait_landed_s : float
+        After every companion has exited, how long (wall s, at speedup 1) the simulator keeps running
+        until every vehicle is disarmed (a vehicle whose companion died flies its autopilot's failsafe
+        home); watched on the simulator's GCS link (``companion.ground.gcswatch``). 0: do not wait.
     mavlink_proxy : bool
         Put an impairing UDP proxy (``companion.ground.netem``) between the simulator and each companion,
         so a fault injector can drop, delay, duplicate or black out that vehicle's MAVLink traffic.
@@ -88,6 +95,8 @@ class SitlSettings:
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
     mavlink_proxy: bool = False
+    placement: object = None     # companion.ground.multihost.HostPlacement: one network namespace per host
+    wait_landed_s: float = 90.0
 
 
 @dataclass
@@ -157,6 +166,12 @@ def free_udp_block(n: int) -> int:
     raise SitlError("no block of free UDP ports")
 
 
+def _udp_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
 def free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -184,15 +199,17 @@ def stop_process(p: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
 class _Procs:
     """Processes started in their own sessions; ``stop_all`` ends every one of them."""
 
-    def __init__(self):
+    def __init__(self, placement=None):
         self.items: list[tuple[str, subprocess.Popen]] = []
+        self.placement = placement
 
     def start(self, name: str, args: list[str], out_path: Path) -> subprocess.Popen:
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                    PYTHONUNBUFFERED="1")
         f = open(out_path, "wb")
         try:
-            p = subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
+            prefix = self.placement.prefix(name) if self.placement is not None else []
+            p = subprocess.Popen([*prefix, sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
                                  start_new_session=True)
         finally:
             f.close()
@@ -202,12 +219,17 @@ class _Procs:
     stop = staticmethod(stop_process)
 
     def stop_all(self, sim_name: str = "sim") -> None:
-        for name, p in self.items:          # companions first: they leave control through HOLD
-            if name != sim_name:
+        # companions (and helpers) first: they leave control through HOLD, over the MAVLink relays, which
+        # therefore stop last, after the simulator (SIGINT: it writes the ground truth)
+        relays = [p for name, p in self.items if name.startswith("relay-")]
+        for name, p in reversed(self.items):
+            if name != sim_name and not name.startswith("relay-"):
                 self.stop(p, signal.SIGTERM, 10.0)
         for name, p in self.items:
             if name == sim_name:
                 self.stop(p, signal.SIGINT, 15.0)
+        for p in relays:
+            self.stop(p, signal.SIGTERM, 5.0)
 
 
 class _Tail:
@@ -268,15 +290,20 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
             _append_period(cfgs[v.name], per)
+    placement = settings.placement
+    if placement is not None:
+        for v in sc.vehicles:
+            placement.rewrite_config(cfgs[v.name], v.name)
     fleet_name = load_vehicle_config(cfgs[sc.leader.name], check_scenario=False).fleet
     monitor_cmd = f"swarm-monitor --fleet {fleet_name} --connect tcp/127.0.0.1:{zport} --scenario {sc.path}"
     (out / "monitor.txt").write_text(monitor_cmd + "   # add --web 8080 for the live web view\n")
     log.info("watch live: %s", monitor_cmd)
     truth_path = out / "truth.json"
-    procs = _Procs()
+    procs = _Procs(placement)
     tails = {v.name: _Tail(logs / v.name / f"{v.name}.jsonl") for v in sc.vehicles}
     exit_codes: dict[str, int | None] = {}
     proxies: dict = {}
+    gcs = None
     comp: dict[str, subprocess.Popen] = {}
     wall0 = time.monotonic()
     try:
@@ -285,7 +312,16 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             for i, v in enumerate(sc.vehicles):
                 proxies[v.name] = UdpProxy(("127.0.0.1", port_base + i), ("127.0.0.1", comp_base + i),
                                            seed=i).start()
-        sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
+        if placement is not None:
+            for name, args in placement.relays(port_base):
+                procs.start(name, args, logs / f"{name}.out")
+        gcs_args: list[str] = []
+        if settings.wait_landed_s > 0:
+            from companion.ground.gcswatch import GcsWatch
+            gsock = placement.lab.udp_socket(placement.sim_host) if placement is not None else _udp_socket()
+            gcs = GcsWatch(gsock).start()
+            gcs_args = ["--gcs-port", str(gcs.port)]
+        sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), *gcs_args,
                                   "--truth", str(truth_path), "--speedup", str(settings.speedup),
                                   *settings.sim_args], out / "sim.log")
         comp.update({v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
@@ -327,6 +363,13 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 hook(ctx, snap)
                 done = {name: p.poll() for name, p in comp.items()}
             if all(rc is not None for rc in done.values()):
+                if gcs is not None:
+                    sysids = list(range(1, n + 1))
+                    if not gcs.all_disarmed(sysids):
+                        log.info("every companion exited: waiting up to %.0f s for every vehicle to be disarmed",
+                                 settings.wait_landed_s / settings.speedup)
+                        if not gcs.wait_all_disarmed(sysids, settings.wait_landed_s / settings.speedup):
+                            log.warning("not every vehicle was disarmed: %s", gcs.views)
                 break
             if t_formation0_wall is None and any(rc is not None and rc != 0 for rc in done.values()):
                 bad = {k: v for k, v in done.items() if v is not None}
@@ -338,6 +381,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         procs.stop_all()
         for px in proxies.values():
             px.close()
+        if gcs is not None:
+            gcs.close()
         for name, p in comp.items():          # each vehicle's last companion process
             exit_codes[name] = p.returncode
         for t in tails.values():
