@@ -1,4 +1,6 @@
-"""``python -m sim --vehicles N --port-base P``: fly N PX4-style vehicles in one world.
+"""``python -m sim --vehicles N --port-base P [--autopilot px4|ardupilot]``: fly N vehicles in one world.
+
+Each vehicle behaves on the wire like PX4 (default) or like ArduCopter (docs/SIMULATOR.md).
 
 Vehicle i (0-based) has MAVLink system id i+1 and sends its API link to 127.0.0.1:(P+i) from its own
 socket (MAVSDK: ``udpin://0.0.0.0:P+i``; pymavlink/MAVProxy: ``udpin:127.0.0.1:P+i``). SIGINT/SIGTERM
@@ -13,7 +15,10 @@ import math
 import sys
 from pathlib import Path
 
-from .physics import QuadParams
+from .autopilot import ATTITUDE_PRESETS
+from .estimator import ESTIMATOR_ERROR_DEFAULT_ON, ORIGIN_OFFSET_DEFAULT_ON, EstimatorErrorConfig
+from .personality import PERSONALITIES, personality
+from .physics import G_MPS2, QuadParams
 from .runner import Runner, SimConfig, Simulation
 from .world import World, WorldError, load_world
 
@@ -40,9 +45,21 @@ def _port(text):
     return v
 
 
+def _on_off(text):
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return text == "on"
+
+
+def _onoff_text(flag: bool) -> str:
+    return "on" if flag else "off"
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m sim", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--autopilot", choices=sorted(PERSONALITIES), default="px4",
+                    help="wire personality of every vehicle (default px4)")
     ap.add_argument("--vehicles", type=_positive(int), help="number of vehicles (default: all in --world, else 1)")
     ap.add_argument("--port-base", type=_port, default=14540, help="API link of vehicle i goes to PORT_BASE+i")
     ap.add_argument("--world", type=Path, help="world/scenario TOML (start positions, sizes, box obstacles)")
@@ -59,9 +76,22 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--drag", type=float, default=None, help="linear drag [N/(m/s)] (default 0, or 0.3 with wind)")
     ap.add_argument("--noise", type=float, default=0.0, help="telemetry position noise std [m] (velocity/attitude scaled)")
     ap.add_argument("--seed", type=int, default=0, help="seed for wind and noise")
-    ap.add_argument("--home-delay", type=float, default=2.0, help="sim seconds until home/prearm are valid")
+    ap.add_argument("--home-delay", type=float, default=None,
+                    help="sim seconds until home (and the EKF origin) is valid (default: px4 2, ardupilot 20)")
+    ap.add_argument("--ready-delay", type=float, default=None,
+                    help="sim seconds until the position estimate is usable: prearm ok, ArduPilot's "
+                         "LOCAL_POSITION_NED (default: px4 = --home-delay, ardupilot 40)")
+    ap.add_argument("--estimator-error", type=_on_off, default=ESTIMATOR_ERROR_DEFAULT_ON, metavar="on|off",
+                    help="reported state = truth + wandering bias + noise, ~0.37 m RMS, mostly vertical "
+                         f"(default {_onoff_text(ESTIMATOR_ERROR_DEFAULT_ON)})")
+    ap.add_argument("--origin-offset", type=_on_off, default=ORIGIN_OFFSET_DEFAULT_ON, metavar="on|off",
+                    help="px4: LOCAL_POSITION_NED origin 0.07-0.75 m from the start, per vehicle "
+                         f"(default {_onoff_text(ORIGIN_OFFSET_DEFAULT_ON)})")
+    ap.add_argument("--attitude-response", choices=sorted(ATTITUDE_PRESETS), default="default",
+                    help="inner-loop preset; realistic: 5 deg step 90 %% in 0.41 s, peak 5.34 deg like PX4")
     ap.add_argument("--thr-hover-param", type=float, default=None,
-                    help="report this MPC_THR_HOVER instead of the true hover fraction (real PX4 is off by ~2 %%)")
+                    help="report this hover throttle (MPC_THR_HOVER / MOT_THST_HOVER) instead of the default "
+                         "(px4: the true hover fraction; ardupilot: 0.39 while the physics hovers at 0.37)")
     ap.add_argument("--single-mode-ack", action="store_true",
                     help="answer DO_SET_MODE with one ack (PX4 sends ACCEPTED, then the verdict)")
     ap.add_argument("--duration", type=_positive(float), default=math.inf, help="stop after this many sim seconds")
@@ -86,11 +116,18 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--thr-hover-param: must be within 0.05..0.95")
         windy = args.gust > 0 or any(args.wind)
         drag = args.drag if args.drag is not None else (0.3 if windy else 0.0)
-        params = QuadParams(**({"max_thrust_n": args.max_thrust} if args.max_thrust else {}),
+        pers = personality(args.autopilot)
+        max_thrust = args.max_thrust
+        if max_thrust is None and pers.default_physics_hover:
+            max_thrust = QuadParams().mass_kg * G_MPS2 / pers.default_physics_hover
+        params = QuadParams(**({"max_thrust_n": max_thrust} if max_thrust else {}),
                             motor_tau_s=args.motor_tau, drag_nspm=drag)
         if args.port_base + len(world.vehicles) - 1 > 65535:
             raise ValueError(f"--port-base {args.port_base}: no room for {len(world.vehicles)} vehicles")
-        cfg = SimConfig(port_base=args.port_base, target_host=args.target_host, bind_host=args.bind,
+        cfg = SimConfig(autopilot=args.autopilot, ready_delay_s=args.ready_delay,
+                        estimator_error=EstimatorErrorConfig() if args.estimator_error else None,
+                        origin_offset=args.origin_offset, attitude_gains=ATTITUDE_PRESETS[args.attitude_response],
+                        port_base=args.port_base, target_host=args.target_host, bind_host=args.bind,
                         local_port_base=args.local_port_base, gcs_port=args.gcs_port, speedup=args.speedup,
                         home_delay_s=args.home_delay, params=params, noise_pos_std_m=args.noise,
                         noise_vel_std_mps=args.noise * 0.5, noise_att_std_rad=args.noise * 0.02,
@@ -110,8 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     for spec, v in zip(world.vehicles, sim.vehicles):
         log.info("vehicle %s sysid %d: API link %s:%d -> %s:%d", spec.name, v.sysid, cfg.bind_host,
                  v.links[0].local_port, *v.links[0].remote)
-    log.info("running %d vehicle(s) at %.3gx real time, hover thrust %.3f", len(world.vehicles), cfg.speedup,
-             params.hover_thrust_fraction)
+    log.info("running %d %s vehicle(s) at %.3gx real time, hover thrust %.3f, estimator error %s, origin "
+             "offset %s, attitude response %s", len(world.vehicles), args.autopilot, cfg.speedup,
+             params.hover_thrust_fraction, _onoff_text(args.estimator_error), _onoff_text(args.origin_offset),
+             args.attitude_response)
     try:
         stats = runner.run()
     finally:

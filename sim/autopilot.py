@@ -1,9 +1,9 @@
 """Emulated autopilot inner loop (pure code): attitude/rate control and a simple position controller.
 
 The attitude controller is the geometric SO(3) controller of Lee, Leok and McClamroch (the thesis'
-reference [10]), batched over vehicles. Gains are set from a natural frequency and damping per axis so
-that a 5 degree roll step reaches 90 % in about 0.4 s with a few percent overshoot, as measured on PX4
-SITL (MAVLINK.md section C).
+reference [10]), batched over vehicles. Gains are set from a natural frequency and damping per axis;
+``ATTITUDE_PRESETS`` holds the default and a "realistic" set whose 5 degree roll step matches PX4 SITL's
+measured one (90 % in about 0.4 s, 5-10 % overshoot; docs/SIMULATOR.md).
 
 The position controller (used by AUTO modes: takeoff, loiter, land, RTL, and by offboard position
 setpoints) is a cascaded P (position -> velocity) / PI (velocity -> acceleration) loop whose acceleration
@@ -26,6 +26,15 @@ class AttitudeGains:
     omega_n_radps: tuple[float, float, float] = (7.0, 7.0, 4.0)
     zeta: tuple[float, float, float] = (0.8, 0.8, 0.9)
     rate_omega_radps: tuple[float, float, float] = (25.0, 25.0, 12.0)  # body-rate mode bandwidth
+
+
+#: ``--attitude-response`` presets. 5 degree roll step, 90 % time / peak (tests/test_sim_estimator.py):
+#: "default" 0.42 s / 5.07 deg (1.5 % overshoot); "realistic" 0.41 s / 5.34 deg, like PX4 SITL's measured
+#: 0.39-0.47 s / 5.2-5.5 deg (docs/SIMULATOR.md)
+ATTITUDE_PRESETS = {
+    "default": AttitudeGains(),
+    "realistic": AttitudeGains(omega_n_radps=(6.0, 6.0, 4.0), zeta=(0.65, 0.65, 0.9)),
+}
 
 
 def _vee(S):

@@ -1,9 +1,9 @@
 """Emulated PX4 flight stack for one vehicle (pure code): modes, arming, offboard, failsafe, landing.
 
-Inputs are the vehicle's true state and the setpoints/commands the MAVLink layer decoded; the output of
-:meth:`FlightStack.control` is an attitude (or body-rate) command and a normalised thrust for the
-inner loop. Time ``t_s`` is always sim time, an argument. Behaviour follows PX4 as described in
-MAVLINK.md (sections A.8, A.9 and C):
+Inputs are the vehicle's reported (estimated) state and the setpoints/commands the MAVLink layer decoded;
+the output of :meth:`FlightStack.update` is an attitude (or body-rate) command and a normalised thrust
+for the inner loop. Time ``t_s`` is always sim time, an argument. Behaviour follows PX4 as described in
+docs/SIMULATOR.md (the ArduCopter counterpart is :mod:`sim.arducopter`):
 
 - boot disarmed in AUTO.LOITER; home and the prearm bit become valid ``home_delay_s`` after boot;
 - OFFBOARD is accepted only while setpoints arrived within COM_OF_LOSS_T; when the stream stops for
@@ -70,6 +70,8 @@ class Verdict(enum.Enum):
 
 POS_CTRL_PERIOD_S = 0.02
 REAL32, INT32 = "REAL32", "INT32"
+INT8, INT16 = "INT8", "INT16"
+INT_KINDS = (INT8, INT16, INT32)
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 
@@ -134,10 +136,19 @@ class FlightStack:
     home_delay_s: float = 2.0
     params: dict = field(default_factory=dict)
     gains: PositionGains = field(default_factory=PositionGains)
+    ready_delay_s: float | None = None          # prearm ok from here (None: with home)
+    origin_offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # EKF origin minus start
+
+    #: the modes the MAVLink layer's land / RTL / loiter commands select
+    LAND_MODE, RTL_MODE, HOLD_MODE = Mode.LAND, Mode.RTL, Mode.LOITER
 
     def __post_init__(self):
         if not self.params:
             self.params = default_params(self.sysid, self.hover_frac)
+        self.home_ned_m = np.array(self.home_ned_m, float)
+        # local frame (LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED) origin, world NED, fixed per boot
+        self.origin_ned_m = self.home_ned_m + np.asarray(self.origin_offset_ned_m, float)
+        self.ready = False
         self.mode = Mode.LOITER
         self.armed = False
         self.landed = True
@@ -169,7 +180,7 @@ class FlightStack:
         if name not in self.params or not math.isfinite(value):
             return False
         kind = self.params[name][1]
-        if kind == INT32:
+        if kind in INT_KINDS:
             value = float(int(round(value)))
         self.params[name] = (float(value), kind)
         return True
@@ -177,7 +188,30 @@ class FlightStack:
     # -- state -------------------------------------------------------------------------------
     @property
     def prearm_ok(self) -> bool:
-        return self.home_valid
+        return self.home_valid and self.ready
+
+    @property
+    def local_position_valid(self) -> bool:
+        """PX4 streams LOCAL_POSITION_NED from boot."""
+        return True
+
+    global_position_valid = local_position_valid
+
+    def attitude_target_echo(self) -> AttitudeSetpoint | None:
+        """The setpoint PX4 echoes in ATTITUDE_TARGET (only while OFFBOARD flies attitude)."""
+        return self.att_sp if self.mode == Mode.OFFBOARD else None
+
+    def on_heartbeat(self, sysid: int, t_s: float) -> None:
+        """PX4 has no GCS-heartbeat failsafe here (offboard loss is judged by the setpoint stream)."""
+
+    def request_land(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
+        return self.request_mode(Mode.LAND, pos_ned_m, yaw_rad, t_s) if self.armed else Verdict.TEMPORARILY_REJECTED
+
+    def request_rtl(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
+        return self.request_mode(Mode.RTL, pos_ned_m, yaw_rad, t_s) if self.armed else Verdict.TEMPORARILY_REJECTED
+
+    def request_hold(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
+        return self.request_mode(Mode.LOITER, pos_ned_m, yaw_rad, t_s)
 
     def landed_state(self) -> LandedState:
         if self.landed:
@@ -270,20 +304,26 @@ class FlightStack:
         self.hold_yaw = yaw_rad
         return Verdict.ACCEPTED
 
-    def on_attitude_setpoint(self, sp: AttitudeSetpoint) -> None:
+    def on_attitude_setpoint(self, sp: AttitudeSetpoint) -> bool:
+        """Store a setpoint (PX4 takes it in any mode as proof of life); True: accepted."""
         self.att_sp = sp
         self.pos_sp = None
         self.last_setpoint_s = sp.t_s
+        return True
 
-    def on_position_setpoint(self, sp: PositionSetpoint) -> None:
+    def on_position_setpoint(self, sp: PositionSetpoint) -> bool:
         self.pos_sp = sp
         self.last_setpoint_s = sp.t_s
+        return True
 
     # -- the periodic update -----------------------------------------------------------------
     def update(self, t_s: float, dt_s: float, pos_ned_m, vel_ned_mps, quat_wxyz, on_ground: bool) -> Command:
         """Advance the state machine by one control tick and return the inner-loop command."""
         if not self.home_valid and t_s >= self.home_delay_s:
             self.home_valid = True
+            self.home_ned_m = np.array(pos_ned_m, float)   # home: the estimated position at that time
+        if not self.ready and t_s >= (self.home_delay_s if self.ready_delay_s is None else self.ready_delay_s):
+            self.ready = True
         w, x, y, z = quat_wxyz
         yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         self._landed_detector(t_s, on_ground)

@@ -1,8 +1,9 @@
-"""One simulated vehicle on the wire: a PX4-style MAVLink 2 endpoint (MAVLINK.md section A).
+"""One simulated vehicle on the wire: a PX4- or ArduCopter-style MAVLink 2 endpoint (docs/SIMULATOR.md).
 
 Every vehicle owns its UDP sockets (API link, optional GCS link), sends from the socket it receives on,
 and answers the sender's address, like PX4 SITL. Decoding and validation happen here; the behaviour
-lives in :class:`sim.flightstack.FlightStack`. Anything malformed, non-finite, out of range, addressed
+lives in the flight stack (:class:`sim.flightstack.FlightStack` or :class:`sim.arducopter.ArduCopterStack`)
+and every wire-level difference between the autopilots in the :class:`sim.personality.Personality`. Anything malformed, non-finite, out of range, addressed
 to another system, or beyond the per-tick flood cap is dropped and counted (``stats``), logged, and
 summarised in a STATUSTEXT at most every few seconds; nothing from the wire reaches the physics
 unchecked.
@@ -20,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from .flightstack import (INT32, AttitudeSetpoint, FlightStack, Mode, PositionSetpoint, Verdict)
+from .flightstack import AttitudeSetpoint, PositionSetpoint, Verdict
+from .personality import PX4_CAPABILITIES, Personality, Px4Personality
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +51,8 @@ DEFAULT_RATES_HZ = {
 ON_REQUEST = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mav.MAVLINK_MSG_ID_HOME_POSITION,
               mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE}
 
+EKF_STATUS_REPORT = 193          # ardupilotmega dialect; ArduPilot personality only
+
 SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
            | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
            | mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
@@ -57,12 +61,7 @@ SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCE
            | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS
            | mav.MAV_SYS_STATUS_SENSOR_BATTERY)
 
-CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | mav.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+CAPABILITIES = PX4_CAPABILITIES
 
 FORCE_MAGIC = 21196
 FTP_OPCODE_NAK = 129
@@ -70,17 +69,12 @@ FTP_ERR_UNKNOWN_COMMAND = 7
 
 
 def encode_param_value(value: float, kind: str) -> float:
-    """PX4 bytewise encoding: an INT32 travels as the float whose bytes are the integer's bytes."""
-    if kind == INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
+    """PX4 bytewise encoding (see :meth:`sim.personality.Px4Personality.encode_param`)."""
+    return Px4Personality().encode_param(value, kind)
 
 
 def decode_param_value(raw: float, param_type: int, kind: str) -> float:
-    if param_type in (mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_UINT32) or (
-            kind == INT32 and param_type != mav.MAV_PARAM_TYPE_REAL32):
-        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
-    return float(raw)
+    return Px4Personality().decode_param(raw, param_type, kind)
 
 
 def _finite(*xs) -> bool:
@@ -90,7 +84,8 @@ def _finite(*xs) -> bool:
 class Link:
     """One UDP endpoint of a vehicle: socket, MAVLink codec, telemetry schedule."""
 
-    def __init__(self, name: str, sysid: int, bind: tuple[str, int], remote: tuple[str, int]):
+    def __init__(self, name: str, sysid: int, bind: tuple[str, int], remote: tuple[str, int], dialect=mav,
+                 not_streamed=frozenset()):
         self.name = name
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -100,10 +95,10 @@ class Link:
         self.remote_heard_s = -math.inf   # sim time the current partner was last heard from
         self.reply_to = None              # while handling a message: its sender (replies go there)
         self.refused = False              # the remote answered "port unreachable"
-        self.tx = mav.MAVLink(self, srcSystem=sysid, srcComponent=1)
-        self.rx = mav.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.tx = dialect.MAVLink(self, srcSystem=sysid, srcComponent=1)
+        self.rx = dialect.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.rx.robust_parsing = True
-        self.intervals_s = {mid: 1.0 / hz for mid, hz in DEFAULT_RATES_HZ.items()}
+        self.intervals_s = {mid: 1.0 / hz for mid, hz in DEFAULT_RATES_HZ.items() if mid not in not_streamed}
         self.next_due = {mid: 0.0 for mid in self.intervals_s}
         self.next_any_due = 0.0   # earliest next_due: lets most ticks skip the schedule
         self.sent = 0
@@ -140,11 +135,12 @@ class TelemetryState:
 
 
 class MavlinkVehicle:
-    """A PX4-like vehicle: heartbeat, commands, parameters, offboard, telemetry, failsafes."""
+    """A PX4- or ArduCopter-like vehicle: heartbeat, commands, parameters, setpoints, telemetry, failsafes."""
 
-    def __init__(self, index: int, sysid: int, stack: FlightStack, world, links: list[Link],
-                 epoch_unix_s: float, double_mode_ack: bool = True):
+    def __init__(self, index: int, sysid: int, stack, world, links: list[Link],
+                 epoch_unix_s: float, double_mode_ack: bool = True, personality: Personality | None = None):
         self.index = index
+        self.pers = personality or Px4Personality()
         self.sysid = sysid
         self.stack = stack
         self.world = world
@@ -155,9 +151,12 @@ class MavlinkVehicle:
         self._next_status_s = STATUS_REPORT_PERIOD_S
         self.telemetry: TelemetryState | None = None
         self._last_shown = (stack.mode, stack.armed)
-        self.double_mode_ack = double_mode_ack
+        self.double_mode_ack = double_mode_ack and self.pers.name == "px4"
         self._deferred_acks: list = []
-        self.home_geo = world.ned_to_geodetic(stack.home_ned_m)
+
+    @property
+    def home_geo(self) -> tuple[float, float, float]:
+        return self.world.ned_to_geodetic(self.stack.home_ned_m)
 
     # -- receiving ---------------------------------------------------------------------------
     def poll(self, t_s: float) -> None:
@@ -233,6 +232,7 @@ class MavlinkVehicle:
         mid = msg.get_msgId()
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self.stats["rx_heartbeats"] += 1
+            self.stack.on_heartbeat(msg.get_srcSystem(), t_s)
         elif mid in (mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_COMMAND_INT):
             if self._for_me(msg):
                 self._on_command(link, msg, t_s)
@@ -306,16 +306,10 @@ class MavlinkVehicle:
             if self.double_mode_ack:
                 # PX4: the MAVLink receiver acks at once, the commander's verdict follows as a second ack
                 self._ack(link, msg, cmd, Verdict.ACCEPTED, count=False)
-            mode = None
-            if _finite(p[0], p[1]) and int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                sub = int(p[2]) if math.isfinite(p[2]) else 0
-                main = int(p[1])
-                if main == 4 and sub == 0:
-                    sub = 3  # AUTO with no sub mode: PX4 holds
-                mode = Mode.from_px4(main, sub)
+            mode = self.pers.decode_mode(p[0], p[1], p[2])
             if mode is None:
                 st.events.append(f"Mode change denied: unsupported mode {p[1]}/{p[2]}")
-                verdict = Verdict.DENIED
+                verdict = Verdict.DENIED if self.pers.name == "px4" else Verdict.FAILED
             else:
                 verdict = st.request_mode(mode, pos, yaw, t_s)
             if self.double_mode_ack:
@@ -323,15 +317,14 @@ class MavlinkVehicle:
                 self.stats[f"cmd_{cmd}_{verdict.name.lower()}"] += 1
                 return
         elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
-            alt_amsl = p[6]
-            alt_rel = alt_amsl - self.home_geo[2] if math.isfinite(alt_amsl) else math.nan
+            alt_rel = self.pers.takeoff_alt_above_home_m(p[6], self.home_geo[2])
             verdict = st.request_takeoff(alt_rel, pos, yaw, t_s)
         elif cmd == mav.MAV_CMD_NAV_LAND:
-            verdict = st.request_mode(Mode.LAND, pos, yaw, t_s) if st.armed else Verdict.TEMPORARILY_REJECTED
+            verdict = st.request_land(pos, yaw, t_s)
         elif cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            verdict = st.request_mode(Mode.RTL, pos, yaw, t_s) if st.armed else Verdict.TEMPORARILY_REJECTED
+            verdict = st.request_rtl(pos, yaw, t_s)
         elif cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
-            verdict = st.request_mode(Mode.LOITER, pos, yaw, t_s)
+            verdict = st.request_hold(pos, yaw, t_s)
         elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             verdict = self._set_interval(link, p[0], p[1])
         elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
@@ -353,7 +346,7 @@ class MavlinkVehicle:
         self._ack(link, msg, cmd, verdict)
 
     def _can_send(self, mid: int) -> bool:
-        return mid in DEFAULT_RATES_HZ or mid in ON_REQUEST
+        return mid in DEFAULT_RATES_HZ or mid in ON_REQUEST or mid in self.pers.on_request_msgs
 
     def _set_interval(self, link: Link, mid_f: float, interval_us: float) -> Verdict:
         if not _finite(mid_f, interval_us):
@@ -366,7 +359,7 @@ class MavlinkVehicle:
         if interval_us < 0:
             link.intervals_s.pop(mid, None)
         elif interval_us == 0:
-            if mid in DEFAULT_RATES_HZ:
+            if mid in DEFAULT_RATES_HZ and mid not in self.pers.not_streamed:
                 link.intervals_s[mid] = 1.0 / DEFAULT_RATES_HZ[mid]
             else:
                 link.intervals_s.pop(mid, None)
@@ -384,9 +377,14 @@ class MavlinkVehicle:
         att_ignored = bool(mask & 0x80)
         thrust_ignored = bool(mask & 0x40)
         rate_used = np.array([not (mask & 1), not (mask & 2), not (mask & 4)])
+        pers = self.pers
+        if (thrust_ignored and not pers.thrust_ignore_ok) or (
+                not pers.partial_rate_mask_ok and 0 < int(np.sum(rate_used)) < 3):
+            self.stats["dropped_invalid_setpoint"] += 1   # ArduPilot refuses these
+            return
         if not att_ignored:
             n = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
-            if not (0.9 < n < 1.1):
+            if not abs(n - 1.0) < pers.quat_norm_tol:
                 self.stats["dropped_invalid_setpoint"] += 1
                 return
             q = q / n
@@ -398,10 +396,12 @@ class MavlinkVehicle:
             self.stats["dropped_invalid_setpoint"] += 1  # neither attitude nor full rates: meaningless
             return
         rates = np.where(rate_used, np.nan_to_num(rates), 0.0)
-        self.stack.on_attitude_setpoint(AttitudeSetpoint(
-            t_s, None if att_ignored else q, rates, bool(np.any(rate_used)),
-            None if thrust_ignored else float(np.clip(msg.thrust, 0.0, 1.0))))
-        self.stats["rx_setpoints"] += 1
+        if self.stack.on_attitude_setpoint(AttitudeSetpoint(
+                t_s, None if att_ignored else q, rates, bool(np.any(rate_used)),
+                None if thrust_ignored else float(np.clip(msg.thrust, 0.0, 1.0)))):
+            self.stats["rx_setpoints"] += 1
+        else:
+            self.stats["ignored_setpoint_wrong_mode"] += 1
 
     def _on_position_target(self, msg, t_s: float) -> None:
         if msg.coordinate_frame != mav.MAV_FRAME_LOCAL_NED:
@@ -417,21 +417,25 @@ class MavlinkVehicle:
                 yaw_used and not math.isfinite(msg.yaw)) or not (pos_used or vel_used):
             self.stats["dropped_invalid_setpoint"] += 1
             return
-        # setpoints are in the vehicle's local frame (origin at home), like PX4
-        home = self.stack.home_ned_m
-        self.stack.on_position_setpoint(PositionSetpoint(
-            t_s, pos + home if pos_used else np.full(3, np.nan), vel if vel_used else np.full(3, np.nan),
-            msg.yaw if yaw_used else math.nan))
-        self.stats["rx_setpoints"] += 1
+        # setpoints are in the vehicle's local frame (the EKF origin), like LOCAL_POSITION_NED
+        origin = self.stack.origin_ned_m
+        if self.stack.on_position_setpoint(PositionSetpoint(
+                t_s, pos + origin if pos_used else np.full(3, np.nan), vel if vel_used else np.full(3, np.nan),
+                msg.yaw if yaw_used else math.nan)):
+            self.stats["rx_setpoints"] += 1
+        else:
+            self.stats["ignored_setpoint_wrong_mode"] += 1
 
     # -- parameters --------------------------------------------------------------------------
     def _send_param(self, link: Link, name: str, index: int) -> None:
         value, kind = self.stack.params[name]
-        ptype = mav.MAV_PARAM_TYPE_INT32 if kind == INT32 else mav.MAV_PARAM_TYPE_REAL32
-        link.tx.send(link.tx.param_value_encode(name.encode(), encode_param_value(value, kind), ptype,
-                                                len(self.stack.params), index))
+        link.tx.send(link.tx.param_value_encode(name.encode(), self.pers.encode_param(value, kind),
+                                                self.pers.param_type(kind), len(self.stack.params), index))
 
     def _param_error(self, link: Link, msg, name: bytes, index: int) -> None:
+        if not self.pers.answers_unknown_params:
+            self.stats["unknown_param_unanswered"] += 1   # ArduPilot: no answer at all
+            return
         link.tx.send(link.tx.param_error_encode(msg.get_srcSystem(), msg.get_srcComponent(), name, index,
                                                 mav.MAV_PARAM_ERROR_DOES_NOT_EXIST))
 
@@ -454,7 +458,7 @@ class MavlinkVehicle:
             self._param_error(link, msg, pid.encode(), -1)
             return
         kind = self.stack.params[pid][1]
-        value = decode_param_value(msg.param_value, msg.param_type, kind)
+        value = self.pers.decode_param(msg.param_value, msg.param_type, kind)
         if self.stack.set_param(pid, value):
             log.info("sysid %d: %s = %s", self.sysid, pid, value)
         else:
@@ -534,12 +538,8 @@ class MavlinkVehicle:
         tel, st, tx = self.telemetry, self.stack, link.tx
         tb = int(t_s * 1000) & 0xFFFFFFFF
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if st.armed else 0)
-            status = mav.MAV_STATE_ACTIVE if st.armed else mav.MAV_STATE_STANDBY
-            if st.failsafe and st.armed:
-                status = mav.MAV_STATE_CRITICAL
-            tx.send(tx.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
-                                        st.mode.custom_mode, status))
+            tx.send(tx.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, self.pers.mav_autopilot, self.pers.base_mode(st),
+                                        st.mode.custom_mode, self.pers.system_status(st)))
         elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS | (mav.MAV_SYS_STATUS_PREARM_CHECK if st.prearm_ok else 0)
             present = SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK
@@ -555,10 +555,14 @@ class MavlinkVehicle:
             q, w = tel.quat_wxyz, tel.omega_radps
             tx.send(tx.attitude_quaternion_encode(tb, q[0], q[1], q[2], q[3], w[0], w[1], w[2]))
         elif mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            p = tel.pos_ned_m - st.home_ned_m  # PX4: local frame origin at the vehicle's home
+            if not st.local_position_valid:
+                return
+            p = tel.pos_ned_m - st.origin_ned_m  # local frame: relative to the EKF origin
             v = tel.vel_ned_mps
             tx.send(tx.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
         elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            if not st.global_position_valid:
+                return
             lat, lon, alt = self.world.ned_to_geodetic(tel.pos_ned_m)
             v = tel.vel_ned_mps
             hdg = int((math.degrees(_yaw(tel.quat_wxyz)) % 360.0) * 100)
@@ -581,8 +585,8 @@ class MavlinkVehicle:
             hdg = int(math.degrees(_yaw(tel.quat_wxyz)) % 360.0)
             tx.send(tx.vfr_hud_encode(spd, spd, hdg, int(tel.thrust * 100), alt, -tel.vel_ned_mps[2]))
         elif mid == mav.MAVLINK_MSG_ID_ATTITUDE_TARGET:
-            sp = st.att_sp
-            if st.mode == Mode.OFFBOARD and sp is not None:
+            sp = st.attitude_target_echo()
+            if sp is not None:
                 q = sp.quat_wxyz if sp.quat_wxyz is not None else np.array([1.0, 0, 0, 0])
                 mask = 0 if sp.rates_used else 7
                 if sp.quat_wxyz is None:
@@ -591,11 +595,27 @@ class MavlinkVehicle:
         elif mid == mav.MAVLINK_MSG_ID_HOME_POSITION:
             if st.home_valid:
                 lat, lon, alt = self.home_geo
-                tx.send(tx.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0,
+                h = st.home_ned_m - st.origin_ned_m   # home in the local frame
+                tx.send(tx.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), h[0], h[1], h[2],
                                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(t_s * 1e6)))
+        elif mid == EKF_STATUS_REPORT and EKF_STATUS_REPORT in self.pers.on_request_msgs:
+            self._send_ekf_status(tx, st)
         elif mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            tx.send(tx.autopilot_version_encode(CAPABILITIES, (1 << 24) | (15 << 16) | (0 << 8) | 0xFF, 0, 0, 0,
+            tx.send(tx.autopilot_version_encode(self.pers.capabilities, self.pers.version_word(), 0, 0, 0,
                                                 [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 0x5F1E0000 + self.sysid))
+
+
+    @staticmethod
+    def _send_ekf_status(tx, st) -> None:
+        """EKF_STATUS_REPORT (ArduPilot): attitude and vertical from boot, horizontal once ready."""
+        flags = 1 | 4 | 32                       # ATTITUDE, VELOCITY_VERT, POS_VERT_ABS
+        if st.ready:
+            flags |= 2 | 8 | 16 | 256 | 512     # VELOCITY_HORIZ, POS_HORIZ_REL/ABS, PRED_POS_HORIZ_REL/ABS
+            var = 0.05
+        else:
+            flags |= 128                         # CONST_POS_MODE: no GPS yet
+            var = 0.9
+        tx.send(tx.ekf_status_report_encode(flags, var, var, var, var, 0.0))
 
 
 def _param_id(raw) -> str:

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from .autopilot import AttitudeGains, attitude_control
-from .flightstack import FlightStack
+from .estimator import EstimatorError, EstimatorErrorConfig, origin_offset_ned_m
 from .mavlink_vehicle import Link, MavlinkVehicle, TelemetryState
+from .personality import personality
 from .physics import Disturbances, Plant, QuadParams, quat_to_rotmat_batch
 from .world import GroundTruth, World
 
@@ -30,6 +31,8 @@ log = logging.getLogger(__name__)
 class SimConfig:
     """Everything the runner needs besides the world. Defaults follow PX4 SITL."""
 
+    autopilot: str = "px4"                 # personality: "px4" or "ardupilot" (sim/personality.py)
+
     port_base: int = 14540                 # vehicle i sends its API link to target_host:(port_base + i)
     target_host: str = "127.0.0.1"
     bind_host: str = "127.0.0.1"
@@ -37,7 +40,8 @@ class SimConfig:
     gcs_port: int = 0                      # 0: no GCS link; QGroundControl listens on 14550
     speedup: float = 1.0
     dt_s: float = 0.004                    # physics and inner-loop step (250 Hz)
-    home_delay_s: float = 2.0              # sim time until home/prearm are valid
+    home_delay_s: float | None = None      # sim time until home (and the EKF origin) is valid; None: per autopilot
+    ready_delay_s: float | None = None     # sim time until the position estimate / prearm is ok; None: per autopilot
     params: QuadParams = field(default_factory=QuadParams)
     attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
     noise_pos_std_m: float = 0.0           # telemetry noise, off by default
@@ -50,6 +54,8 @@ class SimConfig:
     duration_s: float = math.inf           # stop after this much sim time
     thr_hover_param: float | None = None   # reported MPC_THR_HOVER; None: the physics' true hover fraction
     double_mode_ack: bool = True           # DO_SET_MODE acked twice (ACCEPTED, then the verdict), as PX4
+    estimator_error: EstimatorErrorConfig | None = None   # reported state = truth + error; None: truth
+    origin_offset: bool = False            # PX4: EKF origin 0.07-0.75 m from the start (per vehicle)
 
     def __post_init__(self):
         if not (self.speedup > 0 and math.isfinite(self.speedup)):
@@ -58,6 +64,26 @@ class SimConfig:
             raise ValueError("--port-base: must be a UDP port number")
         if not 0.0005 <= self.dt_s <= 0.02:
             raise ValueError("--dt: must be between 0.0005 and 0.02 s")
+        personality(self.autopilot)   # raises on an unknown name
+        for name in ("home_delay_s", "ready_delay_s"):
+            v = getattr(self, name)
+            if v is not None and not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"--{name[:-2].replace('_', '-')}: must be a finite number >= 0, got {v}")
+        self.timing_s  # noqa: B018  (validates the combination)
+
+    @property
+    def timing_s(self) -> tuple[float, float]:
+        """(home delay, ready delay) after the personality's defaults; ready is never before home."""
+        pers = personality(self.autopilot)
+        home = pers.default_home_delay_s if self.home_delay_s is None else self.home_delay_s
+        ready = self.ready_delay_s
+        if ready is None:
+            ready = home if pers.default_ready_delay_s is None else max(home, pers.default_ready_delay_s)
+        elif self.home_delay_s is None:
+            home = min(home, ready)
+        if ready < home:
+            raise ValueError(f"--ready-delay {ready}: must not be before --home-delay {home}; fix: raise it")
+        return home, ready
 
 
 class Simulation:
@@ -72,6 +98,15 @@ class Simulation:
                            Disturbances(cfg.wind_mean_ned_mps, cfg.gust_std_mps, seed=cfg.seed))
         self.truth = GroundTruth(world)
         self.rng = np.random.default_rng(cfg.seed + 1)
+        self.personality = pers = personality(cfg.autopilot)
+        home_delay, ready_delay = cfg.timing_s
+        hover_param = cfg.thr_hover_param
+        if hover_param is None:
+            hover_param = pers.default_hover_param or cfg.params.hover_thrust_fraction
+        # per-vehicle seeds: independent between vehicles, reproducible with --seed
+        self.est_errors = [EstimatorError(cfg.estimator_error, (cfg.seed, 1, i)) if cfg.estimator_error else None
+                           for i in range(n)]
+        offsets = [origin_offset_ned_m((cfg.seed, 2, i)) if cfg.origin_offset else np.zeros(3) for i in range(n)]
         self.t_s = 0.0
         self.steps = 0
         epoch = time.time() if epoch_unix_s is None else epoch_unix_s
@@ -82,18 +117,18 @@ class Simulation:
             for i, spec in enumerate(world.vehicles):
                 sysid = i + 1
                 local = cfg.local_port_base + i if cfg.local_port_base else 0
-                links = [Link("api", sysid, (cfg.bind_host, local), (cfg.target_host, cfg.port_base + i))]
+                kw = {"dialect": pers.dialect, "not_streamed": pers.not_streamed}
+                links = [Link("api", sysid, (cfg.bind_host, local), (cfg.target_host, cfg.port_base + i), **kw)]
                 if cfg.gcs_port:
-                    links.append(Link("gcs", sysid, (cfg.bind_host, 0), (cfg.target_host, cfg.gcs_port)))
-                stack = FlightStack(sysid, np.array(spec.start_ned_m), cfg.params.hover_thrust_fraction,
-                                    home_delay_s=cfg.home_delay_s)
-                if cfg.thr_hover_param is not None:
-                    stack.set_param("MPC_THR_HOVER", cfg.thr_hover_param)
-                self.vehicles.append(MavlinkVehicle(i, sysid, stack, world, links, epoch, cfg.double_mode_ack))
+                    links.append(Link("gcs", sysid, (cfg.bind_host, 0), (cfg.target_host, cfg.gcs_port), **kw))
+                stack = pers.make_stack(sysid, np.array(spec.start_ned_m), hover_param, home_delay, ready_delay,
+                                        offsets[i])
+                self.vehicles.append(MavlinkVehicle(i, sysid, stack, world, links, epoch, cfg.double_mode_ack,
+                                                    personality=pers))
         except OSError:
             self.close()
             raise
-        self._update_telemetry()
+        self._update_telemetry(advance_s=0.0)
 
     def close(self) -> None:
         for v in self.vehicles:
@@ -103,11 +138,20 @@ class Simulation:
     def sockets(self):
         return [link.sock for v in self.vehicles for link in v.links]
 
-    def _update_telemetry(self) -> None:
+    def _update_telemetry(self, advance_s: float) -> None:
+        """Build each vehicle's reported state from the truth (plus estimator error and noise)."""
         X = self.plant.X
         cfg = self.cfg
         for i, v in enumerate(self.vehicles):
             pos, vel, q, om = X[i, 0:3].copy(), X[i, 3:6].copy(), X[i, 6:10].copy(), X[i, 10:13].copy()
+            err = self.est_errors[i]
+            if err is not None:
+                if advance_s > 0:
+                    dp, dv = err.step(advance_s)
+                else:
+                    dp, dv = err.pos_bias_m, err.vel_bias_mps
+                pos += dp
+                vel += dv
             if cfg.noise_pos_std_m > 0:
                 pos += self.rng.normal(0, cfg.noise_pos_std_m, 3)
             if cfg.noise_vel_std_mps > 0:
@@ -145,7 +189,7 @@ class Simulation:
         self.steps += 1
         self.t_s = self.steps * dt
         self.truth.update(self.t_s, self.plant.X[:, 0:3], ~self.plant.on_ground)
-        self._update_telemetry()
+        self._update_telemetry(advance_s=dt)
         for v in self.vehicles:
             v.send_telemetry(self.t_s)
 
@@ -154,6 +198,8 @@ class Simulation:
         out["vehicles_detail"] = [{
             "name": spec.name, "sysid": v.sysid, "api_local_port": v.links[0].local_port,
             "api_remote_port": v.links[0].remote[1], "final_mode": v.stack.mode.name,
+            "autopilot": self.personality.name,
+            "origin_ned_m": [round(float(x), 4) for x in v.stack.origin_ned_m],
             "armed": v.stack.armed, "max_touchdown_speed_mps": round(float(self.plant.max_touchdown_speed_mps[i]), 3),
             "stats": dict(v.stats), "sent": sum(link.sent for link in v.links),
         } for i, (spec, v) in enumerate(zip(self.world.vehicles, self.vehicles))]
