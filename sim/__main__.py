@@ -15,7 +15,7 @@ import math
 import sys
 from pathlib import Path
 
-from .autopilot import ATTITUDE_PRESETS
+from .autopilot import ATTITUDE_PRESETS, ATTITUDE_RESPONSE_DEFAULT
 from .estimator import ESTIMATOR_ERROR_DEFAULT_ON, ORIGIN_OFFSET_DEFAULT_ON, EstimatorErrorConfig
 from .personality import PERSONALITIES, personality
 from .physics import G_MPS2, QuadParams
@@ -87,8 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--origin-offset", type=_on_off, default=ORIGIN_OFFSET_DEFAULT_ON, metavar="on|off",
                     help="px4: LOCAL_POSITION_NED origin 0.07-0.75 m from the start, per vehicle "
                          f"(default {_onoff_text(ORIGIN_OFFSET_DEFAULT_ON)})")
-    ap.add_argument("--attitude-response", choices=sorted(ATTITUDE_PRESETS), default="default",
-                    help="inner-loop preset; realistic: 5 deg step 90 %% in 0.41 s, peak 5.34 deg like PX4")
+    ap.add_argument("--attitude-response", choices=sorted(ATTITUDE_PRESETS), default=ATTITUDE_RESPONSE_DEFAULT,
+                    help="inner-loop preset (default %(default)s); 5 deg roll step, 90 %% time / peak: realistic "
+                         "0.41 s / 5.34 deg like PX4 SITL, smooth 0.42 s / 5.07 deg")
     ap.add_argument("--thr-hover-param", type=float, default=None,
                     help="report this hover throttle (MPC_THR_HOVER / MOT_THST_HOVER) instead of the default "
                          "(px4: the true hover fraction; ardupilot: 0.39 while the physics hovers at 0.37)")

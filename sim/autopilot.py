@@ -28,13 +28,14 @@ class AttitudeGains:
     rate_omega_radps: tuple[float, float, float] = (25.0, 25.0, 12.0)  # body-rate mode bandwidth
 
 
-#: ``--attitude-response`` presets. 5 degree roll step, 90 % time / peak (tests/test_sim_estimator.py):
-#: "default" 0.42 s / 5.07 deg (1.5 % overshoot); "realistic" 0.41 s / 5.34 deg, like PX4 SITL's measured
-#: 0.39-0.47 s / 5.2-5.5 deg (docs/SIMULATOR.md)
+#: ``--attitude-response`` presets. 5 degree roll step, 90 % time / peak (tests/test_sim_realism.py):
+#: "smooth" (AttitudeGains()) 0.42 s / 5.07 deg (1.5 % overshoot); "realistic" (the simulator's default)
+#: 0.41 s / 5.34 deg, like PX4 SITL's measured 0.39-0.47 s / 5.2-5.5 deg (docs/SIMULATOR.md)
 ATTITUDE_PRESETS = {
-    "default": AttitudeGains(),
+    "smooth": AttitudeGains(),
     "realistic": AttitudeGains(omega_n_radps=(6.0, 6.0, 4.0), zeta=(0.65, 0.65, 0.9)),
 }
+ATTITUDE_RESPONSE_DEFAULT = "realistic"
 
 
 def _vee(S):

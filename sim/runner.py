@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .autopilot import AttitudeGains, attitude_control
+from .autopilot import ATTITUDE_PRESETS, ATTITUDE_RESPONSE_DEFAULT, AttitudeGains, attitude_control
 from .estimator import EstimatorError, EstimatorErrorConfig, origin_offset_ned_m
 from .mavlink_vehicle import Link, MavlinkVehicle, TelemetryState
 from .personality import personality
@@ -43,7 +43,7 @@ class SimConfig:
     home_delay_s: float | None = None      # sim time until home (and the EKF origin) is valid; None: per autopilot
     ready_delay_s: float | None = None     # sim time until the position estimate / prearm is ok; None: per autopilot
     params: QuadParams = field(default_factory=QuadParams)
-    attitude_gains: AttitudeGains = field(default_factory=AttitudeGains)
+    attitude_gains: AttitudeGains = ATTITUDE_PRESETS[ATTITUDE_RESPONSE_DEFAULT]  # frozen, so a safe default
     noise_pos_std_m: float = 0.0           # telemetry noise, off by default
     noise_vel_std_mps: float = 0.0
     noise_att_std_rad: float = 0.0

@@ -1,8 +1,10 @@
 """World files for the simulator and the ground truth it keeps.
 
 A world file is a scenario file (docs/ARCHITECTURE.md): the simulator reads ``[[vehicle]]`` (``name``,
-``start``, ``radius_m``, optional ``yaw_deg``) and ``[[obstacle]]`` (``name``, ``min``, ``max``) and ignores the
-planning tables. Positions in files are ``[x_north_m, y_east_m, alt_up_m]``; internally NED.
+``start``, ``radius_m``, optional ``yaw_deg``), ``[[obstacle]]`` (``name``, ``min``, ``max``) and ``[world]``
+(``ground_alt_m``, which must be 0, and the optional ``origin = [lat_deg, lon_deg, alt_amsl_m]``), checks the
+goal's position against the boxes, and ignores the planning tables. It refuses every file the companion's
+scenario loader refuses for its world content (docs/SIMULATOR.md, "World files"). Positions in files are ``[x_north_m, y_east_m, alt_up_m]``; internally NED.
 
 The ground truth is the independent judge of every flight: contacts are computed from the true
 positions and the configured vehicle sizes, never from what a companion reports.
@@ -20,6 +22,9 @@ import numpy as np
 _VEHICLE_KEYS = {"name", "start", "radius_m", "yaw_deg"}
 _VEHICLE_COMPANION_KEYS = {"role", "slot", "config"}
 _OBSTACLE_KEYS = {"name", "min", "max", "known_to_leader"}
+#: top-level tables of a scenario file (the simulator reads vehicle, obstacle, world and goal.position)
+_TOP_LEVEL = {"scenario", "world", "vehicle", "obstacle", "formation", "goal", "planner", "fault", "expect"}
+_WORLD_KEYS = {"ground_alt_m", "origin"}   # origin: the simulator's geodetic reference (lat, lon, alt AMSL)
 
 
 class WorldError(ValueError):
@@ -85,18 +90,56 @@ def _vec3(value, where: str, fix: str) -> tuple[float, float, float]:
     return tuple(float(v) for v in value)
 
 
+def _number(value, where: str, fix: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise WorldError(f"{where}: expected a finite number, got {value!r}; fix: {fix}")
+    return float(value)
+
+
 def load_world(path: str | Path) -> World:
     """Parse and validate a world/scenario file. Raises :class:`WorldError` naming file, key and fix."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
         raise WorldError(f"{path}: file not found; fix: give the path of a TOML world file "
                          f"(see config/scenarios/)") from None
+    except OSError as exc:
+        raise WorldError(f"{path}: cannot read ({exc}); fix: check the path and permissions") from None
+    return loads_world(text, str(path))
+
+
+def loads_world(text: str, where: str = "<world>") -> World:
+    """Validate world/scenario TOML ``text`` (``where`` names it in messages); see :func:`load_world`.
+
+    Everything a world file says about the world (top-level tables, vehicles, obstacles, the ground,
+    the goal's position) is checked as the companion's scenario loader checks it, so that a file one
+    of them refuses the other refuses too (tests/test_world_parity.py). Companion-only content
+    (roles, slots, planner settings) is the companion's to judge; the simulator only ignores it.
+    """
+    path = where
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise WorldError(f"{path}: not valid TOML ({exc}); fix the syntax at that line") from None
+    unknown_tables = set(data) - _TOP_LEVEL
+    if unknown_tables:
+        raise WorldError(f"{path}: {sorted(unknown_tables)[0]}: unknown table; fix: remove it or use one of "
+                         f"{', '.join(sorted(_TOP_LEVEL))}")
+    world_tab = data.get("world", {})
+    if not isinstance(world_tab, dict):
+        raise WorldError(f"{path}: world: expected a table; fix: write [world] with keys")
+    unknown = set(world_tab) - _WORLD_KEYS
+    if unknown:
+        raise WorldError(f"{path}: world.{sorted(unknown)[0]}: unknown key; fix: use only {sorted(_WORLD_KEYS)}")
+    ground_alt = _number(world_tab.get("ground_alt_m", 0.0), f"{path}: world.ground_alt_m", "ground_alt_m = 0")
+    if ground_alt != 0.0:
+        raise WorldError(f"{path}: world.ground_alt_m: {ground_alt} is not supported by the simulator, whose "
+                         f"ground is at altitude 0; fix: set it to 0 and shift every altitude by {-ground_alt}")
     vehicles_raw = data.get("vehicle", [])
-    if not isinstance(vehicles_raw, list) or not vehicles_raw:
+    if not isinstance(vehicles_raw, list) or not all(isinstance(v, dict) for v in vehicles_raw):
+        raise WorldError(f"{path}: vehicle: expected an array of tables; fix: write each vehicle as [[vehicle]]")
+    if not vehicles_raw:
         raise WorldError(f"{path}: [[vehicle]]: at least one vehicle table is required; fix: add "
                          f"[[vehicle]] name = \"uav1\" start = [0, 0, 0]")
     vehicles, names = [], set()
@@ -108,37 +151,68 @@ def load_world(path: str | Path) -> World:
                              f"{sorted(_VEHICLE_KEYS | _VEHICLE_COMPANION_KEYS)}")
         name = v.get("name", f"uav{i + 1}")
         if not isinstance(name, str) or not name or name in names:
-            raise WorldError(f"{where}.name: {name!r} must be a unique non-empty string")
+            raise WorldError(f"{where}.name: {name!r} must be a unique non-empty string; fix: rename it")
         names.add(name)
         if "start" not in v:
             raise WorldError(f"{where}.start: missing; fix: start = [x_north_m, y_east_m, alt_up_m]")
         start = _vec3(v["start"], f"{where}.start", "start = [x_north_m, y_east_m, alt_up_m]")
-        if start[2] < 0:
-            raise WorldError(f"{where}.start: altitude {start[2]} is below the ground; fix: use alt >= 0")
+        if start[2] != ground_alt:
+            raise WorldError(f"{where}.start: altitude {start[2]} is not on the ground ({ground_alt} m); vehicles "
+                             f"start on the ground; fix: set the third number to {ground_alt}")
         radius = v.get("radius_m", 0.3)
         if not isinstance(radius, (int, float)) or isinstance(radius, bool) or not 0 < radius < 10:
-            raise WorldError(f"{where}.radius_m: {radius!r} must be a number in (0, 10) metres")
+            raise WorldError(f"{where}.radius_m: {radius!r} must be a number in (0, 10) metres; fix: give the "
+                             f"vehicle's physical radius")
         yaw = v.get("yaw_deg", 0.0)
-        if not isinstance(yaw, (int, float)) or not math.isfinite(yaw):
-            raise WorldError(f"{where}.yaw_deg: {yaw!r} must be a finite number of degrees")
+        if not isinstance(yaw, (int, float)) or isinstance(yaw, bool) or not math.isfinite(yaw):
+            raise WorldError(f"{where}.yaw_deg: {yaw!r} must be a finite number of degrees; fix: yaw_deg = 0")
         vehicles.append(VehicleSpec(name, tuple(cfg_to_ned(start)), float(radius), math.radians(yaw)))
+    for a in range(len(vehicles)):
+        for b in range(a + 1, len(vehicles)):
+            d = float(np.linalg.norm(np.subtract(vehicles[a].start_ned_m, vehicles[b].start_ned_m)))
+            if d < vehicles[a].radius_m + vehicles[b].radius_m:
+                raise WorldError(f"{path}: vehicle[{b}].start: {vehicles[b].name!r} overlaps {vehicles[a].name!r} "
+                                 f"at the start ({d:.2f} m apart); fix: move the start positions apart")
+    obstacles_raw = data.get("obstacle", [])
+    if not isinstance(obstacles_raw, list) or not all(isinstance(o, dict) for o in obstacles_raw):
+        raise WorldError(f"{path}: obstacle: expected an array of tables; fix: write each box as [[obstacle]]")
     obstacles = []
-    for i, o in enumerate(data.get("obstacle", [])):
+    for i, o in enumerate(obstacles_raw):
         where = f"{path}: obstacle[{i}]"
         unknown = set(o) - _OBSTACLE_KEYS
         if unknown:
             raise WorldError(f"{where}: unknown key(s) {sorted(unknown)}; fix: use only {sorted(_OBSTACLE_KEYS)}")
+        name = o.get("name", f"box{i}")
+        if not isinstance(name, str):
+            raise WorldError(f"{where}.name: expected a string, got {name!r}; fix: name = \"...\"")
+        if not isinstance(o.get("known_to_leader", True), bool):
+            raise WorldError(f"{where}.known_to_leader: expected true/false, got {o['known_to_leader']!r}; "
+                             f"fix: write true or false")
         for key in ("min", "max"):
             if key not in o:
                 raise WorldError(f"{where}.{key}: missing; fix: {key} = [x_north_m, y_east_m, alt_up_m]")
-        a = cfg_to_ned(_vec3(o["min"], f"{where}.min", "min = [x, y, alt]"))
-        b = cfg_to_ned(_vec3(o["max"], f"{where}.max", "max = [x, y, alt]"))
-        obstacles.append(BoxObstacle(str(o.get("name", f"box{i}")), tuple(np.minimum(a, b)), tuple(np.maximum(a, b))))
-    world_tab = data.get("world", {})
-    origin = world_tab.get("origin", [47.397742, 8.545594, 488.0]) if isinstance(world_tab, dict) else None
-    if not (isinstance(origin, list) and len(origin) == 3):
-        raise WorldError(f"{path}: world.origin: expected [lat_deg, lon_deg, alt_amsl_m]")
-    return World(tuple(vehicles), tuple(obstacles), float(origin[0]), float(origin[1]), float(origin[2]), str(path))
+        lo = _vec3(o["min"], f"{where}.min", "min = [x, y, alt]")
+        hi = _vec3(o["max"], f"{where}.max", "max = [x, y, alt]")
+        if any(a >= b for a, b in zip(lo, hi)):
+            raise WorldError(f"{where}.max: max {list(hi)} must exceed min {list(lo)} in every axis; fix: swap or "
+                             f"correct the corners")
+        a, b = cfg_to_ned(lo), cfg_to_ned(hi)
+        box = BoxObstacle(name, tuple(np.minimum(a, b)), tuple(np.maximum(a, b)))
+        for k, v in enumerate(vehicles):
+            if float(box.distance(np.asarray(v.start_ned_m)[None, :])[0]) <= v.radius_m:
+                raise WorldError(f"{path}: vehicle[{k}].start: vehicle {v.name!r} starts inside obstacle "
+                                 f"{name!r}; fix: move the start or the obstacle")
+        obstacles.append(box)
+    goal = data.get("goal")
+    if isinstance(goal, dict) and "position" in goal:
+        g = cfg_to_ned(_vec3(goal["position"], f"{path}: goal.position", "position = [x, y, alt]"))
+        for box in obstacles:
+            if float(box.distance(g[None, :])[0]) <= 0.0:
+                raise WorldError(f"{path}: goal.position: inside obstacle {box.name!r}; fix: move the goal out "
+                                 f"of the box")
+    origin = world_tab.get("origin", [47.397742, 8.545594, 488.0])
+    origin = _vec3(origin, f"{path}: world.origin", "origin = [lat_deg, lon_deg, alt_amsl_m]")
+    return World(tuple(vehicles), tuple(obstacles), origin[0], origin[1], origin[2], str(path))
 
 
 @dataclass

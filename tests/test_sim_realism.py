@@ -24,10 +24,10 @@ def _roll(q) -> float:
     return math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
 
 
-def test_estimator_error_and_origin_offset_are_off_by_default():
+def test_defaults_px4_no_estimator_error_no_origin_offset_realistic_attitude():
     args = build_parser().parse_args([])
     assert args.estimator_error is False and args.origin_offset is False and args.autopilot == "px4"
-    assert args.attitude_response == "default"
+    assert args.attitude_response == "realistic"
 
 
 @pytest.mark.slow
@@ -92,7 +92,7 @@ def test_px4_origin_offset_is_visible_on_the_ground_per_vehicle_and_home_agrees(
 
 @pytest.mark.slow
 def test_realistic_attitude_preset_steps_like_px4(procs):
-    proc, ports, truth = start_sim(procs, 1, "--attitude-response", "realistic")
+    proc, ports, truth = start_sim(procs, 1)          # the realistic preset is the default
     c = Client(ports[0])
     try:
         takeoff(c, alt=None)
