@@ -124,14 +124,14 @@ def loads_world(text: str, where: str = "<world>") -> World:
         raise WorldError(f"{path}: not valid TOML ({exc}); fix the syntax at that line") from None
     unknown_tables = set(data) - _TOP_LEVEL
     if unknown_tables:
-        raise WorldError(f"{path}: {sorted(unknown_tables)[0]}: unknown table; fix: remove it or use one of "
+        raise WorldError(f"{path}: {min(unknown_tables)}: unknown table; fix: remove it or use one of "
                          f"{', '.join(sorted(_TOP_LEVEL))}")
     world_tab = data.get("world", {})
     if not isinstance(world_tab, dict):
         raise WorldError(f"{path}: world: expected a table; fix: write [world] with keys")
     unknown = set(world_tab) - _WORLD_KEYS
     if unknown:
-        raise WorldError(f"{path}: world.{sorted(unknown)[0]}: unknown key; fix: use only {sorted(_WORLD_KEYS)}")
+        raise WorldError(f"{path}: world.{min(unknown)}: unknown key; fix: use only {sorted(_WORLD_KEYS)}")
     ground_alt = _number(world_tab.get("ground_alt_m", 0.0), f"{path}: world.ground_alt_m", "ground_alt_m = 0")
     if ground_alt != 0.0:
         raise WorldError(f"{path}: world.ground_alt_m: {ground_alt} is not supported by the simulator, whose "

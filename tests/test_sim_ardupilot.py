@@ -11,7 +11,6 @@ import time
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
-
 from simharness import Client, armed, start_sim, stop_and_read_truth
 
 pytestmark = pytest.mark.network
@@ -67,7 +66,7 @@ def guided_takeoff(c: Client, alt_m: float = 3.0):
 
 
 def test_heartbeat_mode_numbers_and_one_ack(procs):
-    proc, c, truth = ardu(procs)
+    _proc, c, _truth = ardu(procs)
     try:
         hb = c.heartbeat()
         assert hb.autopilot == ML.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.type == ML.MAV_TYPE_QUADROTOR
@@ -117,7 +116,7 @@ def test_parameters_c_cast_types_and_silence_for_unknown_names(procs):
 
 
 def test_readiness_origin_home_then_position_estimate(procs):
-    proc, c, truth = ardu(procs, "--home-delay", "1.5", ready="4.0")
+    _proc, c, _truth = ardu(procs, "--home-delay", "1.5", ready="4.0")
     try:
         # EKF_STATUS_REPORT only when asked for
         assert c.recv("EKF_STATUS_REPORT", timeout=1.0) is None
@@ -193,7 +192,7 @@ def _state(c: Client):
 
 
 def test_thrust_is_climb_rate_unless_guid_options_8_then_thrust_with_angle_boost(procs):
-    proc, c, truth = ardu(procs)
+    _proc, c, _truth = ardu(procs)
     try:
         guided_takeoff(c, 4.0)
         _stream(c, 1.5, thrust=0.5)                     # climb-rate semantics: 0.5 holds altitude
@@ -214,9 +213,9 @@ def test_thrust_is_climb_rate_unless_guid_options_8_then_thrust_with_angle_boost
         roll = math.radians(25.0)
         q = (math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0)
         _stream(c, 0.5, q=q, thrust=0.37)
-        t0, alt0, _ = _state(c)
+        _t0, alt0, _ = _state(c)
         _stream(c, 1.5, q=q, thrust=0.37)
-        t1, alt1, vup = _state(c)
+        _t1, alt1, vup = _state(c)
         assert abs(vup) < 0.3 and abs(alt1 - alt0) < 0.4
         _stream(c, 1.0, thrust=0.5)                     # 0.5 is now a real thrust above hover: it climbs
         _, _, vup = _state(c)
@@ -226,7 +225,7 @@ def test_thrust_is_climb_rate_unless_guid_options_8_then_thrust_with_angle_boost
 
 
 def test_guid_timeout_levels_and_holds_altitude_but_keeps_drifting(procs):
-    proc, c, truth = ardu(procs)
+    _proc, c, _truth = ardu(procs)
     try:
         guided_takeoff(c, 4.0)
         set_param(c, "GUID_TIMEOUT", 1.5)
@@ -256,7 +255,7 @@ def test_guid_timeout_levels_and_holds_altitude_but_keeps_drifting(procs):
 
 
 def test_gcs_failsafe_lands_and_disarms_and_home_moves_at_the_next_arming(procs):
-    proc, c, truth = ardu(procs, speedup=2.0)
+    _proc, c, _truth = ardu(procs, speedup=2.0)
     try:
         set_param(c, "FS_GCS_ENABLE", 5, ML.MAV_PARAM_TYPE_INT8)
         set_param(c, "FS_GCS_TIMEOUT", 2.0)

@@ -10,10 +10,10 @@ import time
 import numpy as np
 import pytest
 from pymavlink import mavutil
+from simharness import Client, px4_mode, start_sim, stop_and_read_truth, takeoff
 
 from sim.__main__ import build_parser
 from sim.estimator import ORIGIN_OFFSET_MAX_M, ORIGIN_OFFSET_MIN_M, EstimatorErrorConfig
-from simharness import Client, px4_mode, start_sim, stop_and_read_truth, takeoff
 
 pytestmark = pytest.mark.network
 ML = mavutil.mavlink
@@ -92,7 +92,7 @@ def test_px4_origin_offset_is_visible_on_the_ground_per_vehicle_and_home_agrees(
 
 @pytest.mark.slow
 def test_realistic_attitude_preset_steps_like_px4(procs):
-    proc, ports, truth = start_sim(procs, 1)          # the realistic preset is the default
+    _proc, ports, _truth = start_sim(procs, 1)          # the realistic preset is the default
     c = Client(ports[0])
     try:
         takeoff(c, alt=None)

@@ -10,7 +10,6 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT, free_udp_ports
 
 SCENARIO_MODULE = "companion.scenario"
@@ -92,7 +91,7 @@ def _run_sim(path, timeout=60):
     port = free_udp_ports(1)[0]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-m", "sim", "--world", str(path), "--port-base", str(port),
-                           "--duration", "0.2", "--speedup", "4"], capture_output=True, text=True,
+                           "--duration", "0.2", "--speedup", "4"], capture_output=True, text=True, check=False,
                           timeout=timeout, cwd=ROOT, env=env)
 
 
