@@ -59,9 +59,12 @@ def test_reported_state_wanders_from_the_truth_by_the_configured_amount_over_a_h
     assert 0.4 * expected < rms3 < 2.0 * expected, rms_axis
     assert rms_axis[2] > max(rms_axis[0], rms_axis[1])      # mostly vertical
     assert np.abs(err).max() < 1.5
-    # it wanders slowly (a bias), it is not just white noise
-    lag = np.corrcoef(err[:-30, 2], err[30:, 2])[0, 1]        # ~1 s apart
-    assert lag > 0.8
+    # it wanders slowly (a bias), it is not just white noise: over 1 s of sim time it changes far less than
+    # its size (white noise alone would change by sqrt(2) times its RMS)
+    later = np.searchsorted(s[:, 0], s[:, 0] + 1.0)
+    ok = later < len(s)
+    change_1s = err[later[ok], 2] - err[ok, 2]
+    assert np.sqrt(np.mean(change_1s ** 2)) < 0.5 * rms_axis[2]
 
 
 def test_px4_origin_offset_is_visible_on_the_ground_per_vehicle_and_home_agrees(procs):
