@@ -151,7 +151,7 @@ class MavlinkVehicle:
         self._next_status_s = STATUS_REPORT_PERIOD_S
         self.telemetry: TelemetryState | None = None
         self._last_shown = (stack.mode, stack.armed)
-        self.double_mode_ack = double_mode_ack and self.pers.name == "px4"
+        self.double_mode_ack = double_mode_ack and self.pers.two_mode_acks
         self._deferred_acks: list = []
 
     @property
@@ -309,7 +309,7 @@ class MavlinkVehicle:
             mode = self.pers.decode_mode(p[0], p[1], p[2])
             if mode is None:
                 st.events.append(f"Mode change denied: unsupported mode {p[1]}/{p[2]}")
-                verdict = Verdict.DENIED if self.pers.name == "px4" else Verdict.FAILED
+                verdict = self.pers.refused_mode_verdict
             else:
                 verdict = st.request_mode(mode, pos, yaw, t_s)
             if self.double_mode_ack:

@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mav
 
 from .arducopter import ArduCopterStack, CopterMode
-from .flightstack import INT8, INT16, INT32, FlightStack, Mode
+from .flightstack import INT8, INT16, INT32, FlightStack, Mode, Verdict
 
 PX4_CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -53,6 +53,8 @@ class Personality:
     default_physics_hover: float | None = None    # None: keep QuadParams' (0.5)
     default_hover_param: float | None = None      # reported hover throttle; None: the physics' true one
     answers_unknown_params: bool = True           # PARAM_ERROR for unknown names / indices
+    two_mode_acks: bool = False                   # DO_SET_MODE: ACCEPTED at once, then the verdict
+    refused_mode_verdict: Verdict = Verdict.DENIED   # DO_SET_MODE with a mode this autopilot lacks
     quat_norm_tol: float = 0.1                    # SET_ATTITUDE_TARGET quaternion |q| tolerance
     partial_rate_mask_ok: bool = True             # body-rate ignore bits may be mixed
     thrust_ignore_ok: bool = True                 # type_mask bit 6 (thrust ignored) allowed
@@ -101,6 +103,7 @@ class Px4Personality(Personality):
     mav_autopilot: int = mav.MAV_AUTOPILOT_PX4
     capabilities: int = PX4_CAPABILITIES
     hover_param: str = "MPC_THR_HOVER"
+    two_mode_acks: bool = True
     version: tuple[int, int, int] = (1, 15, 0)
 
     def make_stack(self, sysid, start_ned_m, hover_param, home_delay_s, ready_delay_s, origin_offset_ned_m):
@@ -149,6 +152,7 @@ class ArduPilotPersonality(Personality):
     default_physics_hover: float | None = 0.37     # MOT_THST_HOVER says 0.39 at boot and learns this
     default_hover_param: float | None = 0.39
     answers_unknown_params: bool = False
+    refused_mode_verdict: Verdict = Verdict.FAILED
     quat_norm_tol: float = 1e-3
     partial_rate_mask_ok: bool = False
     thrust_ignore_ok: bool = False

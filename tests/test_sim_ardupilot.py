@@ -5,10 +5,14 @@ ArduCopter relies on (docs/SIMULATOR.md, "ArduCopter"). Times are read from the 
 ``time_boot_ms`` (sim time), never from the wall clock.
 """
 import math
+import os
 import socket
+import subprocess
+import sys
 import time
 
 import pytest
+from conftest import ROOT
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
 from simharness import Client, armed, start_sim, stop_and_read_truth
@@ -307,3 +311,17 @@ def test_gcs_failsafe_lands_and_disarms_and_home_moves_at_the_next_arming(procs)
         assert home.y == pytest.approx(4.0, abs=0.15) and lp.y == pytest.approx(4.0, abs=0.15)
     finally:
         c.close()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--autopilot", "ardupilot", "--home-delay", "5", "--ready-delay", "2"], "--ready-delay"),
+    (["--ready-delay", "-1"], "--ready-delay"),
+    (["--autopilot", "inav"], "--autopilot"),
+    (["--estimator-error", "yes"], "--estimator-error"),
+    (["--attitude-response", "snappy"], "--attitude-response"),
+])
+def test_bad_personality_and_realism_arguments_exit_2_naming_the_flag(args, needle):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "sim", *args, "--duration", "0.1"], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT, env=env, check=False)
+    assert r.returncode == 2 and needle in r.stderr, r.stderr
