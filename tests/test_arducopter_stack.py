@@ -138,3 +138,21 @@ def test_estimator_error_model_statistics_and_independence():
     n = np.linalg.norm(offs, axis=1)
     assert n.min() >= 0.07 - 1e-9 and n.max() <= 0.75 + 1e-9
     assert np.mean(np.abs(offs[:, 2]) > np.hypot(offs[:, 0], offs[:, 1])) > 0.8   # mostly vertical
+
+
+def test_guided_velocity_setpoint_times_out_to_a_stop_and_position_setpoints_only_in_guided():
+    from sim.flightstack import PositionSetpoint
+    loop = Loop()
+    airborne(loop)
+    fs = loop.fs
+    sp = PositionSetpoint(loop.t, np.full(3, np.nan), np.array([1.0, 0.0, 0.0]), math.nan)
+    assert fs.on_position_setpoint(sp)
+    t_sp = loop.t
+    loop.run_for(2.0)
+    assert loop.plant.X[0, 3] == pytest.approx(1.0, abs=0.15)          # flying north at 1 m/s
+    assert loop.run_until(lambda: fs.guided == "hold", 3.0)
+    assert loop.t - t_sp == pytest.approx(fs.param("GUID_TIMEOUT"), abs=0.05)
+    loop.run_for(4.0)
+    assert abs(loop.plant.X[0, 3]) < 0.05                               # stopped and holding
+    fs.request_mode(CopterMode.LOITER, loop.pos, 0.0, loop.t)
+    assert not fs.on_position_setpoint(sp)                              # ignored outside GUIDED
