@@ -80,6 +80,14 @@ def test_field_example_loads():
     assert cfgs["leader"].mavlink.url == "/dev/ttyAMA0" and cfgs["leader"].mavlink.baud == 921600
     assert cfgs["f2"].limits.v_xy_max_mps == 1.5 and cfgs["f1"].limits.v_xy_max_mps == 2.0
     assert cfgs["f3"].zenoh.lease_ms == 2000 and cfgs["f3"].stream.kp_xy_1ps2 == 0.8
+    # every planner fits its vehicle's hard limits (f2's lower speed limit included)
+    for c in cfgs.values():
+        sc = c.load_scenario()
+        st = c.leader_settings(sc) if c.role is Role.LEADER else c.follower_settings(sc)
+        assert st.v_tau_max_mps <= c.limits.v_xy_max_mps
+        assert st.v_nu_max_mps <= min(c.limits.v_up_max_mps, c.limits.v_down_max_mps)
+        assert st.omega_max_radps <= c.limits.yaw_rate_max_radps
+    assert cfgs["f2"].follower_settings(cfgs["f2"].load_scenario()).v_tau_max_mps == 1.5
 
 
 def test_layering_precedence_vehicle_over_type_over_all_over_defaults(fleet):
@@ -197,3 +205,67 @@ def test_fleet_configs_for_scenario_writes_loadable_sitl_files(tmp_path):
             assert c.zenoh.connect == ("tcp/127.0.0.1:17447",)
         assert c.logging.run_dir == (tmp_path / "fleet" / "logs" / v.name).resolve()
         assert c.role is (Role.LEADER if i == 0 else Role.FOLLOWER)
+
+
+# -- planner settings above the hard [limits] are refused at load ------------------------------------------
+def test_field_example_f2_without_its_speed_override_is_refused(tmp_path, monkeypatch):
+    """The example's f2 allows 1.5 m/s while its mission plans followers at 2.0 m/s."""
+    src = ROOT / "config" / "fleets" / "field_example"
+    d = tmp_path / "field"
+    d.mkdir()
+    for f in src.glob("*.toml"):
+        text = f.read_text().replace('"../../scenarios/', f'"{ROOT}/config/scenarios/')
+        (d / f.name).write_text(text)
+    f2 = (d / "f2.toml").read_text()
+    assert "v_tau_max_mps = 1.5" in f2
+    (d / "f2.toml").write_text(f2.replace("v_tau_max_mps = 1.5", ""))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as e:
+        load_vehicle_config(d / "f2.toml")
+    msg = str(e.value)
+    assert msg.startswith(f"{ROOT / 'config/scenarios/formation_keeping.toml'}: planner.follower.v_tau_max_mps: "
+                          "the follower planner may plan 2 m/s, above the hard limit "
+                          "limits.v_xy_max_mps = 1.5 m/s in field/f2.toml"), msg
+    assert "fix: add [mpc.follower] v_tau_max_mps = 1.5 to field/f2.toml" in msg, msg
+    load_vehicle_config(d / "f1.toml")                        # 2.0 m/s fits the others' 2.0 m/s
+
+
+LIMITS_BAD = [
+    # (id, fleet text, vehicle text, file, key, words)
+    ("speed, scenario value, vehicle limit", FLEET, F1 + "[limits]\nv_xy_max_mps = 1.8\n", "scenario",
+     "planner.follower.v_tau_max_mps", "limits.v_xy_max_mps = 1.8 m/s in x/f1.toml"),
+    ("speed, config override", FLEET, F1 + "[mpc.follower]\nv_tau_max_mps = 3.5\n", "f1",
+     "mpc.follower.v_tau_max_mps", "limits.v_xy_max_mps = 3 m/s (the built-in default)"),
+    ("climb", FLEET, F1 + "[limits]\nv_up_max_mps = 0.5\n", "f1", "mpc.follower.v_nu_max_mps", "limits.v_up_max_mps = 0.5"),
+    ("descent, type limit", FLEET + "v_down_max_mps = 0.6\n", F1, "f1", "mpc.follower.v_nu_max_mps",
+     "add [types.heavy.mpc.follower] v_nu_max_mps = 0.6 to x/fleet.toml"),
+    ("yaw rate, all limit", FLEET + "[all.limits]\nyaw_rate_max_degps = 45.0\n", F1, "f1",
+     "mpc.follower.omega_max_radps", "limits.yaw_rate_max_degps = 45 deg/s"),
+    ("yaw rate, fleet override", FLEET + "[all.mpc.follower]\nomega_max_radps = 1.7\n", F1, "fleet",
+     "all.mpc.follower.omega_max_radps", "set all.mpc.follower.omega_max_radps <= 1.57 in x/fleet.toml"),
+]
+
+
+@pytest.mark.parametrize("fleet_text,vehicle_text,where,key,words", [b[1:] for b in LIMITS_BAD],
+                         ids=[b[0] for b in LIMITS_BAD])
+def test_planner_settings_above_the_limits_are_refused(fleet, fleet_text, vehicle_text, where, key, words):
+    with pytest.raises(ConfigError) as e:
+        load_vehicle_config(fleet(fleet_text, vehicle_text))
+    msg = str(e.value)
+    shown = {"f1": "x/f1.toml", "fleet": "x/fleet.toml", "scenario": str(SCEN)}[where]
+    assert msg.startswith(f"{shown}: {key}: "), msg
+    assert words in msg and "fix: " in msg, msg
+
+
+def test_a_planner_within_the_limits_loads(fleet):
+    """Lowering the planner to the limit (the fix the message gives) is accepted."""
+    c = load_vehicle_config(fleet(vehicle_text=F1 + "[limits]\nv_xy_max_mps = 1.8\n[mpc.follower]\n"
+                                  "v_tau_max_mps = 1.8\n"))
+    assert c.follower_settings(c.load_scenario()).v_tau_max_mps == 1.8
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "config" / "scenarios").glob("*.toml")))
+def test_generated_sitl_fleets_fit_the_default_limits(tmp_path, name):
+    sc = scenario.load(ROOT / "config" / "scenarios" / f"{name}.toml")
+    for p in fleet_configs_for_scenario(sc, tmp_path / "fleet").values():
+        load_vehicle_config(p)

@@ -1,4 +1,5 @@
 """Setpoint maths: thesis closed forms as the feed-forward, limits, finiteness, hover thrust estimation."""
+import dataclasses
 import math
 
 import numpy as np
@@ -16,9 +17,11 @@ def ref_state(pos=(0, 0, -2), vel=(0, 0, 0), acc=(0, 0, 0), yaw=0.0, yaw_rate=0.
     return TrajState(t, np.array(pos, float), np.array(vel, float), np.array(acc, float), yaw, yaw_rate)
 
 
-def track(ctrl, ref, q=(1, 0, 0, 0)):
-    """Step with the measurement equal to the reference: only the feed-forward acts."""
-    return ctrl.step(ref.t_s, 0.02, ref, ref.pos_ned_m, ref.vel_ned_mps, np.array(q, float))
+def track(ctrl, ref, q=None):
+    """Step with the measurement equal to the reference (level, at the reference yaw unless ``q`` is
+    given): only the feed-forward acts."""
+    q = quat_from_euler(0.0, 0.0, ref.yaw_rad) if q is None else np.array(q, float)
+    return ctrl.step(ref.t_s, 0.02, ref, ref.pos_ned_m, ref.vel_ned_mps, q)
 
 
 def test_hover_is_level_at_hover_thrust_with_reference_yaw():
@@ -101,7 +104,8 @@ def test_position_and_velocity_errors_push_back():
 
 
 def test_tilt_limit_keeps_vertical_and_thrust_is_clipped():
-    lim = SetpointLimits(tilt_max_rad=math.radians(20), thrust_min=0.1, thrust_max=0.8, acc_xy_max_mps2=20.0)
+    lim = SetpointLimits(tilt_max_rad=math.radians(20), thrust_min=0.1, thrust_max=0.8, acc_xy_max_mps2=20.0,
+                         v_xy_max_mps=math.inf, v_up_max_mps=math.inf, v_down_max_mps=math.inf)
     ctrl = SetpointController(SetpointGains(ff_tau_s=0.0), hover_thrust_frac=HOVER, limits=lim)
     out = track(ctrl, ref_state(acc=(8.0, 0, 0)))
     assert out.saturated and out.tilt_rad == pytest.approx(math.radians(20))
@@ -230,3 +234,148 @@ def test_feed_forward_step_is_smoothed_and_then_reached():
     ctrl.reset()                                 # re-taking control starts from the reference itself
     again = track(ctrl, ref_state(acc=(a, 0, 0)))
     assert again.tilt_rad == pytest.approx(full, rel=1e-3)
+
+
+# -- hard limits: the plan asks for more than [limits] allows ------------------------------------------
+LIM = SetpointLimits(v_xy_max_mps=1.5, v_up_max_mps=1.0, v_down_max_mps=0.7,
+                     yaw_rate_max_radps=math.radians(60.0))
+
+
+def fly_point_mass(ctrl, traj, seconds, dt=0.02, pos0=None):
+    """Closed loop with a vehicle that flies the commanded acceleration exactly; returns the velocities,
+    the commanded velocities, the commanded yaws and the outputs."""
+    s0 = traj.sample(traj.t0_s)
+    p = np.array(s0.pos_ned_m if pos0 is None else pos0, float)
+    v = np.zeros(3)
+    vels, cmds, yaws, outs = [], [], [], []
+    for k in range(int(seconds / dt)):
+        t = traj.t0_s + k * dt
+        out = ctrl.step(t, dt, traj.sample(t), p, v, quat_from_euler(0.0, 0.0, ctrl._last_yaw_rad))
+        v = v + out.acc_cmd_ned_mps2 * dt
+        p = p + v * dt
+        vels.append(v.copy())
+        cmds.append(out.vel_cmd_ned_mps)
+        yaws.append(out.yaw_cmd_rad)
+        outs.append(out)
+    return np.array(vels), np.array(cmds), np.array(yaws), outs
+
+
+def test_a_plan_faster_than_the_horizontal_limit_is_clipped():
+    """The plan cruises at 3 m/s (2x the limit): neither the reference nor the chasing feedback make the
+    vehicle fly faster than 1.5 m/s, and the clip is reported."""
+    traj = Trajectory(0.0, np.array([0.0, 0.0, -3.0]), 0.0, (Element(3.0, 0.0, 0.0, 20.0),), v0_tau_mps=0.0)
+    ctrl = SetpointController(SetpointGains(), HOVER, LIM)
+    vels, cmds, _, outs = fly_point_mass(ctrl, traj, 15.0)
+    speed = np.hypot(vels[:, 0], vels[:, 1])
+    assert np.hypot(cmds[:, 0], cmds[:, 1]).max() <= 1.5 + 1e-9
+    assert speed.max() <= 1.5 + 1e-6
+    assert speed[-1] == pytest.approx(1.5, abs=0.01)          # it does fly at the limit, not below
+    assert any("v_xy" in o.bound and o.saturated for o in outs)
+    # the same plan without the limit flies at 3 m/s: the limit, not the gains, made the difference
+    free = SetpointController(SetpointGains(), HOVER, SetpointLimits(v_xy_max_mps=math.inf))
+    assert np.hypot(*fly_point_mass(free, traj, 15.0)[0][-1, :2]) == pytest.approx(3.0, abs=0.05)
+
+
+def test_position_feedback_alone_cannot_exceed_the_limit():
+    """Hovering reference 20 m away (a re-plan jump, a big tracking error): the feedback asks for the
+    limit at most, and a vehicle already too fast is braked."""
+    ref = ref_state(pos=(20.0, 0.0, -3.0))
+    ctrl = SetpointController(SetpointGains(), HOVER, LIM)
+    out = ctrl.step(0.0, 0.02, ref, np.array([0.0, 0.0, -3.0]), np.zeros(3), np.array([1.0, 0, 0, 0]))
+    assert out.vel_cmd_ned_mps[:2] == pytest.approx([1.5, 0.0]) and "v_xy" in out.bound
+    out = ctrl.step(0.02, 0.02, ref, np.array([0.0, 0.0, -3.0]), np.array([3.0, 0.0, 0.0]),
+                    np.array([1.0, 0, 0, 0]))
+    assert out.acc_cmd_ned_mps2[0] < 0                        # 3 m/s towards the target: slow down
+    pitch = euler_from_quat(out.quat_wxyz)[1]
+    assert pitch > 0                                         # nose up (FRD): braking
+
+
+@pytest.mark.parametrize("v_nu,limit,what", [(2.5, 1.0, "v_up"), (-2.0, 0.7, "v_down")],
+                         ids=["climb", "descent"])
+def test_a_plan_climbing_or_descending_faster_than_the_limit_is_clipped(v_nu, limit, what):
+    traj = Trajectory(0.0, np.array([0.0, 0.0, -10.0]), 0.0, (Element(0.5, v_nu, 0.0, 20.0),),
+                      v0_tau_mps=0.0, v0_nu_mps=0.0)
+    ctrl = SetpointController(SetpointGains(), HOVER, LIM)
+    vels, cmds, _, outs = fly_point_mass(ctrl, traj, 6.0)
+    vz_up = -vels[:, 2]
+    sign = 1.0 if v_nu > 0 else -1.0
+    assert (sign * -cmds[:, 2]).max() <= limit + 1e-9
+    assert (sign * vz_up).max() <= limit + 1e-6
+    assert sign * vz_up[-1] == pytest.approx(limit, abs=0.02)
+    assert any(what in o.bound for o in outs)
+    # the z integrator does not wind up while the vertical limit binds
+    assert abs(ctrl.integ_z_mps2) < 0.05
+
+
+def test_a_plan_turning_faster_than_the_yaw_rate_limit_is_clipped():
+    """A plan turning at 2 rad/s (limit 60 deg/s = 1.05 rad/s): the feed-forward yaw rate is clipped and
+    the commanded yaw never moves faster than the limit."""
+    traj = Trajectory(0.0, np.array([0.0, 0.0, -3.0]), 0.0, (Element(1.0, 0.0, 2.0, 10.0),))
+    ctrl = SetpointController(SetpointGains(), HOVER, LIM)
+    dt = 0.02
+    _, _, yaws, outs = fly_point_mass(ctrl, traj, 3.0, dt)
+    rates = np.diff(np.unwrap(yaws)) / dt
+    assert np.abs(rates).max() <= math.radians(60.0) + 1e-9
+    assert rates[-1] == pytest.approx(math.radians(60.0), rel=1e-6)
+    assert all(abs(o.body_rates_radps[2]) <= math.radians(60.0) + 1e-9 for o in outs)
+    assert all("yaw_rate" in o.bound for o in outs[1:])
+
+
+def test_a_yaw_step_is_slewed_at_the_limit_starting_from_the_measured_yaw():
+    ctrl = SetpointController(SetpointGains(), HOVER, LIM)
+    ref = ref_state(yaw=1.5)
+    level = np.array([1.0, 0, 0, 0])                         # the vehicle points north
+    out = ctrl.step(0.0, 0.1, ref, ref.pos_ned_m, np.zeros(3), level)
+    assert out.yaw_cmd_rad == pytest.approx(math.radians(6.0))   # 60 deg/s for 0.1 s
+    assert "yaw_rate" in out.bound
+    assert euler_from_quat(out.quat_wxyz)[2] == pytest.approx(math.radians(6.0))
+    for k in range(30):
+        out = ctrl.step(0.1 * (k + 1), 0.1, ref, ref.pos_ned_m, np.zeros(3), level)
+    assert out.yaw_cmd_rad == pytest.approx(1.5) and "yaw_rate" not in out.bound
+
+
+def test_within_the_limits_the_velocity_loop_is_the_plain_pd():
+    """Nothing binds: the output equals kp e_p + kv e_v + feed-forward (the loop form changes nothing)."""
+    g = SetpointGains(ff_tau_s=0.0, ki_z_ps3=0.0)
+    ctrl = SetpointController(g, HOVER, LIM)
+    ref = ref_state(pos=(1.0, 0.5, -2.0), vel=(0.8, 0.3, -0.2), acc=(0.2, -0.1, 0.1))
+    p, v = np.array([0.9, 0.6, -2.1]), np.array([0.7, 0.2, -0.1])
+    out = ctrl.step(0.0, 0.02, ref, p, v, np.array([1.0, 0, 0, 0]))
+    kp = np.array([g.kp_xy_ps2, g.kp_xy_ps2, g.kp_z_ps2])
+    kv = np.array([g.kv_xy_ps, g.kv_xy_ps, g.kv_z_ps])
+    expect = ref.acc_ned_mps2 + kp * (ref.pos_ned_m - p) + kv * (ref.vel_ned_mps - v)
+    assert out.acc_cmd_ned_mps2 == pytest.approx(expect, abs=1e-12)
+    assert out.bound == frozenset() and not out.saturated
+
+
+def test_limits_must_be_positive():
+    for name in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "yaw_rate_max_radps"):
+        for bad in (0.0, -1.0, math.nan):
+            with pytest.raises(ValueError, match=name):
+                SetpointLimits(**{name: bad})
+
+
+def test_a_fast_turn_is_flown_no_faster_than_the_limit():
+    """3 m/s on a 6 m radius (limit 1.5 m/s): the turn is kept, the speed is the limit."""
+    traj = Trajectory(0.0, np.array([0.0, 0.0, -3.0]), 0.0, (Element(3.0, 0.0, 0.5, 30.0),), v0_tau_mps=0.0)
+    lim = dataclasses.replace(LIM, yaw_rate_max_radps=math.radians(90.0))
+    ctrl = SetpointController(SetpointGains(), HOVER, lim)
+    vels, cmds, _, _ = fly_point_mass(ctrl, traj, 20.0)
+    speed = np.hypot(vels[:, 0], vels[:, 1])
+    assert speed.max() <= 1.5 + 1e-3
+    assert speed[len(speed) // 2:].min() > 1.3                  # it keeps flying, close to the limit
+
+
+def test_commanded_velocity_is_within_the_limits_for_any_input():
+    rng = np.random.default_rng(11)
+    ctrl = SetpointController(SetpointGains(), HOVER, LIM)
+    for k in range(300):
+        ref = ref_state(pos=rng.uniform(-30, 30, 3), vel=rng.uniform(-6, 6, 3), acc=rng.uniform(-6, 6, 3),
+                        yaw=rng.uniform(-4, 4), yaw_rate=rng.uniform(-5, 5))
+        q = quat_from_euler(rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-4, 4))
+        out = ctrl.step(0.02 * k, 0.02, ref, rng.uniform(-30, 30, 3), rng.uniform(-4, 4, 3), q)
+        vc = out.vel_cmd_ned_mps
+        assert math.hypot(vc[0], vc[1]) <= 1.5 + 1e-9 and -1.0 - 1e-9 <= vc[2] <= 0.7 + 1e-9
+        yaw_rate_ned = (quat_to_rotmat(q) @ out.body_rates_radps)[2]
+        assert abs(yaw_rate_ned) <= LIM.yaw_rate_max_radps + 1e-9
+        assert np.isfinite(out.quat_wxyz).all() and LIM.thrust_min <= out.thrust <= LIM.thrust_max

@@ -792,6 +792,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     slot = Slot(*slot_v) if slot_v is not None else None
     if check_scenario:
         slot = _check_against_scenario(L, scenario_path, name, role, slot, period, to["max_solve_s"])
+        _check_planner_limits(L, scenario_path, role, limits, mpc)
     elif role is Role.FOLLOWER and slot is None:
         L.missing("slot", "[p_m, q_m, r_m]")
 
@@ -832,6 +833,17 @@ def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot:
                   if v is None else f"{max_solve_s} s exceeds the scenario's {role.value} period {period_s} s",
                   f"set timeouts.max_solve_s <= {period_s} or mpc.replan_period_s")
     return slot if slot is not None else spec.slot
+
+
+def _check_planner_limits(L: _Layers, path: Path, role: Role, limits: LimitsConfig, mpc: MpcConfig) -> None:
+    """Planner speeds above ``[limits]`` are refused (``companion/onboard/plan_limits.py``)."""
+    from companion import scenario
+    from companion.onboard.plan_limits import check_planner_within_limits
+
+    sc = scenario.load(path, check_settings=False)
+    sc_over, cfg_over = ((sc.leader_overrides, mpc.leader) if role is Role.LEADER
+                         else (sc.follower_overrides, mpc.follower))
+    check_planner_within_limits(L, _show(path), sc_over, role, limits, cfg_over)
 
 
 def _overrides(L: _Layers, section: str, cls_path: str) -> Mapping[str, Any]:

@@ -264,7 +264,9 @@ class CompanionService:
         self.ctrl = SetpointController(
             SetpointGains(kp_xy_ps2=cfg.stream.kp_xy_1ps2, kp_z_ps2=cfg.stream.kp_z_1ps2,
                           kv_xy_ps=cfg.stream.kv_xy_1ps, kv_z_ps=cfg.stream.kv_z_1ps),
-            0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad))
+            0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad, v_xy_max_mps=cfg.limits.v_xy_max_mps,
+                                v_up_max_mps=cfg.limits.v_up_max_mps, v_down_max_mps=cfg.limits.v_down_max_mps,
+                                yaw_rate_max_radps=cfg.limits.yaw_rate_max_radps))
         self.hover_est: HoverThrustEstimator | None = None
 
     # -- public ---------------------------------------------------------------------------------------

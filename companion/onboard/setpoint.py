@@ -1,20 +1,44 @@
-"""Reference state -> attitude quaternion + normalised collective thrust (pure code, DESIGN §5).
+"""Reference state -> attitude quaternion + normalised collective thrust, within hard limits (pure code).
+
+Use :class:`SetpointController` (one per vehicle): ``step(t, dt, ref, pos, vel, quat)`` turns the plan's
+reference state at ``t`` and the measured state into one :class:`AttitudeThrust` (what SET_ATTITUDE_TARGET
+carries). :class:`SetpointLimits` holds the hard limits it enforces whatever the plan asks for; the service
+builds them from the vehicle config's ``[limits]``. :class:`HoverThrustEstimator` refines the hover thrust
+online.
 
 The desired acceleration is the reference acceleration (the feed-forward; for control elements it holds
 the tangential ``a_tau`` and the centripetal ``v_tau*omega``) plus a PD term on the position and velocity
-errors and a small integral on the vertical position error (it absorbs the hover-thrust error that PX4
-leaves to us in attitude mode, MAVLINK.md C). The specific force the rotors must produce is
-``f = a - g e3`` (NED, so ``-g e3`` points up); its direction is the body z axis (FRD: z down, so
-``b3 = -f/|f|``), its magnitude the collective thrust. With the hover thrust fraction ``h`` (normalised
-thrust that balances ``m g``) the normalised thrust is ``h |f| / g``.
+errors and a small integral on the vertical position error (it absorbs the hover-thrust error that the
+autopilot leaves to the companion in attitude mode, see ``docs/MAVLINK.md``). The specific force the
+rotors must produce is ``f = a - g e3`` (NED, so ``-g e3`` points up); its direction is the body z axis
+(FRD: z down, so ``b3 = -f/|f|``), its magnitude the collective thrust. With the hover thrust fraction
+``h`` (normalised thrust that balances ``m g``) the normalised thrust is ``h |f| / g``.
 
 For zero tracking errors this reduces to the thesis' closed forms: a straight acceleration ``a_tau``
 gives pitch ``-atan(a_tau/g)`` (nose down, FRD), a steady turn of radius ``r`` at speed ``v_tau`` gives
 roll ``atan(v_tau^2/(r g))`` and both give thrust ``h / cos(tilt)`` (``m g / cos`` in newtons).
 
-When the tilt limit binds the vertical component is kept (thrust ``= -f_z / cos(tilt_max)``): altitude
-matters more than horizontal tracking near obstacles and the ground. Every output is finite: a
-non-finite input yields a level hover setpoint flagged ``saturated``.
+Limits, in the order they act:
+
+- **Velocity** (``v_xy_max_mps``, ``v_up_max_mps``, ``v_down_max_mps``): the reference velocity is
+  clipped to the horizontal speed and the climb / descent rates (the feed-forward acceleration that would
+  speed up past a clipped reference is dropped). The PD term and the speed-changing part of the
+  feed-forward are then written as one velocity loop, ``a = a_turn + kv (v_cmd - v)`` with
+  ``v_cmd = v_ref + (kp e_p + a_lead) / kv`` (``a_lead``: the feed-forward along the measured horizontal
+  velocity and all of the vertical one; ``a_turn``: the rest, which only turns the velocity). This equals
+  ``a_ff + kp e_p + kv e_v`` while nothing binds; ``v_cmd`` is clipped to the same limits, so neither the
+  plan, nor the position feedback, nor the feed-forward can speed the vehicle past a limit, and a vehicle
+  already faster (wind, a re-plan) is braked towards it. Near a limit the ramps are a little softer than
+  planned (at most ``kv (v_max - v)``). An axis with ``kv = 0`` has no velocity loop: only its reference
+  is clipped. The z integral (a thrust-model correction) is frozen while a vertical limit binds.
+- **Yaw rate** (``yaw_rate_max_radps``): the commanded yaw follows the reference yaw at most this fast
+  (it starts from the measured yaw when control is taken), and the feed-forward yaw rate is clipped.
+- **Acceleration and tilt**: the horizontal acceleration and the downward acceleration are capped; when
+  the tilt limit binds the vertical component is kept (thrust ``= -f_z / cos(tilt_max)``): altitude
+  matters more than horizontal tracking near obstacles and the ground. Thrust is clipped to its range.
+
+Every output is finite: a non-finite input yields a level hover setpoint flagged ``saturated``. Which
+limits bound is reported in ``AttitudeThrust.bound``.
 
 Nothing here reads a clock: time and the step length are arguments.
 """
@@ -27,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.elements import TrajState
-from companion.core.frames import quat_to_rotmat, rotmat_to_quat
+from companion.core.frames import quat_to_rotmat, rotmat_to_quat, wrap_pi
 
 # frames.rotmat_to_quat imports scipy lazily; that first import takes ~0.5 s on a busy core, which
 # must not happen inside the first tick of a 50 Hz setpoint stream, so pay for it at import time
@@ -37,6 +61,11 @@ log = logging.getLogger(__name__)
 
 G_MPS2 = 9.81
 _E3 = np.array([0.0, 0.0, 1.0])
+
+
+def _yaw_of(q_wxyz) -> float:
+    w, x, y, z = (float(c) for c in q_wxyz)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 @dataclass(frozen=True)
@@ -91,6 +120,15 @@ class SetpointLimits:
         Horizontal acceleration cap applied to the total (feed-forward + feedback), m/s^2.
     acc_down_max_mps2 : float
         Largest commanded downward acceleration, m/s^2 (< g: the rotors never push down).
+    v_xy_max_mps : float
+        Horizontal speed the reference and the feedback may command, m/s (config ``limits.v_xy_max_mps``).
+    v_up_max_mps, v_down_max_mps : float
+        Climb / descent rate they may command, m/s, both > 0 (``limits.v_up_max_mps`` / ``v_down_max_mps``).
+    yaw_rate_max_radps : float
+        Fastest change of the commanded yaw and largest feed-forward yaw rate, rad/s
+        (``limits.yaw_rate_max_degps``).
+
+    Defaults are those of the config's ``[limits]``; ``math.inf`` turns a velocity or yaw-rate limit off.
     """
 
     tilt_max_rad: float = math.radians(35.0)
@@ -98,6 +136,10 @@ class SetpointLimits:
     thrust_max: float = 0.95
     acc_xy_max_mps2: float = 5.0
     acc_down_max_mps2: float = 0.7 * G_MPS2
+    v_xy_max_mps: float = 3.0
+    v_up_max_mps: float = 1.5
+    v_down_max_mps: float = 1.0
+    yaw_rate_max_radps: float = math.radians(90.0)
 
     def __post_init__(self):
         if not 0.0 < self.tilt_max_rad < math.radians(80.0):
@@ -109,6 +151,10 @@ class SetpointLimits:
             raise ValueError("SetpointLimits.acc_xy_max_mps2: must be > 0")
         if not 0.0 <= self.acc_down_max_mps2 < G_MPS2:
             raise ValueError("SetpointLimits.acc_down_max_mps2: must be in [0, g)")
+        for name in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "yaw_rate_max_radps"):
+            v = getattr(self, name)
+            if not v > 0:   # also refuses nan; inf is allowed (limit off)
+                raise ValueError(f"SetpointLimits.{name}={v}: must be > 0")
 
 
 @dataclass(frozen=True)
@@ -126,9 +172,16 @@ class AttitudeThrust:
     tilt_rad : float
         Angle between the desired body z axis and the vertical, rad.
     saturated : bool
-        A limit bound (tilt, thrust, horizontal acceleration) or the input was not finite.
+        A limit bound (any of ``bound``) or the input was not finite.
     acc_cmd_ned_mps2 : np.ndarray, shape (3,)
         The desired acceleration after the limits, m/s^2 (for logs and tests).
+    bound : frozenset of str
+        The limits that bound in this step: ``"v_xy"``, ``"v_up"``, ``"v_down"`` (reference or feedback
+        velocity clipped), ``"yaw_rate"``, ``"acc"`` (acceleration, tilt or thrust).
+    vel_cmd_ned_mps : np.ndarray, shape (3,)
+        The velocity the step commanded after the limits (``v_cmd``), NED m/s (for logs and tests).
+    yaw_cmd_rad : float
+        The commanded yaw after the yaw-rate limit, rad.
     """
 
     quat_wxyz: np.ndarray
@@ -137,11 +190,62 @@ class AttitudeThrust:
     tilt_rad: float
     saturated: bool
     acc_cmd_ned_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bound: frozenset = frozenset()
+    vel_cmd_ned_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    yaw_cmd_rad: float = 0.0
 
     @property
     def body_rates(self) -> np.ndarray:
         """Alias of ``body_rates_radps``."""
         return self.body_rates_radps
+
+
+def clip_velocity(vel_ned_mps, limits: SetpointLimits) -> tuple[np.ndarray, frozenset]:
+    """Clip a NED velocity to the horizontal speed and the climb / descent limits. Pure.
+
+    Returns the clipped copy and the names of the limits that bound (``"v_xy"``, ``"v_up"``, ``"v_down"``).
+    The horizontal part is scaled (its direction is kept); the vertical part is clipped to
+    ``[-v_up_max, v_down_max]`` (NED: up is negative).
+    """
+    v = np.array(vel_ned_mps, float).reshape(3)
+    bound = set()
+    h = math.hypot(v[0], v[1])
+    if h > limits.v_xy_max_mps:
+        v[:2] *= limits.v_xy_max_mps / h
+        bound.add("v_xy")
+    if v[2] < -limits.v_up_max_mps:
+        v[2] = -limits.v_up_max_mps
+        bound.add("v_up")
+    elif v[2] > limits.v_down_max_mps:
+        v[2] = limits.v_down_max_mps
+        bound.add("v_down")
+    return v, frozenset(bound)
+
+
+def limit_reference(vel_ref_ned_mps, acc_ref_ned_mps2, limits: SetpointLimits):
+    """The reference velocity clipped to the limits and the feed-forward acceleration consistent with it.
+
+    Where the horizontal reference speed is clipped, the tangential acceleration that would speed it up
+    further is dropped and the normal (turning) part scaled with the speed ratio (the same turn rate at the
+    lower speed); where the vertical reference is clipped, a vertical acceleration in the same direction
+    is dropped. Pure.
+
+    Returns
+    -------
+    (vel, acc, bound) : (ndarray (3,), ndarray (3,), frozenset of str)
+    """
+    v_in = np.asarray(vel_ref_ned_mps, float).reshape(3)
+    a = np.array(acc_ref_ned_mps2, float).reshape(3)
+    v, bound = clip_velocity(v_in, limits)
+    if "v_xy" in bound:
+        h = math.hypot(v_in[0], v_in[1])
+        u = v_in[:2] / h
+        a_t = float(a[:2] @ u)
+        a_n = a[:2] - a_t * u
+        a[:2] = min(a_t, 0.0) * u + a_n * (limits.v_xy_max_mps / h)
+    if ("v_up" in bound and a[2] < 0.0) or ("v_down" in bound and a[2] > 0.0):
+        a[2] = 0.0
+    return v, a, bound
 
 
 def attitude_from_acc(acc_ned_mps2, yaw_rad: float, hover_thrust_frac: float,
@@ -213,6 +317,7 @@ class SetpointController:
         self.nonfinite_inputs = 0
         self._last_yaw_rad = 0.0
         self._a_ff: np.ndarray | None = None   # filtered reference acceleration (None: take the next one)
+        self._yaw_cmd: float | None = None     # rate-limited commanded yaw (None: start from the measurement)
 
     def set_hover_thrust(self, hover_thrust_frac: float) -> None:
         """Change the hover thrust fraction (0.05..0.95; anything else is refused with ValueError)."""
@@ -221,9 +326,11 @@ class SetpointController:
         self.hover_thrust_frac = float(hover_thrust_frac)
 
     def reset(self) -> None:
-        """Forget the integrator and the feed-forward filter (call when control is (re)taken)."""
+        """Forget the integrator, the feed-forward filter and the commanded yaw (call when control is
+        (re)taken: the next step's yaw starts from the measured attitude)."""
         self.integ_z_mps2 = 0.0
         self._a_ff = None
+        self._yaw_cmd = None
 
     def hover_setpoint(self, yaw_rad: float | None = None) -> AttitudeThrust:
         """Level attitude at the hover thrust, flagged saturated (the safe output for bad input)."""
@@ -246,12 +353,13 @@ class SetpointController:
         meas_pos_ned_m, meas_vel_ned_mps : array (3,)
             Measured position and velocity in the reference's frame.
         meas_quat_wxyz : array (4,), optional
-            Measured attitude; used for the body-rate feed-forward when finite.
+            Measured attitude; used for the body-rate feed-forward and as the start of the commanded yaw
+            after :meth:`reset` (without it the commanded yaw starts at the reference yaw).
 
         Returns
         -------
         AttitudeThrust
-            Always finite.
+            Always finite, within ``self.limits``.
         """
         try:
             p_ref = np.asarray(ref.pos_ned_m, float).reshape(3)
@@ -268,32 +376,78 @@ class SetpointController:
                 and math.isfinite(yaw_rate) and math.isfinite(dt)):
             return self._bad_input(t_s, yaw if math.isfinite(yaw) else None)
         dt = min(max(dt, 0.0), 0.1)
-        gn = self.gains
-        e_p, e_v = p_ref - p, v_ref - v
-        kp = np.array([gn.kp_xy_ps2, gn.kp_xy_ps2, gn.kp_z_ps2])
-        kv = np.array([gn.kv_xy_ps, gn.kv_xy_ps, gn.kv_z_ps])
+        gn, lim = self.gains, self.limits
+        q_meas = None
+        if meas_quat_wxyz is not None:
+            q = np.asarray(meas_quat_wxyz, float)
+            if q.shape == (4,) and np.isfinite(q).all() and 0.5 < np.linalg.norm(q) < 1.5:
+                q_meas = q
+        # velocity limits: the reference first, then the velocity the loop asks for
+        v_ref, a_ref, bound = limit_reference(v_ref, a_ref, lim)
         tau = gn.ff_tau_s
         if self._a_ff is None or tau <= 0.0:
             self._a_ff = a_ref.copy()
         else:
             self._a_ff = self._a_ff + (1.0 - math.exp(-dt / tau)) * (a_ref - self._a_ff)
-        acc = self._a_ff + kp * e_p + kv * e_v
+        a_ff = self._a_ff
+        e_p = p_ref - p
+        # the PD + feed-forward as a velocity loop: v_cmd = v_ref + (kp e_p + a_lead) / kv and
+        # a = a_turn + kv (v_cmd - v), identical to a_ff + kp e_p + kv e_v while v_cmd is not clipped.
+        # a_lead is the feed-forward that changes the speed (along the measured horizontal velocity, and
+        # all of the vertical one); a_turn, the part across the horizontal velocity, only turns it.
+        v_cmd = v_ref.copy()
+        acc = np.zeros(3)
+        if gn.kv_xy_ps > 0.0:
+            vh = v[:2]
+            sp = math.hypot(vh[0], vh[1])
+            if sp > 0.05:
+                u = vh / sp
+                a_lead = float(a_ff[:2] @ u) * u
+            else:
+                a_lead = a_ff[:2]
+            acc[:2] = a_ff[:2] - a_lead
+            v_cmd[:2] += (gn.kp_xy_ps2 * e_p[:2] + a_lead) / gn.kv_xy_ps
+        else:
+            acc[:2] = a_ff[:2] + gn.kp_xy_ps2 * e_p[:2]
+        if gn.kv_z_ps > 0.0:
+            v_cmd[2] += (gn.kp_z_ps2 * e_p[2] + a_ff[2]) / gn.kv_z_ps
+        else:
+            acc[2] = a_ff[2] + gn.kp_z_ps2 * e_p[2]
+        v_cmd, b_loop = clip_velocity(v_cmd, lim)
+        bound = bound | b_loop
+        if gn.kv_xy_ps > 0.0:
+            acc[:2] += gn.kv_xy_ps * (v_cmd[:2] - v[:2])
+        if gn.kv_z_ps > 0.0:
+            acc[2] += gn.kv_z_ps * (v_cmd[2] - v[2])
         acc[2] += self.integ_z_mps2
-        R, thrust, tilt, saturated = attitude_from_acc(acc, yaw, self.hover_thrust_frac, self.limits)
-        if not saturated:
-            # conditional integration: no wind-up while a limit binds
-            lim = gn.int_z_limit_mps2
-            self.integ_z_mps2 = min(lim, max(-lim, self.integ_z_mps2 + gn.ki_z_ps3 * e_p[2] * dt))
-        self._last_yaw_rad = yaw
-        # feed-forward body rates: the reference yaw rate about NED down, seen in the body frame
-        R_body = R
-        if meas_quat_wxyz is not None:
-            q = np.asarray(meas_quat_wxyz, float)
-            if q.shape == (4,) and np.isfinite(q).all() and 0.5 < np.linalg.norm(q) < 1.5:
-                R_body = quat_to_rotmat(q)
+        # yaw-rate limit: the commanded yaw follows the reference at most yaw_rate_max
+        if self._yaw_cmd is None:
+            self._yaw_cmd = (_yaw_of(q_meas) if q_meas is not None else yaw)
+        step_max = lim.yaw_rate_max_radps * dt
+        err = float(wrap_pi(yaw - self._yaw_cmd))
+        if abs(err) > step_max:
+            self._yaw_cmd = float(wrap_pi(self._yaw_cmd + math.copysign(step_max, err)))
+            yaw_rate = math.copysign(lim.yaw_rate_max_radps, err)
+            bound = bound | {"yaw_rate"}
+        else:
+            self._yaw_cmd = yaw
+            if abs(yaw_rate) > lim.yaw_rate_max_radps:
+                yaw_rate = math.copysign(lim.yaw_rate_max_radps, yaw_rate)
+                bound = bound | {"yaw_rate"}
+        yaw_cmd = self._yaw_cmd
+        R, thrust, tilt, acc_sat = attitude_from_acc(acc, yaw_cmd, self.hover_thrust_frac, lim)
+        if acc_sat:
+            bound = bound | {"acc"}
+        if not (acc_sat or "v_up" in bound or "v_down" in bound):
+            # conditional integration: no wind-up while a limit binds on the vertical
+            ilim = gn.int_z_limit_mps2
+            self.integ_z_mps2 = min(ilim, max(-ilim, self.integ_z_mps2 + gn.ki_z_ps3 * e_p[2] * dt))
+        self._last_yaw_rad = yaw_cmd
+        # feed-forward body rates: the (limited) yaw rate about NED down, seen in the body frame
+        R_body = quat_to_rotmat(q_meas) if q_meas is not None else R
         rates = R_body.T @ np.array([0.0, 0.0, yaw_rate])
-        f_cmd = acc.copy()
-        return AttitudeThrust(rotmat_to_quat(R), thrust, rates, tilt, saturated, f_cmd)
+        return AttitudeThrust(rotmat_to_quat(R), thrust, rates, tilt, bool(bound), acc.copy(), frozenset(bound),
+                              v_cmd, float(yaw_cmd))
 
     def _bad_input(self, t_s, yaw) -> AttitudeThrust:
         self.nonfinite_inputs += 1
