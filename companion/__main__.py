@@ -1,8 +1,12 @@
-"""``python -m companion --config FILE [--log-dir DIR]`` (console script ``formation-companion``).
+"""``python -m companion --config FILE [--log-dir DIR] [--inject-faults]`` (console script ``formation-companion``).
 
 Runs one vehicle's companion service (``companion/onboard/service.py``). The config is loaded and validated
 before anything opens a socket: a bad file prints one message naming the file, the key and the fix and
 exits 2.
+
+``--inject-faults`` lets the service execute the scenario's ``[[fault]]`` tables (e.g. stop at 6 s). It is
+for SITL runs only: a scenario with faults is refused without it, and the flag is refused unless the
+fleet file says ``[fleet] simulated = true`` (``companion/onboard/fault_gate.py`` has the exact rule).
 
 Exit codes
 ----------
@@ -30,17 +34,21 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, required=True, help="the vehicle's deployment TOML file")
     p.add_argument("--log-dir", type=Path, default=None,
                    help="directory for <name>.log and <name>.jsonl (default: the config's logging.run_dir)")
+    p.add_argument("--inject-faults", action="store_true",
+                   help="execute the scenario's [[fault]] tables (simulated fleets only; refused otherwise)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from companion.onboard.config import ConfigError, load_vehicle_config
+    from companion.onboard.fault_gate import check_fault_injection
     from companion.scenario import ScenarioError
 
     try:
         cfg = load_vehicle_config(args.config)
         sc = cfg.load_scenario()
+        check_fault_injection(cfg, sc, args.inject_faults)
     except (ConfigError, ScenarioError) as exc:
         print(f"formation-companion: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -68,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     # the setpoint streamer shares the interpreter with the planner: hand the GIL over every 1 ms
     # (default 5 ms) so that a planner thread busy in Python delays a 50 Hz tick by at most that
     sys.setswitchinterval(0.001)
-    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir))
+    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir, inject_faults=args.inject_faults))
 
     def on_signal(signum, _frame):
         logging.getLogger("companion").warning("signal %d: stopping", signum)

@@ -6,7 +6,8 @@
 2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K``;
 3. writes the fleet configs with ``config.fleet_configs_for_scenario`` into ``<out>/fleet/`` (re-plan
    periods appended as ``[mpc] replan_period_s`` when overridden);
-4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v>`` per vehicle
+4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v> --inject-faults`` per vehicle
+   (the generated fleet is ``simulated``, so the scenario's ``[[fault]]`` tables are executed)
    (stdout/stderr in ``<out>/logs/<v>.out``), follows their JSONL event logs for progress, and waits for
    all of them to exit (they land and disarm by themselves) or for the wall-clock limit;
 5. stops everything it started, in every case (normal end, error, Ctrl-C): companions SIGTERM then
@@ -253,7 +254,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                                   "--truth", str(truth_path), "--speedup", str(settings.speedup),
                                   *settings.sim_args], out / "sim.log")
         comp = {v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
-                                             str(logs / v.name)], logs / f"{v.name}.out")
+                                             str(logs / v.name), "--inject-faults"], logs / f"{v.name}.out")
                 for v in sc.vehicles}
         t_formation0_wall = None
         limit_wall = settings.setup_timeout_s

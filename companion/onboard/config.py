@@ -361,6 +361,10 @@ class VehicleConfig:
         See the classes.
     files : tuple of Path
         The files this config was read from (vehicle file first).
+    simulated : bool
+        The fleet file's ``[fleet] simulated = true``: a fleet flying a simulator on this computer (written
+        by ``fleet_configs_for_scenario``; its MAVLink links must be UDP on a loopback address). Only a
+        simulated fleet may be started with ``--inject-faults`` (``companion/onboard/fault_gate.py``).
     """
 
     fleet: str
@@ -379,6 +383,7 @@ class VehicleConfig:
     failsafe: FailsafeConfig
     logging: LoggingConfig
     files: tuple[Path, ...] = ()
+    simulated: bool = False
 
     @property
     def home_ned_m(self) -> tuple[float, float, float]:
@@ -651,8 +656,12 @@ def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> Vehicl
     if not isinstance(meta, dict):
         _fail(ffile, "fleet", "missing table", 'add [fleet] with name = "<fleet name>"')
     for k in meta:
-        if k not in ("name", "description"):
-            _fail(ffile, f"fleet.{k}", "unknown key", "use name or description")
+        if k not in ("name", "description", "simulated"):
+            _fail(ffile, f"fleet.{k}", "unknown key", "use name, description or simulated")
+    simulated = meta.get("simulated", False)
+    if not isinstance(simulated, bool):
+        _fail(ffile, "fleet.simulated", f"expected true/false, got {simulated!r}",
+              "write simulated = true only in fleets that fly a simulator")
     fleet = meta.get("name")
     if not isinstance(fleet, str) or not _NAME_RE.fullmatch(fleet):
         _fail(ffile, "fleet.name", f"expected 1-32 characters of A-Z a-z 0-9 _ -, got {fleet!r}",
@@ -682,7 +691,11 @@ def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> Vehicl
     _flatten(vdoc, "", "", vfile, vpath.parent, flat)
     layers.add(flat)
 
-    return _build(layers, fleet, type_name, vpath, fpath, check_scenario)
+    cfg = _build(layers, fleet, type_name, vpath, fpath, check_scenario)
+    if simulated:
+        from companion.onboard.fault_gate import check_simulated_link
+        check_simulated_link(cfg.mavlink.url, ffile, layers.get("mavlink.url"))
+    return dataclasses.replace(cfg, simulated=simulated)
 
 
 def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Path,
@@ -940,7 +953,7 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
     ``source_system = target_system = i + 1``, and its scenario start as home. Zenoh: every vehicle is a
     peer on loopback with multicast scouting and shared memory off; the first vehicle listens on
     ``zenoh_endpoint`` (the rendezvous), the others listen on ``tcp/127.0.0.1:0`` and connect to it
-    (gossip completes the mesh).
+    (gossip completes the mesh). The fleet file says ``[fleet] simulated = true``.
 
     Parameters
     ----------
@@ -973,7 +986,8 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
     fleet = fleet_name or re.sub(r"[^A-Za-z0-9_\-]", "_", f"sitl_{sc.name}")[:32]
     logs = Path(run_dir) if run_dir is not None else out / "logs"
     fleet_text = _toml_doc({}, [
-        ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)"}),
+        ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)",
+                   "simulated": True}),
         ("all", {"scenario": Path(sc.path).resolve()}),
         ("all.mavlink", {"autopilot": "px4", "source_component": 191}),
         ("all.stream", {"rate_hz": stream_rate_hz}),

@@ -147,6 +147,9 @@ class ServiceOptions:
         Publication rates (>= 10 Hz state, 1-2 Hz status per the contract).
     pos_max_age_s : float
         Older position telemetry sends nothing (the autopilot's offboard-loss failsafe then acts).
+    inject_faults : bool
+        Execute the scenario's ``[[fault]]`` tables (``--inject-faults``, simulated fleets only; see
+        ``companion/onboard/fault_gate.py``). False: they are ignored.
     """
 
     log_dir: Path
@@ -162,6 +165,7 @@ class ServiceOptions:
     state_rate_hz: float = 10.0
     status_rate_hz: float = 2.0
     pos_max_age_s: float = 0.5
+    inject_faults: bool = False
 
 
 @dataclass(frozen=True)
@@ -741,7 +745,8 @@ class CompanionService:
         self._last_good = None
         self._previous = None
         self._hovering = False
-        fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
+        fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name
+                      and self.opts.inject_faults), None)
         t_wait0 = self.clock()
         if self.is_leader:
             from companion.core.history import History
