@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from companion.ground.lifetime import die_with_parent
 from companion.ground.sitl import free_tcp_port, free_udp_block, stop_process  # noqa: F401  (shared helpers)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,7 +27,8 @@ def udp_ports():
 
 
 class ProcessGroup:
-    """Starts processes in their own session and kills them all at teardown, even on failure."""
+    """Starts processes in their own session and kills them all at teardown, even on failure; the kernel
+    kills them if the test process dies first (``die_with_parent``)."""
 
     def __init__(self, tmp_path: Path):
         self.procs: list[subprocess.Popen] = []
@@ -36,6 +38,7 @@ class ProcessGroup:
         log = open(self.tmp_path / f"{name}.log", "wb")
         env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
         env.update(kw.pop("env", {}))
+        kw.setdefault("preexec_fn", die_with_parent())
         p = subprocess.Popen([sys.executable, *args], stdout=log, stderr=subprocess.STDOUT,
                              cwd=ROOT, env=env, start_new_session=True, **kw)
         p.log_path = self.tmp_path / f"{name}.log"  # type: ignore[attr-defined]

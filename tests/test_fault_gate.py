@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from companion import scenario
+from companion.ground.lifetime import die_with_parent
 from companion.onboard.config import ConfigError, fleet_configs_for_scenario, load_vehicle_config
 from companion.onboard.fault_gate import check_fault_injection
 from tests.conftest import ROOT, free_tcp_port, free_udp_ports
@@ -33,7 +34,7 @@ def _companion(cfg: Path, log_dir: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg), "--log-dir", str(log_dir),
                              *extra], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=die_with_parent())
 
 
 class _Watch:

@@ -15,6 +15,7 @@ import pytest
 from companion import scenario as scenario_mod
 from companion.onboard.bus import BusStats, Kind, Received
 from companion.onboard.messages import FlightMode, Phase, StateMsg
+from companion.ground.lifetime import die_with_parent
 from companion.ground.monitor import BusView, Trails, build_snapshot
 from companion.ground.monitor_web import WebView, payload
 from companion.scenario import Role
@@ -151,7 +152,7 @@ def test_the_page_in_a_headless_browser_draws_every_vehicle_and_follows_it(procs
                        "--web", str(wport), "--no-tui", "--scenario", "leader_avoidance"], "monitor")
     drv_log = open(tmp_path / "chromedriver.log", "wb")
     drv = subprocess.Popen([CHROMEDRIVER, f"--port={dport}"], stdout=drv_log, stderr=subprocess.STDOUT,
-                           start_new_session=True)
+                           start_new_session=True, preexec_fn=die_with_parent())
     procs.procs.append(drv)  # stopped (its process group: chromium too) by the fixture
     wd = WebDriver(dport)
     deadline = time.monotonic() + 20.0

@@ -11,7 +11,8 @@
    (stdout/stderr in ``<out>/logs/<v>.out``), follows their JSONL event logs for progress, and waits for
    all of them to exit (they land and disarm by themselves) or for the wall-clock limit;
 5. stops everything it started, in every case (normal end, error, Ctrl-C): companions SIGTERM then
-   SIGKILL, the sim SIGINT (it writes the ground truth) then SIGKILL;
+   SIGKILL, the sim SIGINT (it writes the ground truth) then SIGKILL; if the driver itself is killed
+   (SIGKILL), the kernel kills every child with it (``companion/ground/lifetime.py``);
 6. builds a ``FlightRecord`` from the sim's ground-truth track (10 Hz, true positions) and the companions'
    JSONL (plans, solves, the leader's initial plan, faults), on the formation's flight-time axis (0 = the
    leader's initial plan start; the record ends when the leader starts landing).
@@ -41,6 +42,7 @@ from typing import Callable
 
 import numpy as np
 
+from companion.ground.lifetime import die_with_parent
 from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config
 from companion.ground.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
                                 VehicleTrack)
@@ -50,7 +52,7 @@ from companion.onboard.events import restamp, traj_from_b64
 
 log = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]   # the repository (companion/ground/sitl.py)
 
 
 class SitlError(RuntimeError):
@@ -160,7 +162,8 @@ def stop_process(p: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
 
 
 class _Procs:
-    """Processes started in their own sessions; ``stop_all`` ends every one of them."""
+    """Processes started in their own sessions; ``stop_all`` ends every one of them, and each one is
+    killed by the kernel if this process dies first (``lifetime.die_with_parent``)."""
 
     def __init__(self):
         self.items: list[tuple[str, subprocess.Popen]] = []
@@ -171,7 +174,7 @@ class _Procs:
         f = open(out_path, "wb")
         try:
             p = subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
-                                 start_new_session=True)
+                                 start_new_session=True, preexec_fn=die_with_parent())
         finally:
             f.close()
         self.items.append((name, p))
