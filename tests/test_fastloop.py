@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 
+import math
+
 import numpy as np
 import pytest
 
@@ -111,8 +113,9 @@ def test_small_flight_hovers_at_start_reaches_goal_and_applies_the_stop_fault():
     assert np.allclose(ft.pos_ned_m[k:], ft.pos_ned_m[k])
     assert all(s.t_s < 4.0 for s in rec.solves if s.vehicle == "f1")
     assert all(p.t_s < 4.0 for p in rec.plans if p.vehicle == "f1")
-    # progress is reported in simulated time; the loop is faster than real time
+    # progress is reported in simulated time; how fast the loop runs against the wall clock is measured
+    # (metrics.json's real_time_factor), never asserted: it depends on the machine's load
     assert progress[-1].t_s == pytest.approx(rec.duration_s, abs=0.5)
-    assert rec.real_time_factor > 1.0
+    assert rec.wall_time_s > 0 and math.isfinite(rec.real_time_factor)
     # record spacing
     assert np.allclose(np.diff(lt.t_s), 0.1)

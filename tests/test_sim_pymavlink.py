@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
@@ -99,18 +100,25 @@ def test_offboard_needs_a_stream_and_failsafe_engages_when_it_stops(sim1):
     assert c.command(176, 1, 6) == ACCEPTED
     hb = c.wait_until("HEARTBEAT", lambda h: px4_mode(h) == (6, 0), 2.0, keep_streaming=lambda: c.attitude_sp())
     assert hb is not None
-    # stream for a while, then stop: hold (COM_OBL_RC_ACT = 5) after COM_OF_LOSS_T = 1 s
+    # stream for a while, then stop: hold (COM_OBL_RC_ACT = 5) after COM_OF_LOSS_T = 1 s of sim time
     t_end = time.monotonic() + 1.0
     while time.monotonic() < t_end:
         c.attitude_sp(thrust=0.5)
         time.sleep(0.02)
-    t_last = time.monotonic()
-    hb = c.wait_until("HEARTBEAT", lambda h: px4_mode(h) != (6, 0), 4.0)
-    elapsed = time.monotonic() - t_last
+    c.drain()
+    t_last_ms = c.recv("ATTITUDE").time_boot_ms          # sim time at (just after) the last setpoint
+    hb = c.wait_until("HEARTBEAT", lambda h: px4_mode(h) != (6, 0), 8.0)
     assert hb is not None and px4_mode(hb) == (4, 3) and armed(hb)
-    assert 0.9 < elapsed < 1.6
-    st = c.recv("STATUSTEXT", cond=lambda s: "Failsafe" in s.text, timeout=2.0)
-    assert st is not None
+    t_fs_ms, texts = None, []                            # the mode change is announced at once
+    while t_fs_ms is None or not any("Failsafe" in t for t in texts):
+        m = c.recv(["ATTITUDE", "STATUSTEXT"], timeout=2.0)
+        assert m is not None, texts
+        if m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+        elif t_fs_ms is None:
+            t_fs_ms = m.time_boot_ms
+    # measured in sim time, so a loaded machine (a slow sim) does not change it
+    assert 0.95 <= (t_fs_ms - t_last_ms) / 1e3 <= 1.1
 
 
 def test_default_failsafe_is_rtl_and_ends_disarmed(procs):
@@ -232,24 +240,55 @@ def test_do_set_mode_is_acked_twice_like_px4_and_hover_param_can_differ_from_phy
         c.close()
 
 
-def test_speedup_runs_sim_time_faster_and_every_time_field_follows_it(procs):
+def test_with_speedup_every_time_field_and_the_physics_follow_sim_time(procs):
+    """At --speedup 5 the vehicle lives in sim time: every message's time field comes from one sim clock,
+    telemetry rates are sim-time rates, and the physics integrates in it (the climb's velocities integrate
+    to its position change on the time_boot_ms axis). How fast sim time runs against the wall clock is a
+    benchmark (``./scripts/bench --only speedup``), not a test: it depends on the machine's load."""
     proc, ports, truth = start_sim(procs, 1, speedup=5.0)
     c = Client(ports[0])
     try:
-        a0 = c.recv("ATTITUDE")
-        s0 = c.recv("SYSTEM_TIME")
-        w0 = time.monotonic()
-        time.sleep(2.0)
+        c.wait_prearm()
+        assert c.command(400, 1) == ACCEPTED
         c.drain()
-        a1 = c.recv("ATTITUDE")
-        s1 = c.recv("SYSTEM_TIME")
-        wall = time.monotonic() - w0
-        ratio = (a1.time_boot_ms - a0.time_boot_ms) / 1000.0 / wall
-        assert 3.5 < ratio < 5.5
+        assert c.command(22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == ACCEPTED   # MIS_TAKEOFF_ALT
+        att_t, pos, sys_t = [], [], []
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            m = c.recv(["ATTITUDE", "LOCAL_POSITION_NED", "SYSTEM_TIME"], timeout=1.0)
+            if m is None:
+                continue
+            if m.get_type() == "ATTITUDE":
+                att_t.append(m.time_boot_ms)
+            elif m.get_type() == "LOCAL_POSITION_NED":
+                pos.append((m.time_boot_ms, m.z, m.vz))
+                if -m.z > 2.0 and abs(m.vz) < 0.05:
+                    break                                    # climbed to MIS_TAKEOFF_ALT (2.5 m) and stopped
+            else:
+                sys_t.append((m.time_boot_ms, m.time_unix_usec))
+        assert pos and -pos[-1][1] > 2.0, pos[-5:]
+        # one clock: each stream is monotonic and the streams interleave (latest values close together)
+        for ts in (att_t, [p[0] for p in pos], [s_[0] for s_ in sys_t]):
+            assert ts == sorted(ts)
+        assert abs(att_t[-1] - pos[-1][0]) < 100
+        # rates in sim time: ATTITUDE every 20 ms (50 Hz) of sim time, whatever the speed-up
+        gaps = np.diff(att_t)
+        assert float(np.median(gaps)) == pytest.approx(20.0, abs=1.0)
         # SYSTEM_TIME's unix time advances with sim time too
-        assert (s1.time_unix_usec - s0.time_unix_usec) / 1e3 == pytest.approx(s1.time_boot_ms - s0.time_boot_ms, abs=2)
+        assert len(sys_t) >= 2
+        (b0, u0), (b1, u1) = sys_t[0], sys_t[-1]
+        assert (u1 - u0) / 1e3 == pytest.approx(b1 - b0, abs=2)
+        # physics on the same axis: the integral of vz over time_boot_ms is the climb
+        t = np.array([p[0] for p in pos]) / 1e3
+        z = np.array([p[1] for p in pos])
+        vz = np.array([p[2] for p in pos])
+        climb = z[-1] - z[0]
+        assert climb < -1.5
+        assert float(np.sum(0.5 * (vz[1:] + vz[:-1]) * np.diff(t))) == pytest.approx(climb, abs=0.1)
     finally:
         c.close()
+    data = stop_and_read_truth(procs, proc, truth)
+    assert data["run"]["speedup"] == 5.0 and data["run"]["sim_s"] > 0
 
 
 def test_gcs_link_carries_every_vehicle_to_one_ground_station_port(procs):

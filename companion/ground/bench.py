@@ -1,4 +1,4 @@
-"""Benchmarks of the planning core: ``SECTIONS = {"follower": fn, ...}``, ``fn(quick) -> dict``.
+"""Benchmarks of the planning core and the simulator's speed-up: ``SECTIONS = {"follower": fn, ...}``, ``fn(quick) -> dict``.
 
 Each section prints a table and returns JSON-able numbers (collected by ``scripts/bench.py``).
 This module is an adapter (it prints and reads clocks); the planners it measures are pure.
@@ -249,3 +249,48 @@ def leader_section(quick: bool) -> dict:
 
 
 SECTIONS["leader"] = leader_section
+
+
+# -- the simulator's --speedup (timing that tests must not assert) ------------------------------------------
+def speedup_section(quick: bool) -> dict:
+    """How fast ``python -m sim --speedup K`` really runs: sim seconds per wall second of its loop.
+
+    One vehicle with full telemetry, K = 1, 2, 5; each run flies ``--duration`` sim seconds and the sim
+    reports its own loop's real-time factor in its ground truth (start-up excluded). Median of the runs.
+    The tests check only that every time field follows sim time (behaviour); this is the timing, which
+    depends on the machine and its load.
+    """
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    reps, dur = (1, 4.0) if quick else (3, 10.0)
+    out: dict = {}
+    print(f"\nsim --speedup K, 1 vehicle, {dur:g} sim s per run, median of {reps}")
+    print(f"{'K':>4} {'achieved':>9} {'ratio':>6}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in (1.0, 2.0, 5.0):
+            rtf = []
+            for r in range(reps):
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                    s.bind(("127.0.0.1", 0))
+                    port = s.getsockname()[1]
+                truth = Path(tmp) / f"truth-{k:g}-{r}.json"
+                env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+                subprocess.run([sys.executable, "-m", "sim", "--vehicles", "1", "--port-base", str(port),
+                                "--speedup", str(k), "--duration", str(dur), "--truth", str(truth)],
+                               cwd=root, env=env, check=True, capture_output=True, timeout=120 + dur / k * 4)
+                rtf.append(json.loads(truth.read_text())["run"]["real_time_factor"])
+            med = float(np.median(rtf))
+            out[f"sim_speedup_{k:g}_achieved"] = round(med, 3)
+            out[f"sim_speedup_{k:g}_ratio"] = round(med / k, 3)
+            print(f"{k:4g} {med:9.2f} {med / k:6.2f}", flush=True)
+    return out
+
+
+SECTIONS["speedup"] = speedup_section
