@@ -238,7 +238,10 @@ def test_connect_intervals_params_and_garbage(simlink):
     # between messages the vehicle clock extrapolates: within a few ms of the snapshot's own value
     now_vt = link.vehicle_time_unix_s()
     assert abs(now_vt - time.time()) < 0.5
-    assert link.vehicle_clock.rate == pytest.approx(1.0, abs=0.05)
+    # (its rate against the local clock is a wall-clock ratio and depends on load: the fit itself is tested
+    # with synthetic times in test_vehicle_clock.py) it never runs backwards and stays ahead of the snapshot
+    later_vt = link.vehicle_time_unix_s()
+    assert tel.vehicle_time_unix_s <= now_vt <= later_vt and math.isfinite(link.vehicle_clock.rate)
     # malformed input from someone on our port: counted, never a crash
     g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     port = link.sock.getsockname()[1]
