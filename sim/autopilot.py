@@ -3,7 +3,7 @@
 The attitude controller is the geometric SO(3) controller of Lee, Leok and McClamroch (the thesis'
 reference [10]), batched over vehicles. Gains are set from a natural frequency and damping per axis so
 that a 5 degree roll step reaches 90 % in about 0.4 s with a few percent overshoot, as measured on PX4
-SITL (MAVLINK.md section C).
+SITL (docs/MAVLINK.md section C).
 
 The position controller (used by AUTO modes: takeoff, loiter, land, RTL, and by offboard position
 setpoints) is a cascaded P (position -> velocity) / PI (velocity -> acceleration) loop whose acceleration

@@ -3,7 +3,7 @@
 Inputs are the vehicle's true state and the setpoints/commands the MAVLink layer decoded; the output of
 :meth:`FlightStack.control` is an attitude (or body-rate) command and a normalised thrust for the
 inner loop. Time ``t_s`` is always sim time, an argument. Behaviour follows PX4 as described in
-MAVLINK.md (sections A.8, A.9 and C):
+docs/MAVLINK.md (sections A.8, A.9 and C):
 
 - boot disarmed in AUTO.LOITER; home and the prearm bit become valid ``home_delay_s`` after boot;
 - OFFBOARD is accepted only while setpoints arrived within COM_OF_LOSS_T; when the stream stops for

@@ -1,4 +1,4 @@
-"""One simulated vehicle on the wire: a PX4-style MAVLink 2 endpoint (MAVLINK.md section A).
+"""One simulated vehicle on the wire: a PX4-style MAVLink 2 endpoint (docs/MAVLINK.md section A).
 
 Every vehicle owns its UDP sockets (API link, optional GCS link), sends from the socket it receives on,
 and answers the sender's address, like PX4 SITL. Decoding and validation happen here; the behaviour
@@ -29,7 +29,7 @@ STATUS_REPORT_PERIOD_S = 5.0
 PARTNER_TIMEOUT_S = 5.0
 MODE_VERDICT_DELAY_S = 0.02       # PX4's commander answers DO_SET_MODE a little after the receiver           # a link's telemetry moves to a new sender after this much silence
 
-#: default telemetry rates [Hz] (MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
+#: default telemetry rates [Hz] (docs/MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
 DEFAULT_RATES_HZ = {
     mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,

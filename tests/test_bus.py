@@ -167,7 +167,7 @@ def test_a_peer_that_stops_publishing_but_stays_alive_goes_stale(procs):
 
 @pytest.mark.slow
 def test_a_frozen_peer_is_declared_dead_when_its_lease_expires(procs):
-    """A frozen process keeps its sockets open: only its 500 ms lease reveals it (ZENOH.md: ~0.4 s)."""
+    """A frozen process keeps its sockets open: only its 500 ms lease reveals it (docs/ZENOH.md: ~0.4 s)."""
     port = free_tcp_port()
     with ZenohBus(FLEET, "leader", _cfg(port, True)) as bus:
         p = _peer(procs, port, "p1")

@@ -116,7 +116,7 @@ def test_mpc_overrides_are_checked_and_layered_over_the_scenario(fleet):
     assert c.replan_period_s(sc) == 0.4
 
 
-def test_the_message_of_the_brief_exactly(fleet):
+def test_a_config_error_message_exactly(fleet):
     with pytest.raises(ConfigError) as e:
         load_vehicle_config(fleet(vehicle_text=F1.replace("80.0", "20")))
     assert str(e.value) == ("x/f1.toml: stream.rate_hz: 20 is below the minimum 50 Hz; "

@@ -210,7 +210,7 @@ def test_impossible_clearance_is_never_returned_as_ok():
 
 
 # ----------------------------------------------------------------------------------------------
-# detour "virtual slot" round a static object blocking the way (issue 3: the head-on stall)
+# detour "virtual slot" round a static object blocking the way (the head-on stall, docs/MPC.md)
 # ----------------------------------------------------------------------------------------------
 def _fly_past(box, slot, steps, settings=S5, t=3.0):
     """Fly the follower behind a straight leader at 0.8 m/s north (alt 2 m) towards ``box``."""

@@ -40,44 +40,10 @@ through parameters. Every returned plan is checked independently with ``companio
 distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
 (``INFEASIBLE``).
 
-Performance (issue 3 item 6; measured on the 2-core machine while SITL flights ran, ``nice -n 15``)
---------------------------------------------------------------------------------------------------
-Case: ``companion.ground.bench`` closed loop, N = 10, 3 neighbours, 10 boxes, 16 re-plans; "replay" = the 16
-recorded NLP instances re-solved in one process (min of 3-5 repetitions). Timing noise is +-30 %
-between batches, so compare within a line.
-
-- Before: bench p50 56 ms / p99 149 ms (brief: ~42 / ~74), SLSQP 1203 ms p50; ~30 fatrop iterations per
-  warm solve (488 for 16, 2 capped at ``max_iter``), ~1 ms/iteration, ~30 % of the time in Python.
-- Kept, consistent warm start (``_consistent_guess``): the epigraph variables started from a penalty
-  estimated with exact distances, but the NLP's radii include the sample-gap margins, so the warm start
-  was up to several penalty units infeasible and the first 10-40 iterations took short steps. Setting
-  them to the NLP's own max (and the lifted samples to its interpolation): 488 -> 172 iterations
-  (epigraph alone 172, lifted samples alone 446), solver time 478 -> 117 ms per 16, no capped solve,
-  objective within 0.3 % (median ratio 1.0000).
-- Kept, Python outside the solver (per-solve memos of the seed, slot targets, objects, plan and check;
-  the guess rolled out once; current clearance from the horizon's first column, which also fixes r_now
-  being taken against the neighbours' whole predicted horizon): ~11 -> ~6 ms per solve.
-- Not possible, multiplier warm start: CasADi 3.8.2's fatrop interface passes only primal initial
-  values (``lam_x0``/``lam_g0`` ignored: garbage multipliers give identical iteration counts) and
-  rejects ``warm_start_init_point``. Even from the exact solution fatrop takes 6-7 iterations. IPOPT
-  with ``warm_start_init_point`` and the *exact* multipliers of the same instance (an upper bound for
-  shifted ones): 126 iterations but p50 8.6 ms vs fatrop 8.3 ms cold-dual: not kept.
-- Not kept, fatrop options (after the warm-start fix, iterations for 16 solves, base 176): mu_init 1e-3
-  279, 1e-2 302, 1e-5 214 with a capped solve (objective +7.9 %); bound_push/bound_frac 1e-3 174, no
-  faster; ``linsol_it_ref`` off: same iterations, no measurable gain.
-- Not kept, smaller problem: no lifted samples (118 variables x 276 constraints instead of 208 x 366):
-  same iterations and objective, 0.8-1.0x the speed (the Hessian through the interpolation costs what
-  the smaller Riccati saves). Fewer samples everywhere (an upper bound for "fewer where nothing is
-  near"): S = 3 / 2 gave p50 -10 % but p99 +60-90 %, +27-32 % iterations and objective +14 % / +45 %
-  (wider gap margins). CSE on the NLP functions: Hessian 90.7k -> 88.4k instructions, no gain. Per
-  iteration the Lagrangian Hessian is ~60 % of the function time (instructions: penalty rows 47.5k,
-  lifted samples 27.5k, element map 26.6k, deviation 2.2k).
-- Opt-in, ``FollowerSettings(jit=True)``: gcc -O1, compile 32-50 s per process (N = 10), solver time
-  1.45-1.65x lower (replay p50 9.1-11.7 -> 5.6-7.8 ms), identical iterates; -O0 compiles in 15 s and
-  gains nothing.
-- After (``./scripts/bench --quick --only follower``, three runs): p50 22.0 / 27.5 / 22.0 ms, p99
-  26.9 / 49.4 / 37.7 ms, SLSQP 523 / 915 / 815 ms (24-37x), objective ratio 1.000, all plans feasible,
-  11 iterations p50. Closed loops without the interleaved SLSQP solves: p50 15.7-18.6 ms.
+Use: ``mpc = FollowerMPC(FollowerSettings(...), slot, boxes)`` once, then at every re-plan
+``mpc.solve(t_s, state, leader_plan, neighbours, stopped, previous)`` -> ``FollowerResult`` (its
+``status.usable`` says whether ``trajectory`` may be flown). Why this formulation, what each choice was
+measured to give, and the tuning history: docs/MPC.md.
 """
 from __future__ import annotations
 
@@ -258,7 +224,7 @@ class FollowerSettings:
     w_obstacle, w_fd_mean, w_fd_max, w_fd_xy, w_fd_z, w_omega, w_control : float
         Objective weights (thesis 6.3.1).
     eps_m : float
-        Smoothing of norms/abs/max (1-3 cm per MPC.md).
+        Smoothing of norms/abs/max (1-3 cm, docs/MPC.md).
     max_iter : int
         Solver iteration cap (0 forces a fallback; used in tests).
     time_budget_s : float
@@ -888,7 +854,7 @@ class FollowerMPC:
         way to the slot, or None.
 
         Head-on to a box face the clearance has no sideways gradient and the plan that brakes in front
-        of it is a stationary point of the NLP (the stall of issue 3): the solver never finds the way
+        of it is a stationary point of the NLP (the head-on stall, docs/MPC.md): the solver never finds the way
         round from there. The way the follower wants to go is the line from its position towards the
         slot targets at ``v_tau_max``; if it comes within the clearance of a static object, the samples
         are shifted out of the object (inflated by the clearance) across that line: left, right, over
@@ -1067,7 +1033,7 @@ class FollowerMPC:
             if detour is not None:
                 # a static object on the way to the slot: track the way round it instead of the slot for
                 # this horizon (a virtual slot). Head-on to a box face the slot pulls straight into the
-                # face and the best short-horizon plan is to wait in front of it (the stall of issue 3).
+                # face and the best short-horizon plan is to wait in front of it (the head-on stall).
                 inst = self._instance(t_s, state, leader_plan, objs_fn, detour[0], bend=False,
                                       pos_guess=detour[1], tgt=detour[1])
                 w, f, ok, iters, msg = self._run(inst)

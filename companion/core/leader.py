@@ -34,7 +34,7 @@ with ``F_o = max_samples pen(r)`` as an epigraph bound. The thesis penalty
 ``ro = [min(0, (r - r_s)/(r - r_a))]^2`` has a pole at ``r = r_a``; we use its bounded monotone image
 ``ro / (1 + ro)``, computed pole-free as ``u^2 / (u^2 + (1 - u)^2)`` with
 ``u = (r_s - r)/(r_s - r_a)`` smoothly clipped to [0, 1]: 0 beyond ``r_s``, 1/2 half-way, 1 at ``r_a``
-and below. ``|.|`` and norms are smoothed with ``eps`` of 1-3 cm (MPC.md: 1 mm makes interior-point
+and below. ``|.|`` and norms are smoothed with ``eps`` of 1-3 cm (docs/MPC.md: 1 mm makes interior-point
 solvers cycle).
 
 Constraints (thesis §5.2.2): ``r >= r_a + margin + (sample gap)/2`` at every sample for every box

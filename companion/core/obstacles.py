@@ -79,7 +79,7 @@ def box_distance_smooth_casadi(p, box: Box, eps_m: float = 0.02):
 
     ``sqrt(sum(softplus(d_i)^2) + eps^2) - eps`` with ``d = |p - c| - h`` and a smooth |.|; it
     over-estimates nothing by more than about ``eps`` outside and stays positive, monotone and
-    differentiable inside (where the optimiser must never be). Per MPC.md, eps of 1-3 cm works with
+    differentiable inside (where the optimiser must never be). Per docs/MPC.md, eps of 1-3 cm works with
     interior-point solvers; 1 mm makes them cycle.
     """
     import casadi as ca

@@ -103,7 +103,7 @@ class LinkLossAction(enum.Enum):
 
 
 class MpcFailureAction(enum.Enum):
-    """Solves failing or too slow: fly the last plan's tail, then hover, then land (DESIGN §7)."""
+    """Solves failing or too slow: fly the last plan's tail, then hover, then land (README, failsafes)."""
 
     TAIL_THEN_HOVER_THEN_LAND = "tail_then_hover_then_land"
 
@@ -229,7 +229,7 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """The Zenoh session of the bus (see /work/shared/ZENOH.md for why these defaults).
+    """The Zenoh session of the bus (docs/ZENOH.md says why these defaults).
 
     Attributes
     ----------
@@ -265,7 +265,7 @@ class TimeoutsConfig:
     Attributes
     ----------
     link_loss_s : float
-        No autopilot message for this long -> link lost (3-5 s, MAVLINK.md B.2; default 3).
+        No autopilot message for this long -> link lost (3-5 s, docs/MAVLINK.md B.2; default 3).
     peer_stale_s : float
         A peer's state older than this is not used (default 1.0, as CTU MRS).
     leader_lost_s : float
@@ -289,7 +289,7 @@ class TimeoutsConfig:
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    """Failure reactions (DESIGN §7).
+    """Failure reactions (the README's failsafe table).
 
     Attributes
     ----------

@@ -1,4 +1,4 @@
-"""The companion's MAVLink link to its autopilot (MAVLINK.md section B, coping with section C).
+"""The companion's MAVLink link to its autopilot (docs/MAVLINK.md section B, coping with section C).
 
 :class:`MavlinkLink` owns one UDP socket and two threads:
 
@@ -162,7 +162,7 @@ _PX4_AUTO_SUB = {2: FlightMode.TAKEOFF, 3: FlightMode.HOLD, 4: FlightMode.MISSIO
                  6: FlightMode.LAND}
 _PX4_MAIN = {Px4MainMode.MANUAL: FlightMode.MANUAL, Px4MainMode.ALTCTL: FlightMode.ALTCTL,
              Px4MainMode.POSCTL: FlightMode.POSCTL, Px4MainMode.OFFBOARD: FlightMode.OFFBOARD}
-# ArduCopter custom_mode numbers (MAVLINK.md A.10); the personality is not flown in the tests
+# ArduCopter custom_mode numbers (docs/MAVLINK.md A.10); the personality is not flown in the tests
 _ARDUCOPTER = {0: FlightMode.MANUAL, 2: FlightMode.ALTCTL, 4: FlightMode.GUIDED, 5: FlightMode.HOLD,
                6: FlightMode.RTL, 9: FlightMode.LAND, 16: FlightMode.POSCTL, 17: FlightMode.HOLD,
                20: FlightMode.GUIDED}
@@ -247,7 +247,7 @@ class VehicleTelemetry:
         Latest autopilot ``time_boot_ms`` seen, s.
     vehicle_time_unix_s : float or None
         Vehicle time: boot epoch (SYSTEM_TIME ``time_unix_usec - time_boot_ms``) + ``time_boot_s``; None
-        until a SYSTEM_TIME arrived. This is the shared clock between vehicles (ARCHITECTURE.md).
+        until a SYSTEM_TIME arrived. This is the shared clock between vehicles (docs/ARCHITECTURE.md).
     pos_ned_m, vel_ned_mps : np.ndarray (3,) or None
         LOCAL_POSITION_NED (origin at the vehicle's home), m and m/s.
     pos_time_boot_s : float or None
@@ -335,7 +335,7 @@ class MavlinkLink:
     target_system : int or None
         Vehicle sysid; None: the first heartbeat from a compid-1 sender decides.
     link_loss_s : float
-        Heartbeat silence that counts as link loss (MAVLINK.md B.2: 3-5 s).
+        Heartbeat silence that counts as link loss (docs/MAVLINK.md B.2: 3-5 s).
     clock : callable
         Monotonic clock in seconds (injected for tests); also the source of ``time_boot_ms``.
     tlog_path : path or None
@@ -886,7 +886,7 @@ class MavlinkLink:
         if self.link_lost:
             raise LinkLost("no heartbeat: not starting offboard")
         if not self.telemetry().armed:
-            # MAVLINK.md B.4: stream, arm, then ask; our control check needs the armed flag anyway
+            # docs/MAVLINK.md B.4: stream, arm, then ask; our control check needs the armed flag anyway
             raise OffboardNotReady("the vehicle is not armed")
         if pers.needs_stream_before_offboard and not self.attitude_stream_ok(min_stream_s, min_rate_hz):
             raise OffboardNotReady(f"the attitude setpoint stream must run >= {min_stream_s} s at >= "

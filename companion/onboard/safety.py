@@ -5,8 +5,8 @@ liveliness, solve outcomes) and the vehicle's configuration (``TimeoutsConfig``,
 an Enum decision. The service (``companion/onboard/service.py``) reads the clocks, calls these functions and acts;
 nothing here reads a clock, logs or raises for a decision.
 
-Rules (DESIGN §7, ARCHITECTURE "Companion service")
-----------------------------------------------------
+Rules (the README's failsafe table, docs/ARCHITECTURE.md "Companion service")
+-----------------------------------------------------------------------------
 ``link_action``
     No autopilot heartbeat for more than ``timeouts.link_loss_s`` -> ``STOP_COMMANDING``: the companion
     sends nothing more and the autopilot's own offboard-loss failsafe (PX4 ``COM_OF_LOSS_T`` then

@@ -136,7 +136,7 @@ class ServiceOptions:
         vehicle hovering at its start (leader) / for the leader's first plan (followers), for the takeoff,
         for the landing and disarm.
     offboard_after_s : float
-        The attitude stream runs this long before OFFBOARD is requested (>= 1 s, MAVLINK.md B.4).
+        The attitude stream runs this long before OFFBOARD is requested (>= 1 s, docs/MAVLINK.md B.4 and C).
     start_delay_s : float
         Vehicle seconds between the leader's announcement of its initial plan and the plan's start.
     lookahead_s : float

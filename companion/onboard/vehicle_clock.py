@@ -1,6 +1,6 @@
 """Vehicle time from the autopilot's time fields (pure code: local times are arguments).
 
-The shared clock between vehicles is vehicle time in unix seconds (ARCHITECTURE.md, "Frames and time
+The shared clock between vehicles is vehicle time in unix seconds (docs/ARCHITECTURE.md, "Frames and time
 between vehicles"): the autopilot's boot epoch (SYSTEM_TIME ``time_unix_usec - time_boot_ms``) plus its
 ``time_boot_ms``. Telemetry only says what the vehicle time *was* when a message left; the streamer
 needs it *now*, between messages, and a simulator may run faster or slower than real time. So this
