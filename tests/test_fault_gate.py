@@ -153,10 +153,11 @@ def test_field_and_demo_fleets(tmp_path):
     assert load_vehicle_config(ROOT / "config" / "fleets" / "sitl_demo" / "f1.toml").simulated
 
 
-@pytest.mark.parametrize("url", ["udpin:0.0.0.0:14540", "udpout:192.168.1.5:14550", "/dev/ttyUSB0",
-                                 "serial:/dev/ttyAMA0:921600"])
+@pytest.mark.parametrize("url", ["udpin:0.0.0.0:14540", "udpout:192.168.1.5:14550", "udpin:10.42.0.11:14540",
+                                 "udpin:198.20.0.1:14540", "/dev/ttyUSB0", "serial:/dev/ttyAMA0:921600"])
 def test_a_simulated_fleet_cannot_reach_a_real_autopilot(tmp_path, url):
-    """Marking a field fleet simulated by mistake does not pass: its links must be loopback UDP."""
+    """Marking a field fleet simulated by mistake does not pass: its links must be loopback UDP (or the
+    never-routed test block of a multi-host SITL)."""
     _, cfgs, _, _ = _fleet(tmp_path)
     f1 = cfgs["f1"]
     text = f1.read_text()
@@ -167,3 +168,15 @@ def test_a_simulated_fleet_cannot_reach_a_real_autopilot(tmp_path, url):
         load_vehicle_config(f1)
     msg = str(e.value)
     assert "fleet.toml: fleet.simulated: " in msg and url in msg and "fix: " in msg, msg
+
+
+@pytest.mark.parametrize("url", ["udpin:127.0.0.1:14541", "udpout:localhost:14541", "udpin:198.19.3.2:14540",
+                                 "udpin:198.18.0.7:14540"])
+def test_a_simulated_fleet_may_use_loopback_or_the_test_network(tmp_path, url):
+    _, cfgs, _, _ = _fleet(tmp_path)
+    f1 = cfgs["f1"]
+    text = f1.read_text()
+    start = text.index('url = "')
+    end = text.index('"', start + 7)
+    f1.write_text(text[:start] + f'url = "{url}"' + text[end + 1:])
+    assert load_vehicle_config(f1).simulated

@@ -363,7 +363,7 @@ class VehicleConfig:
         The files this config was read from (vehicle file first).
     simulated : bool
         The fleet file's ``[fleet] simulated = true``: a fleet flying a simulator on this computer (written
-        by ``fleet_configs_for_scenario``; its MAVLink links must be UDP on a loopback address). Only a
+        by ``fleet_configs_for_scenario``; its MAVLink links must be UDP to loopback or 198.18.0.0/15). Only a
         simulated fleet may be started with ``--inject-faults`` (``companion/onboard/fault_gate.py``).
     """
 

@@ -7,9 +7,11 @@ them unless both hold:
 1. it was started with the explicit flag ``--inject-faults`` (``python -m companion --config F
    --inject-faults``; the SITL driver ``companion/ground/sitl.py`` passes it), and
 2. its fleet file declares ``[fleet] simulated = true``, which ``config.fleet_configs_for_scenario``
-   writes for SITL runs. A simulated fleet must talk MAVLink over UDP on a loopback address
-   (``127.0.0.0/8``, ``localhost``, ``::1``): a serial port or a network address is refused at load, so a
-   field config cannot be marked simulated by mistake.
+   writes for SITL runs. A simulated fleet must talk MAVLink over UDP to a loopback address
+   (``127.0.0.0/8``, ``localhost``, ``::1``) or to an address of the network-test block ``198.18.0.0/15``
+   (RFC 2544: reserved for test labs, never routed; the multi-host SITL's network namespaces use it). A
+   serial port or any other address is refused at load, so a field config cannot be marked simulated by
+   mistake.
 
 Without the flag, a scenario with faults is refused at start (exit 2, before any socket opens); the flag
 on a fleet that is not simulated is refused as well. Use :func:`check_fault_injection` (the entry point)
@@ -22,15 +24,18 @@ import ipaddress
 from companion.onboard.endpoint import parse_url
 
 INJECT_FLAG = "--inject-faults"
+#: RFC 2544's block for network tests: never routed, so never a real vehicle's address
+TEST_NETWORK = ipaddress.ip_network("198.18.0.0/15")
 
 
-def _is_loopback(host: str) -> bool:
+def _is_simulator_host(host: str) -> bool:
     if host.lower() == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
+        ip = ipaddress.ip_address(host.strip("[]"))
     except ValueError:
         return False
+    return ip.is_loopback or (ip.version == 4 and ip in TEST_NETWORK)
 
 
 def check_simulated_link(url: str, fleet_file: str, url_origin=None) -> None:
@@ -48,12 +53,13 @@ def check_simulated_link(url: str, fleet_file: str, url_origin=None) -> None:
     from companion.onboard.config import ConfigError
 
     kind, host, _ = parse_url(url)
-    if kind != "serial" and _is_loopback(host):
+    if kind != "serial" and _is_simulator_host(host):
         return
     where = f" ({url_origin.key} in {url_origin.file})" if url_origin is not None else ""
     raise ConfigError(f"{fleet_file}: fleet.simulated: a simulated fleet flies a simulator on this computer, "
                       f"but mavlink.url = {url!r}{where} can reach a real autopilot; fix: remove "
-                      "simulated = true from a field fleet, or use a udpin:/udpout: address on 127.0.0.1")
+                      "simulated = true from a field fleet, or use a udpin:/udpout: address on 127.0.0.1 (or in 198.18.0.0/15 "
+                      "for a multi-host SITL)")
 
 
 def check_fault_injection(cfg, sc, inject_faults: bool) -> None:
