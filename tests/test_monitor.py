@@ -25,7 +25,7 @@ from companion.ground.monitor import (BusView, Health, Monitor, MonitorSettings,
 from companion.core.results import SolveStatus
 from companion.scenario import Role
 from companion import scenario as scenario_mod
-from tests.conftest import ROOT, free_tcp_port
+from tests.conftest import ROOT, die_with_parent, free_tcp_port
 
 FLEET = "tmon"
 
@@ -229,7 +229,8 @@ def test_once_json_prints_one_snapshot_with_the_documented_schema(procs):
         t0 = time.monotonic()
         out = subprocess.run(_monitor_cmd("--connect", ep, "--listen", "tcp/127.0.0.1:0", "--once", "--json",
                                           "--wait-s", "8"),
-                             capture_output=True, text=True, timeout=30, cwd=ROOT, env=_env())
+                             capture_output=True, text=True, timeout=30, cwd=ROOT, env=_env(),
+                         preexec_fn=die_with_parent())
         took = time.monotonic() - t0
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
@@ -256,5 +257,6 @@ def test_once_exits_non_zero_when_it_cannot_join():
     # client mode with no router: open() fails at once
     out = subprocess.run(_monitor_cmd("--mode", "client", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}",
                                       "--once", "--json"),
-                         capture_output=True, text=True, timeout=30, cwd=ROOT, env=_env())
+                         capture_output=True, text=True, timeout=30, cwd=ROOT, env=_env(),
+                         preexec_fn=die_with_parent())
     assert out.returncode == 2 and "cannot join" in out.stderr and out.stdout == ""

@@ -22,7 +22,7 @@ from companion.onboard.messages import FlightMode, Phase, PlanMsg, StateMsg
 from companion.onboard.safety import PeerUse
 from companion.scenario import Role
 from companion.onboard.service import neighbours_from_bus
-from tests.conftest import ROOT, free_tcp_port, free_udp_ports
+from tests.conftest import ROOT, die_with_parent, free_tcp_port, free_udp_ports
 
 DATA = Path(__file__).parent / "data"
 
@@ -38,7 +38,8 @@ def _fleet(tmp_path: Path, name: str = "sitl_trio") -> tuple[dict, int]:
 def _run_companion(cfg: Path, log_dir: Path, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-m", "companion", "--config", str(cfg), "--log-dir", str(log_dir)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s)
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s,
+                          preexec_fn=die_with_parent())
 
 
 @pytest.mark.parametrize("append, key, fix", [

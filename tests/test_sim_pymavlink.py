@@ -13,7 +13,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
 
-from conftest import ROOT
+from conftest import ROOT, die_with_parent
 from simharness import Client, armed, px4_mode, start_sim, stop_and_read_truth, takeoff
 
 pytestmark = pytest.mark.network
@@ -197,7 +197,7 @@ def test_garbage_is_dropped_counted_and_survived(sim1):
 def run_cli(*args, timeout=30):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-m", "sim", *args], capture_output=True, text=True, timeout=timeout,
-                          cwd=ROOT, env=env)
+                          cwd=ROOT, env=env, preexec_fn=die_with_parent())
 
 
 @pytest.mark.parametrize("content, needle", [
