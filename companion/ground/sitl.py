@@ -6,11 +6,13 @@
 2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K``;
 3. writes the fleet configs with ``config.fleet_configs_for_scenario`` into ``<out>/fleet/`` (re-plan
    periods appended as ``[mpc] replan_period_s`` when overridden);
-4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v>`` per vehicle
+4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v> --inject-faults`` per vehicle
+   (the generated fleet is ``simulated``, so the scenario's ``[[fault]]`` tables are executed)
    (stdout/stderr in ``<out>/logs/<v>.out``), follows their JSONL event logs for progress, and waits for
    all of them to exit (they land and disarm by themselves) or for the wall-clock limit;
 5. stops everything it started, in every case (normal end, error, Ctrl-C): companions SIGTERM then
-   SIGKILL, the sim SIGINT (it writes the ground truth) then SIGKILL;
+   SIGKILL, the sim SIGINT (it writes the ground truth) then SIGKILL; if the driver itself is killed
+   (SIGKILL), the kernel kills every child with it (``companion/ground/lifetime.py``);
 6. builds a ``FlightRecord`` from the sim's ground-truth track (10 Hz, true positions) and the companions'
    JSONL (plans, solves, the leader's initial plan, faults), on the formation's flight-time axis (0 = the
    leader's initial plan start; the record ends when the leader starts landing).
@@ -40,6 +42,7 @@ from typing import Callable
 
 import numpy as np
 
+from companion.ground.lifetime import die_with_parent
 from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config
 from companion.ground.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
                                 VehicleTrack)
@@ -197,7 +200,8 @@ def stop_process(p: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
 
 
 class _Procs:
-    """Processes started in their own sessions; ``stop_all`` ends every one of them."""
+    """Processes started in their own sessions; ``stop_all`` ends every one of them, and each one is
+    killed by the kernel if this process dies first (``lifetime.die_with_parent``)."""
 
     def __init__(self, placement=None):
         self.items: list[tuple[str, subprocess.Popen]] = []
@@ -209,8 +213,8 @@ class _Procs:
         f = open(out_path, "wb")
         try:
             prefix = self.placement.prefix(name) if self.placement is not None else []
-            p = subprocess.Popen([*prefix, sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
-                                 start_new_session=True)
+            p = subprocess.Popen([*prefix, sys.executable, *args], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT,
+                                 env=env, start_new_session=True, preexec_fn=die_with_parent())
         finally:
             f.close()
         self.items.append((name, p))
@@ -325,7 +329,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                                   "--truth", str(truth_path), "--speedup", str(settings.speedup),
                                   *settings.sim_args], out / "sim.log")
         comp.update({v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
-                                             str(logs / v.name)], logs / f"{v.name}.out")
+                                             str(logs / v.name), "--inject-faults"], logs / f"{v.name}.out")
                      for v in sc.vehicles})
         restarts = {v.name: 0 for v in sc.vehicles}
 
@@ -333,7 +337,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             """Start vehicle ``name``'s companion again (same config and log folder)."""
             restarts[name] += 1
             comp[name] = procs.start(f"{name}#{restarts[name]}", ["-m", "companion", "--config", str(cfgs[name]),
-                                     "--log-dir", str(logs / name), *extra_args],
+                                     "--log-dir", str(logs / name), "--inject-faults", *extra_args],
                                      logs / f"{name}.restart{restarts[name]}.out")
             return comp[name]
 

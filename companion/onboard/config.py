@@ -103,7 +103,7 @@ class LinkLossAction(enum.Enum):
 
 
 class MpcFailureAction(enum.Enum):
-    """Solves failing or too slow: fly the last plan's tail, then hover, then land (DESIGN §7)."""
+    """Solves failing or too slow: fly the last plan's tail, then hover, then land (README, failsafes)."""
 
     TAIL_THEN_HOVER_THEN_LAND = "tail_then_hover_then_land"
 
@@ -229,7 +229,7 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """The Zenoh session of the bus (see /work/shared/ZENOH.md for why these defaults).
+    """The Zenoh session of the bus (docs/ZENOH.md says why these defaults).
 
     Attributes
     ----------
@@ -265,7 +265,7 @@ class TimeoutsConfig:
     Attributes
     ----------
     link_loss_s : float
-        No autopilot message for this long -> link lost (3-5 s, MAVLINK.md B.2; default 3).
+        No autopilot message for this long -> link lost (3-5 s, docs/MAVLINK.md B.2; default 3).
     peer_stale_s : float
         A peer's state older than this is not used (default 1.0, as CTU MRS).
     leader_lost_s : float
@@ -289,7 +289,7 @@ class TimeoutsConfig:
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    """Failure reactions (DESIGN §7).
+    """Failure reactions (the README's failsafe table).
 
     Attributes
     ----------
@@ -361,6 +361,10 @@ class VehicleConfig:
         See the classes.
     files : tuple of Path
         The files this config was read from (vehicle file first).
+    simulated : bool
+        The fleet file's ``[fleet] simulated = true``: a fleet flying a simulator on this computer (written
+        by ``fleet_configs_for_scenario``; its MAVLink links must be UDP to loopback or 198.18.0.0/15). Only a
+        simulated fleet may be started with ``--inject-faults`` (``companion/onboard/fault_gate.py``).
     """
 
     fleet: str
@@ -379,6 +383,7 @@ class VehicleConfig:
     failsafe: FailsafeConfig
     logging: LoggingConfig
     files: tuple[Path, ...] = ()
+    simulated: bool = False
 
     @property
     def home_ned_m(self) -> tuple[float, float, float]:
@@ -651,8 +656,12 @@ def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> Vehicl
     if not isinstance(meta, dict):
         _fail(ffile, "fleet", "missing table", 'add [fleet] with name = "<fleet name>"')
     for k in meta:
-        if k not in ("name", "description"):
-            _fail(ffile, f"fleet.{k}", "unknown key", "use name or description")
+        if k not in ("name", "description", "simulated"):
+            _fail(ffile, f"fleet.{k}", "unknown key", "use name, description or simulated")
+    simulated = meta.get("simulated", False)
+    if not isinstance(simulated, bool):
+        _fail(ffile, "fleet.simulated", f"expected true/false, got {simulated!r}",
+              "write simulated = true only in fleets that fly a simulator")
     fleet = meta.get("name")
     if not isinstance(fleet, str) or not _NAME_RE.fullmatch(fleet):
         _fail(ffile, "fleet.name", f"expected 1-32 characters of A-Z a-z 0-9 _ -, got {fleet!r}",
@@ -682,7 +691,11 @@ def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> Vehicl
     _flatten(vdoc, "", "", vfile, vpath.parent, flat)
     layers.add(flat)
 
-    return _build(layers, fleet, type_name, vpath, fpath, check_scenario)
+    cfg = _build(layers, fleet, type_name, vpath, fpath, check_scenario)
+    if simulated:
+        from companion.onboard.fault_gate import check_simulated_link
+        check_simulated_link(cfg.mavlink.url, ffile, layers.get("mavlink.url"))
+    return dataclasses.replace(cfg, simulated=simulated)
 
 
 def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Path,
@@ -792,6 +805,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     slot = Slot(*slot_v) if slot_v is not None else None
     if check_scenario:
         slot = _check_against_scenario(L, scenario_path, name, role, slot, period, to["max_solve_s"])
+        _check_planner_limits(L, scenario_path, role, limits, mpc)
     elif role is Role.FOLLOWER and slot is None:
         L.missing("slot", "[p_m, q_m, r_m]")
 
@@ -832,6 +846,17 @@ def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot:
                   if v is None else f"{max_solve_s} s exceeds the scenario's {role.value} period {period_s} s",
                   f"set timeouts.max_solve_s <= {period_s} or mpc.replan_period_s")
     return slot if slot is not None else spec.slot
+
+
+def _check_planner_limits(L: _Layers, path: Path, role: Role, limits: LimitsConfig, mpc: MpcConfig) -> None:
+    """Planner speeds above ``[limits]`` are refused (``companion/onboard/plan_limits.py``)."""
+    from companion import scenario
+    from companion.onboard.plan_limits import check_planner_within_limits
+
+    sc = scenario.load(path, check_settings=False)
+    sc_over, cfg_over = ((sc.leader_overrides, mpc.leader) if role is Role.LEADER
+                         else (sc.follower_overrides, mpc.follower))
+    check_planner_within_limits(L, _show(path), sc_over, role, limits, cfg_over)
 
 
 def _overrides(L: _Layers, section: str, cls_path: str) -> Mapping[str, Any]:
@@ -928,7 +953,7 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
     ``source_system = target_system = i + 1``, and its scenario start as home. Zenoh: every vehicle is a
     peer on loopback with multicast scouting and shared memory off; the first vehicle listens on
     ``zenoh_endpoint`` (the rendezvous), the others listen on ``tcp/127.0.0.1:0`` and connect to it
-    (gossip completes the mesh).
+    (gossip completes the mesh). The fleet file says ``[fleet] simulated = true``.
 
     Parameters
     ----------
@@ -961,7 +986,8 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
     fleet = fleet_name or re.sub(r"[^A-Za-z0-9_\-]", "_", f"sitl_{sc.name}")[:32]
     logs = Path(run_dir) if run_dir is not None else out / "logs"
     fleet_text = _toml_doc({}, [
-        ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)"}),
+        ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)",
+                   "simulated": True}),
         ("all", {"scenario": Path(sc.path).resolve()}),
         ("all.mavlink", {"autopilot": "px4", "source_component": 191}),
         ("all.stream", {"rate_hz": stream_rate_hz}),

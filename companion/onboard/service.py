@@ -136,7 +136,7 @@ class ServiceOptions:
         vehicle hovering at its start (leader) / for the leader's first plan (followers), for the takeoff,
         for the landing and disarm.
     offboard_after_s : float
-        The attitude stream runs this long before OFFBOARD is requested (>= 1 s, MAVLINK.md B.4).
+        The attitude stream runs this long before OFFBOARD is requested (>= 1 s, docs/MAVLINK.md B.4 and C).
     start_delay_s : float
         Vehicle seconds between the leader's announcement of its initial plan and the plan's start.
     lookahead_s : float
@@ -147,6 +147,9 @@ class ServiceOptions:
         Publication rates (>= 10 Hz state, 1-2 Hz status per the contract).
     pos_max_age_s : float
         Older position telemetry sends nothing (the autopilot's offboard-loss failsafe then acts).
+    inject_faults : bool
+        Execute the scenario's ``[[fault]]`` tables (``--inject-faults``, simulated fleets only; see
+        ``companion/onboard/fault_gate.py``). False: they are ignored.
     """
 
     log_dir: Path
@@ -162,6 +165,7 @@ class ServiceOptions:
     state_rate_hz: float = 10.0
     status_rate_hz: float = 2.0
     pos_max_age_s: float = 0.5
+    inject_faults: bool = False
 
 
 @dataclass(frozen=True)
@@ -264,7 +268,9 @@ class CompanionService:
         self.ctrl = SetpointController(
             SetpointGains(kp_xy_ps2=cfg.stream.kp_xy_1ps2, kp_z_ps2=cfg.stream.kp_z_1ps2,
                           kv_xy_ps=cfg.stream.kv_xy_1ps, kv_z_ps=cfg.stream.kv_z_1ps),
-            0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad))
+            0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad, v_xy_max_mps=cfg.limits.v_xy_max_mps,
+                                v_up_max_mps=cfg.limits.v_up_max_mps, v_down_max_mps=cfg.limits.v_down_max_mps,
+                                yaw_rate_max_radps=cfg.limits.yaw_rate_max_radps))
         self.hover_est: HoverThrustEstimator | None = None
 
     # -- public ---------------------------------------------------------------------------------------
@@ -739,7 +745,8 @@ class CompanionService:
         self._last_good = None
         self._previous = None
         self._hovering = False
-        fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
+        fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name
+                      and self.opts.inject_faults), None)
         t_wait0 = self.clock()
         if self.is_leader:
             from companion.core.history import History
