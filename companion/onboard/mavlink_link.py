@@ -35,6 +35,7 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from companion.onboard import telemetry_checks as tc
 from companion.onboard.endpoint import parse_url
 from companion.onboard.vehicle_clock import VehicleClock
 
@@ -288,6 +289,29 @@ class VehicleTelemetry:
     autopilot: Autopilot
 
 
+@dataclass(frozen=True)
+class SigningSettings:
+    """MAVLink 2 signing of the link (see docs/MAVLINK_SECURITY.md).
+
+    Attributes
+    ----------
+    key : bytes
+        The vehicle's 32-byte secret key (``mavsign.read_key``).
+    require : bool
+        Drop every unsigned frame (default). False accepts unsigned frames from the pinned endpoint
+        while provisioning, but never believes a mode or arming change from one.
+    link_id : int
+        Our outgoing link id, 0..255.
+    max_skew_s : float
+        Allowed distance of a frame's timestamp from our wall clock, s.
+    """
+
+    key: bytes
+    require: bool = True
+    link_id: int = 0
+    max_skew_s: float = 60.0
+
+
 class _State:
     """Mutable latest values, written by the receive thread under the link's lock."""
 
@@ -342,12 +366,26 @@ class MavlinkLink:
         Record every frame received from the vehicle and every frame sent to it as a standard telemetry
         log (8-byte big-endian microsecond unix timestamp, then the raw frame; readable by pymavlink's
         ``mavutil.mavlink_connection(path)`` and ``mavlogdump.py``).
+    signing : SigningSettings or None
+        MAVLink 2 signing: sign every frame we send, verify every frame we receive (signature first,
+        then the per-stream replay timestamp); None: unsigned link.
+    autopilot_endpoint : (host, port) or None
+        UDP address the autopilot sends from. None: the first sender that passes the checks (right
+        sysid, compid 1, a HEARTBEAT with an autopilot type, signed when signing is on) is pinned.
+        Either way frames from any other address are dropped (``rx_foreign_endpoint``) and our
+        setpoints never follow another sender.
+    limits : TelemetryLimits
+        Plausibility limits of received telemetry (``telemetry_checks``).
+    wall_clock : callable
+        Unix time in seconds (signing timestamps only; injectable for tests).
     """
 
     def __init__(self, url: str, source_system: int, source_component: int = 191,
                  target_system: int | None = None, link_loss_s: float = 3.0,
                  clock: Callable[[], float] = time.monotonic, personality: Personality | None = None,
-                 tlog_path=None, baud: int | None = None):
+                 tlog_path=None, baud: int | None = None, signing: SigningSettings | None = None,
+                 autopilot_endpoint: tuple[str, int] | None = None,
+                 limits: tc.TelemetryLimits | None = None, wall_clock: Callable[[], float] = time.time):
         if not 1 <= source_system <= 255 or not 1 <= source_component <= 255:
             raise ValueError("source_system/source_component must be 1..255")
         if source_component == AUTOPILOT_COMPID:
@@ -377,6 +415,20 @@ class MavlinkLink:
         self._in_control = False
         self._control_taken = False
         self.vehicle_clock = VehicleClock()
+        self.limits = limits if limits is not None else tc.TelemetryLimits()
+        self.wall_clock = wall_clock
+        self._time_guard = tc.TimeBootGuard()
+        self._epoch_pending: list[float] = []
+        self.signing = signing
+        self._verifier = None
+        if signing is not None:
+            from mavsign import Verifier
+
+            self._verifier = Verifier(signing.key, signing.max_skew_s)
+        # the autopilot's address: frames from anywhere else are dropped, setpoints go nowhere else
+        self._pinned = None
+        if autopilot_endpoint is not None:
+            self._pinned = (socket.gethostbyname(autopilot_endpoint[0]), int(autopilot_endpoint[1]))
         self.healthy = threading.Event()
         self._stop = threading.Event()
         self._tlog_lock = threading.Lock()
@@ -399,7 +451,13 @@ class MavlinkLink:
             self._peer = (socket.gethostbyname(host), port)
         if self.sock is not None:
             self.sock.settimeout(0.1)
+        if self._kind == "udpin" and self._pinned is not None:
+            self._peer = self._pinned
         self._tx = mav.MAVLink(self, srcSystem=source_system, srcComponent=source_component)
+        if signing is not None:
+            from mavsign import enable_signing
+
+            enable_signing(self._tx, signing.key, signing.link_id, wall_clock())
         self._rx = mav.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._rx.robust_parsing = True
         self._rx_thread = threading.Thread(target=self._rx_loop, name="mavlink-rx", daemon=True)
@@ -438,7 +496,29 @@ class MavlinkLink:
 
     def _send(self, msg) -> None:
         with self._send_lock:  # the encoder's sequence counter is shared by every sending thread
+            if self.signing is not None:
+                from mavsign import stamp
+
+                stamp(self._tx, self.wall_clock())
             self._tx.send(msg)
+
+    def send_setup_signing(self, key: bytes) -> None:
+        """SETUP_SIGNING (256) to the vehicle: provision ``key`` (all zero: turn its signing off).
+
+        Send it only over a link you trust (the key travels in clear): a cable, or a link already
+        signed with the old key.
+        """
+        from mavsign import setup_signing_fields
+
+        target = self._require_target()
+        secret, ts = setup_signing_fields(key, self.wall_clock())
+        self._send(self._tx.setup_signing_encode(target, AUTOPILOT_COMPID, secret, ts))
+        self.stats["tx_setup_signing"] += 1
+
+    @property
+    def pinned_endpoint(self):
+        """The autopilot's pinned address (None before the first accepted HEARTBEAT)."""
+        return self._pinned
 
     def close(self) -> None:
         """Stop the threads and close the socket (idempotent)."""
@@ -515,6 +595,7 @@ class MavlinkLink:
         if not stream and len(rx.buf) - rx.buf_index > 0:
             self.stats["rx_malformed"] += 1   # a truncated frame left behind
         now = self.clock()
+        udp = self._kind != "serial"
         for msg in msgs:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
@@ -523,23 +604,119 @@ class MavlinkLink:
             if mtype.startswith("UNKNOWN"):
                 self.stats["rx_unknown_msgid"] += 1
                 continue
+            # 1. the pinned endpoint only (a UDP source address; a serial line is its own endpoint)
+            if udp and self._pinned is not None and tuple(addr) != self._pinned:
+                self.stats["rx_foreign_endpoint"] += 1
+                continue
+            # 2. the signature, before anything in the frame is believed
+            authenticated = False
+            if self._verifier is not None:
+                verdict = self._verifier.verify(msg.get_msgbuf(), self.wall_clock())
+                authenticated = verdict.value == "ok"
+                if not authenticated and (self.signing.require or verdict.value != "unsigned"):
+                    self.stats[f"rx_sig_{verdict.value}"] += 1
+                    continue
             src, comp = msg.get_srcSystem(), msg.get_srcComponent()
             if comp != AUTOPILOT_COMPID or (self.target_system is not None and src != self.target_system):
                 self.stats["rx_other_source"] += 1
                 continue
-            if self.target_system is None:
-                if mtype != "HEARTBEAT":
-                    self.stats["rx_before_heartbeat"] += 1
+            if self._pinned is None or self.target_system is None:
+                if not self._pin_candidate(msg, mtype, authenticated):
                     continue
                 self.target_system = src
-                log.info("vehicle sysid %d found at %s:%d", src, *addr)
-            if self._kind == "udpin":
-                self._peer = addr  # answer the vehicle's address, as PX4 clients do
+                if udp:
+                    self._pinned = tuple(addr)
+                    if self._kind == "udpin":
+                        self._peer = self._pinned  # answer the vehicle's address, and only that one
+                    log.info("vehicle sysid %d pinned at %s:%d", src, *addr)
+                else:
+                    log.info("vehicle sysid %d found on %s", src, addr)
             self.stats["rx_messages"] += 1
             self._record(msg.get_msgbuf())
-            self._handle(msg, mtype, now)
+            if not self._plausible(msg, mtype, now):
+                continue
+            self._handle(msg, mtype, now, authenticated or self._verifier is None)
 
-    def _handle(self, msg, mtype: str, now: float) -> None:
+    def _pin_candidate(self, msg, mtype: str, authenticated: bool) -> bool:
+        """Whether a frame from a not yet pinned sender may pin it: a HEARTBEAT of an autopilot."""
+        if mtype != "HEARTBEAT":
+            self.stats["rx_before_heartbeat"] += 1
+            return False
+        if (msg.autopilot == mav.MAV_AUTOPILOT_INVALID
+                or msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER)):
+            self.stats["rx_not_an_autopilot"] += 1
+            return False
+        if self._verifier is not None and not authenticated:
+            self.stats["rx_unauthenticated_pin"] += 1
+            return False
+        return True
+
+    def _drop(self, reason: str) -> bool:
+        self.stats[f"rx_range_{reason}"] += 1
+        n = self.stats["rx_range_dropped"] = self.stats["rx_range_dropped"] + 1
+        if n <= 5 or n % 100 == 0:
+            log.warning("dropped implausible telemetry (%s), %d so far", reason, n)
+        return False
+
+    def _plausible(self, msg, mtype: str, now: float) -> bool:
+        """Range and time checks (``telemetry_checks``); False (counted) drops the message."""
+        lim = self.limits
+        reason = None
+        if mtype == "LOCAL_POSITION_NED":
+            reason = tc.check_local_position(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, lim)
+        elif mtype == "ATTITUDE_QUATERNION":
+            reason = tc.check_attitude((msg.q1, msg.q2, msg.q3, msg.q4),
+                                       (msg.rollspeed, msg.pitchspeed, msg.yawspeed), lim)
+        elif mtype == "HOME_POSITION":
+            reason = tc.check_altitude_amsl(msg.altitude / 1000.0, lim)
+        elif mtype == "GLOBAL_POSITION_INT":
+            reason = tc.check_altitude_amsl((msg.alt - msg.relative_alt) / 1000.0, lim)
+        elif mtype == "SYSTEM_TIME" and msg.time_unix_usec > 0:
+            reason = tc.check_unix_time(msg.time_unix_usec * 1e-6, lim)
+        elif mtype == "PARAM_VALUE":
+            reason = tc.check_param_value(msg.param_value)
+        if reason is not None:
+            return self._drop(reason)
+        if mtype == "HEARTBEAT":
+            self._time_guard.heartbeat()
+            return True
+        tb = getattr(msg, "time_boot_ms", None)
+        if tb is None:
+            return True
+        v = self._time_guard.check(tb / 1000.0, now)
+        if v is tc.TimeVerdict.OK:
+            return True
+        if v is tc.TimeVerdict.REBOOT:
+            self.stats["rx_reboots"] += 1
+            log.warning("the autopilot rebooted (time_boot back to %.1f s): vehicle time unknown until its "
+                        "next SYSTEM_TIME", tb / 1000.0)
+            with self._lock:
+                self._s.boot_epoch_unix_s = None
+                self._s.time_boot_s = None
+                self.vehicle_clock = VehicleClock(self.vehicle_clock.s)
+                self._epoch_pending.clear()
+            return True
+        return self._drop(f"time_{v.value}")
+
+    def _epoch_ok(self, epoch_s: float) -> bool:
+        """A new boot epoch (SYSTEM_TIME unix - boot) is believed at once the first time; a later step of
+        more than 1 s only after 3 consecutive SYSTEM_TIMEs agree on it (a GPS time fix, not one frame)."""
+        cur = self._s.boot_epoch_unix_s
+        if cur is None or abs(epoch_s - cur) <= 1.0:
+            self._epoch_pending.clear()
+            return True
+        p = self._epoch_pending
+        if p and abs(p[-1] - epoch_s) > 1.0:
+            p.clear()
+        p.append(epoch_s)
+        if len(p) >= 3:
+            p.clear()
+            log.warning("the autopilot's clock stepped by %.1f s (SYSTEM_TIME)", epoch_s - cur)
+            return True
+        self._drop("epoch_step")
+        return False
+
+    def _handle(self, msg, mtype: str, now: float, authenticated: bool = True) -> None:
         s = self._s
         with self._cond:
             tb = getattr(msg, "time_boot_ms", None)
@@ -548,6 +725,9 @@ class MavlinkLink:
                 self.vehicle_clock.add(now, s.time_boot_s)
             if mtype == "HEARTBEAT":
                 if msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER):
+                    return
+                if not authenticated:   # signing on but not required: never believe a mode from it
+                    self.stats["rx_unauthenticated_heartbeat"] += 1
                     return
                 s.base_mode, s.custom_mode, s.system_status = msg.base_mode, msg.custom_mode, msg.system_status
                 s.hb_rx = now
@@ -576,7 +756,7 @@ class MavlinkLink:
                     s.landed = LandedState.UNDEFINED
                 self._check_control_locked()
             elif mtype == "SYSTEM_TIME":
-                if msg.time_unix_usec > 0:
+                if msg.time_unix_usec > 0 and self._epoch_ok(msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3):
                     s.boot_epoch_unix_s = msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3
                     self.vehicle_clock.set_boot_epoch(msg.time_unix_usec * 1e-6, msg.time_boot_ms * 1e-3)
                 s.time_boot_s = msg.time_boot_ms / 1000.0
