@@ -74,8 +74,27 @@ def test_sitl_demo_fleet_loads_with_ports_homes_slots_and_rendezvous():
     assert cfgs["f1"].slot == Slot(2.0, -2.0, 0.0)  # q < 0: left of the leader
 
 
-def test_field_example_loads():
-    cfgs = load_fleet_dir(ROOT / "config" / "fleets" / "field_example")
+def _field_example_with_keys(tmp_path) -> Path:
+    """The field example copied with its scenario path intact and its (never committed) keys created."""
+    import shutil
+
+    from mavsign import write_key
+    d = tmp_path / "config" / "fleets" / "field_example"
+    shutil.copytree(ROOT / "config" / "fleets" / "field_example", d)
+    (tmp_path / "config" / "scenarios").symlink_to(ROOT / "config" / "scenarios")
+    (d / "keys").mkdir(mode=0o700)
+    for sysid in (1, 2, 3, 4):
+        write_key(d / "keys" / f"{sysid}.key")
+    return d
+
+
+def test_field_example_loads(tmp_path):
+    d = _field_example_with_keys(tmp_path)
+    cfgs = load_fleet_dir(d)
+    for c in cfgs.values():   # a secured fleet: signed MAVLink, nothing listening on every interface
+        assert c.mavlink.signing_key_file == (d / "keys" / f"{c.mavlink.target_system}.key").resolve()
+        assert c.mavlink.require_signing and "0.0.0.0" not in c.mavlink.url
+    assert cfgs["f1"].mavlink.autopilot_endpoint == ("10.41.10.2", 14580)
     assert set(cfgs) == {"leader", "f1", "f2", "f3"}
     assert cfgs["leader"].mavlink.url == "/dev/ttyAMA0" and cfgs["leader"].mavlink.baud == 921600
     assert cfgs["f2"].limits.v_xy_max_mps == 1.5 and cfgs["f1"].limits.v_xy_max_mps == 2.0
@@ -158,6 +177,22 @@ BAD = [
     ("client without router", FLEET, F1 + "[zenoh]\nmode = \"client\"\n", "f1", "zenoh.connect", "router"),
     ("unusable MAVLink address", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', 'url = "tcp:127.0.0.1:5760"'),
      "f1", "mavlink.url", "serial:/dev/ttyX:BAUD"),
+    ("MAVLink host not an address", FLEET, F1.replace("udpin:127.0.0.1:14541", "udpin:999.1.1.1:14540"), "f1",
+     "mavlink.url", "not a valid IPv4 address"),
+    ("MAVLink host unresolvable", FLEET, F1.replace("udpin:127.0.0.1:14541", "udpout:no-such-host.invalid:14540"),
+     "f1", "mavlink.url", "does not resolve"),
+    ("MAVLink port too big", FLEET, F1.replace("udpin:127.0.0.1:14541", "udpin:127.0.0.1:99999"), "f1",
+     "mavlink.url", "not a MAVLink address"),
+    ("MAVLink port 0", FLEET, F1.replace("udpin:127.0.0.1:14541", "udpin:127.0.0.1:0"), "f1",
+     "mavlink.url", "port 0 is not 1..65535"),
+    ("listening on every interface unpinned", FLEET, F1.replace("udpin:127.0.0.1:14541", "udpin:0.0.0.0:14541"),
+     "f1", "mavlink.url", "listens on every interface"),
+    ("bad autopilot endpoint", FLEET, F1.replace("[stream]", 'autopilot_endpoint = "10.0.0.999:14580"\n[stream]'),
+     "f1", "mavlink.autopilot_endpoint", "not a valid IPv4"),
+    ("missing signing key", FLEET, F1.replace("[stream]", 'signing_key_file = "nokey.key"\n[stream]'),
+     "f1", "mavlink.signing_key_file", "python -m mavsign create"),
+    ("require_signing without a key", FLEET, F1.replace("[stream]", "require_signing = true\n[stream]"),
+     "f1", "mavlink.require_signing", "set signing_key_file"),
     ("integer expected", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"',
                                            'url = "udpin:127.0.0.1:14541"\nsource_system = 1.5'), "f1",
      "mavlink.source_system", "integer"),
@@ -197,3 +232,31 @@ def test_fleet_configs_for_scenario_writes_loadable_sitl_files(tmp_path):
             assert c.zenoh.connect == ("tcp/127.0.0.1:17447",)
         assert c.logging.run_dir == (tmp_path / "fleet" / "logs" / v.name).resolve()
         assert c.role is (Role.LEADER if i == 0 else Role.FOLLOWER)
+
+
+def test_signing_key_file_is_checked_for_size_and_permissions(fleet):
+    import os
+    p = fleet(vehicle_text=F1.replace("[stream]", 'signing_key_file = "v.key"\n[stream]'))
+    key = p.parent / "v.key"
+    key.write_text("00" * 20)
+    os.chmod(key, 0o600)
+    with pytest.raises(ConfigError, match=r"x/f1.toml: mavlink.signing_key_file: .*not a 32-byte key"):
+        load_vehicle_config(p)
+    key.write_text("ab" * 32 + "\n")
+    os.chmod(key, 0o644)
+    with pytest.raises(ConfigError, match=r"mavlink.signing_key_file: .*group/others.*fix: chmod 600"):
+        load_vehicle_config(p)
+    os.chmod(key, 0o600)
+    c = load_vehicle_config(p)
+    assert c.mavlink.signing_key_file == key.resolve() and c.mavlink.require_signing
+
+
+def test_a_bad_mavlink_host_exits_2_with_one_line_and_no_traceback(fleet):
+    import subprocess
+    import sys
+    p = fleet(vehicle_text=F1.replace("udpin:127.0.0.1:14541", "udpin:999.1.1.1:14540"))
+    r = subprocess.run([sys.executable, "-m", "companion", "--config", str(p)], capture_output=True, text=True,
+                       timeout=60, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and "mavlink.url" in r.stderr and "fix:" in r.stderr
+    assert "f1.toml" in r.stderr

@@ -212,3 +212,56 @@ def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp
     assert veh["final_mode"] == "LOITER" and veh["armed"], veh
     # one OFFBOARD from the companion, one LOITER from the "pilot": nothing else was asked
     assert veh["stats"].get("cmd_176_accepted") == 2, veh["stats"]
+
+
+@pytest.mark.parametrize("url, words", [
+    ("udpin:999.1.1.1:14540", "not a valid IPv4 address"),
+    ("udpin:127.0.0.1:99999", "not a MAVLink address"),
+    ("udpout:no-such-host.invalid:14540", "does not resolve"),
+], ids=["bad-ip", "bad-port", "unresolvable"])
+def test_bad_mavlink_host_or_port_exits_2_before_anything_opens(tmp_path, url, words):
+    cfgs, port_base = _fleet(tmp_path)
+    bad = cfgs["f1"]
+    text = bad.read_text()
+    good = f"udpin:127.0.0.1:{port_base + 1}"
+    assert good in text
+    bad.write_text(text.replace(good, url))
+    res = _run_companion(bad, tmp_path / "logs" / "f1")
+    assert res.returncode == 2, res.stderr
+    err = res.stderr
+    assert "mavlink.url" in err and bad.name in err and words in err and "fix:" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "logs" / "f1" / "f1.jsonl").exists()
+
+
+def test_a_worker_thread_failure_is_a_failsafe_with_its_reason_on_the_bus(tmp_path):
+    from companion.onboard.config import load_vehicle_config
+    from companion.onboard.messages import Failsafe
+    from companion.onboard.service import CompanionService, ServiceOptions
+
+    cfgs, _ = _fleet(tmp_path)
+    cfg = load_vehicle_config(cfgs["f1"])
+
+    class Bus:
+        statuses = []
+
+        def publish_status(self, st):
+            self.statuses.append(st)
+
+    class Link:
+        def vehicle_time_unix_s(self):
+            return 1_700_000_000.0
+
+    svc = CompanionService(cfg, cfg.load_scenario(), ServiceOptions(log_dir=tmp_path / "logs"))
+    svc.bus, svc.link = Bus(), Link()
+
+    def publisher():
+        raise ValueError("state: pos_ned_m must be finite")
+    svc._start_thread(publisher, "publisher")
+    svc._threads[-1].join(2.0)
+    fs, why = svc.land_request
+    assert fs is Failsafe.THREAD_FAILED and "publisher thread failed" in why and "must be finite" in why
+    assert Bus.statuses and Bus.statuses[-1].failsafe is Failsafe.THREAD_FAILED and why in Bus.statuses[-1].detail
+    svc.events.close()
+    ev = [json.loads(x) for x in (tmp_path / "logs" / "f1.jsonl").read_text().splitlines()]
+    assert any(e.get("ev") == "thread_failed" and e.get("thread") == "publisher" for e in ev)

@@ -140,6 +140,16 @@ class MavlinkConfig:
         The autopilot's system id; None (default): the first autopilot heard.
     target_component : int
         Default 1 (MAV_COMP_ID_AUTOPILOT1).
+    autopilot_endpoint : (str, int) or None
+        ``"HOST:PORT"`` the autopilot sends from (UDP); frames from any other address are dropped.
+        None (default): the first sender that passes the checks is pinned.
+    signing_key_file : Path or None
+        The vehicle's 32-byte MAVLink 2 signing key (``python -m mavsign create FILE``; owner-only
+        permissions). None (default): unsigned link.
+    require_signing : bool
+        With a key: drop every unsigned frame (default true; false only while provisioning).
+    signing_max_skew_s : float
+        Allowed distance of a signed frame's timestamp from our clock, s (default 60).
     """
 
     url: str
@@ -149,6 +159,10 @@ class MavlinkConfig:
     autopilot: Autopilot = Autopilot.PX4
     target_system: int | None = None
     target_component: int = 1
+    autopilot_endpoint: tuple[str, int] | None = None
+    signing_key_file: Path | None = None
+    require_signing: bool = True
+    signing_max_skew_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -423,7 +437,8 @@ _OPEN_SECTIONS = ("mpc.leader", "mpc.follower")  # keys checked against the sett
 _TOP_LEAVES = {"name", "role", "slot", "home", "scenario"}
 _LEAVES = _TOP_LEAVES | {
     *(f"mavlink.{k}" for k in ("url", "baud", "source_system", "source_component", "autopilot",
-                                "target_system", "target_component")),
+                                "target_system", "target_component", "autopilot_endpoint",
+                                "signing_key_file", "require_signing", "signing_max_skew_s")),
     *(f"limits.{k}" for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "tilt_max_deg",
                                "yaw_rate_max_degps")),
     "limits.geofence.min", "limits.geofence.max", "mpc.replan_period_s",
@@ -616,6 +631,54 @@ class _Layers:
 # loading
 
 
+def _mavlink_security(L: "_Layers", url: str) -> dict:
+    """The MAVLink address, endpoint pinning and signing keys, checked before anything opens."""
+    from companion.onboard.endpoint import check_udp_host, parse_endpoint, parse_url
+
+    v = L.get("mavlink.url")
+    try:
+        kind, host, port = parse_url(url)
+    except ValueError:
+        _fail(v.file, v.key, f"{url!r} is not a MAVLink address this companion can open",
+              'use "udpin:HOST:PORT", "udpout:HOST:PORT", "serial:/dev/ttyX:BAUD" or "/dev/ttyX" (with baud)')
+    if kind in ("udpin", "udpout"):
+        problem = check_udp_host(kind, host, port)
+        if problem:
+            _fail(v.file, v.key, f"{url!r}: {problem}",
+                  f'write "{kind}:<IPv4 address or resolvable name>:<port 1..65535>", e.g. "{kind}:127.0.0.1:14540"')
+    endpoint = None
+    ev = L.get("mavlink.autopilot_endpoint")
+    if ev is not None:
+        text = L.string("mavlink.autopilot_endpoint", example='"192.168.0.3:14580"')
+        try:
+            endpoint = parse_endpoint(text)
+        except ValueError as exc:
+            _fail(ev.file, ev.key, str(exc), 'write the autopilot\'s UDP address as "HOST:PORT", e.g. "10.41.10.2:14580"')
+        if kind == "serial":
+            _fail(ev.file, ev.key, "a serial link has no endpoint to pin", "remove autopilot_endpoint")
+    key_file = None
+    kv = L.get("mavlink.signing_key_file")
+    if kv is not None:
+        key_file = L.path("mavlink.signing_key_file")
+        from mavsign import KeyFileError, read_key
+        try:
+            read_key(key_file)
+        except KeyFileError as exc:
+            _fail(kv.file, kv.key, f"{_show(key_file)} {exc.problem}", exc.fix)
+    require = L.boolean("mavlink.require_signing", True)
+    rv = L.get("mavlink.require_signing")
+    if rv is not None and key_file is None:
+        _fail(rv.file, rv.key, "require_signing without a signing key", "set signing_key_file or remove require_signing")
+    skew = L.number("mavlink.signing_max_skew_s", 60.0, lo=0.0, hi=3600.0, lo_open=True, unit="s")
+    if kind == "udpin" and host == "0.0.0.0" and endpoint is None and key_file is None:
+        _fail(v.file, v.key, f"{url!r} listens on every interface, and nothing (no autopilot_endpoint, no "
+              "signing_key_file) tells the autopilot from a stranger on any of those networks",
+              "listen on the address of the interface the autopilot is on (e.g. \"udpin:10.41.10.1:14540\"), "
+              "or set mavlink.autopilot_endpoint or mavlink.signing_key_file")
+    return dict(url=url, autopilot_endpoint=endpoint, signing_key_file=key_file, require_signing=require,
+                signing_max_skew_s=skew)
+
+
 def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> VehicleConfig:
     """Load, layer and validate a vehicle file (and its fleet file).
 
@@ -701,15 +764,9 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     scenario_path = L.path("scenario")
 
     url = L.string("mavlink.url", example='"udpin:127.0.0.1:14540"')
-    try:
-        from companion.onboard.endpoint import parse_url
-        parse_url(url)
-    except ValueError:
-        v = L.get("mavlink.url")
-        _fail(v.file, v.key, f"{url!r} is not a MAVLink address this companion can open",
-              'use "udpin:HOST:PORT", "udpout:HOST:PORT", "serial:/dev/ttyX:BAUD" or "/dev/ttyX" (with baud)')
+    mav_link = _mavlink_security(L, url)
     mav = MavlinkConfig(
-        url=url,
+        **mav_link,
         baud=L.number("mavlink.baud", 921600, lo=1200, integer=True),
         source_system=L.number("mavlink.source_system", 1, lo=1, hi=255, integer=True),
         source_component=L.number("mavlink.source_component", 191, lo=1, hi=255, integer=True),

@@ -5,6 +5,9 @@ MAVLink link (which opens it).
 """
 from __future__ import annotations
 
+import ipaddress
+import socket
+
 
 def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
     """Where the autopilot is: ``("udpin"|"udpout", host, port)`` or ``("serial", device, baud)``.
@@ -33,3 +36,46 @@ def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
         if dev.startswith("/") and rate > 0:
             return "serial", dev, rate
     raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/X:BAUD or /dev/X")
+
+
+def check_udp_host(kind: str, host: str, port: int) -> str | None:
+    """Why a UDP address cannot work (None when it can), without opening a socket.
+
+    The host must be an IPv4 address (``999.1.1.1`` is not one) or a name that resolves to one; the
+    port must be 1..65535 (0 would make the companion listen on a port the autopilot cannot know, or
+    send nowhere). Name resolution may ask the system resolver; nothing is bound or sent.
+    """
+    if not 1 <= port <= 65535:
+        return f"port {port} is not 1..65535"
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        ip = None
+    if ip is not None:
+        if ip.version != 4:
+            return f"{host} is an IPv6 address (only IPv4 is supported)"
+        if kind == "udpout" and (ip.is_unspecified or ip.is_multicast):
+            return f"{host} is not an address a datagram can be sent to"
+        return None
+    if all(c.isdigit() or c == "." for c in host):
+        return f"{host!r} is not a valid IPv4 address"
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        return f"the host name {host!r} does not resolve ({exc})"
+    return None
+
+
+def parse_endpoint(text: str) -> tuple[str, int]:
+    """``"HOST:PORT"`` (the autopilot's UDP address) -> ``(host, port)``; ValueError with the reason."""
+    host, _, port = str(text).rpartition(":")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"{text!r} is not HOST:PORT") from None
+    if not host:
+        raise ValueError(f"{text!r} is not HOST:PORT")
+    problem = check_udp_host("udpout", host, p)
+    if problem:
+        raise ValueError(problem)
+    return host, p

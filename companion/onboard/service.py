@@ -78,7 +78,7 @@ from companion.onboard.config import VehicleConfig
 from companion.core.elements import Trajectory, TrajState
 from companion.core.frames import euler_from_quat
 from companion.onboard.mavlink_link import (CommandRejected, FlightMode as LinkMode, LandedState, LinkError, MavlinkLink,
-                                    ParamError, SetpointStreamer, StopReason)
+                                    ParamError, SetpointStreamer, SigningSettings, StopReason)
 from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
 from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario
@@ -230,7 +230,8 @@ class CompanionService:
         self._link_factory = link_factory or (lambda: MavlinkLink(
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
             cfg.timeouts.link_loss_s, clock=clock,
-            tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud))
+            tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud,
+            signing=signing_settings(cfg.mavlink), autopilot_endpoint=cfg.mavlink.autopilot_endpoint))
         self._bus_factory = bus_factory or (lambda: ZenohBus(cfg.fleet, cfg.name, cfg.zenoh, clock=clock))
         self.events = EventLog(Path(options.log_dir) / f"{cfg.name}.jsonl", clock)
         self.link: MavlinkLink | None = None
@@ -430,10 +431,24 @@ class CompanionService:
         def run():
             try:
                 fn()
-            except Exception:  # noqa: BLE001 - a thread bug must end in a land request, not silence
-                log.exception("thread %s failed", threading.current_thread().name)
-                self.land_request = (Failsafe.MPC_LAND, f"{threading.current_thread().name} thread failed")
+            except Exception as exc:  # noqa: BLE001 - a thread bug is a failsafe with its reason on the bus
+                name = threading.current_thread().name
+                log.exception("thread %s failed", name)
+                why = f"{name} thread failed: {type(exc).__name__}: {exc}"[:200]
+                self.events.write("thread_failed", thread=name, error=why)
+                self.land_request = (Failsafe.THREAD_FAILED, why)
+                self._publish_failure(why)
         return run
+
+    def _publish_failure(self, why: str) -> None:
+        """Tell the fleet at once (the publisher itself may be the thread that died)."""
+        try:
+            vt = self.link.vehicle_time_unix_s() if self.link is not None else None
+            if self.bus is not None and vt is not None and not self.silent:
+                self.bus.publish_status(StatusMsg(self.cfg.name, vt, self.phase, Failsafe.THREAD_FAILED,
+                                                  detail=why))
+        except Exception:  # noqa: BLE001 - best effort: the land request is what matters
+            log.exception("could not publish the thread failure")
 
     def _shutdown_threads(self) -> None:
         self._planner_stop.set()
@@ -909,6 +924,16 @@ class CompanionService:
         self._set_phase(Phase.LANDED)
         time.sleep(0.3)   # the LANDED state goes out
         return Outcome.LANDED if normal else Outcome.LANDED_FAILSAFE
+
+
+def signing_settings(m) -> SigningSettings | None:
+    """The link's signing settings from ``[mavlink]`` (the key file was validated at load)."""
+    if m.signing_key_file is None:
+        return None
+    from mavsign import read_key
+
+    return SigningSettings(read_key(m.signing_key_file), require=m.require_signing,
+                           max_skew_s=m.signing_max_skew_s)
 
 
 def _stats_dict(st) -> dict:
