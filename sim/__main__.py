@@ -63,6 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="report this MPC_THR_HOVER instead of the true hover fraction (real PX4 is off by ~2 %%)")
     ap.add_argument("--single-mode-ack", action="store_true",
                     help="answer DO_SET_MODE with one ack (PX4 sends ACCEPTED, then the verdict)")
+    ap.add_argument("--signing-key-dir", type=Path,
+                    help="MAVLink 2 signing: vehicle with sysid N uses DIR/N.key (python -m mavsign create-dir); "
+                         "unsigned or badly signed frames are dropped and counted")
+    ap.add_argument("--accept-setup-signing", action="store_true",
+                    help="let SETUP_SIGNING (256) install a vehicle's key (signed with the old key once one is set)")
     ap.add_argument("--duration", type=_positive(float), default=math.inf, help="stop after this many sim seconds")
     ap.add_argument("--truth", type=Path, help="write the ground truth JSON here on exit")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -96,7 +101,18 @@ def main(argv: list[str] | None = None) -> int:
                         wind_mean_ned_mps=tuple(args.wind), gust_std_mps=args.gust, seed=args.seed,
                         truth_path=args.truth, duration_s=args.duration, thr_hover_param=args.thr_hover_param,
                         double_mode_ack=not args.single_mode_ack)
+        keys = {}
+        if args.signing_key_dir is not None:
+            import mavsign
+            for i in range(len(world.vehicles)):
+                keys[i + 1] = mavsign.read_key(mavsign.key_path_for(args.signing_key_dir, i + 1))
         sim = Simulation(world, cfg)
+        for v in sim.vehicles:
+            v.accept_setup_signing = args.accept_setup_signing
+            for k, link in enumerate(v.links):
+                link.link_id = k
+                if v.sysid in keys:
+                    link.set_signing_key(keys[v.sysid])
     except (WorldError, ValueError) as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2

@@ -14,11 +14,14 @@ import logging
 import math
 import socket
 import struct
+import time
 from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
+
+import mavsign
 
 from .flightstack import (INT32, AttitudeSetpoint, FlightStack, Mode, PositionSetpoint, Verdict)
 
@@ -108,6 +111,18 @@ class Link:
         self.next_any_due = 0.0   # earliest next_due: lets most ticks skip the schedule
         self.sent = 0
         self.send_errors = 0
+        self.link_id = 0
+        self.verifier: mavsign.Verifier | None = None   # MAVLink 2 signing on this link when set
+
+    def set_signing_key(self, key: bytes | None, max_skew_s: float = 60.0) -> None:
+        """Sign what this link sends and drop unsigned or badly signed frames (None: signing off)."""
+        if key is None:
+            self.tx.signing.sign_outgoing = False
+            self.tx.signing.secret_key = None
+            self.verifier = None
+            return
+        mavsign.enable_signing(self.tx, key, self.link_id, time.time())
+        self.verifier = mavsign.Verifier(key, max_skew_s)
 
     @property
     def local_port(self) -> int:
@@ -158,11 +173,14 @@ class MavlinkVehicle:
         self.double_mode_ack = double_mode_ack
         self._deferred_acks: list = []
         self.home_geo = world.ned_to_geodetic(stack.home_ned_m)
+        self.accept_setup_signing = False   # SETUP_SIGNING from the network provisions a key only if set
 
     # -- receiving ---------------------------------------------------------------------------
     def poll(self, t_s: float) -> None:
         """Drain every link's socket; handle at most MAX_DATAGRAMS_PER_TICK per link."""
         for link in self.links:
+            if link.verifier is not None:
+                mavsign.stamp(link.tx, time.time())   # signing timestamps follow the wall clock
             handled = 0
             while True:
                 try:
@@ -204,6 +222,11 @@ class MavlinkVehicle:
             if msg.get_type().startswith("UNKNOWN"):
                 self.stats["ignored_unknown_msgid"] += 1  # id not in the dialect: CRC cannot be checked
                 continue
+            if link.verifier is not None:   # signature first: nothing in a forged frame is believed
+                verdict = link.verifier.verify(msg.get_msgbuf(), time.time())
+                if verdict is not mavsign.Verdict.OK:
+                    self.stats[f"dropped_sig_{verdict.value}"] += 1
+                    continue
             if link.remote == addr:
                 link.remote_heard_s = t_s
             elif link.refused and t_s - link.remote_heard_s > PARTNER_TIMEOUT_S:
@@ -270,11 +293,28 @@ class MavlinkVehicle:
             if msg.target_system == 0:
                 link.tx.send(link.tx.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                                  msg.get_srcComponent()))
+        elif mid == mav.MAVLINK_MSG_ID_SETUP_SIGNING:
+            self._on_setup_signing(link, msg)
         elif mid == mav.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
             if msg.target_system in (0, self.sysid):
                 self._ftp_nak(link, msg)
         else:
             self.stats["rx_unhandled"] += 1
+
+    def _on_setup_signing(self, link: Link, msg) -> None:
+        """SETUP_SIGNING (256): install the key on every link (all-zero key: signing off).
+
+        Only with ``accept_setup_signing`` (``--accept-setup-signing``); once a key is set, a new one is
+        only taken from a frame signed with the current key (unsigned ones were dropped before here).
+        """
+        if not self.accept_setup_signing or not self._for_me(msg):
+            self.stats["ignored_setup_signing"] += 1
+            return
+        key, _ = mavsign.parse_setup_signing(msg)
+        for lk in self.links:
+            lk.set_signing_key(key)
+        self.stats["setup_signing"] += 1
+        log.info("sysid %d: signing %s by SETUP_SIGNING", self.sysid, "off" if key is None else "on")
 
     # -- commands ----------------------------------------------------------------------------
     def _ack(self, link: Link, msg, command: int, verdict: Verdict, count: bool = True) -> None:
@@ -491,6 +531,9 @@ class MavlinkVehicle:
                 self._ack(link, msg, cmd, verdict, count=False)
             finally:
                 link.reply_to = None
+        for link in self.links:
+            if link.verifier is not None:
+                mavsign.stamp(link.tx, time.time())
         shown = (st.mode, st.armed)
         if shown != self._last_shown:
             self._last_shown = shown
