@@ -3,8 +3,9 @@
     python -m mavsign create PATH [--format hex|binary] [--force]
     python -m mavsign create-dir DIR --sysids 1 2 3 [--format hex|binary] [--force]
     python -m mavsign check PATH
+    python -m mavsign provision --url CONNECTION --sysid N PATH   (SETUP_SIGNING over a trusted link)
 
-Exit codes: 0 done, 2 usage error or an unusable/existing file (the message says the fix).
+Exit codes: 0 done, 1 provisioned but not confirmed, 2 usage error or an unusable/existing file (the message says the fix).
 """
 from __future__ import annotations
 
@@ -29,8 +30,19 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--force", action="store_true", help="overwrite existing files")
     k = sub.add_parser("check", help="validate a key file (exists, 32 bytes, owner-only permissions)")
     k.add_argument("path", type=Path)
+    pv = sub.add_parser("provision", help="send the key to an autopilot with SETUP_SIGNING (over USB, not radio)")
+    pv.add_argument("path", type=Path)
+    pv.add_argument("--url", required=True, help="pymavlink connection: /dev/ttyACM0, udpout:HOST:PORT, ...")
+    pv.add_argument("--sysid", type=int, required=True)
+    pv.add_argument("--timeout", type=float, default=10.0)
     args = ap.parse_args(argv)
     try:
+        if args.cmd == "provision":
+            from mavsign.provision import provision
+            ok = provision(args.url, args.sysid, read_key(args.path), args.timeout)
+            print(f"sysid {args.sysid}: " + ("signs with the key" if ok else
+                  "sent, but no signed HEARTBEAT came back (turn signing on in the autopilot, then check again)"))
+            return 0 if ok else 1
         if args.cmd == "check":
             read_key(args.path)
             print(f"{args.path}: ok")
@@ -53,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyFileError as exc:
         print(f"mavsign: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:
+    except (OSError, TimeoutError) as exc:
         print(f"mavsign: error: {exc}", file=sys.stderr)
         return 2
     return 0

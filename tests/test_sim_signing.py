@@ -125,3 +125,24 @@ def test_sim_refuses_a_missing_key_with_exit_2(procs, tmp_path):
     assert proc.wait(30) == 2
     out = proc.log_path.read_text()
     assert "1.key" in out and "python -m mavsign create" in out and "Traceback" not in out
+
+
+@pytest.mark.network
+def test_mavsign_provision_gives_the_sim_its_key(procs, tmp_path):
+    import os
+    import subprocess
+    import sys
+    key = write_key(tmp_path / "1.key")
+    sim_port = free_udp_ports(1)[0]
+    proc, ports, truth = start_sim(procs, 1, "--local-port-base", str(sim_port), "--accept-setup-signing")
+    r = subprocess.run([sys.executable, "-m", "mavsign", "provision", "--url", f"udpin:127.0.0.1:{ports[0]}",
+                        "--sysid", "1", str(tmp_path / "1.key")], capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "signs with the key" in r.stdout
+    signed = MavlinkLink(f"udpin:127.0.0.1:{ports[0]}", source_system=200, signing=SigningSettings(key))
+    try:
+        signed.connect(5.0)
+    finally:
+        signed.close()
+    stop_and_read_truth(procs, proc, truth)

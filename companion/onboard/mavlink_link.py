@@ -606,7 +606,7 @@ class MavlinkLink:
                 continue
             # 1. the pinned endpoint only (a UDP source address; a serial line is its own endpoint)
             if udp and self._pinned is not None and tuple(addr) != self._pinned:
-                self.stats["rx_foreign_endpoint"] += 1
+                self._count_drop("rx_foreign_endpoint", f"from {addr[0]}:{addr[1]}, not the pinned autopilot")
                 continue
             # 2. the signature, before anything in the frame is believed
             authenticated = False
@@ -614,7 +614,7 @@ class MavlinkLink:
                 verdict = self._verifier.verify(msg.get_msgbuf(), self.wall_clock())
                 authenticated = verdict.value == "ok"
                 if not authenticated and (self.signing.require or verdict.value != "unsigned"):
-                    self.stats[f"rx_sig_{verdict.value}"] += 1
+                    self._count_drop(f"rx_sig_{verdict.value}", f"{mtype} from {addr}: signature {verdict.value}")
                     continue
             src, comp = msg.get_srcSystem(), msg.get_srcComponent()
             if comp != AUTOPILOT_COMPID or (self.target_system is not None and src != self.target_system):
@@ -651,11 +651,22 @@ class MavlinkLink:
             return False
         return True
 
+    def _count_drop(self, counter: str, what: str) -> None:
+        """Count a dropped frame; log the first few of each kind and then every 100th."""
+        self.stats[counter] += 1
+        n = self.stats[counter]
+        if n <= 3 or n % 100 == 0:
+            log.warning("dropped %s (%s: %d so far)", what, counter, n)
+
+    def drop_counts(self) -> dict[str, int]:
+        """Every receive-side drop counter (foreign endpoint, signature, range, time, malformed), by name."""
+        keep = ("rx_foreign_endpoint", "rx_sig_", "rx_range_", "rx_malformed", "rx_unknown_msgid", "rx_other_source",
+                "rx_unauthenticated", "rx_not_an_autopilot", "rx_before_heartbeat", "rx_handler_errors")
+        return {k: int(v) for k, v in self.stats.items() if k.startswith(keep) and v}
+
     def _drop(self, reason: str) -> bool:
-        self.stats[f"rx_range_{reason}"] += 1
-        n = self.stats["rx_range_dropped"] = self.stats["rx_range_dropped"] + 1
-        if n <= 5 or n % 100 == 0:
-            log.warning("dropped implausible telemetry (%s), %d so far", reason, n)
+        self.stats["rx_range_dropped"] += 1
+        self._count_drop(f"rx_range_{reason}", f"implausible telemetry ({reason})")
         return False
 
     def _plausible(self, msg, mtype: str, now: float) -> bool:

@@ -295,7 +295,8 @@ class CompanionService:
                     link.close()
         finally:
             self.events.write("end", outcome=outcome.value, phase=self.phase.value, failsafe=self.failsafe.value,
-                              detail=self.detail)
+                              detail=self.detail,
+                              mavlink_drops=self.link.drop_counts() if self.link is not None else None)
             self.events.close()
         return outcome
 
