@@ -27,11 +27,17 @@ from tests.conftest import ROOT, free_tcp_port, free_udp_ports
 DATA = Path(__file__).parent / "data"
 
 
-def _fleet(tmp_path: Path, name: str = "sitl_trio") -> tuple[dict, int]:
+def _fleet(tmp_path: Path, name: str = "sitl_trio", key_dir: Path | None = None) -> tuple[dict, int]:
     sc = scenario.load(DATA / f"{name}.toml")
     ports = free_udp_ports(len(sc.vehicles))
+    if key_dir is not None:
+        from mavsign import key_path_for, write_key
+        key_dir.mkdir(mode=0o700)
+        for v in sc.vehicles:
+            write_key(key_path_for(key_dir, v.sysid))
     cfgs = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=ports[0],
-                                      zenoh_endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", run_dir=tmp_path / "logs")
+                                      zenoh_endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", run_dir=tmp_path / "logs",
+                                      signing_key_dir=key_dir)
     return cfgs, ports[0]
 
 
@@ -265,3 +271,72 @@ def test_a_worker_thread_failure_is_a_failsafe_with_its_reason_on_the_bus(tmp_pa
     svc.events.close()
     ev = [json.loads(x) for x in (tmp_path / "logs" / "f1.jsonl").read_text().splitlines()]
     assert any(e.get("ev") == "thread_failed" and e.get("thread") == "publisher" for e in ev)
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_spoofed_mavlink_changes_nothing_for_a_signed_companion_process(procs, tmp_path):
+    """A stranger on loopback: HEARTBEAT (LOITER), NaN telemetry and a forged clock to the companion's port,
+    unsigned and wrongly signed DO_SET_MODE/disarm to the vehicle. The companion keeps control and its
+    setpoint destination, its publisher keeps running, and the vehicle obeys only it."""
+    from pymavlink.dialects.v20 import common as mav
+
+    from mavsign import enable_signing
+
+    class Sender:
+        def __init__(self, port, sysid, compid, key=None):
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.dest = ("127.0.0.1", port)
+            self.mav = mav.MAVLink(self, srcSystem=sysid, srcComponent=compid)
+            if key is not None:
+                enable_signing(self.mav, key, 0, time.time())
+
+        def write(self, buf):
+            self.sock.sendto(buf, self.dest)
+
+    sc = scenario.load(DATA / "sitl_solo.toml")
+    keys = tmp_path / "keys"
+    cfgs, port_base = _fleet(tmp_path, "sitl_solo", key_dir=keys)
+    truth = tmp_path / "truth.json"
+    sim_port = free_udp_ports(1)[0]
+    sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), "--truth", str(truth),
+                       "--home-delay", "0.5", "--local-port-base", str(sim_port), "--signing-key-dir", str(keys)],
+                      "sim")
+    logs = tmp_path / "logs" / "leader"
+    comp = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader")
+    jl = logs / "leader.jsonl"
+    assert _wait(lambda: any(e["ev"] == "phase" and e["phase"] == "formation" for e in _events(jl)), 90.0), \
+        comp.log_path.read_text()[-3000:]
+    time.sleep(1.0)
+    to_comp = Sender(port_base, 1, 1)                       # claims to be the vehicle
+    to_sim = [Sender(sim_port, 250, 190), Sender(sim_port, 250, 190, key=bytes(32 * [3]))]
+    t_attack = time.monotonic()
+    n_status0 = sum(1 for e in _events(jl) if e["ev"] == "status")
+    for k in range(20):
+        to_comp.mav.send(to_comp.mav.heartbeat_encode(
+            mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+            mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED, (3 << 24) | (4 << 16), 4))
+        to_comp.mav.send(to_comp.mav.local_position_ned_encode(10_000 + k, float("nan"), 0, 0, 0, 0, 0))
+        to_comp.mav.send(to_comp.mav.system_time_encode(int((time.time() + 62) * 1e6), 10_000 + k))
+        for g in to_sim:
+            g.mav.send(g.mav.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0))
+            g.mav.send(g.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0))
+        time.sleep(0.1)
+    time.sleep(1.5)
+    ev = _events(jl)
+    bad = [e for e in ev if (e["ev"] == "decision" and e.get("failsafe") != "none") or e["ev"] == "landing"]
+    assert not bad, bad
+    assert comp.poll() is None, comp.log_path.read_text()[-3000:]
+    assert sum(1 for e in ev if e["ev"] == "status") >= n_status0 + 2        # the publisher is alive
+    st = [e for e in ev if e["ev"] == "status"][-1]
+    assert st["mode"] == "OFFBOARD" and st["armed"] and st["sp_rate_hz"] > 40, st
+    assert time.monotonic() - t_attack < 10.0
+    assert procs.stop(comp, signal.SIGTERM) == 130
+    end = next(e for e in _events(jl) if e["ev"] == "end")
+    assert end["mavlink_drops"].get("rx_foreign_endpoint", 0) >= 60, end
+    assert procs.stop(sim) == 0
+    veh = json.loads(truth.read_text())["vehicles_detail"][0]
+    assert veh["stats"].get("dropped_sig_unsigned", 0) >= 40 and veh["stats"].get("dropped_sig_bad_signature", 0) >= 40
+    # one OFFBOARD and one HOLD (the SIGTERM exit), both from the companion: the stranger's LOITER never ran
+    assert veh["stats"].get("cmd_176_accepted") == 2, veh["stats"]
+    assert veh["armed"], veh

@@ -72,6 +72,9 @@ class SitlSettings:
         Wall seconds allowed after the flight-time limit for the landing.
     sim_args : tuple of str
         Extra simulator arguments (e.g. ``("--noise", "0.02")``).
+    mavlink_signing : bool
+        Sign the MAVLink links (default): a fresh key per vehicle in ``<out>/keys/<sysid>.key``, given to
+        the simulator (``--signing-key-dir``) and to each companion (``mavlink.signing_key_file``).
     lease_ms : int
         Zenoh lease of every vehicle.
     """
@@ -84,6 +87,7 @@ class SitlSettings:
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
+    mavlink_signing: bool = True
 
 
 @dataclass(frozen=True)
@@ -232,9 +236,19 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     n = len(sc.vehicles)
     port_base = free_udp_block(n)
     zport = free_tcp_port()
+    key_dir = None
+    sign_args: tuple[str, ...] = ()
+    if settings.mavlink_signing:
+        from mavsign import key_path_for, write_key
+        key_dir = out / "keys"
+        key_dir.mkdir(mode=0o700, exist_ok=True)
+        for v in sc.vehicles:
+            write_key(key_path_for(key_dir, v.sysid), overwrite=True)
+        sign_args = ("--signing-key-dir", str(key_dir))
     cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=port_base,
                                       zenoh_endpoint=f"tcp/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
-                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz)
+                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz,
+                                      signing_key_dir=key_dir)
     for v in sc.vehicles:
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
@@ -251,7 +265,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     try:
         sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
                                   "--truth", str(truth_path), "--speedup", str(settings.speedup),
-                                  *settings.sim_args], out / "sim.log")
+                                  *sign_args, *settings.sim_args], out / "sim.log")
         comp = {v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
                                              str(logs / v.name)], logs / f"{v.name}.out")
                 for v in sc.vehicles}

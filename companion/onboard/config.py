@@ -978,7 +978,8 @@ def _toml_doc(top: Mapping[str, Any], tables: Iterable[tuple[str, Mapping[str, A
 def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int = 14540,
                                zenoh_endpoint: str = "tcp/127.0.0.1:7447", fleet_name: str | None = None,
                                lease_ms: int = 1000, run_dir: str | Path | None = None,
-                               stream_rate_hz: float = 60.0) -> dict[str, Path]:
+                               stream_rate_hz: float = 60.0,
+                               signing_key_dir: str | Path | None = None) -> dict[str, Path]:
     """Write a fleet file and one vehicle file per scenario vehicle for a SITL run.
 
     Vehicle ``i`` (scenario order, MAVLink system id ``i + 1``) gets ``udpin:127.0.0.1:<port_base + i>``,
@@ -1005,6 +1006,9 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
         Parent of the per-vehicle log directories (default ``<out_dir>/logs``).
     stream_rate_hz : float
         Setpoint rate, Hz.
+    signing_key_dir : path, optional
+        MAVLink 2 signing: vehicle with sysid N uses ``<signing_key_dir>/N.key`` (created beforehand,
+        e.g. ``python -m mavsign create-dir``); None: unsigned links.
 
     Returns
     -------
@@ -1036,7 +1040,9 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
                {"listen": ["tcp/127.0.0.1:0"], "connect": [zenoh_endpoint]})
         text = _toml_doc(top, [
             ("mavlink", {"url": f"udpin:127.0.0.1:{port_base + i}", "source_system": v.sysid,
-                         "target_system": v.sysid}),
+                         "target_system": v.sysid,
+                         **({"signing_key_file": (Path(signing_key_dir) / f"{v.sysid}.key").resolve()}
+                            if signing_key_dir is not None else {})}),
             ("zenoh", zen),
             ("logging", {"run_dir": (logs / v.name).resolve()}),
         ], f"Vehicle {v.name} of scenario {sc.name} (generated).")
