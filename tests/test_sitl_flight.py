@@ -64,6 +64,10 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
     assert all(math.isfinite(p["jitter_p99_ms"]) for p in m["setpoint_by_vehicle"].values())
     _stream_before_offboard(run)
     assert report.check_expectations(run.record, m, sc.formation_radius_m) == []
+    # flown with MAVLink 2 signing (the default): nothing genuine was ever dropped as unsigned or forged
+    assert sorted(p.name for p in (tmp_path / "keys").iterdir()) == ["1.key", "2.key", "3.key"]
+    for d in run.truth["vehicles_detail"]:
+        assert not {k: v for k, v in d["stats"].items() if k.startswith("dropped_sig")}, d["stats"]
 
 
 @pytest.mark.network
