@@ -5,9 +5,11 @@ import socket
 import threading
 import time
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from companion.core.elements import TrajState
 from companion.onboard.mavlink_link import FlightMode, MavlinkLink, SetpointStreamer, SigningSettings
 from companion.onboard.setpoint import SetpointController
 from conftest import free_udp_ports
@@ -160,6 +162,16 @@ def test_nan_and_impossible_telemetry_is_dropped_and_counted(rig):
     link, ap, sp = rig()
     link.connect(3.0)
     time.sleep(0.3)
+    # a streamer closing the loop on the measured state, as the service does
+    ctrl = SetpointController()
+
+    def closed_loop(t_s):
+        tel = link.telemetry()
+        if tel.pos_ned_m is None:
+            return None
+        ref = TrajState(t_s, np.array([1.0, 2.0, -3.0]), np.zeros(3), np.zeros(3), 0.0, 0.0)
+        return ctrl.step(t_s, 0.02, ref, tel.pos_ned_m, tel.vel_ned_mps, tel.quat_wxyz)
+    streamer = SetpointStreamer(link, 50.0, closed_loop).start()
     bad = [(math.nan, 0, 0, 0, 0, 0), (0, 0, 0, math.inf, 0, 0), (0, 50_000.0, 0, 0, 0, 0), (0, 0, 0, 300.0, 0, 0)]
     for x in bad:
         ap.tx.send(ap.tx.local_position_ned_encode(ap.tb_ms(), *x))
@@ -174,6 +186,10 @@ def test_nan_and_impossible_telemetry_is_dropped_and_counted(rig):
     assert s["rx_range_nonfinite"] >= 3 and s["rx_range_position"] >= 1 and s["rx_range_speed"] >= 1
     assert s["rx_range_quaternion"] >= 1 and s["rx_handler_errors"] == 0
     assert link._rx_thread.is_alive() and link.telemetry().pos_age_s < 0.2   # still receiving
+    streamer.stop()
+    sps = [m for m in ap.received if m.get_type() == "SET_ATTITUDE_TARGET"]
+    assert len(sps) > 5 and streamer.stats().errors == 0
+    assert all(math.isfinite(v) for m in sps for v in (*m.q, m.thrust)) and all(0 <= m.thrust <= 1 for m in sps)
 
 
 @pytest.mark.network
