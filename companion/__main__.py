@@ -44,6 +44,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ScenarioError) as exc:
         print(f"formation-companion: config error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    from companion.onboard.endpoint import local_address_problem, parse_url
+    kind, host, _ = parse_url(cfg.mavlink.url, cfg.mavlink.baud)
+    problem = local_address_problem(kind, host)
+    if problem:
+        print(f"formation-companion: config error: {cfg.files[0]}: mavlink.url: {problem}; fix: listen on an "
+              "address of the interface the autopilot is on (e.g. udpin:127.0.0.1:PORT in SITL)", file=sys.stderr)
+        return EXIT_CONFIG
     log_dir = args.log_dir if args.log_dir is not None else cfg.logging.run_dir
     try:
         log_dir.mkdir(parents=True, exist_ok=True)

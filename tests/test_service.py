@@ -224,7 +224,8 @@ def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp
     ("udpin:999.1.1.1:14540", "not a valid IPv4 address"),
     ("udpin:127.0.0.1:99999", "not a MAVLink address"),
     ("udpout:no-such-host.invalid:14540", "does not resolve"),
-], ids=["bad-ip", "bad-port", "unresolvable"])
+    ("udpin:192.0.2.1:14540", "not an address of this computer"),
+], ids=["bad-ip", "bad-port", "unresolvable", "not-local"])
 def test_bad_mavlink_host_or_port_exits_2_before_anything_opens(tmp_path, url, words):
     cfgs, port_base = _fleet(tmp_path)
     bad = cfgs["f1"]

@@ -79,3 +79,22 @@ def parse_endpoint(text: str) -> tuple[str, int]:
     if problem:
         raise ValueError(problem)
     return host, p
+
+
+def local_address_problem(kind: str, host: str) -> str | None:
+    """For ``udpin``: why ``host`` is not an address of this computer (None when it is, or for other kinds).
+
+    Binds a throwaway socket to ``(host, 0)`` (an ephemeral port: the configured port is not held, nothing
+    is sent) and closes it at once. Kept out of config loading so that a field config can be checked on
+    another computer; the companion calls it at start-up, before its Zenoh session or MAVLink link opens.
+    """
+    if kind != "udpin":
+        return None
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind((host, 0))
+    except OSError as exc:
+        return f"cannot listen on {host} ({exc.strerror or exc}): it is not an address of this computer"
+    finally:
+        s.close()
+    return None
