@@ -257,3 +257,52 @@ def test_stamp_keeps_a_signed_encoder_at_the_wall_clock():
     enable_signing(m, KEY, 0, 1_700_000_000.0)
     stamp(m, 1_700_000_100.0)
     assert m.signing.timestamp == int((1_700_000_100.0 - 1_420_070_400) * 100_000)
+
+
+def _reframe(frame: bytes, payload: bytes, crc_extra: int) -> bytes:
+    """A MAVLink 2 frame with ``payload`` instead of its own and a valid CRC (what a forger can make)."""
+    from pymavlink.mavutil import x25crc
+    hdr = bytearray(frame[:10])
+    hdr[1] = len(payload)
+    body = bytes(hdr) + payload
+    crc = x25crc(body[1:])
+    crc.accumulate(bytes([crc_extra]))
+    return body + crc.crc.to_bytes(2, "little")
+
+
+@pytest.mark.network
+def test_random_field_values_with_valid_crc_never_crash_the_link_or_reach_telemetry():
+    """Every message type the link reads, with random payload bytes (NaN, inf, huge values) and a correct CRC,
+    from the pinned endpoint: nothing raises, nothing non-finite or impossible reaches the telemetry."""
+    rng = np.random.default_rng(1)
+    port = free_udp_ports(1)[0]
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", source_system=200, link_loss_s=3.0)
+    ap = Autopilot(port)
+    try:
+        link.connect(3.0)
+        addr = ap.sock.getsockname()
+        enc = mav.MAVLink(None, 1, 1)
+        samples = [enc.local_position_ned_encode(1, 0, 0, 0, 0, 0, 0), enc.attitude_quaternion_encode(1, 1, 0, 0, 0, 0, 0, 0),
+                   enc.system_time_encode(1, 1), enc.home_position_encode(0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
+                   enc.global_position_int_encode(1, 0, 0, 0, 0, 0, 0, 0, 0), enc.extended_sys_state_encode(0, 1),
+                   enc.heartbeat_encode(2, 12, 0, 0, 0), enc.param_value_encode(b"X", 1.0, 9, 1, 0),
+                   enc.command_ack_encode(400, 0, 0, 0, 200, 191)]
+        for _ in range(400):
+            for m in samples:
+                frame = bytes(m.pack(enc))
+                n = m.unpacker.size
+                payload = bytes(rng.integers(0, 256, n, dtype=np.uint8))
+                link._on_datagram(_reframe(frame, payload, m.crc_extra), addr)
+        tel = link.telemetry()
+        assert link.stats["rx_handler_errors"] == 0 and link.stats["rx_range_dropped"] > 100
+        lim = link.limits
+        assert tel.pos_ned_m is not None and np.isfinite(tel.pos_ned_m).all()
+        assert np.abs(tel.pos_ned_m).max() <= lim.pos_max_m and np.linalg.norm(tel.vel_ned_mps) <= lim.speed_max_mps
+        if tel.quat_wxyz is not None:
+            assert abs(np.linalg.norm(tel.quat_wxyz) - 1) <= lim.quat_norm_tol
+        vt = link.vehicle_time_unix_s()
+        assert vt is not None and abs(vt - time.time()) < 2.0
+        assert link._rx_thread.is_alive()
+    finally:
+        link.close()
+        ap.close()
