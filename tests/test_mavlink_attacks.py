@@ -306,3 +306,23 @@ def test_random_field_values_with_valid_crc_never_crash_the_link_or_reach_teleme
     finally:
         link.close()
         ap.close()
+
+
+@pytest.mark.network
+def test_a_real_reboot_is_recognised_and_vehicle_time_recovers(rig):
+    link, ap, sp = rig()
+    link.connect(3.0)
+    assert link.wait_for(lambda t: link.vehicle_time_unix_s() is not None, 3.0) is not None
+    time.sleep(0.5)
+    ap.t0, ap.tb_offset_s = time.monotonic(), 0.0          # the autopilot reboots: time_boot_ms from 0
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 4.0 and not link.stats["rx_reboots"]:
+        time.sleep(0.05)
+    assert link.stats["rx_reboots"] == 1
+    assert link.wait_for(lambda t: t.pos_age_s < 0.1 and t.time_boot_s is not None and t.time_boot_s < 10.0, 2.0)
+    vt = None
+    t1 = time.monotonic()
+    while time.monotonic() - t1 < 3.0 and vt is None:
+        vt = link.vehicle_time_unix_s()
+        time.sleep(0.05)
+    assert vt is not None and abs(vt - time.time()) < 0.5   # re-anchored on the new boot's SYSTEM_TIME
