@@ -7,9 +7,12 @@
   of the local clock), so that a forged frame with a far-future timestamp changes nothing.
 - :mod:`mavsign.sign`: turn on signing of outgoing frames on a pymavlink ``MAVLink`` encoder and keep its
   timestamp tied to the wall clock; build and read SETUP_SIGNING (message 256).
+- :mod:`mavsign.provision`: give an autopilot its key with SETUP_SIGNING over a trusted link and check
+  that it answers signed.
 
 Command line: ``python -m mavsign create PATH [--format hex|binary]`` and
-``python -m mavsign create-dir DIR --sysids 1 2 3`` (see ``python -m mavsign -h``).
+``python -m mavsign create-dir DIR --sysids 1 2 3``, ``python -m mavsign check PATH``,
+``python -m mavsign provision --url CONNECTION --sysid N PATH`` (see ``python -m mavsign -h``).
 The file format and the rules are in docs/MAVLINK_SECURITY.md.
 """
 from mavsign.keys import KEY_LEN, KeyFileError, key_path_for, read_key, write_key

@@ -7,6 +7,13 @@
   latest telemetry of the target vehicle and collects COMMAND_ACK / PARAM_VALUE replies;
 - a heartbeat thread that sends the companion HEARTBEAT at 1 Hz, only while :attr:`healthy` is set.
 
+What a received frame must pass before anything in it is believed, in this order: it comes from the
+*pinned* autopilot endpoint (``autopilot_endpoint``, or the first sender whose HEARTBEAT passed every
+check; never re-targeted), its MAVLink 2 signature verifies (when ``signing`` is set; see ``mavsign``),
+it is from the vehicle's sysid and compid 1, and its fields are plausible (``telemetry_checks``: finite,
+in range, time_boot_ms without jumps, a reboot recognised as such). Each failure is dropped and counted
+in :attr:`MavlinkLink.stats` (:meth:`MavlinkLink.drop_counts`). See docs/MAVLINK_SECURITY.md.
+
 Commands wait for the *final* COMMAND_ACK (PX4 acks DO_SET_MODE twice: ACCEPTED from the receiver, then
 the commander's verdict) and mode changes are confirmed with the heartbeat's custom_mode.
 :meth:`MavlinkLink.start_offboard` refuses unless the attitude stream has run long enough, and the link
