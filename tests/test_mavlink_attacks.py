@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from companion.core.elements import TrajState
-from companion.onboard.mavlink_link import FlightMode, MavlinkLink, SetpointStreamer, SigningSettings
+from companion.onboard.mavlink_link import ConnectTimeout, FlightMode, MavlinkLink, SetpointStreamer, SigningSettings
 from companion.onboard.setpoint import SetpointController
 from conftest import free_udp_ports
 from mavsign import Verdict, Verifier, enable_signing, stamp
@@ -244,6 +244,8 @@ def test_signed_link_never_pins_an_unsigned_sender(rig):
         time.sleep(0.8)
         assert link.pinned_endpoint is None and link.target_system is None
         assert link.stats["rx_sig_unsigned"] > 5
+        with pytest.raises(ConnectTimeout, match="rx_sig_unsigned .*mavsign provision"):
+            link.connect(0.3)
     finally:
         link.close()
         ap.close()

@@ -899,7 +899,12 @@ class MavlinkLink:
         """Wait for a heartbeat from the autopilot (compid 1); returns the first snapshot."""
         tel = self.wait_for(lambda t: t.heartbeat_age_s < self.link_loss_s, timeout_s)
         if tel is None:
-            raise ConnectTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s} s")
+            hint = ""
+            drops = {k: v for k, v in self.drop_counts().items() if k.startswith("rx_sig_")}
+            if drops:
+                hint = (f" ({', '.join(f'{k} {v}' for k, v in sorted(drops.items()))}: does the autopilot sign "
+                        "with this vehicle's key? see python -m mavsign provision)")
+            raise ConnectTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s} s{hint}")
         log.info("connected to sysid %s: %s, mode %s", self.target_system, tel.autopilot.name, tel.mode.name)
         return tel
 
