@@ -34,7 +34,7 @@ STATUS_REPORT_PERIOD_S = 5.0
 PARTNER_TIMEOUT_S = 5.0
 MODE_VERDICT_DELAY_S = 0.02       # PX4's commander answers DO_SET_MODE a little after the receiver           # a link's telemetry moves to a new sender after this much silence
 
-#: default telemetry rates [Hz] (MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
+#: default telemetry rates [Hz] (docs/MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
 DEFAULT_RATES_HZ = {
     mav.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,

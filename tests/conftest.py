@@ -60,3 +60,19 @@ def procs(tmp_path):
         yield group
     finally:
         group.stop_all()
+
+
+def field_example_with_keys(tmp_path: Path) -> Path:
+    """The field example copied with its scenario path intact and its (never committed) signing keys
+    created, so it loads as on a provisioned fleet."""
+    import shutil
+
+    from mavsign import write_key
+    root = Path(__file__).resolve().parent.parent
+    d = tmp_path / "config" / "fleets" / "field_example"
+    shutil.copytree(root / "config" / "fleets" / "field_example", d)
+    (tmp_path / "config" / "scenarios").symlink_to(root / "config" / "scenarios")
+    (d / "keys").mkdir(mode=0o700)
+    for sysid in (1, 2, 3, 4):
+        write_key(d / "keys" / f"{sysid}.key")
+    return d

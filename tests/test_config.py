@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import field_example_with_keys
+
 from companion import scenario
 from companion.onboard.config import (Autopilot, ConfigError, LeaderLostAction, ZenohMode, fleet_configs_for_scenario,
                               load_fleet_dir, load_vehicle_config)
@@ -75,17 +77,7 @@ def test_sitl_demo_fleet_loads_with_ports_homes_slots_and_rendezvous():
 
 
 def _field_example_with_keys(tmp_path) -> Path:
-    """The field example copied with its scenario path intact and its (never committed) keys created."""
-    import shutil
-
-    from mavsign import write_key
-    d = tmp_path / "config" / "fleets" / "field_example"
-    shutil.copytree(ROOT / "config" / "fleets" / "field_example", d)
-    (tmp_path / "config" / "scenarios").symlink_to(ROOT / "config" / "scenarios")
-    (d / "keys").mkdir(mode=0o700)
-    for sysid in (1, 2, 3, 4):
-        write_key(d / "keys" / f"{sysid}.key")
-    return d
+    return field_example_with_keys(tmp_path)
 
 
 def test_field_example_loads(tmp_path):
@@ -245,12 +237,7 @@ def test_fleet_configs_for_scenario_writes_loadable_sitl_files(tmp_path):
 # -- planner settings above the hard [limits] are refused at load ------------------------------------------
 def test_field_example_f2_without_its_speed_override_is_refused(tmp_path, monkeypatch):
     """The example's f2 allows 1.5 m/s while its mission plans followers at 2.0 m/s."""
-    src = ROOT / "config" / "fleets" / "field_example"
-    d = tmp_path / "field"
-    d.mkdir()
-    for f in src.glob("*.toml"):
-        text = f.read_text().replace('"../../scenarios/', f'"{ROOT}/config/scenarios/')
-        (d / f.name).write_text(text)
+    d = field_example_with_keys(tmp_path)
     f2 = (d / "f2.toml").read_text()
     assert "v_tau_max_mps = 1.5" in f2
     (d / "f2.toml").write_text(f2.replace("v_tau_max_mps = 1.5", ""))
@@ -258,10 +245,10 @@ def test_field_example_f2_without_its_speed_override_is_refused(tmp_path, monkey
     with pytest.raises(ConfigError) as e:
         load_vehicle_config(d / "f2.toml")
     msg = str(e.value)
-    assert msg.startswith(f"{ROOT / 'config/scenarios/formation_keeping.toml'}: planner.follower.v_tau_max_mps: "
-                          "the follower planner may plan 2 m/s, above the hard limit "
-                          "limits.v_xy_max_mps = 1.5 m/s in field/f2.toml"), msg
-    assert "fix: add [mpc.follower] v_tau_max_mps = 1.5 to field/f2.toml" in msg, msg
+    assert msg.split(": ")[0].endswith("formation_keeping.toml"), msg
+    assert (": planner.follower.v_tau_max_mps: the follower planner may plan 2 m/s, above the hard limit "
+            "limits.v_xy_max_mps = 1.5 m/s in config/fleets/field_example/f2.toml") in msg, msg
+    assert "fix: add [mpc.follower] v_tau_max_mps = 1.5 to config/fleets/field_example/f2.toml" in msg, msg
     load_vehicle_config(d / "f1.toml")                        # 2.0 m/s fits the others' 2.0 m/s
 
 

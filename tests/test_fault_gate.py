@@ -16,7 +16,7 @@ from companion import scenario
 from companion.ground.lifetime import die_with_parent
 from companion.onboard.config import ConfigError, fleet_configs_for_scenario, load_vehicle_config
 from companion.onboard.fault_gate import check_fault_injection
-from tests.conftest import ROOT, free_tcp_port, free_udp_ports
+from tests.conftest import ROOT, field_example_with_keys, free_tcp_port, free_udp_ports
 
 FAULTY = ROOT / "config" / "scenarios" / "follower_failure.toml"     # f2 stops at 6 s
 
@@ -146,14 +146,15 @@ def test_a_scenario_without_faults_needs_no_flag(tmp_path):
 
 def test_field_and_demo_fleets(tmp_path):
     """The field example is not simulated (the flag is refused there); the SITL demo fleet is."""
-    field = load_vehicle_config(ROOT / "config" / "fleets" / "field_example" / "f1.toml")
+    field = load_vehicle_config(field_example_with_keys(tmp_path) / "f1.toml")
     assert not field.simulated
     with pytest.raises(ConfigError, match="fleet.simulated"):
         check_fault_injection(field, field.load_scenario(), inject_faults=True)
     assert load_vehicle_config(ROOT / "config" / "fleets" / "sitl_demo" / "f1.toml").simulated
 
 
-@pytest.mark.parametrize("url", ["udpin:0.0.0.0:14540", "udpout:192.168.1.5:14550", "udpin:10.42.0.11:14540",
+# (udpin:0.0.0.0 is refused before this rule, as an unpinned listen on every interface: tests/test_config.py)
+@pytest.mark.parametrize("url", ["udpout:192.168.1.5:14550", "udpin:10.42.0.11:14540",
                                  "udpin:198.20.0.1:14540", "/dev/ttyUSB0", "serial:/dev/ttyAMA0:921600"])
 def test_a_simulated_fleet_cannot_reach_a_real_autopilot(tmp_path, url):
     """Marking a field fleet simulated by mistake does not pass: its links must be loopback UDP (or the

@@ -230,6 +230,10 @@ def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp
 def test_bad_mavlink_host_or_port_exits_2_before_anything_opens(tmp_path, url, words):
     cfgs, port_base = _fleet(tmp_path)
     bad = cfgs["f1"]
+    if words == "not an address of this computer":
+        # a simulated fleet refuses any non-loopback autopilot first (fault_gate): test the field rule
+        fl = bad.parent / "fleet.toml"
+        fl.write_text(fl.read_text().replace("simulated = true", "simulated = false"))
     text = bad.read_text()
     good = f"udpin:127.0.0.1:{port_base + 1}"
     assert good in text

@@ -17,7 +17,11 @@ scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/ground/fastloop.py``
 MAVLink, faster than real time.
 
 Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
-2 usage error or the requested loop is not available; 3 the scenario file is invalid.
+2 usage error or the requested loop is not available; 3 the scenario file is invalid; 130 stopped by
+Ctrl-C, SIGTERM or SIGHUP (every process of the run stopped first).
+
+Nothing is left behind: a stopped run stops the simulator and the companions before it exits, and a
+killed one (SIGKILL) takes them with it (``companion/ground/lifetime.py``).
 
 This is the only module of the flight path that prints; the library modules log.
 """
@@ -114,12 +118,14 @@ def main(argv: list[str] | None = None) -> int:
     safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
     if args.loop == "sitl":
         from companion.ground import sitl
+        from companion.ground.lifetime import stop_on_signals
 
         extra = ("--noise", str(args.noise), "--seed", str(args.seed)) if args.noise > 0 else ()
         st = sitl.SitlSettings(speedup=args.speedup, leader_period_s=args.leader_period,
                                follower_period_s=args.follower_period, sim_args=extra)
         try:
-            run = _fly_sitl(sc, out, st, console, quiet=args.quiet)
+            with stop_on_signals():   # SIGTERM/SIGHUP stop the run like Ctrl-C: every process is stopped
+                run = _fly_sitl(sc, out, st, console, quiet=args.quiet)
         except sitl.SitlError as exc:
             err.print(f"[bold red]fly: the SITL flight failed:[/] {escape(str(exc))}", highlight=False)
             return EXIT_FAILED
