@@ -138,7 +138,24 @@ BAD = [
      "'hold', 'land'"),
     ("bad zenoh mode", FLEET + "[all.zenoh]\nmode = \"router\"\n", F1, "fleet", "all.zenoh.mode", "'peer'"),
     ("bad endpoint", FLEET, F1 + "[zenoh]\nconnect = [\"127.0.0.1:7447\"]\n", "f1", "zenoh.connect",
-     "not a Zenoh endpoint"),
+     "not <protocol>/<address>"),
+    ("endpoint without a port", FLEET, F1 + "[zenoh]\nconnect = [\"tcp/notanip\"]\n", "f1", "zenoh.connect",
+     "expected tcp/<host>:<port>"),
+    ("endpoint port out of range", FLEET, F1 + "[zenoh]\nlisten = [\"tcp/127.0.0.1:99999\"]\n", "f1",
+     "zenoh.listen", "port 99999 is outside 0-65535"),
+    ("connect to port 0", FLEET, F1 + "[zenoh]\nconnect = [\"tcp/127.0.0.1:0\"]\n", "f1", "zenoh.connect",
+     "outside 1-65535"),
+    ("bad IPv4 endpoint", FLEET + "[all.zenoh]\nconnect = [\"udp/999.1.1.1:7447\"]\n", F1, "fleet",
+     "all.zenoh.connect", "not an IPv4 address"),
+    ("unknown endpoint protocol", FLEET, F1 + "[zenoh]\nconnect = [\"carrier-pigeon/a:1\"]\n", "f1",
+     "zenoh.connect", "unknown protocol 'carrier-pigeon'"),
+    ("tls endpoint without certificates", FLEET, F1 + "[zenoh]\nlisten = [\"tls/127.0.0.1:7447\"]\n", "f1",
+     "zenoh.listen", "no certificates are configured"),
+    ("access control without TLS", FLEET + "[all.zenoh]\naccess_control = true\n", F1, "fleet",
+     "all.zenoh.access_control", "TLS certificates"),
+    ("only part of the TLS files", FLEET, F1 + "[zenoh]\ntls_ca = \"ca.pem\"\n", "f1", "zenoh.tls_cert",
+     "needs tls_ca, tls_cert and tls_key"),
+    ("bad replay window", FLEET, F1 + "[zenoh]\nmax_future_s = 0.0\n", "f1", "zenoh.max_future_s", "minimum"),
     ("table for a value", FLEET, F1.replace("[stream]\nrate_hz = 80.0", "")
      .replace('home = [-2.0, -2.0, 0.0]', 'home = [-2.0, -2.0, 0.0]\nstream = 3'), "f1", "stream",
      "expected a table"),
@@ -197,3 +214,99 @@ def test_fleet_configs_for_scenario_writes_loadable_sitl_files(tmp_path):
             assert c.zenoh.connect == ("tcp/127.0.0.1:17447",)
         assert c.logging.run_dir == (tmp_path / "fleet" / "logs" / v.name).resolve()
         assert c.role is (Role.LEADER if i == 0 else Role.FOLLOWER)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Zenoh TLS settings: every bad file is refused at load time, naming the file, the key and the fix
+
+
+@pytest.fixture
+def tls_fleet(tmp_path, monkeypatch):
+    """A fleet dir x/ with certificates in x/certs (leader, f1, f2, monitor); returns (write, certs dir)."""
+    from companion.ground.certs import make_fleet_certs
+
+    monkeypatch.chdir(tmp_path)
+    d = tmp_path / "x"
+    make_fleet_certs(d / "certs", "t", ["leader", "f1", "f2"], monitor=True)
+    (d / "fleet.toml").write_text(FLEET + '[all.zenoh]\ntls_ca = "certs/ca.pem"\naccess_control = true\n')
+
+    def write(zenoh_table: str):
+        (d / "f1.toml").write_text(F1 + "[zenoh]\n" + zenoh_table)
+        return d / "f1.toml"
+
+    return write, d / "certs"
+
+
+GOOD_TLS = 'listen = ["tls/127.0.0.1:0"]\ntls_cert = "certs/f1.pem"\ntls_key = "certs/f1.key"\n'
+
+
+def test_a_tls_fleet_with_access_control_loads(tls_fleet):
+    write, certs = tls_fleet
+    c = load_vehicle_config(write(GOOD_TLS + 'readers = ["monitor", "gcs"]\n'))
+    z = c.zenoh
+    assert z.tls and z.access_control and z.tls_verify_name
+    assert (z.tls_ca, z.tls_cert, z.tls_key) == (certs / "ca.pem", certs / "f1.pem", certs / "f1.key")
+    assert z.readers == ("monitor", "gcs")
+
+
+def _other_ca_cert(tmp: Path) -> Path:
+    from companion.ground.certs import make_fleet_certs
+
+    return make_fleet_certs(tmp / "other", "t", ["f1"], monitor=False).members["f1"].cert
+
+
+def _expired(tmp: Path) -> Path:
+    import datetime as dt
+
+    from companion.ground.certs import make_fleet_certs
+
+    old = dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=30)
+    return make_fleet_certs(tmp / "old", "t", ["f1"], monitor=False, days=1, now=old).members["f1"].cert
+
+
+@pytest.mark.parametrize("table,key,words", [
+    (GOOD_TLS.replace("f1.pem", "f9.pem"), "zenoh.tls_cert", "f9.pem does not exist"),
+    (GOOD_TLS.replace('"certs/f1.key"', '"certs"'), "zenoh.tls_key", "is a directory"),
+    (GOOD_TLS.replace("f1.key", "ca.pem"), "zenoh.tls_key", "is not a PEM private key"),
+    (GOOD_TLS.replace("f1.pem", "f1.key"), "zenoh.tls_cert", "is not a PEM certificate"),
+    (GOOD_TLS.replace("f1.pem", "f2.pem").replace("f1.key", "f2.key"), "zenoh.tls_cert", "is for 'f2', not 'f1'"),
+    (GOOD_TLS.replace("f1.key", "f2.key"), "zenoh.tls_key", "is not the private key of"),
+    ("OTHER_CA", "zenoh.tls_cert", "was not issued by the CA"),
+    ("EXPIRED", "zenoh.tls_cert", "is valid only from"),
+    (GOOD_TLS.replace("tls/", "tcp/"), "zenoh.listen", "is not encrypted"),
+    (GOOD_TLS + 'connect = ["tcp/127.0.0.1:7447"]\n', "zenoh.connect", "is not encrypted"),
+    (GOOD_TLS.replace('listen = ["tls/127.0.0.1:0"]\n', ""), "zenoh.listen", "missing"),
+    (GOOD_TLS + 'readers = ["f1"]\n', "zenoh.readers", "cannot be a read-only reader"),
+], ids=["missing cert", "unreadable key", "key not a key", "cert not a cert", "another member's cert",
+        "key of another cert", "cert of another CA", "expired cert", "tcp listen with TLS", "tcp connect with TLS",
+        "no listen with TLS", "vehicle as reader"])
+def test_bad_tls_settings_name_the_file_key_and_fix(tls_fleet, tmp_path, table, key, words):
+    write, certs = tls_fleet
+    if table == "OTHER_CA":
+        table = GOOD_TLS.replace('"certs/f1.pem"', f'"{_other_ca_cert(tmp_path)}"')
+        (certs / "f1.key").write_bytes((tmp_path / "other" / "f1.key").read_bytes())
+    elif table == "EXPIRED":
+        table = GOOD_TLS.replace('"certs/f1.pem"', f'"{_expired(tmp_path)}"')
+        (certs / "f1.key").write_bytes((tmp_path / "old" / "f1.key").read_bytes())
+    with pytest.raises(ConfigError) as e:
+        load_vehicle_config(write(table))
+    msg = str(e.value)
+    assert msg.startswith(f"x/f1.toml: {key}: "), msg
+    assert words in msg and "fix: " in msg, msg
+
+
+@pytest.mark.parametrize("zenoh_table,words", [
+    ('connect = ["tcp/notanip"]\n', "zenoh.connect"),
+    ('listen = ["tcp/127.0.0.1:99999"]\n', "port 99999"),
+    ('listen = ["tls/127.0.0.1:7447"]\n', "no certificates"),
+])
+def test_the_companion_exits_2_with_one_message_and_no_traceback(fleet, zenoh_table, words):
+    import subprocess
+    import sys
+
+    path = fleet(FLEET, F1 + "[zenoh]\n" + zenoh_table)
+    r = subprocess.run([sys.executable, "-m", "companion", "--config", str(path)], capture_output=True, text=True,
+                       timeout=60, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and words in r.stderr and "fix: " in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr

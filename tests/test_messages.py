@@ -41,7 +41,7 @@ def test_state_round_trips_exactly_and_is_compact():
     s = _state(pos_ned_m=np.array([1.0, 2.0, -3.0]))
     b = s.encode()
     assert b[:2] == MAGIC and b[2] == VERSION and b[3] == MsgKind.STATE
-    assert len(b) == 73 + len("f1")
+    assert len(b) == 77 + len("f1")
     back = StateMsg.decode(b)
     assert back == s and back.pos_ned_m == (1.0, 2.0, -3.0) and isinstance(back.pos_ned_m, tuple)
     for role in Role:
@@ -96,7 +96,7 @@ def test_plan_refuses_bad_trajectory_and_seq():
 
 
 def test_status_refuses_unknown_fields_enums_and_non_finite_json():
-    env = _status().encode()[:4 + 1 + len("leader")]
+    env = _status().encode()[:4 + 4 + 1 + len("leader")]
 
     def body(doc):
         return env + json.dumps(doc).encode()
@@ -158,3 +158,32 @@ def test_fuzz_random_truncated_and_bit_flipped_payloads_only_raise_message_error
         # whatever survives a bit flip is a fully valid message that re-encodes to the same bytes
         assert decode(m.encode()) == m
     assert decoded < len(cases)
+
+
+def test_publication_sequence_numbers_and_drop_counters_round_trip():
+    """Version 2: every envelope carries the sender's publication number; the status carries drops."""
+    s = _state()
+    b = s.encode(pub_seq=77)
+    assert b[2] == VERSION == 2
+    m = decode(b)
+    assert m.pub_seq == 77 and decode(s.encode()).pub_seq == 0
+    assert m == StateMsg(**{**s.__dict__, "pub_seq": 77})
+    p = PlanMsg.from_trajectory("leader", 1.0, 3, _traj())
+    assert decode(p.encode(pub_seq=2**32 - 1)).pub_seq == 2**32 - 1
+    st = _status(drops={"zenoh_replayed": 3, "zenoh_malformed": 0})
+    assert st.drops == (("zenoh_malformed", 0), ("zenoh_replayed", 3))
+    back = decode(st.encode(pub_seq=5))
+    assert back.drops_dict == {"zenoh_replayed": 3, "zenoh_malformed": 0} and back.pub_seq == 5
+    for bad in ({"Bad-Reason": 1}, {"x": -1}, {"x": 1.5}, {"x": True}, {f"r{i}": 1 for i in range(33)}):
+        with pytest.raises(MessageError):
+            _status(drops=bad)
+    with pytest.raises(MessageError):
+        s.encode(pub_seq=2**32)
+    with pytest.raises(MessageError):
+        _state(pub_seq=-1)
+
+
+def test_a_version_1_payload_is_refused_with_its_version_named():
+    v1 = b"FM\x01\x01\x02f1" + bytes(73)  # the old envelope had no sequence number
+    with pytest.raises(MessageError, match="version 1 unsupported"):
+        decode(v1)

@@ -14,8 +14,19 @@ Usage::
         leader = bus.peer_state("leader", now=time.monotonic(), max_age_s=cfg.timeouts.peer_stale_s)
 
 Received payloads are decoded in Zenoh's callback threads; malformed ones (``MessageError``), ones whose
-sender name differs from their key (``dropped_foreign``) and our own echoes are dropped and counted,
-never raised. The latest value per peer and kind is kept with its local receive time (``clock``,
+sender name differs from their key (``dropped_foreign``), ones on the keys of a vehicle that is not a
+fleet member (``dropped_unauthenticated``, when ``members`` is given), replayed ones (publication number
+not above the last accepted one of that sender and kind, or an older vehicle time: ``dropped_replayed``),
+far-future ones (vehicle time more than ``zenoh.max_future_s`` ahead of ours: ``dropped_future``) and
+our own echoes are dropped and counted, never raised. Drops are logged as a WARNING summary at most
+every ``drop_log_period_s`` (and once at close); ``drop_counts()`` is what the vehicle publishes in its
+status. The bus stamps every message it puts with its own publication number (``pub_seq``, from 1 per
+kind). When a peer's liveliness token goes, its replay window is forgotten (a restarted process counts
+from 1 again).
+
+With ``zenoh.tls_*`` set the session speaks mutual TLS only; with ``zenoh.access_control`` it also
+loads the access-control document of ``zenoh_security.access_control`` (each member may put only on its
+own keys and token), which needs the fleet's ``members``. The latest value per peer and kind is kept with its local receive time (``clock``,
 monotonic seconds, injectable for tests) under a lock. A peer counts as alive while its liveliness
 token exists (a killed process vanishes in milliseconds, a frozen one after ~0.75 of its lease); data of
 a peer that is not alive is never returned by ``peer_state``/``peer_plan``/``peer_status``.
@@ -37,13 +48,14 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import zenoh
 
 from companion.onboard.config import ZenohConfig, ZenohMode
 from companion.onboard.messages import (FlightMode, Message, MessageError, Phase, PlanMsg, StateMsg, StatusMsg, check_name,
                                 decode)
+from companion.onboard.zenoh_security import ReplayGuard, Verdict, access_control
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +78,16 @@ def key(fleet: str, vehicle: str, kind: Kind | str) -> str:
     return f"{KEY_ROOT}/{fleet}/{vehicle}/{kind.value if isinstance(kind, Kind) else kind}"
 
 
-def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
+def zenoh_config(cfg: ZenohConfig, fleet: str | None = None, members: Sequence[str] | None = None) -> zenoh.Config:
     """Build the session config from the deployment config.
 
     Multicast scouting and shared memory follow ``cfg`` (both off by default), gossip scouting is on
     unless disabled, ``transport/link/tx/lease`` is ``cfg.lease_ms`` (the lease that decides how fast
     *this* node is declared dead when it freezes). Empty ``listen``/``connect`` keep Zenoh's defaults.
+    With ``cfg.tls``: ``transport/link/tls`` with the CA, our certificate and key for both directions,
+    ``enable_mtls`` and ``verify_name_on_connect``; only the ``tls`` and ``quic`` link protocols. With
+    ``cfg.access_control``: the document of ``zenoh_security.access_control(fleet, members, readers)``
+    (``ValueError`` without ``fleet`` and ``members``).
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode.value))
@@ -85,6 +101,17 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.tls:
+        conf.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": str(cfg.tls_ca),
+            "listen_certificate": str(cfg.tls_cert), "listen_private_key": str(cfg.tls_key),
+            "connect_certificate": str(cfg.tls_cert), "connect_private_key": str(cfg.tls_key),
+            "enable_mtls": True, "verify_name_on_connect": bool(cfg.tls_verify_name)}))
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls", "quic"]))
+    if cfg.access_control:
+        if fleet is None or not members:
+            raise ValueError("access control needs the fleet name and its members")
+        conf.insert_json5("access_control", json.dumps(access_control(fleet, list(members), list(cfg.readers))))
     return conf
 
 
@@ -112,6 +139,14 @@ class BusStats:
         Undecodable payloads, or a message kind that does not match its key.
     dropped_foreign : int
         Valid messages whose sender name differs from the key's vehicle (misconfigured or spoofed).
+    dropped_unauthenticated : int
+        Samples on the keys, and liveliness tokens, of a vehicle that is not a fleet member (only counted
+        when the bus knows the members; with access control Zenoh itself already refuses them).
+    dropped_replayed : int
+        Messages whose publication number is not above the last accepted one of that sender and kind,
+        or whose vehicle time is older than the last accepted one.
+    dropped_future : int
+        Messages stamped more than ``max_future_s`` ahead of our vehicle time (out of range).
     dropped_own : int
         Our own publications echoed back by the session.
     callback_errors : int
@@ -125,6 +160,9 @@ class BusStats:
     accepted: int = 0
     dropped_malformed: int = 0
     dropped_foreign: int = 0
+    dropped_unauthenticated: int = 0
+    dropped_replayed: int = 0
+    dropped_future: int = 0
     dropped_own: int = 0
     callback_errors: int = 0
     peers_joined: int = 0
@@ -149,14 +187,31 @@ class ZenohBus:
     passive : bool
         Listen only: no publishers and no liveliness token, so the fleet cannot see this session (the
         swarm monitor); ``publish_*`` raise ``RuntimeError``.
+    members : sequence of str, optional
+        The fleet's vehicle names: data and tokens of anyone else are dropped (``dropped_unauthenticated``);
+        required with ``zenoh_cfg.access_control``.
+    vehicle_time : callable, optional
+        Our vehicle time now (unix s, or None while unknown), for the far-future check; without it only
+        the order of each sender's messages is checked.
+    drop_log_period_s : float
+        At most one WARNING summary of the drop counters per this many seconds.
 
     Nothing opens in the constructor: use ``with ZenohBus(...) as bus:`` (or ``open()``/``close()``).
     """
 
     def __init__(self, fleet: str, vehicle: str, zenoh_cfg: ZenohConfig,
                  clock: Callable[[], float] = time.monotonic,
-                 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh.open, passive: bool = False):
+                 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh.open, passive: bool = False,
+                 members: Sequence[str] | None = None, vehicle_time: Callable[[], float | None] | None = None,
+                 drop_log_period_s: float = 10.0):
         self.passive = passive
+        self.members = frozenset(check_name(m) for m in members) if members is not None else None
+        self._vehicle_time = vehicle_time
+        self._guard = ReplayGuard(zenoh_cfg.max_future_s)
+        self._pub_seq = {k: 0 for k in Kind}
+        self._drop_log_period_s = drop_log_period_s
+        self._drop_logged_at: float | None = None
+        self._drops_logged: dict[str, int] = {}
         self.fleet = check_name(fleet)
         self.vehicle = check_name(vehicle)
         self.zenoh_cfg = zenoh_cfg
@@ -175,7 +230,8 @@ class ZenohBus:
     def open(self) -> "ZenohBus":
         if self._session is not None:
             return self
-        session = self._open_session(zenoh_config(self.zenoh_cfg))
+        session = self._open_session(zenoh_config(self.zenoh_cfg, self.fleet,
+                                                  sorted(self.members) if self.members is not None else None))
         self._session = session
         try:
             for kind in Kind if not self.passive else ():
@@ -201,6 +257,7 @@ class ZenohBus:
         session, self._session = self._session, None
         self._pubs = {}
         if session is not None:
+            self._log_drops(force=True)
             try:
                 session.close()
             except Exception:  # noqa: BLE001 - closing must not mask the caller's exception
@@ -225,7 +282,10 @@ class ZenohBus:
         pub = self._pubs.get(kind)
         if pub is None:
             raise RuntimeError("bus is not open")
-        pub.put(msg.encode())
+        with self._lock:
+            self._pub_seq[kind] += 1
+            n = self._pub_seq[kind]
+        pub.put(msg.encode(pub_seq=n))
         with self._lock:
             self._counts["published"] += 1
 
@@ -282,6 +342,30 @@ class ZenohBus:
         with self._lock:
             return BusStats(**self._counts)
 
+    DROP_REASONS = ("malformed", "foreign", "unauthenticated", "replayed", "future")
+
+    def drop_counts(self) -> dict[str, int]:
+        """Dropped input by reason, ``{"zenoh_<reason>": count}`` (what the status message carries)."""
+        with self._lock:
+            return {f"zenoh_{r}": self._counts[f"dropped_{r}"] for r in self.DROP_REASONS}
+
+    def _drop(self, reason: str, what: str) -> None:
+        with self._lock:
+            self._counts[f"dropped_{reason}"] += 1
+        log.debug("dropped %s: %s", reason, what)
+        self._log_drops()
+
+    def _log_drops(self, force: bool = False) -> None:
+        now = time.monotonic()
+        with self._lock:
+            counts = {r: self._counts[f"dropped_{r}"] for r in self.DROP_REASONS}
+            due = force or self._drop_logged_at is None or now - self._drop_logged_at >= self._drop_log_period_s
+            if not due or counts == self._drops_logged or not any(counts.values()):
+                return
+            self._drop_logged_at, self._drops_logged = now, counts
+        log.warning("bus %s/%s dropped input: %s", self.fleet, self.vehicle,
+                    ", ".join(f"{k} {v}" for k, v in counts.items()))
+
     def wait_for(self, predicate: Callable[["ZenohBus"], bool], timeout_s: float) -> bool:
         """Block (real time) until ``predicate(bus)`` holds, re-checked on every arrival; True if it did."""
         deadline = time.monotonic() + timeout_s
@@ -321,22 +405,29 @@ class ZenohBus:
         with self._lock:
             self._counts["received"] += 1
         if sample.kind != zenoh.SampleKind.PUT or name is None:
-            with self._lock:
-                self._counts["dropped_malformed"] += 1
+            self._drop("malformed", f"{sample.kind} on {sample.key_expr}")
+            return
+        if self.members is not None and name not in self.members:
+            self._drop("unauthenticated", f"{kind.value} on the key of non-member {name!r}")
             return
         try:
             msg = decode(sample.payload.to_bytes())
             if not isinstance(msg, _MSG_TYPES[kind]):
                 raise MessageError(f"{type(msg).__name__} on a {kind.value} key")
         except MessageError as exc:
-            log.debug("dropped malformed %s from %s: %s", kind.value, name, exc)
-            with self._lock:
-                self._counts["dropped_malformed"] += 1
+            self._drop("malformed", f"{kind.value} from {name}: {exc}")
             return
         if msg.vehicle != name:
-            log.debug("dropped %s of %r published on %r's key", kind.value, msg.vehicle, name)
-            with self._lock:
-                self._counts["dropped_foreign"] += 1
+            self._drop("foreign", f"{kind.value} of {msg.vehicle!r} published on {name!r}'s key")
+            return
+        own_t = self._vehicle_time() if self._vehicle_time is not None else None
+        with self._lock:
+            verdict = self._guard.check(name, kind, msg.pub_seq, msg.t_s, own_t)
+        if verdict is Verdict.REPLAYED:
+            self._drop("replayed", f"{kind.value} #{msg.pub_seq} t={msg.t_s:.3f} from {name}")
+            return
+        if verdict is Verdict.FUTURE:
+            self._drop("future", f"{kind.value} from {name} stamped {msg.t_s - own_t:.1f} s ahead")
             return
         with self._changed:
             self._latest[(name, kind)] = Received(msg, now)
@@ -349,6 +440,9 @@ class ZenohBus:
             name = self._peer_of(ke)
             if name is None or not ke.endswith("/alive") or name == self.vehicle:
                 return
+            if self.members is not None and name not in self.members:
+                self._drop("unauthenticated", f"liveliness token of non-member {name!r}")
+                return
             with self._changed:
                 if sample.kind == zenoh.SampleKind.PUT:
                     if name not in self._alive:
@@ -360,6 +454,7 @@ class ZenohBus:
                         self._counts["peers_left"] += 1
                         log.warning("peer %s lost (liveliness)", name)
                     self._alive.discard(name)
+                    self._guard.forget(name, Kind)
                 self._changed.notify_all()
         except Exception:  # noqa: BLE001
             log.exception("liveliness callback failed")

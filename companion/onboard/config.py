@@ -66,7 +66,6 @@ log = logging.getLogger(__name__)
 FLEET_DIR = Path(__file__).resolve().parent.parent / "config" / "fleets"
 MIN_SETPOINT_RATE_HZ = 50.0  # PX4/ArduPilot offboard attitude control wants a steady >= 50 Hz stream
 _NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,32}")
-_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream|serial)/\S+")
 
 
 class ConfigError(ValueError):
@@ -229,7 +228,7 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """The Zenoh session of the bus (see /work/shared/ZENOH.md for why these defaults).
+    """The Zenoh session of the bus (see docs/ZENOH.md for why these defaults and for the security keys).
 
     Attributes
     ----------
@@ -247,6 +246,22 @@ class ZenohConfig:
         Gossip scouting (default true: it completes the peer mesh).
     shm : bool
         Shared-memory transport (default false: it leaves files in /dev/shm).
+    tls_ca, tls_cert, tls_key : Path or None
+        Mutual TLS (all three or none): the fleet CA certificate, this vehicle's certificate (common
+        name = the vehicle name) and its private key, PEM files from ``python -m companion.ground.certs``.
+        With them every endpoint must be ``tls/`` (or ``quic/``) and only holders of a certificate of
+        the fleet CA can link.
+    tls_verify_name : bool
+        Check that the certificate of the node we connect to names the address we dialled (its subject
+        alternative names; default true).
+    access_control : bool
+        Zenoh access control (needs TLS): each member may publish only on its own keys and liveliness
+        token, ``readers`` only subscribe; everything else is denied (default false).
+    readers : tuple of str
+        Certificate common names allowed to read the fleet and publish nothing (default ``("monitor",)``).
+    max_future_s : float
+        A received message stamped more than this ahead of our vehicle time is dropped as out of range
+        (default 2 s, 0.05-60).
     """
 
     mode: ZenohMode = ZenohMode.PEER
@@ -256,6 +271,18 @@ class ZenohConfig:
     multicast: bool = False
     gossip: bool = True
     shm: bool = False
+    tls_ca: Path | None = None
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    tls_verify_name: bool = True
+    access_control: bool = False
+    readers: tuple[str, ...] = ("monitor",)
+    max_future_s: float = 2.0
+
+    @property
+    def tls(self) -> bool:
+        """Mutual TLS is configured."""
+        return self.tls_ca is not None
 
 
 @dataclass(frozen=True)
@@ -595,10 +622,12 @@ class _Layers:
         if not isinstance(v.value, list) or not all(isinstance(e, str) for e in v.value):
             _fail(v.file, v.key, f"expected a list of endpoint strings, got {v.value!r}",
                   f'write {v.key.split(".")[-1]} = ["tcp/127.0.0.1:7447"]')
+        from companion.onboard.zenoh_security import endpoint_problem
+
         for e in v.value:
-            if not _ENDPOINT_RE.fullmatch(e):
-                _fail(v.file, v.key, f"{e!r} is not a Zenoh endpoint",
-                      'write "<protocol>/<address>", e.g. "tcp/192.168.10.2:7447"')
+            problem = endpoint_problem(e, listen=key.endswith(".listen"))
+            if problem is not None:
+                _fail(v.file, v.key, problem, 'write "<protocol>/<host>:<port>", e.g. "tls/192.168.10.2:7447"')
         return tuple(v.value)
 
     def path(self, key: str, default: Any = _MISSING) -> Path:
@@ -751,7 +780,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     zen = ZenohConfig(mode=zmode, listen=L.endpoints("zenoh.listen"), connect=L.endpoints("zenoh.connect"),
                       lease_ms=L.number("zenoh.lease_ms", 1000, lo=100, hi=60000, unit="ms", integer=True),
                       multicast=L.boolean("zenoh.multicast", False), gossip=L.boolean("zenoh.gossip", True),
-                      shm=L.boolean("zenoh.shm", False))
+                      shm=L.boolean("zenoh.shm", False), **_zenoh_security(L, name))
     if zmode is ZenohMode.CLIENT and not zen.connect:
         _fail(L.vehicle_file, "zenoh.connect", "a client needs a router to connect to",
               'add connect = ["tcp/<router>:7447"] or use mode = "peer"')
@@ -799,6 +828,58 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
                          home_cfg=home, scenario_path=scenario_path, limits=limits, mpc=mpc, stream=stream,
                          zenoh=zen, timeouts=timeouts, failsafe=failsafe, logging=logcfg,
                          files=(vpath, fpath))
+
+
+def _zenoh_security(L: _Layers, name: str) -> dict[str, Any]:
+    """The TLS / access-control / replay keys of ``[zenoh]``, checked (files read, not a socket opened)."""
+    import time
+
+    from companion.onboard.zenoh_security import TLS_PROTOCOLS, tls_file_problems
+
+    keys = ("tls_ca", "tls_cert", "tls_key")
+    given = {k: L.get(f"zenoh.{k}") for k in keys}
+    paths = {k: L.path(f"zenoh.{k}") if given[k] is not None else None for k in keys}
+    gen = f"create them with: python -m companion.ground.certs --out DIR --fleet FLEET --vehicles {name},..."
+    if any(given.values()) and not all(given.values()):
+        k = next(k for k in keys if given[k] is None)
+        _fail(L.vehicle_file, f"zenoh.{k}", "missing (mutual TLS needs tls_ca, tls_cert and tls_key)",
+              f"add {k} = \"path/to/{'ca.pem' if k == 'tls_ca' else name + ('.pem' if k == 'tls_cert' else '.key')}\""
+              f" ({gen}) or remove the other tls_* keys")
+    tls = all(given.values())
+    eps = [(e, L.get(f"zenoh.{w}")) for w in ("listen", "connect") if L.get(f"zenoh.{w}") is not None
+           for e in L.get(f"zenoh.{w}").value]
+    for e, v in eps:
+        proto = e.split("/", 1)[0]
+        if proto in TLS_PROTOCOLS and not tls:
+            _fail(v.file, v.key, f"{e!r} is a TLS endpoint but no certificates are configured",
+                  f"set zenoh.tls_ca, zenoh.tls_cert and zenoh.tls_key ({gen}), or use tcp/")
+        if tls and proto not in TLS_PROTOCOLS:
+            _fail(v.file, v.key, f"{e!r} is not encrypted: it would let nodes without a certificate in",
+                  f"write {'tls/' + e.split('/', 1)[1]!r} (every endpoint must be tls/ or quic/ with TLS on)")
+    if tls:
+        if L.get("zenoh.listen") is None:
+            _fail(L.vehicle_file, "zenoh.listen", "missing (with TLS, Zenoh's default plain listener is off)",
+                  'add listen = ["tls/<this vehicle\'s address>:<port>"] (port 0: any free port)')
+        for k, problem, fix in tls_file_problems(paths["tls_ca"], paths["tls_cert"], paths["tls_key"], name,
+                                                 time.time(), show=_show):
+            _fail(given[k].file, given[k].key, problem, fix)
+    acl = L.boolean("zenoh.access_control", False)
+    if acl and not tls:
+        v = L.get("zenoh.access_control")
+        _fail(v.file, v.key, "access control identifies members by their TLS certificates, and none are set",
+              f"set zenoh.tls_ca, zenoh.tls_cert and zenoh.tls_key ({gen}), or access_control = false")
+    readers: tuple[str, ...] = ("monitor",)
+    rv = L.get("zenoh.readers")
+    if rv is not None:
+        if not isinstance(rv.value, list) or not all(isinstance(r, str) and _NAME_RE.fullmatch(r) for r in rv.value):
+            _fail(rv.file, rv.key, f"expected a list of certificate common names, got {rv.value!r}",
+                  'write readers = ["monitor"]')
+        if name in rv.value:
+            _fail(rv.file, rv.key, f"this vehicle {name!r} cannot be a read-only reader", f"remove {name!r}")
+        readers = tuple(rv.value)
+    return {**paths, "tls_verify_name": L.boolean("zenoh.tls_verify_name", True), "access_control": acl,
+            "readers": readers,
+            "max_future_s": L.number("zenoh.max_future_s", 2.0, lo=0.05, hi=60, unit="s")}
 
 
 def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot: Slot | None,

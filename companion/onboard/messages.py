@@ -4,11 +4,12 @@ Key space and cadence are in ``docs/ARCHITECTURE.md`` ("Zenoh key space"); this 
 
 Wire format (all little-endian)
 -------------------------------
-Every payload starts with the envelope ``b"FM"``, a format version (u8, currently 1) and a kind (u8:
-1 state, 2 plan, 3 status), then the sender's name (u8 length + UTF-8, 1-32 characters of
-``[A-Za-z0-9_-]``, so it is also a valid Zenoh key chunk), then the kind's body:
+Every payload starts with the envelope ``b"FM"``, a format version (u8, currently 2), a kind (u8:
+1 state, 2 plan, 3 status), the publication sequence number ``pub_seq`` (u32), then the sender's name
+(u8 length + UTF-8, 1-32 characters of ``[A-Za-z0-9_-]``, so it is also a valid Zenoh key chunk), then
+the kind's body:
 
-``StateMsg`` (73 bytes + the name)
+``StateMsg`` (77 bytes + the name)
     ``t_s`` f64, ``pos_ned_m`` 3 f64, ``vel_ned_mps`` 3 f64, ``yaw_rad`` f64, then u8 codes for ``role``,
     ``mode``, ``armed`` (0/1) and ``phase``.
 ``PlanMsg``
@@ -17,6 +18,11 @@ Every payload starts with the envelope ``b"FM"``, a format version (u8, currentl
 ``StatusMsg``
     UTF-8 JSON object (at most 4 kB) with exactly the fields of ``StatusMsg`` (enums by value); it is sent
     at 1-2 Hz, so readability beats size there.
+
+``pub_seq`` counts the sender's publications of one kind from 1 (the bus stamps it when it puts the
+message; 0 means "not stamped"); together with each body's vehicle time ``t_s`` it lets receivers drop
+replayed and far-future messages (``companion/onboard/zenoh_security.py``). Version 1 had no
+``pub_seq`` and no status ``drops``.
 
 Enum codes in the struct bodies are positions in the ``_CODES`` tuples below: append new members at the
 end, never reorder. Any change that old decoders cannot read bumps ``VERSION``; decoders reject every
@@ -38,7 +44,7 @@ from companion.core.results import SolveStatus
 from companion.scenario import Role
 
 MAGIC = b"FM"
-VERSION = 1
+VERSION = 2
 NAME_MAX_CHARS = 32
 STATUS_JSON_MAX_BYTES = 4096
 PLAN_MAX_ELEMENTS = 4096  # a whole leader plan is ~100 elements; the cap bounds decode time per sample
@@ -101,7 +107,7 @@ _ROLE_CODES: tuple[Role, ...] = (Role.LEADER, Role.FOLLOWER)
 _MODE_CODES: tuple[FlightMode, ...] = tuple(FlightMode)
 _PHASE_CODES: tuple[Phase, ...] = tuple(Phase)
 
-_ENVELOPE = struct.Struct("<2sBBB")         # magic, version, kind, name length
+_ENVELOPE = struct.Struct("<2sBBIB")        # magic, version, kind, pub_seq, name length
 _STATE_BODY = struct.Struct("<8dBBBB")      # t, pos[3], vel[3], yaw, role, mode, armed, phase
 _PLAN_BODY = struct.Struct("<dII")          # t, seq, trajectory length
 _U32_MAX = 2**32 - 1
@@ -154,18 +160,31 @@ def _set(obj, **vals):
         object.__setattr__(obj, k, v)
 
 
-def _envelope(kind: MsgKind, name: str) -> bytes:
+def _envelope(kind: MsgKind, name: str, pub_seq: int) -> bytes:
     raw = name.encode("ascii")
-    return _ENVELOPE.pack(MAGIC, VERSION, int(kind), len(raw)) + raw
+    return _ENVELOPE.pack(MAGIC, VERSION, int(kind), _check_seq("pub_seq", pub_seq), len(raw)) + raw
+
+
+def _check_seq(what: str, x: object) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x <= _U32_MAX:
+        raise MessageError(f"{what} must be an integer in 0..{_U32_MAX}, got {x!r}")
+    return x
 
 
 def _open_envelope(b: object, expect: MsgKind | None = None) -> tuple[MsgKind, str, memoryview]:
+    kind, name, _, body = _open_envelope_seq(b, expect)
+    return kind, name, body
+
+
+def _open_envelope_seq(b: object, expect: MsgKind | None = None) -> tuple[MsgKind, str, int, memoryview]:
     if not isinstance(b, (bytes, bytearray, memoryview)):
         raise MessageError(f"payload must be bytes, got {type(b).__name__}")
     mv = memoryview(b).cast("B") if isinstance(b, memoryview) else memoryview(bytes(b))
     if len(mv) < _ENVELOPE.size:
         raise MessageError(f"payload too short ({len(mv)} bytes)")
-    magic, ver, kind_code, n = _ENVELOPE.unpack_from(mv, 0)
+    if bytes(mv[:2]) == MAGIC and mv[2] != VERSION:  # before the size check: v1 envelopes are shorter
+        raise MessageError(f"message version {mv[2]} unsupported (this build reads version {VERSION})")
+    magic, ver, kind_code, pub_seq, n = _ENVELOPE.unpack_from(mv, 0)
     if magic != MAGIC:
         raise MessageError(f"not a formation message (magic {bytes(magic)!r})")
     if ver != VERSION:
@@ -183,7 +202,7 @@ def _open_envelope(b: object, expect: MsgKind | None = None) -> tuple[MsgKind, s
         name = bytes(mv[_ENVELOPE.size:end]).decode("ascii")
     except UnicodeDecodeError:
         raise MessageError("vehicle name is not ASCII") from None
-    return kind, check_name(name), mv[end:]
+    return kind, check_name(name), pub_seq, mv[end:]
 
 
 def _code(what: str, table: tuple, code: int):
@@ -220,6 +239,8 @@ class StateMsg:
         The companion service's phase.
     v : int
         Format version (always ``VERSION`` for messages built here).
+    pub_seq : int
+        Publication sequence number (envelope; stamped by the bus, 0 = not stamped).
     """
 
     vehicle: str
@@ -232,9 +253,11 @@ class StateMsg:
     armed: bool
     phase: Phase
     v: int = VERSION
+    pub_seq: int = field(default=0, compare=False)
 
     def __post_init__(self):
         check_name(self.vehicle)
+        _check_seq("pub_seq", self.pub_seq)
         if not isinstance(self.armed, bool):
             raise MessageError(f"armed must be a bool, got {self.armed!r}")
         _enum("role", Role, self.role)
@@ -245,22 +268,24 @@ class StateMsg:
         _set(self, t_s=_finite("t_s", self.t_s), pos_ned_m=_vec3("pos_ned_m", self.pos_ned_m),
              vel_ned_mps=_vec3("vel_ned_mps", self.vel_ned_mps), yaw_rad=_finite("yaw_rad", self.yaw_rad))
 
-    def encode(self) -> bytes:
-        return _envelope(MsgKind.STATE, self.vehicle) + _STATE_BODY.pack(
+    def encode(self, pub_seq: int | None = None) -> bytes:
+        """The payload; ``pub_seq`` (default ``self.pub_seq``) goes into the envelope."""
+        return _envelope(MsgKind.STATE, self.vehicle, self.pub_seq if pub_seq is None else pub_seq) + _STATE_BODY.pack(
             self.t_s, *self.pos_ned_m, *self.vel_ned_mps, self.yaw_rad, _ROLE_CODES.index(self.role),
             _MODE_CODES.index(self.mode), int(self.armed), _PHASE_CODES.index(self.phase))
 
     @staticmethod
     def decode(b: bytes) -> "StateMsg":
         """Decode ``encode()``'s bytes; raises ``MessageError`` on anything malformed."""
-        _, name, body = _open_envelope(b, MsgKind.STATE)
+        _, name, pub_seq, body = _open_envelope_seq(b, MsgKind.STATE)
         if len(body) != _STATE_BODY.size:
             raise MessageError(f"state body must be {_STATE_BODY.size} bytes, got {len(body)}")
         t, x, y, z, vx, vy, vz, yaw, role, mode, armed, phase = _STATE_BODY.unpack_from(body, 0)
         if armed > 1:
             raise MessageError(f"armed flag {armed} is not 0/1")
         return StateMsg(name, t, (x, y, z), (vx, vy, vz), yaw, _code("role", _ROLE_CODES, role),
-                        _code("mode", _MODE_CODES, mode), bool(armed), _code("phase", _PHASE_CODES, phase))
+                        _code("mode", _MODE_CODES, mode), bool(armed), _code("phase", _PHASE_CODES, phase),
+                        pub_seq=pub_seq)
 
 
 @dataclass(frozen=True)
@@ -273,7 +298,8 @@ class PlanMsg:
     t_s : float
         Vehicle time at which the plan was made, unix seconds.
     seq : int
-        Plan sequence number (0 .. 2**32-1), increasing per sender.
+        Plan number (0 .. 2**32-1), increasing per sender with every new plan (a plan may be re-sent
+        with the same number; ``pub_seq`` orders publications).
     trajectory_bytes : bytes
         ``Trajectory.to_bytes()``; ``t0_s`` inside is absolute vehicle time. Validated on construction.
     trajectory : Trajectory
@@ -286,9 +312,11 @@ class PlanMsg:
     trajectory_bytes: bytes
     v: int = VERSION
     trajectory: Trajectory = field(init=False, repr=False, compare=False)
+    pub_seq: int = field(default=0, compare=False)
 
     def __post_init__(self):
         check_name(self.vehicle)
+        _check_seq("pub_seq", self.pub_seq)
         if isinstance(self.seq, bool) or not isinstance(self.seq, int) or not 0 <= self.seq <= _U32_MAX:
             raise MessageError(f"seq must be an integer in 0..{_U32_MAX}, got {self.seq!r}")
         if self.v != VERSION:
@@ -311,14 +339,15 @@ class PlanMsg:
         """Build from a ``Trajectory`` (serialises it)."""
         return PlanMsg(vehicle, t_s, seq, trajectory.to_bytes())
 
-    def encode(self) -> bytes:
-        return (_envelope(MsgKind.PLAN, self.vehicle)
+    def encode(self, pub_seq: int | None = None) -> bytes:
+        """The payload; ``pub_seq`` (default ``self.pub_seq``) goes into the envelope."""
+        return (_envelope(MsgKind.PLAN, self.vehicle, self.pub_seq if pub_seq is None else pub_seq)
                 + _PLAN_BODY.pack(self.t_s, self.seq, len(self.trajectory_bytes)) + self.trajectory_bytes)
 
     @staticmethod
     def decode(b: bytes) -> "PlanMsg":
         """Decode ``encode()``'s bytes; raises ``MessageError`` on anything malformed."""
-        _, name, body = _open_envelope(b, MsgKind.PLAN)
+        _, name, pub_seq, body = _open_envelope_seq(b, MsgKind.PLAN)
         if len(body) < _PLAN_BODY.size:
             raise MessageError("plan body too short")
         t, seq, n = _PLAN_BODY.unpack_from(body, 0)
@@ -326,7 +355,7 @@ class PlanMsg:
             raise MessageError(f"plan trajectory of {n} bytes exceeds {PLAN_MAX_ELEMENTS} elements")
         if len(body) != _PLAN_BODY.size + n:
             raise MessageError(f"plan trajectory length {n} does not match the payload")
-        return PlanMsg(name, t, seq, bytes(body[_PLAN_BODY.size:]))
+        return PlanMsg(name, t, seq, bytes(body[_PLAN_BODY.size:]), pub_seq=pub_seq)
 
 
 @dataclass(frozen=True)
@@ -353,6 +382,11 @@ class StatusMsg:
         Streamer deadline overruns since start (>= 0).
     detail : str
         Free text for humans (<= 200 characters), e.g. why a failsafe started.
+    drops : tuple of (str, int)
+        Input this vehicle dropped since start, by reason (sorted; e.g. ``("zenoh_replayed", 3)``): at
+        most 32 reasons of ``[a-z0-9_]``, counts >= 0. A mapping is accepted and sorted.
+    pub_seq : int
+        Publication sequence number (envelope; stamped by the bus).
     """
 
     vehicle: str
@@ -366,9 +400,13 @@ class StatusMsg:
     overruns: int = 0
     detail: str = ""
     v: int = VERSION
+    drops: tuple[tuple[str, int], ...] = ()
+    pub_seq: int = field(default=0, compare=False)
 
     def __post_init__(self):
         check_name(self.vehicle)
+        _check_seq("pub_seq", self.pub_seq)
+        _set(self, drops=_drops(self.drops))
         _enum("phase", Phase, self.phase)
         _enum("failsafe", Failsafe, self.failsafe)
         if self.solve_status is not None:
@@ -389,22 +427,27 @@ class StatusMsg:
                 raise MessageError(f"{k} must be >= 0, got {vals[k]}")
         _set(self, **vals)
 
-    def encode(self) -> bytes:
+    @property
+    def drops_dict(self) -> dict[str, int]:
+        return dict(self.drops)
+
+    def encode(self, pub_seq: int | None = None) -> bytes:
+        """The payload; ``pub_seq`` (default ``self.pub_seq``) goes into the envelope."""
         doc = {}
         for f in fields(self):
-            if f.name in ("vehicle", "v"):
+            if f.name in ("vehicle", "v", "pub_seq"):
                 continue
             x = getattr(self, f.name)
-            doc[f.name] = x.value if isinstance(x, enum.Enum) else x
+            doc[f.name] = x.value if isinstance(x, enum.Enum) else dict(x) if f.name == "drops" else x
         body = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
         if len(body) > STATUS_JSON_MAX_BYTES:
             raise MessageError(f"status JSON {len(body)} bytes exceeds {STATUS_JSON_MAX_BYTES}")
-        return _envelope(MsgKind.STATUS, self.vehicle) + body
+        return _envelope(MsgKind.STATUS, self.vehicle, self.pub_seq if pub_seq is None else pub_seq) + body
 
     @staticmethod
     def decode(b: bytes) -> "StatusMsg":
         """Decode ``encode()``'s bytes; raises ``MessageError`` on anything malformed."""
-        _, name, body = _open_envelope(b, MsgKind.STATUS)
+        _, name, pub_seq, body = _open_envelope_seq(b, MsgKind.STATUS)
         if len(body) > STATUS_JSON_MAX_BYTES:
             raise MessageError("status JSON too long")
         try:
@@ -413,7 +456,7 @@ class StatusMsg:
             raise MessageError(f"status body is not JSON ({exc})") from None
         if not isinstance(doc, dict):
             raise MessageError("status body must be a JSON object")
-        allowed = {f.name for f in fields(StatusMsg)} - {"vehicle", "v"}
+        allowed = {f.name for f in fields(StatusMsg)} - {"vehicle", "v", "pub_seq"}
         unknown = set(doc) - allowed
         if unknown:
             raise MessageError(f"unknown status fields {sorted(unknown)}")
@@ -427,9 +470,34 @@ class StatusMsg:
         if "phase" not in kw or "t_s" not in kw:
             raise MessageError("status needs t_s and phase")
         try:
-            return StatusMsg(name, **kw)
+            return StatusMsg(name, **kw, pub_seq=pub_seq)
         except TypeError as exc:  # e.g. a JSON value of the wrong type that the checks let through
             raise MessageError(f"bad status fields ({exc})") from None
+
+
+_DROP_REASON_RE = re.compile(r"[a-z0-9_]{1,40}")
+DROPS_MAX_REASONS = 32
+
+
+def _drops(d: object) -> tuple[tuple[str, int], ...]:
+    items = d.items() if isinstance(d, dict) else d
+    try:
+        pairs = [tuple(p) for p in items]  # type: ignore[union-attr]
+    except TypeError:
+        raise MessageError(f"drops must map reasons to counts, got {d!r}") from None
+    if len(pairs) > DROPS_MAX_REASONS:
+        raise MessageError(f"drops has {len(pairs)} reasons (at most {DROPS_MAX_REASONS})")
+    out = {}
+    for p in pairs:
+        if len(p) != 2:
+            raise MessageError(f"drops must map reasons to counts, got {p!r}")
+        k, n = p
+        if not isinstance(k, str) or not _DROP_REASON_RE.fullmatch(k):
+            raise MessageError(f"drop reason {k!r} must be 1-40 characters of a-z 0-9 _")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0 or n > 2**63:
+            raise MessageError(f"drop count of {k} must be an integer >= 0, got {n!r}")
+        out[k] = n
+    return tuple(sorted(out.items()))
 
 
 def _reject_constant(c: str):
