@@ -234,6 +234,7 @@ def test_once_json_prints_one_snapshot_with_the_documented_schema(procs):
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
     assert doc["schema"] == 1 and doc["fleet"] == FLEET and doc["stale_s"] == 1.0
+    assert doc["monitor_bus"]["dropped_replayed"] == 0 and doc["monitor_bus"]["accepted"] > 0
     assert set(doc["counts"]) == {"ok", "warn", "stale", "lost"}
     by = {v["name"]: v for v in doc["vehicles"]}
     assert {"p1", "p2", "anchor"} <= set(by)  # the anchor is alive without data: STALE
@@ -241,7 +242,7 @@ def test_once_json_prints_one_snapshot_with_the_documented_schema(procs):
     keys = {"name", "health", "reasons", "alive", "role", "mode", "armed", "phase", "state_age_s", "plan_age_s",
             "status_age_s", "link_age_s", "vehicle_t_s", "pos_cfg_m", "vel_cfg_mps", "yaw_deg", "slot_error_m",
             "plan_seq", "plan_cfg_m", "solve_ms", "solve_status", "failsafe", "setpoint_rate_hz", "overruns",
-            "detail"}
+            "detail", "drops"}
     for name in ("p1", "p2"):
         v = by[name]
         assert set(v) == keys

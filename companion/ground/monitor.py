@@ -15,7 +15,13 @@ Layers
 ``Monitor``
     Owns the passive bus, the trails (``Trails``) and the latest snapshot (thread-safe for the web view).
 ``main``
-    The CLI (``python -m companion.ground.monitor`` / ``swarm-monitor``).
+    The CLI (``python -m companion.ground.monitor`` / ``swarm-monitor``). A fleet with mutual TLS needs
+    ``--tls-ca ca.pem --tls-cert monitor.pem --tls-key monitor.key`` (the read-only monitor certificate
+    of ``companion.ground.certs --monitor``; the members' access control lets it subscribe, nothing else).
+
+Drop counters: each row shows the input the vehicle dropped (``drops``, from its status: malformed,
+foreign, unauthenticated, replayed, far-future Zenoh messages and whatever its MAVLink link counts); the
+caption and ``--json`` (``monitor_bus``) also give the monitor's own bus counters.
 
 Health rules (``flag_row``, first match wins)
 ----------------------------------------------
@@ -29,6 +35,7 @@ Health rules (``flag_row``, first match wins)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import enum
 import json
 import logging
@@ -160,6 +167,8 @@ class VehicleRow:
         ``plan_points`` samples of its current plan from ``vehicle_t_s`` on (empty without plan).
     solve_ms, solve_status, failsafe, setpoint_rate_hz, overruns, detail
         From its latest status.
+    drops : dict or None
+        Input the vehicle dropped since it started, by reason (from its latest status).
     """
 
     name: str
@@ -187,9 +196,15 @@ class VehicleRow:
     setpoint_rate_hz: float | None = None
     overruns: int | None = None
     detail: str | None = None
+    drops: Mapping[str, int] | None = None
+
+    @property
+    def drops_total(self) -> int | None:
+        return None if self.drops is None else sum(self.drops.values())
 
     def to_json(self) -> dict[str, Any]:
         d = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        d["drops"] = None if self.drops is None else dict(self.drops)
         d["health"] = self.health.value
         d["reasons"] = list(self.reasons)
         for k in ("pos_cfg_m", "vel_cfg_mps"):
@@ -324,7 +339,7 @@ def build_snapshot(view: BusView, now: float, settings: MonitorSettings = Monito
             kw.update(solve_ms=status.solve_ms,
                       solve_status=status.solve_status.value if status.solve_status else None,
                       failsafe=status.failsafe.value, setpoint_rate_hz=status.setpoint_rate_hz,
-                      overruns=status.overruns, detail=status.detail,
+                      overruns=status.overruns, detail=status.detail, drops=status.drops_dict,
                       link_age_s=None if status.link_age_s is None else status.link_age_s + a_status)
         rows.append(VehicleRow(n, health, reasons, n in view.alive, **kw))
     rows.sort(key=lambda r: (r.role != Role.LEADER.value, r.name))
@@ -468,7 +483,7 @@ def render_table(snap: Snapshot, stats=None):
     t = Table(title=f"fleet {snap.fleet}: {len(snap.vehicles)} vehicle(s), stale after "
                     f"{snap.settings.stale_s:g} s", expand=False)
     for col in ("vehicle", "health", "role", "mode", "armed", "link age", "zenoh age", "x / y / alt [m]",
-                "slot err", "plan age", "solve", "status", "failsafe", "phase"):
+                "slot err", "plan age", "solve", "status", "failsafe", "phase", "drops"):
         t.add_column(col, no_wrap=True)
     for r in snap.vehicles:
         style = _HEALTH_STYLE[r.health]
@@ -478,11 +493,15 @@ def render_table(snap: Snapshot, stats=None):
                   r.role or "-", r.mode or "-", "-" if r.armed is None else ("yes" if r.armed else "no"),
                   _f(r.link_age_s, ".2f"), _f(r.state_age_s, ".2f"), pos, _f(r.slot_error_m, ".2f"),
                   _f(r.plan_age_s, ".1f"), "-" if r.solve_ms is None else f"{r.solve_ms:.0f} ms",
-                  r.solve_status or "-", r.failsafe or "-", r.phase or "-")
+                  r.solve_status or "-", r.failsafe or "-", r.phase or "-",
+                  Text(_f(r.drops_total, "d"), style="yellow" if r.drops_total else ""))
     notes = [f"{r.name}: {', '.join(r.reasons)}" for r in snap.vehicles if r.reasons]
+    notes += [f"{r.name} dropped: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in r.drops.items() if v)
+              for r in snap.vehicles if r.drops_total]
     if stats is not None:
-        notes.append(f"bus: {stats.accepted} accepted, {stats.dropped_malformed} malformed, "
-                     f"{stats.dropped_foreign} foreign, {stats.peers_joined} joined, {stats.peers_left} left")
+        notes.append(f"monitor bus: {stats.accepted} accepted, {stats.dropped_malformed} malformed, "
+                     f"{stats.dropped_foreign} foreign, {stats.dropped_replayed} replayed, "
+                     f"{stats.dropped_future} future, {stats.peers_joined} joined, {stats.peers_left} left")
     if notes:
         t.caption = "\n".join(notes)
     return t
@@ -500,6 +519,12 @@ def _parser() -> argparse.ArgumentParser:
                     help="Zenoh endpoint to listen on (repeat; default: Zenoh's default)")
     ap.add_argument("--mode", choices=[m.value for m in ZenohMode], default=ZenohMode.PEER.value)
     ap.add_argument("--lease-ms", type=int, default=1000)
+    ap.add_argument("--tls-ca", type=Path, help="fleet CA certificate (mutual TLS; with --tls-cert, --tls-key)")
+    ap.add_argument("--tls-cert", type=Path, help="the monitor's certificate (certs --monitor: monitor.pem)")
+    ap.add_argument("--tls-key", type=Path, help="the monitor's private key (monitor.key)")
+    ap.add_argument("--tls-name", default="monitor", help="common name of the monitor certificate (default monitor)")
+    ap.add_argument("--no-verify-name", action="store_true",
+                    help="do not check that a member's certificate names the address dialled")
     ap.add_argument("--stale-s", type=float, default=1.0, help="state older than this is STALE (default 1)")
     ap.add_argument("--scenario", help="scenario file or name: obstacles for the web view, slots for slot error")
     ap.add_argument("--once", action="store_true", help="print one snapshot and exit")
@@ -537,8 +562,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         except scenario_mod.ScenarioError as exc:
             err.print(f"swarm-monitor: bad scenario: {exc}", highlight=False)
             return EXIT_BAD_ARGS
-    zcfg = ZenohConfig(mode=ZenohMode(args.mode), listen=tuple(args.listen), connect=tuple(args.connect),
-                       lease_ms=args.lease_ms)
+    try:
+        zcfg = _zenoh_cfg(args)
+    except ValueError as exc:
+        err.print(f"swarm-monitor: {exc}", highlight=False)
+        return EXIT_BAD_ARGS
     mon = Monitor(args.fleet, zcfg, settings, scenario, trail_s=args.trail_s)
     try:
         mon.open()
@@ -550,7 +578,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             got = mon.wait_for_data(args.wait_s)
             snap = mon.tick()
             if args.json:
-                print(json.dumps(snap.to_json(), indent=2))
+                doc = snap.to_json()
+                doc["monitor_bus"] = dataclasses.asdict(mon.bus.stats)
+                print(json.dumps(doc, indent=2))
             else:
                 out = Console()
                 if not out.is_terminal:  # piped: do not squeeze the table into 80 columns
@@ -560,6 +590,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run_live(mon, args)
     finally:
         mon.close()
+
+
+def _zenoh_cfg(args) -> ZenohConfig:
+    """The monitor's session settings from the CLI; ``ValueError`` (option, problem, fix) when bad."""
+    import time as _time
+
+    from companion.onboard.zenoh_security import TLS_PROTOCOLS, endpoint_problem, tls_file_problems
+
+    for opt, eps in (("--connect", args.connect), ("--listen", args.listen)):
+        for e in eps:
+            problem = endpoint_problem(e, listen=opt == "--listen")
+            if problem:
+                raise ValueError(f"{opt}: {problem}; fix: write <protocol>/<host>:<port>, e.g. tls/127.0.0.1:7447")
+    files = (args.tls_ca, args.tls_cert, args.tls_key)
+    tls = any(f is not None for f in files)
+    if tls and not all(f is not None for f in files):
+        raise ValueError("--tls-ca, --tls-cert and --tls-key go together; fix: give all three")
+    for opt, eps in (("--connect", args.connect), ("--listen", args.listen)):
+        for e in eps:
+            is_tls = e.split("/", 1)[0] in TLS_PROTOCOLS
+            if is_tls and not tls:
+                raise ValueError(f"{opt}: {e!r} is a TLS endpoint; fix: add --tls-ca, --tls-cert and --tls-key")
+            if tls and not is_tls:
+                raise ValueError(f"{opt}: {e!r} is not a TLS endpoint; fix: use tls/{e.split('/', 1)[-1]}")
+    if tls:
+        for key, problem, fix in tls_file_problems(*files, args.tls_name, _time.time()):
+            raise ValueError(f"--{key.replace('_', '-')}: {problem}; fix: {fix}")
+    listen = tuple(args.listen) or (("tls/127.0.0.1:0",) if tls else ())
+    return ZenohConfig(mode=ZenohMode(args.mode), listen=listen, connect=tuple(args.connect), lease_ms=args.lease_ms,
+                       tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
+                       tls_verify_name=not args.no_verify_name)
 
 
 def _run_live(mon: Monitor, args) -> int:

@@ -2,7 +2,9 @@
 
 ``run(scenario, out_dir)``:
 
-1. picks a free block of UDP ports (one per vehicle) and a free TCP port for the Zenoh rendezvous;
+1. picks a free block of UDP ports (one per vehicle) and a free TCP port for the Zenoh rendezvous, and
+   (``secure``, the default) creates a fleet CA and one certificate per vehicle plus the monitor's in
+   ``<out>/certs/`` (``companion.ground.certs``), so that the fleet speaks mutual TLS with access control;
 2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K``;
 3. writes the fleet configs with ``config.fleet_configs_for_scenario`` into ``<out>/fleet/`` (re-plan
    periods appended as ``[mpc] replan_period_s`` when overridden);
@@ -40,7 +42,8 @@ from typing import Callable
 
 import numpy as np
 
-from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config
+from companion.ground.certs import make_fleet_certs
+from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config, sitl_fleet_name
 from companion.ground.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
                                 VehicleTrack)
 from companion.core.results import SolveStatus
@@ -74,6 +77,9 @@ class SitlSettings:
         Extra simulator arguments (e.g. ``("--noise", "0.02")``).
     lease_ms : int
         Zenoh lease of every vehicle.
+    secure : bool
+        Mutual TLS with per-vehicle certificates and Zenoh access control (default true); false: plain
+        TCP, anyone on the host can join (for comparisons only).
     """
 
     speedup: float = 1.0
@@ -84,6 +90,7 @@ class SitlSettings:
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
+    secure: bool = True
 
 
 @dataclass(frozen=True)
@@ -232,15 +239,23 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     n = len(sc.vehicles)
     port_base = free_udp_block(n)
     zport = free_tcp_port()
+    certs = None
+    if settings.secure:
+        certs = make_fleet_certs(out / "certs", sitl_fleet_name(sc), [v.name for v in sc.vehicles], monitor=True,
+                                 days=7, force=True)
+    proto = "tls" if certs is not None else "tcp"
     cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=port_base,
-                                      zenoh_endpoint=f"tcp/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
-                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz)
+                                      zenoh_endpoint=f"{proto}/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
+                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz,
+                                      certs_dir=out / "certs" if certs is not None else None)
     for v in sc.vehicles:
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
             _append_period(cfgs[v.name], per)
     fleet_name = load_vehicle_config(cfgs[sc.leader.name], check_scenario=False).fleet
-    monitor_cmd = f"swarm-monitor --fleet {fleet_name} --connect tcp/127.0.0.1:{zport} --scenario {sc.path}"
+    monitor_cmd = f"swarm-monitor --fleet {fleet_name} --connect {proto}/127.0.0.1:{zport} --scenario {sc.path}"
+    if certs is not None:
+        monitor_cmd += (f" --tls-ca {certs.ca} --tls-cert {certs.monitor.cert} --tls-key {certs.monitor.key}")
     (out / "monitor.txt").write_text(monitor_cmd + "   # add --web 8080 for the live web view\n")
     log.info("watch live: %s", monitor_cmd)
     truth_path = out / "truth.json"

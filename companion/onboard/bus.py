@@ -479,13 +479,14 @@ def _demo_plan(name: str, t_s: float, seq: int) -> PlanMsg:
 
 
 def run_peer(fleet: str, name: str, zcfg: ZenohConfig, rate_hz: float, plan_hz: float,
-             stop_state_after_s: float | None, stop: threading.Event) -> BusStats:
+             stop_state_after_s: float | None, stop: threading.Event,
+             members: Sequence[str] | None = None) -> BusStats:
     """Publish demo state (``t_s`` = sender's ``time.monotonic()``, so a receiver on the same host can
     measure one-way latency) at ``rate_hz`` and a 10-element plan at ``plan_hz`` until ``stop`` is set.
     After ``stop_state_after_s`` the peer stays alive but publishes nothing (a "stale" peer)."""
     from companion.scenario import Role
 
-    with ZenohBus(fleet, name, zcfg) as bus:
+    with ZenohBus(fleet, name, zcfg, members=members) as bus:
         t_start = time.monotonic()
         nxt = t_start
         next_plan = t_start
@@ -586,6 +587,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=float, default=50.0)
     p.add_argument("--plan-hz", type=float, default=2.0)
     p.add_argument("--stop-state-after-s", type=float, default=None)
+    p.add_argument("--tls-ca", help="mutual TLS: fleet CA certificate (with --tls-cert, --tls-key)")
+    p.add_argument("--tls-cert")
+    p.add_argument("--tls-key")
+    p.add_argument("--members", help="comma-separated fleet members (enables access control with TLS)")
     b = sub.add_parser("bench", help="measure latency and CPU on loopback")
     b.add_argument("--messages", type=int, default=2000)
     b.add_argument("--rate-hz", type=float, default=500.0)
@@ -597,10 +602,17 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    from pathlib import Path
+
+    members = args.members.split(",") if args.members else None
     zcfg = ZenohConfig(mode=ZenohMode.PEER, listen=tuple(args.listen), connect=tuple(args.connect),
-                       lease_ms=args.lease_ms)
+                       lease_ms=args.lease_ms, tls_ca=Path(args.tls_ca) if args.tls_ca else None,
+                       tls_cert=Path(args.tls_cert) if args.tls_cert else None,
+                       tls_key=Path(args.tls_key) if args.tls_key else None,
+                       access_control=bool(args.tls_ca and members))
     print(f"peer {args.name} pid {os.getpid()} up", flush=True)
-    stats = run_peer(args.fleet, args.name, zcfg, args.rate_hz, args.plan_hz, args.stop_state_after_s, stop)
+    stats = run_peer(args.fleet, args.name, zcfg, args.rate_hz, args.plan_hz, args.stop_state_after_s, stop,
+                     members)
     print(f"peer {args.name} done: {stats}", flush=True)
     return 0
 

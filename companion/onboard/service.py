@@ -231,7 +231,10 @@ class CompanionService:
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
             cfg.timeouts.link_loss_s, clock=clock,
             tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud))
-        self._bus_factory = bus_factory or (lambda: ZenohBus(cfg.fleet, cfg.name, cfg.zenoh, clock=clock))
+        # members: data and tokens of anyone else are dropped; vehicle time: far-future stamps are dropped
+        self._bus_factory = bus_factory or (lambda: ZenohBus(
+            cfg.fleet, cfg.name, cfg.zenoh, clock=clock, members=[v.name for v in scenario.vehicles],
+            vehicle_time=lambda: self.link.vehicle_time_unix_s() if self.link is not None else None))
         self.events = EventLog(Path(options.log_dir) / f"{cfg.name}.jsonl", clock)
         self.link: MavlinkLink | None = None
         self.bus: ZenohBus | None = None
@@ -514,7 +517,7 @@ class CompanionService:
                 if not self.silent and vt is not None:
                     self.bus.publish_status(StatusMsg(self.cfg.name, vt, self.phase, self.failsafe, solve_ms, status,
                                                       hb, max(0.0, self._rate_hz), st.overruns if st else 0,
-                                                      self.detail[:200]))
+                                                      self.detail[:200], drops=self._drop_counts()))
                 self.events.write("status", t_v=vt, phase=self.phase.value, failsafe=self.failsafe.value,
                                   pos=pos, mode=tel.mode.name, armed=tel.armed, sp_rate_hz=round(rate, 2),
                                   sp_window_full=full_window, sent=sent, overruns=st.overruns if st else 0,
@@ -522,6 +525,14 @@ class CompanionService:
                                   hover_thrust=round(self.ctrl.hover_thrust_frac, 4), link_age_s=hb)
             next_s += period
             self._pub_stop.wait(max(0.0, next_s - self.clock()))
+
+    def _drop_counts(self) -> dict[str, int]:
+        """Dropped input by reason for the status message: the bus' and, if it counts any, the link's."""
+        drops = dict(self.bus.drop_counts()) if hasattr(self.bus, "drop_counts") else {}
+        link_drops = getattr(self.link, "drop_counts", None)
+        if callable(link_drops):
+            drops.update(link_drops())
+        return drops
 
     # -- planner thread ---------------------------------------------------------------------------------------
     def _planner_loop(self) -> None:
