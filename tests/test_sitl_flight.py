@@ -20,9 +20,9 @@ from companion.ground.fastloop import LoopOutcome
 DATA = Path(__file__).parent / "data"
 
 
-def _fly(path: Path, out: Path):
+def _fly(path: Path, out: Path, progress=None):
     sc = scenario.load(path)
-    run = sitl.run(sc, out, sitl.SitlSettings())
+    run = sitl.run(sc, out, sitl.SitlSettings(), progress=progress)
     m = sitl.sitl_metrics(run, report.compute_metrics(run.record))
     report.write_metrics(m, out / "metrics.json")
     return sc, run, m
@@ -45,7 +45,43 @@ def _stream_before_offboard(run):
 @pytest.mark.network
 @pytest.mark.slow
 def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_property):
-    sc, run, m = _fly(DATA / "sitl_trio.toml", tmp_path)
+    """Also: the default fleet is the secure one (mutual TLS, access control), and the monitor command
+    printed for the run, with its read-only certificate, sees every vehicle in flight."""
+    import json
+    import os
+    import shlex
+    import subprocess
+    import sys
+
+    monitor: list[subprocess.Popen] = []
+
+    def progress(p):
+        if p.flight_t_s is not None and p.flight_t_s > 3.0 and not monitor:
+            args = shlex.split(p.monitor_cmd)[1:] + ["--once", "--json", "--wait-s", "8"]
+            monitor.append(subprocess.Popen([sys.executable, "-m", "companion.ground.monitor", *args],
+                                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                            env=dict(os.environ, PYTHONPATH=str(DATA.parent.parent))))
+
+    try:
+        sc, run, m = _fly(DATA / "sitl_trio.toml", tmp_path, progress)
+        out, err = monitor[0].communicate(timeout=60)
+    finally:
+        for p in monitor:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+    assert monitor[0].returncode == 0, err
+    snap = json.loads(out)
+    assert {v["name"] for v in snap["vehicles"]} == {"leader", "f1", "f2"}
+    assert all(v["alive"] for v in snap["vehicles"]), snap["vehicles"]
+    drops = {v["name"]: v["drops"] for v in snap["vehicles"] if v["drops"] is not None}  # from statuses (1-2 Hz)
+    print("drops seen by the monitor:", drops)
+    assert drops and all(sum(d.values()) == 0 for d in drops.values()), drops
+    assert set(next(iter(drops.values()))) >= {"zenoh_malformed", "zenoh_replayed", "zenoh_future"}
+    fleet = (tmp_path / "fleet" / "fleet.toml").read_text()
+    assert "access_control = true" in fleet and "tls_ca" in fleet
+    assert 'listen = ["tls/127.0.0.1:' in (tmp_path / "fleet" / "leader.toml").read_text()
+    assert "--tls-cert" in (tmp_path / "monitor.txt").read_text()
     record_property("metrics", {k: m[k] for k in ("formation_error_rms_m", "formation_error_max_m",
                                                   "min_separation_m", "setpoint_rate_min_hz",
                                                   "setpoint_jitter_p99_ms_max", "solve_ms_by_role")})

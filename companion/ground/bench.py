@@ -249,3 +249,43 @@ def leader_section(quick: bool) -> dict:
 
 
 SECTIONS["leader"] = leader_section
+
+
+# ----------------------------------------------------------------------------------------------
+# The Zenoh bus: plain TCP against mutual TLS + access control (the default fleet)
+# ----------------------------------------------------------------------------------------------
+def zenoh_tls_section(quick: bool) -> dict:
+    """Start-up time and one-way latency of the bus on loopback, plain TCP vs mTLS + access control.
+
+    Each trial opens two fresh sessions in this process (``bus.benchmark``); trials alternate between the
+    two transports so that machine load hits both alike. Medians over the trials are reported.
+    """
+    import statistics
+    import tempfile
+
+    from companion.ground.certs import make_fleet_certs
+    from companion.onboard.bus import benchmark
+
+    trials = 3 if quick else 7
+    n_msgs, rate_hz = (300, 200.0) if quick else (1000, 200.0)
+    res: dict[str, list[dict]] = {"tcp": [], "mtls+acl": []}
+    with tempfile.TemporaryDirectory() as d:
+        make_fleet_certs(d, "bench", ["bench_tx", "bench_rx"], monitor=False, force=True)
+        for _ in range(trials):
+            res["tcp"].append(benchmark(n_msgs, rate_hz))
+            res["mtls+acl"].append(benchmark(n_msgs, rate_hz, certs_dir=d))
+    out = {}
+    print(f"{'transport':10s} {'startup ms':>10s} {'lat p50 ms':>10s} {'lat p99 ms':>10s} {'cpu us/msg':>10s} lost")
+    for name, rs in res.items():
+        row = {"startup_ms_p50": 1e3 * statistics.median(r["startup_s"] for r in rs),
+               "latency_ms_p50": statistics.median(r["latency_ms"]["p50"] for r in rs),
+               "latency_ms_p99": statistics.median(r["latency_ms"]["p99"] for r in rs),
+               "cpu_us_per_msg": statistics.median(r["cpu_us_per_msg"] for r in rs),
+               "lost": sum(r["lost"] for r in rs), "trials": trials, "messages": n_msgs, "rate_hz": rate_hz}
+        out[name] = row
+        print(f"{name:10s} {row['startup_ms_p50']:10.1f} {row['latency_ms_p50']:10.3f} {row['latency_ms_p99']:10.3f} "
+              f"{row['cpu_us_per_msg']:10.1f} {row['lost']}")
+    return {"zenoh_tls": out}
+
+
+SECTIONS["zenoh_tls"] = zenoh_tls_section

@@ -444,10 +444,11 @@ class Monitor:
             trails = {r.name: self.trails.get(r.name) for r in snap.vehicles}
         return payload(snap, trails, self.scenario, self.bus.stats)
 
-    def wait_for_data(self, wait_s: float, settle_s: float = 0.5) -> bool:
+    def wait_for_data(self, wait_s: float, settle_s: float = 0.5, status_settle_s: float = 1.0) -> bool:
         """Block (real time) until some vehicle's state arrived, then until every alive vehicle has sent a
-        state but at most ``settle_s`` longer (a silent vehicle must not hold ``--once`` up); never longer
-        than ``wait_s`` in all. True if any state arrived."""
+        state but at most ``settle_s`` longer (a silent vehicle must not hold ``--once`` up), then until
+        every alive vehicle has sent a status but at most ``status_settle_s`` longer; never longer than
+        ``wait_s`` in all. True if any state arrived."""
         t_end = time.monotonic() + wait_s
 
         def any_state(b: ZenohBus) -> bool:
@@ -459,6 +460,12 @@ class Monitor:
         if not self.bus.wait_for(any_state, wait_s):
             return False
         self.bus.wait_for(all_alive_have_state, max(0.0, min(settle_s, t_end - time.monotonic())))
+
+        def all_alive_have_status(b: ZenohBus) -> bool:
+            return all(b.last_received(n, Kind.STATUS) is not None for n in b.alive_peers())
+
+        # statuses (health, failsafe, drop counters) come at 1-2 Hz: give them one period more
+        self.bus.wait_for(all_alive_have_status, max(0.0, min(status_settle_s, t_end - time.monotonic())))
         # liveliness history and the other peers' first samples arrive over a few ms: let them in
         time.sleep(max(0.0, min(0.2, t_end - time.monotonic())))
         return True

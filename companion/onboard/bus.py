@@ -37,6 +37,7 @@ latency and CPU cost on loopback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import enum
 import json
 import logging
@@ -504,17 +505,21 @@ def run_peer(fleet: str, name: str, zcfg: ZenohConfig, rate_hz: float, plan_hz: 
         return bus.stats
 
 
-def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) -> dict:
+def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10, certs_dir=None) -> dict:
     """One-way latency and CPU cost of the bus between two sessions of this process on loopback.
 
     The publisher bus listens on a free loopback TCP port, the subscriber connects to it. State messages carry the send
-    time; every ``plan_every``-th message is followed by a 10-element plan.
+    time; every ``plan_every``-th message is followed by a 10-element plan. With ``certs_dir`` (a directory
+    that ``companion.ground.certs.make_fleet_certs`` fills for ``bench_tx``/``bench_rx``) both sessions
+    speak mutual TLS with access control, as a secure fleet does.
 
     Returns
     -------
     dict
         ``latency_ms`` {p50, p90, p99, max}, ``lost``, ``cpu_us_per_msg`` (both buses' callbacks and the
-        publishing, process CPU time / messages sent), ``bytes_state``, ``bytes_plan``.
+        publishing, process CPU time / messages sent), ``bytes_state``, ``bytes_plan``, ``startup_s`` (from
+        opening the first session until the second sees the first's liveliness token: sessions, link,
+        handshakes).
     """
     import socket
 
@@ -523,11 +528,22 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
+    proto = "tcp" if certs_dir is None else "tls"
+    ep = f"{proto}/127.0.0.1:{port}"
     lat: list[float] = []
     seen = threading.Event()
     a_cfg = ZenohConfig(listen=(ep,), lease_ms=1000)
-    b_cfg = ZenohConfig(listen=("tcp/127.0.0.1:0",), connect=(ep,), lease_ms=1000)
+    b_cfg = ZenohConfig(listen=(f"{proto}/127.0.0.1:0",), connect=(ep,), lease_ms=1000)
+    members = None
+    if certs_dir is not None:
+        from pathlib import Path
+
+        d = Path(certs_dir)
+        members = ["bench_tx", "bench_rx"]
+        a_cfg = dataclasses.replace(a_cfg, tls_ca=d / "ca.pem", tls_cert=d / "bench_tx.pem", tls_key=d / "bench_tx.key",
+                                    access_control=True)
+        b_cfg = dataclasses.replace(b_cfg, tls_ca=d / "ca.pem", tls_cert=d / "bench_rx.pem", tls_key=d / "bench_rx.key",
+                                    access_control=True)
 
     class _Rx(ZenohBus):
         def _on_sample(self, kind, sample):
@@ -538,9 +554,12 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
                     lat.append(r.recv_s - r.msg.t_s)
                     seen.set()
 
-    with ZenohBus("bench", "bench_tx", a_cfg) as tx, _Rx("bench", "bench_rx", b_cfg) as rx:
+    t_open = time.perf_counter()
+    with ZenohBus("bench", "bench_tx", a_cfg, members=members) as tx, \
+            _Rx("bench", "bench_rx", b_cfg, members=members) as rx:
         if not rx.wait_for(lambda b: "bench_tx" in b.alive_peers(), 5.0):
             raise RuntimeError("benchmark buses did not connect")
+        startup_s = time.perf_counter() - t_open
         # warm-up until messages flow (routes are declared asynchronously)
         deadline = time.monotonic() + 5.0
         while not seen.is_set() and time.monotonic() < deadline:
@@ -570,7 +589,8 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
                            "mean": statistics.fmean(ms) if ms else float("nan")},
             "cpu_us_per_msg": 1e6 * cpu / n_msgs, "cpu_fraction_of_core": cpu / (n_msgs / rate_hz),
             "bytes_state": len(_demo_state("bench_tx", 0.0, Role.LEADER).encode()),
-            "bytes_plan": len(plan.encode()), "dropped_malformed": stats.dropped_malformed}
+            "bytes_plan": len(plan.encode()), "dropped_malformed": stats.dropped_malformed,
+            "startup_s": startup_s, "transport": "mtls+acl" if certs_dir is not None else "tcp"}
 
 
 def main(argv: list[str] | None = None) -> int:
