@@ -74,8 +74,24 @@ def test_sitl_demo_fleet_loads_with_ports_homes_slots_and_rendezvous():
     assert cfgs["f1"].slot == Slot(2.0, -2.0, 0.0)  # q < 0: left of the leader
 
 
-def test_field_example_loads():
-    cfgs = load_fleet_dir(ROOT / "config" / "fleets" / "field_example")
+def test_field_example_is_a_secured_fleet_that_loads_once_its_certificates_are_issued(tmp_path):
+    """As the README says: without its certificates a field vehicle refuses to start; with the ones the
+    fleet file's comment issues, every vehicle loads with mutual TLS and access control."""
+    import shutil
+
+    from companion.ground.certs import main as certs_main
+
+    shutil.copytree(ROOT / "config" / "scenarios", tmp_path / "config" / "scenarios")
+    d = tmp_path / "config" / "fleets" / "field_example"
+    shutil.copytree(ROOT / "config" / "fleets" / "field_example", d, ignore=shutil.ignore_patterns("certs"))
+    with pytest.raises(ConfigError, match=r"fleet.toml: all.zenoh.tls_ca: .*certs/ca.pem does not exist; fix: .*certs"):
+        load_vehicle_config(d / "leader.toml")
+    assert certs_main(["--out", str(d / "certs"), "--fleet", "field_demo", "--vehicles", "leader,f1,f2,f3",
+                       "--monitor", "--host", "leader=10.42.0.11", "--host", "f1=10.42.0.12"]) == 0
+    cfgs = load_fleet_dir(d)
+    assert all(c.zenoh.tls and c.zenoh.access_control and c.zenoh.readers == ("monitor",) for c in cfgs.values())
+    assert all(e.startswith("tls/") for c in cfgs.values() for e in c.zenoh.listen + c.zenoh.connect)
+    assert cfgs["f1"].zenoh.tls_key == d / "certs" / "f1.key"
     assert set(cfgs) == {"leader", "f1", "f2", "f3"}
     assert cfgs["leader"].mavlink.url == "/dev/ttyAMA0" and cfgs["leader"].mavlink.baud == 921600
     assert cfgs["f2"].limits.v_xy_max_mps == 1.5 and cfgs["f1"].limits.v_xy_max_mps == 2.0
