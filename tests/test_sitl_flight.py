@@ -28,6 +28,14 @@ def _fly(path: Path, out: Path, progress=None):
     return sc, run, m
 
 
+def _low_priority():
+    """preexec_fn of the observers and attackers started during a flight: their start-up (imports) must
+    not take CPU from the companions' setpoint streams on a 2-core machine."""
+    import os
+
+    os.nice(19)
+
+
 def _stream_before_offboard(run):
     for name, ev in run.events.items():
         started = next(e for e in ev if e["ev"] == "stream_started")
@@ -45,8 +53,10 @@ def _stream_before_offboard(run):
 @pytest.mark.network
 @pytest.mark.slow
 def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_property):
-    """Also: the default fleet is the secure one (mutual TLS, access control), and the monitor command
-    printed for the run, with its read-only certificate, sees every vehicle in flight."""
+    """Also: the default fleet is the secure one (mutual TLS, access control), the monitor command
+    printed for the run, with its read-only certificate, sees every vehicle in flight, and attacks during
+    the flight change nothing: a stranger over plain TCP, and a session holding f1's own certificate
+    that forges the leader's landing state, plan, status and liveliness token for 6 s."""
     import json
     import os
     import shlex
@@ -54,30 +64,60 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
     import sys
 
     monitor: list[subprocess.Popen] = []
+    snaps: list[dict] = []
+    attackers: list[subprocess.Popen] = []
+    env = dict(os.environ, PYTHONPATH=str(DATA.parent.parent))
+
+    def has_statuses(snap: dict) -> bool:
+        return bool(snap.get("vehicles")) and all(v["drops"] is not None for v in snap["vehicles"])
 
     def progress(p):
-        if p.flight_t_s is not None and p.flight_t_s > 3.0 and not monitor:
-            args = shlex.split(p.monitor_cmd)[1:] + ["--once", "--json", "--wait-s", "8"]
+        if p.flight_t_s is None or p.flight_t_s < 3.0:
+            return
+        args = shlex.split(p.monitor_cmd)[1:] + ["--once", "--json", "--wait-s", "8"]
+        if monitor and monitor[-1].poll() is not None and len(snaps) < len(monitor):
+            out, _ = monitor[-1].communicate()
+            snaps.append(json.loads(out) if monitor[-1].returncode == 0 else {})
+        # under load a snapshot may miss the 2 Hz statuses: look again (at most 4 times)
+        if (not monitor or (len(snaps) == len(monitor) and not has_statuses(snaps[-1]))) and len(monitor) < 4:
             monitor.append(subprocess.Popen([sys.executable, "-m", "companion.ground.monitor", *args],
-                                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                            env=dict(os.environ, PYTHONPATH=str(DATA.parent.parent))))
+                                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
+        if not attackers:
+            ep = args[args.index("--connect") + 1]
+            fleet, certs = args[args.index("--fleet") + 1], tmp_path / "certs"
+            attack = [sys.executable, str(DATA.parent / "zenoh_attacker.py"), "--fleet", fleet, "--target", "leader",
+                      "--duration", "6"]
+            attackers.append(subprocess.Popen(attack + ["--connect", "tcp/" + ep.split("/", 1)[1], "--own", "rogue"],
+                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                              preexec_fn=_low_priority))
+            attackers.append(subprocess.Popen(attack + ["--connect", ep, "--tls", str(certs / "ca.pem"),
+                                                        str(certs / "f1.pem"), str(certs / "f1.key")],
+                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                              preexec_fn=_low_priority))
 
     try:
         sc, run, m = _fly(DATA / "sitl_trio.toml", tmp_path, progress)
-        out, err = monitor[0].communicate(timeout=60)
+        if len(snaps) < len(monitor):
+            out, err = monitor[-1].communicate(timeout=60)
+            snaps.append(json.loads(out) if monitor[-1].returncode == 0 else {})
+        seen = [json.loads(a.communicate(timeout=60)[0].strip().splitlines()[-1]) for a in attackers]
     finally:
-        for p in monitor:
+        for p in monitor + attackers:
             if p.poll() is None:
                 p.kill()
                 p.wait(5)
-    assert monitor[0].returncode == 0, err
-    snap = json.loads(out)
+    assert seen[0] == {"seen": [], "tokens": []}, seen[0]          # the stranger never linked
+    assert "formation/sitl_sitl_trio/f2/alive" in seen[1]["tokens"]   # the f1-certificate forger did
+    assert snaps and all(sn for sn in snaps), [m_.stderr.read() for m_ in monitor if m_.stderr]
+    snap = next((sn for sn in snaps if has_statuses(sn)), snaps[-1])
     assert {v["name"] for v in snap["vehicles"]} == {"leader", "f1", "f2"}
     assert all(v["alive"] for v in snap["vehicles"]), snap["vehicles"]
     drops = {v["name"]: v["drops"] for v in snap["vehicles"] if v["drops"] is not None}  # from statuses (1-2 Hz)
     print("drops seen by the monitor:", drops)
     assert drops and all(sum(d.values()) == 0 for d in drops.values()), drops
-    assert set(next(iter(drops.values()))) >= {"zenoh_malformed", "zenoh_replayed", "zenoh_future"}
+    # every status is the genuine one (a forged status carries no counters), also the leader's under attack
+    assert all(set(d) >= {"zenoh_malformed", "zenoh_replayed", "zenoh_future"} for d in drops.values()), drops
+    assert {v["name"]: v["phase"] for v in snap["vehicles"]}["leader"] == "formation"
     fleet = (tmp_path / "fleet" / "fleet.toml").read_text()
     assert "access_control = true" in fleet and "tls_ca" in fleet
     assert 'listen = ["tls/127.0.0.1:' in (tmp_path / "fleet" / "leader.toml").read_text()

@@ -18,6 +18,9 @@ Layers
     The CLI (``python -m companion.ground.monitor`` / ``swarm-monitor``). A fleet with mutual TLS needs
     ``--tls-ca ca.pem --tls-cert monitor.pem --tls-key monitor.key`` (the read-only monitor certificate
     of ``companion.ground.certs --monitor``; the members' access control lets it subscribe, nothing else).
+    With TLS and the fleet's members (``--scenario`` or ``--members``) the monitor applies the same access
+    control as the members to what it receives, so a member's certificate cannot make it show another
+    vehicle's data.
 
 Drop counters: each row shows the input the vehicle dropped (``drops``, from its status: malformed,
 foreign, unauthenticated, replayed, far-future Zenoh messages and whatever its MAVLink link counts); the
@@ -383,10 +386,11 @@ class PassiveBus(ZenohBus):
     and on the liveliness tokens; no publishers, no token. ``publish_*`` raise ``RuntimeError``."""
 
     def __init__(self, fleet: str, zenoh_cfg: ZenohConfig, clock: Callable[[], float] = time.monotonic,
-                 open_session=None):
+                 open_session=None, members: Sequence[str] | None = None):
         kw = {} if open_session is None else {"open_session": open_session}
         # our name only serves to drop "own" echoes: it never appears on the bus
-        super().__init__(fleet, f"_monitor_{os.getpid()}", zenoh_cfg, clock=clock, passive=True, **kw)
+        super().__init__(fleet, f"_monitor_{os.getpid()}", zenoh_cfg, clock=clock, passive=True, members=members,
+                         **kw)
 
 
 class Monitor:
@@ -398,12 +402,12 @@ class Monitor:
 
     def __init__(self, fleet: str, zenoh_cfg: ZenohConfig, settings: MonitorSettings = MonitorSettings(),
                  scenario: Scenario | None = None, clock: Callable[[], float] = time.monotonic,
-                 trail_s: float = 30.0):
+                 trail_s: float = 30.0, members: Sequence[str] | None = None):
         self.fleet = check_name(fleet)
         self.settings = settings
         self.scenario = scenario
         self.clock = clock
-        self.bus = PassiveBus(fleet, zenoh_cfg, clock=clock)
+        self.bus = PassiveBus(fleet, zenoh_cfg, clock=clock, members=members)
         self.trails = Trails(trail_s)
         self._lock = threading.Lock()
         self._snap = Snapshot(fleet, clock(), (), settings)
@@ -529,6 +533,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--tls-ca", type=Path, help="fleet CA certificate (mutual TLS; with --tls-cert, --tls-key)")
     ap.add_argument("--tls-cert", type=Path, help="the monitor's certificate (certs --monitor: monitor.pem)")
     ap.add_argument("--tls-key", type=Path, help="the monitor's private key (monitor.key)")
+    ap.add_argument("--members", help="comma-separated vehicle names: data of others is dropped (default with TLS: "
+                    "the --scenario's vehicles); with TLS each vehicle's keys are accepted only from its certificate")
     ap.add_argument("--tls-name", default="monitor", help="common name of the monitor certificate (default monitor)")
     ap.add_argument("--no-verify-name", action="store_true",
                     help="do not check that a member's certificate names the address dialled")
@@ -574,7 +580,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         err.print(f"swarm-monitor: {exc}", highlight=False)
         return EXIT_BAD_ARGS
-    mon = Monitor(args.fleet, zcfg, settings, scenario, trail_s=args.trail_s)
+    # the members: --members, or with TLS the scenario's vehicles (without TLS the scenario only draws)
+    members = ([m for m in args.members.split(",") if m] if args.members
+               else [v.name for v in scenario.vehicles] if scenario is not None and zcfg.tls else None)
+    if zcfg.tls and members:
+        # a member certificate must not be able to show up as another member here either
+        zcfg = dataclasses.replace(zcfg, access_control=True, readers=())
+    elif zcfg.tls:
+        err.print("swarm-monitor: warning: without --scenario or --members the monitor cannot bind each vehicle's "
+                  "keys to its certificate (any fleet member could appear as another)", highlight=False)
+    mon = Monitor(args.fleet, zcfg, settings, scenario, trail_s=args.trail_s, members=members)
     try:
         mon.open()
     except MonitorError as exc:
