@@ -259,3 +259,25 @@ def test_once_exits_non_zero_when_it_cannot_join():
                                       "--once", "--json"),
                          capture_output=True, text=True, timeout=30, cwd=ROOT, env=_env())
     assert out.returncode == 2 and "cannot join" in out.stderr and out.stdout == ""
+
+
+def test_each_vehicles_drop_counters_are_shown_in_the_table_and_the_json():
+    latest = {
+        ("a", Kind.STATE): Received(_state("a", 1000.0), 49.9),
+        ("a", Kind.STATUS): Received(StatusMsg("a", 999.9, Phase.FORMATION,
+                                               drops={"zenoh_replayed": 4, "zenoh_malformed": 0}), 49.9),
+        ("b", Kind.STATE): Received(_state("b", 1000.0), 49.9),
+    }
+    snap = build_snapshot(BusView(frozenset({"a", "b"}), latest), 50.0, fleet=FLEET)
+    a, b = snap.row("a"), snap.row("b")
+    assert a.drops == {"zenoh_replayed": 4, "zenoh_malformed": 0} and a.drops_total == 4
+    assert b.drops is None and b.drops_total is None   # no status yet: unknown, not zero
+    doc = json.loads(json.dumps(snap.to_json()))
+    assert {v["name"]: v["drops"] for v in doc["vehicles"]} == {"a": {"zenoh_replayed": 4, "zenoh_malformed": 0},
+                                                                 "b": None}
+    from rich.console import Console
+
+    con = Console(width=250, record=True)
+    con.print(render_table(snap))
+    text = con.export_text()
+    assert "drops" in text and "a dropped: zenoh replayed 4" in text and "malformed 0" not in text

@@ -212,9 +212,13 @@ def _plain(port: int, listen: bool) -> ZenohConfig:
 
 
 @pytest.mark.slow
-def test_replayed_and_far_future_messages_are_dropped_and_counted(procs):
+def test_replayed_and_far_future_messages_are_dropped_and_counted(procs, caplog):
     """Without TLS (where a stranger can record and re-send): recorded leader payloads sent again are
-    dropped as replayed, a far-future one as out of range; the genuine stream keeps being accepted."""
+    dropped as replayed, a far-future one as out of range; the genuine stream keeps being accepted; the
+    counters are logged (rate-limited) and once more when the bus closes."""
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="companion.onboard.bus")
     port = free_tcp_port()
     now_v = [time.time()]
     with ZenohBus(FLEET, "f2", _plain(port, True), members=MEMBERS, vehicle_time=lambda: now_v[0]) as bus, \
@@ -255,6 +259,9 @@ def test_replayed_and_far_future_messages_are_dropped_and_counted(procs):
                                          b.last_received("leader", Kind.STATE).msg.pos_ned_m[0] == 21.0)[1], 5.0)
             assert ok and bus.last_received("leader", Kind.STATE).msg.pub_seq <= 5
         assert bus.stats.callback_errors == 0
+    summaries = [r.getMessage() for r in caplog.records if "dropped input" in r.getMessage()]
+    assert summaries and "bus tsec/f2" in summaries[-1] and "unauthenticated 1" in summaries[-1]
+    assert "future 1" in summaries[-1] and len(summaries) <= 3   # first drop, then at most every 10 s, close
 
 
 @pytest.mark.slow
