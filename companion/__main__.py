@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     sh.setFormatter(logging.Formatter(f"{cfg.name}: %(levelname)s %(message)s"))
     root.addHandler(sh)
 
+    from companion.onboard.bus import BusError
     from companion.onboard.mavlink_link import LinkError
     from companion.onboard.service import CompanionService, Outcome, ServiceOptions, StartupError
 
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         outcome = service.run()
-    except (StartupError, LinkError) as exc:
+    except (StartupError, LinkError, BusError) as exc:
         logging.getLogger("companion").error("not ready to fly: %s", exc)
         return EXIT_STARTUP
     logging.getLogger("companion").info("outcome: %s", outcome.value)

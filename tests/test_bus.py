@@ -181,3 +181,12 @@ def test_a_frozen_peer_is_declared_dead_when_its_lease_expires(procs):
         finally:
             os.killpg(p.pid, signal.SIGKILL)  # also ends a stopped process at once
             p.wait(5)
+
+
+def test_a_session_that_cannot_open_raises_bus_error_naming_the_endpoint_and_the_fix():
+    from companion.onboard.bus import BusError
+
+    bus = ZenohBus(FLEET, "x1", ZenohConfig(listen=("tcp/192.0.2.1:7447",)))  # TEST-NET-1: never on this host
+    with pytest.raises(BusError, match=r"tcp/192.0.2.1:7447.*fix: listen on an address of this host"):
+        bus.open()
+    assert not bus.is_open

@@ -326,3 +326,17 @@ def test_the_companion_exits_2_with_one_message_and_no_traceback(fleet, zenoh_ta
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and words in r.stderr and "fix: " in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.slow
+def test_a_listen_address_not_on_this_host_exits_3_without_a_traceback(fleet):
+    """Valid syntax, but the session cannot open: 'could not get ready' (3), one log line, no traceback."""
+    import subprocess
+    import sys
+
+    path = fleet(FLEET, F1 + '[zenoh]\nlisten = ["tcp/192.0.2.1:7447"]\n')
+    r = subprocess.run([sys.executable, "-m", "companion", "--config", str(path), "--log-dir", "logs"],
+                       capture_output=True, text=True, timeout=120,
+                       env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 3, r.stderr
+    assert "Traceback" not in r.stderr and "cannot open the Zenoh session" in r.stderr and "fix: " in r.stderr

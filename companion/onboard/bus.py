@@ -63,6 +63,10 @@ log = logging.getLogger(__name__)
 KEY_ROOT = "formation"
 
 
+class BusError(RuntimeError):
+    """The Zenoh session could not be opened (e.g. a listen address that is not on this host)."""
+
+
 class Kind(enum.Enum):
     """The per-vehicle keys of the bus."""
 
@@ -231,8 +235,14 @@ class ZenohBus:
     def open(self) -> "ZenohBus":
         if self._session is not None:
             return self
-        session = self._open_session(zenoh_config(self.zenoh_cfg, self.fleet,
-                                                  sorted(self.members) if self.members is not None else None))
+        conf = zenoh_config(self.zenoh_cfg, self.fleet, sorted(self.members) if self.members is not None else None)
+        try:
+            session = self._open_session(conf)
+        except Exception as exc:  # zenoh raises ZError, a plain Exception
+            msg = str(exc).split(" at /", 1)[0]  # drop the Rust source location
+            raise BusError(f"cannot open the Zenoh session (listen {list(self.zenoh_cfg.listen)}, connect "
+                           f"{list(self.zenoh_cfg.connect)}): {msg}; fix: listen on an address of this host "
+                           "(or port 0) and check zenoh.listen / zenoh.connect") from None
         self._session = session
         try:
             for kind in Kind if not self.passive else ():
