@@ -62,6 +62,7 @@ import dataclasses
 import enum
 import logging
 import math
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -79,7 +80,7 @@ from companion.core.elements import Trajectory, TrajState
 from companion.core.frames import euler_from_quat
 from companion.onboard.mavlink_link import (CommandRejected, FlightMode as LinkMode, LandedState, LinkError, MavlinkLink,
                                     ParamError, SetpointStreamer, StopReason)
-from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
+from companion.onboard.messages import DROPS_MAX_REASONS, Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
 from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario
 from companion.onboard.setpoint import (HoverEstimatorSettings, HoverThrustEstimator, SetpointController, SetpointGains,
@@ -532,7 +533,10 @@ class CompanionService:
         link_drops = getattr(self.link, "drop_counts", None)
         if callable(link_drops):
             drops.update(link_drops())
-        return drops
+        # only what StatusMsg accepts (a bad counter must never stop the publisher thread)
+        ok = {k: v for k, v in drops.items() if isinstance(k, str) and re.fullmatch(r"[a-z0-9_]{1,40}", k)
+              and isinstance(v, int) and not isinstance(v, bool) and v >= 0}
+        return dict(sorted(ok.items())[:DROPS_MAX_REASONS])
 
     # -- planner thread ---------------------------------------------------------------------------------------
     def _planner_loop(self) -> None:
