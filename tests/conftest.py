@@ -63,8 +63,8 @@ def procs(tmp_path):
 
 
 def field_example_with_keys(tmp_path: Path) -> Path:
-    """The field example copied with its scenario path intact and its (never committed) signing keys
-    created, so it loads as on a provisioned fleet."""
+    """The field example copied with its scenario path intact and its (never committed) signing keys and
+    certificates created, so it loads as on a provisioned fleet."""
     import shutil
 
     from mavsign import write_key
@@ -75,4 +75,9 @@ def field_example_with_keys(tmp_path: Path) -> Path:
     (d / "keys").mkdir(mode=0o700)
     for sysid in (1, 2, 3, 4):
         write_key(d / "keys" / f"{sysid}.key")
+    from companion.ground.certs import main as certs_main
+
+    if not (d / "certs" / "ca.pem").exists():
+        assert certs_main(["--out", str(d / "certs"), "--fleet", "field_demo", "--vehicles", "leader,f1,f2,f3",
+                           "--monitor", "--host", "leader=10.42.0.11", "--host", "f1=10.42.0.12"]) == 0
     return d

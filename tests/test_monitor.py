@@ -235,6 +235,7 @@ def test_once_json_prints_one_snapshot_with_the_documented_schema(procs):
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
     assert doc["schema"] == 1 and doc["fleet"] == FLEET and doc["stale_s"] == 1.0
+    assert doc["monitor_bus"]["dropped_replayed"] == 0 and doc["monitor_bus"]["accepted"] > 0
     assert set(doc["counts"]) == {"ok", "warn", "stale", "lost"}
     by = {v["name"]: v for v in doc["vehicles"]}
     assert {"p1", "p2", "anchor"} <= set(by)  # the anchor is alive without data: STALE
@@ -242,7 +243,7 @@ def test_once_json_prints_one_snapshot_with_the_documented_schema(procs):
     keys = {"name", "health", "reasons", "alive", "role", "mode", "armed", "phase", "state_age_s", "plan_age_s",
             "status_age_s", "link_age_s", "vehicle_t_s", "pos_cfg_m", "vel_cfg_mps", "yaw_deg", "slot_error_m",
             "plan_seq", "plan_cfg_m", "solve_ms", "solve_status", "failsafe", "setpoint_rate_hz", "overruns",
-            "detail"}
+            "detail", "drops"}
     for name in ("p1", "p2"):
         v = by[name]
         assert set(v) == keys
@@ -260,3 +261,25 @@ def test_once_exits_non_zero_when_it_cannot_join():
                          capture_output=True, text=True, timeout=30, cwd=ROOT, env=_env(),
                          preexec_fn=die_with_parent())
     assert out.returncode == 2 and "cannot join" in out.stderr and out.stdout == ""
+
+
+def test_each_vehicles_drop_counters_are_shown_in_the_table_and_the_json():
+    latest = {
+        ("a", Kind.STATE): Received(_state("a", 1000.0), 49.9),
+        ("a", Kind.STATUS): Received(StatusMsg("a", 999.9, Phase.FORMATION,
+                                               drops={"zenoh_replayed": 4, "zenoh_malformed": 0}), 49.9),
+        ("b", Kind.STATE): Received(_state("b", 1000.0), 49.9),
+    }
+    snap = build_snapshot(BusView(frozenset({"a", "b"}), latest), 50.0, fleet=FLEET)
+    a, b = snap.row("a"), snap.row("b")
+    assert a.drops == {"zenoh_replayed": 4, "zenoh_malformed": 0} and a.drops_total == 4
+    assert b.drops is None and b.drops_total is None   # no status yet: unknown, not zero
+    doc = json.loads(json.dumps(snap.to_json()))
+    assert {v["name"]: v["drops"] for v in doc["vehicles"]} == {"a": {"zenoh_replayed": 4, "zenoh_malformed": 0},
+                                                                 "b": None}
+    from rich.console import Console
+
+    con = Console(width=250, record=True)
+    con.print(render_table(snap))
+    text = con.export_text()
+    assert "drops" in text and "a dropped: zenoh replayed 4" in text and "malformed 0" not in text

@@ -15,7 +15,16 @@ Layers
 ``Monitor``
     Owns the passive bus, the trails (``Trails``) and the latest snapshot (thread-safe for the web view).
 ``main``
-    The CLI (``python -m companion.ground.monitor`` / ``swarm-monitor``).
+    The CLI (``python -m companion.ground.monitor`` / ``swarm-monitor``). A fleet with mutual TLS needs
+    ``--tls-ca ca.pem --tls-cert monitor.pem --tls-key monitor.key`` (the read-only monitor certificate
+    of ``companion.ground.certs --monitor``; the members' access control lets it subscribe, nothing else).
+    With TLS and the fleet's members (``--scenario`` or ``--members``) the monitor applies the same access
+    control as the members to what it receives, so a member's certificate cannot make it show another
+    vehicle's data.
+
+Drop counters: each row shows the input the vehicle dropped (``drops``, from its status: malformed,
+foreign, unauthenticated, replayed, far-future Zenoh messages and whatever its MAVLink link counts); the
+caption and ``--json`` (``monitor_bus``) also give the monitor's own bus counters.
 
 Health rules (``flag_row``, first match wins)
 ----------------------------------------------
@@ -29,6 +38,7 @@ Health rules (``flag_row``, first match wins)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import enum
 import json
 import logging
@@ -160,6 +170,8 @@ class VehicleRow:
         ``plan_points`` samples of its current plan from ``vehicle_t_s`` on (empty without plan).
     solve_ms, solve_status, failsafe, setpoint_rate_hz, overruns, detail
         From its latest status.
+    drops : dict or None
+        Input the vehicle dropped since it started, by reason (from its latest status).
     """
 
     name: str
@@ -187,9 +199,15 @@ class VehicleRow:
     setpoint_rate_hz: float | None = None
     overruns: int | None = None
     detail: str | None = None
+    drops: Mapping[str, int] | None = None
+
+    @property
+    def drops_total(self) -> int | None:
+        return None if self.drops is None else sum(self.drops.values())
 
     def to_json(self) -> dict[str, Any]:
         d = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        d["drops"] = None if self.drops is None else dict(self.drops)
         d["health"] = self.health.value
         d["reasons"] = list(self.reasons)
         for k in ("pos_cfg_m", "vel_cfg_mps"):
@@ -324,7 +342,7 @@ def build_snapshot(view: BusView, now: float, settings: MonitorSettings = Monito
             kw.update(solve_ms=status.solve_ms,
                       solve_status=status.solve_status.value if status.solve_status else None,
                       failsafe=status.failsafe.value, setpoint_rate_hz=status.setpoint_rate_hz,
-                      overruns=status.overruns, detail=status.detail,
+                      overruns=status.overruns, detail=status.detail, drops=status.drops_dict,
                       link_age_s=None if status.link_age_s is None else status.link_age_s + a_status)
         rows.append(VehicleRow(n, health, reasons, n in view.alive, **kw))
     rows.sort(key=lambda r: (r.role != Role.LEADER.value, r.name))
@@ -368,10 +386,11 @@ class PassiveBus(ZenohBus):
     and on the liveliness tokens; no publishers, no token. ``publish_*`` raise ``RuntimeError``."""
 
     def __init__(self, fleet: str, zenoh_cfg: ZenohConfig, clock: Callable[[], float] = time.monotonic,
-                 open_session=None):
+                 open_session=None, members: Sequence[str] | None = None):
         kw = {} if open_session is None else {"open_session": open_session}
         # our name only serves to drop "own" echoes: it never appears on the bus
-        super().__init__(fleet, f"_monitor_{os.getpid()}", zenoh_cfg, clock=clock, passive=True, **kw)
+        super().__init__(fleet, f"_monitor_{os.getpid()}", zenoh_cfg, clock=clock, passive=True, members=members,
+                         **kw)
 
 
 class Monitor:
@@ -383,12 +402,12 @@ class Monitor:
 
     def __init__(self, fleet: str, zenoh_cfg: ZenohConfig, settings: MonitorSettings = MonitorSettings(),
                  scenario: Scenario | None = None, clock: Callable[[], float] = time.monotonic,
-                 trail_s: float = 30.0):
+                 trail_s: float = 30.0, members: Sequence[str] | None = None):
         self.fleet = check_name(fleet)
         self.settings = settings
         self.scenario = scenario
         self.clock = clock
-        self.bus = PassiveBus(fleet, zenoh_cfg, clock=clock)
+        self.bus = PassiveBus(fleet, zenoh_cfg, clock=clock, members=members)
         self.trails = Trails(trail_s)
         self._lock = threading.Lock()
         self._snap = Snapshot(fleet, clock(), (), settings)
@@ -429,10 +448,11 @@ class Monitor:
             trails = {r.name: self.trails.get(r.name) for r in snap.vehicles}
         return payload(snap, trails, self.scenario, self.bus.stats)
 
-    def wait_for_data(self, wait_s: float, settle_s: float = 0.5) -> bool:
+    def wait_for_data(self, wait_s: float, settle_s: float = 0.5, status_settle_s: float = 1.0) -> bool:
         """Block (real time) until some vehicle's state arrived, then until every alive vehicle has sent a
-        state but at most ``settle_s`` longer (a silent vehicle must not hold ``--once`` up); never longer
-        than ``wait_s`` in all. True if any state arrived."""
+        state but at most ``settle_s`` longer (a silent vehicle must not hold ``--once`` up), then until
+        every alive vehicle has sent a status but at most ``status_settle_s`` longer; never longer than
+        ``wait_s`` in all. True if any state arrived."""
         t_end = time.monotonic() + wait_s
 
         def any_state(b: ZenohBus) -> bool:
@@ -444,6 +464,12 @@ class Monitor:
         if not self.bus.wait_for(any_state, wait_s):
             return False
         self.bus.wait_for(all_alive_have_state, max(0.0, min(settle_s, t_end - time.monotonic())))
+
+        def all_alive_have_status(b: ZenohBus) -> bool:
+            return all(b.last_received(n, Kind.STATUS) is not None for n in b.alive_peers())
+
+        # statuses (health, failsafe, drop counters) come at 1-2 Hz: give them one period more
+        self.bus.wait_for(all_alive_have_status, max(0.0, min(status_settle_s, t_end - time.monotonic())))
         # liveliness history and the other peers' first samples arrive over a few ms: let them in
         time.sleep(max(0.0, min(0.2, t_end - time.monotonic())))
         return True
@@ -468,7 +494,7 @@ def render_table(snap: Snapshot, stats=None):
     t = Table(title=f"fleet {snap.fleet}: {len(snap.vehicles)} vehicle(s), stale after "
                     f"{snap.settings.stale_s:g} s", expand=False)
     for col in ("vehicle", "health", "role", "mode", "armed", "link age", "zenoh age", "x / y / alt [m]",
-                "slot err", "plan age", "solve", "status", "failsafe", "phase"):
+                "slot err", "plan age", "solve", "status", "failsafe", "phase", "drops"):
         t.add_column(col, no_wrap=True)
     for r in snap.vehicles:
         style = _HEALTH_STYLE[r.health]
@@ -478,11 +504,15 @@ def render_table(snap: Snapshot, stats=None):
                   r.role or "-", r.mode or "-", "-" if r.armed is None else ("yes" if r.armed else "no"),
                   _f(r.link_age_s, ".2f"), _f(r.state_age_s, ".2f"), pos, _f(r.slot_error_m, ".2f"),
                   _f(r.plan_age_s, ".1f"), "-" if r.solve_ms is None else f"{r.solve_ms:.0f} ms",
-                  r.solve_status or "-", r.failsafe or "-", r.phase or "-")
+                  r.solve_status or "-", r.failsafe or "-", r.phase or "-",
+                  Text(_f(r.drops_total, "d"), style="yellow" if r.drops_total else ""))
     notes = [f"{r.name}: {', '.join(r.reasons)}" for r in snap.vehicles if r.reasons]
+    notes += [f"{r.name} dropped: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in r.drops.items() if v)
+              for r in snap.vehicles if r.drops_total]
     if stats is not None:
-        notes.append(f"bus: {stats.accepted} accepted, {stats.dropped_malformed} malformed, "
-                     f"{stats.dropped_foreign} foreign, {stats.peers_joined} joined, {stats.peers_left} left")
+        notes.append(f"monitor bus: {stats.accepted} accepted, {stats.dropped_malformed} malformed, "
+                     f"{stats.dropped_foreign} foreign, {stats.dropped_replayed} replayed, "
+                     f"{stats.dropped_future} future, {stats.peers_joined} joined, {stats.peers_left} left")
     if notes:
         t.caption = "\n".join(notes)
     return t
@@ -500,6 +530,14 @@ def _parser() -> argparse.ArgumentParser:
                     help="Zenoh endpoint to listen on (repeat; default: Zenoh's default)")
     ap.add_argument("--mode", choices=[m.value for m in ZenohMode], default=ZenohMode.PEER.value)
     ap.add_argument("--lease-ms", type=int, default=1000)
+    ap.add_argument("--tls-ca", type=Path, help="fleet CA certificate (mutual TLS; with --tls-cert, --tls-key)")
+    ap.add_argument("--tls-cert", type=Path, help="the monitor's certificate (certs --monitor: monitor.pem)")
+    ap.add_argument("--tls-key", type=Path, help="the monitor's private key (monitor.key)")
+    ap.add_argument("--members", help="comma-separated vehicle names: data of others is dropped (default with TLS: "
+                    "the --scenario's vehicles); with TLS each vehicle's keys are accepted only from its certificate")
+    ap.add_argument("--tls-name", default="monitor", help="common name of the monitor certificate (default monitor)")
+    ap.add_argument("--no-verify-name", action="store_true",
+                    help="do not check that a member's certificate names the address dialled")
     ap.add_argument("--stale-s", type=float, default=1.0, help="state older than this is STALE (default 1)")
     ap.add_argument("--scenario", help="scenario file or name: obstacles for the web view, slots for slot error")
     ap.add_argument("--once", action="store_true", help="print one snapshot and exit")
@@ -537,9 +575,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         except scenario_mod.ScenarioError as exc:
             err.print(f"swarm-monitor: bad scenario: {exc}", highlight=False)
             return EXIT_BAD_ARGS
-    zcfg = ZenohConfig(mode=ZenohMode(args.mode), listen=tuple(args.listen), connect=tuple(args.connect),
-                       lease_ms=args.lease_ms)
-    mon = Monitor(args.fleet, zcfg, settings, scenario, trail_s=args.trail_s)
+    try:
+        zcfg = _zenoh_cfg(args)
+    except ValueError as exc:
+        err.print(f"swarm-monitor: {exc}", highlight=False)
+        return EXIT_BAD_ARGS
+    # the members: --members, or with TLS the scenario's vehicles (without TLS the scenario only draws)
+    members = ([m for m in args.members.split(",") if m] if args.members
+               else [v.name for v in scenario.vehicles] if scenario is not None and zcfg.tls else None)
+    if zcfg.tls and members:
+        # a member certificate must not be able to show up as another member here either
+        zcfg = dataclasses.replace(zcfg, access_control=True, readers=())
+    elif zcfg.tls:
+        err.print("swarm-monitor: warning: without --scenario or --members the monitor cannot bind each vehicle's "
+                  "keys to its certificate (any fleet member could appear as another)", highlight=False)
+    mon = Monitor(args.fleet, zcfg, settings, scenario, trail_s=args.trail_s, members=members)
     try:
         mon.open()
     except MonitorError as exc:
@@ -550,7 +600,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             got = mon.wait_for_data(args.wait_s)
             snap = mon.tick()
             if args.json:
-                print(json.dumps(snap.to_json(), indent=2))
+                doc = snap.to_json()
+                doc["monitor_bus"] = dataclasses.asdict(mon.bus.stats)
+                print(json.dumps(doc, indent=2))
             else:
                 out = Console()
                 if not out.is_terminal:  # piped: do not squeeze the table into 80 columns
@@ -560,6 +612,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run_live(mon, args)
     finally:
         mon.close()
+
+
+def _zenoh_cfg(args) -> ZenohConfig:
+    """The monitor's session settings from the CLI; ``ValueError`` (option, problem, fix) when bad."""
+    import time as _time
+
+    from companion.onboard.zenoh_security import TLS_PROTOCOLS, endpoint_problem, tls_file_problems
+
+    for opt, eps in (("--connect", args.connect), ("--listen", args.listen)):
+        for e in eps:
+            problem = endpoint_problem(e, listen=opt == "--listen")
+            if problem:
+                raise ValueError(f"{opt}: {problem}; fix: write <protocol>/<host>:<port>, e.g. tls/127.0.0.1:7447")
+    files = (args.tls_ca, args.tls_cert, args.tls_key)
+    tls = any(f is not None for f in files)
+    if tls and not all(f is not None for f in files):
+        raise ValueError("--tls-ca, --tls-cert and --tls-key go together; fix: give all three")
+    for opt, eps in (("--connect", args.connect), ("--listen", args.listen)):
+        for e in eps:
+            is_tls = e.split("/", 1)[0] in TLS_PROTOCOLS
+            if is_tls and not tls:
+                raise ValueError(f"{opt}: {e!r} is a TLS endpoint; fix: add --tls-ca, --tls-cert and --tls-key")
+            if tls and not is_tls:
+                raise ValueError(f"{opt}: {e!r} is not a TLS endpoint; fix: use tls/{e.split('/', 1)[-1]}")
+    if tls:
+        for key, problem, fix in tls_file_problems(*files, args.tls_name, _time.time()):
+            raise ValueError(f"--{key.replace('_', '-')}: {problem}; fix: {fix}")
+    listen = tuple(args.listen) or (("tls/127.0.0.1:0",) if tls else ())
+    return ZenohConfig(mode=ZenohMode(args.mode), listen=listen, connect=tuple(args.connect), lease_ms=args.lease_ms,
+                       tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
+                       tls_verify_name=not args.no_verify_name)
 
 
 def _run_live(mon: Monitor, args) -> int:

@@ -207,8 +207,10 @@ class HostPlacement:
         a = self.lab.addr(vehicle)
         text = path.read_text()
         text = re.sub(r'(?m)^url = ".*"$', f'url = "udpin:{self._ap[vehicle][1]}:{MAVLINK_PORT}"', text)
-        text = re.sub(r'(?m)^listen = \[.*\]$', f'listen = ["tcp/{a}:{ZENOH_PORT}"]', text)
-        connect = "[]" if vehicle == self.leader else f'["tcp/{self.lab.addr(self.leader)}:{ZENOH_PORT}"]'
+        m = re.search(r'(?m)^listen = \["(\w+)/', text)
+        proto = m.group(1) if m else "tcp"          # tls/ when the fleet has certificates
+        text = re.sub(r'(?m)^listen = \[.*\]$', f'listen = ["{proto}/{a}:{ZENOH_PORT}"]', text)
+        connect = "[]" if vehicle == self.leader else f'["{proto}/{self.lab.addr(self.leader)}:{ZENOH_PORT}"]'
         text = re.sub(r'(?m)^connect = \[.*\]$', f"connect = {connect}", text)
         path.write_text(text)
 
@@ -221,5 +223,5 @@ class HostPlacement:
                                        "--back-bind", self._ap[v][0]]))
         return out
 
-    def monitor_endpoint(self) -> str:
-        return f"tcp/{self.lab.addr(self.leader)}:{ZENOH_PORT}"
+    def monitor_endpoint(self, proto: str = "tls") -> str:
+        return f"{proto}/{self.lab.addr(self.leader)}:{ZENOH_PORT}"

@@ -14,8 +14,19 @@ Usage::
         leader = bus.peer_state("leader", now=time.monotonic(), max_age_s=cfg.timeouts.peer_stale_s)
 
 Received payloads are decoded in Zenoh's callback threads; malformed ones (``MessageError``), ones whose
-sender name differs from their key (``dropped_foreign``) and our own echoes are dropped and counted,
-never raised. The latest value per peer and kind is kept with its local receive time (``clock``,
+sender name differs from their key (``dropped_foreign``), ones on the keys of a vehicle that is not a
+fleet member (``dropped_unauthenticated``, when ``members`` is given), replayed ones (publication number
+not above the last accepted one of that sender and kind, or an older vehicle time: ``dropped_replayed``),
+far-future ones (vehicle time more than ``zenoh.max_future_s`` ahead of ours: ``dropped_future``) and
+our own echoes are dropped and counted, never raised. Drops are logged as a WARNING summary at most
+every ``drop_log_period_s`` (and once at close); ``drop_counts()`` is what the vehicle publishes in its
+status. The bus stamps every message it puts with its own publication number (``pub_seq``, from 1 per
+kind). When a peer's liveliness token goes, its replay window is forgotten (a restarted process counts
+from 1 again).
+
+With ``zenoh.tls_*`` set the session speaks mutual TLS only; with ``zenoh.access_control`` it also
+loads the access-control document of ``zenoh_security.access_control`` (each member may put only on its
+own keys and token), which needs the fleet's ``members``. The latest value per peer and kind is kept with its local receive time (``clock``,
 monotonic seconds, injectable for tests) under a lock. A peer counts as alive while its liveliness
 token exists (a killed process vanishes in milliseconds, a frozen one after ~0.75 of its lease); data of
 a peer that is not alive is never returned by ``peer_state``/``peer_plan``/``peer_status``.
@@ -26,6 +37,7 @@ latency and CPU cost on loopback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import enum
 import json
 import logging
@@ -37,17 +49,22 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import zenoh
 
 from companion.onboard.config import ZenohConfig, ZenohMode
 from companion.onboard.messages import (FlightMode, Message, MessageError, Phase, PlanMsg, StateMsg, StatusMsg, check_name,
                                 decode)
+from companion.onboard.zenoh_security import ReplayGuard, Verdict, access_control
 
 log = logging.getLogger(__name__)
 
 KEY_ROOT = "formation"
+
+
+class BusError(RuntimeError):
+    """The Zenoh session could not be opened (e.g. a listen address that is not on this host)."""
 
 
 class Kind(enum.Enum):
@@ -66,12 +83,16 @@ def key(fleet: str, vehicle: str, kind: Kind | str) -> str:
     return f"{KEY_ROOT}/{fleet}/{vehicle}/{kind.value if isinstance(kind, Kind) else kind}"
 
 
-def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
+def zenoh_config(cfg: ZenohConfig, fleet: str | None = None, members: Sequence[str] | None = None) -> zenoh.Config:
     """Build the session config from the deployment config.
 
     Multicast scouting and shared memory follow ``cfg`` (both off by default), gossip scouting is on
     unless disabled, ``transport/link/tx/lease`` is ``cfg.lease_ms`` (the lease that decides how fast
     *this* node is declared dead when it freezes). Empty ``listen``/``connect`` keep Zenoh's defaults.
+    With ``cfg.tls``: ``transport/link/tls`` with the CA, our certificate and key for both directions,
+    ``enable_mtls`` and ``verify_name_on_connect``; only the ``tls`` and ``quic`` link protocols. With
+    ``cfg.access_control``: the document of ``zenoh_security.access_control(fleet, members, readers)``
+    (``ValueError`` without ``fleet`` and ``members``).
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode.value))
@@ -85,6 +106,17 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.tls:
+        conf.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": str(cfg.tls_ca),
+            "listen_certificate": str(cfg.tls_cert), "listen_private_key": str(cfg.tls_key),
+            "connect_certificate": str(cfg.tls_cert), "connect_private_key": str(cfg.tls_key),
+            "enable_mtls": True, "verify_name_on_connect": bool(cfg.tls_verify_name)}))
+        conf.insert_json5("transport/link/protocols", json.dumps(["tls", "quic"]))
+    if cfg.access_control:
+        if fleet is None or not members:
+            raise ValueError("access control needs the fleet name and its members")
+        conf.insert_json5("access_control", json.dumps(access_control(fleet, list(members), list(cfg.readers))))
     return conf
 
 
@@ -112,6 +144,14 @@ class BusStats:
         Undecodable payloads, or a message kind that does not match its key.
     dropped_foreign : int
         Valid messages whose sender name differs from the key's vehicle (misconfigured or spoofed).
+    dropped_unauthenticated : int
+        Samples on the keys, and liveliness tokens, of a vehicle that is not a fleet member (only counted
+        when the bus knows the members; with access control Zenoh itself already refuses them).
+    dropped_replayed : int
+        Messages whose publication number is not above the last accepted one of that sender and kind,
+        or whose vehicle time is older than the last accepted one.
+    dropped_future : int
+        Messages stamped more than ``max_future_s`` ahead of our vehicle time (out of range).
     dropped_own : int
         Our own publications echoed back by the session.
     callback_errors : int
@@ -125,6 +165,9 @@ class BusStats:
     accepted: int = 0
     dropped_malformed: int = 0
     dropped_foreign: int = 0
+    dropped_unauthenticated: int = 0
+    dropped_replayed: int = 0
+    dropped_future: int = 0
     dropped_own: int = 0
     callback_errors: int = 0
     peers_joined: int = 0
@@ -149,14 +192,31 @@ class ZenohBus:
     passive : bool
         Listen only: no publishers and no liveliness token, so the fleet cannot see this session (the
         swarm monitor); ``publish_*`` raise ``RuntimeError``.
+    members : sequence of str, optional
+        The fleet's vehicle names: data and tokens of anyone else are dropped (``dropped_unauthenticated``);
+        required with ``zenoh_cfg.access_control``.
+    vehicle_time : callable, optional
+        Our vehicle time now (unix s, or None while unknown), for the far-future check; without it only
+        the order of each sender's messages is checked.
+    drop_log_period_s : float
+        At most one WARNING summary of the drop counters per this many seconds.
 
     Nothing opens in the constructor: use ``with ZenohBus(...) as bus:`` (or ``open()``/``close()``).
     """
 
     def __init__(self, fleet: str, vehicle: str, zenoh_cfg: ZenohConfig,
                  clock: Callable[[], float] = time.monotonic,
-                 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh.open, passive: bool = False):
+                 open_session: Callable[[zenoh.Config], zenoh.Session] = zenoh.open, passive: bool = False,
+                 members: Sequence[str] | None = None, vehicle_time: Callable[[], float | None] | None = None,
+                 drop_log_period_s: float = 10.0):
         self.passive = passive
+        self.members = frozenset(check_name(m) for m in members) if members is not None else None
+        self._vehicle_time = vehicle_time
+        self._guard = ReplayGuard(zenoh_cfg.max_future_s)
+        self._pub_seq = {k: 0 for k in Kind}
+        self._drop_log_period_s = drop_log_period_s
+        self._drop_logged_at: float | None = None
+        self._drops_logged: dict[str, int] = {}
         self.fleet = check_name(fleet)
         self.vehicle = check_name(vehicle)
         self.zenoh_cfg = zenoh_cfg
@@ -175,7 +235,14 @@ class ZenohBus:
     def open(self) -> "ZenohBus":
         if self._session is not None:
             return self
-        session = self._open_session(zenoh_config(self.zenoh_cfg))
+        conf = zenoh_config(self.zenoh_cfg, self.fleet, sorted(self.members) if self.members is not None else None)
+        try:
+            session = self._open_session(conf)
+        except Exception as exc:  # zenoh raises ZError, a plain Exception
+            msg = str(exc).split(" at /", 1)[0]  # drop the Rust source location
+            raise BusError(f"cannot open the Zenoh session (listen {list(self.zenoh_cfg.listen)}, connect "
+                           f"{list(self.zenoh_cfg.connect)}): {msg}; fix: listen on an address of this host "
+                           "(or port 0) and check zenoh.listen / zenoh.connect") from None
         self._session = session
         try:
             for kind in Kind if not self.passive else ():
@@ -201,6 +268,7 @@ class ZenohBus:
         session, self._session = self._session, None
         self._pubs = {}
         if session is not None:
+            self._log_drops(force=True)
             try:
                 session.close()
             except Exception:  # noqa: BLE001 - closing must not mask the caller's exception
@@ -225,7 +293,10 @@ class ZenohBus:
         pub = self._pubs.get(kind)
         if pub is None:
             raise RuntimeError("bus is not open")
-        pub.put(msg.encode())
+        with self._lock:
+            self._pub_seq[kind] += 1
+            n = self._pub_seq[kind]
+        pub.put(msg.encode(pub_seq=n))
         with self._lock:
             self._counts["published"] += 1
 
@@ -282,6 +353,30 @@ class ZenohBus:
         with self._lock:
             return BusStats(**self._counts)
 
+    DROP_REASONS = ("malformed", "foreign", "unauthenticated", "replayed", "future")
+
+    def drop_counts(self) -> dict[str, int]:
+        """Dropped input by reason, ``{"zenoh_<reason>": count}`` (what the status message carries)."""
+        with self._lock:
+            return {f"zenoh_{r}": self._counts[f"dropped_{r}"] for r in self.DROP_REASONS}
+
+    def _drop(self, reason: str, what: str) -> None:
+        with self._lock:
+            self._counts[f"dropped_{reason}"] += 1
+        log.debug("dropped %s: %s", reason, what)
+        self._log_drops()
+
+    def _log_drops(self, force: bool = False) -> None:
+        now = time.monotonic()
+        with self._lock:
+            counts = {r: self._counts[f"dropped_{r}"] for r in self.DROP_REASONS}
+            due = force or self._drop_logged_at is None or now - self._drop_logged_at >= self._drop_log_period_s
+            if not due or counts == self._drops_logged or not any(counts.values()):
+                return
+            self._drop_logged_at, self._drops_logged = now, counts
+        log.warning("bus %s/%s dropped input: %s", self.fleet, self.vehicle,
+                    ", ".join(f"{k} {v}" for k, v in counts.items()))
+
     def wait_for(self, predicate: Callable[["ZenohBus"], bool], timeout_s: float) -> bool:
         """Block (real time) until ``predicate(bus)`` holds, re-checked on every arrival; True if it did."""
         deadline = time.monotonic() + timeout_s
@@ -321,22 +416,29 @@ class ZenohBus:
         with self._lock:
             self._counts["received"] += 1
         if sample.kind != zenoh.SampleKind.PUT or name is None:
-            with self._lock:
-                self._counts["dropped_malformed"] += 1
+            self._drop("malformed", f"{sample.kind} on {sample.key_expr}")
+            return
+        if self.members is not None and name not in self.members:
+            self._drop("unauthenticated", f"{kind.value} on the key of non-member {name!r}")
             return
         try:
             msg = decode(sample.payload.to_bytes())
             if not isinstance(msg, _MSG_TYPES[kind]):
                 raise MessageError(f"{type(msg).__name__} on a {kind.value} key")
         except MessageError as exc:
-            log.debug("dropped malformed %s from %s: %s", kind.value, name, exc)
-            with self._lock:
-                self._counts["dropped_malformed"] += 1
+            self._drop("malformed", f"{kind.value} from {name}: {exc}")
             return
         if msg.vehicle != name:
-            log.debug("dropped %s of %r published on %r's key", kind.value, msg.vehicle, name)
-            with self._lock:
-                self._counts["dropped_foreign"] += 1
+            self._drop("foreign", f"{kind.value} of {msg.vehicle!r} published on {name!r}'s key")
+            return
+        own_t = self._vehicle_time() if self._vehicle_time is not None else None
+        with self._lock:
+            verdict = self._guard.check(name, kind, msg.pub_seq, msg.t_s, own_t)
+        if verdict is Verdict.REPLAYED:
+            self._drop("replayed", f"{kind.value} #{msg.pub_seq} t={msg.t_s:.3f} from {name}")
+            return
+        if verdict is Verdict.FUTURE:
+            self._drop("future", f"{kind.value} from {name} stamped {msg.t_s - own_t:.1f} s ahead")
             return
         with self._changed:
             self._latest[(name, kind)] = Received(msg, now)
@@ -349,6 +451,9 @@ class ZenohBus:
             name = self._peer_of(ke)
             if name is None or not ke.endswith("/alive") or name == self.vehicle:
                 return
+            if self.members is not None and name not in self.members:
+                self._drop("unauthenticated", f"liveliness token of non-member {name!r}")
+                return
             with self._changed:
                 if sample.kind == zenoh.SampleKind.PUT:
                     if name not in self._alive:
@@ -360,6 +465,7 @@ class ZenohBus:
                         self._counts["peers_left"] += 1
                         log.warning("peer %s lost (liveliness)", name)
                     self._alive.discard(name)
+                    self._guard.forget(name, Kind)
                 self._changed.notify_all()
         except Exception:  # noqa: BLE001
             log.exception("liveliness callback failed")
@@ -384,13 +490,14 @@ def _demo_plan(name: str, t_s: float, seq: int) -> PlanMsg:
 
 
 def run_peer(fleet: str, name: str, zcfg: ZenohConfig, rate_hz: float, plan_hz: float,
-             stop_state_after_s: float | None, stop: threading.Event) -> BusStats:
+             stop_state_after_s: float | None, stop: threading.Event,
+             members: Sequence[str] | None = None) -> BusStats:
     """Publish demo state (``t_s`` = sender's ``time.monotonic()``, so a receiver on the same host can
     measure one-way latency) at ``rate_hz`` and a 10-element plan at ``plan_hz`` until ``stop`` is set.
     After ``stop_state_after_s`` the peer stays alive but publishes nothing (a "stale" peer)."""
     from companion.scenario import Role
 
-    with ZenohBus(fleet, name, zcfg) as bus:
+    with ZenohBus(fleet, name, zcfg, members=members) as bus:
         t_start = time.monotonic()
         nxt = t_start
         next_plan = t_start
@@ -408,17 +515,21 @@ def run_peer(fleet: str, name: str, zcfg: ZenohConfig, rate_hz: float, plan_hz: 
         return bus.stats
 
 
-def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) -> dict:
+def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10, certs_dir=None) -> dict:
     """One-way latency and CPU cost of the bus between two sessions of this process on loopback.
 
     The publisher bus listens on a free loopback TCP port, the subscriber connects to it. State messages carry the send
-    time; every ``plan_every``-th message is followed by a 10-element plan.
+    time; every ``plan_every``-th message is followed by a 10-element plan. With ``certs_dir`` (a directory
+    that ``companion.ground.certs.make_fleet_certs`` fills for ``bench_tx``/``bench_rx``) both sessions
+    speak mutual TLS with access control, as a secure fleet does.
 
     Returns
     -------
     dict
         ``latency_ms`` {p50, p90, p99, max}, ``lost``, ``cpu_us_per_msg`` (both buses' callbacks and the
-        publishing, process CPU time / messages sent), ``bytes_state``, ``bytes_plan``.
+        publishing, process CPU time / messages sent), ``bytes_state``, ``bytes_plan``, ``startup_s`` (from
+        opening the first session until the second sees the first's liveliness token: sessions, link,
+        handshakes).
     """
     import socket
 
@@ -427,11 +538,22 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    ep = f"tcp/127.0.0.1:{port}"
+    proto = "tcp" if certs_dir is None else "tls"
+    ep = f"{proto}/127.0.0.1:{port}"
     lat: list[float] = []
     seen = threading.Event()
     a_cfg = ZenohConfig(listen=(ep,), lease_ms=1000)
-    b_cfg = ZenohConfig(listen=("tcp/127.0.0.1:0",), connect=(ep,), lease_ms=1000)
+    b_cfg = ZenohConfig(listen=(f"{proto}/127.0.0.1:0",), connect=(ep,), lease_ms=1000)
+    members = None
+    if certs_dir is not None:
+        from pathlib import Path
+
+        d = Path(certs_dir)
+        members = ["bench_tx", "bench_rx"]
+        a_cfg = dataclasses.replace(a_cfg, tls_ca=d / "ca.pem", tls_cert=d / "bench_tx.pem", tls_key=d / "bench_tx.key",
+                                    access_control=True)
+        b_cfg = dataclasses.replace(b_cfg, tls_ca=d / "ca.pem", tls_cert=d / "bench_rx.pem", tls_key=d / "bench_rx.key",
+                                    access_control=True)
 
     class _Rx(ZenohBus):
         def _on_sample(self, kind, sample):
@@ -442,9 +564,12 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
                     lat.append(r.recv_s - r.msg.t_s)
                     seen.set()
 
-    with ZenohBus("bench", "bench_tx", a_cfg) as tx, _Rx("bench", "bench_rx", b_cfg) as rx:
+    t_open = time.perf_counter()
+    with ZenohBus("bench", "bench_tx", a_cfg, members=members) as tx, \
+            _Rx("bench", "bench_rx", b_cfg, members=members) as rx:
         if not rx.wait_for(lambda b: "bench_tx" in b.alive_peers(), 5.0):
             raise RuntimeError("benchmark buses did not connect")
+        startup_s = time.perf_counter() - t_open
         # warm-up until messages flow (routes are declared asynchronously)
         deadline = time.monotonic() + 5.0
         while not seen.is_set() and time.monotonic() < deadline:
@@ -474,7 +599,8 @@ def benchmark(n_msgs: int = 2000, rate_hz: float = 500.0, plan_every: int = 10) 
                            "mean": statistics.fmean(ms) if ms else float("nan")},
             "cpu_us_per_msg": 1e6 * cpu / n_msgs, "cpu_fraction_of_core": cpu / (n_msgs / rate_hz),
             "bytes_state": len(_demo_state("bench_tx", 0.0, Role.LEADER).encode()),
-            "bytes_plan": len(plan.encode()), "dropped_malformed": stats.dropped_malformed}
+            "bytes_plan": len(plan.encode()), "dropped_malformed": stats.dropped_malformed,
+            "startup_s": startup_s, "transport": "mtls+acl" if certs_dir is not None else "tcp"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -491,6 +617,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=float, default=50.0)
     p.add_argument("--plan-hz", type=float, default=2.0)
     p.add_argument("--stop-state-after-s", type=float, default=None)
+    p.add_argument("--tls-ca", help="mutual TLS: fleet CA certificate (with --tls-cert, --tls-key)")
+    p.add_argument("--tls-cert")
+    p.add_argument("--tls-key")
+    p.add_argument("--members", help="comma-separated fleet members (enables access control with TLS)")
     b = sub.add_parser("bench", help="measure latency and CPU on loopback")
     b.add_argument("--messages", type=int, default=2000)
     b.add_argument("--rate-hz", type=float, default=500.0)
@@ -502,10 +632,17 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    from pathlib import Path
+
+    members = args.members.split(",") if args.members else None
     zcfg = ZenohConfig(mode=ZenohMode.PEER, listen=tuple(args.listen), connect=tuple(args.connect),
-                       lease_ms=args.lease_ms)
+                       lease_ms=args.lease_ms, tls_ca=Path(args.tls_ca) if args.tls_ca else None,
+                       tls_cert=Path(args.tls_cert) if args.tls_cert else None,
+                       tls_key=Path(args.tls_key) if args.tls_key else None,
+                       access_control=bool(args.tls_ca and members))
     print(f"peer {args.name} pid {os.getpid()} up", flush=True)
-    stats = run_peer(args.fleet, args.name, zcfg, args.rate_hz, args.plan_hz, args.stop_state_after_s, stop)
+    stats = run_peer(args.fleet, args.name, zcfg, args.rate_hz, args.plan_hz, args.stop_state_after_s, stop,
+                     members)
     print(f"peer {args.name} done: {stats}", flush=True)
     return 0
 

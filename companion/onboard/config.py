@@ -66,7 +66,6 @@ log = logging.getLogger(__name__)
 FLEET_DIR = Path(__file__).resolve().parents[2] / "config" / "fleets"
 MIN_SETPOINT_RATE_HZ = 50.0  # PX4/ArduPilot offboard attitude control wants a steady >= 50 Hz stream
 _NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,32}")
-_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream|serial)/\S+")
 
 
 class ConfigError(ValueError):
@@ -243,7 +242,7 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """The Zenoh session of the bus (docs/ZENOH.md says why these defaults).
+    """The Zenoh session of the bus (see docs/ZENOH.md for why these defaults and for the security keys).
 
     Attributes
     ----------
@@ -261,6 +260,22 @@ class ZenohConfig:
         Gossip scouting (default true: it completes the peer mesh).
     shm : bool
         Shared-memory transport (default false: it leaves files in /dev/shm).
+    tls_ca, tls_cert, tls_key : Path or None
+        Mutual TLS (all three or none): the fleet CA certificate, this vehicle's certificate (common
+        name = the vehicle name) and its private key, PEM files from ``python -m companion.ground.certs``.
+        With them every endpoint must be ``tls/`` (or ``quic/``) and only holders of a certificate of
+        the fleet CA can link.
+    tls_verify_name : bool
+        Check that the certificate of the node we connect to names the address we dialled (its subject
+        alternative names; default true).
+    access_control : bool
+        Zenoh access control (needs TLS): each member may publish only on its own keys and liveliness
+        token, ``readers`` only subscribe; everything else is denied (default false).
+    readers : tuple of str
+        Certificate common names allowed to read the fleet and publish nothing (default ``("monitor",)``).
+    max_future_s : float
+        A received message stamped more than this ahead of our vehicle time is dropped as out of range
+        (default 2 s, 0.05-60).
     """
 
     mode: ZenohMode = ZenohMode.PEER
@@ -270,6 +285,18 @@ class ZenohConfig:
     multicast: bool = False
     gossip: bool = True
     shm: bool = False
+    tls_ca: Path | None = None
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    tls_verify_name: bool = True
+    access_control: bool = False
+    readers: tuple[str, ...] = ("monitor",)
+    max_future_s: float = 2.0
+
+    @property
+    def tls(self) -> bool:
+        """Mutual TLS is configured."""
+        return self.tls_ca is not None
 
 
 @dataclass(frozen=True)
@@ -615,10 +642,12 @@ class _Layers:
         if not isinstance(v.value, list) or not all(isinstance(e, str) for e in v.value):
             _fail(v.file, v.key, f"expected a list of endpoint strings, got {v.value!r}",
                   f'write {v.key.split(".")[-1]} = ["tcp/127.0.0.1:7447"]')
+        from companion.onboard.zenoh_security import endpoint_problem
+
         for e in v.value:
-            if not _ENDPOINT_RE.fullmatch(e):
-                _fail(v.file, v.key, f"{e!r} is not a Zenoh endpoint",
-                      'write "<protocol>/<address>", e.g. "tcp/192.168.10.2:7447"')
+            problem = endpoint_problem(e, listen=key.endswith(".listen"))
+            if problem is not None:
+                _fail(v.file, v.key, problem, 'write "<protocol>/<host>:<port>", e.g. "tls/192.168.10.2:7447"')
         return tuple(v.value)
 
     def path(self, key: str, default: Any = _MISSING) -> Path:
@@ -821,7 +850,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     zen = ZenohConfig(mode=zmode, listen=L.endpoints("zenoh.listen"), connect=L.endpoints("zenoh.connect"),
                       lease_ms=L.number("zenoh.lease_ms", 1000, lo=100, hi=60000, unit="ms", integer=True),
                       multicast=L.boolean("zenoh.multicast", False), gossip=L.boolean("zenoh.gossip", True),
-                      shm=L.boolean("zenoh.shm", False))
+                      shm=L.boolean("zenoh.shm", False), **_zenoh_security(L, name))
     if zmode is ZenohMode.CLIENT and not zen.connect:
         _fail(L.vehicle_file, "zenoh.connect", "a client needs a router to connect to",
               'add connect = ["tcp/<router>:7447"] or use mode = "peer"')
@@ -870,6 +899,58 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
                          home_cfg=home, scenario_path=scenario_path, limits=limits, mpc=mpc, stream=stream,
                          zenoh=zen, timeouts=timeouts, failsafe=failsafe, logging=logcfg,
                          files=(vpath, fpath))
+
+
+def _zenoh_security(L: _Layers, name: str) -> dict[str, Any]:
+    """The TLS / access-control / replay keys of ``[zenoh]``, checked (files read, not a socket opened)."""
+    import time
+
+    from companion.onboard.zenoh_security import TLS_PROTOCOLS, tls_file_problems
+
+    keys = ("tls_ca", "tls_cert", "tls_key")
+    given = {k: L.get(f"zenoh.{k}") for k in keys}
+    paths = {k: L.path(f"zenoh.{k}") if given[k] is not None else None for k in keys}
+    gen = f"create them with: python -m companion.ground.certs --out DIR --fleet FLEET --vehicles {name},..."
+    if any(given.values()) and not all(given.values()):
+        k = next(k for k in keys if given[k] is None)
+        _fail(L.vehicle_file, f"zenoh.{k}", "missing (mutual TLS needs tls_ca, tls_cert and tls_key)",
+              f"add {k} = \"path/to/{'ca.pem' if k == 'tls_ca' else name + ('.pem' if k == 'tls_cert' else '.key')}\""
+              f" ({gen}) or remove the other tls_* keys")
+    tls = all(given.values())
+    eps = [(e, L.get(f"zenoh.{w}")) for w in ("listen", "connect") if L.get(f"zenoh.{w}") is not None
+           for e in L.get(f"zenoh.{w}").value]
+    for e, v in eps:
+        proto = e.split("/", 1)[0]
+        if proto in TLS_PROTOCOLS and not tls:
+            _fail(v.file, v.key, f"{e!r} is a TLS endpoint but no certificates are configured",
+                  f"set zenoh.tls_ca, zenoh.tls_cert and zenoh.tls_key ({gen}), or use tcp/")
+        if tls and proto not in TLS_PROTOCOLS:
+            _fail(v.file, v.key, f"{e!r} is not encrypted: it would let nodes without a certificate in",
+                  f"write {'tls/' + e.split('/', 1)[1]!r} (every endpoint must be tls/ or quic/ with TLS on)")
+    if tls:
+        if L.get("zenoh.listen") is None:
+            _fail(L.vehicle_file, "zenoh.listen", "missing (with TLS, Zenoh's default plain listener is off)",
+                  'add listen = ["tls/<this vehicle\'s address>:<port>"] (port 0: any free port)')
+        for k, problem, fix in tls_file_problems(paths["tls_ca"], paths["tls_cert"], paths["tls_key"], name,
+                                                 time.time(), show=_show):
+            _fail(given[k].file, given[k].key, problem, fix)
+    acl = L.boolean("zenoh.access_control", False)
+    if acl and not tls:
+        v = L.get("zenoh.access_control")
+        _fail(v.file, v.key, "access control identifies members by their TLS certificates, and none are set",
+              f"set zenoh.tls_ca, zenoh.tls_cert and zenoh.tls_key ({gen}), or access_control = false")
+    readers: tuple[str, ...] = ("monitor",)
+    rv = L.get("zenoh.readers")
+    if rv is not None:
+        if not isinstance(rv.value, list) or not all(isinstance(r, str) and _NAME_RE.fullmatch(r) for r in rv.value):
+            _fail(rv.file, rv.key, f"expected a list of certificate common names, got {rv.value!r}",
+                  'write readers = ["monitor"]')
+        if name in rv.value:
+            _fail(rv.file, rv.key, f"this vehicle {name!r} cannot be a read-only reader", f"remove {name!r}")
+        readers = tuple(rv.value)
+    return {**paths, "tls_verify_name": L.boolean("zenoh.tls_verify_name", True), "access_control": acl,
+            "readers": readers,
+            "max_future_s": L.number("zenoh.max_future_s", 2.0, lo=0.05, hi=60, unit="s")}
 
 
 def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot: Slot | None,
@@ -1000,18 +1081,25 @@ def _toml_doc(top: Mapping[str, Any], tables: Iterable[tuple[str, Mapping[str, A
     return "\n".join(lines) + "\n"
 
 
+def sitl_fleet_name(sc: Scenario) -> str:
+    """The fleet name ``fleet_configs_for_scenario`` uses by default: ``sitl_<scenario name>``, sanitised."""
+    return re.sub(r"[^A-Za-z0-9_\-]", "_", f"sitl_{sc.name}")[:32]
+
+
 def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int = 14540,
                                zenoh_endpoint: str = "tcp/127.0.0.1:7447", fleet_name: str | None = None,
                                lease_ms: int = 1000, run_dir: str | Path | None = None,
-                               stream_rate_hz: float = 60.0,
-                               signing_key_dir: str | Path | None = None) -> dict[str, Path]:
+                               stream_rate_hz: float = 60.0, signing_key_dir: str | Path | None = None,
+                               certs_dir: str | Path | None = None) -> dict[str, Path]:
     """Write a fleet file and one vehicle file per scenario vehicle for a SITL run.
 
     Vehicle ``i`` (scenario order, MAVLink system id ``i + 1``) gets ``udpin:127.0.0.1:<port_base + i>``,
     ``source_system = target_system = i + 1``, and its scenario start as home. Zenoh: every vehicle is a
     peer on loopback with multicast scouting and shared memory off; the first vehicle listens on
     ``zenoh_endpoint`` (the rendezvous), the others listen on ``tcp/127.0.0.1:0`` and connect to it
-    (gossip completes the mesh). The fleet file says ``[fleet] simulated = true``.
+    (gossip completes the mesh). The fleet file says ``[fleet] simulated = true``. With ``certs_dir`` (from ``companion.ground.certs.make_fleet_certs``, one
+    ``<vehicle>.pem``/``.key`` per vehicle and ``ca.pem``) the fleet speaks mutual TLS with access control:
+    ``zenoh_endpoint`` must then be a ``tls/`` endpoint and the others listen on ``tls/127.0.0.1:0``.
 
     Parameters
     ----------
@@ -1034,6 +1122,8 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
     signing_key_dir : path, optional
         MAVLink 2 signing: vehicle with sysid N uses ``<signing_key_dir>/N.key`` (created beforehand,
         e.g. ``python -m mavsign create-dir``); None: unsigned links.
+    certs_dir : path, optional
+        The fleet's certificates: TLS + access control when given.
 
     Returns
     -------
@@ -1044,8 +1134,11 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
         raise ValueError("the scenario has no file path; load it from a file")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    fleet = fleet_name or re.sub(r"[^A-Za-z0-9_\-]", "_", f"sitl_{sc.name}")[:32]
+    fleet = fleet_name or sitl_fleet_name(sc)
     logs = Path(run_dir) if run_dir is not None else out / "logs"
+    certs = Path(certs_dir).resolve() if certs_dir is not None else None
+    proto = zenoh_endpoint.split("/", 1)[0]
+    secure = {"tls_ca": certs / "ca.pem", "access_control": True} if certs is not None else {}
     fleet_text = _toml_doc({}, [
         ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)",
                    "simulated": True}),
@@ -1053,7 +1146,7 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
         ("all.mavlink", {"autopilot": "px4", "source_component": 191}),
         ("all.stream", {"rate_hz": stream_rate_hz}),
         ("all.zenoh", {"mode": "peer", "lease_ms": lease_ms, "multicast": False, "gossip": True,
-                       "shm": False}),
+                       "shm": False, **secure}),
     ], "Generated by companion.onboard.config.fleet_configs_for_scenario; edits are overwritten.")
     (out / "fleet.toml").write_text(fleet_text)
     paths: dict[str, Path] = {}
@@ -1063,7 +1156,9 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
             top["slot"] = [v.slot.p_m, v.slot.q_m, v.slot.r_m]
         top["home"] = [float(x) for x in ned_to_cfg(v.start_ned_m)]
         zen = ({"listen": [zenoh_endpoint]} if i == 0 else
-               {"listen": ["tcp/127.0.0.1:0"], "connect": [zenoh_endpoint]})
+               {"listen": [f"{proto}/127.0.0.1:0"], "connect": [zenoh_endpoint]})
+        if certs is not None:
+            zen.update(tls_cert=certs / f"{v.name}.pem", tls_key=certs / f"{v.name}.key")
         text = _toml_doc(top, [
             ("mavlink", {"url": f"udpin:127.0.0.1:{port_base + i}", "source_system": v.sysid,
                          "target_system": v.sysid,
