@@ -98,7 +98,11 @@ def test_field_example_is_a_secured_fleet_that_loads_once_its_certificates_are_i
 
     shutil.copytree(ROOT / "config" / "scenarios", tmp_path / "config" / "scenarios")
     d = tmp_path / "config" / "fleets" / "field_example"
-    shutil.copytree(ROOT / "config" / "fleets" / "field_example", d, ignore=shutil.ignore_patterns("certs"))
+    shutil.copytree(ROOT / "config" / "fleets" / "field_example", d, ignore=shutil.ignore_patterns("certs", "keys"))
+    from mavsign import write_key
+    (d / "keys").mkdir(mode=0o700)
+    for sysid in (1, 2, 3, 4):                    # the MAVLink keys are provisioned: only the certificates lack
+        write_key(d / "keys" / f"{sysid}.key")
     with pytest.raises(ConfigError, match=r"fleet.toml: all.zenoh.tls_ca: .*certs/ca.pem does not exist; fix: .*certs"):
         load_vehicle_config(d / "leader.toml")
     assert certs_main(["--out", str(d / "certs"), "--fleet", "field_demo", "--vehicles", "leader,f1,f2,f3",

@@ -309,8 +309,11 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         sign_args = ("--signing-key-dir", str(key_dir))
     certs = None
     if settings.secure:
+        # across hosts, each vehicle's certificate also names its lab address (peers verify the name)
+        hosts = ({v.name: [settings.placement.lab.addr(v.name)] for v in sc.vehicles}
+                 if settings.placement is not None else None)
         certs = make_fleet_certs(out / "certs", sitl_fleet_name(sc), [v.name for v in sc.vehicles], monitor=True,
-                                 days=7, force=True)
+                                 days=7, force=True, hosts=hosts)
     proto = "tls" if certs is not None else "tcp"
     cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=comp_base,
                                       zenoh_endpoint=f"{proto}/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
