@@ -8,17 +8,17 @@ What it models
   ``tracking_noise_m``: the state handed to a planner at a re-plan gets a Gaussian position error (seeded),
   and the new plan starts from that perturbed state, so the flown path carries a bounded, random tracking
   error of that size. Zero by default.
-- The leader re-plans every ``leader_period_s`` (``LeaderPlanner.replan`` from its state sampled on its
-  own plan). Its plans end at the goal at cruise speed, so as soon as braking (within the acceleration
-  limits) would stop it inside ``goal.radius_m`` of the goal (or it is inside, or its plan ran out) it
-  brakes to a hover and stops re-planning.
-- Every follower solves its MPC every ``follower_period_s`` with the leader's latest plan and the other
-  active followers' latest predicted trajectories (as published at the *start* of the step: all followers
-  plan concurrently, as on separate computers), stopped vehicles' positions as obstacles.
+- Every ``leader_period_s`` / ``follower_period_s`` each vehicle takes one formation step
+  (``companion.core.formation``, the same rules as the deployed service): the leader brakes to a hover
+  once its stopping point is in the goal zone, else re-plans (``LeaderPlanner.replan`` from its state
+  sampled on its own plan); every follower solves its MPC with the leader's flown history plus plan and
+  the other followers' latest predicted trajectories (as published at the *start* of the step: all
+  followers plan concurrently, as on separate computers), stopped vehicles' positions as obstacles.
 - Faults: ``stop`` freezes the vehicle where it is at ``at_s`` (hover in place); from then on it publishes
   no plan and the others see it only as a stopped obstacle (thesis 7.3).
-- Failed solves: a leader/follower result that is not ``usable`` keeps the previous plan (its tail); a
-  plan that has run out is replaced by a stop-and-hover.
+- Failed solves follow the formation step's ladder (checked fallback or tail, then hover, then land); a
+  vehicle told to land leaves the formation where it is (a stopped obstacle, no longer waited for). Slow
+  solves never count as failed here: the wall-clock budgets are lifted (``reproducible``).
 - Start: every vehicle hovers at its start position lifted to the formation's start altitude (followers
   ``+ r`` of their slot), yaw ``[formation].start_yaw_deg``. Take-off is the SITL loop's job.
 - End: the leader is within ``goal.radius_m`` of the goal and every active follower within
@@ -39,6 +39,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from companion.core import formation
 from companion.core.elements import Trajectory, TrajState
 from companion.core.history import History
 from companion.core.results import SolveStatus
@@ -46,7 +47,7 @@ from companion.scenario import FaultKind, Role, Scenario, Slot
 
 log = logging.getLogger(__name__)
 
-_HOVER_S = 1.0e4  # hover plans last "for ever" (longer than any flight)
+_HOVER_S = formation.HOVER_S
 
 
 class LoopOutcome(enum.Enum):
@@ -239,8 +240,29 @@ class _Vehicle:
     mpc: object = None
     previous: object = None
     stopped: bool = False
-    hovering_at_goal: bool = False
+    memory: formation.Memory = formation.Memory(last_good_t_s=0.0)
+    failsafe: str = ""
     samples: list = field(default_factory=list)
+
+
+def _view(veh: _Vehicle, t: float) -> formation.PeerView:
+    """What the others know of ``veh`` at ``t``: everything, fresh, unless it stopped (then it publishes
+    nothing: its last state, as old as its stop, is all they have)."""
+    pos = veh.plan.sample(t).pos_ned_m
+    if veh.stopped:
+        return formation.PeerView(veh.name, pos, math.inf, None, None, alive=False, planning=False,
+                                  is_leader=veh.role is Role.LEADER)
+    return formation.PeerView(veh.name, pos, 0.0, veh.plan, 0.0, is_leader=veh.role is Role.LEADER)
+
+
+def _failsafe_stop(veh: _Vehicle, t: float, reason: str) -> None:
+    """A vehicle whose formation step says land leaves the formation: in the fast loop it hovers where it
+    is (a stopped obstacle to the others) and is no longer waited for."""
+    st = veh.plan.sample(t)
+    veh.plan = Trajectory.hover(t, st.pos_ned_m, st.yaw_rad, _HOVER_S)
+    veh.stopped = True
+    veh.failsafe = reason
+    log.warning("t=%.2f s: %s leaves the formation: %s", t, veh.name, reason)
 
 
 def _start_states(scenario: Scenario) -> dict[str, tuple[np.ndarray, float]]:
@@ -334,6 +356,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     # its plan from now on: ``history`` holds the executed elements since t = 0, spliced exactly (the new
     # plan starts from the state and speeds the old one had at the splice time).
     history = History(leader.plan)
+    # the fast loop's formation step: the service's rules, with the budgets lifted (no slow solves)
+    step_cfg = formation.StepConfig(tuple(goal), scenario.goal.radius_m,
+                                    max_solve_s=math.inf if settings.reproducible else 1.0e3)
 
     setup_s = time.perf_counter() - wall0
     wall1 = time.perf_counter()
@@ -364,54 +389,49 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                 stop_times[veh.name] = t
                 log.info("t=%.2f s: %s stopped (fault)", t, veh.name)
 
-        # -- leader -----------------------------------------------------------------------------------
-        if not leader.stopped and not leader.hovering_at_goal:
-            st = leader.plan.sample(t)
-            # brake so that the *stopping point* lies in the goal zone (the plan ends at cruise speed)
-            brake = Trajectory.stop_from_state(st, _HOVER_S, leader.plan.limits)
-            stop_at = brake.sample(t + 30.0).pos_ned_m
-            if (np.linalg.norm(stop_at - goal) <= scenario.goal.radius_m
-                    or np.linalg.norm(st.pos_ned_m - goal) <= scenario.goal.radius_m
-                    or t >= leader.plan.t_end_s):
-                leader.plan = brake
+        # -- leader: the formation step decides (goal braking, re-plan, failure ladder) ---------------
+        if not leader.stopped and t >= next_leader - 1e-9:
+            next_leader += lp
+            st = perturbed(leader.plan.sample(t))
+            out = formation.leader_step(t, st, leader.plan, leader.memory, step_cfg,
+                                        lambda: planner.replan(t, st, leader.plan, goal))
+            leader.memory = out.memory
+            if out.result is not None:
+                record_solve(leader_name, t, out.result)
+                n_failed += int(out.failed)
+            if out.plan is not None:
+                leader.plan = out.plan
                 history.adopt(t, leader.plan)
-                leader.hovering_at_goal = True
                 plans.append(PlanRecord(leader_name, t, leader.plan))
-            elif t >= next_leader - 1e-9:
-                next_leader += lp
-                res = planner.replan(t, perturbed(st), leader.plan, goal)
-                record_solve(leader_name, t, res)
-                if res.status.usable and res.trajectory is not None:
-                    leader.plan = res.trajectory
-                    history.adopt(t, leader.plan)
-                    plans.append(PlanRecord(leader_name, t, res.trajectory))
-                else:
-                    n_failed += 1
-                    leader.plan = _keep_or_hover(leader.plan, st)
+            if out.action in formation.LANDING_ACTIONS:
+                _failsafe_stop(leader, t, out.reason)
 
         # -- followers (concurrently: all see the plans published before this step) ------------------
         if t >= next_follower - 1e-9:
             next_follower += fp
-            published = {n: v.plan for n, v in vehicles.items() if not v.stopped}
-            stopped_pos = [vehicles[n].plan.sample(t).pos_ned_m for n in vehicles if vehicles[n].stopped]
-            leader_plan = history.composite()
+            views = {n: _view(v, t) for n, v in vehicles.items()}
+            leader_view = dataclasses.replace(views[leader_name], plan=history.composite())
             new_plans = {}
             for v in scenario.followers:
                 veh = vehicles[v.name]
                 if veh.stopped:
                     continue
-                st = veh.plan.sample(t)
-                neigh = [p for n, p in published.items() if n != v.name and n != leader_name]
-                res = veh.mpc.solve(t, perturbed(st), leader_plan, neigh, stopped_pos, veh.previous)
-                record_solve(v.name, t, res)
-                if res.status.usable:
-                    new_plans[v.name] = res.trajectory
-                    veh.previous = res
-                else:
-                    n_failed += 1
-                    # INFEASIBLE carries a stop-and-hover from the current state: fly it
-                    new_plans[v.name] = res.trajectory if res.trajectory is not None \
-                        else _keep_or_hover(veh.plan, st)
+                st = perturbed(veh.plan.sample(t))
+                peers = [views[n] for n in views if n != v.name and n != leader_name]
+
+                def solve(leader_plan, obs, previous, veh=veh, st=st):
+                    return veh.mpc.solve(t, st, leader_plan, obs.plans, obs.stopped_ned_m, previous)
+
+                out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve)
+                veh.memory = out.memory
+                if out.result is not None:
+                    record_solve(v.name, t, out.result)
+                    n_failed += int(out.failed)
+                if out.plan is not None:
+                    new_plans[v.name] = out.plan
+                if out.action in formation.LANDING_ACTIONS:
+                    new_plans.pop(v.name, None)
+                    _failsafe_stop(veh, t, out.reason)
             for n, p in new_plans.items():
                 vehicles[n].plan = p
                 plans.append(PlanRecord(n, t, p))
@@ -466,13 +486,6 @@ def _all_arrived(scenario: Scenario, vehicles, leader_hist, t: float, d_goal: fl
         if np.linalg.norm(veh.plan.sample(t).pos_ned_m - target) > scenario.goal.follower_tolerance_m:
             return False
     return True
-
-
-def _keep_or_hover(plan: Trajectory, st: TrajState) -> Trajectory:
-    """Keep flying ``plan`` if it still has a future; otherwise brake to a hover."""
-    if plan.t_end_s > st.t_s + 1e-6:
-        return plan
-    return Trajectory.stop_from_state(st, _HOVER_S, plan.limits)
 
 
 def _sample_row(plan: Trajectory, t: float):

@@ -309,6 +309,8 @@ class FailsafeConfig:
         Then hover this long before landing, s (default 5.0).
     on_peer_lost : PeerLostAction
         ``"stopped_obstacle"``.
+    geofence_land_after_s : float
+        Outside the geofence: hold (the autopilot's HOLD) this long, then land, s (default 5).
     """
 
     on_leader_lost: LeaderLostAction = LeaderLostAction.HOLD
@@ -320,6 +322,7 @@ class FailsafeConfig:
     mpc_tail_max_s: float = 2.0
     mpc_hover_s: float = 5.0
     on_peer_lost: PeerLostAction = PeerLostAction.STOPPED_OBSTACLE
+    geofence_land_after_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -781,7 +784,8 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
         on_mpc_failure=L.choice("failsafe.on_mpc_failure", MpcFailureAction, fs_defaults.on_mpc_failure),
         mpc_tail_max_s=L.number("failsafe.mpc_tail_max_s", 2.0, lo=0, hi=60, unit="s"),
         mpc_hover_s=L.number("failsafe.mpc_hover_s", 5.0, lo=0, hi=600, unit="s"),
-        on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost))
+        on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost),
+        geofence_land_after_s=L.number("failsafe.geofence_land_after_s", 5.0, lo=0, hi=600, unit="s"))
 
     level = L.string("logging.level", "INFO").upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):

@@ -94,6 +94,7 @@ class Failsafe(enum.Enum):
     MPC_HOVER = "mpc_hover"        # ... then hovering
     MPC_LAND = "mpc_land"          # ... then landing
     AUTOPILOT = "autopilot"        # the autopilot left offboard on its own (its failsafe or the pilot)
+    GEOFENCE = "geofence"          # outside the geofence: holding, then landing
 
 
 # Code tables of the struct bodies: append only (see the module docstring).

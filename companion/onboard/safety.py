@@ -26,7 +26,12 @@ Rules (DESIGN §7, ARCHITECTURE "Companion service")
     a fresh plan is a ``STOPPED_OBSTACLE`` at its last known position (thesis 7.3). Never heard: ``UNKNOWN``.
 ``fence_action``
     Inside the geofence (or none configured) -> ``INSIDE``; outside -> ``HOLD`` (leave offboard through the
-    autopilot's hold), and ``LAND`` once it has been outside for ``land_after_s``.
+    autopilot's hold), and ``LAND`` once it has been outside for ``land_after_s``
+    (``failsafe.geofence_land_after_s``). Reported as ``Failsafe.GEOFENCE``.
+
+The formation-level rules (which peers are obstacles, the MPC failure ladder, leader lost) live in the
+pure ``companion.core.formation`` (the step the service and the fast loop share); the functions here
+adapt them to the config dataclasses.
 
 ``decide`` combines them with a fixed priority: link loss > control taken by someone else > geofence >
 leader lost > MPC failure > normal flight, and returns one ``Decision`` with the ``messages.Failsafe``
@@ -35,9 +40,10 @@ that the status message reports.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
+from companion.core import formation
+from companion.core.formation import PeerUse
 from companion.onboard.config import FailsafeConfig, Geofence, LeaderLostAction, TimeoutsConfig
 from companion.onboard.messages import Failsafe, Phase
 from companion.core.results import SolveStatus
@@ -59,12 +65,6 @@ class MpcAction(enum.Enum):
     TAIL = "tail"       # fly the tail of the last good plan
     HOVER = "hover"     # then stop and hover
     LAND = "land"       # then land
-
-
-class PeerUse(enum.Enum):
-    PREDICTED = "predicted"                # use its published plan (predicted positions)
-    STOPPED_OBSTACLE = "stopped_obstacle"  # a static obstacle at its last known position
-    UNKNOWN = "unknown"                    # never heard: nothing to avoid
 
 
 class FenceAction(enum.Enum):
@@ -104,61 +104,43 @@ def leader_action(plan_age_s: float | None, alive: bool, timeouts: TimeoutsConfi
     The time the leader has been lost is ``plan_age_s - leader_lost_s`` (a dead leader's last plan keeps
     ageing as well, so liveliness only makes the loss count earlier, never longer).
     """
-    lost = (not alive) or _age_over(plan_age_s, timeouts.leader_lost_s)
-    if not lost:
-        return LeaderAction.FOLLOW
-    if failsafe.on_leader_lost is LeaderLostAction.LAND:
-        return LeaderAction.LAND
-    lost_for = math.inf if plan_age_s is None or not math.isfinite(plan_age_s) else \
-        max(0.0, plan_age_s - timeouts.leader_lost_s)
-    return LeaderAction.LAND if lost_for > failsafe.leader_lost_land_after_s else LeaderAction.HOLD
+    cfg = formation.StepConfig((0.0, 0.0, 0.0), 0.0, leader_lost_s=timeouts.leader_lost_s,
+                               leader_lost_land_after_s=failsafe.leader_lost_land_after_s,
+                               leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND)
+    a = formation.leader_lost(formation.PeerView("leader", None, None, None, plan_age_s, alive=alive), cfg)
+    return {None: LeaderAction.FOLLOW, formation.Action.LEADER_LOST_HOLD: LeaderAction.HOLD}.get(
+        a, LeaderAction.LAND)
 
 
 def solve_failed(status: SolveStatus, solve_s: float, timeouts: TimeoutsConfig) -> bool:
     """A solve counts as failed when its plan is not usable, is a fallback (the previous tail), or it
-    took longer than ``max_solve_s``."""
-    return (not status.usable) or status is SolveStatus.FALLBACK or not (solve_s <= timeouts.max_solve_s)
+    took longer than ``max_solve_s`` (``formation.solve_failed``)."""
+    return formation.solve_failed(status, solve_s, timeouts.max_solve_s)
 
 
 def leader_solve_failed(status: SolveStatus, solve_s: float, plan_remaining_s: float,
                         timeouts: TimeoutsConfig, failsafe: FailsafeConfig) -> bool:
     """The leader's version of :func:`solve_failed`.
 
-    A leader's ``FALLBACK`` is the checked tail of its previous plan, which runs to the goal round obstacles
-    it knows (all static): flying it on is the thesis' way (keep the far part of the path). It counts as a
-    failure only once less than ``failsafe.mpc_tail_max_s`` of it remains. Unusable results and slow solves
-    fail as for a follower.
+    A leader's ``FALLBACK`` is the checked tail of its previous plan (``formation.leader_solve_failed``).
     """
-    if status is SolveStatus.FALLBACK and (solve_s <= timeouts.max_solve_s):
-        return not (plan_remaining_s >= failsafe.mpc_tail_max_s)
-    return solve_failed(status, solve_s, timeouts)
+    return formation.leader_solve_failed(status, solve_s, plan_remaining_s, timeouts.max_solve_s,
+                                         failsafe.mpc_tail_max_s)
 
 
 def mpc_action(last_failed: bool, since_last_good_s: float | None, failsafe: FailsafeConfig) -> MpcAction:
     """Rule 3: escalation after failed solves. ``since_last_good_s``: time since the last good solve
     (``None``: there never was one, so there is no tail to fly)."""
-    if not last_failed:
-        return MpcAction.PLAN
-    if since_last_good_s is None:
-        since = math.inf
-    else:
-        since = since_last_good_s if math.isfinite(since_last_good_s) else math.inf
-    if since <= failsafe.mpc_tail_max_s:
-        return MpcAction.TAIL
-    if since <= failsafe.mpc_tail_max_s + failsafe.mpc_hover_s:
-        return MpcAction.HOVER
-    return MpcAction.LAND
+    a = formation.ladder(last_failed, since_last_good_s, failsafe.mpc_tail_max_s, failsafe.mpc_hover_s)
+    return {formation.Action.REPLAN: MpcAction.PLAN, formation.Action.TAIL: MpcAction.TAIL,
+            formation.Action.HOVER: MpcAction.HOVER}.get(a, MpcAction.LAND)
 
 
 def classify_peer(state_age_s: float | None, plan_age_s: float | None, alive: bool, phase: Phase | None,
                   timeouts: TimeoutsConfig) -> PeerUse:
     """Rule 4: how a peer enters this vehicle's plan (ages in s; ``None``: never received)."""
-    if state_age_s is None and plan_age_s is None:
-        return PeerUse.UNKNOWN
-    fresh = (alive and not _age_over(state_age_s, timeouts.peer_stale_s)
-             and not _age_over(plan_age_s, timeouts.plan_stale_s)
-             and phase not in NOT_PLANNING_PHASES)
-    return PeerUse.PREDICTED if fresh else PeerUse.STOPPED_OBSTACLE
+    return formation.classify_peer(state_age_s, plan_age_s, alive, phase not in NOT_PLANNING_PHASES,
+                                   timeouts.peer_stale_s, timeouts.plan_stale_s)
 
 
 def fence_action(fence: Geofence | None, pos_ned_m, outside_for_s: float, land_after_s: float) -> FenceAction:
@@ -210,9 +192,9 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
     if inp.control_taken:
         return Decision(Action.STOP_COMMANDING, Failsafe.AUTOPILOT, "the autopilot left offboard: never fight it")
     if inp.fence is FenceAction.LAND:
-        return Decision(Action.LAND, Failsafe.AUTOPILOT, "outside the geofence too long")
+        return Decision(Action.LAND, Failsafe.GEOFENCE, "outside the geofence too long: landing")
     if inp.fence is FenceAction.HOLD:
-        return Decision(Action.HOLD, Failsafe.AUTOPILOT, "outside the geofence")
+        return Decision(Action.HOLD, Failsafe.GEOFENCE, "outside the geofence: holding")
     if inp.leader is LeaderAction.LAND:
         return Decision(Action.LAND, Failsafe.LEADER_LOST, "leader lost")
     if inp.leader is LeaderAction.HOLD:
@@ -224,3 +206,29 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
     if inp.mpc is MpcAction.TAIL:
         return Decision(Action.FLY, Failsafe.MPC_TAIL, "solve failed: flying the last plan's tail")
     return Decision(Action.FLY, Failsafe.NONE, "ok")
+
+
+def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig,
+                failsafe: FailsafeConfig) -> formation.StepConfig:
+    """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config."""
+    return formation.StepConfig(
+        tuple(float(x) for x in goal_ned_m), float(goal_radius_m), peer_stale_s=timeouts.peer_stale_s,
+        plan_stale_s=timeouts.plan_stale_s, leader_lost_s=timeouts.leader_lost_s,
+        leader_lost_land_after_s=failsafe.leader_lost_land_after_s,
+        leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND,
+        tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, max_solve_s=timeouts.max_solve_s)
+
+
+_STEP_DECISIONS = {
+    formation.Action.TAIL: (Action.FLY, Failsafe.MPC_TAIL),
+    formation.Action.HOVER: (Action.HOVER, Failsafe.MPC_HOVER),
+    formation.Action.LAND: (Action.LAND, Failsafe.MPC_LAND),
+    formation.Action.LEADER_LOST_HOLD: (Action.HOVER, Failsafe.LEADER_LOST),
+    formation.Action.LEADER_LOST_LAND: (Action.LAND, Failsafe.LEADER_LOST),
+}
+
+
+def decision_from_step(action: formation.Action, reason: str) -> Decision:
+    """The ``Decision`` (action and reported failsafe) of a formation step's ``Action``."""
+    act, fs = _STEP_DECISIONS.get(action, (Action.FLY, Failsafe.NONE))
+    return Decision(act, fs, reason if fs is not Failsafe.NONE else "ok")

@@ -71,6 +71,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from companion.core import formation
 from companion.onboard import safety
 from companion.onboard.bus import Kind, ZenohBus
 from companion.onboard.events import EventLog, _clean, restamp, traj_b64, traj_from_b64  # noqa: F401
@@ -87,7 +88,7 @@ from companion.onboard.setpoint import (HoverEstimatorSettings, HoverThrustEstim
 
 log = logging.getLogger(__name__)
 
-HOVER_S = 1.0e4          # hover plans last "for ever"
+HOVER_S = formation.HOVER_S   # hover plans last "for ever"
 NEEDED_PARAMS = ("MPC_THR_HOVER", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 TELEMETRY_RATES_HZ = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
                       mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, mav.MAVLINK_MSG_ID_SYSTEM_TIME: 2.0,
@@ -164,39 +165,41 @@ class ServiceOptions:
     pos_max_age_s: float = 0.5
 
 
-@dataclass(frozen=True)
-class Neighbours:
-    """The other vehicles as this follower's MPC sees them (eq. 6.3)."""
+Neighbours = formation.Obstacles   # the other vehicles as this follower's MPC sees them (eq. 6.3)
 
-    plans: tuple[Trajectory, ...]
-    stopped_ned_m: tuple[np.ndarray, ...]
-    uses: dict
+
+def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None) -> dict[str, formation.PeerView]:
+    """What the bus knows of each peer in ``names`` (``formation.PeerView``); ``now_s`` is the bus clock
+    (local monotonic). A peer that published a plan but never a state stands where that plan put it
+    when it was published."""
+    alive = bus.alive_peers()
+    out = {}
+    for n in names:
+        st = bus.last_received(n, Kind.STATE)
+        pl = bus.last_received(n, Kind.PLAN)
+        pos = None
+        if st is not None:
+            pos = np.asarray(st.msg.pos_ned_m, float)
+        elif pl is not None:
+            pos = np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float)
+        out[n] = formation.PeerView(
+            n, pos, None if st is None else now_s - st.recv_s, None if pl is None else pl.msg.trajectory,
+            None if pl is None else now_s - pl.recv_s, alive=n in alive,
+            planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name)
+    return out
 
 
 def neighbours_from_bus(bus, names, now_s: float, timeouts) -> Neighbours:
-    """Classify each peer in ``names`` with ``safety.classify_peer`` from the bus' latest values.
+    """The peers in ``names`` as obstacles (``formation.peer_obstacles``) from the bus' latest values.
 
     Fresh, alive, planning peers contribute their published plan; stale, dead, stopped or plan-less
     peers heard before are static obstacles at their last known state position; unknown ones nothing.
     ``now_s`` is the bus clock (local monotonic).
     """
-    alive = bus.alive_peers()
-    plans, stopped, uses = [], [], {}
-    for n in names:
-        st = bus.last_received(n, Kind.STATE)
-        pl = bus.last_received(n, Kind.PLAN)
-        use = safety.classify_peer(None if st is None else now_s - st.recv_s,
-                                   None if pl is None else now_s - pl.recv_s, n in alive,
-                                   None if st is None else st.msg.phase, timeouts)
-        uses[n] = use
-        if use is safety.PeerUse.PREDICTED:
-            plans.append(pl.msg.trajectory)
-        elif use is safety.PeerUse.STOPPED_OBSTACLE:
-            if st is not None:
-                stopped.append(np.asarray(st.msg.pos_ned_m, float))
-            elif pl is not None:   # a plan but never a state: where its plan puts it now is all we know
-                stopped.append(np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float))
-    return Neighbours(tuple(plans), tuple(stopped), uses)
+    views = peer_views_from_bus(bus, names, now_s)
+    cfg = formation.StepConfig((0.0, 0.0, 0.0), 0.0, peer_stale_s=timeouts.peer_stale_s,
+                               plan_stale_s=timeouts.plan_stale_s)
+    return formation.peer_obstacles(list(views.values()), 0.0, cfg)
 
 
 class CompanionService:
@@ -559,7 +562,6 @@ class CompanionService:
         self.bus.publish_plan(PlanMsg.from_trajectory(self.cfg.name, vt, self.plan_seq, traj))
 
     def _new_plan(self, vt: float, t_plan: float, traj: Trajectory, why: str) -> None:
-        self._hovering = False
         self._adopt(traj)
         self.plan_seq += 1
         self.events.write("plan", t_v=vt, t_plan=t_plan, seq=self.plan_seq, why=why, traj=traj_b64(traj))
@@ -578,18 +580,18 @@ class CompanionService:
             self.events.write("decision", t_v=vt, action=d.action.value, failsafe=d.failsafe.value, reason=d.reason)
             log.info("decision: %s (%s): %s", d.action.value, d.failsafe.value, d.reason)
 
-    def _hover_here(self, t_plan: float, vt: float, why: str) -> None:
-        """Brake to a hover from the current plan's state at ``t_plan`` (once; a new plan ends it)."""
-        if self._hovering:
-            return
-        self._new_plan(vt, t_plan, Trajectory.stop_from_state(self._plans[1].sample(t_plan), HOVER_S, self.limits),
-                       why)
-        self._hovering = True
-
-    def _mpc_escalation(self, failed: bool, vt: float, t_plan: float) -> safety.Decision:
-        since = None if self._last_good is None else self.clock() - self._last_good
-        ma = safety.mpc_action(failed, since, self.cfg.failsafe)
-        return safety.decide(safety.SafetyInputs(0.0, mpc=ma), self.cfg.timeouts)
+    def _apply_step(self, out: formation.StepOut, vt: float, t_plan: float, why: str) -> None:
+        """Act on one formation step: log its solve, adopt its plan, report its decision, ask to land."""
+        self._mem = out.memory
+        if out.result is not None:
+            self._log_solve(t_plan, out.result, used=not out.failed)
+        if out.plan is not None:
+            self._new_plan(vt, t_plan, out.plan, why if out.action is formation.Action.REPLAN else out.reason)
+        if out.action not in (formation.Action.WAIT, formation.Action.AT_GOAL):
+            d = safety.decision_from_step(out.action, out.reason)
+            self._decision(d, vt)
+            if out.action in formation.LANDING_ACTIONS:
+                self.land_request = (d.failsafe, d.reason)
 
     def _plan_tick(self) -> None:
         if self.phase is not Phase.FORMATION and not (not self.is_leader and self.phase is Phase.HOVER_START):
@@ -608,43 +610,20 @@ class CompanionService:
         from companion.core.history import History
 
         cur = self._plans[1]
-        if t_plan < cur.t0_s:
-            pass   # the initial plan has not started yet: nothing to re-plan
-        elif not self._at_goal:
-            st, reset = self._plan_start_state(t_plan)
-            brake = Trajectory.stop_from_state(st, HOVER_S, cur.limits)
-            stop_at = brake.sample(t_plan + 30.0).pos_ned_m
-            r_goal = self.sc.goal.radius_m
-            if (np.linalg.norm(stop_at - self.goal) <= r_goal or np.linalg.norm(st.pos_ned_m - self.goal) <= r_goal
-                    or t_plan >= cur.t_end_s):
-                self._new_plan(vt, t_plan, brake, "goal: brake to a hover")
-                self._history.adopt(t_plan, brake)
-                self._at_goal = True
-                self._arrived_v = vt
-                self.events.write("leader_arrived", t_v=vt)
+        st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
+        out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
+                                    lambda: self.planner.replan(t_plan, st, cur, self.goal))
+        self._apply_step(out, vt, t_plan, "replan")
+        if out.plan is not None:
+            if reset and out.action is formation.Action.REPLAN:
+                self._history = History(out.plan)
+                self.events.write("history_restart", t_v=vt)
             else:
-                res = self.planner.replan(t_plan, st, cur, self.goal)
-                failed = safety.leader_solve_failed(res.status, res.solve_time_s, cur.t_end_s - t_plan,
-                                                    self.cfg.timeouts, self.cfg.failsafe)
-                self._log_solve(t_plan, res, used=not failed)
-                if not failed and res.status is SolveStatus.FALLBACK:
-                    self._last_good = self.clock()   # keep flying the checked plan: nothing to adopt
-                elif not failed:
-                    self._last_good = self.clock()
-                    self._new_plan(vt, t_plan, res.trajectory, "replan")
-                    if reset:
-                        self._history = History(res.trajectory)
-                        self.events.write("history_restart", t_v=vt)
-                    else:
-                        self._history.adopt(t_plan, res.trajectory)
-                d = self._mpc_escalation(failed, vt, t_plan)
-                self._decision(d, vt)
-                if d.action is safety.Action.HOVER:
-                    self._hover_here(t_plan, vt, "leader solves failing: hover")
-                    self._history.adopt(t_plan, self._plans[1])
-                elif d.action is safety.Action.LAND:
-                    self.land_request = (d.failsafe, d.reason)
-        else:
+                self._history.adopt(t_plan, out.plan)
+        if out.action is formation.Action.BRAKE_AT_GOAL:
+            self._arrived_v = vt
+            self.events.write("leader_arrived", t_v=vt)
+        elif out.action is formation.Action.AT_GOAL:
             self._check_finish(vt)
         self._publish_plan(vt, self._history.composite())
 
@@ -657,7 +636,7 @@ class CompanionService:
         nb = neighbours_from_bus(self.bus, self.followers, self.clock(), self.cfg.timeouts)
         settled = True
         for v in self.sc.followers:
-            if nb.uses.get(v.name) is not safety.PeerUse.PREDICTED:
+            if nb.uses.get(v.name) is not formation.PeerUse.PREDICTED:
                 continue   # stopped, stale or lost: not waited for
             st = self.bus.last_received(v.name, Kind.STATE)
             tgt = slot_target(comp, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), vt).pos_ned_m
@@ -677,45 +656,24 @@ class CompanionService:
     # follower
     def _follower_tick(self, vt: float, t_plan: float) -> None:
         now = self.clock()
-        to, fsc = self.cfg.timeouts, self.cfg.failsafe
         rec = self.bus.last_received(self.leader_name, Kind.PLAN)
         if self.phase is Phase.HOVER_START:
             if rec is None:
                 return   # waiting for the leader's initial plan (the supervisor times out)
             self.t_formation0 = rec.msg.trajectory.t0_s
             self.events.write("formation_start", t_v=vt, t0_v=self.t_formation0)
-            self._last_good = now
+            self._mem = formation.Memory(last_good_t_s=t_plan)
             self._set_phase(Phase.FORMATION)
-        alive = self.leader_name in self.bus.alive_peers()
-        la = safety.leader_action(None if rec is None else now - rec.recv_s, alive, to, fsc)
-        if la is not safety.LeaderAction.FOLLOW:
-            d = safety.decide(safety.SafetyInputs(0.0, leader=la), to)
-            self._decision(d, vt)
-            self._hover_here(t_plan, vt, "leader lost: hover")
-            if d.action is safety.Action.LAND:
-                self.land_request = (d.failsafe, d.reason)
-            self._publish_plan(vt, self._plans[1])
-            return
-        leader_traj = rec.msg.trajectory
-        nb = neighbours_from_bus(self.bus, [n for n in self.followers if n != self.cfg.name], now, to)
+        views = peer_views_from_bus(self.bus, self.others, now, self.leader_name)
+        leader = views[self.leader_name]
+        peers = [v for n, v in views.items() if n != self.leader_name]
         st, reset = self._plan_start_state(t_plan)
-        res = self.mpc.solve(t_plan, st, leader_traj, nb.plans, nb.stopped_ned_m, self._previous)
-        failed = safety.solve_failed(res.status, res.solve_time_s, to)
-        self._log_solve(t_plan, res, used=not failed)
-        if not failed:
-            self._last_good = self.clock()
-            self._previous = res
-            self._new_plan(vt, t_plan, res.trajectory, "mpc" + (" (reset to measured)" if reset else ""))
-        d = self._mpc_escalation(failed, vt, t_plan)
-        self._decision(d, vt)
-        if failed and d.action is safety.Action.FLY:
-            cur = self._plans[1]
-            if cur.t_end_s <= t_plan + 0.5:   # the tail has run out: brake
-                self._hover_here(t_plan, vt, "tail ran out: hover")
-        elif d.action is safety.Action.HOVER:
-            self._hover_here(t_plan, vt, "solves failing: hover")
-        elif d.action is safety.Action.LAND:
-            self.land_request = (d.failsafe, d.reason)
+
+        def solve(leader_plan, obs, previous):
+            return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous)
+
+        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve)
+        self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
         self._publish_plan(vt, self._plans[1])
 
     # -- flight supervision (main thread) -----------------------------------------------------------------
@@ -733,12 +691,10 @@ class CompanionService:
 
     def _fly(self, link: MavlinkLink, bus: ZenohBus) -> Outcome:
         o = self.opts
-        self._at_goal = False
         self._arrived_v = None
         self._settled_since = None
-        self._last_good = None
-        self._previous = None
-        self._hovering = False
+        self._mem = formation.Memory()
+        self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe)
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
         t_wait0 = self.clock()
         if self.is_leader:
@@ -762,7 +718,7 @@ class CompanionService:
             plan = restamp(res.trajectory, t0)
             self.t_formation0 = t0
             self._history = History(plan)
-            self._last_good = self.clock()
+            self._mem = formation.Memory(last_good_t_s=t0)
             self.events.write("leader_initial", t0_v=t0, traj=traj_b64(plan),
                               initial=traj_b64(restamp(res.initial_trajectory, t0))
                               if res.initial_trajectory is not None else None,
@@ -791,14 +747,17 @@ class CompanionService:
                 fence = safety.fence_action(self.cfg.limits.geofence, pos,
                                             0.0 if getattr(self, "_outside_since", None) is None
                                             else self.clock() - self._outside_since,
-                                            self.cfg.failsafe.leader_lost_land_after_s)
+                                            self.cfg.failsafe.geofence_land_after_s)
             d = safety.decide(safety.SafetyInputs(tel.heartbeat_age_s, control_taken, fence), self.cfg.timeouts)
             if d.action is safety.Action.STOP_COMMANDING:
                 self._decision(d, vt)
                 return self._stop_commanding(d)
-            if d.action in (safety.Action.HOLD, safety.Action.LAND):
+            if d.action is safety.Action.HOLD:
                 self._decision(d, vt)
-                return self._land(d.failsafe, via_hold_s=0.0 if d.action is safety.Action.LAND else 3.0)
+                return self._fence_hold(d)
+            if d.action is safety.Action.LAND:
+                self._decision(d, vt)
+                return self._land(d.failsafe, via_hold_s=0.0)
             if self.land_request is not None:
                 fs, why = self.land_request
                 self.detail = why
@@ -818,6 +777,29 @@ class CompanionService:
                 if ft is not None and ft > self.sc.goal.time_limit_s + 30.0:
                     self.detail = "flight time limit"
                     return self._land(Failsafe.NONE, normal=True)
+
+    def _fence_hold(self, d: safety.Decision) -> Outcome:
+        """Outside the geofence: leave offboard through the autopilot's HOLD, hold for
+        ``failsafe.geofence_land_after_s``, then land (reported as ``Failsafe.GEOFENCE`` throughout)."""
+        link = self.link
+        self._planner_stop.set()
+        self.failsafe = d.failsafe
+        try:
+            link.hold()
+        except LinkError as exc:
+            log.warning("hold at the geofence failed: %s", exc)
+        if self.streamer is not None:
+            self.streamer.stop()
+        self._set_phase(Phase.HOLD)
+        self.events.write("geofence_hold", t_v=link.vehicle_time_unix_s(),
+                          land_after_s=self.cfg.failsafe.geofence_land_after_s)
+        self._wait(lambda: link.link_lost, self.cfg.failsafe.geofence_land_after_s, 0.05)
+        if self._stop_req.is_set():
+            return self._interrupted()
+        if link.link_lost:
+            return self._stop_commanding(safety.decide(safety.SafetyInputs(None), self.cfg.timeouts))
+        self.detail = "outside the geofence: landing after the hold"
+        return self._land(d.failsafe, via_hold_s=0.0, in_control=False)
 
     def _interrupted(self) -> Outcome:
         self.detail = "interrupted"

@@ -1,0 +1,410 @@
+"""The formation step: what each vehicle does next, decided once for the service and the fast loop.
+
+Both closed loops (the deployed service's planner thread, ``companion/onboard/planner_loop.py``, and
+the fast loop, ``companion/ground/fastloop.py``) call these functions at every re-plan; neither keeps a
+copy of the rules. Everything is pure: the time ``t_s`` (vehicle/simulated seconds), the states, plans
+and liveness of the fleet and the solver are arguments; nothing here reads a clock, logs or sends.
+
+How to use it
+-------------
+1. Describe every other vehicle as a :class:`PeerView` (latest state and plan, their ages, liveliness,
+   whether it is flying its formation plan).
+2. Call :func:`leader_step` (leader) or :func:`follower_step` (follower) with the vehicle's plan start
+   state, its current plan, its :class:`Memory` from the previous call, the :class:`StepConfig` and a
+   ``solve`` callable (the planner: ``LeaderPlanner.replan`` / ``FollowerMPC.solve`` bound to their
+   arguments). The step decides whether to solve at all.
+3. Act on the returned :class:`StepOut`: adopt ``plan`` when it is not ``None`` (otherwise keep flying
+   the current plan), land when ``action`` is ``LAND`` or ``LEADER_LOST_LAND``, keep ``memory`` for the
+   next call.
+
+Rules
+-----
+Peers (:func:`classify_peer`, :func:`peer_obstacles`)
+    A peer whose state is fresh (``<= peer_stale_s``), whose liveliness token exists, which is flying its
+    formation and whose plan is fresh (``<= plan_stale_s``) is ``PREDICTED``: its published plan is a
+    moving obstacle. A peer heard before but stale, dead, stopped or without a fresh plan is a
+    ``STOPPED_OBSTACLE`` at its last known position. A peer never heard is ``UNKNOWN`` (nothing to avoid).
+Leader: goal braking
+    The leader's plans end at the goal at cruise speed. As soon as braking within its limits would stop
+    it inside ``goal_radius_m`` of the goal (or it is inside, or its plan has run out) it brakes to a
+    hover (``BRAKE_AT_GOAL``) and stops re-planning (``AT_GOAL`` from then on).
+Failed solves (the ladder)
+    A solve fails when its plan is not usable, is a ``FALLBACK`` (the previous plan's tail; for the
+    leader only once less than ``tail_max_s`` of it remains) or it took longer than ``max_solve_s``.
+    After a failure the vehicle flies the result's checked fallback (the tail, or the MPC's
+    stop-and-hover) or, without one, its current plan (``TAIL``) for at most ``tail_max_s`` since the last
+    good solve, then brakes to a hover (``HOVER``) for ``hover_s``, then lands (``LAND``). A good solve
+    ends the ladder.
+Leader lost (followers)
+    The leader's plan older than ``leader_lost_s`` or its liveliness gone: brake to a hover
+    (``LEADER_LOST_HOLD``), and land (``LEADER_LOST_LAND``) once it has been lost for
+    ``leader_lost_land_after_s`` (at once with ``leader_lost_land_at_once``).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from companion.core.elements import Trajectory, TrajState
+from companion.core.results import SolveStatus
+
+HOVER_S = 1.0e4   # hover plans last "for ever" (longer than any flight)
+TAIL_MIN_S = 0.5  # a tail with less than this left is not flown on: brake instead
+
+
+class PeerUse(enum.Enum):
+    """How another vehicle enters this vehicle's plan."""
+
+    PREDICTED = "predicted"                # its published plan: a moving obstacle
+    STOPPED_OBSTACLE = "stopped_obstacle"  # a static obstacle at its last known position
+    UNKNOWN = "unknown"                    # never heard: nothing to avoid
+
+
+class Action(enum.Enum):
+    """What a vehicle does after one formation step."""
+
+    WAIT = "wait"                          # nothing to plan yet (the initial plan has not started)
+    REPLAN = "replan"                      # a good solve: fly its plan (or keep the checked current one)
+    BRAKE_AT_GOAL = "brake_at_goal"        # leader: brake to a hover in the goal zone
+    AT_GOAL = "at_goal"                    # leader: hovering at the goal, no more solves
+    TAIL = "tail"                          # failed solve: fly the checked fallback / last plan's tail
+    HOVER = "hover"                        # failures went on: brake and hover in place
+    LAND = "land"                          # failures went on too long: land
+    LEADER_LOST_HOLD = "leader_lost_hold"  # follower: the leader is lost, hover in place
+    LEADER_LOST_LAND = "leader_lost_land"  # follower: the leader is lost for too long, land
+
+
+#: actions after which the vehicle should leave the formation and land
+LANDING_ACTIONS = frozenset({Action.LAND, Action.LEADER_LOST_LAND})
+#: actions that are failsafes (reported as such on the bus)
+FAILSAFE_ACTIONS = frozenset({Action.TAIL, Action.HOVER, Action.LAND, Action.LEADER_LOST_HOLD,
+                              Action.LEADER_LOST_LAND})
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    """The thresholds of the formation step (seconds of vehicle time, metres).
+
+    Attributes
+    ----------
+    goal_ned_m : tuple of 3 floats
+        The leader's goal.
+    goal_radius_m : float
+        The goal zone radius: the leader brakes so that it stops inside it.
+    peer_stale_s, plan_stale_s : float
+        A peer state / plan older than this is not fresh.
+    leader_lost_s : float
+        A follower considers the leader lost when its plan is older than this.
+    leader_lost_land_after_s : float
+        Hover this long without the leader, then land.
+    leader_lost_land_at_once : bool
+        Land at once when the leader is lost (no hover first).
+    tail_max_s, hover_s : float
+        The failure ladder: fly the tail at most ``tail_max_s`` since the last good solve, then hover
+        ``hover_s``, then land.
+    max_solve_s : float
+        A slower solve counts as failed (``math.inf``: never; the fast loop, whose budgets are lifted).
+    """
+
+    goal_ned_m: tuple[float, float, float]
+    goal_radius_m: float
+    peer_stale_s: float = 1.0
+    plan_stale_s: float = 2.0
+    leader_lost_s: float = 1.5
+    leader_lost_land_after_s: float = 10.0
+    leader_lost_land_at_once: bool = False
+    tail_max_s: float = 2.0
+    hover_s: float = 5.0
+    max_solve_s: float = math.inf
+
+    def __post_init__(self):
+        for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
+                     "leader_lost_land_after_s", "tail_max_s", "hover_s", "max_solve_s"):
+            v = getattr(self, name)
+            if not v >= 0:
+                raise ValueError(f"StepConfig.{name} must be >= 0, got {v}")
+
+
+@dataclass(frozen=True)
+class PeerView:
+    """What this vehicle knows of another one at the step's time.
+
+    Attributes
+    ----------
+    name : str
+    pos_ned_m : array (3,) or None
+        Its last published position (``None``: never heard its state).
+    state_age_s, plan_age_s : float or None
+        Age of its last state / plan (``None``: never received).
+    plan : Trajectory or None
+        Its last published plan.
+    alive : bool
+        Its liveliness token exists.
+    planning : bool
+        It says it is flying its formation plan (not stopped, holding, landing or landed).
+    is_leader : bool
+    """
+
+    name: str
+    pos_ned_m: np.ndarray | None
+    state_age_s: float | None
+    plan: Trajectory | None
+    plan_age_s: float | None
+    alive: bool = True
+    planning: bool = True
+    is_leader: bool = False
+
+
+@dataclass(frozen=True)
+class Obstacles:
+    """The other vehicles as one follower's MPC sees them (thesis eq. 6.3)."""
+
+    plans: tuple[Trajectory, ...] = ()
+    stopped_ned_m: tuple[np.ndarray, ...] = ()
+    uses: Mapping[str, PeerUse] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Memory:
+    """What the step remembers of one vehicle between calls (start with ``Memory()``).
+
+    Attributes
+    ----------
+    last_good_t_s : float or None
+        Time of the last good solve (or of the plan start; ``None``: never).
+    previous : object or None
+        The last usable solver result (the follower MPC's warm start and fallback).
+    at_goal : bool
+        Leader: braked at the goal, no more solves.
+    hovering : bool
+        The current plan is a stop-and-hover the step made (made once; a new plan ends it).
+    """
+
+    last_good_t_s: float | None = None
+    previous: object | None = None
+    at_goal: bool = False
+    hovering: bool = False
+
+
+@dataclass(frozen=True)
+class StepOut:
+    """One vehicle's decision.
+
+    Attributes
+    ----------
+    action : Action
+    plan : Trajectory or None
+        The plan to fly from now on (``None``: keep the current one).
+    memory : Memory
+        For the next call.
+    result : object or None
+        The solver result of this step (``None``: no solve).
+    failed : bool
+        The solve counted as failed.
+    reason : str
+        Why, in words (logged and published as the failsafe detail).
+    obstacles : Obstacles
+        Follower: the peers as its MPC saw them.
+    """
+
+    action: Action
+    plan: Trajectory | None
+    memory: Memory
+    result: object | None = None
+    failed: bool = False
+    reason: str = ""
+    obstacles: Obstacles = Obstacles()
+
+
+# ----------------------------------------------------------------------------------------------------
+# peers
+
+
+def _age_over(age_s: float | None, limit_s: float) -> bool:
+    """``None`` (never received) or NaN counts as infinitely old."""
+    return age_s is None or not (age_s <= limit_s)
+
+
+def classify_peer(state_age_s: float | None, plan_age_s: float | None, alive: bool, planning: bool,
+                  peer_stale_s: float, plan_stale_s: float) -> PeerUse:
+    """How a peer enters this vehicle's plan (ages in s; ``None``: never received)."""
+    if state_age_s is None and plan_age_s is None:
+        return PeerUse.UNKNOWN
+    fresh = (alive and planning and not _age_over(state_age_s, peer_stale_s)
+             and not _age_over(plan_age_s, plan_stale_s))
+    return PeerUse.PREDICTED if fresh else PeerUse.STOPPED_OBSTACLE
+
+
+def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Obstacles:
+    """The obstacles the peers make at time ``t_s`` (see the module docstring).
+
+    A stopped obstacle stands at the peer's last published position; a peer that published a plan but
+    never a state stands where that plan put it when it was published.
+    """
+    plans, stopped, uses = [], [], {}
+    for p in peers:
+        use = classify_peer(p.state_age_s, p.plan_age_s, p.alive, p.planning, cfg.peer_stale_s,
+                            cfg.plan_stale_s)
+        uses[p.name] = use
+        if use is PeerUse.PREDICTED:
+            plans.append(p.plan)
+        elif use is PeerUse.STOPPED_OBSTACLE:
+            if p.pos_ned_m is not None:
+                stopped.append(np.asarray(p.pos_ned_m, float).reshape(3))
+            elif p.plan is not None:
+                t_pub = t_s - (p.plan_age_s or 0.0)
+                stopped.append(np.asarray(p.plan.sample(t_pub).pos_ned_m, float))
+    return Obstacles(tuple(plans), tuple(stopped), uses)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the failure ladder
+
+
+def solve_failed(status: SolveStatus, solve_s: float, max_solve_s: float) -> bool:
+    """A follower solve fails when its plan is not usable, is a fallback, or took longer than
+    ``max_solve_s``."""
+    return (not status.usable) or status is SolveStatus.FALLBACK or not (solve_s <= max_solve_s)
+
+
+def leader_solve_failed(status: SolveStatus, solve_s: float, plan_remaining_s: float, max_solve_s: float,
+                        tail_max_s: float) -> bool:
+    """The leader's :func:`solve_failed`: its ``FALLBACK`` is the checked tail of its previous plan, which
+    runs to the goal round the (static) obstacles it knows; it fails only once less than ``tail_max_s``
+    of it remains."""
+    if status is SolveStatus.FALLBACK and (solve_s <= max_solve_s):
+        return not (plan_remaining_s >= tail_max_s)
+    return solve_failed(status, solve_s, max_solve_s)
+
+
+def ladder(failed: bool, since_last_good_s: float | None, tail_max_s: float, hover_s: float) -> Action:
+    """``REPLAN`` after a good solve; else ``TAIL``, ``HOVER`` or ``LAND`` by the time since the last good
+    one (``None``: there never was one)."""
+    if not failed:
+        return Action.REPLAN
+    since = math.inf if since_last_good_s is None or not math.isfinite(since_last_good_s) else since_last_good_s
+    if since <= tail_max_s:
+        return Action.TAIL
+    if since <= tail_max_s + hover_s:
+        return Action.HOVER
+    return Action.LAND
+
+
+def _hover(mem: Memory, state: TrajState, limits) -> tuple[Trajectory | None, Memory]:
+    """A stop-and-hover from ``state`` (once: ``None`` while the step's own hover is being flown)."""
+    if mem.hovering:
+        return None, mem
+    return Trajectory.stop_from_state(state, HOVER_S, limits), replace(mem, hovering=True)
+
+
+def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory, res, failed: bool,
+                 cfg: StepConfig, adopt: Trajectory | None, reason_ok: str) -> StepOut:
+    """The ladder applied to one solve's outcome (shared by both roles)."""
+    if not failed:
+        mem = replace(mem, last_good_t_s=t_s, hovering=mem.hovering and adopt is None)
+    if res.status.usable:
+        mem = replace(mem, previous=res)
+    since = None if mem.last_good_t_s is None else t_s - mem.last_good_t_s
+    act = ladder(failed, since, cfg.tail_max_s, cfg.hover_s)
+    if act is Action.REPLAN:
+        return StepOut(act, adopt, mem, res, False, reason_ok)
+    if act is Action.TAIL:
+        fb = getattr(res, "trajectory", None)
+        if fb is not None and res.status is not SolveStatus.NO_PATH and not mem.hovering:
+            # the solver's own checked fallback: the tail of its previous plan or a stop-and-hover
+            return StepOut(act, fb, mem, res, True, "solve failed: flying the checked fallback")
+        if current.t_end_s > t_s + TAIL_MIN_S:
+            return StepOut(act, None, mem, res, True, "solve failed: flying the last plan's tail")
+        plan, mem = _hover(mem, state, current.limits)
+        return StepOut(act, plan, mem, res, True, "solve failed and the tail ran out: hover")
+    if act is Action.HOVER:
+        plan, mem = _hover(mem, state, current.limits)
+        return StepOut(act, plan, mem, res, True, "solves failing: hovering")
+    return StepOut(act, None, mem, res, True, "solves failing: landing")
+
+
+# ----------------------------------------------------------------------------------------------------
+# the steps
+
+
+def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, cfg: StepConfig,
+                solve: Callable[[], object]) -> StepOut:
+    """One leader step at time ``t_s`` (see the module docstring).
+
+    Parameters
+    ----------
+    t_s : float
+        Start time of the next plan, s.
+    state : TrajState
+        Where the next plan starts (the current plan's prediction, or the measured state).
+    current : Trajectory
+        The plan being flown.
+    mem : Memory
+    cfg : StepConfig
+    solve : callable
+        ``solve() -> LeaderResult`` (``LeaderPlanner.replan(t_s, state, current, goal)``), called only
+        when a re-plan is due.
+    """
+    if mem.at_goal:
+        return StepOut(Action.AT_GOAL, None, mem, reason="hovering at the goal")
+    if t_s < current.t0_s:
+        return StepOut(Action.WAIT, None, mem, reason="the initial plan has not started")
+    goal = np.asarray(cfg.goal_ned_m, float)
+    brake = Trajectory.stop_from_state(state, HOVER_S, current.limits)
+    stop_at = brake.sample(t_s + 30.0).pos_ned_m
+    if (np.linalg.norm(stop_at - goal) <= cfg.goal_radius_m or np.linalg.norm(state.pos_ned_m - goal)
+            <= cfg.goal_radius_m or t_s >= current.t_end_s):
+        return StepOut(Action.BRAKE_AT_GOAL, brake, replace(mem, at_goal=True, hovering=True),
+                       reason="goal: brake to a hover")
+    res = solve()
+    failed = leader_solve_failed(res.status, float(res.solve_time_s), current.t_end_s - t_s, cfg.max_solve_s,
+                                 cfg.tail_max_s)
+    adopt = None
+    if not failed and res.status is not SolveStatus.FALLBACK:
+        adopt = res.trajectory
+    return _after_solve(t_s, state, current, mem, res, failed, cfg, adopt, "replan")
+
+
+def leader_lost(leader: PeerView, cfg: StepConfig) -> Action | None:
+    """``None`` while the leader is followed; else ``LEADER_LOST_HOLD`` or ``LEADER_LOST_LAND``."""
+    lost = (not leader.alive) or _age_over(leader.plan_age_s, cfg.leader_lost_s)
+    if not lost:
+        return None
+    if cfg.leader_lost_land_at_once:
+        return Action.LEADER_LOST_LAND
+    age = leader.plan_age_s
+    lost_for = math.inf if age is None or not math.isfinite(age) else max(0.0, age - cfg.leader_lost_s)
+    return Action.LEADER_LOST_LAND if lost_for > cfg.leader_lost_land_after_s else Action.LEADER_LOST_HOLD
+
+
+def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, cfg: StepConfig,
+                  leader: PeerView, peers: Sequence[PeerView],
+                  solve: Callable[[Trajectory, Obstacles, object], object]) -> StepOut:
+    """One follower step at time ``t_s`` (see the module docstring).
+
+    Parameters
+    ----------
+    t_s, state, current, mem, cfg
+        As for :func:`leader_step`.
+    leader : PeerView
+        The leader (its plan is the composite of its flown history and current plan).
+    peers : sequence of PeerView
+        The other followers.
+    solve : callable
+        ``solve(leader_plan, obstacles, previous) -> FollowerResult`` (``FollowerMPC.solve`` with
+        ``obstacles.plans`` as neighbours and ``obstacles.stopped_ned_m`` as stopped vehicles).
+    """
+    lost = leader_lost(leader, cfg)
+    if lost is not None:
+        plan, mem2 = _hover(mem, state, current.limits)
+        why = "leader lost: landing" if lost is Action.LEADER_LOST_LAND else "leader lost: hovering in place"
+        return StepOut(lost, plan, mem2, reason=why)
+    obs = peer_obstacles(peers, t_s, cfg)
+    res = solve(leader.plan, obs, mem.previous)
+    failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
+    out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory, "mpc")
+    return replace(out, obstacles=obs)

@@ -1,0 +1,145 @@
+"""The formation step (companion.core.formation): the rules both the service and the fast loop fly."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from companion.core import formation as F
+from companion.core.elements import Element, Trajectory
+from companion.core.results import SolveStatus
+
+CFG = F.StepConfig((20.0, 0.0, -2.5), 0.5, tail_max_s=2.0, hover_s=5.0, max_solve_s=0.4)
+
+
+@dataclass(frozen=True)
+class Res:
+    status: SolveStatus
+    trajectory: Trajectory | None
+    solve_time_s: float = 0.05
+
+
+def _cruise(t0=0.0, x0=0.0, v=1.0, dur=30.0) -> Trajectory:
+    return Trajectory(t0, np.array([x0, 0.0, -2.5]), 0.0, [Element(v, 0.0, 0.0, dur)])
+
+
+def _peer(name, plan=None, state_age=0.1, plan_age=0.1, alive=True, planning=True, pos=(5.0, 0.0, -2.5)):
+    return F.PeerView(name, None if pos is None else np.array(pos, float), state_age, plan, plan_age,
+                      alive=alive, planning=planning)
+
+
+def test_leader_brakes_once_its_stopping_point_is_in_the_goal_zone_and_then_stops_planning():
+    cur = _cruise()
+    calls = []
+
+    def solve():
+        calls.append(1)
+        return Res(SolveStatus.OK, cur.shifted_tail(1.0))
+
+    mem = F.Memory(last_good_t_s=0.0)
+    far = F.leader_step(1.0, cur.sample(1.0), cur, mem, CFG, solve)
+    assert far.action is F.Action.REPLAN and far.plan is not None and len(calls) == 1
+    t = 19.6   # 1 m/s: the stopping point is past 19.5 m, inside the 0.5 m goal zone
+    near = F.leader_step(t, cur.sample(t), cur, far.memory, CFG, solve)
+    assert near.action is F.Action.BRAKE_AT_GOAL and len(calls) == 1
+    stop = near.plan.sample(t + 30.0)
+    assert np.linalg.norm(stop.pos_ned_m - np.array(CFG.goal_ned_m)) <= CFG.goal_radius_m
+    assert np.linalg.norm(stop.vel_ned_mps) < 1e-6
+    after = F.leader_step(t + 0.5, near.plan.sample(t + 0.5), near.plan, near.memory, CFG, solve)
+    assert after.action is F.Action.AT_GOAL and after.plan is None and len(calls) == 1
+
+
+def test_leader_waits_for_its_initial_plan_to_start():
+    cur = _cruise(t0=5.0)
+    out = F.leader_step(4.0, cur.sample(4.0), cur, F.Memory(last_good_t_s=5.0), CFG, lambda: pytest.fail("solved"))
+    assert out.action is F.Action.WAIT and out.plan is None
+
+
+def test_failure_ladder_tail_then_hover_then_land_and_a_good_solve_ends_it():
+    cur = _cruise()
+    leader = _peer("leader", plan=cur, pos=None)
+    fb = cur.shifted_tail(0.5)
+    mem = F.Memory(last_good_t_s=0.0)
+    seen = []
+    for t in (0.5, 1.5, 2.5, 4.0, 7.5):
+        out = F.follower_step(t, cur.sample(t), cur, mem, CFG, leader, [],
+                              lambda lp, obs, prev: Res(SolveStatus.FALLBACK, fb))
+        assert out.failed
+        seen.append(out.action)
+        mem = out.memory
+        if out.action is F.Action.TAIL:
+            assert out.plan is fb          # the solver's checked fallback is flown
+        if out.action is F.Action.HOVER and seen.count(F.Action.HOVER) == 1:
+            assert out.plan is not None and np.allclose(out.plan.sample(t + 60).vel_ned_mps, 0.0)
+    assert seen == [F.Action.TAIL, F.Action.TAIL, F.Action.HOVER, F.Action.HOVER, F.Action.LAND]
+    good = F.follower_step(8.0, cur.sample(8.0), cur, mem, CFG, leader, [],
+                           lambda lp, obs, prev: Res(SolveStatus.OK, fb))
+    assert good.action is F.Action.REPLAN and not good.failed and good.memory.last_good_t_s == 8.0
+
+
+def test_a_slow_solve_counts_as_failed():
+    cur = _cruise()
+    out = F.follower_step(1.0, cur.sample(1.0), cur, F.Memory(last_good_t_s=0.0), CFG, _peer("leader", cur), [],
+                          lambda lp, obs, prev: Res(SolveStatus.OK, cur, solve_time_s=0.5))
+    assert out.failed and out.action is F.Action.TAIL
+
+
+def test_no_tail_left_and_no_fallback_brakes_to_a_hover():
+    short = _cruise(dur=1.2)
+    out = F.follower_step(1.0, short.sample(1.0), short, F.Memory(last_good_t_s=0.5), CFG, _peer("leader", short),
+                          [], lambda lp, obs, prev: Res(SolveStatus.INFEASIBLE, None))
+    assert out.action is F.Action.TAIL and out.plan is not None and out.memory.hovering
+
+
+def test_leader_lost_hovers_then_lands_without_solving():
+    cur = _cruise()
+
+    def solve(*a):
+        raise AssertionError("no solve without a leader")
+
+    hold = F.follower_step(3.0, cur.sample(3.0), cur, F.Memory(), CFG, _peer("leader", cur, plan_age=2.0), [], solve)
+    assert hold.action is F.Action.LEADER_LOST_HOLD and hold.plan is not None
+    again = F.follower_step(3.5, cur.sample(3.5), hold.plan, hold.memory, CFG, _peer("leader", cur, plan_age=2.5),
+                            [], solve)
+    assert again.action is F.Action.LEADER_LOST_HOLD and again.plan is None   # keeps its hover
+    land = F.follower_step(20.0, cur.sample(4.0), hold.plan, hold.memory, CFG,
+                           _peer("leader", cur, plan_age=CFG.leader_lost_s + CFG.leader_lost_land_after_s + 0.1),
+                           [], solve)
+    assert land.action is F.Action.LEADER_LOST_LAND and land.action in F.LANDING_ACTIONS
+    dead = F.leader_lost(_peer("leader", cur, alive=False), CFG)
+    assert dead is F.Action.LEADER_LOST_HOLD
+    at_once = F.StepConfig((0, 0, 0), 0.5, leader_lost_land_at_once=True)
+    assert F.leader_lost(_peer("leader", cur, plan_age=1.6), at_once) is F.Action.LEADER_LOST_LAND
+
+
+@pytest.mark.parametrize("kw, use", [
+    (dict(), F.PeerUse.PREDICTED),
+    (dict(state_age=1.2), F.PeerUse.STOPPED_OBSTACLE),
+    (dict(plan_age=2.5), F.PeerUse.STOPPED_OBSTACLE),
+    (dict(alive=False), F.PeerUse.STOPPED_OBSTACLE),
+    (dict(planning=False), F.PeerUse.STOPPED_OBSTACLE),
+    (dict(state_age=None, plan_age=None, pos=None), F.PeerUse.UNKNOWN),
+])
+def test_which_peers_are_predicted_stopped_or_unknown(kw, use):
+    cur = _cruise()
+    p = _peer("f2", plan=cur, **kw)
+    obs = F.peer_obstacles([p], 1.0, CFG)
+    assert obs.uses == {"f2": use}
+    assert len(obs.plans) == (use is F.PeerUse.PREDICTED)
+    if use is F.PeerUse.STOPPED_OBSTACLE:
+        assert np.allclose(obs.stopped_ned_m[0], [5.0, 0.0, -2.5])   # its last state, never its plan
+
+
+def test_peer_heard_only_by_its_plan_stands_where_the_plan_put_it_when_published():
+    cur = _cruise()
+    p = _peer("f2", plan=cur, state_age=None, plan_age=3.0, pos=None)
+    obs = F.peer_obstacles([p], 5.0, CFG)
+    assert np.allclose(obs.stopped_ned_m[0], cur.sample(2.0).pos_ned_m)
+
+
+def test_step_config_is_validated():
+    with pytest.raises(ValueError, match="tail_max_s"):
+        F.StepConfig((0, 0, 0), 0.5, tail_max_s=-1.0)
+    assert F.StepConfig((0, 0, 0), 0.5).max_solve_s == math.inf
