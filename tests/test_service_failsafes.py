@@ -1,0 +1,257 @@
+"""Every failsafe through ``CompanionService`` itself, with a fake link and bus (``tests/servicefakes.py``).
+
+The service runs in-process on real threads and clocks (its own planner, publisher and setpoint-stream
+threads); only the autopilot and the Zenoh peers are fakes. Each test flies the follower ``f1`` of
+``tests/data/sitl_trio.toml``, injects one fault and checks what the service did: the decisions it logged,
+the failsafe it published, the commands it sent the autopilot and its outcome.
+"""
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import scenario
+from companion.core.elements import Element, Trajectory
+from companion.core.results import SolveStatus
+from companion.onboard.bus import Kind, ZenohBus
+from companion.onboard.config import Geofence, fleet_configs_for_scenario, load_vehicle_config
+from companion.onboard.mavlink_link import FlightMode as LinkMode, MavlinkLink
+from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg
+from companion.onboard.service import CompanionService, Outcome, ServiceOptions
+from companion.scenario import Role
+from tests.servicefakes import FakeBus, FakeLink, FakeMPC
+
+DATA = Path(__file__).parent / "data"
+
+
+class _Service(CompanionService):
+    """The real service with the follower MPC replaced by ``FakeMPC`` (no CasADi build, chosen statuses)."""
+
+    def _build_planner(self) -> None:
+        fs = self.cfg.follower_settings(self.sc)
+        self.limits = fs.limits
+        self.mpc = FakeMPC(fs.limits)
+
+
+class Harness:
+    """f1's service on fakes, with the leader and f2 fed into the bus at 10 Hz until told otherwise."""
+
+    def __init__(self, tmp_path: Path, failsafe: dict | None = None, geofence: Geofence | None = None):
+        sc = scenario.load(DATA / "sitl_trio.toml")
+        paths = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=24540,
+                                           zenoh_endpoint="tcp/127.0.0.1:1", run_dir=tmp_path / "logs")
+        cfg = load_vehicle_config(paths["f1"])
+        cfg = dataclasses.replace(cfg, failsafe=dataclasses.replace(cfg.failsafe, **(failsafe or {})),
+                                  limits=dataclasses.replace(cfg.limits, geofence=geofence))
+        self.cfg, self.sc = cfg, sc
+        self.link = FakeLink(cfg.home_ned_m, cfg.timeouts.link_loss_s)
+        self.bus = FakeBus()
+        self.bus.set_alive({"leader", "f2"})
+        self.log_dir = tmp_path / "logs" / "f1"
+        opts = ServiceOptions(self.log_dir, connect_timeout_s=5.0, fleet_timeout_s=5.0, ready_timeout_s=10.0,
+                              takeoff_timeout_s=5.0, landing_timeout_s=5.0, offboard_after_s=0.3,
+                              start_delay_s=0.2)
+        self.svc = _Service(cfg, sc, opts, link_factory=lambda: self.link, bus_factory=lambda: self.bus)
+        self.feed_leader = threading.Event()
+        self.feed_leader.set()
+        self._stop = threading.Event()
+        self.outcome: Outcome | None = None
+        self.t_end: float | None = None
+        vt0 = self.link.vehicle_time_unix_s()
+        p0 = sc.hover_start_ned_m("leader")
+        self.leader_plan = Trajectory(vt0 + 3.0, p0, sc.start_yaw_rad, [Element(0.5, 0.0, 0.0, 120.0)])
+        self.f2_pos = sc.hover_start_ned_m("f2")
+
+    def _feeder(self) -> None:
+        seq = 0
+        while not self._stop.is_set():
+            vt = self.link.vehicle_time_unix_s()
+            if self.feed_leader.is_set():
+                seq += 1
+                st = self.leader_plan.sample(vt)
+                self.bus.put("leader", Kind.PLAN, PlanMsg.from_trajectory("leader", vt, seq, self.leader_plan))
+                self.bus.put("leader", Kind.STATE, StateMsg("leader", vt, st.pos_ned_m, st.vel_ned_mps, st.yaw_rad,
+                                                            Role.LEADER, FlightMode.OFFBOARD, True, Phase.FORMATION))
+            f2_plan = Trajectory.hover(vt, self.f2_pos, 0.0, 10.0)
+            self.bus.put("f2", Kind.PLAN, PlanMsg.from_trajectory("f2", vt, seq, f2_plan))
+            self.bus.put("f2", Kind.STATE, StateMsg("f2", vt, self.f2_pos, (0, 0, 0), 0.0, Role.FOLLOWER,
+                                                    FlightMode.OFFBOARD, True, Phase.FORMATION))
+            self._stop.wait(0.1)
+
+    def start(self) -> "Harness":
+        def run():
+            try:
+                self.outcome = self.svc.run()
+            finally:
+                self.t_end = time.monotonic()
+        self._threads = [threading.Thread(target=self._feeder, daemon=True), threading.Thread(target=run, daemon=True)]
+        for th in self._threads:
+            th.start()
+        assert self.wait(lambda: self.svc.phase is Phase.FORMATION, 15.0), f"never in formation: {self.svc.phase}"
+        return self
+
+    def stop(self) -> None:
+        self.svc.request_stop()
+        self._stop.set()
+        for th in self._threads:
+            th.join(10.0)
+
+    def finish(self, timeout_s: float = 20.0) -> Outcome:
+        self._threads[1].join(timeout_s)
+        assert not self._threads[1].is_alive(), f"the service did not end (phase {self.svc.phase})"
+        self._stop.set()
+        return self.outcome
+
+    @staticmethod
+    def wait(pred, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def events(self, ev: str | None = None) -> list[dict]:
+        path = self.log_dir / "f1.jsonl"
+        out = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        return [e for e in out if ev is None or e["ev"] == ev]
+
+    def decisions(self) -> list[tuple[str, str]]:
+        return [(e["action"], e["failsafe"]) for e in self.events("decision")]
+
+    def published_failsafes(self) -> list[Failsafe]:
+        out = []
+        for m in self.bus.mine(Kind.STATUS):
+            if not out or out[-1] is not m.failsafe:
+                out.append(m.failsafe)
+        return out
+
+
+@pytest.fixture
+def harness(tmp_path):
+    made = []
+
+    def make(**kw) -> Harness:
+        h = Harness(tmp_path, **kw)
+        made.append(h)
+        return h
+    yield make
+    for h in made:
+        h.stop()
+
+
+def test_fakes_match_the_real_classes():
+    """The fakes offer only what the real link and bus offer, with the same parameters."""
+    for fake, real in ((FakeLink, MavlinkLink), (FakeBus, ZenohBus)):
+        init_src = inspect.getsource(real.__init__)
+        for name, member in vars(fake).items():
+            if name.startswith("_") and name not in ("__enter__", "__exit__"):
+                continue
+            if name in ("silence", "take_mode", "move_to_world", "sent", "put", "set_alive", "mine"):
+                continue   # the test's side
+            assert hasattr(real, name), f"{fake.__name__}.{name} does not exist on {real.__name__}"
+            if callable(member):
+                fp = list(inspect.signature(member).parameters)
+                rp = list(inspect.signature(getattr(real, name)).parameters)
+                assert fp == rp, f"{fake.__name__}.{name}{fp} differs from {real.__name__}.{name}{rp}"
+        for attr in ("healthy", "vehicle_clock", "target_system", "clock"):
+            if fake is FakeLink:
+                assert f"self.{attr}" in init_src or hasattr(real, attr), attr
+
+
+def test_mpc_failure_ladder_flies_the_tail_then_hovers_then_lands(harness):
+    h = harness(failsafe=dict(mpc_tail_max_s=1.0, mpc_hover_s=1.5)).start()
+    assert h.wait(lambda: len(h.svc.mpc.calls) >= 3, 5.0)
+    h.svc.mpc.status = SolveStatus.FALLBACK
+    t_fail = time.monotonic()
+    assert h.finish() is Outcome.LANDED_FAILSAFE
+    dec = h.decisions()
+    order = [fs for _, fs in dec]
+    assert order.index("mpc_tail") < order.index("mpc_hover") < order.index("mpc_land"), dec
+    assert ("hover", "mpc_hover") in dec and ("land", "mpc_land") in dec
+    # the hover was a new, stopped plan; then HOLD and LAND were sent, about tail + hover after the failures
+    plans = h.events("plan")
+    assert any("hover" in p["why"] for p in plans)
+    land_s = h.link.sent("land")[0] - t_fail
+    assert 1.0 + 1.5 - 0.1 < land_s < 1.0 + 1.5 + 2.5, land_s
+    assert h.link.sent("hold")
+    assert Failsafe.MPC_TAIL in h.published_failsafes() and Failsafe.MPC_HOVER in h.published_failsafes()
+    assert h.events("end")[0]["failsafe"] == "mpc_land"
+
+
+def test_leader_lost_hovers_in_place_then_lands(harness):
+    h = harness(failsafe=dict(leader_lost_land_after_s=1.5)).start()
+    assert h.wait(lambda: len(h.svc.mpc.calls) >= 2, 5.0)
+    n_solves = len(h.svc.mpc.calls)
+    h.feed_leader.clear()
+    h.bus.set_alive({"f2"})          # its liveliness token goes too
+    t_lost = time.monotonic()
+    assert h.finish() is Outcome.LANDED_FAILSAFE
+    dec = h.decisions()
+    assert ("hover", "leader_lost") in dec and ("land", "leader_lost") in dec, dec
+    assert len(h.svc.mpc.calls) <= n_solves + 1   # no solving without a leader
+    land_s = h.link.sent("land")[0] - t_lost
+    assert 1.5 < land_s < 1.5 + 1.5 + 2.0, land_s   # hover leader_lost_land_after_s, then land
+    assert Failsafe.LEADER_LOST in h.published_failsafes()
+    hover = [p for p in h.events("plan") if "leader lost" in p["why"]]
+    assert len(hover) == 1   # one stop-and-hover, kept
+
+
+def test_geofence_holds_then_lands_after_its_own_delay_as_its_own_failsafe(harness, tmp_path):
+    sc = scenario.load(DATA / "sitl_trio.toml")
+    p = sc.hover_start_ned_m("f1")
+    fence = Geofence(tuple(p - 5.0), tuple(p + 5.0))
+    # leader_lost_land_after_s is deliberately different: the geofence must use its own delay
+    h = harness(failsafe=dict(geofence_land_after_s=1.0, leader_lost_land_after_s=8.0), geofence=fence).start()
+    time.sleep(0.5)
+    assert not h.link.sent("hold")
+    h.link.move_to_world(p + np.array([6.0, 0.0, 0.0]))   # blown outside the fence
+    t_out = time.monotonic()
+    assert h.finish() is Outcome.LANDED_FAILSAFE
+    assert ("hold", "geofence") in h.decisions(), h.decisions()
+    hold_s, land_s = h.link.sent("hold")[0] - t_out, h.link.sent("land")[0] - t_out
+    assert hold_s < 0.5, hold_s
+    assert 1.0 - 0.1 < land_s - hold_s < 1.0 + 0.8, (hold_s, land_s)   # not the old fixed 3 s
+    assert Failsafe.GEOFENCE in h.published_failsafes()
+    assert Phase.HOLD in [m.phase for m in h.bus.mine(Kind.STATUS)] or \
+        any(e["phase"] == "hold" for e in h.events("phase"))
+    assert h.events("end")[0]["failsafe"] == "geofence"
+
+
+def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(harness):
+    h = harness().start()
+    time.sleep(0.3)
+    n_cmd = len(h.link.commands)
+    h.link.take_mode(LinkMode.POSCTL)
+    t_taken = time.monotonic()
+    assert h.wait(lambda: h.svc.phase is Phase.STOPPED, 2.0)
+    sp_after = h.link.setpoints
+    time.sleep(0.5)
+    assert h.link.setpoints - sp_after <= 1, "setpoints went on after the mode was taken"
+    assert len(h.link.commands) == n_cmd, h.link.commands[n_cmd:]   # no HOLD, LAND or OFFBOARD: never fights
+    assert ("stop_commanding", "autopilot") in h.decisions()
+    assert h.svc.bus.mine(Kind.STATE)[-1].t_s > h.link.vehicle_time_unix_s(t_taken)   # still an obstacle
+    h.link.armed = False                                   # the pilot lands and disarms
+    assert h.finish() is Outcome.CONTROL_TAKEN
+
+
+def test_link_loss_stops_commanding_and_leaves_the_vehicle_to_its_autopilot(harness):
+    h = harness().start()
+    time.sleep(0.3)
+    n_cmd = len(h.link.commands)
+    h.link.silence()
+    t_silent = time.monotonic()
+    assert h.finish() is Outcome.LINK_LOST
+    assert h.t_end - t_silent > h.cfg.timeouts.link_loss_s
+    assert h.t_end - t_silent < h.cfg.timeouts.link_loss_s + 2.0
+    assert len(h.link.commands) == n_cmd
+    assert h.link.last_setpoint_s - t_silent < h.cfg.timeouts.link_loss_s + 0.1
+    assert ("stop_commanding", "link_lost") in h.decisions()
+    assert h.events("end")[0]["outcome"] == "link_lost"
