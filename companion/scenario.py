@@ -445,6 +445,7 @@ class _Validator:
 
         faults = self.faults(doc, vehicles)
         expect = self.expectations(doc)
+        self.slots_apart(vehicles, fo)
 
         for b in obstacles:
             for v in vehicles:
@@ -503,6 +504,33 @@ class _Validator:
                     self.fail(f"vehicle[{b}].start", f"{out[b].name!r} overlaps {out[a].name!r} at the start "
                               f"({d:.2f} m apart)", "move the start positions apart")
         return out
+
+    def slots_apart(self, vehicles: list[VehicleSpec], follower_overrides: Mapping[str, Any]) -> None:
+        """Every follower's slot clear of the leader and of every other slot by the two vehicles' radii plus
+        the follower clearance ``r_a_m`` (slot offsets compared as on a straight path: a slot ``[p, q, r]``
+        sits ``|(p, q, r)|`` from the leader)."""
+        from companion.core.follower import FollowerSettings
+
+        r_a = follower_overrides.get("r_a_m", FollowerSettings.r_a_m)
+        if not isinstance(r_a, (int, float)) or isinstance(r_a, bool):
+            return   # reported by the settings check
+        leader = next(v for v in vehicles if v.role is Role.LEADER)
+        fol = [v for v in vehicles if v.role is Role.FOLLOWER]
+        for i, v in enumerate(fol):
+            off = np.array([v.slot.p_m, v.slot.q_m, v.slot.r_m])
+            need = v.radius_m + leader.radius_m + float(r_a)
+            d = float(np.linalg.norm(off))
+            if d < need:
+                self.fail(f"vehicle[{v.sysid - 1}].slot", f"follower {v.name!r}: slot {off.tolist()} is {d:.2f} m "
+                          f"from the leader {leader.name!r}, less than the two radii plus r_a ({need:.2f} m)",
+                          f"move the slot at least {need:.2f} m from [0, 0, 0] (p behind, q right, r up)")
+            for w in fol[:i]:
+                d = float(np.linalg.norm(off - np.array([w.slot.p_m, w.slot.q_m, w.slot.r_m])))
+                need = v.radius_m + w.radius_m + float(r_a)
+                if d < need:
+                    self.fail(f"vehicle[{v.sysid - 1}].slot", f"follower {v.name!r}: slot {off.tolist()} is "
+                              f"{d:.2f} m from the slot of {w.name!r}, less than the two radii plus r_a ({need:.2f} m)",
+                              f"move one of the two slots at least {need:.2f} m apart")
 
     def obstacles(self, doc) -> list[Box]:
         out = []

@@ -262,3 +262,24 @@ def test_detour_goes_over_or_under_a_thin_plate_at_the_followers_height():
     dz = np.abs(flown[over_plate, 2] - (-2.0))
     assert dz.min() >= 0.05 + S5.radius_m + S5.r_a_m - 1e-3  # vertically clear of it all along
     assert np.all(np.abs(flown[over_plate, 1]) < 3.0)  # not round its sides
+
+
+def test_a_stopped_vehicle_within_reach_is_never_crowded_out_of_the_object_slots():
+    """Three moving neighbours (the leader among them) nearer than a stopped vehicle: the stopped one still
+    gets an object slot at every stage (ranked first), the nearest moving ones take the rest."""
+    from companion.core.follower import _objects_at
+
+    s = S3
+    mpc = FollowerMPC(s, Slot(2.0, 0.0, 0.0), [])
+    ts = np.concatenate([mpc._sample_times(0.0)[:s.n_elements].ravel(), [s.n_elements * s.dt_s]])
+    here = np.zeros((len(ts), 3)) + np.array([0.0, 0.0, -2.0])
+    gap = s.radius_m + s.neighbour_radius_m
+    moving = [Trajectory.hover(0.0, np.array([0.0, y, -2.0]), 0.0, 10.0) for y in (gap + 0.2, -gap - 0.25, gap + 0.3)]
+    stopped = [np.array([gap + 0.6, 0.0, -2.0])]
+    objs = _objects_at(ts, [], moving, stopped, s)
+    slots = mpc._nearest(objs, here)
+    assert s.n_object_slots == 3
+    assert all(3 in row for row in slots), slots           # index 3: the stopped vehicle
+    assert all(set(row) == {0, 1, 3} for row in slots)     # and the two nearest moving ones
+    far = _objects_at(ts, [], moving, [np.array([30.0, 0.0, -2.0])], s)
+    assert all(3 not in row for row in mpc._nearest(far, here))   # out of reach: nearest first as before

@@ -143,3 +143,18 @@ def test_step_config_is_validated():
     with pytest.raises(ValueError, match="tail_max_s"):
         F.StepConfig((0, 0, 0), 0.5, tail_max_s=-1.0)
     assert F.StepConfig((0, 0, 0), 0.5).max_solve_s == math.inf
+
+
+def test_the_leader_is_an_obstacle_to_every_follower():
+    lead_plan, f2_plan = _cruise(x0=3.0), _cruise(x0=-3.0)
+    leader = F.PeerView("leader", None, 0.1, lead_plan, 0.1, is_leader=True)
+    got = {}
+
+    def solve(lp, obs, prev):
+        got["obs"] = obs
+        return Res(SolveStatus.OK, lp)
+
+    out = F.follower_step(1.0, f2_plan.sample(1.0), f2_plan, F.Memory(last_good_t_s=0.0), CFG, leader,
+                          [_peer("f2", plan=f2_plan)], solve)
+    assert out.obstacles.uses == {"f2": F.PeerUse.PREDICTED, "leader": F.PeerUse.PREDICTED}
+    assert any(p is lead_plan for p in got["obs"].plans)

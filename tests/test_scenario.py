@@ -122,6 +122,31 @@ def test_bad_files_name_file_key_and_fix(old, new, expect):
     assert "fix:" in msg
 
 
+@pytest.mark.parametrize("slot, expect", [
+    ("[0.0, 0.0, 0.0]", "follower 'f1': slot [0.0, 0.0, 0.0] is 0.00 m from the leader 'lead', less than the two "
+                        "radii plus r_a (0.80 m); fix: move the slot at least 0.80 m from [0, 0, 0]"),
+    ("[0.5, 0.2, 0.0]", "is 0.54 m from the leader 'lead'"),
+])
+def test_a_slot_on_the_leader_is_refused_naming_file_vehicle_and_fix(slot, expect):
+    with pytest.raises(ScenarioError) as ei:
+        loads(_bad("slot = [2.0, 1.0, 0.5]", f"slot = {slot}"), "config/scenarios/x.toml")
+    msg = str(ei.value)
+    assert msg.startswith("config/scenarios/x.toml: vehicle[1].slot: ") and expect in msg, msg
+
+
+def test_two_followers_on_the_same_slot_are_refused():
+    second = '\n[[vehicle]]\nname = "f2"\nrole = "follower"\nstart = [-2.0, 3.0, 0.0]\nradius_m = 0.3\n' \
+             "slot = [2.0, 1.5, 0.5]\n"
+    text = _bad("[[obstacle]]", second + "\n[[obstacle]]")
+    with pytest.raises(ScenarioError) as ei:
+        loads(text, "config/scenarios/x.toml")
+    msg = str(ei.value)
+    assert "vehicle[2].slot: follower 'f2': slot [2.0, 1.5, 0.5] is 0.50 m from the slot of 'f1'" in msg, msg
+    assert "fix: move one of the two slots at least 0.80 m apart" in msg
+    ok = loads(_bad("[[obstacle]]", second.replace("[2.0, 1.5, 0.5]", "[2.0, 2.0, 0.5]") + "\n[[obstacle]]"))
+    assert len(ok.followers) == 2
+
+
 def test_invalid_toml_and_missing_file():
     with pytest.raises(ScenarioError, match="not valid TOML"):
         loads("[scenario\nname=1", "x.toml")

@@ -169,6 +169,8 @@ def test_fakes_match_the_real_classes():
 def test_mpc_failure_ladder_flies_the_tail_then_hovers_then_lands(harness):
     h = harness(failsafe=dict(mpc_tail_max_s=1.0, mpc_hover_s=1.5)).start()
     assert h.wait(lambda: len(h.svc.mpc.calls) >= 3, 5.0)
+    # every vehicle is an obstacle: f1's MPC got the leader and f2 as predicted neighbours
+    assert all(n_pred == 2 and n_stopped == 0 for _, n_pred, n_stopped in h.svc.mpc.calls[1:3]), h.svc.mpc.calls
     h.svc.mpc.status = SolveStatus.FALLBACK
     t_fail = time.monotonic()
     assert h.finish() is Outcome.LANDED_FAILSAFE

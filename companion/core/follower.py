@@ -30,9 +30,10 @@ Constraints (thesis 6.3.2): clearance ``r >= r_a`` becomes ``pen <= m_o <= pen(r
 equivalence because ``pen`` is strictly decreasing); slot region ``|p - p_slot| <= m_fd <= r_fd_max``
 (relaxed to the current deviation + ``fd_relax_m`` when the follower starts outside it). ``margin`` covers
 the gap between samples: a 1-Lipschitz distance can drop by at most ``v_rel * h / 2`` between two samples
-``h`` apart, plus the smoothing error. Only the ``n_object_slots`` nearest objects (boxes, neighbours'
-predicted positions at the same times — eq. 6.3 —, stopped vehicles) are in the NLP per element; if
-anything else comes near the solution, the slots are refilled and the problem is re-solved once.
+``h`` apart, plus the smoothing error. Only ``n_object_slots`` objects (boxes, neighbours' predicted
+positions at the same times — eq. 6.3, the leader among them —, stopped vehicles) are in the NLP per
+element: stopped vehicles within reach first, then the nearest (``FollowerMPC._nearest``); if anything
+else comes near the solution, the slots are refilled and the problem is re-solved once.
 
 Solver: CasADi ``nlpsol('fatrop')`` with automatic OCP structure detection, warm-started from the
 previous plan shifted by the elapsed elements; built once per settings and object-slot count and reused
@@ -991,19 +992,28 @@ class FollowerMPC:
         return (sp(s.r_s_m - r) / (delta + sp(r - s.r_a_m))) ** 2
 
     def _nearest(self, objs: _Objects, pos: np.ndarray) -> np.ndarray:
-        """Indices of the nearest ``M`` objects per stage (-1 = empty slot): [N + 1, M]."""
+        """The ``M`` objects per stage that enter the NLP (-1 = empty slot): [N + 1, M].
+
+        Ranking: stopped vehicles within reach (clearance below ``r_s_m`` plus one element at full speed)
+        first, nearest first, then every other object by clearance. A stopped vehicle is the one object
+        that never moves out of the way, and a crowd of moving neighbours (the leader among them) must not
+        push it out of the slots: that is how a follower once passed a stopped one 1 cm apart.
+        """
         s = self.settings
         N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
         out = np.full((N + 1, M), -1, int)
         if objs.centres.shape[0] == 0:
             return out
         clr = objs.clearance(pos)  # [n_obj, N*S + 1]
+        stopped_vehicle = ~objs.moving & np.all(objs.half == 0.0, axis=1)
+        reach = s.r_s_m + s.v_tau_max_mps * s.dt_s
         for k in range(N + 1):
             cols = slice(k * S, k * S + S) if k < N else slice(N * S, N * S + 1)
             # the stage's samples plus its end, so the object closest at the boundary is kept
             cend = slice(cols.start, min(cols.stop + 1, clr.shape[1]))
             dmin = clr[:, cend].min(axis=1)
-            order = np.argsort(dmin)[:M]
+            first = stopped_vehicle & (dmin <= reach)
+            order = np.lexsort((dmin, ~first))[:M]
             out[k, :len(order)] = order
         return out
 

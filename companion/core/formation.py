@@ -20,7 +20,7 @@ How to use it
 Rules
 -----
 Peers (:func:`classify_peer`, :func:`peer_obstacles`)
-    A peer whose state is fresh (``<= peer_stale_s``), whose liveliness token exists, which is flying its
+    Every other vehicle is an obstacle to a follower, the leader included. A peer whose state is fresh (``<= peer_stale_s``), whose liveliness token exists, which is flying its
     formation and whose plan is fresh (``<= plan_stale_s``) is ``PREDICTED``: its published plan is a
     moving obstacle. A peer heard before but stale, dead, stopped or without a fresh plan is a
     ``STOPPED_OBSTACLE`` at its last known position. A peer never heard is ``UNKNOWN`` (nothing to avoid).
@@ -403,7 +403,7 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
         plan, mem2 = _hover(mem, state, current.limits)
         why = "leader lost: landing" if lost is Action.LEADER_LOST_LAND else "leader lost: hovering in place"
         return StepOut(lost, plan, mem2, reason=why)
-    obs = peer_obstacles(peers, t_s, cfg)
+    obs = peer_obstacles([*peers, leader], t_s, cfg)   # every vehicle is an obstacle, the leader included
     res = solve(leader.plan, obs, mem.previous)
     failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
     out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory, "mpc")
