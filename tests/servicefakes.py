@@ -26,7 +26,7 @@ from companion.onboard.bus import Kind, Received
 from companion.onboard.mavlink_link import (Autopilot, FlightMode, LandedState, LinkError, Px4MainMode,
                                             VehicleTelemetry)
 
-PARAMS = {"MPC_THR_HOVER": 0.5, "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 1.0}
+PARAMS = {"MPC_THR_HOVER": 0.5, "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0.0, "RTL_RETURN_ALT": 5.0}
 
 
 class FakeLink:
@@ -238,10 +238,13 @@ class FakeMPC:
         self.limits = limits
         self.horizon_s = n_elements * dt_s
         self.status = SolveStatus.OK
+        # the parameters of the real solve, in order (checked by the tests)
         self.calls: list[tuple[float, int, int]] = []   # (t_s, predicted neighbours, stopped neighbours)
+        self.regions: list[tuple] = []                   # the lost vehicles' regions of every call
 
-    def solve(self, t_s, state, leader_plan, neighbours=(), stopped=(), previous=None):
+    def solve(self, t_s, state, leader_plan, neighbours=(), stopped=(), previous=None, regions=()):
         self.calls.append((t_s, len(neighbours), len(stopped)))
+        self.regions.append(tuple(regions))
         st = self.status
         if st is SolveStatus.FALLBACK and previous is not None:
             traj = previous.trajectory.shifted_tail(t_s)

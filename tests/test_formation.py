@@ -128,8 +128,13 @@ def test_which_peers_are_predicted_stopped_or_unknown(kw, use):
     obs = F.peer_obstacles([p], 1.0, CFG)
     assert obs.uses == {"f2": use}
     assert len(obs.plans) == (use is F.PeerUse.PREDICTED)
-    if use is F.PeerUse.STOPPED_OBSTACLE:
-        assert np.allclose(obs.stopped_ned_m[0], [5.0, 0.0, -2.5])   # its last state, never its plan
+    silent = kw.get("alive") is False or (kw.get("state_age") or 0.0) > CFG.peer_stale_s
+    if use is F.PeerUse.STOPPED_OBSTACLE and not silent:
+        assert np.allclose(obs.stopped_ned_m[0], [5.0, 0.0, -2.5])   # its latest state, never its plan
+    if use is F.PeerUse.STOPPED_OBSTACLE and silent:   # modelled by what its autopilot will do
+        assert not obs.stopped_ned_m and obs.regions
+        assert all(np.all(np.asarray(b.lo_ned_m) <= [5.0, 0.0, -2.5]) and np.all([5.0, 0.0, -2.5] <= np.asarray(
+            b.hi_ned_m)) for b in obs.regions[:1])
 
 
 def test_peer_heard_only_by_its_plan_stands_where_the_plan_put_it_when_published():

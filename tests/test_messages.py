@@ -158,3 +158,17 @@ def test_fuzz_random_truncated_and_bit_flipped_payloads_only_raise_message_error
         # whatever survives a bit flip is a fully valid message that re-encodes to the same bytes
         assert decode(m.encode()) == m
     assert decoded < len(cases)
+
+
+def test_status_carries_the_autopilots_loss_behaviour_and_rejects_bad_values():
+    from companion.core.lost import LossAction
+
+    m = _status(loss_action=LossAction.RETURN, return_alt_m=5.0, home_ned_m=(1.0, -2.0, 0.0))
+    assert StatusMsg.decode(m.encode()) == m
+    assert StatusMsg.decode(_status().encode()).loss_action is LossAction.UNKNOWN   # default: not known
+    for bad in (dict(loss_action="return"), dict(return_alt_m=-1.0), dict(home_ned_m=(1.0, 2.0))):
+        with pytest.raises(MessageError):
+            _status(**bad)
+    raw = m.encode().replace(b'"return"', b'"teleport"')
+    with pytest.raises(MessageError, match="loss_action"):
+        StatusMsg.decode(raw)

@@ -110,11 +110,14 @@ def test_a_peer_whose_data_is_stale_is_a_stopped_obstacle_not_a_plan():
             assert _wait(lambda: neighbours_from_bus(me, ["f2"], time.monotonic(), to).plans, 3.0)
             nb = neighbours_from_bus(me, ["f2"], time.monotonic(), to)
             assert nb.uses["f2"] is PeerUse.PREDICTED and len(nb.plans) == 1 and not nb.stopped_ned_m
-            # it stops publishing (frozen or stopped): after peer_stale_s its plan is never used again
+            # it stops publishing (frozen or dead): after peer_stale_s its plan is never used again; it is
+            # where its autopilot may have taken it since (no status: action unknown, a region round its
+            # last position growing with its speed limits)
             time.sleep(0.5)
             nb = neighbours_from_bus(me, ["f2"], time.monotonic(), to)
-            assert nb.uses["f2"] is PeerUse.STOPPED_OBSTACLE and not nb.plans
-            assert np.allclose(nb.stopped_ned_m[0], (5.0, 1.0, -2.5))
+            assert nb.uses["f2"] is PeerUse.STOPPED_OBSTACLE and not nb.plans and not nb.stopped_ned_m
+            (box,) = nb.regions
+            assert np.all(np.asarray(box.lo_ned_m) < (5.0, 1.0, -2.5)) and np.all((5.0, 1.0, -2.5) < np.asarray(box.hi_ned_m))
             # fresh again, but it says it stopped: an obstacle where it is
             publish(Phase.STOPPED, (6.0, 1.0, -2.5))
             assert _wait(lambda: np.allclose(neighbours_from_bus(me, ["f2"], time.monotonic(), to).stopped_ned_m[0],

@@ -23,7 +23,8 @@ from companion.core.results import SolveStatus
 from companion.onboard.bus import Kind, ZenohBus
 from companion.onboard.config import Geofence, fleet_configs_for_scenario, load_vehicle_config
 from companion.onboard.mavlink_link import FlightMode as LinkMode, MavlinkLink
-from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg
+from companion.core.lost import LossAction
+from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
 from companion.onboard.service import CompanionService, Outcome, ServiceOptions
 from companion.scenario import Role
 from tests.servicefakes import FakeBus, FakeLink, FakeMPC
@@ -61,6 +62,8 @@ class Harness:
         self.svc = _Service(cfg, sc, opts, link_factory=lambda: self.link, bus_factory=lambda: self.bus)
         self.feed_leader = threading.Event()
         self.feed_leader.set()
+        self.feed_f2 = threading.Event()
+        self.feed_f2.set()
         self._stop = threading.Event()
         self.outcome: Outcome | None = None
         self.t_end: float | None = None
@@ -79,10 +82,12 @@ class Harness:
                 self.bus.put("leader", Kind.PLAN, PlanMsg.from_trajectory("leader", vt, seq, self.leader_plan))
                 self.bus.put("leader", Kind.STATE, StateMsg("leader", vt, st.pos_ned_m, st.vel_ned_mps, st.yaw_rad,
                                                             Role.LEADER, FlightMode.OFFBOARD, True, Phase.FORMATION))
-            f2_plan = Trajectory.hover(vt, self.f2_pos, 0.0, 10.0)
-            self.bus.put("f2", Kind.PLAN, PlanMsg.from_trajectory("f2", vt, seq, f2_plan))
-            self.bus.put("f2", Kind.STATE, StateMsg("f2", vt, self.f2_pos, (0, 0, 0), 0.0, Role.FOLLOWER,
-                                                    FlightMode.OFFBOARD, True, Phase.FORMATION))
+            if self.feed_f2.is_set():
+                f2_plan = Trajectory.hover(vt, self.f2_pos, 0.0, 10.0)
+                self.bus.put("f2", Kind.PLAN, PlanMsg.from_trajectory("f2", vt, seq, f2_plan))
+                self.bus.put("f2", Kind.STATE, StateMsg("f2", vt, self.f2_pos, (0, 0, 0), 0.0, Role.FOLLOWER,
+                                                        FlightMode.OFFBOARD, True, Phase.FORMATION))
+                self.bus.put("f2", Kind.STATUS, StatusMsg("f2", vt, Phase.FORMATION, loss_action=LossAction.LAND))
             self._stop.wait(0.1)
 
     def start(self) -> "Harness":
@@ -145,6 +150,29 @@ def harness(tmp_path):
     yield make
     for h in made:
         h.stop()
+
+
+def test_a_silent_peer_is_avoided_where_its_autopilot_will_take_it_and_each_vehicle_publishes_its_own(harness):
+    from companion.core.follower import FollowerMPC
+
+    assert list(inspect.signature(FakeMPC.solve).parameters) == list(inspect.signature(FollowerMPC.solve).parameters)
+    h = harness().start()
+    assert h.wait(lambda: len(h.svc.mpc.calls) >= 2, 5.0)
+    assert not any(h.svc.mpc.regions)
+    # f1 publishes what its autopilot does on loss (the fake's COM_OBL_RC_ACT = 0: return at 5 m)
+    st = h.bus.mine(Kind.STATUS)[-1]
+    assert st.loss_action is LossAction.RETURN and st.return_alt_m == 5.0
+    assert st.home_ned_m == pytest.approx(tuple(h.cfg.home_ned_m))
+    h.feed_f2.clear()                          # f2's companion dies: nothing more, liveliness gone
+    h.bus.set_alive({"leader"})
+    n = len(h.svc.mpc.calls)
+    assert h.wait(lambda: len(h.svc.mpc.calls) >= n + 2, 5.0)
+    regions = h.svc.mpc.regions[-1]
+    assert regions, h.svc.mpc.calls[-3:]
+    (box,) = regions                           # f2 said its autopilot lands: a column down to the ground
+    assert box.hi_ned_m[2] == pytest.approx(-h.sc.ground_alt_m)
+    assert box.lo_ned_m[0] < h.f2_pos[0] < box.hi_ned_m[0] and box.lo_ned_m[1] < h.f2_pos[1] < box.hi_ned_m[1]
+    assert h.svc.mpc.calls[-1][2] == 0         # not a stopped point any more
 
 
 def test_fakes_match_the_real_classes():

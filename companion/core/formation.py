@@ -50,6 +50,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from companion.core.elements import Trajectory, TrajState
+from companion.core.lost import LossBehaviour, LostLimits, PeerMode, lost_region
+from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
 
 HOVER_S = 1.0e4   # hover plans last "for ever" (longer than any flight)
@@ -108,6 +110,9 @@ class StepConfig:
         ``hover_s``, then land.
     max_solve_s : float
         A slower solve counts as failed (``math.inf``: never; the fast loop, whose budgets are lifted).
+    lost : LostLimits
+        What a lost peer can do (``companion.core.lost``): its speed limits, the ground, how long its
+        autopilot keeps the last setpoint.
     """
 
     goal_ned_m: tuple[float, float, float]
@@ -120,6 +125,7 @@ class StepConfig:
     tail_max_s: float = 2.0
     hover_s: float = 5.0
     max_solve_s: float = math.inf
+    lost: LostLimits = LostLimits()
 
     def __post_init__(self):
         for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
@@ -147,6 +153,12 @@ class PeerView:
     planning : bool
         It says it is flying its formation plan (not stopped, holding, landing or landed).
     is_leader : bool
+    vel_ned_mps : array (3,) or None
+        Its last published velocity.
+    mode : PeerMode
+        What its autopilot was doing when last heard (offboard, hold, land, return, other).
+    loss : LossBehaviour
+        Its published offboard-loss action (and return altitude, home).
     """
 
     name: str
@@ -157,6 +169,9 @@ class PeerView:
     alive: bool = True
     planning: bool = True
     is_leader: bool = False
+    vel_ned_mps: np.ndarray | None = None
+    mode: PeerMode = PeerMode.OFFBOARD
+    loss: LossBehaviour = LossBehaviour()
 
 
 @dataclass(frozen=True)
@@ -166,6 +181,7 @@ class Obstacles:
     plans: tuple[Trajectory, ...] = ()
     stopped_ned_m: tuple[np.ndarray, ...] = ()
     uses: Mapping[str, PeerUse] = field(default_factory=dict)
+    regions: tuple[Box, ...] = ()   # lost (silent) peers: boxes of where their centres may be
 
 
 @dataclass(frozen=True)
@@ -242,10 +258,13 @@ def classify_peer(state_age_s: float | None, plan_age_s: float | None, alive: bo
 def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Obstacles:
     """The obstacles the peers make at time ``t_s`` (see the module docstring).
 
-    A stopped obstacle stands at the peer's last published position; a peer that published a plan but
-    never a state stands where that plan put it when it was published.
+    A peer still heard but not planning (stopped, holding, landing) is a stopped obstacle at its latest
+    position. A *silent* peer (state stale or liveliness gone) is modelled by what its autopilot will do
+    (``companion.core.lost.lost_region``: boxes growing with the time since it was last heard, following its
+    published offboard-loss action). A peer that published a plan but never a state stands where that
+    plan put it when it was published.
     """
-    plans, stopped, uses = [], [], {}
+    plans, stopped, regions, uses = [], [], [], {}
     for p in peers:
         use = classify_peer(p.state_age_s, p.plan_age_s, p.alive, p.planning, cfg.peer_stale_s,
                             cfg.plan_stale_s)
@@ -253,12 +272,16 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
         if use is PeerUse.PREDICTED:
             plans.append(p.plan)
         elif use is PeerUse.STOPPED_OBSTACLE:
-            if p.pos_ned_m is not None:
+            silent = (not p.alive) or _age_over(p.state_age_s, cfg.peer_stale_s)
+            if p.pos_ned_m is not None and silent:
+                age = math.inf if p.state_age_s is None else p.state_age_s + cfg.lost.lookahead_s
+                regions.extend(lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost))
+            elif p.pos_ned_m is not None:
                 stopped.append(np.asarray(p.pos_ned_m, float).reshape(3))
             elif p.plan is not None:
                 t_pub = t_s - (p.plan_age_s or 0.0)
                 stopped.append(np.asarray(p.plan.sample(t_pub).pos_ned_m, float))
-    return Obstacles(tuple(plans), tuple(stopped), uses)
+    return Obstacles(tuple(plans), tuple(stopped), uses, tuple(regions))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -396,7 +419,8 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
         The other followers.
     solve : callable
         ``solve(leader_plan, obstacles, previous) -> FollowerResult`` (``FollowerMPC.solve`` with
-        ``obstacles.plans`` as neighbours and ``obstacles.stopped_ned_m`` as stopped vehicles).
+        ``obstacles.plans`` as neighbours, ``obstacles.stopped_ned_m`` as stopped vehicles and
+        ``obstacles.regions`` as lost vehicles' regions).
     """
     lost = leader_lost(leader, cfg)
     if lost is not None:

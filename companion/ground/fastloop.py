@@ -42,6 +42,7 @@ import numpy as np
 from companion.core import formation
 from companion.core.elements import Trajectory, TrajState
 from companion.core.history import History
+from companion.core.lost import PeerMode
 from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario, Slot
 
@@ -249,9 +250,10 @@ def _view(veh: _Vehicle, t: float) -> formation.PeerView:
     """What the others know of ``veh`` at ``t``: everything, fresh, unless it stopped (then it publishes
     nothing: its last state, as old as its stop, is all they have)."""
     pos = veh.plan.sample(t).pos_ned_m
-    if veh.stopped:
+    if veh.stopped:   # it switched its autopilot to hold and went silent once at rest
         return formation.PeerView(veh.name, pos, math.inf, None, None, alive=False, planning=False,
-                                  is_leader=veh.role is Role.LEADER)
+                                  is_leader=veh.role is Role.LEADER, vel_ned_mps=np.zeros(3),
+                                  mode=PeerMode.HOLD)
     return formation.PeerView(veh.name, pos, 0.0, veh.plan, 0.0, is_leader=veh.role is Role.LEADER)
 
 
@@ -420,7 +422,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                 peers = [views[n] for n in views if n != v.name and n != leader_name]
 
                 def solve(leader_plan, obs, previous, veh=veh, st=st):
-                    return veh.mpc.solve(t, st, leader_plan, obs.plans, obs.stopped_ned_m, previous)
+                    return veh.mpc.solve(t, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
+                                         regions=obs.regions)
 
                 out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve)
                 veh.memory = out.memory

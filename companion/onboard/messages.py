@@ -34,6 +34,7 @@ import struct
 from dataclasses import dataclass, field, fields
 
 from companion.core.elements import Trajectory
+from companion.core.lost import LossAction
 from companion.core.results import SolveStatus
 from companion.scenario import Role
 
@@ -354,6 +355,13 @@ class StatusMsg:
         Streamer deadline overruns since start (>= 0).
     detail : str
         Free text for humans (<= 200 characters), e.g. why a failsafe started.
+    loss_action : LossAction
+        What the vehicle's autopilot does if this companion's setpoints stop (its offboard-loss failsafe,
+        read from the autopilot): peers model the vehicle by it when it goes silent.
+    return_alt_m : float or None
+        With ``RETURN``: its return altitude above its home, m (>= 0).
+    home_ned_m : tuple of 3 floats or None
+        With ``RETURN``: its home, world NED m.
     """
 
     vehicle: str
@@ -366,6 +374,9 @@ class StatusMsg:
     setpoint_rate_hz: float = 0.0
     overruns: int = 0
     detail: str = ""
+    loss_action: LossAction = LossAction.UNKNOWN
+    return_alt_m: float | None = None
+    home_ned_m: tuple[float, float, float] | None = None
     v: int = VERSION
 
     def __post_init__(self):
@@ -380,6 +391,13 @@ class StatusMsg:
             raise MessageError(f"overruns must be an integer >= 0, got {self.overruns!r}")
         if not isinstance(self.detail, str) or len(self.detail) > 200:
             raise MessageError("detail must be a string of at most 200 characters")
+        _enum("loss_action", LossAction, self.loss_action)
+        if self.return_alt_m is not None and not _finite("return_alt_m", self.return_alt_m) >= 0:
+            raise MessageError(f"return_alt_m must be >= 0, got {self.return_alt_m!r}")
+        if self.home_ned_m is not None:
+            _set(self, home_ned_m=_vec3("home_ned_m", self.home_ned_m))
+        if self.return_alt_m is not None:
+            _set(self, return_alt_m=float(self.return_alt_m))
         vals = {"t_s": _finite("t_s", self.t_s),
                 "setpoint_rate_hz": _finite("setpoint_rate_hz", self.setpoint_rate_hz)}
         for k in ("solve_ms", "link_age_s"):
@@ -419,7 +437,8 @@ class StatusMsg:
         if unknown:
             raise MessageError(f"unknown status fields {sorted(unknown)}")
         kw = dict(doc)
-        for k, cls in (("phase", Phase), ("failsafe", Failsafe), ("solve_status", SolveStatus)):
+        for k, cls in (("phase", Phase), ("failsafe", Failsafe), ("solve_status", SolveStatus),
+                       ("loss_action", LossAction)):
             if k in kw and kw[k] is not None:
                 try:
                     kw[k] = cls(kw[k])

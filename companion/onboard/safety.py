@@ -208,11 +208,17 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
     return Decision(Action.FLY, Failsafe.NONE, "ok")
 
 
-def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig,
-                failsafe: FailsafeConfig) -> formation.StepConfig:
-    """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config."""
+def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, failsafe: FailsafeConfig,
+                limits=None, ground_alt_m: float = 0.0) -> formation.StepConfig:
+    """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config; a lost
+    peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``)."""
+    from companion.core.lost import LostLimits
+
+    lost = LostLimits(ground_z_ned_m=-float(ground_alt_m)) if limits is None else LostLimits(
+        v_xy_max_mps=limits.v_xy_max_mps, v_up_max_mps=limits.v_up_max_mps, v_down_max_mps=limits.v_down_max_mps,
+        ground_z_ned_m=-float(ground_alt_m))
     return formation.StepConfig(
-        tuple(float(x) for x in goal_ned_m), float(goal_radius_m), peer_stale_s=timeouts.peer_stale_s,
+        tuple(float(x) for x in goal_ned_m), float(goal_radius_m), lost=lost, peer_stale_s=timeouts.peer_stale_s,
         plan_stale_s=timeouts.plan_stale_s, leader_lost_s=timeouts.leader_lost_s,
         leader_lost_land_after_s=failsafe.leader_lost_land_after_s,
         leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND,

@@ -72,6 +72,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from companion.core import formation
+from companion.core.lost import LossAction, LossBehaviour, PeerMode, px4_loss_action
 from companion.onboard import safety
 from companion.onboard.bus import Kind, ZenohBus
 from companion.onboard.events import EventLog, _clean, restamp, traj_b64, traj_from_b64  # noqa: F401
@@ -98,6 +99,10 @@ _MODE_MAP = {LinkMode.MANUAL: FlightMode.MANUAL, LinkMode.ALTCTL: FlightMode.POS
              LinkMode.GUIDED: FlightMode.OFFBOARD, LinkMode.HOLD: FlightMode.HOLD,
              LinkMode.TAKEOFF: FlightMode.TAKEOFF, LinkMode.LAND: FlightMode.LAND, LinkMode.RTL: FlightMode.RTL,
              LinkMode.UNKNOWN: FlightMode.UNKNOWN}
+
+
+_PEER_MODE = {FlightMode.OFFBOARD: PeerMode.OFFBOARD, FlightMode.HOLD: PeerMode.HOLD, FlightMode.LAND: PeerMode.LAND,
+              FlightMode.RTL: PeerMode.RETURN}
 
 
 class ServiceError(Exception):
@@ -182,10 +187,15 @@ def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None
             pos = np.asarray(st.msg.pos_ned_m, float)
         elif pl is not None:
             pos = np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float)
+        sts = bus.last_received(n, Kind.STATUS)
+        loss = LossBehaviour() if sts is None else LossBehaviour(sts.msg.loss_action, sts.msg.return_alt_m,
+                                                                 sts.msg.home_ned_m)
         out[n] = formation.PeerView(
             n, pos, None if st is None else now_s - st.recv_s, None if pl is None else pl.msg.trajectory,
             None if pl is None else now_s - pl.recv_s, alive=n in alive,
-            planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name)
+            planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name,
+            vel_ned_mps=None if st is None else np.asarray(st.msg.vel_ned_mps, float),
+            mode=PeerMode.OTHER if st is None else _PEER_MODE.get(st.msg.mode, PeerMode.OTHER), loss=loss)
     return out
 
 
@@ -269,6 +279,7 @@ class CompanionService:
                           kv_xy_ps=cfg.stream.kv_xy_1ps, kv_z_ps=cfg.stream.kv_z_1ps),
             0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad))
         self.hover_est: HoverThrustEstimator | None = None
+        self.loss = LossBehaviour()       # the autopilot's offboard-loss behaviour, read at start-up
 
     # -- public ---------------------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -352,6 +363,7 @@ class CompanionService:
         except ParamError as exc:
             raise StartupError(f"cannot read {exc.missing}: the hover thrust is never guessed") from exc
         self.events.write("params", **params)
+        self._read_loss_behaviour(link, params)
         log.info("params %s; offboard loss: after COM_OF_LOSS_T %.1f s action COM_OBL_RC_ACT %d (%s)",
                  params, params["COM_OF_LOSS_T"], int(params["COM_OBL_RC_ACT"]), self.cfg.failsafe.autopilot_expectation)
         hover = float(params["MPC_THR_HOVER"])
@@ -378,6 +390,19 @@ class CompanionService:
             return self._interrupted()
         self._start_stream(link)
         return self._fly(link, bus)
+
+    def _read_loss_behaviour(self, link: MavlinkLink, params: dict) -> None:
+        """What the autopilot does if this companion's setpoints stop, published in every status so that
+        the others model this vehicle by it if it goes silent (``companion.core.lost``)."""
+        action = px4_loss_action(params.get("COM_OBL_RC_ACT"))
+        ret_alt = None
+        if action is LossAction.RETURN:
+            try:
+                ret_alt = float(link.read_params(("RTL_RETURN_ALT",))["RTL_RETURN_ALT"])
+            except (ParamError, LinkError, KeyError) as exc:
+                log.warning("cannot read RTL_RETURN_ALT (%s): peers will model a loss as unknown", exc)
+        self.loss = LossBehaviour(action, ret_alt, tuple(float(x) for x in self.home) if ret_alt is not None else None)
+        self.events.write("loss_behaviour", action=action.value, return_alt_m=ret_alt)
 
     def _takeoff(self, link: MavlinkLink) -> None:
         o = self.opts
@@ -517,7 +542,8 @@ class CompanionService:
                 if not self.silent and vt is not None:
                     self.bus.publish_status(StatusMsg(self.cfg.name, vt, self.phase, self.failsafe, solve_ms, status,
                                                       hb, max(0.0, self._rate_hz), st.overruns if st else 0,
-                                                      self.detail[:200]))
+                                                      self.detail[:200], self.loss.action, self.loss.return_alt_m,
+                                                      self.loss.home_ned_m))
                 self.events.write("status", t_v=vt, phase=self.phase.value, failsafe=self.failsafe.value,
                                   pos=pos, mode=tel.mode.name, armed=tel.armed, sp_rate_hz=round(rate, 2),
                                   sp_window_full=full_window, sent=sent, overruns=st.overruns if st else 0,
@@ -670,7 +696,8 @@ class CompanionService:
         st, reset = self._plan_start_state(t_plan)
 
         def solve(leader_plan, obs, previous):
-            return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous)
+            return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
+                                  regions=obs.regions)
 
         out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve)
         self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
@@ -694,7 +721,8 @@ class CompanionService:
         self._arrived_v = None
         self._settled_since = None
         self._mem = formation.Memory()
-        self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe)
+        self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe,
+                                            self.cfg.limits, self.sc.ground_alt_m)
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
         t_wait0 = self.clock()
         if self.is_leader:

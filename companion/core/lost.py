@@ -1,0 +1,179 @@
+"""Where a lost vehicle can be: the region a peer that went silent may occupy, from what its autopilot does.
+
+A peer whose companion stops publishing is still flying: its autopilot keeps the last setpoint for a
+while (PX4: until ``COM_OF_LOSS_T`` has passed and the loss is detected, about 1.4 s in practice), then
+runs its offboard-loss failsafe: hold in place, land straight down, or return (climb to the return
+altitude, fly straight home, land there). Every vehicle publishes that action and its return altitude
+(``messages.StatusMsg.loss_action`` / ``return_alt_m`` / ``home_ned_m``); this module turns them and the
+peer's last state into axis-aligned boxes of *centre positions* it may occupy now and later. The
+follower MPC keeps clear of them like of a stopped vehicle (its own and the peer's radius are added
+there).
+
+Pure: the time since the peer was last seen is an argument.
+
+Model (:func:`lost_region`)
+---------------------------
+- Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
+  holding, landing or returning) the peer may go anywhere its speed limits allow: a box round its last
+  position growing by ``v_xy_max_mps`` horizontally, ``v_up_max_mps`` up and ``v_down_max_mps`` down per
+  second. An unknown action (or a mode a pilot chose) never stops the growth.
+- Then the failsafe, from that free-flight box plus its braking distance (``v_xy_max^2 / (2 a_max)``):
+  ``HOLD`` stays there; ``LAND`` extends the box down to the ground; ``RETURN`` extends it up to the return
+  altitude, adds a corridor of boxes along the straight line home at that altitude and the landing column
+  at home.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.obstacles import Box
+
+
+class LossAction(enum.Enum):
+    """What a vehicle's autopilot does when its companion's setpoints stop (published by every vehicle)."""
+
+    HOLD = "hold"          # brake and hover where it is
+    LAND = "land"          # land straight down (also disarm/terminate: it falls straight down)
+    RETURN = "return"      # climb to the return altitude, fly home, land
+    UNKNOWN = "unknown"    # not known: its region grows with its speed limits, for ever
+
+
+class PeerMode(enum.Enum):
+    """What the peer's autopilot was doing when it was last heard."""
+
+    OFFBOARD = "offboard"  # flying its companion's setpoints: the loss failsafe comes after keep_s
+    HOLD = "hold"
+    LAND = "land"
+    RETURN = "return"
+    OTHER = "other"        # manual, position control, unknown: anything may happen
+
+
+def px4_loss_action(com_obl_rc_act: float | None) -> LossAction:
+    """PX4's offboard-loss action from ``COM_OBL_RC_ACT`` for a vehicle without RC (as flown here):
+    0-3 (position, altitude, manual, return) end in Return, 4 Land, 5 Hold, 6-7 (terminate, disarm)
+    drop it straight down (``LAND``); anything else ``UNKNOWN``."""
+    if com_obl_rc_act is None or not math.isfinite(com_obl_rc_act):
+        return LossAction.UNKNOWN
+    a = int(round(com_obl_rc_act))
+    if 0 <= a <= 3:
+        return LossAction.RETURN
+    return {4: LossAction.LAND, 5: LossAction.HOLD, 6: LossAction.LAND, 7: LossAction.LAND}.get(a, LossAction.UNKNOWN)
+
+
+@dataclass(frozen=True)
+class LossBehaviour:
+    """A peer's published offboard-loss behaviour.
+
+    Attributes
+    ----------
+    action : LossAction
+    return_alt_m : float or None
+        Return altitude above its home, m (``RETURN`` only).
+    home_ned_m : tuple of 3 floats or None
+        Its home, world NED m (``RETURN`` only).
+    """
+
+    action: LossAction = LossAction.UNKNOWN
+    return_alt_m: float | None = None
+    home_ned_m: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class LostLimits:
+    """What a lost peer can do (its speed limits) and where the ground is.
+
+    Attributes
+    ----------
+    v_xy_max_mps, v_up_max_mps, v_down_max_mps : float
+        Speed limits, m/s.
+    a_max_mps2 : float
+        Horizontal deceleration when its failsafe brakes, m/s^2.
+    ground_z_ned_m : float
+        NED z of the ground (``-ground_alt_m``).
+    keep_s : float
+        How long its autopilot keeps flying the last setpoint before the failsafe engages, s.
+    corridor_step_m : float
+        Spacing of the boxes along a return corridor, m.
+    lookahead_s : float
+        The formation step models a lost peer where it can be up to this long after now (about the
+        follower MPC's horizon), s.
+    """
+
+    v_xy_max_mps: float = 3.0
+    v_up_max_mps: float = 1.5
+    v_down_max_mps: float = 1.0
+    a_max_mps2: float = 2.0
+    ground_z_ned_m: float = 0.0
+    keep_s: float = 1.4
+    corridor_step_m: float = 1.0
+    lookahead_s: float = 2.5
+
+    def __post_init__(self):
+        for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"LostLimits.{k} must be > 0")
+        if not (self.keep_s >= 0 and self.lookahead_s >= 0):
+            raise ValueError("LostLimits.keep_s and lookahead_s must be >= 0")
+
+
+_MODE_ACTION = {PeerMode.HOLD: LossAction.HOLD, PeerMode.LAND: LossAction.LAND, PeerMode.RETURN: LossAction.RETURN}
+
+
+def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour: LossBehaviour,
+                limits: LostLimits) -> tuple[Box, ...]:
+    """Boxes of centre positions a peer last seen ``age_s`` ago at ``pos_ned_m`` may occupy from now on
+    (see the module docstring)."""
+    p = np.asarray(pos_ned_m, float).reshape(3)
+    v = np.zeros(3) if vel_ned_mps is None else np.asarray(vel_ned_mps, float).reshape(3)
+    age = math.inf if age_s is None or not math.isfinite(age_s) else max(0.0, float(age_s))
+    if mode in _MODE_ACTION:
+        action, t_fs = _MODE_ACTION[mode], 0.0          # already in its failsafe: it does that now
+    elif mode is PeerMode.OFFBOARD:
+        action, t_fs = behaviour.action, limits.keep_s
+    else:
+        action, t_fs = LossAction.UNKNOWN, math.inf
+    if action is LossAction.RETURN and (behaviour.return_alt_m is None or behaviour.home_ned_m is None):
+        action = LossAction.UNKNOWN
+    if action is LossAction.UNKNOWN:
+        t_fs = math.inf
+    t_free = min(age, t_fs)
+    if not math.isfinite(t_free):
+        t_free = 1.0e4   # "for ever": far beyond any formation
+    lo = p - np.array([limits.v_xy_max_mps, limits.v_xy_max_mps, limits.v_up_max_mps]) * t_free
+    hi = p + np.array([limits.v_xy_max_mps, limits.v_xy_max_mps, limits.v_down_max_mps]) * t_free
+    if action is LossAction.UNKNOWN:
+        return (_box(lo, hi, limits, "lost: unknown"),)
+    v_xy = limits.v_xy_max_mps if t_free > 0 else float(np.hypot(v[0], v[1]))
+    brake = v_xy * v_xy / (2.0 * limits.a_max_mps2)
+    lo[:2] -= brake
+    hi[:2] += brake
+    if action is LossAction.HOLD:
+        return (_box(lo, hi, limits, "lost: hold"),)
+    if action is LossAction.LAND:
+        hi[2] = max(hi[2], limits.ground_z_ned_m)
+        return (_box(lo, hi, limits, "lost: land"),)
+    home = np.asarray(behaviour.home_ned_m, float)
+    ret_z = min(home[2] - float(behaviour.return_alt_m), lo[2])   # PX4: never descends to return
+    lo[2] = min(lo[2], ret_z)
+    boxes = [_box(lo, hi, limits, "lost: return climb")]
+    half_xy = 0.5 * (hi[:2] - lo[:2])
+    start_xy, home_xy = 0.5 * (hi[:2] + lo[:2]), home[:2]
+    n = max(1, int(math.ceil(np.linalg.norm(home_xy - start_xy) / limits.corridor_step_m)))
+    for k in range(1, n + 1):
+        c = start_xy + (home_xy - start_xy) * k / n
+        boxes.append(_box(np.array([c[0] - half_xy[0], c[1] - half_xy[1], ret_z]),
+                          np.array([c[0] + half_xy[0], c[1] + half_xy[1], ret_z]), limits, "lost: return"))
+    boxes.append(_box(np.array([home_xy[0] - half_xy[0], home_xy[1] - half_xy[1], ret_z]),
+                      np.array([home_xy[0] + half_xy[0], home_xy[1] + half_xy[1], limits.ground_z_ned_m]),
+                      limits, "lost: return landing"))
+    return tuple(boxes)
+
+
+def _box(lo, hi, limits: LostLimits, name: str) -> Box:
+    lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
+    hi[2] = min(hi[2], max(limits.ground_z_ned_m, lo[2]))   # never below the ground
+    return Box(tuple(float(x) for x in lo), tuple(float(x) for x in hi), name)

@@ -1,0 +1,86 @@
+"""Lost vehicles modelled by what their autopilot will do (companion.core.lost)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.core import formation as F
+from companion.core.lost import LossAction, LossBehaviour, LostLimits, PeerMode, lost_region, px4_loss_action
+
+LIM = LostLimits(v_xy_max_mps=2.0, v_up_max_mps=1.0, v_down_max_mps=0.5, a_max_mps2=2.0, ground_z_ned_m=0.0,
+                 keep_s=1.4)
+P = np.array([10.0, 5.0, -3.0])
+
+
+def _contains(boxes, q) -> bool:
+    return any(np.all(np.asarray(b.lo_ned_m) - 1e-9 <= q) and np.all(q <= np.asarray(b.hi_ned_m) + 1e-9) for b in boxes)
+
+
+@pytest.mark.parametrize("act, expected", [(0, LossAction.RETURN), (3, LossAction.RETURN), (4, LossAction.LAND),
+                                           (5, LossAction.HOLD), (7, LossAction.LAND), (12, LossAction.UNKNOWN),
+                                           (None, LossAction.UNKNOWN)])
+def test_px4_offboard_loss_action_without_rc(act, expected):
+    assert px4_loss_action(act) is expected
+
+
+def test_region_grows_with_time_since_last_seen_bounded_by_the_speed_limits():
+    small = lost_region(P, None, 0.5, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM)[0]
+    brake = 2.0 ** 2 / (2 * 2.0)   # it may be at full speed when its failsafe brakes
+    assert np.allclose(small.lo_ned_m, P - [1.0 + brake, 1.0 + brake, 0.5])
+    assert np.allclose(small.hi_ned_m, P + [1.0 + brake, 1.0 + brake, 0.25])
+    later = lost_region(P, None, 1.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM)[0]
+    assert np.all(np.asarray(later.lo_ned_m) < small.lo_ned_m)
+
+
+def test_hold_stops_growing_once_the_failsafe_engages():
+    a = lost_region(P, None, 3.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM)
+    b = lost_region(P, None, 30.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM)
+    assert a == b and len(a) == 1
+    brake = 2.0 ** 2 / (2 * 2.0)
+    assert np.isclose(a[0].hi_ned_m[0], P[0] + 2.0 * 1.4 + brake)
+
+
+def test_unknown_action_never_stops_growing():
+    a = lost_region(P, None, 3.0, PeerMode.OFFBOARD, LossBehaviour(), LIM)[0]
+    b = lost_region(P, None, 30.0, PeerMode.OFFBOARD, LossBehaviour(), LIM)[0]
+    assert b.hi_ned_m[0] - b.lo_ned_m[0] > a.hi_ned_m[0] - a.lo_ned_m[0]
+    assert np.isclose(b.hi_ned_m[0], P[0] + 60.0)
+
+
+def test_land_goes_straight_down_to_the_ground():
+    (box,) = lost_region(P, None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.LAND), LIM)
+    assert box.hi_ned_m[2] == 0.0                    # down to the ground
+    assert _contains([box], np.array([P[0], P[1], -0.1]))
+    assert not _contains([box], P + [6.0, 0.0, 0.0])
+
+
+def test_return_climbs_flies_home_at_its_altitude_and_lands_there():
+    home = (0.0, 0.0, 0.0)
+    boxes = lost_region(P, None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.RETURN, 5.0, home), LIM)
+    assert _contains(boxes, np.array([P[0], P[1], -5.0]))        # the climb
+    for w in np.linspace(0, 1, 11):                             # the straight line home at 5 m
+        assert _contains(boxes, np.array([P[0] * (1 - w), P[1] * (1 - w), -5.0]))
+    assert _contains(boxes, np.array([0.0, 0.0, -0.2]))         # the landing at home
+    assert not _contains(boxes, np.array([P[0] * 0.5, P[1] * 0.5, -2.0]))   # not below the return altitude
+    # without a published return altitude the return cannot be modelled: it grows as unknown
+    unknown = lost_region(P, None, 30.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.RETURN), LIM)
+    assert len(unknown) == 1 and unknown[0].hi_ned_m[0] - unknown[0].lo_ned_m[0] > 100
+
+
+def test_a_peer_already_holding_stays_a_point_where_it_went_silent():
+    (box,) = lost_region(P, np.zeros(3), 20.0, PeerMode.HOLD, LossBehaviour(LossAction.RETURN, 5.0, (0, 0, 0)), LIM)
+    assert np.allclose(box.lo_ned_m, P) and np.allclose(box.hi_ned_m, P)
+
+
+def test_a_silent_peer_becomes_its_region_in_the_formation_step():
+    cfg = F.StepConfig((0, 0, 0), 0.5, lost=LIM)
+    peer = F.PeerView("f2", P, 4.0, None, 4.0, alive=False, mode=PeerMode.OFFBOARD,
+                      loss=LossBehaviour(LossAction.LAND))
+    obs = F.peer_obstacles([peer], 10.0, cfg)
+    assert obs.uses["f2"] is F.PeerUse.STOPPED_OBSTACLE and not obs.stopped_ned_m
+    # the region where it can be until the end of the step's look-ahead
+    assert obs.regions == lost_region(P, None, 4.0 + LIM.lookahead_s, PeerMode.OFFBOARD,
+                                      LossBehaviour(LossAction.LAND), LIM)
+    fresh = F.peer_obstacles([F.PeerView("f2", P, 0.2, None, 0.2, alive=False, mode=PeerMode.OFFBOARD)], 0, cfg)
+    young = lost_region(P, None, 0.2 + LIM.lookahead_s, PeerMode.OFFBOARD, LossBehaviour(), LIM)
+    assert fresh.regions == young   # just lost, unknown action: grows from where it was
