@@ -388,6 +388,14 @@ class _Objects:
     half: np.ndarray
     radius: np.ndarray
     moving: np.ndarray
+    vehicle: np.ndarray | None = None   # bool [n_obj]: a vehicle (or a lost vehicle's region), not a box
+
+    @property
+    def stopped_vehicle(self) -> np.ndarray:
+        """bool [n_obj]: stopped vehicles and lost vehicles' regions (ranked first for the object slots)."""
+        if self.vehicle is None:
+            return ~self.moving & np.all(self.half == 0.0, axis=1)
+        return self.vehicle & ~self.moving
 
     def clearance(self, pos: np.ndarray) -> np.ndarray:
         """Exact clearances ``[n_obj, n_t]`` of positions ``pos [n_t, 3]`` (surface to surface), m."""
@@ -400,27 +408,36 @@ class _Objects:
 
 
 def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Trajectory],
-                stopped: Sequence[np.ndarray], s: FollowerSettings) -> _Objects:
+                stopped: Sequence[np.ndarray], s: FollowerSettings, regions: Sequence[Box] = ()) -> _Objects:
     n_t = len(ts)
-    cen, half, rad, mov = [], [], [], []
+    cen, half, rad, mov, veh = [], [], [], [], []
     for b in boxes:
         cen.append(np.tile(b.center, (n_t, 1)))
         half.append(b.half_extent)
         rad.append(s.radius_m)
         mov.append(False)
+        veh.append(False)
     for tr in neighbours:
         cen.append(tr.sample_many(ts)[0])
         half.append(np.zeros(3))
         rad.append(s.radius_m + s.neighbour_radius_m)
         mov.append(True)
+        veh.append(True)
     for p in stopped:
         cen.append(np.tile(np.asarray(p, float).reshape(3), (n_t, 1)))
         half.append(np.zeros(3))
         rad.append(s.radius_m + s.neighbour_radius_m)
         mov.append(False)
+        veh.append(True)
+    for b in regions:   # a lost vehicle's region: boxes of its possible centres, both radii added
+        cen.append(np.tile(b.center, (n_t, 1)))
+        half.append(b.half_extent)
+        rad.append(s.radius_m + s.neighbour_radius_m)
+        mov.append(False)
+        veh.append(True)
     if not cen:
-        return _Objects(np.zeros((0, n_t, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool))
-    return _Objects(np.array(cen), np.array(half), np.array(rad), np.array(mov))
+        return _Objects(np.zeros((0, n_t, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
+    return _Objects(np.array(cen), np.array(half), np.array(rad), np.array(mov), np.array(veh))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1005,7 +1022,7 @@ class FollowerMPC:
         if objs.centres.shape[0] == 0:
             return out
         clr = objs.clearance(pos)  # [n_obj, N*S + 1]
-        stopped_vehicle = ~objs.moving & np.all(objs.half == 0.0, axis=1)
+        stopped_vehicle = objs.stopped_vehicle
         reach = s.r_s_m + s.v_tau_max_mps * s.dt_s
         for k in range(N + 1):
             cols = slice(k * S, k * S + S) if k < N else slice(N * S, N * S + 1)
@@ -1035,7 +1052,7 @@ class FollowerMPC:
 
     def solve(self, t_s: float, state: TrajState, leader_plan: Trajectory,
               neighbours: Sequence[Trajectory] = (), stopped: Sequence[np.ndarray] = (),
-              previous: FollowerResult | None = None) -> FollowerResult:
+              previous: FollowerResult | None = None, regions: Sequence[Box] = ()) -> FollowerResult:
         """Plan the next ``N`` elements from ``state`` at time ``t_s`` (s).
 
         Parameters
@@ -1052,11 +1069,14 @@ class FollowerMPC:
             Stopped/failed vehicles (NED m): static obstacles of radius ``neighbour_radius_m``.
         previous : FollowerResult or None
             Last result: warm start, and the fallback tail.
+        regions : sequence of Box
+            Lost vehicles' regions (``companion.core.lost``): boxes of their possible centres, kept
+            clear of by ``radius_m + neighbour_radius_m`` like stopped vehicles.
         """
         t_start = time.perf_counter()
         s = self.settings
         t_s = float(t_s)
-        nbrs, stp = tuple(neighbours), tuple(stopped)
+        nbrs, stp, rgn = tuple(neighbours), tuple(stopped), tuple(regions)
         self._traj_memo = {}
 
         memo: dict = {}
@@ -1065,7 +1085,7 @@ class FollowerMPC:
             ts = np.asarray(ts, float)
             key = ts.tobytes()
             if key not in memo:
-                memo[key] = _objects_at(ts, self.obstacles, nbrs, stp, s)
+                memo[key] = _objects_at(ts, self.obstacles, nbrs, stp, s, rgn)
             return memo[key]
 
         try:
@@ -1138,7 +1158,7 @@ class FollowerMPC:
     @staticmethod
     def _r_now(objs: _Objects, state) -> float:
         """Current clearance (m) from objects evaluated at sample times whose first one is now."""
-        now = _Objects(objs.centres[:, :1], objs.half, objs.radius, objs.moving)
+        now = _Objects(objs.centres[:, :1], objs.half, objs.radius, objs.moving, objs.vehicle)
         return float(np.min(now.clearance(np.asarray(state.pos_ned_m, float)[None, :]), initial=np.inf))
 
     def _refill(self, objs_fn, t_s, state, els, slots):
@@ -1213,22 +1233,29 @@ class FollowerMPC:
                     return FollowerResult(status, traj, tuple(els), time.perf_counter() - t_start, iters, f,
                                           rmin, msg, t_s)
             msg = f"{msg}; check failed: {why}"
-        return self._fallback(t_start, t_s, state, iters, msg, objs_fn, previous)
+        return self._fallback(t_start, t_s, state, iters, msg, objs_fn, previous, r_required)
 
-    def _fallback(self, t_start, t_s, state, iters, msg, objs_fn, previous) -> FollowerResult:
+    def _fallback(self, t_start, t_s, state, iters, msg, objs_fn, previous, r_required) -> FollowerResult:
+        """The previous plan's tail if it passes the same check as a solution (``r_required`` against the
+        current objects); else a stop-and-hover, checked too (its message says when even that is below
+        ``r_required``: braking at once is then the shortest way out, and the ladder takes over)."""
         s = self.settings
         if previous is not None and previous.status.usable and previous.trajectory.t_end_s > t_s:
             tail = previous.trajectory.shifted_tail(t_s)
-            _, rmin, _ = self.check(tail, objs_fn, t_s, -math.inf)
-            log.warning("follower fallback to the previous plan's tail: %s", msg)
-            return FollowerResult(SolveStatus.FALLBACK, tail, tail.elements, time.perf_counter() - t_start,
-                                  iters, math.nan, rmin, msg, t_s)
+            ok, rmin, why = self.check(tail, objs_fn, t_s, r_required)
+            if ok:
+                log.warning("follower fallback to the previous plan's tail: %s", msg)
+                return FollowerResult(SolveStatus.FALLBACK, tail, tail.elements, time.perf_counter() - t_start,
+                                      iters, math.nan, rmin, msg, t_s)
+            msg = f"{msg}; the previous tail fails the check ({why}): stop and hover"
         hov = Trajectory.stop_from_state(TrajState(t_s, np.asarray(state.pos_ned_m, float),
                                                    np.asarray(state.vel_ned_mps, float), np.zeros(3),
                                                    float(state.yaw_rad), 0.0),
                                          duration_s=s.n_elements * s.dt_s, limits=s.limits)
-        _, rmin, _ = self.check(hov, objs_fn, t_s, -math.inf)
-        log.warning("follower infeasible, no previous plan: stop and hover (%s)", msg)
+        ok, rmin, why = self.check(hov, objs_fn, t_s, r_required)
+        if not ok:
+            msg = f"{msg}; the stop-and-hover fails the check too ({why})"
+        log.warning("follower infeasible: stop and hover (%s)", msg)
         return FollowerResult(SolveStatus.INFEASIBLE, hov, hov.elements, time.perf_counter() - t_start,
                               iters, math.nan, rmin, msg, t_s)
 

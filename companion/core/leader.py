@@ -780,9 +780,17 @@ class LeaderPlanner:
         empty = np.zeros((0, 3))
 
         def fallback(why: str, dt: float = 0.0, it: int = 0) -> LeaderResult:
-            ok, clear, _ = self.check(tail, goal)
-            return LeaderResult(SolveStatus.FALLBACK, tail, empty, None, dt, it, float("nan"), clear,
-                                f"{why}; flying the previous plan's tail")
+            ok, clear, reason = self.check(tail, goal)
+            if ok:
+                return LeaderResult(SolveStatus.FALLBACK, tail, empty, None, dt, it, float("nan"), clear,
+                                    f"{why}; flying the previous plan's tail")
+            # the tail fails its own check: a checked stop-and-hover instead (the caller's ladder lands)
+            finite = np.all(np.isfinite(np.asarray(state.pos_ned_m, float))) and math.isfinite(state.yaw_rad)
+            hov = Trajectory.stop_from_state(state if finite else tail.sample(t_s), 1.0e4, st.limits)
+            ok_h, clear_h, reason_h = self.check(hov, hov.sample(hov.t_end_s).pos_ned_m)
+            return LeaderResult(SolveStatus.INFEASIBLE, hov, empty, None, dt, it, float("nan"), clear_h,
+                                f"{why}; the previous tail fails the check ({reason}): stop and hover"
+                                + ("" if ok_h else f"; the stop-and-hover fails it too ({reason_h})"))
 
         pos = np.asarray(state.pos_ned_m, float)
         if not (np.all(np.isfinite(pos)) and math.isfinite(state.yaw_rad)):
