@@ -283,3 +283,28 @@ def test_a_stopped_vehicle_within_reach_is_never_crowded_out_of_the_object_slots
     assert all(set(row) == {0, 1, 3} for row in slots)     # and the two nearest moving ones
     far = _objects_at(ts, [], moving, [np.array([30.0, 0.0, -2.0])], s)
     assert all(3 not in row for row in mpc._nearest(far, here))   # out of reach: nearest first as before
+
+
+def test_a_fallback_tail_that_fails_the_clearance_now_escalates_to_a_checked_stop_and_hover():
+    leader = straight_leader(v=0.8)
+    slot = Slot(1.5, 1.0, 0.0)
+    good = FollowerMPC(S3, slot, [])
+    t = 3.0
+    st = slot_target(leader, slot, t)
+    state = TrajState(t, st.pos_ned_m, st.vel_ned_mps, np.zeros(3), 0.0, 0.0)
+    first = good.solve(t, state, leader)
+    assert first.status is SolveStatus.OK
+    broken = FollowerMPC(dataclasses.replace(S3, max_iter=0), slot, [])
+    t2 = t + 0.5
+    # a vehicle stopped on the previous plan's path, 1.5 s ahead: its tail would fly into it
+    blocker = first.trajectory.sample(t2 + 1.5).pos_ned_m
+    res = broken.solve(t2, first.trajectory.sample(t2), leader, stopped=[blocker], previous=first)
+    assert res.status is SolveStatus.INFEASIBLE and "previous tail fails the check" in res.message
+    end = res.trajectory.sample(t2 + 10.0)
+    assert np.linalg.norm(end.vel_ned_mps) < 1e-9                       # a stop-and-hover
+    gap = np.linalg.norm(end.pos_ned_m - blocker) - S3.radius_m - S3.neighbour_radius_m
+    assert gap >= min(S3.r_a_m, res.min_clearance_m) - 1e-3
+    assert res.min_clearance_m > -math.inf and math.isfinite(res.min_clearance_m)   # really checked
+    # without the blocker the tail passes the same check and is flown
+    ok = broken.solve(t2, first.trajectory.sample(t2), leader, previous=first)
+    assert ok.status is SolveStatus.FALLBACK

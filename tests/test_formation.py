@@ -163,3 +163,21 @@ def test_the_leader_is_an_obstacle_to_every_follower():
                           [_peer("f2", plan=f2_plan)], solve)
     assert out.obstacles.uses == {"f2": F.PeerUse.PREDICTED, "leader": F.PeerUse.PREDICTED}
     assert any(p is lead_plan for p in got["obs"].plans)
+
+
+def test_an_unsafe_tail_is_reported_as_a_checked_stop_and_hover():
+    from companion.onboard import safety
+
+    cur = _cruise()
+    hov = Trajectory.stop_from_state(cur.sample(1.0), 10.0)
+
+    @dataclass(frozen=True)
+    class Msg(Res):
+        message: str = "x; the previous tail fails the check (clearance 0.01 m < required 0.25 m): stop and hover"
+
+    out = F.follower_step(1.0, cur.sample(1.0), cur, F.Memory(last_good_t_s=0.5), CFG, _peer("leader", cur), [],
+                          lambda lp, obs, prev: Msg(SolveStatus.INFEASIBLE, hov))
+    assert out.action is F.Action.TAIL and out.plan is hov and out.memory.hovering
+    assert "checked stop-and-hover" in out.reason and "previous tail fails the clearance" in out.reason
+    d = safety.decision_from_step(out.action, out.reason)     # what the status message says
+    assert d.failsafe.value == "mpc_tail" and "stop-and-hover" in d.reason

@@ -229,3 +229,21 @@ def test_settings_are_validated():
         LeaderSettings(r_a_m=1.0, r_s_m=0.5)
     with pytest.raises(ValueError, match="solver"):
         LeaderSettings(solver="cfsqp")
+
+
+def test_a_fallback_tail_that_fails_its_own_check_becomes_a_checked_stop_and_hover(wall_plan, monkeypatch):
+    planner, res = wall_plan
+
+    def broken(self, w0, p, *a, **k):
+        return np.full_like(w0, np.nan), False, 3, float("nan"), "forced failure"
+
+    monkeypatch.setattr(leader_mod._LeaderNlp, "solve", broken)
+    # a previous plan straight through the wall (as if the wall had just been learnt): its tail fails
+    through = Trajectory(0.0, START, math.atan2(*(GOAL - START)[1::-1]), [Element(1.0, 0.0, 0.0, 1.0)] * int(
+        np.linalg.norm(GOAL - START)))
+    t = 1.0
+    rr = planner.replan(t, through.sample(t), through, GOAL)
+    assert rr.status is SolveStatus.INFEASIBLE and not rr.status.usable
+    assert "previous tail fails the check (clearance" in rr.message, rr.message
+    stop = rr.trajectory.sample(t + 60.0)
+    assert np.linalg.norm(stop.vel_ned_mps) < 1e-9 and np.all(np.isfinite(stop.pos_ned_m))

@@ -339,7 +339,12 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
         fb = getattr(res, "trajectory", None)
         if fb is not None and res.status is not SolveStatus.NO_PATH and not mem.hovering:
             # the solver's own checked fallback: the tail of its previous plan or a stop-and-hover
-            return StepOut(act, fb, mem, res, True, "solve failed: flying the checked fallback")
+            if res.status is SolveStatus.INFEASIBLE:
+                why = "solve failed: checked stop-and-hover"
+                if "fails the check" in str(getattr(res, "message", "")):
+                    why += " (the previous tail fails the clearance)"
+                return StepOut(act, fb, replace(mem, hovering=True), res, True, why)
+            return StepOut(act, fb, mem, res, True, "solve failed: flying the checked tail of the last plan")
         if current.t_end_s > t_s + TAIL_MIN_S:
             return StepOut(act, None, mem, res, True, "solve failed: flying the last plan's tail")
         plan, mem = _hover(mem, state, current.limits)
