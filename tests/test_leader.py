@@ -247,3 +247,23 @@ def test_a_fallback_tail_that_fails_its_own_check_becomes_a_checked_stop_and_hov
     assert "previous tail fails the check (clearance" in rr.message, rr.message
     stop = rr.trajectory.sample(t + 60.0)
     assert np.linalg.norm(stop.vel_ned_mps) < 1e-9 and np.all(np.isfinite(stop.pos_ned_m))
+
+
+def test_solve_time_is_the_whole_planner_call_and_arriving_is_no_solve(wall_plan, monkeypatch):
+    import time as _time
+
+    planner, res = wall_plan
+    assert res.solve_time_s > 0
+    inner = LeaderPlanner._replan
+
+    def slow(self, *a, **k):
+        _time.sleep(0.05)   # e.g. a slow check or conversion outside the NLP
+        return inner(self, *a, **k)
+
+    monkeypatch.setattr(LeaderPlanner, "_replan", slow)
+    t = 1.0
+    rr = planner.replan(t, _perturbed(res.trajectory, t), res.trajectory, GOAL)
+    assert rr.solve_time_s >= 0.05 and rr.solved
+    t_end = res.trajectory.t_end_s - 0.2
+    arriving = planner.replan(t_end, res.trajectory.sample(t_end), res.trajectory, GOAL)
+    assert not arriving.solved and arriving.iterations == 0

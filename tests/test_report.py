@@ -103,9 +103,10 @@ def test_metrics_match_synthetic_flight(tmp_path):
     # closest pair: leader-f2, centres sqrt(2^2 + 1^2) apart, radii 0.3 + 0.3 (f1-f2: 2.3 m, f1: 0.3 m further)
     assert m["min_separation_m"] == pytest.approx(math.sqrt(5.0) - 0.6)
     assert sorted(m["min_separation_pair"]) == ["f2", "leader"]
-    # f2 at y = -1 passes the post (y in [-3, -2]) at 1.0 m
-    assert m["min_obstacle_clearance_m"] == pytest.approx(1.0)
-    assert m["min_leader_obstacle_clearance_m"] == pytest.approx(2.0)
+    # f2 at y = -1 passes the post (y in [-3, -2]) at 1.0 m from its centre: a 0.7 m surface gap (radius 0.3)
+    assert m["min_obstacle_centre_distance_m"] == pytest.approx(1.0)
+    assert m["min_obstacle_clearance_m"] == pytest.approx(0.7)   # the same quantity as truth.json's key
+    assert m["min_leader_obstacle_centre_distance_m"] == pytest.approx(2.0)
     # f1 0.3 m off, f2 on its slot: pooled RMS 0.3 / sqrt(2), max 0.3
     assert m["formation_error_rms_m"] == pytest.approx(0.3 / math.sqrt(2), rel=1e-6)
     assert m["formation_error_max_m"] == pytest.approx(0.3, rel=1e-6)
@@ -122,7 +123,7 @@ def test_box_contact_is_a_collision_and_negative_clearance(tmp_path):
     m = compute_metrics(rec)
     kinds = {(c["kind"], c["a"], c["b"]) for c in m["collisions"]}
     assert ("obstacle", "f2", "post") in kinds
-    assert m["obstacle_clearance_by_vehicle_m"]["f2"] == pytest.approx(-0.2)
+    assert m["obstacle_centre_distance_by_vehicle_m"]["f2"] == pytest.approx(-0.2)
     # leader at y = 0 is 0.5 m from the post: closer than nothing, but not a contact (radius 0.3)
     assert ("obstacle", "leader", "post") not in kinds
     assert any("collision" in s for s in check_expectations(rec, m, 1.0))
@@ -138,3 +139,14 @@ def test_stopped_follower_excluded_from_goal_and_formation():
     assert e["f2"] == pytest.approx(0.0, abs=1e-9) and e["f1"] == pytest.approx(0.3)
     # the stopped f2 only falls behind: the closest approach is still before its stop
     assert m["min_separation_m"] == pytest.approx(math.sqrt(5.0) - 0.6)
+
+
+def test_replan_percentiles_leave_out_the_initial_plan_and_non_solves():
+    import dataclasses
+
+    rec = _record()
+    extra = (SolveRecord("leader", 0.0, SolveStatus.OK, 5.0, 40, 1.0, "", "initial"),
+             SolveRecord("leader", 9.0, SolveStatus.OK, 0.0, 0, 1.0, "arriving", "non_solve"))
+    m = compute_metrics(dataclasses.replace(rec, solves=extra + rec.solves))
+    assert m["solve_ms_p50"] == pytest.approx(50.5) and m["n_solves"] == 100   # as without them
+    assert m["initial_plan_ms"] == pytest.approx(5000.0) and m["n_non_solves"] == 1

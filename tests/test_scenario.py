@@ -227,8 +227,8 @@ def _assert_expectations(sc, rec, m):
     # every follower kept the clearance it plans with (surface to surface, small tolerance for sampling)
     fs = sc.follower_settings()
     for v in sc.followers:
-        assert m["obstacle_clearance_by_vehicle_m"][v.name] is None or \
-            m["obstacle_clearance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+        assert m["obstacle_centre_distance_by_vehicle_m"][v.name] is None or \
+            m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
 
 
 @pytest.mark.slow
@@ -271,7 +271,7 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
     assert m["collisions"] == []
     fs = sc.follower_settings()
     for v in sc.followers:
-        assert m["obstacle_clearance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+        assert m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
     # the leader's path passes inside the formation radius of an obstacle it did not know ...
     assert m["leader_min_distance_to_unseen_m"] < sc.formation_radius_m
     # ... and it did not avoid it: its flown path is the straight line of its plan

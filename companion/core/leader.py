@@ -47,6 +47,7 @@ Every returned trajectory is checked independently with the exact box distance a
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -206,7 +207,8 @@ class LeaderResult:
     initial_trajectory : Trajectory or None
         The Thales trajectory before optimisation (the thesis figures draw it).
     solve_time_s : float
-        Wall time of the optimisation, s (``perf_counter``; instrumentation only).
+        Wall time of the whole planning call (graph search, conversion, optimisation, check), s
+        (``perf_counter``; instrumentation only). The same meaning as ``FollowerResult.solve_time_s``.
     iterations : int
         Solver iterations.
     objective : float
@@ -214,6 +216,9 @@ class LeaderResult:
     min_clearance_m : float
         Smallest exact distance of the trajectory from a known box, m (inf without boxes).
     message : str
+    solved : bool
+        False for a call that ran no optimisation (arriving: the rest of the plan, then hold); reports
+        keep those apart from the re-plan solve times.
     """
 
     status: SolveStatus
@@ -225,6 +230,7 @@ class LeaderResult:
     objective: float = float("nan")
     min_clearance_m: float = float("inf")
     message: str = ""
+    solved: bool = True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -698,6 +704,14 @@ class LeaderPlanner:
     # -- initial plan --------------------------------------------------------------------------------
     def initial_plan(self, t_s: float, pos_ned_m, yaw_rad: float, goal_ned_m,
                      v0_tau_mps: float = 0.0, v0_nu_mps: float = 0.0) -> LeaderResult:
+        """Graph path, Thales trajectory and whole-trajectory optimisation from a state (see
+        ``_initial_plan``); ``solve_time_s`` is the whole call."""
+        t_call = time.perf_counter()
+        res = self._initial_plan(t_s, pos_ned_m, yaw_rad, goal_ned_m, v0_tau_mps, v0_nu_mps)
+        return dataclasses.replace(res, solve_time_s=time.perf_counter() - t_call)
+
+    def _initial_plan(self, t_s: float, pos_ned_m, yaw_rad: float, goal_ned_m,
+                      v0_tau_mps: float = 0.0, v0_nu_mps: float = 0.0) -> LeaderResult:
         """Graph path, Thales trajectory and whole-trajectory optimisation from a state.
 
         Parameters
@@ -755,6 +769,13 @@ class LeaderPlanner:
     # -- receding horizon --------------------------------------------------------------------------
     def replan(self, t_s: float, state: TrajState, previous: Trajectory, goal_ned_m,
                solver: str | None = None) -> LeaderResult:
+        """Re-optimise the near part of the plan (see ``_replan``); ``solve_time_s`` is the whole call."""
+        t_call = time.perf_counter()
+        res = self._replan(t_s, state, previous, goal_ned_m, solver)
+        return dataclasses.replace(res, solve_time_s=time.perf_counter() - t_call)
+
+    def _replan(self, t_s: float, state: TrajState, previous: Trajectory, goal_ned_m,
+                solver: str | None = None) -> LeaderResult:
         """Re-optimise the near part of the plan from the current state (receding horizon).
 
         The first ``k_near`` elements of ``previous`` from ``t_s`` are re-optimised from ``state`` and
@@ -804,7 +825,7 @@ class LeaderPlanner:
             ok, clear, why = self.check(hold, goal)
             return LeaderResult(SolveStatus.OK if ok else SolveStatus.FALLBACK, hold, empty, None, 0.0, 0,
                                 float("nan"), clear, "arriving: rest of the plan, then hold"
-                                + ("" if ok else f" ({why})"))
+                                + ("" if ok else f" ({why})"), solved=False)
         end_prev = tail.sample(tail.t_end_s).pos_ned_m
         if np.linalg.norm(end_prev - goal) > st.r_goal_max_m + st.check_tol_m:
             # the goal moved: a new global plan is needed

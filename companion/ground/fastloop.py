@@ -129,6 +129,7 @@ class SolveRecord:
     iterations: int
     min_clearance_m: float
     message: str = ""
+    kind: str = "replan"   # "initial" (the leader's one-off plan), "replan", "non_solve" (arriving: no optimisation)
 
 
 @dataclass(frozen=True)
@@ -316,10 +317,10 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     solves: list[SolveRecord] = []
     stop_times: dict[str, float] = {}
 
-    def record_solve(name, t, res):
+    def record_solve(name, t, res, kind=None):
         solves.append(SolveRecord(name, t, res.status, float(res.solve_time_s), int(res.iterations),
                                   float(getattr(res, "min_clearance_m", math.nan)),
-                                  str(getattr(res, "message", ""))))
+                                  str(getattr(res, "message", "")), kind or solve_kind(res)))
 
     def perturbed(st: TrajState) -> TrajState:
         if settings.tracking_noise_m <= 0:
@@ -333,7 +334,7 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     planner = LeaderPlanner(ls, scenario.obstacles)
     p0, yaw0 = starts[leader_name]
     res = planner.initial_plan(0.0, p0, yaw0, goal)
-    record_solve(leader_name, 0.0, res)
+    record_solve(leader_name, 0.0, res, "initial")
     leader_initial = getattr(res, "initial_trajectory", None)
     leader_path = getattr(res, "path_ned_m", None)
     if not res.status.usable:
@@ -467,6 +468,12 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                         None if leader_path is None else np.asarray(leader_path, float),
                         dict(stop_times), float(tracks[0].t_s[-1]), time.perf_counter() - wall1, settings,
                         setup_s)
+
+
+def solve_kind(res) -> str:
+    """``"replan"`` for a planner call that optimised, ``"non_solve"`` for one that did not (the leader
+    arriving: the rest of its plan, then hold)."""
+    return "replan" if getattr(res, "solved", True) else "non_solve"
 
 
 def _without_wall_budget(settings, name: str, budget_s: float = 1.0e3):

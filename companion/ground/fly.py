@@ -225,7 +225,7 @@ def _summary(console, m: dict, problems: list[str], out: Path) -> None:
         ("collisions", str(len(m["collisions"]))),
         ("all reached goal", _fmt(m["all_reached_goal"])),
         ("min separation (surface gap)", _fmt(m["min_separation_m"], " m")),
-        ("min obstacle clearance (centre)", _fmt(m["min_obstacle_clearance_m"], " m")),
+        ("min obstacle clearance (surface gap)", _fmt(m["min_obstacle_clearance_m"], " m")),
         ("formation error RMS (cruise)", _fmt(m["formation_error_rms_m"], " m")),
         ("formation error max (cruise)", _fmt(m["formation_error_max_m"], " m")),
         ("duration (simulated)", _fmt(m["duration_s"], " s", 1)),

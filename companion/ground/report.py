@@ -10,8 +10,12 @@ Metrics (all from the recorded tracks, independent of what the planners believed
     Smallest surface gap between two vehicles over the flight: centre distance minus both radii (thesis
     eq. 6.3, the quantity the followers keep above ``r_a``). ``min_separation_pair`` names the pair.
 ``min_obstacle_clearance_m``
-    Smallest distance from any vehicle's centre to any box surface (the planners' ``r``; negative inside).
-    ``min_follower_obstacle_clearance_m`` / ``min_leader_obstacle_clearance_m`` split it by role.
+    Smallest surface gap between a vehicle and a box: centre-to-box-surface distance minus the vehicle's
+    radius (negative: contact), the same quantity as the simulator's ``truth.json`` key of that name.
+``min_obstacle_centre_distance_m``
+    Smallest distance from any vehicle's centre to any box surface (the leader planner's ``r``; negative
+    inside). ``min_follower_obstacle_centre_distance_m`` / ``min_leader_obstacle_centre_distance_m`` split
+    it by role, ``obstacle_centre_distance_by_vehicle_m`` by vehicle.
 ``all_reached_goal``
     At the end of the flight the leader is within ``goal.radius_m`` (r_goal_max) of the goal, and every
     follower that was not stopped by a fault is within ``goal.follower_tolerance_m`` of its slot target
@@ -25,8 +29,10 @@ Metrics (all from the recorded tracks, independent of what the planners believed
     Simulated flight time, and simulated seconds per wall-clock second of the flight loop (solver
     building and the leader's initial plan, ``setup_time_s``, excluded).
 ``solve_ms_p50`` / ``solve_ms_p99``
-    Percentiles of all planner solve times (leader and followers pooled), ms; the per-role split is in
-    ``solve_ms_by_role``.
+    Percentiles of the re-plan times (leader and followers pooled), ms: ``solve_time_s`` is the whole
+    planner call for both roles. The leader's one-off initial plan (``initial_plan_ms``) and the calls that
+    ran no optimisation (the leader arriving: ``n_non_solves``) are kept out of them; the per-role split
+    is in ``solve_ms_by_role``.
 """
 from __future__ import annotations
 
@@ -134,10 +140,13 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
     pooled = np.concatenate([e for e in ferr.values()]) if ferr else np.zeros(0)
 
     # solves
-    st = np.array([s.solve_time_s for s in rec.solves], float) * 1e3
+    replans = [s for s in rec.solves if getattr(s, "kind", "replan") == "replan"]
+    initial = [s for s in rec.solves if getattr(s, "kind", "replan") == "initial"]
+    n_non_solves = sum(getattr(s, "kind", "replan") == "non_solve" for s in rec.solves)
+    st = np.array([s.solve_time_s for s in replans], float) * 1e3
     by_role = {}
     for r in Role:
-        x = np.array([s.solve_time_s for s in rec.solves if role.get(s.vehicle) is r], float) * 1e3
+        x = np.array([s.solve_time_s for s in replans if role.get(s.vehicle) is r], float) * 1e3
         if len(x):
             by_role[r.value] = {"n": int(len(x)), "p50": float(np.percentile(x, 50)),
                                 "p99": float(np.percentile(x, 99)), "max": float(x.max())}
@@ -146,6 +155,7 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         statuses[s.status.value] = statuses.get(s.status.value, 0) + 1
 
     follower_clear = [clear[v.name] for v in sc.followers]
+    radius_of = {v.name: v.radius_m for v in sc.vehicles}
     m = {
         "scenario": sc.name,
         "loop": rec.loop,
@@ -153,10 +163,11 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         "collisions": collisions,
         "min_separation_m": _num(min_sep),
         "min_separation_pair": min_pair,
-        "min_obstacle_clearance_m": _num(min(clear.values()) if clear else math.inf),
-        "min_leader_obstacle_clearance_m": _num(clear[sc.leader.name]),
-        "min_follower_obstacle_clearance_m": _num(min(follower_clear) if follower_clear else math.inf),
-        "obstacle_clearance_by_vehicle_m": {k: _num(v) for k, v in clear.items()},
+        "min_obstacle_clearance_m": _num(min((c - radius_of[k] for k, c in clear.items()), default=math.inf)),
+        "min_obstacle_centre_distance_m": _num(min(clear.values()) if clear else math.inf),
+        "min_leader_obstacle_centre_distance_m": _num(clear[sc.leader.name]),
+        "min_follower_obstacle_centre_distance_m": _num(min(follower_clear) if follower_clear else math.inf),
+        "obstacle_centre_distance_by_vehicle_m": {k: _num(v) for k, v in clear.items()},
         "all_reached_goal": bool(all(reached.values())),
         "reached_goal": reached,
         "leader_goal_distance_m": leader_goal_d,
@@ -176,6 +187,8 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         "solve_ms_by_role": by_role,
         "solve_status_counts": statuses,
         "n_solves": int(len(st)),
+        "initial_plan_ms": float(initial[0].solve_time_s * 1e3) if initial else None,
+        "n_non_solves": int(n_non_solves),
     }
     m["leader_min_distance_to_unseen_m"] = _num(min(
         (float(np.min(b.distance(lt.pos_ned_m))) for b in sc.obstacles if not b.known_to_leader),

@@ -16,7 +16,7 @@
    leader's initial plan start; the record ends when the leader starts landing).
 
 ``sitl_metrics`` adds the SITL-only metrics to ``report.compute_metrics``' dictionary: ``collisions``,
-``min_separation_m`` and ``min_obstacle_clearance_m`` recomputed from the sim's ground truth (every
+``min_separation_m``, ``min_obstacle_clearance_m`` and ``min_obstacle_centre_distance_m`` recomputed from the sim's ground truth (every
 physics tick of the whole run, take-off and landing included; same definitions as the report: surface
 gap between vehicles, centre-to-box distance), ``setpoint_rate_min_hz`` (the lowest 1-second setpoint
 rate of any vehicle while it streamed), jitter, offboard rejections and the companions' exit codes.
@@ -371,7 +371,7 @@ def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> Flig
                 ts = e["t_v"] - t0_v if e["t_v"] > 1e6 else 0.0   # the leader's initial plan is solved at 0
                 solves.append(SolveRecord(name, ts, SolveStatus(e["status"]), e["solve_ms"] / 1e3, e["iterations"],
                                           math.nan if e.get("min_clearance_m") is None else e["min_clearance_m"],
-                                          e.get("message", "")))
+                                          e.get("message", ""), e.get("kind", "replan")))
             elif e["ev"] == "fault":
                 stops[name] = e["t_v"] - t0_v
     plans.sort(key=lambda p: p.t_s)
@@ -425,12 +425,14 @@ def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
         name = next(n for n in sorted(radius, key=len, reverse=True) if key.startswith(n + "-"))
         clear[name] = min(clear[name], c + radius[name])   # the sim reports the surface gap
     fin = [v for v in clear.values() if math.isfinite(v)]
-    m["min_obstacle_clearance_m"] = min(fin) if fin else None
+    m["min_obstacle_centre_distance_m"] = min(fin) if fin else None
+    gaps = [clear[n] - radius[n] for n in clear if math.isfinite(clear[n])]
+    m["min_obstacle_clearance_m"] = min(gaps) if gaps else None   # the surface gap, as in truth.json
     lc = [clear[n] for n in clear if role[n] is Role.LEADER and math.isfinite(clear[n])]
     fc = [clear[n] for n in clear if role[n] is Role.FOLLOWER and math.isfinite(clear[n])]
-    m["min_leader_obstacle_clearance_m"] = min(lc) if lc else None
-    m["min_follower_obstacle_clearance_m"] = min(fc) if fc else None
-    m["obstacle_clearance_by_vehicle_m"] = {k: (v if math.isfinite(v) else None) for k, v in clear.items()}
+    m["min_leader_obstacle_centre_distance_m"] = min(lc) if lc else None
+    m["min_follower_obstacle_centre_distance_m"] = min(fc) if fc else None
+    m["obstacle_centre_distance_by_vehicle_m"] = {k: (v if math.isfinite(v) else None) for k, v in clear.items()}
     m["ground_truth_scope"] = "whole run (take-off to landing), every physics tick"
     # setpoint stream
     rates, per = [], {}

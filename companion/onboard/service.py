@@ -323,7 +323,7 @@ class CompanionService:
             self.limits = ls.limits
             self.planner = LeaderPlanner(ls, sc.obstacles)
             res = self.planner.initial_plan(0.0, self.hover_target, self.yaw0, self.goal)
-            self._log_solve(0.0, res, used=res.status.usable)
+            self._log_solve(0.0, res, used=res.status.usable, kind="initial")
             if not res.status.usable or res.trajectory is None:
                 raise StartupError(f"the leader found no initial plan: {res.status.value} {res.message}")
             self.leader_initial = res
@@ -592,9 +592,11 @@ class CompanionService:
         self.plan_seq += 1
         self.events.write("plan", t_v=vt, t_plan=t_plan, seq=self.plan_seq, why=why, traj=traj_b64(traj))
 
-    def _log_solve(self, t_plan: float, res, used: bool) -> None:
+    def _log_solve(self, t_plan: float, res, used: bool, kind: str | None = None) -> None:
         self.last_solve = (float(res.solve_time_s), res.status)
-        self.events.write("solve", t_v=t_plan, status=res.status.value, solve_ms=float(res.solve_time_s) * 1e3,
+        kind = kind or ("replan" if getattr(res, "solved", True) else "non_solve")
+        self.events.write("solve", t_v=t_plan, kind=kind, status=res.status.value,
+                          solve_ms=float(res.solve_time_s) * 1e3,
                           iterations=int(res.iterations), min_clearance_m=_clean(getattr(res, "min_clearance_m", None)),
                           message=str(getattr(res, "message", ""))[:200], used=used)
 
