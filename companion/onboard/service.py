@@ -19,8 +19,8 @@ Sequence (``CompanionService.run``)
    flight-time origin (``[[fault]].at_s`` counts from it). The planner thread re-plans every
    ``replan_period_s`` of vehicle time: the leader ``LeaderPlanner.replan`` (with the goal braking of the
    fast loop: it brakes to a hover once its stopping point is inside the goal zone), the followers
-   ``FollowerMPC.solve`` with the leader's trajectory, the neighbours' predicted plans and stale/lost/
-   stopped peers as stopped obstacles (``safety.classify_peer``).
+   ``FollowerMPC.solve`` with the leader's trajectory and every other vehicle as an obstacle, both through
+   the formation step shared with the fast loop (``companion.core.formation``).
 7. End. The leader, hovering at the goal, waits until every active follower is within
    ``goal.follower_tolerance_m`` of its slot for ``goal.settle_s`` (or the time limit), then switches to
    phase LANDING; followers land when they see the leader's LANDING/LANDED phase. Landing: HOLD, then
@@ -45,8 +45,9 @@ Failures (``companion.onboard.safety``)
 Link loss: the streamer stops by itself, the service stops commanding, reports LINK_LOST and ends
 (outcome ``LINK_LOST``); the autopilot's offboard-loss failsafe flies the vehicle. Mode taken by someone
 else: stop commanding, never fight, keep publishing the state (an obstacle to the others) until disarmed
-or the link is lost. Leader lost: hover in place, then land (or land at once). MPC failures: the last
-plan's tail, then hover, then land. Geofence: HOLD, then LAND. A ``stop`` fault: at its time the vehicle
+or the link is lost. Leader lost: hover in place, then land (or land at once). MPC failures: the solver's
+checked fallback (tail or stop-and-hover), then hover, then land. Geofence: HOLD, then LAND after
+``failsafe.geofence_land_after_s`` (failsafe ``GEOFENCE``). A ``stop`` fault: at its time the vehicle
 stops planning and publishing plans, switches to HOLD, publishes its state (phase STOPPED) until it has
 come to rest and then nothing at all; it lands with the fleet.
 
