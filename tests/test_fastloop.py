@@ -116,3 +116,42 @@ def test_small_flight_hovers_at_start_reaches_goal_and_applies_the_stop_fault():
     assert rec.real_time_factor > 1.0
     # record spacing
     assert np.allclose(np.diff(lt.t_s), 0.1)
+
+
+def _trio_with_leader_stop(at_s: float = 4.0):
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / "sitl_trio.toml"
+    text = path.read_text() + f'\n[[fault]]\nvehicle = "leader"\nkind = "stop"\nat_s = {at_s}\n'
+    return loads(text, path)
+
+
+def test_leader_loss_with_succession_the_first_follower_leads_the_formation_to_the_goal():
+    from companion.ground.report import compute_metrics
+
+    sc = _trio_with_leader_stop(4.0)
+    rec = run(sc, FastLoopSettings(succession=("f1", "f2"), time_limit_s=60.0))
+    assert rec.outcome is LoopOutcome.REACHED
+    goal = np.asarray(sc.goal.pos_ned_m)
+    f1 = rec.track("f1")
+    assert np.linalg.norm(f1.pos_ned_m[-1] - goal) <= sc.goal.radius_m        # f1 took the leader's place
+    # it took over within a bounded time: moving towards the leader's place from the first step after the loss
+    lead_plans = [p for p in rec.plans if p.vehicle == "f1" and p.t_s > 4.0]
+    assert lead_plans and lead_plans[0].t_s <= 4.0 + 2 * sc.follower_period_s
+    m = compute_metrics(rec)
+    assert m["collisions"] == [], m["collisions"]
+    assert m["min_separation_m"] >= sc.follower_settings().r_a_m - 0.05, m["min_separation_m"]
+    leader_stop = rec.track("leader").pos_ned_m[-1]
+    for name in ("f1", "f2"):   # the stopped leader was passed at a safe distance
+        gap = np.linalg.norm(rec.track(name).pos_ned_m - leader_stop, axis=1).min() - 0.7
+        assert gap >= sc.follower_settings().r_a_m - 0.05, (name, gap)
+
+
+def test_leader_loss_without_succession_the_followers_hold_then_land():
+    sc = _trio_with_leader_stop(4.0)
+    rec = run(sc, FastLoopSettings(time_limit_s=25.0))
+    assert rec.outcome is LoopOutcome.TIME_LIMIT
+    for name in ("f1", "f2"):
+        tr = rec.track(name)
+        after = tr.t_s > 4.0 + 10.0 + 1.5 + 3.0   # lost + leader_lost_land_after_s + braking: at rest
+        assert np.all(np.linalg.norm(tr.vel_ned_mps[after], axis=1) < 1e-6)

@@ -181,3 +181,47 @@ def test_an_unsafe_tail_is_reported_as_a_checked_stop_and_hover():
     assert "checked stop-and-hover" in out.reason and "previous tail fails the clearance" in out.reason
     d = safety.decision_from_step(out.action, out.reason)     # what the status message says
     assert d.failsafe.value == "mpc_tail" and "stop-and-hover" in d.reason
+
+
+def test_succession_the_first_follower_alive_leads_on_the_lost_leaders_plan_and_the_others_follow_it():
+    succ = F.StepConfig((20.0, 0.0, -2.5), 0.5, succession=("f1", "f2"))
+    lead_plan = _cruise()
+    lost_leader = F.PeerView("leader", np.array([3.0, 0.0, -2.5]), 2.0, lead_plan, 2.0, alive=False,
+                             is_leader=True)
+    mine = _cruise(t0=1.0, x0=-2.0)   # an MPC plan: starts after the formation start
+    got = {}
+
+    def solve(lp, obs, prev):
+        got["follow"] = lp
+        return Res(SolveStatus.OK, mine)
+
+    def solve_lead(ref, obs, prev):
+        got["lead"] = ref
+        return Res(SolveStatus.OK, mine)
+
+    f2 = _peer("f2", plan=mine)
+    out = F.follower_step(3.0, mine.sample(3.0), mine, F.Memory(last_good_t_s=2.5), succ, lost_leader, [f2], solve,
+                          me="f1", solve_lead=solve_lead)
+    assert out.action is F.Action.SUCCEED and out.acting_leader == "f1"
+    assert out.lead_plan is lead_plan and got["lead"] is lead_plan and "follow" not in got
+    assert out.obstacles.uses["leader"] is F.PeerUse.STOPPED_OBSTACLE and out.obstacles.regions   # still avoided
+    # f2 waits (holds) until f1 publishes the lead plan, then re-slots on it
+    f1_mpc = _peer("f1", plan=mine)
+    wait = F.follower_step(3.0, mine.sample(3.0), mine, F.Memory(), succ, lost_leader, [f1_mpc], solve, me="f2",
+                           solve_lead=solve_lead)
+    assert wait.action is F.Action.LEADER_LOST_HOLD
+    f1_leads = _peer("f1", plan=out.lead_plan)
+    follow = F.follower_step(3.5, mine.sample(3.5), mine, F.Memory(), succ, lost_leader, [f1_leads], solve, me="f2",
+                             solve_lead=solve_lead)
+    assert follow.action is F.Action.REPLAN and follow.acting_leader == "f1" and got["follow"] is lead_plan
+    # f1 dead too: f2 leads
+    dead_f1 = _peer("f1", plan=mine, alive=False)
+    f2_leads = F.follower_step(3.5, mine.sample(3.5), mine, F.Memory(), succ, lost_leader, [dead_f1], solve, me="f2",
+                               solve_lead=solve_lead)
+    assert f2_leads.action is F.Action.SUCCEED and f2_leads.acting_leader == "f2"
+    # at the goal the successor applies the leader's goal braking to the reference
+    t = 19.6
+    end = F.follower_step(t, lead_plan.sample(t), mine, out.memory, succ, lost_leader, [f2], solve, me="f1",
+                          solve_lead=solve_lead)
+    assert np.linalg.norm(end.lead_plan.sample(t + 30).vel_ned_mps) < 1e-9
+    assert np.linalg.norm(end.lead_plan.sample(t + 30).pos_ned_m - np.array(succ.goal_ned_m)) <= 0.5

@@ -38,7 +38,12 @@ Failed solves (the ladder)
 Leader lost (followers)
     The leader's plan older than ``leader_lost_s`` or its liveliness gone: brake to a hover
     (``LEADER_LOST_HOLD``), and land (``LEADER_LOST_LAND``) once it has been lost for
-    ``leader_lost_land_after_s`` (at once with ``leader_lost_land_at_once``).
+    ``leader_lost_land_after_s`` (at once with ``leader_lost_land_at_once``). With ``succession`` (a
+    follower order) the first follower of that order still alive and flying leads instead (``SUCCEED``):
+    it takes the lost leader's last published plan, flies it at the leader's place (its MPC with slot
+    ``[0, 0, 0]``), applies the leader's goal braking to it and publishes it as the formation's leader plan;
+    the others re-slot on that plan. The switch happens at the first step after the loss is detected
+    (``leader_lost_s`` + one period); without anybody able to lead, hold / land as above.
 """
 from __future__ import annotations
 
@@ -78,6 +83,7 @@ class Action(enum.Enum):
     LAND = "land"                          # failures went on too long: land
     LEADER_LOST_HOLD = "leader_lost_hold"  # follower: the leader is lost, hover in place
     LEADER_LOST_LAND = "leader_lost_land"  # follower: the leader is lost for too long, land
+    SUCCEED = "succeed"                    # follower: the leader is lost; this follower leads now
 
 
 #: actions after which the vehicle should leave the formation and land
@@ -113,6 +119,8 @@ class StepConfig:
     lost : LostLimits
         What a lost peer can do (``companion.core.lost``): its speed limits, the ground, how long its
         autopilot keeps the last setpoint.
+    succession : tuple of str
+        Leader loss with succession (empty: hold or land): followers in the order they take over.
     """
 
     goal_ned_m: tuple[float, float, float]
@@ -126,6 +134,7 @@ class StepConfig:
     hover_s: float = 5.0
     max_solve_s: float = math.inf
     lost: LostLimits = LostLimits()
+    succession: tuple[str, ...] = ()
 
     def __post_init__(self):
         for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
@@ -198,12 +207,16 @@ class Memory:
         Leader: braked at the goal, no more solves.
     hovering : bool
         The current plan is a stop-and-hover the step made (made once; a new plan ends it).
+    reference : Trajectory or None
+        Successor only: the lost leader's last published plan (braked at the goal once due), which it
+        flies at the leader's place and publishes as the formation's leader plan.
     """
 
     last_good_t_s: float | None = None
     previous: object | None = None
     at_goal: bool = False
     hovering: bool = False
+    reference: Trajectory | None = None   # successor: the lost leader's last plan it leads on
 
 
 @dataclass(frozen=True)
@@ -225,6 +238,11 @@ class StepOut:
         Why, in words (logged and published as the failsafe detail).
     obstacles : Obstacles
         Follower: the peers as its MPC saw them.
+    lead_plan : Trajectory or None
+        Set when this follower leads after a leader loss (succession): the formation's leader plan to
+        publish on its plan key instead of its own plan (the others re-slot on it).
+    acting_leader : str or None
+        After a leader loss with succession: the vehicle the formation follows now.
     """
 
     action: Action
@@ -234,6 +252,8 @@ class StepOut:
     failed: bool = False
     reason: str = ""
     obstacles: Obstacles = Obstacles()
+    lead_plan: Trajectory | None = None
+    acting_leader: str | None = None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -409,9 +429,41 @@ def leader_lost(leader: PeerView, cfg: StepConfig) -> Action | None:
     return Action.LEADER_LOST_LAND if lost_for > cfg.leader_lost_land_after_s else Action.LEADER_LOST_HOLD
 
 
+def acting_leader(me: str, peers: Sequence[PeerView], cfg: StepConfig) -> str | None:
+    """After a leader loss with succession: the first vehicle of ``cfg.succession`` that is this one or
+    a peer heard, alive and flying its formation (``None``: nobody can lead)."""
+    by_name = {p.name: p for p in peers}
+    for n in cfg.succession:
+        if n == me:
+            return me
+        p = by_name.get(n)
+        if p is not None and p.alive and p.planning and not _age_over(p.state_age_s, cfg.peer_stale_s):
+            return n
+    return None
+
+
+def _braked_reference(t_s: float, ref: Trajectory, cfg: StepConfig) -> Trajectory:
+    """The leader's goal braking applied to a reference flown by a successor (once: the braked
+    reference ends in a hover)."""
+    from companion.core.history import History
+
+    st = ref.sample(t_s)
+    if float(np.linalg.norm(st.vel_ned_mps)) < 1e-6 and t_s >= ref.t_end_s:
+        return ref   # already braked: a hover
+    brake = Trajectory.stop_from_state(st, HOVER_S, ref.limits)
+    goal = np.asarray(cfg.goal_ned_m, float)
+    if (np.linalg.norm(brake.sample(t_s + 30.0).pos_ned_m - goal) <= cfg.goal_radius_m
+            or np.linalg.norm(st.pos_ned_m - goal) <= cfg.goal_radius_m or t_s >= ref.t_end_s):
+        h = History(ref)
+        h.adopt(t_s, brake)
+        return h.composite()
+    return ref
+
+
 def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, cfg: StepConfig,
                   leader: PeerView, peers: Sequence[PeerView],
-                  solve: Callable[[Trajectory, Obstacles, object], object]) -> StepOut:
+                  solve: Callable[[Trajectory, Obstacles, object], object], me: str = "",
+                  solve_lead: Callable[[Trajectory, Obstacles, object], object] | None = None) -> StepOut:
     """One follower step at time ``t_s`` (see the module docstring).
 
     Parameters
@@ -426,8 +478,17 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
         ``solve(leader_plan, obstacles, previous) -> FollowerResult`` (``FollowerMPC.solve`` with
         ``obstacles.plans`` as neighbours, ``obstacles.stopped_ned_m`` as stopped vehicles and
         ``obstacles.regions`` as lost vehicles' regions).
+    me : str
+        This vehicle's name (succession).
+    solve_lead : callable, optional
+        Like ``solve`` for an MPC whose slot is the leader's own place (``Slot(0, 0, 0)``): how a
+        successor flies the lost leader's plan. Required with ``cfg.succession``.
     """
     lost = leader_lost(leader, cfg)
+    if lost is not None and cfg.succession and (leader.plan is not None or mem.reference is not None):
+        out = _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead)
+        if out is not None:
+            return out
     if lost is not None:
         plan, mem2 = _hover(mem, state, current.limits)
         why = "leader lost: landing" if lost is Action.LEADER_LOST_LAND else "leader lost: hovering in place"
@@ -437,3 +498,39 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
     failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
     out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory, "mpc")
     return replace(out, obstacles=obs)
+
+
+def _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead) -> StepOut | None:
+    """Leader lost with succession: lead (first in order) or follow whoever leads now; ``None`` when
+    nobody can lead (the caller then holds / lands as without succession)."""
+    acting = acting_leader(me, peers, cfg)
+    if acting is None:
+        return None
+    everyone = [*peers, leader]   # the lost leader stays an obstacle (by what its autopilot does)
+    if acting == me:
+        if solve_lead is None:
+            raise ValueError("follower_step: succession needs solve_lead")
+        ref = _braked_reference(t_s, mem.reference if mem.reference is not None else leader.plan, cfg)
+        mem = replace(mem, reference=ref)
+        obs = peer_obstacles(everyone, t_s, cfg)
+        res = solve_lead(ref, obs, mem.previous)
+        failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
+        out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory,
+                           "leading after the leader loss")
+        act = Action.SUCCEED if out.action is Action.REPLAN else out.action
+        return replace(out, action=act, obstacles=obs, lead_plan=ref, acting_leader=me,
+                       reason=out.reason if act is not Action.SUCCEED else f"leader lost: {me} leads")
+    view = next(p for p in peers if p.name == acting)
+    # a successor publishes the lost leader's composite plan, which starts at the formation start like
+    # the leader's: until it does (at most one period), hold as without succession
+    leading = (view.plan is not None and leader.plan is not None
+               and view.plan.t0_s <= leader.plan.t0_s + 1e-6)
+    if not leading or _age_over(view.plan_age_s, cfg.leader_lost_s):
+        return None
+    rest = [p for p in peers if p.name != acting]
+    obs = peer_obstacles([*rest, leader, view], t_s, cfg)
+    res = solve(view.plan, obs, mem.previous)
+    failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
+    out = _after_solve(t_s, state, current, replace(mem, reference=None), res, failed, cfg,
+                       None if failed else res.trajectory, f"mpc (following {acting})")
+    return replace(out, obstacles=obs, acting_leader=acting)

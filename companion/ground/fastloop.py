@@ -75,6 +75,9 @@ class FastLoopSettings:
         Seed of the noise generator.
     time_limit_s : float or None
         Simulated flight-time limit, s (default ``goal.time_limit_s``).
+    succession : tuple of str
+        Leader loss with succession (``companion.core.formation``): the followers in the order they take
+        over (empty: the followers hold, then land, as ``on_leader_lost = "hold"``).
     reproducible : bool
         Lift the planners' wall-clock budgets (leader ``max_solve_time_s``, follower ``time_budget_s``)
         so that only their iteration caps bound a solve: the flight is then the same on a loaded and on
@@ -88,6 +91,7 @@ class FastLoopSettings:
     seed: int = 0
     time_limit_s: float | None = None
     reproducible: bool = True
+    succession: tuple[str, ...] = ()
 
     def __post_init__(self):
         for name in ("leader_period_s", "follower_period_s", "time_limit_s"):
@@ -244,6 +248,10 @@ class _Vehicle:
     stopped: bool = False
     memory: formation.Memory = formation.Memory(last_good_t_s=0.0)
     failsafe: str = ""
+    published: Trajectory | None = None   # what it publishes as its plan when it differs (a successor)
+    last_published: Trajectory | None = None   # its last plan before it stopped
+    stop_t_s: float = math.inf
+    lead_mpc: object = None
     samples: list = field(default_factory=list)
 
 
@@ -252,18 +260,21 @@ def _view(veh: _Vehicle, t: float) -> formation.PeerView:
     nothing: its last state, as old as its stop, is all they have)."""
     pos = veh.plan.sample(t).pos_ned_m
     if veh.stopped:   # it switched its autopilot to hold and went silent once at rest
-        return formation.PeerView(veh.name, pos, math.inf, None, None, alive=False, planning=False,
+        age = t - veh.stop_t_s
+        return formation.PeerView(veh.name, pos, age, veh.last_published, age, alive=False, planning=False,
                                   is_leader=veh.role is Role.LEADER, vel_ned_mps=np.zeros(3),
                                   mode=PeerMode.HOLD)
-    return formation.PeerView(veh.name, pos, 0.0, veh.plan, 0.0, is_leader=veh.role is Role.LEADER)
+    plan = veh.published if veh.published is not None else veh.plan
+    return formation.PeerView(veh.name, pos, 0.0, plan, 0.0, is_leader=veh.role is Role.LEADER)
 
 
 def _failsafe_stop(veh: _Vehicle, t: float, reason: str) -> None:
     """A vehicle whose formation step says land leaves the formation: in the fast loop it hovers where it
     is (a stopped obstacle to the others) and is no longer waited for."""
     st = veh.plan.sample(t)
+    veh.last_published = veh.plan
     veh.plan = Trajectory.hover(t, st.pos_ned_m, st.yaw_rad, _HOVER_S)
-    veh.stopped = True
+    veh.stopped, veh.stop_t_s = True, t
     veh.failsafe = reason
     log.warning("t=%.2f s: %s leaves the formation: %s", t, veh.name, reason)
 
@@ -361,7 +372,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     history = History(leader.plan)
     # the fast loop's formation step: the service's rules, with the budgets lifted (no slow solves)
     step_cfg = formation.StepConfig(tuple(goal), scenario.goal.radius_m,
-                                    max_solve_s=math.inf if settings.reproducible else 1.0e3)
+                                    max_solve_s=math.inf if settings.reproducible else 1.0e3,
+                                    succession=tuple(settings.succession))
+    acting: dict[str, str | None] = {"name": None}
 
     setup_s = time.perf_counter() - wall0
     wall1 = time.perf_counter()
@@ -387,8 +400,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
             veh = vehicles[f.vehicle]
             if not veh.stopped:
                 st = veh.plan.sample(t)
+                veh.last_published = history.composite() if veh is leader else veh.plan
                 veh.plan = Trajectory.hover(t, st.pos_ned_m, st.yaw_rad, _HOVER_S)
-                veh.stopped = True
+                veh.stopped, veh.stop_t_s = True, t
                 stop_times[veh.name] = t
                 log.info("t=%.2f s: %s stopped (fault)", t, veh.name)
 
@@ -413,7 +427,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         if t >= next_follower - 1e-9:
             next_follower += fp
             views = {n: _view(v, t) for n, v in vehicles.items()}
-            leader_view = dataclasses.replace(views[leader_name], plan=history.composite())
+            leader_view = views[leader_name] if leader.stopped else \
+                dataclasses.replace(views[leader_name], plan=history.composite())
             new_plans = {}
             for v in scenario.followers:
                 veh = vehicles[v.name]
@@ -426,7 +441,18 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                     return veh.mpc.solve(t, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
                                          regions=obs.regions)
 
-                out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve)
+                def solve_lead(ref, obs, previous, veh=veh, st=st, v=v):
+                    if veh.lead_mpc is None:   # built at the takeover: its slot is the leader's place
+                        veh.lead_mpc = FollowerMPC(veh.mpc.settings, MpcSlot(0.0, 0.0, 0.0), scenario.obstacles)
+                    return veh.lead_mpc.solve(t, st, ref, obs.plans, obs.stopped_ned_m, previous,
+                                              regions=obs.regions)
+
+                out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve,
+                                              me=v.name, solve_lead=solve_lead)
+                veh.published = out.lead_plan
+                if out.acting_leader is not None and out.acting_leader != acting["name"]:
+                    acting["name"] = out.acting_leader
+                    log.warning("t=%.2f s: leader lost, %s leads the formation", t, out.acting_leader)
                 veh.memory = out.memory
                 if out.result is not None:
                     record_solve(v.name, t, out.result)
@@ -452,7 +478,13 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         d_goal = float(np.linalg.norm(lst.pos_ned_m - goal))
         if progress is not None:
             progress(Progress(t, t_limit, d_goal, len(solves), n_failed))
-        if _all_arrived(scenario, vehicles, leader_hist, t, d_goal):
+        succ = vehicles.get(acting["name"]) if acting["name"] is not None else None
+        if succ is not None and succ.published is not None:
+            d_goal = float(np.linalg.norm(succ.plan.sample(t).pos_ned_m - goal))
+            arrived = _all_arrived_after_succession(scenario, vehicles, succ, t, d_goal)
+        else:
+            arrived = _all_arrived(scenario, vehicles, leader_hist, t, d_goal)
+        if arrived:
             arrived_since = t if arrived_since is None else arrived_since
             if t - arrived_since >= scenario.goal.settle_s - 1e-9:
                 outcome = LoopOutcome.REACHED
@@ -493,6 +525,23 @@ def _all_arrived(scenario: Scenario, vehicles, leader_hist, t: float, d_goal: fl
         if veh.stopped:
             continue
         target = slot_target_from_track(th, ph, yh, v.slot, t)
+        if np.linalg.norm(veh.plan.sample(t).pos_ned_m - target) > scenario.goal.follower_tolerance_m:
+            return False
+    return True
+
+
+def _all_arrived_after_succession(scenario: Scenario, vehicles, succ, t: float, d_goal: float) -> bool:
+    """After a succession: the successor in the goal zone and every other active follower within
+    tolerance of its slot on the reference the successor leads on."""
+    from companion.core.follower import Slot as MpcSlot, slot_target
+
+    if d_goal > scenario.goal.radius_m:
+        return False
+    for v in scenario.followers:
+        veh = vehicles[v.name]
+        if veh.stopped or veh is succ:
+            continue
+        target = slot_target(succ.published, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), t).pos_ned_m
         if np.linalg.norm(veh.plan.sample(t).pos_ned_m - target) > scenario.goal.follower_tolerance_m:
             return False
     return True
