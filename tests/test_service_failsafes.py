@@ -39,12 +39,17 @@ class _Service(CompanionService):
         fs = self.cfg.follower_settings(self.sc)
         self.limits = fs.limits
         self.mpc = FakeMPC(fs.limits)
+        self.lead_mpc = FakeMPC(fs.limits)
+
+    def _leading_mpc(self):
+        return self.lead_mpc
 
 
 class Harness:
     """f1's service on fakes, with the leader and f2 fed into the bus at 10 Hz until told otherwise."""
 
-    def __init__(self, tmp_path: Path, failsafe: dict | None = None, geofence: Geofence | None = None):
+    def __init__(self, tmp_path: Path, failsafe: dict | None = None, geofence: Geofence | None = None,
+                 f2_alive: bool = True):
         sc = scenario.load(DATA / "sitl_trio.toml")
         paths = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=24540,
                                            zenoh_endpoint="tcp/127.0.0.1:1", run_dir=tmp_path / "logs")
@@ -55,6 +60,7 @@ class Harness:
         self.link = FakeLink(cfg.home_ned_m, cfg.timeouts.link_loss_s)
         self.bus = FakeBus()
         self.bus.set_alive({"leader", "f2"})
+        self.f2_alive = f2_alive
         self.log_dir = tmp_path / "logs" / "f1"
         opts = ServiceOptions(self.log_dir, connect_timeout_s=5.0, fleet_timeout_s=5.0, ready_timeout_s=10.0,
                               takeoff_timeout_s=5.0, landing_timeout_s=5.0, offboard_after_s=0.3,
@@ -285,3 +291,49 @@ def test_link_loss_stops_commanding_and_leaves_the_vehicle_to_its_autopilot(harn
     assert h.link.last_setpoint_s - t_silent < h.cfg.timeouts.link_loss_s + 0.1
     assert ("stop_commanding", "link_lost") in h.decisions()
     assert h.events("end")[0]["outcome"] == "link_lost"
+
+
+@pytest.mark.parametrize("order, f2_alive", [(("f1", "f2"), True), (("f2", "f1"), False)],
+                         ids=["f1-first", "f2-first-but-dead"])
+def test_leader_loss_with_succession_f1_leads_on_the_leaders_last_plan(harness, order, f2_alive):
+    from companion.onboard.config import LeaderLostAction
+
+    h = harness(failsafe=dict(on_leader_lost=LeaderLostAction.SUCCEED, succession=order)).start()
+    assert h.wait(lambda: len(h.svc.mpc.calls) >= 2, 5.0)
+    if not f2_alive:
+        h.feed_f2.clear()
+    h.feed_leader.clear()
+    h.bus.set_alive({"f2"} if f2_alive else set())
+    t_lost = time.monotonic()
+    assert h.wait(lambda: h.svc.acting_leader == "f1", 5.0), h.decisions()
+    took_s = time.monotonic() - t_lost
+    assert took_s < h.cfg.timeouts.leader_lost_s + 2 * h.svc.period_s + 0.3, took_s   # bounded
+    assert h.wait(lambda: len(h.svc.lead_mpc.calls) >= 3, 5.0)
+    # f1 publishes the lost leader's plan as the formation's leader plan, flies it with its leading MPC
+    last_leader = h.bus.last_received("leader", Kind.PLAN).msg.trajectory
+    mine = h.bus.mine(Kind.PLAN)[-1].trajectory
+    t = h.link.vehicle_time_unix_s() + 1.0
+    assert np.allclose(mine.sample(t).pos_ned_m, last_leader.sample(t).pos_ned_m)
+    assert ("fly", "leader_lost") in h.decisions()
+    assert h.svc.land_request is None and not h.link.sent("land")   # no landing: it leads
+    assert any(e["acting_leader"] == "f1" for e in h.events("succession"))
+    _, n_pred, _ = h.svc.lead_mpc.calls[-1]
+    assert h.svc.lead_mpc.regions[-1], "the lost leader is still avoided"
+
+
+@pytest.mark.parametrize("value, problem", [('["f1", "leader"]', "['leader'] are not followers"),
+                                            ('["f1", "f1"]', "expected a list of distinct vehicle names"),
+                                            ('"f1"', "expected a list of distinct vehicle names")])
+def test_succession_config_is_validated_naming_file_key_and_fix(tmp_path, value, problem):
+    from companion.onboard.config import ConfigError
+
+    sc = scenario.load(DATA / "sitl_trio.toml")
+    paths = fleet_configs_for_scenario(sc, tmp_path / "fleet", zenoh_endpoint="tcp/127.0.0.1:1")
+    f1 = paths["f1"]
+    f1.write_text(f1.read_text() + f'\n[failsafe]\non_leader_lost = "succeed"\nsuccession = {value}\n')
+    with pytest.raises(ConfigError) as ei:
+        load_vehicle_config(f1)
+    msg = str(ei.value)
+    assert str(f1.name) in msg and "failsafe.succession" in msg and problem in msg and "fix:" in msg, msg
+    f1.write_text(f1.read_text().replace(f"succession = {value}", 'succession = ["f2", "f1"]'))
+    assert load_vehicle_config(f1).failsafe.succession == ("f2", "f1")

@@ -88,6 +88,7 @@ class LeaderLostAction(enum.Enum):
 
     HOLD = "hold"  # hover in place; land after ``FailsafeConfig.leader_lost_land_after_s``
     LAND = "land"  # land at once
+    SUCCEED = "succeed"  # the first follower of ``FailsafeConfig.succession`` alive leads on the leader's last plan
 
 
 class LinkLossAction(enum.Enum):
@@ -294,7 +295,9 @@ class FailsafeConfig:
     Attributes
     ----------
     on_leader_lost : LeaderLostAction
-        ``"hold"`` (default) or ``"land"``.
+        ``"hold"`` (default), ``"land"`` or ``"succeed"`` (leader loss with succession: the first follower
+        of ``succession`` still alive takes over the leader's last published plan and leads the formation
+        to the goal, the others re-slot on it; nobody left: hold).
     leader_lost_land_after_s : float
         With ``hold``: land after holding this long without the leader, s (default 10).
     on_link_loss : LinkLossAction
@@ -311,6 +314,9 @@ class FailsafeConfig:
         ``"stopped_obstacle"``.
     geofence_land_after_s : float
         Outside the geofence: hold (the autopilot's HOLD) this long, then land, s (default 5).
+    succession : tuple of str
+        With ``on_leader_lost = "succeed"``: follower names in the order they take over (default: the
+        scenario's followers in file order). Every name must be a follower of the scenario.
     """
 
     on_leader_lost: LeaderLostAction = LeaderLostAction.HOLD
@@ -323,6 +329,7 @@ class FailsafeConfig:
     mpc_hover_s: float = 5.0
     on_peer_lost: PeerLostAction = PeerLostAction.STOPPED_OBSTACLE
     geofence_land_after_s: float = 5.0
+    succession: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -604,6 +611,16 @@ class _Layers:
                       'write "<protocol>/<address>", e.g. "tcp/192.168.10.2:7447"')
         return tuple(v.value)
 
+    def names(self, key: str) -> tuple[str, ...]:
+        v = self.get(key)
+        if v is None:
+            return ()
+        if not isinstance(v.value, list) or not all(isinstance(e, str) and e for e in v.value) \
+                or len(set(v.value)) != len(v.value):
+            _fail(v.file, v.key, f"expected a list of distinct vehicle names, got {v.value!r}",
+                  f'write {v.key.split(".")[-1]} = ["f1", "f2"]')
+        return tuple(v.value)
+
     def path(self, key: str, default: Any = _MISSING) -> Path:
         v = self.get(key)
         if v is None:
@@ -785,7 +802,8 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
         mpc_tail_max_s=L.number("failsafe.mpc_tail_max_s", 2.0, lo=0, hi=60, unit="s"),
         mpc_hover_s=L.number("failsafe.mpc_hover_s", 5.0, lo=0, hi=600, unit="s"),
         on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost),
-        geofence_land_after_s=L.number("failsafe.geofence_land_after_s", 5.0, lo=0, hi=600, unit="s"))
+        geofence_land_after_s=L.number("failsafe.geofence_land_after_s", 5.0, lo=0, hi=600, unit="s"),
+        succession=L.names("failsafe.succession"))
 
     level = L.string("logging.level", "INFO").upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
@@ -827,6 +845,13 @@ def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot:
         v = L.get("role")
         _fail(v.file, v.key, f"{name!r} is a {spec.role.value} in scenario {sc.name!r}",
               f'write role = "{spec.role.value}"')
+    succ = L.get("failsafe.succession")
+    if succ is not None:
+        followers = [v.name for v in sc.followers]
+        bad = [n for n in succ.value if n not in followers]
+        if bad:
+            _fail(succ.file, succ.key, f"{bad} are not followers of scenario {sc.name!r}",
+                  f"name followers only, in the order they take over: {followers}")
     if period_s is None:
         period_s = sc.leader_period_s if role is Role.LEADER else sc.follower_period_s
         if max_solve_s > period_s:

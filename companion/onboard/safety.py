@@ -209,9 +209,10 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
 
 
 def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, failsafe: FailsafeConfig,
-                limits=None, ground_alt_m: float = 0.0) -> formation.StepConfig:
+                limits=None, ground_alt_m: float = 0.0, succession=()) -> formation.StepConfig:
     """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config; a lost
-    peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``)."""
+    peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``);
+    ``succession``: the follower order used with ``on_leader_lost = "succeed"``."""
     from companion.core.lost import LostLimits
 
     lost = LostLimits(ground_z_ned_m=-float(ground_alt_m)) if limits is None else LostLimits(
@@ -222,7 +223,8 @@ def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, fail
         plan_stale_s=timeouts.plan_stale_s, leader_lost_s=timeouts.leader_lost_s,
         leader_lost_land_after_s=failsafe.leader_lost_land_after_s,
         leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND,
-        tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, max_solve_s=timeouts.max_solve_s)
+        tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, max_solve_s=timeouts.max_solve_s,
+        succession=tuple(succession) if failsafe.on_leader_lost is LeaderLostAction.SUCCEED else ())
 
 
 _STEP_DECISIONS = {
@@ -231,6 +233,7 @@ _STEP_DECISIONS = {
     formation.Action.LAND: (Action.LAND, Failsafe.MPC_LAND),
     formation.Action.LEADER_LOST_HOLD: (Action.HOVER, Failsafe.LEADER_LOST),
     formation.Action.LEADER_LOST_LAND: (Action.LAND, Failsafe.LEADER_LOST),
+    formation.Action.SUCCEED: (Action.FLY, Failsafe.LEADER_LOST),
 }
 
 

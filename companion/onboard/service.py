@@ -281,6 +281,7 @@ class CompanionService:
             0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad))
         self.hover_est: HoverThrustEstimator | None = None
         self.loss = LossBehaviour()       # the autopilot's offboard-loss behaviour, read at start-up
+        self.acting_leader: str | None = None
 
     # -- public ---------------------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -656,16 +657,17 @@ class CompanionService:
             self._check_finish(vt)
         self._publish_plan(vt, self._history.composite())
 
-    def _check_finish(self, vt: float) -> None:
+    def _check_finish(self, vt: float, comp: Trajectory | None = None, names=None) -> None:
         from companion.core.follower import Slot as MpcSlot, slot_target
 
         if self.finish_reason is not None:
             return
-        comp = self._history.composite()
-        nb = neighbours_from_bus(self.bus, self.followers, self.clock(), self.cfg.timeouts)
+        comp = self._history.composite() if comp is None else comp
+        names = self.followers if names is None else names
+        nb = neighbours_from_bus(self.bus, names, self.clock(), self.cfg.timeouts)
         settled = True
         for v in self.sc.followers:
-            if nb.uses.get(v.name) is not formation.PeerUse.PREDICTED:
+            if v.name not in names or nb.uses.get(v.name) is not formation.PeerUse.PREDICTED:
                 continue   # stopped, stale or lost: not waited for
             st = self.bus.last_received(v.name, Kind.STATE)
             tgt = slot_target(comp, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), vt).pos_ned_m
@@ -702,9 +704,41 @@ class CompanionService:
             return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
                                   regions=obs.regions)
 
-        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve)
+        def solve_lead(ref, obs, previous):
+            return self._leading_mpc().solve(t_plan, st, ref, obs.plans, obs.stopped_ned_m, previous,
+                                             regions=obs.regions)
+
+        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
+                                      me=self.cfg.name, solve_lead=solve_lead)
         self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
-        self._publish_plan(vt, self._plans[1])
+        if out.acting_leader != self.acting_leader and out.acting_leader is not None:
+            self.acting_leader = out.acting_leader
+            self.events.write("succession", t_v=vt, acting_leader=out.acting_leader)
+            log.warning("leader lost: %s leads the formation", out.acting_leader)
+        if out.lead_plan is not None:   # this follower leads: the formation follows the lost leader's plan
+            self._publish_plan(vt, out.lead_plan)
+            self._check_succession_finish(vt, out.lead_plan)
+        else:
+            self._publish_plan(vt, self._plans[1])
+
+    def _leading_mpc(self):
+        """The MPC a successor flies the lost leader's plan with: its slot is the leader's own place."""
+        if self._lead_mpc is None:
+            from companion.core.follower import FollowerMPC, Slot as MpcSlot
+
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.obstacles)
+        return self._lead_mpc
+
+    def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:
+        """A successor ends the formation as the leader would: braked at the goal (its reference hovers),
+        itself within tolerance of it, the others settled in their slots (``goal.settle_s``)."""
+        if self.finish_reason is not None or np.linalg.norm(ref.sample(vt).vel_ned_mps) > 1e-6:
+            return
+        _, pos, _, _ = self._world_state()
+        if pos is None or np.linalg.norm(pos - ref.sample(vt).pos_ned_m) > self.sc.goal.follower_tolerance_m:
+            self._settled_since = None
+            return
+        self._check_finish(vt, ref, [n for n in self.followers if n != self.cfg.name])
 
     # -- flight supervision (main thread) -----------------------------------------------------------------
     def _set_phase(self, phase: Phase) -> None:
@@ -725,7 +759,10 @@ class CompanionService:
         self._settled_since = None
         self._mem = formation.Memory()
         self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe,
-                                            self.cfg.limits, self.sc.ground_alt_m)
+                                            self.cfg.limits, self.sc.ground_alt_m,
+                                            self.cfg.failsafe.succession or tuple(self.followers))
+        self.acting_leader: str | None = None   # after a leader loss with succession: who leads now
+        self._lead_mpc = None
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name), None)
         t_wait0 = self.clock()
         if self.is_leader:
@@ -796,12 +833,13 @@ class CompanionService:
             ft = self._flight_time(vt)
             if fault is not None and ft is not None and ft >= fault.at_s:
                 return self._stop_fault(fault)
-            if self.is_leader and self.finish_reason is not None:
+            if (self.is_leader or self.acting_leader == self.cfg.name) and self.finish_reason is not None:
                 return self._land(Failsafe.NONE, normal=True)
             if not self.is_leader:
-                lst = bus.peer_state(self.leader_name, self.clock(), self.cfg.timeouts.leader_lost_s)
-                if lst is not None and lst.phase in (Phase.LANDING, Phase.LANDED):
-                    return self._land(Failsafe.NONE, normal=True)
+                for lead in {self.leader_name, self.acting_leader} - {None, self.cfg.name}:
+                    lst = bus.peer_state(lead, self.clock(), self.cfg.timeouts.leader_lost_s)
+                    if lst is not None and lst.phase in (Phase.LANDING, Phase.LANDED):
+                        return self._land(Failsafe.NONE, normal=True)
                 if self.t_formation0 is None and self.clock() - t_wait0 > o.ready_timeout_s:
                     self.detail = "the leader never started the formation"
                     return self._land(Failsafe.LEADER_LOST)
