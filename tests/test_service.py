@@ -120,8 +120,11 @@ def test_a_peer_whose_data_is_stale_is_a_stopped_obstacle_not_a_plan():
             assert np.all(np.asarray(box.lo_ned_m) < (5.0, 1.0, -2.5)) and np.all((5.0, 1.0, -2.5) < np.asarray(box.hi_ned_m))
             # fresh again, but it says it stopped: an obstacle where it is
             publish(Phase.STOPPED, (6.0, 1.0, -2.5))
-            assert _wait(lambda: np.allclose(neighbours_from_bus(me, ["f2"], time.monotonic(), to).stopped_ned_m[0],
-                                             (6.0, 1.0, -2.5)), 3.0)
+            def stopped_at(p):
+                st = neighbours_from_bus(me, ["f2"], time.monotonic(), to).stopped_ned_m
+                return len(st) == 1 and np.allclose(st[0], p)   # until the new state arrives: its stale region
+
+            assert _wait(lambda: stopped_at((6.0, 1.0, -2.5)), 3.0)
             publish()
             assert _wait(lambda: neighbours_from_bus(me, ["f2"], time.monotonic(), to).plans, 3.0)
         # its session closed (liveliness gone): an obstacle at once, fresh data or not
