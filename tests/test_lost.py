@@ -84,3 +84,26 @@ def test_a_silent_peer_becomes_its_region_in_the_formation_step():
     fresh = F.peer_obstacles([F.PeerView("f2", P, 0.2, None, 0.2, alive=False, mode=PeerMode.OFFBOARD)], 0, cfg)
     young = lost_region(P, None, 0.2 + LIM.lookahead_s, PeerMode.OFFBOARD, LossBehaviour(), LIM)
     assert fresh.regions == young   # just lost, unknown action: grows from where it was
+
+
+def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
+    from companion.core.elements import Element, Trajectory
+
+    plan = Trajectory(0.0, P, 0.0, [Element(1.0, 0.0, 0.0, 20.0)])   # 1 m/s north
+    t_seen = 2.0
+    seen = plan.sample(t_seen).pos_ned_m
+    (box,) = lost_region(seen, plan.sample(t_seen).vel_ned_mps, 5.0, PeerMode.OFFBOARD,
+                         LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
+    dev = 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.plan_tracking_m
+    dv = LIM.a_dev_mps2 * LIM.keep_s
+    brake_fwd = min(LIM.v_xy_max_mps, 1.0 + dv) ** 2 / (2 * LIM.a_max_mps2)   # braking along its motion
+    brake_back = dv ** 2 / (2 * LIM.a_max_mps2)                              # and from the deviation only
+    ahead = min(1.0 * LIM.keep_s + dev, LIM.v_xy_max_mps * LIM.keep_s)   # never beyond its speed limit
+    assert np.isclose(box.hi_ned_m[0], seen[0] + ahead + brake_fwd)
+    assert np.isclose(box.lo_ned_m[0], seen[0] - dev - brake_back)
+    assert np.isclose(box.hi_ned_m[1], seen[1] + dev + brake_back)
+    assert box.hi_ned_m[1] - box.lo_ned_m[1] < 2 * (LIM.v_xy_max_mps * LIM.keep_s)   # tighter than the speed box
+    # a plan it was not flying (its last position far from it) is not trusted: the speed-limit box
+    (far,) = lost_region(seen + [0.0, 3.0, 0.0], None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM,
+                         plan=plan, t_seen_s=t_seen)
+    assert np.isclose(far.hi_ned_m[1] - far.lo_ned_m[1], 2 * (LIM.v_xy_max_mps * LIM.keep_s + 2.0 ** 2 / 4.0))

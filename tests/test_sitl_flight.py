@@ -81,3 +81,33 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
     assert m["all_reached_goal"], m["reached_goal"]
     assert run.record.outcome is LoopOutcome.REACHED
     _stream_before_offboard(run)
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_leader_companion_killed_the_first_follower_leads_the_formation_to_the_goal(tmp_path):
+    """Leader loss with succession end to end: the leader's companion is killed (SIGKILL) mid-flight; its
+    autopilot flies its offboard-loss failsafe (the simulator's default: return at 5 m); f1, first in the
+    configured order, takes over the leader's last plan and leads f2 to the goal; nobody touches anybody."""
+    sc = scenario.load(DATA / "sitl_trio.toml")
+    kill_s = 4.0
+    settings = sitl.SitlSettings(
+        vehicle_config_append='[failsafe]\non_leader_lost = "succeed"\nsuccession = ["f1", "f2"]',
+        kill_at_flight_s=(("leader", kill_s),))
+    run = sitl.run(sc, tmp_path, settings)
+    assert run.exit_codes["f1"] == 0 and run.exit_codes["f2"] == 0, run.exit_codes
+    succ = [e for e in run.events["f1"] if e["ev"] == "succession"]
+    assert succ and succ[0]["acting_leader"] == "f1", [e["ev"] for e in run.events["f1"]][-30:]
+    t0 = next(e["t0_v"] for e in run.events["f1"] if e["ev"] == "formation_start")
+    took_s = succ[0]["t_v"] - t0 - kill_s
+    assert took_s <= 1.5 + 2 * sc.follower_period_s + 1.0, took_s   # leader_lost_s + two periods (+ kill latency)
+    f2_succ = [e for e in run.events["f2"] if e["ev"] == "succession"]
+    assert f2_succ and f2_succ[0]["acting_leader"] == "f1"
+    assert run.truth["collisions"] == 0, run.truth["contacts"]
+    # f1 ended where the leader would have: in the goal zone (plus its tracking tolerance)
+    names = [v["name"] for v in run.truth["vehicles"]]
+    track = run.truth["track"][-1]
+    i = names.index("f1")
+    f1_end = track[1 + 3 * i: 4 + 3 * i]
+    goal = sc.goal.pos_ned_m
+    assert math.dist(f1_end[:2], goal[:2]) <= sc.goal.radius_m + sc.goal.follower_tolerance_m, f1_end

@@ -295,7 +295,9 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
             silent = (not p.alive) or _age_over(p.state_age_s, cfg.peer_stale_s)
             if p.pos_ned_m is not None and silent:
                 age = math.inf if p.state_age_s is None else p.state_age_s + cfg.lost.lookahead_s
-                regions.extend(lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost))
+                t_seen = None if p.state_age_s is None else t_s - p.state_age_s
+                regions.extend(lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
+                                           plan=p.plan, t_seen_s=t_seen))
             elif p.pos_ned_m is not None:
                 stopped.append(np.asarray(p.pos_ned_m, float).reshape(3))
             elif p.plan is not None:

@@ -14,10 +14,14 @@ Pure: the time since the peer was last seen is an argument.
 Model (:func:`lost_region`)
 ---------------------------
 - Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
-  holding, landing or returning) the peer may go anywhere its speed limits allow: a box round its last
-  position growing by ``v_xy_max_mps`` horizontally, ``v_up_max_mps`` up and ``v_down_max_mps`` down per
-  second. An unknown action (or a mode a pilot chose) never stops the growth.
-- Then the failsafe, from that free-flight box plus its braking distance (``v_xy_max^2 / (2 a_max)``):
+  holding, landing or returning) the peer keeps its last attitude setpoint. With its last published plan
+  known it flies on along that plan with an error growing as ``0.5 a_dev t^2`` (``a_dev_mps2``: the
+  acceleration its last setpoint may differ from the plan's by), never further than its speed limits
+  allow from where it was seen. Without a plan it may go anywhere its speed limits allow: a box round its
+  last position growing by ``v_xy_max_mps`` horizontally, ``v_up_max_mps`` up and ``v_down_max_mps`` down
+  per second. An unknown action (or a mode a pilot chose) never stops the growth.
+- Then the failsafe, from that free-flight box plus its braking distance (``v^2 / (2 a_max)``: from its
+  plan's velocity plus the deviation, axis by axis, when its plan is known; else from ``v_xy_max``):
   ``HOLD`` stays there; ``LAND`` extends the box down to the ground; ``RETURN`` extends it up to the return
   altitude, adds a corridor of boxes along the straight line home at that altitude and the landing column
   at home.
@@ -101,6 +105,12 @@ class LostLimits:
     lookahead_s : float
         The formation step models a lost peer where it can be up to this long after now (about the
         follower MPC's horizon), s.
+    a_dev_mps2 : float
+        While it keeps its last setpoint, how much its acceleration may differ from its last published
+        plan's, m/s^2 (an assumption: the setpoint layer's feedback on the plan).
+    plan_tracking_m : float
+        Its plan is used only when its last position was within this of the plan (then also added to
+        the plan's box), m.
     """
 
     v_xy_max_mps: float = 3.0
@@ -111,6 +121,8 @@ class LostLimits:
     keep_s: float = 1.4
     corridor_step_m: float = 1.0
     lookahead_s: float = 2.5
+    a_dev_mps2: float = 1.0
+    plan_tracking_m: float = 0.5
 
     def __post_init__(self):
         for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
@@ -124,9 +136,10 @@ _MODE_ACTION = {PeerMode.HOLD: LossAction.HOLD, PeerMode.LAND: LossAction.LAND, 
 
 
 def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour: LossBehaviour,
-                limits: LostLimits) -> tuple[Box, ...]:
+                limits: LostLimits, plan=None, t_seen_s: float | None = None) -> tuple[Box, ...]:
     """Boxes of centre positions a peer last seen ``age_s`` ago at ``pos_ned_m`` may occupy from now on
-    (see the module docstring)."""
+    (see the module docstring). ``plan`` (a ``Trajectory``) and ``t_seen_s`` (when it was last seen):
+    its last published plan, followed while it keeps its last setpoint."""
     p = np.asarray(pos_ned_m, float).reshape(3)
     v = np.zeros(3) if vel_ned_mps is None else np.asarray(vel_ned_mps, float).reshape(3)
     age = math.inf if age_s is None or not math.isfinite(age_s) else max(0.0, float(age_s))
@@ -148,6 +161,23 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
     if action is LossAction.UNKNOWN:
         return (_box(lo, hi, limits, "lost: unknown"),)
     v_xy = limits.v_xy_max_mps if t_free > 0 else float(np.hypot(v[0], v[1]))
+    if (plan is not None and t_seen_s is not None and t_free > 0
+            and np.linalg.norm(plan.sample(t_seen_s).pos_ned_m - p) <= limits.plan_tracking_m):
+        # it flies on along its last plan, within a_dev of it (and never beyond the speed-limit box)
+        ts = np.linspace(t_seen_s, t_seen_s + t_free, max(2, int(math.ceil(t_free / 0.1)) + 1))
+        pts, vels = plan.sample_many(ts)[:2]
+        dev = 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.plan_tracking_m
+        lo_p, hi_p = np.maximum(lo, pts.min(axis=0) - dev), np.minimum(hi, pts.max(axis=0) + dev)
+        if np.all(lo_p <= hi_p):
+            # braking from its plan's velocity plus the deviation, axis by axis in its direction
+            dv = limits.a_dev_mps2 * t_free
+            v_end = vels[-1]
+            fwd = np.minimum(np.maximum(v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
+            back = np.minimum(np.maximum(-v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
+            lo, hi = lo_p, hi_p
+            lo[:2] -= back ** 2 / (2.0 * limits.a_max_mps2)
+            hi[:2] += fwd ** 2 / (2.0 * limits.a_max_mps2)
+            v_xy = 0.0
     brake = v_xy * v_xy / (2.0 * limits.a_max_mps2)
     lo[:2] -= brake
     hi[:2] += brake

@@ -74,6 +74,11 @@ class SitlSettings:
         Extra simulator arguments (e.g. ``("--noise", "0.02")``).
     lease_ms : int
         Zenoh lease of every vehicle.
+    vehicle_config_append : str
+        TOML appended to every generated vehicle file (e.g. a ``[failsafe]`` table for a test).
+    kill_at_flight_s : tuple of (vehicle, flight time s)
+        Fault injection from outside: the vehicle's companion process is killed (SIGKILL, no clean-up)
+        at that flight time; its autopilot's offboard-loss failsafe then flies it.
     """
 
     speedup: float = 1.0
@@ -84,6 +89,8 @@ class SitlSettings:
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
+    vehicle_config_append: str = ""
+    kill_at_flight_s: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -239,6 +246,9 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
             _append_period(cfgs[v.name], per)
+        if settings.vehicle_config_append:
+            with open(cfgs[v.name], "a", encoding="utf-8") as f:
+                f.write("\n" + settings.vehicle_config_append + "\n")
     fleet_name = load_vehicle_config(cfgs[sc.leader.name], check_scenario=False).fleet
     monitor_cmd = f"swarm-monitor --fleet {fleet_name} --connect tcp/127.0.0.1:{zport} --scenario {sc.path}"
     (out / "monitor.txt").write_text(monitor_cmd + "   # add --web 8080 for the live web view\n")
@@ -270,6 +280,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 t_formation0_wall = time.monotonic()
                 limit_wall = (time.monotonic() - wall0 + sc.goal.time_limit_s / settings.speedup
                               + settings.landing_margin_s)
+            for name, at_s in settings.kill_at_flight_s:
+                if snap.flight_t_s is not None and snap.flight_t_s >= at_s and comp[name].poll() is None:
+                    log.warning("killing %s's companion at flight time %.1f s", name, snap.flight_t_s)
+                    comp[name].kill()
             if progress is not None:
                 progress(snap)
             if all(rc is not None for rc in done.values()):
