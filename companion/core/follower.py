@@ -806,8 +806,9 @@ class FollowerMPC:
         ubx = np.full(pr.n_x, np.inf)
         r_now = self._r_now(objs, state)
         r_need = s.r_a_m + s.static_margin_m
-        r_bound = r_need if r_now >= r_need + s.moving_margin_m else max(min(r_need, r_now - s.moving_margin_m),
-                                                                          -1.0)
+        # near (or inside) an object: do not get worse than now; no floor, so that the NLP asks for exactly
+        # what the independent check accepts (min(r_a, r_now)) however deep the start is
+        r_bound = r_need if r_now >= r_need + s.moving_margin_m else min(r_need, r_now - s.moving_margin_m)
         pen_max = self._pen(r_bound)
         d_now = float(np.linalg.norm(np.asarray(state.pos_ned_m) - tgt[0]))
         fd_bound = max(s.r_fd_max_m, d_now + s.fd_relax_m)
