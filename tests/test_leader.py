@@ -229,3 +229,41 @@ def test_settings_are_validated():
         LeaderSettings(r_a_m=1.0, r_s_m=0.5)
     with pytest.raises(ValueError, match="solver"):
         LeaderSettings(solver="cfsqp")
+
+
+def test_a_fallback_tail_that_fails_its_own_check_becomes_a_checked_stop_and_hover(wall_plan, monkeypatch):
+    planner, res = wall_plan
+
+    def broken(self, w0, p, *a, **k):
+        return np.full_like(w0, np.nan), False, 3, float("nan"), "forced failure"
+
+    monkeypatch.setattr(leader_mod._LeaderNlp, "solve", broken)
+    # a previous plan straight through the wall (as if the wall had just been learnt): its tail fails
+    through = Trajectory(0.0, START, math.atan2(*(GOAL - START)[1::-1]), [Element(1.0, 0.0, 0.0, 1.0)] * int(
+        np.linalg.norm(GOAL - START)))
+    t = 1.0
+    rr = planner.replan(t, through.sample(t), through, GOAL)
+    assert rr.status is SolveStatus.INFEASIBLE and not rr.status.usable
+    assert "previous tail fails the check (clearance" in rr.message, rr.message
+    stop = rr.trajectory.sample(t + 60.0)
+    assert np.linalg.norm(stop.vel_ned_mps) < 1e-9 and np.all(np.isfinite(stop.pos_ned_m))
+
+
+def test_solve_time_is_the_whole_planner_call_and_arriving_is_no_solve(wall_plan, monkeypatch):
+    import time as _time
+
+    planner, res = wall_plan
+    assert res.solve_time_s > 0
+    inner = LeaderPlanner._replan
+
+    def slow(self, *a, **k):
+        _time.sleep(0.05)   # e.g. a slow check or conversion outside the NLP
+        return inner(self, *a, **k)
+
+    monkeypatch.setattr(LeaderPlanner, "_replan", slow)
+    t = 1.0
+    rr = planner.replan(t, _perturbed(res.trajectory, t), res.trajectory, GOAL)
+    assert rr.solve_time_s >= 0.05 and rr.solved
+    t_end = res.trajectory.t_end_s - 0.2
+    arriving = planner.replan(t_end, res.trajectory.sample(t_end), res.trajectory, GOAL)
+    assert not arriving.solved and arriving.iterations == 0

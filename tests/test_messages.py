@@ -187,3 +187,17 @@ def test_a_version_1_payload_is_refused_with_its_version_named():
     v1 = b"FM\x01\x01\x02f1" + bytes(73)  # the old envelope had no sequence number
     with pytest.raises(MessageError, match="version 1 unsupported"):
         decode(v1)
+
+
+def test_status_carries_the_autopilots_loss_behaviour_and_rejects_bad_values():
+    from companion.core.lost import LossAction
+
+    m = _status(loss_action=LossAction.RETURN, return_alt_m=5.0, home_ned_m=(1.0, -2.0, 0.0))
+    assert StatusMsg.decode(m.encode()) == m
+    assert StatusMsg.decode(_status().encode()).loss_action is LossAction.UNKNOWN   # default: not known
+    for bad in (dict(loss_action="return"), dict(return_alt_m=-1.0), dict(home_ned_m=(1.0, 2.0))):
+        with pytest.raises(MessageError):
+            _status(**bad)
+    raw = m.encode().replace(b'"return"', b'"teleport"')
+    with pytest.raises(MessageError, match="loss_action"):
+        StatusMsg.decode(raw)

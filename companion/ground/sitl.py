@@ -20,7 +20,7 @@
    leader's initial plan start; the record ends when the leader starts landing).
 
 ``sitl_metrics`` adds the SITL-only metrics to ``report.compute_metrics``' dictionary: ``collisions``,
-``min_separation_m`` and ``min_obstacle_clearance_m`` recomputed from the sim's ground truth (every
+``min_separation_m``, ``min_obstacle_clearance_m`` and ``min_obstacle_centre_distance_m`` recomputed from the sim's ground truth (every
 physics tick of the whole run, take-off and landing included; same definitions as the report: surface
 gap between vehicles, centre-to-box distance), ``setpoint_rate_min_hz`` (the lowest 1-second setpoint
 rate of any vehicle while it streamed), jitter, offboard rejections and the companions' exit codes.
@@ -96,6 +96,11 @@ class SitlSettings:
     secure : bool
         Mutual TLS with per-vehicle certificates and Zenoh access control (default true); false: plain
         TCP, anyone on the host can join (for comparisons only).
+    vehicle_config_append : str
+        TOML appended to every generated vehicle file (e.g. a ``[failsafe]`` table for a test).
+    kill_at_flight_s : tuple of (vehicle, flight time s)
+        Fault injection from outside: the vehicle's companion process is killed (SIGKILL, no clean-up)
+        at that flight time; its autopilot's offboard-loss failsafe then flies it.
     """
 
     speedup: float = 1.0
@@ -111,6 +116,8 @@ class SitlSettings:
     wait_landed_s: float = 90.0
     mavlink_signing: bool = True
     secure: bool = True
+    vehicle_config_append: str = ""
+    kill_at_flight_s: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass
@@ -323,6 +330,9 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
             _append_period(cfgs[v.name], per)
+        if settings.vehicle_config_append:
+            with open(cfgs[v.name], "a", encoding="utf-8") as f:
+                f.write("\n" + settings.vehicle_config_append + "\n")
     placement = settings.placement
     if placement is not None:
         for v in sc.vehicles:
@@ -392,6 +402,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 t_formation0_wall = time.monotonic()
                 limit_wall = (time.monotonic() - wall0 + sc.goal.time_limit_s / settings.speedup
                               + settings.landing_margin_s)
+            for name, at_s in settings.kill_at_flight_s:
+                if snap.flight_t_s is not None and snap.flight_t_s >= at_s and comp[name].poll() is None:
+                    log.warning("killing %s's companion at flight time %.1f s", name, snap.flight_t_s)
+                    comp[name].kill()
             if progress is not None:
                 progress(snap)
             if hook is not None:
@@ -506,7 +520,7 @@ def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> Flig
                 ts = e["t_v"] - t0_v if e["t_v"] > 1e6 else 0.0   # the leader's initial plan is solved at 0
                 solves.append(SolveRecord(name, ts, SolveStatus(e["status"]), e["solve_ms"] / 1e3, e["iterations"],
                                           math.nan if e.get("min_clearance_m") is None else e["min_clearance_m"],
-                                          e.get("message", "")))
+                                          e.get("message", ""), e.get("kind", "replan")))
             elif e["ev"] == "fault":
                 stops[name] = e["t_v"] - t0_v
     plans.sort(key=lambda p: p.t_s)
@@ -560,12 +574,14 @@ def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
         name = next(n for n in sorted(radius, key=len, reverse=True) if key.startswith(n + "-"))
         clear[name] = min(clear[name], c + radius[name])   # the sim reports the surface gap
     fin = [v for v in clear.values() if math.isfinite(v)]
-    m["min_obstacle_clearance_m"] = min(fin) if fin else None
+    m["min_obstacle_centre_distance_m"] = min(fin) if fin else None
+    gaps = [clear[n] - radius[n] for n in clear if math.isfinite(clear[n])]
+    m["min_obstacle_clearance_m"] = min(gaps) if gaps else None   # the surface gap, as in truth.json
     lc = [clear[n] for n in clear if role[n] is Role.LEADER and math.isfinite(clear[n])]
     fc = [clear[n] for n in clear if role[n] is Role.FOLLOWER and math.isfinite(clear[n])]
-    m["min_leader_obstacle_clearance_m"] = min(lc) if lc else None
-    m["min_follower_obstacle_clearance_m"] = min(fc) if fc else None
-    m["obstacle_clearance_by_vehicle_m"] = {k: (v if math.isfinite(v) else None) for k, v in clear.items()}
+    m["min_leader_obstacle_centre_distance_m"] = min(lc) if lc else None
+    m["min_follower_obstacle_centre_distance_m"] = min(fc) if fc else None
+    m["obstacle_centre_distance_by_vehicle_m"] = {k: (v if math.isfinite(v) else None) for k, v in clear.items()}
     m["ground_truth_scope"] = "whole run (take-off to landing), every physics tick"
     # setpoint stream
     rates, per = [], {}

@@ -19,8 +19,8 @@ Sequence (``CompanionService.run``)
    flight-time origin (``[[fault]].at_s`` counts from it). The planner thread re-plans every
    ``replan_period_s`` of vehicle time: the leader ``LeaderPlanner.replan`` (with the goal braking of the
    fast loop: it brakes to a hover once its stopping point is inside the goal zone), the followers
-   ``FollowerMPC.solve`` with the leader's trajectory, the neighbours' predicted plans and stale/lost/
-   stopped peers as stopped obstacles (``safety.classify_peer``).
+   ``FollowerMPC.solve`` with the leader's trajectory and every other vehicle as an obstacle, both through
+   the formation step shared with the fast loop (``companion.core.formation``).
 7. End. The leader, hovering at the goal, waits until every active follower is within
    ``goal.follower_tolerance_m`` of its slot for ``goal.settle_s`` (or the time limit), then switches to
    phase LANDING; followers land when they see the leader's LANDING/LANDED phase. Landing: HOLD, then
@@ -45,8 +45,9 @@ Failures (``companion.onboard.safety``)
 Link loss: the streamer stops by itself, the service stops commanding, reports LINK_LOST and ends
 (outcome ``LINK_LOST``); the autopilot's offboard-loss failsafe flies the vehicle. Mode taken by someone
 else: stop commanding, never fight, keep publishing the state (an obstacle to the others) until disarmed
-or the link is lost. Leader lost: hover in place, then land (or land at once). MPC failures: the last
-plan's tail, then hover, then land. Geofence: HOLD, then LAND. A ``stop`` fault: at its time the vehicle
+or the link is lost. Leader lost: hover in place, then land (or land at once). MPC failures: the solver's
+checked fallback (tail or stop-and-hover), then hover, then land. Geofence: HOLD, then LAND after
+``failsafe.geofence_land_after_s`` (failsafe ``GEOFENCE``). A ``stop`` fault: at its time the vehicle
 stops planning and publishing plans, switches to HOLD, publishes its state (phase STOPPED) until it has
 come to rest and then nothing at all; it lands with the fleet.
 
@@ -72,6 +73,8 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from companion.core import formation
+from companion.core.lost import LossAction, LossBehaviour, PeerMode, px4_loss_action
 from companion.onboard import safety
 from companion.onboard.bus import Kind, ZenohBus
 from companion.onboard.events import EventLog, _clean, restamp, traj_b64, traj_from_b64  # noqa: F401
@@ -88,7 +91,7 @@ from companion.onboard.setpoint import (HoverEstimatorSettings, HoverThrustEstim
 
 log = logging.getLogger(__name__)
 
-HOVER_S = 1.0e4          # hover plans last "for ever"
+HOVER_S = formation.HOVER_S   # hover plans last "for ever"
 NEEDED_PARAMS = ("MPC_THR_HOVER", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 TELEMETRY_RATES_HZ = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
                       mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, mav.MAVLINK_MSG_ID_SYSTEM_TIME: 2.0,
@@ -98,6 +101,10 @@ _MODE_MAP = {LinkMode.MANUAL: FlightMode.MANUAL, LinkMode.ALTCTL: FlightMode.POS
              LinkMode.GUIDED: FlightMode.OFFBOARD, LinkMode.HOLD: FlightMode.HOLD,
              LinkMode.TAKEOFF: FlightMode.TAKEOFF, LinkMode.LAND: FlightMode.LAND, LinkMode.RTL: FlightMode.RTL,
              LinkMode.UNKNOWN: FlightMode.UNKNOWN}
+
+
+_PEER_MODE = {FlightMode.OFFBOARD: PeerMode.OFFBOARD, FlightMode.HOLD: PeerMode.HOLD, FlightMode.LAND: PeerMode.LAND,
+              FlightMode.RTL: PeerMode.RETURN}
 
 
 class ServiceError(Exception):
@@ -169,39 +176,46 @@ class ServiceOptions:
     inject_faults: bool = False
 
 
-@dataclass(frozen=True)
-class Neighbours:
-    """The other vehicles as this follower's MPC sees them (eq. 6.3)."""
+Neighbours = formation.Obstacles   # the other vehicles as this follower's MPC sees them (eq. 6.3)
 
-    plans: tuple[Trajectory, ...]
-    stopped_ned_m: tuple[np.ndarray, ...]
-    uses: dict
+
+def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None) -> dict[str, formation.PeerView]:
+    """What the bus knows of each peer in ``names`` (``formation.PeerView``); ``now_s`` is the bus clock
+    (local monotonic). A peer that published a plan but never a state stands where that plan put it
+    when it was published."""
+    alive = bus.alive_peers()
+    out = {}
+    for n in names:
+        st = bus.last_received(n, Kind.STATE)
+        pl = bus.last_received(n, Kind.PLAN)
+        pos = None
+        if st is not None:
+            pos = np.asarray(st.msg.pos_ned_m, float)
+        elif pl is not None:
+            pos = np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float)
+        sts = bus.last_received(n, Kind.STATUS)
+        loss = LossBehaviour() if sts is None else LossBehaviour(sts.msg.loss_action, sts.msg.return_alt_m,
+                                                                 sts.msg.home_ned_m)
+        out[n] = formation.PeerView(
+            n, pos, None if st is None else now_s - st.recv_s, None if pl is None else pl.msg.trajectory,
+            None if pl is None else now_s - pl.recv_s, alive=n in alive,
+            planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name,
+            vel_ned_mps=None if st is None else np.asarray(st.msg.vel_ned_mps, float),
+            mode=PeerMode.OTHER if st is None else _PEER_MODE.get(st.msg.mode, PeerMode.OTHER), loss=loss)
+    return out
 
 
 def neighbours_from_bus(bus, names, now_s: float, timeouts) -> Neighbours:
-    """Classify each peer in ``names`` with ``safety.classify_peer`` from the bus' latest values.
+    """The peers in ``names`` as obstacles (``formation.peer_obstacles``) from the bus' latest values.
 
     Fresh, alive, planning peers contribute their published plan; stale, dead, stopped or plan-less
     peers heard before are static obstacles at their last known state position; unknown ones nothing.
     ``now_s`` is the bus clock (local monotonic).
     """
-    alive = bus.alive_peers()
-    plans, stopped, uses = [], [], {}
-    for n in names:
-        st = bus.last_received(n, Kind.STATE)
-        pl = bus.last_received(n, Kind.PLAN)
-        use = safety.classify_peer(None if st is None else now_s - st.recv_s,
-                                   None if pl is None else now_s - pl.recv_s, n in alive,
-                                   None if st is None else st.msg.phase, timeouts)
-        uses[n] = use
-        if use is safety.PeerUse.PREDICTED:
-            plans.append(pl.msg.trajectory)
-        elif use is safety.PeerUse.STOPPED_OBSTACLE:
-            if st is not None:
-                stopped.append(np.asarray(st.msg.pos_ned_m, float))
-            elif pl is not None:   # a plan but never a state: where its plan puts it now is all we know
-                stopped.append(np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float))
-    return Neighbours(tuple(plans), tuple(stopped), uses)
+    views = peer_views_from_bus(bus, names, now_s)
+    cfg = formation.StepConfig((0.0, 0.0, 0.0), 0.0, peer_stale_s=timeouts.peer_stale_s,
+                               plan_stale_s=timeouts.plan_stale_s)
+    return formation.peer_obstacles(list(views.values()), 0.0, cfg)
 
 
 class CompanionService:
@@ -277,6 +291,8 @@ class CompanionService:
                                 v_up_max_mps=cfg.limits.v_up_max_mps, v_down_max_mps=cfg.limits.v_down_max_mps,
                                 yaw_rate_max_radps=cfg.limits.yaw_rate_max_radps))
         self.hover_est: HoverThrustEstimator | None = None
+        self.loss = LossBehaviour()       # the autopilot's offboard-loss behaviour, read at start-up
+        self.acting_leader: str | None = None
 
     # -- public ---------------------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -321,7 +337,7 @@ class CompanionService:
             self.limits = ls.limits
             self.planner = LeaderPlanner(ls, sc.obstacles)
             res = self.planner.initial_plan(0.0, self.hover_target, self.yaw0, self.goal)
-            self._log_solve(0.0, res, used=res.status.usable)
+            self._log_solve(0.0, res, used=res.status.usable, kind="initial")
             if not res.status.usable or res.trajectory is None:
                 raise StartupError(f"the leader found no initial plan: {res.status.value} {res.message}")
             self.leader_initial = res
@@ -361,6 +377,7 @@ class CompanionService:
         except ParamError as exc:
             raise StartupError(f"cannot read {exc.missing}: the hover thrust is never guessed") from exc
         self.events.write("params", **params)
+        self._read_loss_behaviour(link, params)
         log.info("params %s; offboard loss: after COM_OF_LOSS_T %.1f s action COM_OBL_RC_ACT %d (%s)",
                  params, params["COM_OF_LOSS_T"], int(params["COM_OBL_RC_ACT"]), self.cfg.failsafe.autopilot_expectation)
         hover = float(params["MPC_THR_HOVER"])
@@ -387,6 +404,19 @@ class CompanionService:
             return self._interrupted()
         self._start_stream(link)
         return self._fly(link, bus)
+
+    def _read_loss_behaviour(self, link: MavlinkLink, params: dict) -> None:
+        """What the autopilot does if this companion's setpoints stop, published in every status so that
+        the others model this vehicle by it if it goes silent (``companion.core.lost``)."""
+        action = px4_loss_action(params.get("COM_OBL_RC_ACT"))
+        ret_alt = None
+        if action is LossAction.RETURN:
+            try:
+                ret_alt = float(link.read_params(("RTL_RETURN_ALT",))["RTL_RETURN_ALT"])
+            except (ParamError, LinkError, KeyError) as exc:
+                log.warning("cannot read RTL_RETURN_ALT (%s): peers will model a loss as unknown", exc)
+        self.loss = LossBehaviour(action, ret_alt, tuple(float(x) for x in self.home) if ret_alt is not None else None)
+        self.events.write("loss_behaviour", action=action.value, return_alt_m=ret_alt)
 
     def _takeoff(self, link: MavlinkLink) -> None:
         o = self.opts
@@ -540,7 +570,8 @@ class CompanionService:
                 if not self.silent and vt is not None:
                     self.bus.publish_status(StatusMsg(self.cfg.name, vt, self.phase, self.failsafe, solve_ms, status,
                                                       hb, max(0.0, self._rate_hz), st.overruns if st else 0,
-                                                      self.detail[:200], drops=self._drop_counts()))
+                                                      self.detail[:200], self.loss.action, self.loss.return_alt_m,
+                                                      self.loss.home_ned_m, drops=self._drop_counts()))
                 self.events.write("status", t_v=vt, phase=self.phase.value, failsafe=self.failsafe.value,
                                   pos=pos, mode=tel.mode.name, armed=tel.armed, sp_rate_hz=round(rate, 2),
                                   sp_window_full=full_window, sent=sent, overruns=st.overruns if st else 0,
@@ -596,14 +627,15 @@ class CompanionService:
         self.bus.publish_plan(PlanMsg.from_trajectory(self.cfg.name, vt, self.plan_seq, traj))
 
     def _new_plan(self, vt: float, t_plan: float, traj: Trajectory, why: str) -> None:
-        self._hovering = False
         self._adopt(traj)
         self.plan_seq += 1
         self.events.write("plan", t_v=vt, t_plan=t_plan, seq=self.plan_seq, why=why, traj=traj_b64(traj))
 
-    def _log_solve(self, t_plan: float, res, used: bool) -> None:
+    def _log_solve(self, t_plan: float, res, used: bool, kind: str | None = None) -> None:
         self.last_solve = (float(res.solve_time_s), res.status)
-        self.events.write("solve", t_v=t_plan, status=res.status.value, solve_ms=float(res.solve_time_s) * 1e3,
+        kind = kind or ("replan" if getattr(res, "solved", True) else "non_solve")
+        self.events.write("solve", t_v=t_plan, kind=kind, status=res.status.value,
+                          solve_ms=float(res.solve_time_s) * 1e3,
                           iterations=int(res.iterations), min_clearance_m=_clean(getattr(res, "min_clearance_m", None)),
                           message=str(getattr(res, "message", ""))[:200], used=used)
 
@@ -615,18 +647,18 @@ class CompanionService:
             self.events.write("decision", t_v=vt, action=d.action.value, failsafe=d.failsafe.value, reason=d.reason)
             log.info("decision: %s (%s): %s", d.action.value, d.failsafe.value, d.reason)
 
-    def _hover_here(self, t_plan: float, vt: float, why: str) -> None:
-        """Brake to a hover from the current plan's state at ``t_plan`` (once; a new plan ends it)."""
-        if self._hovering:
-            return
-        self._new_plan(vt, t_plan, Trajectory.stop_from_state(self._plans[1].sample(t_plan), HOVER_S, self.limits),
-                       why)
-        self._hovering = True
-
-    def _mpc_escalation(self, failed: bool, vt: float, t_plan: float) -> safety.Decision:
-        since = None if self._last_good is None else self.clock() - self._last_good
-        ma = safety.mpc_action(failed, since, self.cfg.failsafe)
-        return safety.decide(safety.SafetyInputs(0.0, mpc=ma), self.cfg.timeouts)
+    def _apply_step(self, out: formation.StepOut, vt: float, t_plan: float, why: str) -> None:
+        """Act on one formation step: log its solve, adopt its plan, report its decision, ask to land."""
+        self._mem = out.memory
+        if out.result is not None:
+            self._log_solve(t_plan, out.result, used=not out.failed)
+        if out.plan is not None:
+            self._new_plan(vt, t_plan, out.plan, why if out.action is formation.Action.REPLAN else out.reason)
+        if out.action not in (formation.Action.WAIT, formation.Action.AT_GOAL):
+            d = safety.decision_from_step(out.action, out.reason)
+            self._decision(d, vt)
+            if out.action in formation.LANDING_ACTIONS:
+                self.land_request = (d.failsafe, d.reason)
 
     def _plan_tick(self) -> None:
         if self.phase is not Phase.FORMATION and not (not self.is_leader and self.phase is Phase.HOVER_START):
@@ -645,56 +677,34 @@ class CompanionService:
         from companion.core.history import History
 
         cur = self._plans[1]
-        if t_plan < cur.t0_s:
-            pass   # the initial plan has not started yet: nothing to re-plan
-        elif not self._at_goal:
-            st, reset = self._plan_start_state(t_plan)
-            brake = Trajectory.stop_from_state(st, HOVER_S, cur.limits)
-            stop_at = brake.sample(t_plan + 30.0).pos_ned_m
-            r_goal = self.sc.goal.radius_m
-            if (np.linalg.norm(stop_at - self.goal) <= r_goal or np.linalg.norm(st.pos_ned_m - self.goal) <= r_goal
-                    or t_plan >= cur.t_end_s):
-                self._new_plan(vt, t_plan, brake, "goal: brake to a hover")
-                self._history.adopt(t_plan, brake)
-                self._at_goal = True
-                self._arrived_v = vt
-                self.events.write("leader_arrived", t_v=vt)
+        st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
+        out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
+                                    lambda: self.planner.replan(t_plan, st, cur, self.goal))
+        self._apply_step(out, vt, t_plan, "replan")
+        if out.plan is not None:
+            if reset and out.action is formation.Action.REPLAN:
+                self._history = History(out.plan)
+                self.events.write("history_restart", t_v=vt)
             else:
-                res = self.planner.replan(t_plan, st, cur, self.goal)
-                failed = safety.leader_solve_failed(res.status, res.solve_time_s, cur.t_end_s - t_plan,
-                                                    self.cfg.timeouts, self.cfg.failsafe)
-                self._log_solve(t_plan, res, used=not failed)
-                if not failed and res.status is SolveStatus.FALLBACK:
-                    self._last_good = self.clock()   # keep flying the checked plan: nothing to adopt
-                elif not failed:
-                    self._last_good = self.clock()
-                    self._new_plan(vt, t_plan, res.trajectory, "replan")
-                    if reset:
-                        self._history = History(res.trajectory)
-                        self.events.write("history_restart", t_v=vt)
-                    else:
-                        self._history.adopt(t_plan, res.trajectory)
-                d = self._mpc_escalation(failed, vt, t_plan)
-                self._decision(d, vt)
-                if d.action is safety.Action.HOVER:
-                    self._hover_here(t_plan, vt, "leader solves failing: hover")
-                    self._history.adopt(t_plan, self._plans[1])
-                elif d.action is safety.Action.LAND:
-                    self.land_request = (d.failsafe, d.reason)
-        else:
+                self._history.adopt(t_plan, out.plan)
+        if out.action is formation.Action.BRAKE_AT_GOAL:
+            self._arrived_v = vt
+            self.events.write("leader_arrived", t_v=vt)
+        elif out.action is formation.Action.AT_GOAL:
             self._check_finish(vt)
         self._publish_plan(vt, self._history.composite())
 
-    def _check_finish(self, vt: float) -> None:
+    def _check_finish(self, vt: float, comp: Trajectory | None = None, names=None) -> None:
         from companion.core.follower import Slot as MpcSlot, slot_target
 
         if self.finish_reason is not None:
             return
-        comp = self._history.composite()
-        nb = neighbours_from_bus(self.bus, self.followers, self.clock(), self.cfg.timeouts)
+        comp = self._history.composite() if comp is None else comp
+        names = self.followers if names is None else names
+        nb = neighbours_from_bus(self.bus, names, self.clock(), self.cfg.timeouts)
         settled = True
         for v in self.sc.followers:
-            if nb.uses.get(v.name) is not safety.PeerUse.PREDICTED:
+            if v.name not in names or nb.uses.get(v.name) is not formation.PeerUse.PREDICTED:
                 continue   # stopped, stale or lost: not waited for
             st = self.bus.last_received(v.name, Kind.STATE)
             tgt = slot_target(comp, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), vt).pos_ned_m
@@ -714,46 +724,58 @@ class CompanionService:
     # follower
     def _follower_tick(self, vt: float, t_plan: float) -> None:
         now = self.clock()
-        to, fsc = self.cfg.timeouts, self.cfg.failsafe
         rec = self.bus.last_received(self.leader_name, Kind.PLAN)
         if self.phase is Phase.HOVER_START:
             if rec is None:
                 return   # waiting for the leader's initial plan (the supervisor times out)
             self.t_formation0 = rec.msg.trajectory.t0_s
             self.events.write("formation_start", t_v=vt, t0_v=self.t_formation0)
-            self._last_good = now
+            self._mem = formation.Memory(last_good_t_s=t_plan)
             self._set_phase(Phase.FORMATION)
-        alive = self.leader_name in self.bus.alive_peers()
-        la = safety.leader_action(None if rec is None else now - rec.recv_s, alive, to, fsc)
-        if la is not safety.LeaderAction.FOLLOW:
-            d = safety.decide(safety.SafetyInputs(0.0, leader=la), to)
-            self._decision(d, vt)
-            self._hover_here(t_plan, vt, "leader lost: hover")
-            if d.action is safety.Action.LAND:
-                self.land_request = (d.failsafe, d.reason)
-            self._publish_plan(vt, self._plans[1])
-            return
-        leader_traj = rec.msg.trajectory
-        nb = neighbours_from_bus(self.bus, [n for n in self.followers if n != self.cfg.name], now, to)
+        views = peer_views_from_bus(self.bus, self.others, now, self.leader_name)
+        leader = views[self.leader_name]
+        peers = [v for n, v in views.items() if n != self.leader_name]
         st, reset = self._plan_start_state(t_plan)
-        res = self.mpc.solve(t_plan, st, leader_traj, nb.plans, nb.stopped_ned_m, self._previous)
-        failed = safety.solve_failed(res.status, res.solve_time_s, to)
-        self._log_solve(t_plan, res, used=not failed)
-        if not failed:
-            self._last_good = self.clock()
-            self._previous = res
-            self._new_plan(vt, t_plan, res.trajectory, "mpc" + (" (reset to measured)" if reset else ""))
-        d = self._mpc_escalation(failed, vt, t_plan)
-        self._decision(d, vt)
-        if failed and d.action is safety.Action.FLY:
-            cur = self._plans[1]
-            if cur.t_end_s <= t_plan + 0.5:   # the tail has run out: brake
-                self._hover_here(t_plan, vt, "tail ran out: hover")
-        elif d.action is safety.Action.HOVER:
-            self._hover_here(t_plan, vt, "solves failing: hover")
-        elif d.action is safety.Action.LAND:
-            self.land_request = (d.failsafe, d.reason)
-        self._publish_plan(vt, self._plans[1])
+
+        def solve(leader_plan, obs, previous):
+            return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
+                                  regions=obs.regions)
+
+        def solve_lead(ref, obs, previous):
+            return self._leading_mpc().solve(t_plan, st, ref, obs.plans, obs.stopped_ned_m, previous,
+                                             regions=obs.regions)
+
+        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
+                                      me=self.cfg.name, solve_lead=solve_lead)
+        self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
+        if out.acting_leader != self.acting_leader and out.acting_leader is not None:
+            self.acting_leader = out.acting_leader
+            self.events.write("succession", t_v=vt, acting_leader=out.acting_leader)
+            log.warning("leader lost: %s leads the formation", out.acting_leader)
+        if out.lead_plan is not None:   # this follower leads: the formation follows the lost leader's plan
+            self._publish_plan(vt, out.lead_plan)
+            self._check_succession_finish(vt, out.lead_plan)
+        else:
+            self._publish_plan(vt, self._plans[1])
+
+    def _leading_mpc(self):
+        """The MPC a successor flies the lost leader's plan with: its slot is the leader's own place."""
+        if self._lead_mpc is None:
+            from companion.core.follower import FollowerMPC, Slot as MpcSlot
+
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.obstacles)
+        return self._lead_mpc
+
+    def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:
+        """A successor ends the formation as the leader would: braked at the goal (its reference hovers),
+        itself within tolerance of it, the others settled in their slots (``goal.settle_s``)."""
+        if self.finish_reason is not None or np.linalg.norm(ref.sample(vt).vel_ned_mps) > 1e-6:
+            return
+        _, pos, _, _ = self._world_state()
+        if pos is None or np.linalg.norm(pos - ref.sample(vt).pos_ned_m) > self.sc.goal.follower_tolerance_m:
+            self._settled_since = None
+            return
+        self._check_finish(vt, ref, [n for n in self.followers if n != self.cfg.name])
 
     # -- flight supervision (main thread) -----------------------------------------------------------------
     def _set_phase(self, phase: Phase) -> None:
@@ -770,12 +792,14 @@ class CompanionService:
 
     def _fly(self, link: MavlinkLink, bus: ZenohBus) -> Outcome:
         o = self.opts
-        self._at_goal = False
         self._arrived_v = None
         self._settled_since = None
-        self._last_good = None
-        self._previous = None
-        self._hovering = False
+        self._mem = formation.Memory()
+        self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe,
+                                            self.cfg.limits, self.sc.ground_alt_m,
+                                            self.cfg.failsafe.succession or tuple(self.followers))
+        self.acting_leader: str | None = None   # after a leader loss with succession: who leads now
+        self._lead_mpc = None
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name
                       and self.opts.inject_faults), None)
         t_wait0 = self.clock()
@@ -800,7 +824,7 @@ class CompanionService:
             plan = restamp(res.trajectory, t0)
             self.t_formation0 = t0
             self._history = History(plan)
-            self._last_good = self.clock()
+            self._mem = formation.Memory(last_good_t_s=t0)
             self.events.write("leader_initial", t0_v=t0, traj=traj_b64(plan),
                               initial=traj_b64(restamp(res.initial_trajectory, t0))
                               if res.initial_trajectory is not None else None,
@@ -829,14 +853,17 @@ class CompanionService:
                 fence = safety.fence_action(self.cfg.limits.geofence, pos,
                                             0.0 if getattr(self, "_outside_since", None) is None
                                             else self.clock() - self._outside_since,
-                                            self.cfg.failsafe.leader_lost_land_after_s)
+                                            self.cfg.failsafe.geofence_land_after_s)
             d = safety.decide(safety.SafetyInputs(tel.heartbeat_age_s, control_taken, fence), self.cfg.timeouts)
             if d.action is safety.Action.STOP_COMMANDING:
                 self._decision(d, vt)
                 return self._stop_commanding(d)
-            if d.action in (safety.Action.HOLD, safety.Action.LAND):
+            if d.action is safety.Action.HOLD:
                 self._decision(d, vt)
-                return self._land(d.failsafe, via_hold_s=0.0 if d.action is safety.Action.LAND else 3.0)
+                return self._fence_hold(d)
+            if d.action is safety.Action.LAND:
+                self._decision(d, vt)
+                return self._land(d.failsafe, via_hold_s=0.0)
             if self.land_request is not None:
                 fs, why = self.land_request
                 self.detail = why
@@ -844,18 +871,42 @@ class CompanionService:
             ft = self._flight_time(vt)
             if fault is not None and ft is not None and ft >= fault.at_s:
                 return self._stop_fault(fault)
-            if self.is_leader and self.finish_reason is not None:
+            if (self.is_leader or self.acting_leader == self.cfg.name) and self.finish_reason is not None:
                 return self._land(Failsafe.NONE, normal=True)
             if not self.is_leader:
-                lst = bus.peer_state(self.leader_name, self.clock(), self.cfg.timeouts.leader_lost_s)
-                if lst is not None and lst.phase in (Phase.LANDING, Phase.LANDED):
-                    return self._land(Failsafe.NONE, normal=True)
+                for lead in {self.leader_name, self.acting_leader} - {None, self.cfg.name}:
+                    lst = bus.peer_state(lead, self.clock(), self.cfg.timeouts.leader_lost_s)
+                    if lst is not None and lst.phase in (Phase.LANDING, Phase.LANDED):
+                        return self._land(Failsafe.NONE, normal=True)
                 if self.t_formation0 is None and self.clock() - t_wait0 > o.ready_timeout_s:
                     self.detail = "the leader never started the formation"
                     return self._land(Failsafe.LEADER_LOST)
                 if ft is not None and ft > self.sc.goal.time_limit_s + 30.0:
                     self.detail = "flight time limit"
                     return self._land(Failsafe.NONE, normal=True)
+
+    def _fence_hold(self, d: safety.Decision) -> Outcome:
+        """Outside the geofence: leave offboard through the autopilot's HOLD, hold for
+        ``failsafe.geofence_land_after_s``, then land (reported as ``Failsafe.GEOFENCE`` throughout)."""
+        link = self.link
+        self._planner_stop.set()
+        self.failsafe = d.failsafe
+        try:
+            link.hold()
+        except LinkError as exc:
+            log.warning("hold at the geofence failed: %s", exc)
+        if self.streamer is not None:
+            self.streamer.stop()
+        self._set_phase(Phase.HOLD)
+        self.events.write("geofence_hold", t_v=link.vehicle_time_unix_s(),
+                          land_after_s=self.cfg.failsafe.geofence_land_after_s)
+        self._wait(lambda: link.link_lost, self.cfg.failsafe.geofence_land_after_s, 0.05)
+        if self._stop_req.is_set():
+            return self._interrupted()
+        if link.link_lost:
+            return self._stop_commanding(safety.decide(safety.SafetyInputs(None), self.cfg.timeouts))
+        self.detail = "outside the geofence: landing after the hold"
+        return self._land(d.failsafe, via_hold_s=0.0, in_control=False)
 
     def _interrupted(self) -> Outcome:
         self.detail = "interrupted"
