@@ -70,6 +70,14 @@ class FakeLink:
     def sent(self, what: str) -> list[float]:
         return [t for t, w in self.commands if w == what]
 
+    def drop_counts(self) -> dict[str, int]:
+        """Input dropped by the link, by reason: a perfect vehicle sends nothing bad."""
+        return {}
+
+    @property
+    def pinned_endpoint(self):
+        return ("127.0.0.1", 14580)
+
     # -- MavlinkLink interface --------------------------------------------------------------------------
     def _cmd(self, what: str) -> None:
         if self.link_lost:
