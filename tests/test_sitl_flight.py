@@ -85,7 +85,7 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
         if not attackers:
             ep = args[args.index("--connect") + 1]
             fleet, certs = args[args.index("--fleet") + 1], tmp_path / "certs"
-            attack = [sys.executable, str(DATA.parent / "zenoh_attacker.py"), "--fleet", fleet, "--target", "leader",
+            attack = [sys.executable, "-m", "companion.ground.attacks", "--fleet", fleet, "--target", "leader",
                       "--duration", "6"]
             attackers.append(subprocess.Popen(attack + ["--connect", "tcp/" + ep.split("/", 1)[1], "--own", "rogue"],
                                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,

@@ -22,7 +22,7 @@ from companion.onboard.config import ZenohConfig
 from companion.onboard.messages import FlightMode, Phase, StateMsg
 from companion.onboard.zenoh_security import ReplayGuard, Verdict, access_control, endpoint_problem
 from companion.scenario import Role
-from tests.conftest import ROOT, free_tcp_port
+from tests.conftest import free_tcp_port
 
 FLEET = "tsec"
 MEMBERS = ["leader", "f1", "f2"]
@@ -51,7 +51,7 @@ def _member_peer(procs, fc, name: str, ep: str):
 
 
 def _attacker(procs, name: str, *args: str):
-    return procs.start([str(ROOT / "tests" / "zenoh_attacker.py"), "--fleet", FLEET, *args], name)
+    return procs.start(["-m", "companion.ground.attacks", "--fleet", FLEET, *args], name)
 
 
 def _result(p, timeout_s: float = 30.0) -> dict:

@@ -275,16 +275,26 @@ class MavlinkSpoofer(Injector):
 
 
 class RogueZenohPeer(Injector):
-    """A stranger's Zenoh session (no fleet credentials) that tries to join the fleet and publish a
-    forged leader state in the landing phase and a forged leader plan (``companion.ground.attacks``)."""
+    """Strangers on the fleet's Zenoh rendezvous (``companion.ground.attacks``): one over plain TCP, one
+    over TLS with the fleet's CA but no certificate of its own, and one holding a follower's certificate
+    (a member trying to speak for the leader). Each declares the leader's liveliness token and publishes a
+    forged leader state in the landing phase, a status and a plan shifted 4 m east, for 10 s."""
 
     def inject(self, ctx) -> None:
         from companion.onboard.config import load_vehicle_config
 
-        cfg = load_vehicle_config(ctx.configs[ctx.scenario.leader.name], check_scenario=False)
+        lead = ctx.scenario.leader.name
+        cfg = load_vehicle_config(ctx.configs[lead], check_scenario=False)
         ep = next(iter(cfg.zenoh.listen), None) or next(iter(cfg.zenoh.connect), None)
-        ctx.start_aux("rogue", ["-m", "companion.ground.attacks", "zenoh", "--fleet", cfg.fleet, "--connect",
-                                ep, "--leader", ctx.scenario.leader.name, "--duration", "10"])
+        base = ["-m", "companion.ground.attacks", "--fleet", cfg.fleet, "--target", lead, "--duration", "10"]
+        ctx.start_aux("rogue-tcp", [*base, "--connect", "tcp/" + ep.split("/", 1)[1], "--own", "rogue"])
+        if cfg.zenoh.tls_ca is not None:
+            ctx.start_aux("rogue-ca-only", [*base, "--connect", ep, "--ca-only", str(cfg.zenoh.tls_ca)])
+            member = next((v.name for v in ctx.scenario.followers), None)
+            if member is not None:
+                mcfg = load_vehicle_config(ctx.configs[member], check_scenario=False)
+                ctx.start_aux("rogue-member", [*base, "--connect", ep, "--tls", str(mcfg.zenoh.tls_ca),
+                                               str(mcfg.zenoh.tls_cert), str(mcfg.zenoh.tls_key)])
 
 
 # ----------------------------------------------------------------------------------------------------

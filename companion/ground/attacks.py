@@ -1,6 +1,6 @@
-"""An attacker's Zenoh session for the security tests (run as a separate process).
+"""An attacker's Zenoh session, for the security tests and the reliability tool (a separate process).
 
-``python tests/zenoh_attacker.py --fleet F --connect EP --target leader [--as f1] [--tls CA CERT KEY]
+``python -m companion.ground.attacks --fleet F --connect EP --target leader [--tls CA CERT KEY | --ca-only CA]
 [--own NAME] --duration S``
 
 Opens a raw Zenoh peer session (multicast and shared memory off) with the given credentials (none, or
