@@ -229,3 +229,40 @@ def test_settings_are_validated():
         LeaderSettings(r_a_m=1.0, r_s_m=0.5)
     with pytest.raises(ValueError, match="solver"):
         LeaderSettings(solver="cfsqp")
+
+
+# ---------------------------------------------------------------------------------------------
+# Receding horizon over a long flight
+# ---------------------------------------------------------------------------------------------
+def test_replans_keep_the_plan_end_where_the_initial_plan_put_it():
+    # A 20 m flight past a box, re-planned every 0.5 s from the state on the plan (as the fast loop does):
+    # the kept remainder is rigid, so an inexact join would move the end (mm per re-plan, until the goal
+    # check rejects re-plans). Every re-plan must be used and the end must stay put.
+    st = LeaderSettings(max_solve_time_s=100.0)
+    box = Box.from_corners(cfg_to_ned([6, -1.5, 0]), cfg_to_ned([8, 0.5, 3]), "box")
+    start, goal = cfg_to_ned([0, 0, 1.5]), cfg_to_ned([20, 1, 1.5])
+    planner = LeaderPlanner(st, [box])
+    res = planner.initial_plan(0.0, start, 0.0, goal)
+    assert res.status.usable, res.message
+    plan = res.trajectory
+    end0 = plan.sample(plan.t_end_s).pos_ned_m
+    t, statuses, drift = 0.0, [], []
+    while t + 0.5 < plan.t_end_s - 1.5:
+        t += 0.5
+        rr = planner.replan(t, plan.sample(t), plan, goal)
+        statuses.append(rr.status)
+        assert rr.status is not SolveStatus.FALLBACK, (t, rr.message)
+        plan = rr.trajectory
+        drift.append(float(np.linalg.norm(plan.sample(plan.t_end_s).pos_ned_m - end0)))
+    assert len(statuses) >= 20
+    assert max(drift) < 1e-3, max(drift)
+    clear, _ = _dense_clearance(plan, [box])
+    assert clear >= st.r_a_m - 1e-3
+
+
+def test_arriving_plan_is_not_a_fallback(wall_plan):
+    # the last second: rest of the plan and a brake, which may overshoot the plan's end: still usable, OK
+    planner, res = wall_plan
+    t = res.trajectory.t_end_s - 0.6
+    rr = planner.replan(t, res.trajectory.sample(t), res.trajectory, GOAL)
+    assert rr.status is SolveStatus.OK, rr.message

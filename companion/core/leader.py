@@ -7,16 +7,24 @@ solve time.
 Pipeline
 --------
 1. ``initial_plan``: the known boxes (``known_to_leader=True`` only; the others are for the followers'
-   short-horizon sensing) are inflated by the formation radius ``r_f`` and a 3D visibility graph plus
-   Dijkstra gives a polyline (``companion.core.visgraph``).
+   short-horizon sensing) are grown by the formation clearance (``r_f_m`` across, ``r_f_above_m`` /
+   ``r_f_below_m`` vertically) plus ``graph_margin_m``, and a 3D visibility graph plus Dijkstra gives a
+   polyline (``companion.core.visgraph``): round or over, whichever is shorter.
 2. The polyline becomes control elements by the Thales-circle construction (thesis §5.1.2, fig. 5.2;
    :func:`thales_elements`), split into elements of at most ``t_max``.
-3. The whole trajectory is optimised (thesis §5.2, N = 0, M variable-time elements).
-4. ``replan``: only the first ``k_near`` elements from the current state are re-optimised; they must
-   join the previous plan's remainder at the same position, heading and speeds, so the far part stays
-   where it was (the thesis' suggestion at the end of ch. 7). Near the goal the near part simply ends
-   within ``r_goal_max`` of the goal. A failed or rejected solve returns the previous plan's tail with
+3. Only the first ``k_near`` elements are optimised (thesis §5.2); the far part is the Thales
+   trajectory itself (the thesis' receding-horizon suggestion at the end of ch. 7, applied from the
+   start), so the initial plan costs one small solve whatever the route's length.
+4. ``replan``: the first ``k_near`` elements from the current state are re-optimised; they must join
+   the previous plan's remainder at the same position, heading and speeds, so the far part stays where
+   it was. The optimiser meets the join within ``join_tol_m`` of its model; a chord-Newton polish on the
+   exact trajectory then puts it on the join to 1e-9 m, so the plan's end does not creep over hundreds of
+   re-plans (``end_drift_tol_m`` rejects a re-plan whose end moved). Near the goal the near part ends
+   where the previous plan ended. A failed or rejected solve returns the previous plan's tail with
    ``SolveStatus.FALLBACK``.
+5. The formation clearance is held by the optimiser and the check (``hold_formation_clearance``): the
+   leader keeps ``r_a`` from the boxes grown by ``r_f - r_a`` (so ``r_f`` from a face), not only ``r_a``
+   from the real box, so the optimised path does not slide the followers back into the obstacle.
 
 The optimisation model (CasADi)
 -------------------------------
@@ -37,7 +45,7 @@ with ``F_o = max_samples pen(r)`` as an epigraph bound. The thesis penalty
 and below. ``|.|`` and norms are smoothed with ``eps`` of 1-3 cm (MPC.md: 1 mm makes interior-point
 solvers cycle).
 
-Constraints (thesis §5.2.2): ``r >= r_a + margin + (sample gap)/2`` at every sample for every box
+Constraints (thesis §5.2.2): ``r >= r_a + margin + (sample gap)/2`` at every sample for every (grown) box
 (smoothed true box distance, never spheres; the half sample gap makes the samples conservative for the
 continuous path), end within the terminal radius of the target, altitude band, ``|v_tau omega| <=
 a_lat``, ramp inside its element, and simple bounds on the controls and durations.
@@ -75,7 +83,24 @@ class LeaderSettings:
     Attributes
     ----------
     r_f_m : float
-        Formation radius ``r_max + r_uav`` (m) by which the boxes are inflated for the graph.
+        Formation clearance across the heading, m: the leader's centre keeps this horizontal distance
+        from every known box so that the followers beside it (``|q|`` plus their size and clearance)
+        stay clear (thesis ``r_f = r_max + r_uav``). ``companion.scenario.Scenario.leader_defaults``
+        derives it from the slots.
+    r_f_above_m, r_f_below_m : float or None
+        Formation clearance above / below the leader's centre, m (followers with ``r > 0`` / ``r < 0``):
+        a box over the leader keeps ``r_f_above_m`` between its underside and the leader, a box under it
+        ``r_f_below_m`` between its top and the leader. ``None``: ``r_f_m`` (isotropic). Kept apart from
+        ``r_f_m`` so that a flat formation flies over a box with only its own height as margin.
+    hold_formation_clearance : bool
+        True: the optimiser (and :meth:`LeaderPlanner.check`) keeps the formation clearance: every box
+        is grown by ``(r_f - r_a)`` horizontally and ``(r_f_above - r_a)`` / ``(r_f_below - r_a)``
+        vertically (never shrunk) and the leader keeps ``r_a`` from the grown box (so ``r_f`` from the
+        faces, rounded by ``r_a`` at the edges). False: only ``r_a`` from the real box is held and ``r_f`` shapes only
+        the graph path.
+    graph_margin_m : float
+        With ``hold_formation_clearance``, the graph's boxes are inflated by the formation clearance plus
+        this margin, m, so that the Thales path starts strictly inside the feasible set.
     r_t_m : float
         Turn radius of the Thales construction, m.
     t_max_s, t_min_s : float
@@ -114,15 +139,20 @@ class LeaderSettings:
     w_obstacle, w_goal, w_omega, w_length, w_time : float
         Objective weights of F_o (-), F_g (per m), sum |omega| (per rad/s), length (per m), time (per s).
     join_tol_m, join_tol_rad : float
-        How exactly the re-optimised near part must meet the kept remainder (position, heading).
+        How exactly the optimiser's model of the re-optimised near part must meet the kept remainder
+        (position, heading); the result is then polished onto the join exactly (``_polish``).
+    end_drift_tol_m : float
+        A re-plan whose end moved further than this from the previous plan's end is rejected, m: the
+        end stays where the initial plan put it over any number of re-plans.
     solver : str
         ``"ipopt"`` (default), ``"fatrop"`` or ``"slsqp"`` (scipy, on exact CasADi derivatives).
     max_iter : int
         Iteration cap of a re-plan solve.
     max_iter_initial : int
-        Iteration cap of the whole-trajectory solve of ``initial_plan``.
+        Iteration cap of ``initial_plan``'s near-part optimisation (warm-started solves of ``max_iter``
+        until the solver succeeds or this many iterations were spent).
     max_solve_time_s : float
-        Wall-time cap of a re-plan solve (instrumentation, IPOPT ``max_wall_time``), s.
+        Wall-time cap of one solve (instrumentation, IPOPT ``max_wall_time``), s.
     tol : float
         Solver tolerance.
     check_dt_s : float
@@ -134,6 +164,10 @@ class LeaderSettings:
     """
 
     r_f_m: float = 0.9
+    r_f_above_m: float | None = None
+    r_f_below_m: float | None = None
+    hold_formation_clearance: bool = True
+    graph_margin_m: float = 0.3
     r_t_m: float = 0.8
     t_max_s: float = 1.5
     t_min_s: float = 0.1
@@ -161,6 +195,7 @@ class LeaderSettings:
     w_time: float = 0.3
     join_tol_m: float = 0.01
     join_tol_rad: float = 0.002
+    end_drift_tol_m: float = 1e-3
     solver: str = "ipopt"
     max_iter: int = 60
     max_iter_initial: int = 300
@@ -173,10 +208,16 @@ class LeaderSettings:
     def __post_init__(self):
         pos = ("r_f_m", "r_t_m", "t_max_s", "t_min_s", "r_a_m", "r_goal_max_m", "v_cruise_mps",
                "v_tau_max_mps", "v_nu_max_mps", "omega_max_radps", "a_lat_max_mps2", "eps_m",
-               "max_solve_time_s", "tol", "check_dt_s", "join_tol_m", "join_tol_rad")
+               "max_solve_time_s", "tol", "check_dt_s", "join_tol_m", "join_tol_rad", "end_drift_tol_m")
         for k in pos:
             if not getattr(self, k) > 0:
                 raise ValueError(f"LeaderSettings.{k} = {getattr(self, k)} must be > 0")
+        for k in ("r_f_above_m", "r_f_below_m"):
+            v = getattr(self, k)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"LeaderSettings.{k} = {v} must be > 0 (or unset)")
+        if self.graph_margin_m < 0:
+            raise ValueError("LeaderSettings: graph_margin_m must be >= 0")
         if not self.r_s_m > self.r_a_m:
             raise ValueError(f"LeaderSettings: r_s_m ({self.r_s_m}) must be > r_a_m ({self.r_a_m})")
         if not self.t_min_s < self.t_max_s:
@@ -189,6 +230,28 @@ class LeaderSettings:
             raise ValueError(f"LeaderSettings.solver {self.solver!r}: use 'ipopt', 'fatrop' or 'slsqp'")
         if self.alt_max_m is not None and not self.alt_max_m > self.alt_min_m:
             raise ValueError("LeaderSettings: alt_max_m must be > alt_min_m")
+
+
+    @property
+    def r_f_up_m(self) -> float:
+        """Formation clearance above the leader, m (``r_f_above_m`` or ``r_f_m``)."""
+        return self.r_f_m if self.r_f_above_m is None else self.r_f_above_m
+
+    @property
+    def r_f_down_m(self) -> float:
+        """Formation clearance below the leader, m (``r_f_below_m`` or ``r_f_m``)."""
+        return self.r_f_m if self.r_f_below_m is None else self.r_f_below_m
+
+
+def grown_box(box: Box, horizontal_m: float, above_m: float, below_m: float) -> Box:
+    """``box`` grown by ``horizontal_m`` in x and y, by ``above_m`` under it and ``below_m`` over it.
+
+    A vehicle ``above_m`` under the box (NED: larger z) has followers up to ``above_m`` above it; the
+    box's underside therefore moves down by ``above_m`` and its top up by ``below_m``.
+    """
+    lo = np.asarray(box.lo_ned_m, float) - np.array([horizontal_m, horizontal_m, below_m])
+    hi = np.asarray(box.hi_ned_m, float) + np.array([horizontal_m, horizontal_m, above_m])
+    return Box(tuple(lo), tuple(hi), box.name, box.known_to_leader)
 
 
 @dataclass(frozen=True)
@@ -522,13 +585,15 @@ class _LeaderNlp:
         self.n_g = g.shape[0]
         self._w, self._p, self._J, self._g = w, p, J, g
         self.f_end = ca.Function("end", [w, p], [end, psi])
+        # d(end position, end heading)/dw of the model: the Jacobian of the join polish (LeaderPlanner)
+        self.f_end_jac = ca.Function("end_jac", [w, p], [ca.jacobian(ca.vertcat(end, psi), w)])
         nlp = {"x": w, "p": p, "f": J, "g": g}
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                     "ipopt.max_iter": max_iter, "ipopt.tol": st.tol, "ipopt.acceptable_tol": 10 * st.tol,
                     "ipopt.acceptable_iter": 3, "ipopt.mu_init": 1e-3, "ipopt.warm_start_init_point": "yes",
                     "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
-                    "ipopt.max_wall_time": float(st.max_solve_time_s) if max_iter <= st.max_iter else 60.0,
+                    "ipopt.max_wall_time": float(st.max_solve_time_s),
                     "ipopt.constr_viol_tol": 1e-4, "ipopt.bound_relax_factor": 1e-9}
             self.solver = ca.nlpsol("leader", "ipopt", nlp, opts)
         elif solver == "fatrop":
@@ -632,34 +697,85 @@ class LeaderPlanner:
     def __init__(self, settings: LeaderSettings, obstacles: Sequence[Box]):
         self.settings = settings
         self.boxes: tuple[Box, ...] = tuple(b for b in obstacles if b.known_to_leader)
+        st = settings
+        if st.hold_formation_clearance:
+            # held by the optimiser and the check: r_a from these; the graph keeps a margin more
+            # (a formation clearance below r_a holds r_a)
+            self._hold_boxes = tuple(grown_box(b, max(0.0, st.r_f_m - st.r_a_m), max(0.0, st.r_f_up_m - st.r_a_m),
+                                               max(0.0, st.r_f_down_m - st.r_a_m)) for b in self.boxes)
+            gm = st.graph_margin_m
+            self._graph_boxes = tuple(grown_box(b, st.r_f_m + gm, st.r_f_up_m + gm, st.r_f_down_m + gm)
+                                      for b in self.boxes)
+        else:
+            self._hold_boxes = self.boxes
+            self._graph_boxes = tuple(grown_box(b, st.r_f_m, st.r_f_up_m, st.r_f_down_m) for b in self.boxes)
         # The obstacle set is fixed for a planner, so the slots are sized to it (unused slots cost time).
         self._n_slots = max(1, min(settings.max_boxes, len(self.boxes)))
         self._nlps: dict = {}
 
     # -- problems, built once per size --------------------------------------------------------------
-    def _nlp(self, n: int, initial: bool, solver: str | None = None) -> _LeaderNlp:
+    def _nlp(self, n: int, solver: str | None = None) -> _LeaderNlp:
         st = self.settings
         solver = solver or st.solver
-        key = (n, initial, solver)
+        key = (n, solver)
         if key not in self._nlps:
             t0 = time.perf_counter()
-            self._nlps[key] = _LeaderNlp(n, st, solver, st.max_iter_initial if initial else st.max_iter,
-                                         self._n_slots)
+            self._nlps[key] = _LeaderNlp(n, st, solver, st.max_iter, self._n_slots)
             log.debug("leader NLP n=%d (%s) built in %.2f s", n, solver, time.perf_counter() - t0)
         return self._nlps[key]
 
     def _nearest_boxes(self, pts: np.ndarray) -> list[Box]:
         """At most ``max_boxes`` known boxes, nearest to the points first."""
-        if len(self.boxes) <= self._n_slots:
-            return list(self.boxes)
-        dmin = [float(np.min(b.distance(pts))) for b in self.boxes]
-        return [self.boxes[i] for i in np.argsort(dmin)[: self._n_slots]]
+        boxes = self._hold_boxes
+        if len(boxes) <= self._n_slots:
+            return list(boxes)
+        dmin = [float(np.min(b.distance(pts))) for b in boxes]
+        return [boxes[i] for i in np.argsort(dmin)[: self._n_slots]]
 
     def _band(self, z_start: float) -> tuple[float, float]:
         st = self.settings
         z_floor = max(-st.alt_min_m, z_start)
         z_ceil = -st.alt_max_m if st.alt_max_m is not None else -_FAR_M
         return z_floor, min(z_ceil, z_start)
+
+    # -- join polish --------------------------------------------------------------------------------
+    def _polish(self, nlp: _LeaderNlp, w: np.ndarray, p: np.ndarray, t_s: float, pos, yaw: float,
+                vt0: float, vn0: float, tgt_pos, tgt_psi: float | None, lbx, ubx) -> tuple[np.ndarray, float, float]:
+        """Move the near part's end exactly onto the join (position, and heading when given).
+
+        The optimiser meets the join within ``join_tol_m`` / ``join_tol_rad`` of its own model (the
+        speed ramps are approximated there, see the module docstring); the kept remainder is rigid, so
+        any error at the join moves the plan's end (a heading error by its lever arm). Chord-Newton:
+        residual from the exact ``Trajectory``, Jacobian from the model (``f_end_jac``), least-norm
+        steps on the free variables, until the residual is below 1e-9 m / 1e-10 rad (2-3 steps).
+        Returns ``(w, position error m, heading error rad)``.
+        """
+        st = self.settings
+        n = nlp.n
+        rows = [0, 1, 2] + ([3] if tgt_psi is not None else [])
+        w = np.array(w, float)
+        tgt_pos = np.asarray(tgt_pos, float)
+        err_p = err_a = math.inf
+        for _ in range(8):
+            # variables at a bound stay there (active set); the others take the step
+            free = np.nonzero((w[:4 * n] > lbx[:4 * n] + 1e-7) & (w[:4 * n] < ubx[:4 * n] - 1e-7))[0]
+            try:
+                tr = Trajectory(t_s, pos, yaw, nlp.unpack(w), vt0, vn0, st.limits)
+            except ValueError:
+                break
+            e = tr.sample(tr.t_end_s)
+            r = list(e.pos_ned_m - tgt_pos)
+            if tgt_psi is not None:
+                r.append(math.remainder(e.yaw_rad - tgt_psi, 2 * math.pi))
+            r = np.asarray(r)
+            err_p = float(np.linalg.norm(r[:3]))
+            err_a = abs(float(r[3])) if tgt_psi is not None else 0.0
+            if err_p < 1e-9 and err_a < 1e-10:
+                break
+            J = np.asarray(nlp.f_end_jac(w, p))[rows][:, free]
+            step, *_ = np.linalg.lstsq(J, -r, rcond=None)   # least-norm step
+            w[free] = np.clip(w[free] + step, lbx[free], ubx[free])
+        return w, err_p, err_a
 
     # -- checks ------------------------------------------------------------------------------------
     def check(self, traj: Trajectory, goal_ned_m, t_from_s: float | None = None) -> tuple[bool, float, str]:
@@ -678,6 +794,12 @@ class LeaderPlanner:
         clear = min((float(np.min(b.distance(pos))) for b in self.boxes), default=float("inf"))
         if clear < st.r_a_m - st.check_tol_m:
             return False, clear, f"clearance {clear:.3f} m < r_a {st.r_a_m} m"
+        if st.hold_formation_clearance and self.boxes:
+            held = min(float(np.min(b.distance(pos))) for b in self._hold_boxes)
+            if held < st.r_a_m - st.check_tol_m:
+                return False, clear, (f"formation clearance {held - st.r_a_m:.3f} m short (boxes grown by the "
+                                      f"formation clearance r_f {st.r_f_m} m, above {st.r_f_up_m} m, below "
+                                      f"{st.r_f_down_m} m)")
         z_floor, z_ceil = self._band(float(pos[0, 2]))
         if np.max(pos[:, 2]) > z_floor + st.check_tol_m + 0.02:
             return False, clear, f"below the altitude floor ({-np.max(pos[:, 2]):.2f} m)"
@@ -695,10 +817,84 @@ class LeaderPlanner:
             return False, clear, f"ends {dg:.3f} m from the goal (> r_goal_max {st.r_goal_max_m} m)"
         return True, clear, "ok"
 
+    # -- the near-part optimisation shared by initial_plan and replan ----------------------------------
+    def _optimise_near(self, t_s: float, pos, yaw: float, vt0: float, vn0: float, elements,
+                       end_target, solver: str | None, rounds: int = 1):
+        """Re-optimise the first ``k_near`` of ``elements`` (flown from the given state) and keep the rest.
+
+        The plan ends at ``end_target`` exactly: the kept remainder (translated to end there) is met
+        exactly by the near part (position, heading, speeds; polished with :meth:`_polish`); without a
+        remainder (fewer elements left) the near part itself ends there. Up to ``rounds`` warm-started
+        solves while the solver reports no success. Returns ``(trajectory or None, success, iterations,
+        objective, message, solve_s)``; the trajectory is not yet checked.
+        """
+        st = self.settings
+        K = st.k_near
+        els = list(elements)
+        while len(els) < K:  # split the longest element so that K near elements exist
+            i = int(np.argmax([e.duration_s for e in els]))
+            e = els[i]
+            half = Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s / 2)
+            els[i:i + 1] = [half, half]
+        near, far = els[:K], els[K:]
+        ref = Trajectory(t_s, pos, yaw, tuple(els), vt0, vn0, st.limits)
+        end_target = np.asarray(end_target, float)
+        # the kept remainder is rigid: translated so that it ends at end_target exactly (a re-plan's
+        # remainder already does; a Thales remainder may be shifted by speed ramps, mm to cm)
+        shift = end_target - ref.sample(ref.t_end_s).pos_ned_m
+        t_join = t_s + sum(e.duration_s for e in near)
+        nlp = self._nlp(K, solver)
+        samples = ref.sample_many(np.linspace(t_s, min(t_join + 1.0, ref.t_end_s), 30))[0]
+        samples = np.vstack([samples, np.asarray(pos, float)])
+        z_floor, z_ceil = self._band(float(pos[2]))
+        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+        if far:
+            js = ref.sample(t_join)
+            # The near part must end where the kept remainder starts, with its heading and speeds.
+            tgt, psi_tgt, r_tgt, dpsi = js.pos_ned_m + shift, js.yaw_rad, st.join_tol_m, st.join_tol_rad
+            last = near[-1]
+            for off, val in ((0, last.v_tau_mps), (1, last.v_nu_mps)):
+                lbx[off * K + K - 1] = ubx[off * K + K - 1] = val
+            # unwrap the target heading to the branch nearest to the warm start's end heading
+            psi_w = yaw + sum(e.omega_radps * e.duration_s for e in near)
+            psi_tgt = psi_tgt + 2 * math.pi * round((psi_w - psi_tgt) / (2 * math.pi))
+        else:
+            # the near part is the whole rest: it ends at end_target
+            tgt, psi_tgt, r_tgt, dpsi = end_target, 0.0, st.join_tol_m, 1e3
+        p = nlp.params(pos, yaw, vt0, vn0, tgt, psi_tgt, r_tgt, dpsi, z_floor, z_ceil,
+                       self._nearest_boxes(samples))
+        w = np.clip(nlp.pack(near), lbx, ubx)
+        t0 = time.perf_counter()
+        it_total = 0
+        for _ in range(max(1, rounds)):
+            w, success, it, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver)
+            it_total += it
+            if success or not np.all(np.isfinite(w)):
+                break
+        if not np.all(np.isfinite(w)):
+            return None, False, it_total, obj, "solver returned non-finite values", time.perf_counter() - t0
+        w, err_p, err_a = self._polish(nlp, w, p, t_s, pos, yaw, vt0, vn0, tgt, psi_tgt if far else None,
+                                       lbx, ubx)
+        dt = time.perf_counter() - t0
+        try:
+            traj = Trajectory(t_s, pos, yaw, nlp.unpack(w) + tuple(far), vt0, vn0, st.limits)
+        except ValueError as exc:
+            return None, success, it_total, obj, f"solution not a valid trajectory ({exc})", dt
+        drift = float(np.linalg.norm(traj.sample(traj.t_end_s).pos_ned_m - end_target))
+        if drift > st.end_drift_tol_m:
+            return None, success, it_total, obj, (f"the join could not be met exactly (end {drift * 1e3:.2f} mm "
+                                                  f"off; join error {err_p * 1e3:.3f} mm, {err_a:.1e} rad)"), dt
+        return traj, success, it_total, obj, msg, dt
+
     # -- initial plan --------------------------------------------------------------------------------
     def initial_plan(self, t_s: float, pos_ned_m, yaw_rad: float, goal_ned_m,
                      v0_tau_mps: float = 0.0, v0_nu_mps: float = 0.0) -> LeaderResult:
-        """Graph path, Thales trajectory and whole-trajectory optimisation from a state.
+        """Graph path, Thales trajectory and optimisation of its near part from a state.
+
+        Only the first ``k_near`` elements of the Thales trajectory are optimised (the thesis'
+        receding-horizon idea, applied from the start); the far part is the Thales trajectory itself,
+        which ends at the goal, and the re-plans refine it as the flight goes on. If the optimised plan
+        fails :meth:`check`, the Thales trajectory is flown when it passes (SUBOPTIMAL).
 
         Parameters
         ----------
@@ -713,9 +909,8 @@ class LeaderPlanner:
         st = self.settings
         pos = np.asarray(pos_ned_m, float).reshape(3)
         goal = np.asarray(goal_ned_m, float).reshape(3)
-        inflated = [b.inflated(st.r_f_m) for b in self.boxes]
         z_floor, _ = self._band(pos[2])
-        gp = shortest_path(pos, goal, inflated, alt_min_m=-z_floor, alt_max_m=st.alt_max_m,
+        gp = shortest_path(pos, goal, self._graph_boxes, alt_min_m=-z_floor, alt_max_m=st.alt_max_m,
                            edge_spacing_m=st.edge_spacing_m)
         if not gp.found:
             return LeaderResult(SolveStatus.NO_PATH, None, gp.path_ned_m, message=gp.message)
@@ -724,26 +919,19 @@ class LeaderPlanner:
             traj = Trajectory.hover(t_s, pos, yaw_rad, 1.0, v0_tau_mps, v0_nu_mps, st.limits)
             return LeaderResult(SolveStatus.OK, traj, gp.path_ned_m, traj, message="already at the goal")
         init = Trajectory(t_s, pos, yaw_rad, els, v0_tau_mps, v0_nu_mps, st.limits)
-        nlp = self._nlp(len(els), True)
-        samples = init.sample_many(np.linspace(t_s, init.t_end_s, 50))[0]
-        z_floor, z_ceil = self._band(pos[2])
-        p = nlp.params(pos, yaw_rad, v0_tau_mps, v0_nu_mps, goal, 0.0, st.r_goal_max_m, 1e3,
-                       z_floor, z_ceil, self._nearest_boxes(samples))
-        t0 = time.perf_counter()
+        rounds = max(1, int(math.ceil(st.max_iter_initial / st.max_iter)))
         try:
-            w, success, it, obj, msg = nlp.solve(nlp.pack(els), p)
+            traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, yaw_rad, v0_tau_mps, v0_nu_mps, els,
+                                                                  goal, None, rounds)
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader initial solve raised %r", exc)
-            w, success, it, obj, msg = None, False, 0, float("nan"), f"solver error: {exc}"
-        dt = time.perf_counter() - t0
-        if w is not None and np.all(np.isfinite(w)):
-            traj = Trajectory(t_s, pos, yaw_rad, nlp.unpack(w), v0_tau_mps, v0_nu_mps, st.limits)
+            traj, success, it, obj, msg, dt = None, False, 0, float("nan"), f"solver error: {exc}", 0.0
+        why = msg
+        if traj is not None:
             ok, clear, why = self.check(traj, goal)
             if ok:
                 status = SolveStatus.OK if success else SolveStatus.SUBOPTIMAL
                 return LeaderResult(status, traj, gp.path_ned_m, init, dt, it, obj, clear, msg)
-        else:
-            why = "solver returned non-finite values"
         # The Thales trajectory itself, if it passes the check, is a usable (if unoptimised) plan.
         ok, clear, why_init = self.check(init, goal)
         if ok:
@@ -758,9 +946,10 @@ class LeaderPlanner:
         """Re-optimise the near part of the plan from the current state (receding horizon).
 
         The first ``k_near`` elements of ``previous`` from ``t_s`` are re-optimised from ``state`` and
-        must rejoin the rest of ``previous`` (same position, heading, speeds) or, when fewer elements
-        remain, end within ``r_goal_max`` of the goal. If the solve fails or its result does not pass
-        :meth:`check`, the tail of ``previous`` from ``t_s`` is returned with ``SolveStatus.FALLBACK``.
+        must rejoin the rest of ``previous`` exactly (same position, heading, speeds) or, when fewer
+        elements remain, end where ``previous`` ended: the plan's end stays where the initial plan put
+        it. If the solve fails or its result does not pass :meth:`check`, the tail of ``previous`` from
+        ``t_s`` is returned with ``SolveStatus.FALLBACK``.
 
         Parameters
         ----------
@@ -793,7 +982,9 @@ class LeaderPlanner:
             rest = tuple(els) if previous.t_end_s - t_s > 1e-9 else ()
             hold = Trajectory(tail.t0_s, tail.pos0_ned_m, tail.yaw0_rad, rest + (Element(0.0, 0.0, 0.0, 2.0),),
                               tail.v0_tau_mps, tail.v0_nu_mps, st.limits)
-            ok, clear, why = self.check(hold, goal)
+            # the brake overshoots the plan's end by up to v^2 / (2 a): the goal of this check is where
+            # the hold ends (clearance, limits and band are checked as for every plan)
+            ok, clear, why = self.check(hold, hold.sample(hold.t_end_s).pos_ned_m)
             return LeaderResult(SolveStatus.OK if ok else SolveStatus.FALLBACK, hold, empty, None, 0.0, 0,
                                 float("nan"), clear, "arriving: rest of the plan, then hold"
                                 + ("" if ok else f" ({why})"))
@@ -802,48 +993,14 @@ class LeaderPlanner:
             # the goal moved: a new global plan is needed
             res = self.initial_plan(t_s, pos, state.yaw_rad, goal, state.v_tau_mps, state.v_nu_mps)
             return res if res.status.usable else fallback(f"goal moved and re-planning failed: {res.message}")
-        K = st.k_near
-        while len(els) < K:  # split the longest element so that K near elements exist
-            i = int(np.argmax([e.duration_s for e in els]))
-            e = els[i]
-            half = Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s / 2)
-            els[i:i + 1] = [half, half]
-        near, far = els[:K], els[K:]
-        t_join = t_s + sum(e.duration_s for e in near)
-        nlp = self._nlp(K, False, solver)
-        samples = tail.sample_many(np.linspace(t_s, min(t_join + 1.0, tail.t_end_s), 30))[0]
-        samples = np.vstack([samples, pos])
-        z_floor, z_ceil = self._band(pos[2])
-        lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
-        if far:
-            js = tail.sample(t_join)
-            # The near part must end where the kept remainder starts, with its heading and speeds.
-            tgt, psi_tgt, r_tgt, dpsi = js.pos_ned_m, js.yaw_rad, st.join_tol_m, st.join_tol_rad
-            last = near[-1]
-            for off, val in ((0, last.v_tau_mps), (1, last.v_nu_mps)):
-                lbx[off * K + K - 1] = ubx[off * K + K - 1] = val
-            # unwrap the target heading to the branch nearest to the warm start's end heading
-            psi_w = state.yaw_rad + sum(e.omega_radps * e.duration_s for e in near)
-            psi_tgt = psi_tgt + 2 * math.pi * round((psi_w - psi_tgt) / (2 * math.pi))
-        else:
-            tgt, psi_tgt, r_tgt, dpsi = goal, 0.0, st.r_goal_max_m, 1e3
-        p = nlp.params(pos, state.yaw_rad, state.v_tau_mps, state.v_nu_mps, tgt, psi_tgt, r_tgt, dpsi,
-                       z_floor, z_ceil, self._nearest_boxes(samples))
-        w0 = np.clip(nlp.pack(near), lbx, ubx)
-        t0 = time.perf_counter()
         try:
-            w, success, it, obj, msg = nlp.solve(w0, p, lbx, ubx, solver=solver)
+            traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, state.yaw_rad, state.v_tau_mps,
+                                                                  state.v_nu_mps, els, end_prev, solver)
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader replan solve raised %r", exc)
-            return fallback(f"solver error: {exc}", time.perf_counter() - t0)
-        dt = time.perf_counter() - t0
-        if not np.all(np.isfinite(w)):
-            return fallback("solver returned non-finite values", dt, it)
-        try:
-            traj = Trajectory(t_s, pos, state.yaw_rad, nlp.unpack(w) + tuple(far), state.v_tau_mps,
-                              state.v_nu_mps, st.limits)
-        except ValueError as exc:
-            return fallback(f"solution not a valid trajectory ({exc})", dt, it)
+            return fallback(f"solver error: {exc}")
+        if traj is None:
+            return fallback(msg, dt, it)
         ok, clear, why = self.check(traj, goal)
         if not ok:
             return fallback(f"solution rejected by the check: {why} (solver: {msg})", dt, it)

@@ -147,48 +147,113 @@ SECTIONS = {"follower": follower_section}
 
 
 # -- leader planner (companion/core/leader.py owner) ------------------------------------------------------
-def leader_section(quick: bool) -> dict:
-    """Leader planner: initial plan and receding-horizon re-plan times, IPOPT vs scipy SLSQP baseline.
+def _leader_scenario_planner(name: str):
+    """Planner, start, yaw and goal of a shipped scenario's leader (its own settings, no wall budget)."""
+    import dataclasses
 
-    Two layouts: ``wall`` (a box between start and goal 8 m apart, thesis fig. 7.6 scale x2) and
-    ``big`` (an 8 x 8 x 6 m block, start and goal 24 m apart, ceiling 5 m: the path goes round it).
-    The re-plan sequence follows the plan every 0.5 s from a state perturbed by a few cm / 0.02 rad
-    (seeded); at every step the same problem is also solved with SLSQP (exact CasADi derivatives),
-    which does not drive the sequence. Times are ``perf_counter`` around the whole call.
+    from companion import scenario as sm
+    from companion.core.leader import LeaderPlanner
+
+    sc = sm.load(name)
+    st = dataclasses.replace(sc.leader_settings(), max_solve_time_s=1e3)
+    return (LeaderPlanner(st, sc.obstacles), sc.hover_start_ned_m(sc.leader.name), sc.start_yaw_rad,
+            np.asarray(sc.goal.pos_ned_m, float))
+
+
+def long_flight_replans(name: str = "big_obstacle", period_s: float = 0.5) -> dict:
+    """The leader alone on a shipped scenario: initial plan, then a re-plan every ``period_s`` from the
+    state on its plan (the fast loop's leader without noise) until the last second of the plan.
+
+    Returns the number of re-plans, how many were rejected (FALLBACK: the previous tail was flown) and
+    how far the plan's end moved from where the initial plan put it (m).
+    """
+    planner, start, yaw, goal = _leader_scenario_planner(name)
+    res = planner.initial_plan(0.0, start, yaw, goal)
+    if not res.status.usable:
+        return {"n": 0, "rejected": None, "end_drift_max_m": None, "message": res.message}
+    plan = res.trajectory
+    end0 = plan.sample(plan.t_end_s).pos_ned_m
+    t, n, rejected, drift, times = 0.0, 0, 0, 0.0, []
+    reasons = []
+    while t + period_s < plan.t_end_s - 1.0:
+        t += period_s
+        t0 = time.perf_counter()
+        rr = planner.replan(t, plan.sample(t), plan, goal)
+        times.append((time.perf_counter() - t0) * 1e3)
+        n += 1
+        if rr.status is SolveStatus.FALLBACK:
+            rejected += 1
+            reasons.append(rr.message)
+        plan = rr.trajectory
+        drift = max(drift, float(np.linalg.norm(plan.sample(plan.t_end_s).pos_ned_m - end0)))
+    return {"n": n, "rejected": rejected, "end_drift_max_m": drift, "times_ms": times,
+            "reasons": reasons[:3]}
+
+
+def leader_section(quick: bool) -> dict:
+    """Leader planner: initial plans of two shipped scenarios, re-plan times against the SLSQP baseline,
+    and the re-plans rejected on a long flight.
+
+    - ``leader_initial_big_ms``: ``big_obstacle``'s initial plan, first call of a new planner (its NLP
+      is built in the call; the solver library itself is loaded once per process, before, by a warm-up
+      on another planner). ``leader_initial_avoidance_ms``: ``leader_avoidance``'s, median of repeated
+      calls (``..._first_ms``: its first call).
+    - Re-plans: two layouts, ``wall`` (a box between start and goal 8 m apart) and ``big`` (an
+      8 x 8 x 6 m block, start and goal 24 m apart, ceiling 5 m). The sequence follows the plan every
+      0.5 s from a state perturbed by a few cm / 0.02 rad (seeded); at every step the same problem is
+      also solved with SLSQP (exact CasADi derivatives), which does not drive the sequence. Times are
+      ``perf_counter`` around the whole call. "usable" means not a FALLBACK.
+    - ``leader_long_replan_rejected``: FALLBACKs among the re-plans of ``long_flight_replans`` on
+      ``big_obstacle`` (target 0), with ``leader_long_end_drift_max_m``.
     """
     from companion.core.elements import TrajState
     from companion.core.frames import cfg_to_ned
     from companion.core.leader import LeaderPlanner, LeaderSettings
     from companion.core.obstacles import Box
 
+    out: dict = {}
+    print(f"{'layout':8} {'what':24} {'p50 ms':>8} {'p90':>8} {'p99':>8} {'max':>8}  notes")
+    # solver library warm-up (a different planner), so that the first calls below measure the planner
+    warm, ws, wy, wg = _leader_scenario_planner("formation_keeping")
+    warm.initial_plan(0.0, ws, wy, wg)
+
+    planner, start, yaw, goal = _leader_scenario_planner("big_obstacle")
+    t0 = time.perf_counter()
+    res = planner.initial_plan(0.0, start, yaw, goal)
+    big_ms = (time.perf_counter() - t0) * 1e3
+    out.update(leader_initial_big_ms=big_ms, leader_initial_big_n=1,
+               leader_initial_big_status=res.status.value)
+    print(f"{'big_obs':8} {'initial, first call':24} {big_ms:8.1f} {'':8} {'':8} {big_ms:8.1f}  {res.status.value}, "
+          f"{len(res.trajectory.elements) if res.trajectory else 0} elements, it {res.iterations}")
+    planner, start, yaw, goal = _leader_scenario_planner("leader_avoidance")
+    t0 = time.perf_counter()
+    res = planner.initial_plan(0.0, start, yaw, goal)
+    first = (time.perf_counter() - t0) * 1e3
+    times = []
+    for _ in range(3 if quick else 9):
+        t0 = time.perf_counter()
+        res = planner.initial_plan(0.0, start, yaw, goal)
+        times.append((time.perf_counter() - t0) * 1e3)
+    out.update(leader_initial_avoidance_ms=float(np.median(times)), leader_initial_avoidance_max_ms=max(times),
+               leader_initial_avoidance_n=len(times), leader_initial_avoidance_first_ms=first,
+               leader_initial_avoidance_status=res.status.value)
+    print(f"{'avoid':8} {'initial':24} {np.median(times):8.1f} {'':8} {'':8} {max(times):8.1f}  n={len(times)}, "
+          f"first call {first:.0f} ms, {res.status.value}")
+
     layouts = {
-        "wall": (LeaderSettings(), [Box.from_corners(cfg_to_ned([3, -1, 0]), cfg_to_ned([5, 1, 2]), "wall")],
+        "wall": (LeaderSettings(max_solve_time_s=1e3),
+                 [Box.from_corners(cfg_to_ned([3, -1, 0]), cfg_to_ned([5, 1, 2]), "wall")],
                  cfg_to_ned([0, 0, 1]), cfg_to_ned([8, 0, 1])),
-        "big": (LeaderSettings(alt_max_m=5.0),
+        "big": (LeaderSettings(alt_max_m=5.0, max_solve_time_s=1e3),
                 [Box.from_corners(cfg_to_ned([8, -4, 0]), cfg_to_ned([16, 4, 6]), "block")],
                 cfg_to_ned([0, 0, 2]), cfg_to_ned([24, 0, 2])),
     }
     rng = np.random.default_rng(7)
-    reps_initial = 2 if quick else 5
-    out: dict = {}
-    init_ms, build_ms, rep_ms, base_ms, usable, ratios, obj_rel = [], [], [], [], [], [], []
-    fatrop_ms, fatrop_usable = [], []
-    print(f"{'layout':6} {'what':24} {'p50 ms':>8} {'p90':>8} {'p99':>8} {'max':>8}  notes")
+    rep_ms, base_ms, usable, base_usable, ratios, obj_rel = [], [], [], [], [], []
+    fat_ms, fat_usable = [], []
     for name, (st, boxes, start, goal) in layouts.items():
         planner = LeaderPlanner(st, boxes)
-        t0 = time.perf_counter()
         res = planner.initial_plan(0.0, start, 0.0, goal)
-        build_ms.append((time.perf_counter() - t0) * 1e3)
-        times = []
-        for _ in range(reps_initial):
-            t0 = time.perf_counter()
-            res = planner.initial_plan(0.0, start, 0.0, goal)
-            times.append((time.perf_counter() - t0) * 1e3)
-        init_ms += times
-        print(f"{name:6} {'initial (built)':24} {np.median(times):8.1f} {'':8} {'':8} {max(times):8.1f}  "
-              f"first call incl. build {build_ms[-1]:.0f} ms, {res.status.value}, "
-              f"{len(res.trajectory.elements) if res.trajectory else 0} elements, "
-              f"path {len(res.path_ned_m)} pts, clearance {res.min_clearance_m:.2f} m")
         out[f"leader_{name}_initial_status"] = res.status.value
         if not res.status.usable:
             continue
@@ -196,7 +261,7 @@ def leader_section(quick: bool) -> dict:
         t = 0.0
         step = 0
         max_steps = 8 if quick else 60
-        rep, base, fat = [], [], []
+        rep, base = [], []
         while step < max_steps and t + 0.5 < prev.t_end_s - 1.0:
             t += 0.5
             step += 1
@@ -206,42 +271,54 @@ def leader_section(quick: bool) -> dict:
             t0 = time.perf_counter()
             rr = planner.replan(t, state, prev, goal)
             rep.append((time.perf_counter() - t0) * 1e3)
-            usable.append(rr.status.usable and rr.status.name != "FALLBACK")
+            usable.append(rr.status.usable and rr.status is not SolveStatus.FALLBACK)
             t0 = time.perf_counter()
             rb = planner.replan(t, state, prev, goal, solver="slsqp")
             base.append((time.perf_counter() - t0) * 1e3)
-            if not quick or step <= 3:
-                t0 = time.perf_counter()
-                rf = planner.replan(t, state, prev, goal, solver="fatrop")
-                fat.append((time.perf_counter() - t0) * 1e3)
-                fatrop_usable.append(rf.status.usable and rf.status.name != "FALLBACK")
+            base_usable.append(rb.status.usable and rb.status is not SolveStatus.FALLBACK)
             if np.isfinite(rr.objective) and np.isfinite(rb.objective) and rb.objective > 0:
                 obj_rel.append(rr.objective / rb.objective)
             ratios.append(base[-1] / rep[-1])
+            if not quick:
+                t0 = time.perf_counter()
+                rf = planner.replan(t, state, prev, goal, solver="fatrop")
+                fat_ms.append((time.perf_counter() - t0) * 1e3)
+                fat_usable.append(rf.status.usable and rf.status is not SolveStatus.FALLBACK)
             prev = rr.trajectory
         rep_ms += rep
         base_ms += base
-        fatrop_ms += fat
-        for label, arr in (("replan ipopt", rep), ("replan slsqp baseline", base), ("replan fatrop", fat)):
+        for label, arr in (("replan ipopt", rep), ("replan slsqp baseline", base)):
             if arr:
                 q = np.percentile(arr, [50, 90, 99])
-                print(f"{name:6} {label:24} {q[0]:8.1f} {q[1]:8.1f} {q[2]:8.1f} {max(arr):8.1f}  n={len(arr)}")
-    if init_ms:
-        out["leader_initial_p50_ms"] = float(np.median(init_ms))
-        out["leader_initial_first_call_ms"] = float(np.max(build_ms))
+                print(f"{name:8} {label:24} {q[0]:8.1f} {q[1]:8.1f} {q[2]:8.1f} {max(arr):8.1f}  n={len(arr)}")
     if rep_ms:
         q = np.percentile(rep_ms, [50, 90, 99])
         out.update(leader_replan_p50_ms=float(q[0]), leader_replan_p90_ms=float(q[1]),
                    leader_replan_p99_ms=float(q[2]), leader_replan_max_ms=float(np.max(rep_ms)),
+                   leader_replan_n=len(rep_ms),
                    leader_replan_baseline_p50_ms=float(np.median(base_ms)),
                    leader_replan_baseline_p99_ms=float(np.percentile(base_ms, 99)),
+                   leader_replan_baseline_max_ms=float(np.max(base_ms)),
                    leader_replan_baseline_ratio_p50=float(np.median(ratios)),
                    leader_replan_objective_vs_baseline_p50=float(np.median(obj_rel)) if obj_rel else None,
                    leader_replan_usable_fraction=float(np.mean(usable)),
-                   leader_replan_n=len(rep_ms))
-    if fatrop_ms:
-        out["leader_replan_fatrop_p50_ms"] = float(np.median(fatrop_ms))
-        out["leader_replan_fatrop_usable_fraction"] = float(np.mean(fatrop_usable))
+                   leader_replan_baseline_usable_fraction=float(np.mean(base_usable)))
+    if fat_ms:
+        out.update(leader_replan_fatrop_p50_ms=float(np.median(fat_ms)),
+                   leader_replan_fatrop_max_ms=float(np.max(fat_ms)), leader_replan_fatrop_n=len(fat_ms),
+                   leader_replan_fatrop_usable_fraction=float(np.mean(fat_usable)))
+    # the keys of earlier versions of this section
+    out["leader_initial_first_call_ms"] = out["leader_initial_big_ms"]
+    out["leader_initial_p50_ms"] = out["leader_initial_avoidance_ms"]
+    lf = long_flight_replans("big_obstacle")
+    out.update(leader_long_replan_n=lf["n"], leader_long_replan_rejected=lf["rejected"],
+               leader_long_end_drift_max_m=lf["end_drift_max_m"])
+    if lf.get("times_ms"):
+        out.update(leader_long_replan_p50_ms=float(np.median(lf["times_ms"])),
+                   leader_long_replan_max_ms=float(np.max(lf["times_ms"])))
+    print(f"{'big_obs':8} {'long flight re-plans':24} {out.get('leader_long_replan_p50_ms', math.nan):8.1f} "
+          f"{'':8} {'':8} {out.get('leader_long_replan_max_ms', math.nan):8.1f}  n={lf['n']}, rejected "
+          f"{lf['rejected']}, end moved <= {1e3 * (lf['end_drift_max_m'] or 0):.2f} mm {lf['reasons']}")
     print(f"baseline/ipopt time ratio p50 {out.get('leader_replan_baseline_ratio_p50', float('nan')):.2f}, "
           f"objective ipopt/slsqp p50 {out.get('leader_replan_objective_vs_baseline_p50') or float('nan'):.4f}, "
           f"usable (not fallback) {out.get('leader_replan_usable_fraction', float('nan')):.3f}")
