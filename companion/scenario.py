@@ -30,7 +30,10 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
     ``leader_period_s`` (> 0, default 0.5): leader re-plan period; ``follower_period_s`` (> 0, default
     0.5): follower MPC period. ``[planner.leader]`` and ``[planner.follower]``: fields of
     ``companion.core.leader.LeaderSettings`` / ``companion.core.follower.FollowerSettings`` (same names; lists become
-    tuples); unknown field names are errors.
+    tuples); unknown field names are errors. Settings left out take the values derived from the
+    formation (``Scenario.leader_defaults``: the leader's formation clearance from the slots and radii;
+    ``Scenario.follower_defaults``: the followers' top speed 1.5x the leader's cruise), else the
+    dataclass defaults.
 ``[[fault]]``
     ``vehicle`` (a vehicle's name), ``kind`` (``"stop"``: the vehicle stops in place, hovers there and stops
     publishing its plan, thesis 7.3), ``at_s`` (>= 0, flight time).
@@ -59,6 +62,9 @@ from companion.core.obstacles import Box
 log = logging.getLogger(__name__)
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
+
+FOLLOWER_SPEED_MARGIN = 1.5     # follower top speed >= this x the leader's cruise (Scenario.follower_defaults)
+DEFAULT_V_XY_MAX_MPS = 3.0      # the vehicle's horizontal speed limit when no deployment config says otherwise
 
 
 class ScenarioError(ValueError):
@@ -211,17 +217,69 @@ class Scenario:
         p[2] = -(self.ground_alt_m + self.start_alt_m + (v.slot.r_m if v.slot is not None else 0.0))
         return p
 
-    def leader_settings(self):
-        """``companion.core.leader.LeaderSettings`` with this scenario's ``[planner.leader]`` overrides."""
-        from companion.core.leader import LeaderSettings
+    def leader_defaults(self) -> dict[str, float]:
+        """Leader settings derived from the formation (used where ``[planner.leader]`` leaves them out).
 
-        return _build_settings(LeaderSettings, self.leader_overrides, self.path, "planner.leader")
+        The formation clearance the leader keeps from known boxes (held by its optimiser, see
+        ``companion.core.leader.LeaderSettings``), with ``c`` the followers' safety radius ``r_s_m``
+        (surface to surface: where their obstacle penalty starts, so a follower in its slot is not pushed
+        out of it) and ``R`` the largest vehicle radius:
 
-    def follower_settings(self):
-        """``companion.core.follower.FollowerSettings`` with this scenario's ``[planner.follower]`` overrides."""
+        - ``r_f_m = max |q| + R + c`` across the heading,
+        - ``r_f_above_m = max(0, max r) + R + c`` and ``r_f_below_m = max(0, max -r) + R + c``:
+          the vertical extents are kept apart, so a flat formation flies over a box with only its own
+          height as margin, and the leader goes round or over, whichever is shorter.
+
+        When the file sets ``r_f_m`` itself, nothing is derived (the clearance is then isotropic
+        unless ``r_f_above_m`` / ``r_f_below_m`` are set too).
+        """
         from companion.core.follower import FollowerSettings
 
-        return _build_settings(FollowerSettings, self.follower_overrides, self.path, "planner.follower")
+        if "r_f_m" in self.leader_overrides:
+            return {}
+        c = float(self.follower_overrides.get("r_s_m", FollowerSettings.r_s_m))
+        R = max(v.radius_m for v in self.vehicles)
+        slots = [v.slot for v in self.followers]
+        q = max((abs(s.q_m) for s in slots), default=0.0)
+        up = max((s.r_m for s in slots), default=0.0)
+        down = max((-s.r_m for s in slots), default=0.0)
+        derived = {"r_f_m": q + R + c, "r_f_above_m": max(0.0, up) + R + c,
+                   "r_f_below_m": max(0.0, down) + R + c}
+        return {k: v for k, v in derived.items() if k not in self.leader_overrides}
+
+    def follower_defaults(self, v_xy_max_mps: float = DEFAULT_V_XY_MAX_MPS) -> dict[str, float]:
+        """Follower settings derived from the leader (used where ``[planner.follower]`` leaves them out).
+
+        A follower that detours or falls behind must catch up: its top speed ``v_tau_max_mps`` is at
+        least ``FOLLOWER_SPEED_MARGIN`` (1.5) times the leader's cruise speed, never below the
+        ``FollowerSettings`` default and never above the vehicle's horizontal speed limit
+        ``v_xy_max_mps`` (the deployment config's ``[limits] v_xy_max_mps``, 3.0 m/s by default).
+        ``neighbour_speed_max_mps`` (the followers' margin against moving vehicles) follows it.
+        """
+        from companion.core.follower import FollowerSettings
+        from companion.core.leader import LeaderSettings
+
+        cruise = float(self.leader_overrides.get("v_cruise_mps", LeaderSettings.v_cruise_mps))
+        v = min(max(FollowerSettings.v_tau_max_mps, FOLLOWER_SPEED_MARGIN * cruise), float(v_xy_max_mps))
+        derived = {"v_tau_max_mps": v}
+        fv = float(self.follower_overrides.get("v_tau_max_mps", v))
+        derived["neighbour_speed_max_mps"] = max(FollowerSettings.neighbour_speed_max_mps, fv)
+        return {k: x for k, x in derived.items() if k not in self.follower_overrides}
+
+    def leader_settings(self):
+        """``companion.core.leader.LeaderSettings``: defaults < ``leader_defaults()`` < ``[planner.leader]``."""
+        from companion.core.leader import LeaderSettings
+
+        return _build_settings(LeaderSettings, {**self.leader_defaults(), **self.leader_overrides}, self.path,
+                               "planner.leader")
+
+    def follower_settings(self):
+        """``companion.core.follower.FollowerSettings``: defaults < ``follower_defaults()`` <
+        ``[planner.follower]``."""
+        from companion.core.follower import FollowerSettings
+
+        return _build_settings(FollowerSettings, {**self.follower_defaults(), **self.follower_overrides},
+                               self.path, "planner.follower")
 
     def with_overrides(self, **changes) -> "Scenario":
         """A copy with top-level fields replaced (e.g. coarser periods for tests)."""

@@ -257,3 +257,117 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
     # a follower meeting an unseen box head-on must go round it, not hover in front of it
     assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"], m["final_slot_error_m"]
     assert check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m) == []
+
+
+# ----------------------------------------------------------------------------------------------------
+# defaults derived from the formation
+
+WIDE = """
+[scenario]
+name = "wide_gap"
+description = "a 6 m wide formation in front of a 2 m gap in a 5 m high wall; planner defaults"
+scale = "1:1; vehicle radius 0.35 m; planner defaults (no [planner] table)"
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.35
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-2.0, -3.0, 0.0]
+radius_m = 0.35
+slot = [2.0, -3.0, 0.0]
+[[vehicle]]
+name = "f2"
+role = "follower"
+start = [-2.0, 3.0, 0.0]
+radius_m = 0.35
+slot = [2.0, 3.0, 0.0]
+[[obstacle]]
+name = "wall_left"
+min = [8.0, -12.0, 0.0]
+max = [9.0, -1.0, 5.0]
+[[obstacle]]
+name = "wall_right"
+min = [8.0, 1.0, 0.0]
+max = [9.0, 12.0, 5.0]
+[formation]
+start_alt_m = 3.0
+start_yaw_deg = 0.0
+[goal]
+position = [20.0, 0.0, 3.0]
+radius_m = 0.5
+time_limit_s = 90.0
+"""
+
+
+def test_leader_clearance_is_derived_from_the_slots_and_radii():
+    from companion.core.follower import FollowerSettings
+
+    sc = loads(WIDE, "wide.toml")
+    ls = sc.leader_settings()
+    c = FollowerSettings().r_s_m
+    # across: |q| 3 m + vehicle 0.35 m + the followers' safety radius; vertically only the vehicle + r_s
+    assert ls.r_f_m == pytest.approx(3.0 + 0.35 + c)
+    assert ls.r_f_up_m == pytest.approx(0.35 + c) and ls.r_f_down_m == pytest.approx(0.35 + c)
+    assert ls.hold_formation_clearance
+    # a follower 1.2 m up raises only the clearance above the leader
+    sc2 = loads(WIDE.replace("slot = [2.0, 3.0, 0.0]", "slot = [2.0, 3.0, 1.2]"), "wide.toml")
+    assert sc2.leader_settings().r_f_up_m == pytest.approx(1.2 + 0.35 + c)
+    assert sc2.leader_settings().r_f_down_m == pytest.approx(0.35 + c)
+    # a file that sets r_f_m keeps its own (isotropic) value
+    sc3 = loads(WIDE + "[planner.leader]\nr_f_m = 2.0\n", "wide.toml")
+    assert sc3.leader_settings().r_f_m == 2.0 and sc3.leader_settings().r_f_up_m == 2.0
+
+
+def test_follower_top_speed_has_a_margin_over_the_leader_cruise():
+    from companion.core.follower import FollowerSettings
+
+    sc = loads(WIDE + "[planner.leader]\nv_cruise_mps = 1.6\nv_tau_max_mps = 2.0\n", "wide.toml")
+    fs = sc.follower_settings()
+    assert fs.v_tau_max_mps == pytest.approx(sm.FOLLOWER_SPEED_MARGIN * 1.6)
+    assert fs.neighbour_speed_max_mps >= fs.v_tau_max_mps
+    # never above the vehicle's limit, never below the follower default
+    assert sc.follower_defaults(v_xy_max_mps=2.0)["v_tau_max_mps"] == 2.0
+    assert loads(WIDE, "wide.toml").follower_settings().v_tau_max_mps == FollowerSettings().v_tau_max_mps
+    # the file's own value wins
+    sc2 = loads(WIDE + "[planner.leader]\nv_cruise_mps = 1.6\nv_tau_max_mps = 2.0\n"
+                "[planner.follower]\nv_tau_max_mps = 1.7\n", "wide.toml")
+    assert sc2.follower_settings().v_tau_max_mps == 1.7
+
+
+def test_wide_formation_does_not_plan_through_a_narrow_gap():
+    from companion.core.leader import LeaderPlanner
+
+    sc = loads(WIDE, "wide.toml")
+    ls = sc.leader_settings()
+    planner = LeaderPlanner(ls, sc.obstacles)
+    res = planner.initial_plan(0.0, sc.hover_start_ned_m("leader"), sc.start_yaw_rad, sc.goal.pos_ned_m)
+    assert res.status.usable, res.message
+    tr = res.trajectory
+    pos = tr.sample_many(np.linspace(tr.t0_s, tr.t_end_s, 2000))[0]
+    at_wall = (pos[:, 0] > 8.0 - 0.5) & (pos[:, 0] < 9.0 + 0.5)
+    alt = -pos[at_wall, 2]
+    # over the wall (shorter than round its 12 m ends) with the formation's own height as margin ...
+    assert alt.min() >= 5.0 + ls.r_f_down_m - 0.05
+    # ... and without needless height (an isotropic 4.15 m clearance would climb to 9 m)
+    assert alt.max() <= 5.0 + ls.r_f_down_m + ls.graph_margin_m + 0.5
+
+
+@pytest.mark.slow
+def test_wide_formation_flies_over_the_narrow_gap_with_defaults():
+    from companion.ground import fastloop, report
+
+    sc = loads(WIDE, "wide.toml")
+    rec = fastloop.run(sc)
+    m = report.compute_metrics(rec)
+    assert rec.outcome is fastloop.LoopOutcome.REACHED, m["final_slot_error_m"]
+    assert m["collisions"] == [] and m["all_reached_goal"]
+    fs = sc.follower_settings()
+    for v in sc.followers:
+        # nobody squeezed past a wall: every follower kept its clearance
+        assert m["obstacle_clearance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+        tr = rec.track(v.name)
+        at_wall = (tr.pos_ned_m[:, 0] > 7.5) & (tr.pos_ned_m[:, 0] < 9.5)
+        assert (-tr.pos_ned_m[at_wall, 2]).min() > 5.0 + v.radius_m, v.name

@@ -400,18 +400,21 @@ class VehicleConfig:
         return sc.leader_period_s if self.role is Role.LEADER else sc.follower_period_s
 
     def leader_settings(self, sc: Scenario):
-        """``LeaderSettings``: defaults < scenario ``[planner.leader]`` < ``[mpc.leader]``."""
+        """``LeaderSettings``: defaults < ``sc.leader_defaults()`` (from the formation) < scenario
+        ``[planner.leader]`` < ``[mpc.leader]``."""
         from companion.core.leader import LeaderSettings
 
-        return _settings(LeaderSettings, {**sc.leader_overrides, **self.mpc.leader}, self.files[0],
-                         "mpc.leader")
+        return _settings(LeaderSettings, {**sc.leader_defaults(), **sc.leader_overrides, **self.mpc.leader},
+                         self.files[0], "mpc.leader")
 
     def follower_settings(self, sc: Scenario):
-        """``FollowerSettings``: defaults < scenario ``[planner.follower]`` < ``[mpc.follower]``."""
+        """``FollowerSettings``: defaults < ``sc.follower_defaults()`` (speed margin over the leader's cruise,
+        within ``[limits] v_xy_max_mps``) < scenario ``[planner.follower]`` < ``[mpc.follower]``."""
         from companion.core.follower import FollowerSettings
 
-        return _settings(FollowerSettings, {**sc.follower_overrides, **self.mpc.follower}, self.files[0],
-                         "mpc.follower")
+        derived = sc.follower_defaults(v_xy_max_mps=self.limits.v_xy_max_mps)
+        return _settings(FollowerSettings, {**derived, **sc.follower_overrides, **self.mpc.follower},
+                         self.files[0], "mpc.follower")
 
 
 # ----------------------------------------------------------------------------------------------------
