@@ -138,3 +138,73 @@ def test_stopped_follower_excluded_from_goal_and_formation():
     assert e["f2"] == pytest.approx(0.0, abs=1e-9) and e["f1"] == pytest.approx(0.3)
     # the stopped f2 only falls behind: the closest approach is still before its stop
     assert m["min_separation_m"] == pytest.approx(math.sqrt(5.0) - 0.6)
+
+
+# ---------------------------------------------------------------------------------------------------
+# slot targets from the flown path: hover jitter and drift at the goal
+
+
+def _sitl_like_yaw(vel, yaw0=0.0):
+    """The heading the SITL record rebuilds from the velocity (flips when the leader drifts back)."""
+    yaw, last = np.empty(len(vel)), yaw0
+    for j, v in enumerate(vel):
+        if math.hypot(v[0], v[1]) > 0.2:
+            last = math.atan2(v[1], v[0])
+        yaw[j] = last
+    return yaw
+
+
+def _hover_and_drift_record():
+    # leader: 10 m north at 1 m/s, hovers 10 s with 3 cm jitter, then drifts 0.45 m back at 0.3 m/s and
+    # hovers again; both followers sit exactly in their slots (2 m behind the arrival point, 1 m aside)
+    sc = loads(SCENARIO.format(ylo=-3.0, yhi=-2.0), "synthetic.toml", check_settings=False)
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 26.0 + 1e-9, 0.05)
+    x = np.minimum(t, 10.0)
+    x = np.where(t > 20.0, 10.0 - 0.3 * np.minimum(t - 20.0, 1.5), x)
+    lead = np.stack([x, np.zeros_like(t), np.full_like(t, -2.0)], 1)
+    hover = t > 10.0
+    lead[hover] += rng.normal(0.0, 0.03, (int(hover.sum()), 3))
+    vel = np.gradient(lead, t, axis=0)
+    f1 = np.stack([x.clip(max=10.0) * 0 + np.minimum(t, 10.0) - 2.0, np.full_like(t, 1.0), np.full_like(t, -2.0)], 1)
+    f2 = f1 * np.array([1.0, -1.0, 1.0])
+    tracks = (VehicleTrack("leader", t, lead, vel, _sitl_like_yaw(vel)),
+              VehicleTrack("f1", t, f1, np.gradient(f1, t, axis=0), np.zeros_like(t)),
+              VehicleTrack("f2", t, f2, np.gradient(f2, t, axis=0), np.zeros_like(t)))
+    return FlightRecord(sc, "sitl", LoopOutcome.REACHED, tracks, (), (), None, None, {}, 26.0, 26.0,
+                        FastLoopSettings())
+
+
+def test_hover_and_drift_back_at_the_goal_do_not_fail_a_correct_flight():
+    from companion.ground.report import leader_flown_path
+
+    rec = _hover_and_drift_record()
+    m = compute_metrics(rec)
+    # the old velocity heading mirrored the side slots (error 2|q| = 2 m); the path keeps them put
+    assert m["final_slot_error_m"]["f1"] < 0.1 and m["final_slot_error_m"]["f2"] < 0.1, m["final_slot_error_m"]
+    assert m["all_reached_goal"] is True
+    path = leader_flown_path(rec)
+    # hover jitter adds no arc length: the targets do not creep towards the hovering leader
+    at = path.slot_targets(Slot(2.0, 1.0, 0.0), [10.5, 19.9, 26.0])
+    np.testing.assert_allclose(at, np.tile([8.0, 1.0, -2.0], (3, 1)), atol=0.1)
+    assert np.ptp(at[:, 0]) < 0.06
+    assert path.s_m[-1] < 10.0 + 0.15
+
+
+def test_flown_path_targets_agree_with_the_planned_slot_target():
+    # the leader's finish check evaluates eq. 6.1 on its plan; the metric on the flown path: on a flight
+    # that follows the plan (a right turn, a climb) they agree to a few centimetres (the path heading is
+    # a 0.3 m chord of the path averaged over 0.4 s: exact on an arc, 5 cm at q = 2 m where a turn meets a
+    # line; the tracking errors the metric measures are 0.1-1 m)
+    from companion.core.follower import Slot as MpcSlot, slot_target
+    from companion.ground.report import flown_path
+
+    plan = Trajectory(0.0, (0.0, 0.0, -2.0), 0.0, (Element(1.0, 0.0, 0.0, 4.0), Element(1.0, 0.2, 0.4, 4.0),
+                                                   Element(1.0, 0.0, 0.0, 4.0)), 1.0, 0.0)
+    t = np.arange(0.0, 12.0 + 1e-9, 0.05)
+    path = flown_path(t, plan.sample_many(t)[0], 0.0)
+    for slot in (Slot(2.0, 1.5, 0.5), Slot(3.0, -2.0, 0.0)):
+        ts = np.arange(1.0, 12.0, 0.5)
+        ours = path.slot_targets(slot, ts)
+        planned = np.array([slot_target(plan, MpcSlot(slot.p_m, slot.q_m, slot.r_m), tt).pos_ned_m for tt in ts])
+        assert np.max(np.linalg.norm(ours - planned, axis=1)) < 0.06
