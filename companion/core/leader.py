@@ -38,7 +38,9 @@ Objective (thesis §5.2.1, weights in :class:`LeaderSettings`)::
 
     J = w_o F_o + w_g F_g + w_a sum |omega_i| + w_l sum L_i + w_t sum t_i
 
-with ``F_o = max_samples pen(r)`` as an epigraph bound. The thesis penalty
+with ``F_o = max_samples pen(r)`` as an epigraph bound. The plan's end is pinned (the join to the kept
+remainder, or the previous end), so ``F_g`` is switched off by a parameter in every solve the planner
+makes now (it only stiffened the problem); ``w_goal`` is kept for a free-end target. The thesis penalty
 ``ro = [min(0, (r - r_s)/(r - r_a))]^2`` has a pole at ``r = r_a``; we use its bounded monotone image
 ``ro / (1 + ro)``, computed pole-free as ``u^2 / (u^2 + (1 - u)^2)`` with
 ``u = (r_s - r)/(r_s - r_a)`` smoothly clipped to [0, 1]: 0 beyond ``r_s``, 1/2 half-way, 1 at ``r_a``
@@ -147,10 +149,12 @@ class LeaderSettings:
     solver : str
         ``"ipopt"`` (default), ``"fatrop"`` or ``"slsqp"`` (scipy, on exact CasADi derivatives).
     max_iter : int
-        Iteration cap of a re-plan solve.
+        Iteration cap of a re-plan solve. Low on purpose (real-time iterations): a re-plan is warm-started
+        from the previous plan and runs every re-plan period, so a capped solve (SUBOPTIMAL, still
+        checked) keeps improving the plan over the next re-plans.
     max_iter_initial : int
-        Iteration cap of ``initial_plan``'s near-part optimisation (warm-started solves of ``max_iter``
-        until the solver succeeds or this many iterations were spent).
+        Iteration cap of ``initial_plan``'s near-part optimisation (its own solver instance; the
+        re-plans' is built in the same call, so no re-plan in flight pays a build).
     max_solve_time_s : float
         Wall-time cap of one solve (instrumentation, IPOPT ``max_wall_time``), s.
     tol : float
@@ -197,8 +201,8 @@ class LeaderSettings:
     join_tol_rad: float = 0.002
     end_drift_tol_m: float = 1e-3
     solver: str = "ipopt"
-    max_iter: int = 60
-    max_iter_initial: int = 300
+    max_iter: int = 25
+    max_iter_initial: int = 100
     max_solve_time_s: float = 0.25
     tol: float = 1e-4
     check_dt_s: float = 0.02
@@ -475,7 +479,8 @@ class _LeaderNlp:
     ``z_floor, z_ceil``, then ``max_boxes`` slots of ``centre(3), half(3)``.
     """
 
-    def __init__(self, n: int, st: LeaderSettings, solver: str, max_iter: int, n_slots: int):
+    def __init__(self, n: int, st: LeaderSettings, solver: str, max_iter: int, n_slots: int,
+                 initial: bool = False):
         import casadi as ca
 
         self.n, self.st, self.solver_name = n, st, solver
@@ -491,7 +496,7 @@ class _LeaderNlp:
         pos0, psi0, vt_in, vn_in = p[0:3], p[3], p[4], p[5]
         tgt, psi_tgt, r_tgt, dpsi_max = p[6:9], p[9], p[10], p[11]
         z_floor, z_ceil = p[12], p[13]
-        # p[14] is spare (keeps the layout stable for a later term).
+        goal_weight = p[14]   # 1: pull the end towards the target (F_g); 0: the terminal constraint alone
         boxes = [(p[15 + 6 * b:18 + 6 * b], p[18 + 6 * b:21 + 6 * b]) for b in range(B)]
         a_tau = st.limits.a_tau_max_mps2
         a_nu = st.limits.a_vert_max_mps2
@@ -504,10 +509,12 @@ class _LeaderNlp:
 
         def chord(v, w_, tau, psi):
             # Horizontal displacement of a constant-speed arc: v tau sinc(w tau/2) e^{i(psi + w tau/2)}.
+            # sinc as its Taylor polynomial (Horner in x^2): no branch, cheap exact derivatives; the first
+            # term left out, x^12 / 13!, is below 1e-9 relative for |x| = |omega| t / 2 <= 1.2 rad (the
+            # defaults' 1.125) and below 1e-4 up to 3 rad
             x = w_ * tau / 2
-            small = ca.fabs(x) < 1e-3
-            xs = ca.if_else(small, 1.0, x)
-            sinc = ca.if_else(small, 1 - x * x / 6, ca.sin(xs) / xs)
+            x2 = x * x
+            sinc = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42 * (1 - x2 / 72 * (1 - x2 / 110))))
             ang = psi + x
             return ca.vertcat(v * tau * sinc * ca.cos(ang), v * tau * sinc * ca.sin(ang))
 
@@ -529,6 +536,7 @@ class _LeaderNlp:
             return sp * sp / (sp * sp + sm * sm)
 
         g_clear, g_pen, g_zf, g_zc, g_lat, g_ramp = [], [], [], [], [], []
+        pens = []
         xy = pos0[0:2]
         z = pos0[2]
         psi = psi0
@@ -557,6 +565,7 @@ class _LeaderNlp:
                     r = dist(pt, c, h)
                     g_clear.append(r - gap)
                     g_pen.append(s_pen - pen(r))
+                    pens.append(pen(r))
                 g_zf.append(z_floor - pt[2])
                 g_zc.append(pt[2] - z_ceil)
             g_lat.append(vt[i] * om[i])
@@ -567,7 +576,7 @@ class _LeaderNlp:
         F_g = ca.sqrt(ca.sumsqr(end - tgt) + eps * eps)
         F_a = ca.sum1(ca.sqrt(om * om + eps * eps))
         F_t = ca.sum1(dt)
-        J = (st.w_obstacle * s_pen + st.w_goal * F_g + st.w_omega * F_a + st.w_length * length
+        J = (st.w_obstacle * s_pen + st.w_goal * goal_weight * F_g + st.w_omega * F_a + st.w_length * length
              + st.w_time * F_t)
         g_term = ca.vertcat(r_tgt * r_tgt - ca.sumsqr(end - tgt), dpsi_max * dpsi_max - (psi - psi_tgt) ** 2)
         g = ca.vertcat(*g_clear, *g_pen, *g_zf, *g_zc, *g_lat, *g_ramp, g_term)
@@ -585,6 +594,8 @@ class _LeaderNlp:
         self.n_g = g.shape[0]
         self._w, self._p, self._J, self._g = w, p, J, g
         self.f_end = ca.Function("end", [w, p], [end, psi])
+        # the largest sample penalty: the consistent warm start of the epigraph variable s_pen
+        self.f_pen_max = ca.Function("pen_max", [w, p], [ca.mmax(ca.vertcat(*pens)) if pens else ca.SX(0)])
         # d(end position, end heading)/dw of the model: the Jacobian of the join polish (LeaderPlanner)
         self.f_end_jac = ca.Function("end_jac", [w, p], [ca.jacobian(ca.vertcat(end, psi), w)])
         nlp = {"x": w, "p": p, "f": J, "g": g}
@@ -593,7 +604,7 @@ class _LeaderNlp:
                     "ipopt.max_iter": max_iter, "ipopt.tol": st.tol, "ipopt.acceptable_tol": 10 * st.tol,
                     "ipopt.acceptable_iter": 3, "ipopt.mu_init": 1e-3, "ipopt.warm_start_init_point": "yes",
                     "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
-                    "ipopt.max_wall_time": float(st.max_solve_time_s),
+                    "ipopt.max_wall_time": float(st.max_solve_time_s) * (4.0 if initial else 1.0),
                     "ipopt.constr_viol_tol": 1e-4, "ipopt.bound_relax_factor": 1e-9}
             self.solver = ca.nlpsol("leader", "ipopt", nlp, opts)
         elif solver == "fatrop":
@@ -608,7 +619,7 @@ class _LeaderNlp:
 
     # -- parameters -------------------------------------------------------------------------------
     def params(self, pos0, psi0, vt_in, vn_in, tgt, psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil,
-               boxes: Sequence[Box]) -> np.ndarray:
+               boxes: Sequence[Box], goal_weight: float = 1.0) -> np.ndarray:
         B = self.n_slots
         slots = np.zeros((B, 6))
         slots[:, 0:3] = _FAR_M
@@ -616,7 +627,7 @@ class _LeaderNlp:
             slots[b, 0:3] = box.center
             slots[b, 3:6] = box.half_extent
         return np.concatenate([np.asarray(pos0, float), [psi0, vt_in, vn_in], np.asarray(tgt, float),
-                               [psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil, 0.0], slots.ravel()])
+                               [psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil, goal_weight], slots.ravel()])
 
     def pack(self, elements: Sequence[Element]) -> np.ndarray:
         arr = np.array([[e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s] for e in elements], float)
@@ -636,7 +647,8 @@ class _LeaderNlp:
         ubx = self.ubx if ubx is None else ubx
         solver = solver or self.solver_name
         if solver == "slsqp" or self.solver is None:
-            return self._solve_slsqp(w0, p, lbx, ubx, max_iter or self.st.max_iter)
+            # the baseline runs to convergence (SLSQP needs 10-30 iterations here), not to our real-time cap
+            return self._solve_slsqp(w0, p, lbx, ubx, max_iter or max(100, self.st.max_iter))
         args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
         if self._lam is not None:  # dual warm start from the previous solve of this problem
             args["lam_x0"], args["lam_g0"] = self._lam
@@ -714,13 +726,14 @@ class LeaderPlanner:
         self._nlps: dict = {}
 
     # -- problems, built once per size --------------------------------------------------------------
-    def _nlp(self, n: int, solver: str | None = None) -> _LeaderNlp:
+    def _nlp(self, n: int, solver: str | None = None, initial: bool = False) -> _LeaderNlp:
         st = self.settings
         solver = solver or st.solver
-        key = (n, solver)
+        key = (n, solver, initial)
         if key not in self._nlps:
             t0 = time.perf_counter()
-            self._nlps[key] = _LeaderNlp(n, st, solver, st.max_iter, self._n_slots)
+            self._nlps[key] = _LeaderNlp(n, st, solver, st.max_iter_initial if initial else st.max_iter,
+                                         self._n_slots, initial)
             log.debug("leader NLP n=%d (%s) built in %.2f s", n, solver, time.perf_counter() - t0)
         return self._nlps[key]
 
@@ -819,13 +832,13 @@ class LeaderPlanner:
 
     # -- the near-part optimisation shared by initial_plan and replan ----------------------------------
     def _optimise_near(self, t_s: float, pos, yaw: float, vt0: float, vn0: float, elements,
-                       end_target, solver: str | None, rounds: int = 1):
+                       end_target, solver: str | None, initial: bool = False):
         """Re-optimise the first ``k_near`` of ``elements`` (flown from the given state) and keep the rest.
 
         The plan ends at ``end_target`` exactly: the kept remainder (translated to end there) is met
         exactly by the near part (position, heading, speeds; polished with :meth:`_polish`); without a
-        remainder (fewer elements left) the near part itself ends there. Up to ``rounds`` warm-started
-        solves while the solver reports no success. Returns ``(trajectory or None, success, iterations,
+        remainder (fewer elements left) the near part itself ends there. ``initial``: the solver with the
+        ``max_iter_initial`` cap (else ``max_iter``). Returns ``(trajectory or None, success, iterations,
         objective, message, solve_s)``; the trajectory is not yet checked.
         """
         st = self.settings
@@ -843,7 +856,7 @@ class LeaderPlanner:
         # remainder already does; a Thales remainder may be shifted by speed ramps, mm to cm)
         shift = end_target - ref.sample(ref.t_end_s).pos_ned_m
         t_join = t_s + sum(e.duration_s for e in near)
-        nlp = self._nlp(K, solver)
+        nlp = self._nlp(K, solver, initial)
         samples = ref.sample_many(np.linspace(t_s, min(t_join + 1.0, ref.t_end_s), 30))[0]
         samples = np.vstack([samples, np.asarray(pos, float)])
         z_floor, z_ceil = self._band(float(pos[2]))
@@ -861,16 +874,14 @@ class LeaderPlanner:
         else:
             # the near part is the whole rest: it ends at end_target
             tgt, psi_tgt, r_tgt, dpsi = end_target, 0.0, st.join_tol_m, 1e3
+        # the end is pinned (terminal constraint, then the polish): the goal-distance term only stiffens
         p = nlp.params(pos, yaw, vt0, vn0, tgt, psi_tgt, r_tgt, dpsi, z_floor, z_ceil,
-                       self._nearest_boxes(samples))
-        w = np.clip(nlp.pack(near), lbx, ubx)
+                       self._nearest_boxes(samples), goal_weight=0.0)
         t0 = time.perf_counter()
-        it_total = 0
-        for _ in range(max(1, rounds)):
-            w, success, it, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver)
-            it_total += it
-            if success or not np.all(np.isfinite(w)):
-                break
+        w = np.clip(nlp.pack(near), lbx, ubx)
+        # consistent epigraph warm start: s_pen at the warm start's largest penalty (not a constant)
+        w[-1] = float(np.clip(float(nlp.f_pen_max(w, p)) + 1e-3, lbx[-1], ubx[-1]))
+        w, success, it_total, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver)
         if not np.all(np.isfinite(w)):
             return None, False, it_total, obj, "solver returned non-finite values", time.perf_counter() - t0
         w, err_p, err_a = self._polish(nlp, w, p, t_s, pos, yaw, vt0, vn0, tgt, psi_tgt if far else None,
@@ -919,10 +930,9 @@ class LeaderPlanner:
             traj = Trajectory.hover(t_s, pos, yaw_rad, 1.0, v0_tau_mps, v0_nu_mps, st.limits)
             return LeaderResult(SolveStatus.OK, traj, gp.path_ned_m, traj, message="already at the goal")
         init = Trajectory(t_s, pos, yaw_rad, els, v0_tau_mps, v0_nu_mps, st.limits)
-        rounds = max(1, int(math.ceil(st.max_iter_initial / st.max_iter)))
         try:
             traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, yaw_rad, v0_tau_mps, v0_nu_mps, els,
-                                                                  goal, None, rounds)
+                                                                  goal, None, initial=True)
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader initial solve raised %r", exc)
             traj, success, it, obj, msg, dt = None, False, 0, float("nan"), f"solver error: {exc}", 0.0
@@ -930,8 +940,10 @@ class LeaderPlanner:
         if traj is not None:
             ok, clear, why = self.check(traj, goal)
             if ok:
+                self._nlp(st.k_near)   # the re-plans' problem is built now, before the flight
                 status = SolveStatus.OK if success else SolveStatus.SUBOPTIMAL
                 return LeaderResult(status, traj, gp.path_ned_m, init, dt, it, obj, clear, msg)
+        self._nlp(st.k_near)   # the re-plans' problem is built now, before the flight, not in its first re-plan
         # The Thales trajectory itself, if it passes the check, is a usable (if unoptimised) plan.
         ok, clear, why_init = self.check(init, goal)
         if ok:
