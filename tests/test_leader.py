@@ -266,3 +266,27 @@ def test_arriving_plan_is_not_a_fallback(wall_plan):
     t = res.trajectory.t_end_s - 0.6
     rr = planner.replan(t, res.trajectory.sample(t), res.trajectory, GOAL)
     assert rr.status is SolveStatus.OK, rr.message
+
+
+def test_capped_solve_that_fails_the_check_falls_back_on_the_rejoined_warm_start(wall_plan, monkeypatch):
+    # a solve stopped at its iteration cap on a bad iterate (here: a hard turn into the wall) must not cost
+    # the re-plan: the previous near part, flown from the perturbed state and polished onto the join, is used
+    planner, res = wall_plan
+
+    def capped(self, w0, p, *a, **k):
+        w = np.array(w0, float)
+        w[2 * self.n:3 * self.n] = 0.9          # every near element turning hard right
+        return w, False, 25, float("nan"), "Maximum_Iterations_Exceeded"
+
+    monkeypatch.setattr(leader_mod._LeaderNlp, "solve", capped)
+    t = 0.6
+    state = _perturbed(res.trajectory, t)
+    rr = planner.replan(t, state, res.trajectory, GOAL)
+    assert rr.status is SolveStatus.SUBOPTIMAL, rr.message
+    assert "re-joined" in rr.message
+    np.testing.assert_allclose(rr.trajectory.pos0_ned_m, state.pos_ned_m)
+    end = rr.trajectory.sample(rr.trajectory.t_end_s).pos_ned_m
+    prev_end = res.trajectory.sample(res.trajectory.t_end_s).pos_ned_m
+    assert np.linalg.norm(end - prev_end) < 1e-3
+    clear, _ = _dense_clearance(rr.trajectory, [WALL])
+    assert clear >= ST.r_a_m - 1e-3

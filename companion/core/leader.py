@@ -592,6 +592,7 @@ class _LeaderNlp:
         self.ubx = np.concatenate([np.full(n, st.v_tau_max_mps), np.full(n, st.v_nu_max_mps),
                                    np.full(n, st.omega_max_radps), np.full(n, st.t_max_s), [1.0]])
         self.n_g = g.shape[0]
+        self.f_g = ca.Function("g", [w, p], [g])
         self._w, self._p, self._J, self._g = w, p, J, g
         self.f_end = ca.Function("end", [w, p], [end, psi])
         # the largest sample penalty: the consistent warm start of the epigraph variable s_pen
@@ -628,6 +629,11 @@ class _LeaderNlp:
             slots[b, 3:6] = box.half_extent
         return np.concatenate([np.asarray(pos0, float), [psi0, vt_in, vn_in], np.asarray(tgt, float),
                                [psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil, goal_weight], slots.ravel()])
+
+    def violation(self, w, p) -> float:
+        """Largest constraint violation of ``w`` (bounds on ``g``), same units as the constraints."""
+        g = np.asarray(self.f_g(w, p)).ravel()
+        return float(max(0.0, np.max(self.lbg - g), np.max(g - self.ubg)))
 
     def pack(self, elements: Sequence[Element]) -> np.ndarray:
         arr = np.array([[e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s] for e in elements], float)
@@ -810,7 +816,7 @@ class LeaderPlanner:
         if st.hold_formation_clearance and self.boxes:
             held = min(float(np.min(b.distance(pos))) for b in self._hold_boxes)
             if held < st.r_a_m - st.check_tol_m:
-                return False, clear, (f"formation clearance {held - st.r_a_m:.3f} m short (boxes grown by the "
+                return False, clear, (f"formation clearance {st.r_a_m - held:.3f} m short (boxes grown by the "
                                       f"formation clearance r_f {st.r_f_m} m, above {st.r_f_up_m} m, below "
                                       f"{st.r_f_down_m} m)")
         z_floor, z_ceil = self._band(float(pos[0, 2]))
@@ -832,13 +838,15 @@ class LeaderPlanner:
 
     # -- the near-part optimisation shared by initial_plan and replan ----------------------------------
     def _optimise_near(self, t_s: float, pos, yaw: float, vt0: float, vn0: float, elements,
-                       end_target, solver: str | None, initial: bool = False):
+                       end_target, solver: str | None, initial: bool = False, accept=None):
         """Re-optimise the first ``k_near`` of ``elements`` (flown from the given state) and keep the rest.
 
         The plan ends at ``end_target`` exactly: the kept remainder (translated to end there) is met
         exactly by the near part (position, heading, speeds; polished with :meth:`_polish`); without a
         remainder (fewer elements left) the near part itself ends there. ``initial``: the solver with the
-        ``max_iter_initial`` cap (else ``max_iter``). Returns ``(trajectory or None, success, iterations,
+        ``max_iter_initial`` cap (else ``max_iter``). ``accept(trajectory) -> (ok, clearance, why)``
+        (:meth:`check`): a capped solve whose result it rejects is replaced by the warm start (the given
+        elements' near part) polished onto the join, when that passes. Returns ``(trajectory or None, success, iterations,
         objective, message, solve_s)``; the trajectory is not yet checked.
         """
         st = self.settings
@@ -878,23 +886,51 @@ class LeaderPlanner:
         p = nlp.params(pos, yaw, vt0, vn0, tgt, psi_tgt, r_tgt, dpsi, z_floor, z_ceil,
                        self._nearest_boxes(samples), goal_weight=0.0)
         t0 = time.perf_counter()
-        w = np.clip(nlp.pack(near), lbx, ubx)
+        w0 = np.clip(nlp.pack(near), lbx, ubx)
         # consistent epigraph warm start: s_pen at the warm start's largest penalty (not a constant)
-        w[-1] = float(np.clip(float(nlp.f_pen_max(w, p)) + 1e-3, lbx[-1], ubx[-1]))
-        w, success, it_total, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver)
-        if not np.all(np.isfinite(w)):
-            return None, False, it_total, obj, "solver returned non-finite values", time.perf_counter() - t0
-        w, err_p, err_a = self._polish(nlp, w, p, t_s, pos, yaw, vt0, vn0, tgt, psi_tgt if far else None,
-                                       lbx, ubx)
+        w0[-1] = float(np.clip(float(nlp.f_pen_max(w0, p)) + 1e-3, lbx[-1], ubx[-1]))
+        w, success, it_total, obj, msg = nlp.solve(w0, p, lbx, ubx, solver=solver)
+        for _ in range(1):
+            if success or not np.all(np.isfinite(w)) or nlp.violation(w, p) <= 1e-4:
+                break
+            # stopped at its iteration cap on an infeasible iterate (close to an obstacle): one more round
+            # from there rather than a rejected plan
+            w, success, it2, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver)
+            it_total += it2
+
+        def build(w_):
+            """Polished trajectory of ``w_`` with the kept remainder, or (None, why)."""
+            if not np.all(np.isfinite(w_)):
+                return None, "solver returned non-finite values"
+            w_, err_p, err_a = self._polish(nlp, w_, p, t_s, pos, yaw, vt0, vn0, tgt, psi_tgt if far else None,
+                                            lbx, ubx)
+            try:
+                tr = Trajectory(t_s, pos, yaw, nlp.unpack(w_) + tuple(far), vt0, vn0, st.limits)
+            except ValueError as exc:
+                return None, f"solution not a valid trajectory ({exc})"
+            drift = float(np.linalg.norm(tr.sample(tr.t_end_s).pos_ned_m - end_target))
+            if drift > st.end_drift_tol_m:
+                return None, (f"the join could not be met exactly (end {drift * 1e3:.2f} mm off; join error "
+                              f"{err_p * 1e3:.3f} mm, {err_a:.1e} rad)")
+            if accept is not None:
+                ok, _, why_ = accept(tr)
+                if not ok:
+                    return None, f"solution rejected by the check: {why_}"
+            return tr, ""
+
+        traj, why = build(w)
+        if traj is None and not success and np.all(np.isfinite(w)):
+            # the capped solve's iterate failed: the warm start (the previous plan's near part) flown from
+            # the current state and polished onto the join is usually still a checked, usable plan
+            traj, why0 = build(w0)
+            if traj is not None:
+                msg = f"{msg}: {why}; the previous near part re-joined from the state"
+                obj = float("nan")
+            else:
+                why = f"{why}; warm start: {why0}"
         dt = time.perf_counter() - t0
-        try:
-            traj = Trajectory(t_s, pos, yaw, nlp.unpack(w) + tuple(far), vt0, vn0, st.limits)
-        except ValueError as exc:
-            return None, success, it_total, obj, f"solution not a valid trajectory ({exc})", dt
-        drift = float(np.linalg.norm(traj.sample(traj.t_end_s).pos_ned_m - end_target))
-        if drift > st.end_drift_tol_m:
-            return None, success, it_total, obj, (f"the join could not be met exactly (end {drift * 1e3:.2f} mm "
-                                                  f"off; join error {err_p * 1e3:.3f} mm, {err_a:.1e} rad)"), dt
+        if traj is None:
+            return None, success, it_total, obj, f"{why} (solver: {msg})", dt
         return traj, success, it_total, obj, msg, dt
 
     # -- initial plan --------------------------------------------------------------------------------
@@ -932,7 +968,8 @@ class LeaderPlanner:
         init = Trajectory(t_s, pos, yaw_rad, els, v0_tau_mps, v0_nu_mps, st.limits)
         try:
             traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, yaw_rad, v0_tau_mps, v0_nu_mps, els,
-                                                                  goal, None, initial=True)
+                                                                  goal, None, initial=True,
+                                                                  accept=lambda tr: self.check(tr, goal))
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader initial solve raised %r", exc)
             traj, success, it, obj, msg, dt = None, False, 0, float("nan"), f"solver error: {exc}", 0.0
@@ -1007,7 +1044,8 @@ class LeaderPlanner:
             return res if res.status.usable else fallback(f"goal moved and re-planning failed: {res.message}")
         try:
             traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, state.yaw_rad, state.v_tau_mps,
-                                                                  state.v_nu_mps, els, end_prev, solver)
+                                                                  state.v_nu_mps, els, end_prev, solver,
+                                                                  accept=lambda tr: self.check(tr, goal))
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader replan solve raised %r", exc)
             return fallback(f"solver error: {exc}")
