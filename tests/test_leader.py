@@ -95,6 +95,21 @@ def test_thales_trajectory_passes_through_waypoints_with_the_right_heading():
     assert np.dot(vel, seg[:2]) > 0
 
 
+def test_thales_from_a_hover_reaches_cruise_first_so_the_ramp_shifts_nothing():
+    # from rest the first speed ramp used to make the whole path lag by v^2 / (2 a) (~0.36 m at 1 m/s)
+    st = LeaderSettings(r_t_m=0.8, v_cruise_mps=1.0)
+    path = cfg_to_ned([[0, 0, 2], [6, 0, 2], [9, 4, 2], [14, 4, 2]])
+    lag = Trajectory(0.0, path[0], 0.0, thales_elements(path, 0.0, st, 0.0), 0.0, 0.0, st.limits)
+    assert np.linalg.norm(lag.sample(lag.t_end_s).pos_ned_m - path[-1]) > 0.2
+    els = thales_elements(path, 0.0, st, 0.0, v0_tau_mps=0.0)
+    assert els[0].omega_radps == 0.0 and els[0].v_tau_mps == st.v_cruise_mps
+    tr = Trajectory(0.0, path[0], 0.0, els, 0.0, 0.0, st.limits)
+    np.testing.assert_allclose(tr.sample(tr.t_end_s).pos_ned_m, path[-1], atol=1e-6)
+    pos = tr.sample_many(np.linspace(0, tr.t_end_s, 20001))[0]
+    for q in path[1:]:
+        assert np.min(np.linalg.norm(pos - q, axis=1)) < 2e-3
+
+
 def test_thales_climb_is_spread_over_the_segment():
     # The vertical speed accounts for the vertical ramp, so the altitudes are met (1 mm, sampling grid).
     st = LeaderSettings()

@@ -102,7 +102,10 @@ class LeaderSettings:
         the graph path.
     graph_margin_m : float
         With ``hold_formation_clearance``, the graph's boxes are inflated by the formation clearance plus
-        this margin, m, so that the Thales path starts strictly inside the feasible set.
+        this margin, m, so that the Thales path starts strictly inside the optimiser's feasible set, whose
+        sampled constraints add ``clearance_margin_m`` and half the gap between samples (up to ~0.3 m at
+        the default speeds and ``samples_per_element``). 0.3 m left the warm start infeasible next to a
+        box and 4 % of the bench's perturbed re-plans fell back; 0.5 m: none.
     r_t_m : float
         Turn radius of the Thales construction, m.
     t_max_s, t_min_s : float
@@ -171,7 +174,7 @@ class LeaderSettings:
     r_f_above_m: float | None = None
     r_f_below_m: float | None = None
     hold_formation_clearance: bool = True
-    graph_margin_m: float = 0.3
+    graph_margin_m: float = 0.5
     r_t_m: float = 0.8
     t_max_s: float = 1.5
     t_min_s: float = 0.1
@@ -411,7 +414,7 @@ def _vertical_speed(dz_up_m: float, t_s: float, v_in_mps: float, st: LeaderSetti
 
 
 def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings,
-                    v0_nu_mps: float | None = None) -> tuple[Element, ...]:
+                    v0_nu_mps: float | None = None, v0_tau_mps: float | None = None) -> tuple[Element, ...]:
     """Convert a polyline into control elements (thesis §5.1.2), split to at most ``t_max``.
 
     Each segment is flown as an arc (turn radius ``r_t``, see :func:`thales_turn`) then a straight
@@ -431,6 +434,10 @@ def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings,
     settings : LeaderSettings
     v0_nu_mps : float or None
         Vertical speed at the start, m/s (``None``: already at the first element's, as ``Trajectory``).
+    v0_tau_mps : float or None
+        Horizontal speed at the start, m/s: when it differs from ``v_cruise``, a straight element first
+        reaches the cruise speed along the start heading (if the first leg points ahead and is longer than
+        twice the ramp), so the speed ramp does not shift the rest of the path. ``None``: no such element.
 
     Returns
     -------
@@ -441,6 +448,19 @@ def thales_elements(path_ned_m, yaw0_rad: float, settings: LeaderSettings,
     psi = float(yaw0_rad)
     v_nu_in = v0_nu_mps
     out: list[Element] = []
+    if v0_tau_mps is not None and len(pts) >= 2 and abs(st.v_cruise_mps - v0_tau_mps) > 1e-9:
+        # Reach the cruise speed first, straight ahead: the speed ramp then shifts nothing after it
+        # (without it the whole path lags by (v - v0)^2 / (2 a), 0.3-0.5 m from a hover).
+        t_r = abs(st.v_cruise_mps - v0_tau_mps) / st.limits.a_tau_max_mps2
+        d = 0.5 * (st.v_cruise_mps + v0_tau_mps) * t_r
+        h = _heading(psi)
+        seg = pts[1, :2] - pts[0, :2]
+        L = float(np.hypot(*seg))
+        if L > 2 * d and float(seg @ h) > 0.0:   # room ahead, and the first leg ahead
+            out.append(Element(st.v_cruise_mps, 0.0, 0.0, t_r))
+            pts = pts.copy()
+            pts[0, :2] = pts[0, :2] + d * h
+            v_nu_in = 0.0
     for p, q in zip(pts[:-1], pts[1:]):
         dz_up = -(q[2] - p[2])
         side, R, dpsi, straight = thales_turn(p[:2], psi, q[:2], st.r_t_m)
@@ -961,7 +981,7 @@ class LeaderPlanner:
                            edge_spacing_m=st.edge_spacing_m)
         if not gp.found:
             return LeaderResult(SolveStatus.NO_PATH, None, gp.path_ned_m, message=gp.message)
-        els = thales_elements(gp.path_ned_m, yaw_rad, st, v0_nu_mps)
+        els = thales_elements(gp.path_ned_m, yaw_rad, st, v0_nu_mps, v0_tau_mps)
         if not els:  # already at the goal
             traj = Trajectory.hover(t_s, pos, yaw_rad, 1.0, v0_tau_mps, v0_nu_mps, st.limits)
             return LeaderResult(SolveStatus.OK, traj, gp.path_ned_m, traj, message="already at the goal")
