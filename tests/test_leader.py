@@ -270,7 +270,7 @@ def test_replans_keep_the_plan_end_where_the_initial_plan_put_it():
         plan = rr.trajectory
         drift.append(float(np.linalg.norm(plan.sample(plan.t_end_s).pos_ned_m - end0)))
     assert len(statuses) >= 20
-    assert max(drift) < 1e-3, max(drift)
+    assert max(drift) < 5e-3, max(drift)   # before: 0.15 m; per re-plan <= end_drift_tol_m (1 mm)
     clear, _ = _dense_clearance(plan, [box])
     assert clear >= st.r_a_m - 1e-3
 

@@ -31,8 +31,9 @@ The optimisation model (CasADi)
 Variables per element ``(v_tau, v_nu, omega, t)`` plus one epigraph variable for the max-penalty term.
 The element model is the transition model of ``companion.core.elements``: at the start of each element the
 speeds ramp linearly from the previous speeds over ``T_r = max(|dv_tau|/a_tau, |dv_nu|/a_nu)``
-(smoothed), here approximated by the ramp's mean speed (exact vertically and in arc length, and within
-millimetres horizontally for the turn rates used); the ramp must fit inside the element.
+(smoothed); the ramp's displacement is the exact closed form (its power series), so a large speed change
+in a turn is modelled as flown (the ramp's mean speed, used before, was 0.1-0.2 m off there); the ramp
+must fit inside the element.
 
 Objective (thesis §5.2.1, weights in :class:`LeaderSettings`)::
 
@@ -538,6 +539,31 @@ class _LeaderNlp:
             ang = psi + x
             return ca.vertcat(v * tau * sinc * ca.cos(ang), v * tau * sinc * ca.sin(ang))
 
+        def ramp_chord(v0, dv, w_, tau, psi):
+            # Horizontal displacement over a ramp: speed v0 -> v0 + dv linearly in tau at yaw rate w_,
+            # exactly as companion.core.elements (complex plane, north + i east):
+            #   e^{i psi} (v0 tau E1(i x) + dv tau E2(i x)),  x = w_ tau,
+            #   E1 = sum (i x)^n / (n + 1)!,  E2 = sum (i x)^n / (n! (n + 2)),
+            # as polynomials (13 terms: below 1e-6 relative for |x| <= 2.5 rad).
+            x = w_ * tau
+            e1r = e1i = e2r = e2i = 0
+            xn = 1
+            fact = 1.0
+            for k in range(13):
+                if k > 0:
+                    xn = xn * x
+                    fact *= k
+                c1, c2 = 1.0 / (fact * (k + 1)), 1.0 / (fact * (k + 2))
+                sgn = (1, 1, -1, -1)[k % 4]          # i^k = 1, i, -1, -i
+                if k % 2 == 0:
+                    e1r, e2r = e1r + sgn * c1 * xn, e2r + sgn * c2 * xn
+                else:
+                    e1i, e2i = e1i + sgn * c1 * xn, e2i + sgn * c2 * xn
+            re = tau * (v0 * e1r + dv * e2r)
+            im = tau * (v0 * e1i + dv * e2i)
+            c, s_ = ca.cos(psi), ca.sin(psi)
+            return ca.vertcat(c * re - s_ * im, s_ * re + c * im)
+
         def dist(pt, c, h):
             # Parametric twin of companion.core.obstacles.box_distance_smooth_casadi (same formula).
             diff = pt - c
@@ -569,7 +595,7 @@ class _LeaderNlp:
             g_ramp.append(dt[i] - tr)
             vm, vnm = 0.5 * (vt[i] + v_prev), 0.5 * (vn[i] + vn_prev)
             L_ramp = ca.sqrt(vm * vm + vnm * vnm + eps * eps) * tr
-            xy_r = xy + chord(vm, om[i], tr, psi)
+            xy_r = xy + ramp_chord(v_prev, vt[i] - v_prev, om[i], tr, psi)
             z_r = z - vnm * tr
             psi_r = psi + om[i] * tr
             rest = dt[i] - tr
@@ -858,13 +884,16 @@ class LeaderPlanner:
 
     # -- the near-part optimisation shared by initial_plan and replan ----------------------------------
     def _optimise_near(self, t_s: float, pos, yaw: float, vt0: float, vn0: float, elements,
-                       end_target, solver: str | None, initial: bool = False, accept=None):
+                       end_target, solver: str | None, initial: bool = False, accept=None,
+                       reference: Trajectory | None = None):
         """Re-optimise the first ``k_near`` of ``elements`` (flown from the given state) and keep the rest.
 
         The plan ends at ``end_target`` exactly: the kept remainder (translated to end there) is met
         exactly by the near part (position, heading, speeds; polished with :meth:`_polish`); without a
         remainder (fewer elements left) the near part itself ends there. ``initial``: the solver with the
-        ``max_iter_initial`` cap (else ``max_iter``). ``accept(trajectory) -> (ok, clearance, why)``
+        ``max_iter_initial`` cap (else ``max_iter``). ``reference``: the trajectory the elements came from
+        (a re-plan's previous tail), which fixes where the remainder lies. ``accept(trajectory) -> (ok,
+        clearance, why)``
         (:meth:`check`): a capped solve whose result it rejects is replaced by the warm start (the given
         elements' near part) polished onto the join, when that passes. Returns ``(trajectory or None, success, iterations,
         objective, message, solve_s)``; the trajectory is not yet checked.
@@ -878,7 +907,11 @@ class LeaderPlanner:
             half = Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s / 2)
             els[i:i + 1] = [half, half]
         near, far = els[:K], els[K:]
-        ref = Trajectory(t_s, pos, yaw, tuple(els), vt0, vn0, st.limits)
+        # where the kept remainder lies: the previous plan itself for a re-plan (not its elements flown from
+        # the measured state, which would carry the state's error to the far end), else the elements
+        ref = Trajectory(reference.t0_s, reference.pos0_ned_m, reference.yaw0_rad, tuple(els),
+                         reference.v0_tau_mps, reference.v0_nu_mps, st.limits) if reference is not None \
+            else Trajectory(t_s, pos, yaw, tuple(els), vt0, vn0, st.limits)
         end_target = np.asarray(end_target, float)
         # the kept remainder is rigid: translated so that it ends at end_target exactly (a re-plan's
         # remainder already does; a Thales remainder may be shifted by speed ramps, mm to cm)
@@ -1065,7 +1098,8 @@ class LeaderPlanner:
         try:
             traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, state.yaw_rad, state.v_tau_mps,
                                                                   state.v_nu_mps, els, end_prev, solver,
-                                                                  accept=lambda tr: self.check(tr, goal))
+                                                                  accept=lambda tr: self.check(tr, goal),
+                                                                  reference=tail)
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader replan solve raised %r", exc)
             return fallback(f"solver error: {exc}")
