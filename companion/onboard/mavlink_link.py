@@ -52,6 +52,8 @@ AUTOPILOT_COMPID = 1
 TYPE_MASK_ATTITUDE_THRUST = 0b0000_0111     # ignore the three body rates: attitude + thrust
 TYPE_MASK_ATTITUDE_RATES_THRUST = 0
 _HEARTBEAT_PERIOD_S = 1.0
+#: the tlog is flushed to the OS at least this often, s (a SIGKILL loses at most this much of it)
+TLOG_FLUSH_S = 0.5
 
 
 # --------------------------------------------------------------------------------------------------
@@ -372,7 +374,9 @@ class MavlinkLink:
     tlog_path : path or None
         Record every frame received from the vehicle and every frame sent to it as a standard telemetry
         log (8-byte big-endian microsecond unix timestamp, then the raw frame; readable by pymavlink's
-        ``mavutil.mavlink_connection(path)`` and ``mavlogdump.py``).
+        ``mavutil.mavlink_connection(path)`` and ``mavlogdump.py``). Buffered, and handed to the OS at
+        least every ``tlog_flush_s`` (also while the link is quiet; no fsync), so a process killed with
+        SIGKILL loses at most that much of the record.
     signing : SigningSettings or None
         MAVLink 2 signing: sign every frame we send, verify every frame we receive (signature first,
         then the per-stream replay timestamp); None: unsigned link.
@@ -385,6 +389,8 @@ class MavlinkLink:
         Plausibility limits of received telemetry (``telemetry_checks``).
     wall_clock : callable
         Unix time in seconds (signing timestamps only; injectable for tests).
+    tlog_flush_s : float
+        Longest time a recorded frame stays in the tlog's buffer, s (default ``TLOG_FLUSH_S``).
     """
 
     def __init__(self, url: str, source_system: int, source_component: int = 191,
@@ -392,7 +398,8 @@ class MavlinkLink:
                  clock: Callable[[], float] = time.monotonic, personality: Personality | None = None,
                  tlog_path=None, baud: int | None = None, signing: SigningSettings | None = None,
                  autopilot_endpoint: tuple[str, int] | None = None,
-                 limits: tc.TelemetryLimits | None = None, wall_clock: Callable[[], float] = time.time):
+                 limits: tc.TelemetryLimits | None = None, wall_clock: Callable[[], float] = time.time,
+                 tlog_flush_s: float = TLOG_FLUSH_S):
         if not 1 <= source_system <= 255 or not 1 <= source_component <= 255:
             raise ValueError("source_system/source_component must be 1..255")
         if source_component == AUTOPILOT_COMPID:
@@ -440,6 +447,10 @@ class MavlinkLink:
         self._stop = threading.Event()
         self._tlog_lock = threading.Lock()
         self._tlog = open(tlog_path, "ab") if tlog_path is not None else None
+        if not tlog_flush_s > 0:
+            raise ValueError("tlog_flush_s must be > 0")
+        self.tlog_flush_s = float(tlog_flush_s)
+        self._tlog_flushed_s = time.time()
         self.sock = None
         self.ser = None
         if self._kind == "serial":
@@ -480,10 +491,33 @@ class MavlinkLink:
     def _record(self, frame: bytes) -> None:
         if self._tlog is None:
             return
-        stamp = struct.pack(">Q", int(time.time() * 1e6))  # tlog convention: wall-clock unix microseconds
+        now = time.time()
+        stamp = struct.pack(">Q", int(now * 1e6))  # tlog convention: wall-clock unix microseconds
         with self._tlog_lock:
             if not self._tlog.closed:
                 self._tlog.write(stamp + bytes(frame))
+                if now - self._tlog_flushed_s >= self.tlog_flush_s:
+                    self._flush_tlog_locked(now)
+
+    def _flush_tlog_locked(self, now: float) -> None:
+        """Hand the buffered tlog frames to the OS (no fsync: a killed process loses nothing handed over)."""
+        try:
+            self._tlog.flush()
+        except OSError as exc:  # a full disk must not end the thread that records
+            self.stats["tlog_errors"] += 1
+            log.debug("tlog flush failed: %s", exc)
+        self._tlog_flushed_s = now
+
+    def _tlog_tick(self) -> None:
+        """Flush the tlog if frames have waited ``tlog_flush_s`` (called when the link is quiet, too)."""
+        if self._tlog is None:
+            return
+        now = time.time()
+        if now - self._tlog_flushed_s < self.tlog_flush_s:
+            return
+        with self._tlog_lock:
+            if not self._tlog.closed:
+                self._flush_tlog_locked(now)
 
     def write(self, buf: bytes) -> None:  # file-like sink for pymavlink's encoder
         peer = self._peer
@@ -555,6 +589,7 @@ class MavlinkLink:
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
             if self.ser is not None:
+                self._tlog_tick()
                 try:
                     data = self.ser.read(4096)
                 except Exception as exc:  # device unplugged: the heartbeat timeout declares link loss
@@ -571,6 +606,7 @@ class MavlinkLink:
                         self.stats["rx_handler_errors"] += 1
                         log.exception("error handling serial data")
                 continue
+            self._tlog_tick()
             try:
                 data, addr = self.sock.recvfrom(65535)
             except socket.timeout:

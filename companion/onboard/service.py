@@ -53,7 +53,7 @@ come to rest and then nothing at all; it lands with the fleet.
 
 Logs: ``<log_dir>/<name>.log`` (the logging output), ``<log_dir>/<name>.tlog`` (every MAVLink frame both ways,
 standard tlog) and ``<log_dir>/<name>.jsonl``: one JSON object per
-line with ``ev`` (start, clock, phase, leader_initial, formation_start, plan, solve, decision, status,
+line with ``ev`` (start, clock, phase, leader_initial, formation_start, step, plan, solve, decision, status,
 stream_started, offboard_requested, offboard, fault, stream, end) and ``t_mono`` (local monotonic s);
 vehicle times are ``t_v`` (unix s); plans carry ``traj`` = base64 of ``Trajectory.to_bytes()``.
 """
@@ -577,6 +577,12 @@ class CompanionService:
                                   sp_window_full=full_window, sent=sent, overruns=st.overruns if st else 0,
                                   jitter_p99_ms=_clean(st.jitter_p99_ms) if st else None,
                                   hover_thrust=round(self.ctrl.hover_thrust_frac, 4), link_age_s=hb)
+                # the human log gets the same heartbeat, so it too shows how far a killed process got
+                log.info("status: phase %s, failsafe %s, mode %s, setpoints %.1f Hz, link age %s, solve %s, "
+                         "drops %d", self.phase.value, self.failsafe.value, tel.mode.name, rate,
+                         "-" if hb is None else f"{hb:.2f} s",
+                         "-" if status is None else f"{solve_ms:.0f} ms {status.value}",
+                         sum(self._drop_counts().values()))
             next_s += period
             self._pub_stop.wait(max(0.0, next_s - self.clock()))
 
@@ -647,9 +653,12 @@ class CompanionService:
             self.events.write("decision", t_v=vt, action=d.action.value, failsafe=d.failsafe.value, reason=d.reason)
             log.info("decision: %s (%s): %s", d.action.value, d.failsafe.value, d.reason)
 
-    def _apply_step(self, out: formation.StepOut, vt: float, t_plan: float, why: str) -> None:
-        """Act on one formation step: log its solve, adopt its plan, report its decision, ask to land."""
+    def _apply_step(self, out: formation.StepOut, vt: float, t_plan: float, why: str,
+                    views: dict | None = None) -> None:
+        """Act on one formation step: log it (what it saw, what it chose and why) and its solve, adopt its
+        plan, report its decision, ask to land."""
         self._mem = out.memory
+        self._log_step(out, vt, t_plan, views)
         if out.result is not None:
             self._log_solve(t_plan, out.result, used=not out.failed)
         if out.plan is not None:
@@ -659,6 +668,22 @@ class CompanionService:
             self._decision(d, vt)
             if out.action in formation.LANDING_ACTIONS:
                 self.land_request = (d.failsafe, d.reason)
+
+    def _log_step(self, out: formation.StepOut, vt: float, t_plan: float, views: dict | None) -> None:
+        """The JSONL ``step`` event: every formation step's action and reason, and (follower) how each peer
+        entered it (its use, the ages of its state and plan, liveliness, whether it was planning)."""
+        peers = None
+        if views is not None:
+            uses = out.obstacles.uses
+            peers = {n: {"use": uses[n].value if n in uses else None, "alive": v.alive, "planning": v.planning,
+                         "state_age_s": _round_or_none(v.state_age_s), "plan_age_s": _round_or_none(v.plan_age_s),
+                         "mode": v.mode.value}
+                     for n, v in views.items()}
+        self.events.write("step", t_v=vt, t_plan=t_plan, action=out.action.value, reason=out.reason,
+                          failed=bool(out.failed), solved=out.result is not None, new_plan=out.plan is not None,
+                          acting_leader=out.acting_leader, peers=peers,
+                          n_predicted=len(out.obstacles.plans), n_stopped=len(out.obstacles.stopped_ned_m),
+                          n_regions=len(out.obstacles.regions))
 
     def _plan_tick(self) -> None:
         if self.phase is not Phase.FORMATION and not (not self.is_leader and self.phase is Phase.HOVER_START):
@@ -747,7 +772,7 @@ class CompanionService:
 
         out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
                                       me=self.cfg.name, solve_lead=solve_lead)
-        self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
+        self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""), views)
         if out.acting_leader != self.acting_leader and out.acting_leader is not None:
             self.acting_leader = out.acting_leader
             self.events.write("succession", t_v=vt, acting_leader=out.acting_leader)
@@ -872,11 +897,13 @@ class CompanionService:
             if fault is not None and ft is not None and ft >= fault.at_s:
                 return self._stop_fault(fault)
             if (self.is_leader or self.acting_leader == self.cfg.name) and self.finish_reason is not None:
+                self.detail = f"formation finished ({self.finish_reason})"
                 return self._land(Failsafe.NONE, normal=True)
             if not self.is_leader:
                 for lead in {self.leader_name, self.acting_leader} - {None, self.cfg.name}:
                     lst = bus.peer_state(lead, self.clock(), self.cfg.timeouts.leader_lost_s)
                     if lst is not None and lst.phase in (Phase.LANDING, Phase.LANDED):
+                        self.detail = f"the leader {lead} is {lst.phase.value}"
                         return self._land(Failsafe.NONE, normal=True)
                 if self.t_formation0 is None and self.clock() - t_wait0 > o.ready_timeout_s:
                     self.detail = "the leader never started the formation"
@@ -967,6 +994,7 @@ class CompanionService:
 
         if not self._wait(fleet_lands, self.sc.goal.time_limit_s + 60.0, 0.2) and self._stop_req.is_set():
             return self._interrupted()
+        self.detail = "stop fault: landing with the fleet"
         out = self._land(Failsafe.NONE, normal=True, in_control=False)
         return Outcome.STOPPED_FAULT if out is Outcome.LANDED else out
 
@@ -1008,6 +1036,10 @@ def signing_settings(m) -> SigningSettings | None:
 
     return SigningSettings(read_key(m.signing_key_file), require=m.require_signing,
                            max_skew_s=m.signing_max_skew_s)
+
+
+def _round_or_none(x: float | None, nd: int = 3) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
 
 
 def _stats_dict(st) -> dict:
