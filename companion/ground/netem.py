@@ -195,6 +195,13 @@ class UdpProxy:
                 imp.blackout_until_s = until
             self.stats.blackouts += 1
 
+    def inject(self, data: bytes, direction: str = UP) -> None:
+        """Deliver ``data`` as if the vehicle (``UP``: from the proxy's companion-facing socket, the address
+        the companion pinned) or the companion (``DOWN``) had sent it, impaired like the rest (fuzz tests)."""
+        if direction not in (UP, DOWN):
+            raise ValueError(f"direction must be {UP!r} or {DOWN!r}")
+        self._enqueue(direction, bytes(data), self._clock())
+
     def clear(self) -> None:
         with self._lock:
             for imp in self._imp.values():

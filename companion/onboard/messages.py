@@ -27,7 +27,9 @@ replayed and far-future messages (``companion/onboard/zenoh_security.py``). Vers
 Enum codes in the struct bodies are positions in the ``_CODES`` tuples below: append new members at the
 end, never reorder. Any change that old decoders cannot read bumps ``VERSION``; decoders reject every
 other version, unknown kinds, unknown enum codes, non-finite numbers, bad lengths, trailing bytes and
-unknown JSON fields with ``MessageError`` (and never raise anything else).
+unknown JSON fields with ``MessageError`` (and never raise anything else). Numbers must also be plausible
+(``POS_MAX_M``, ``SPEED_MAX_MPS``, ``YAW_RATE_MAX_RADPS``, ``ACC_MAX_MPS2``, ``ELEMENT_MAX_S``, ``TIME_MAX_S``):
+a finite 1e300 m/s plan element is as malformed as a NaN.
 """
 from __future__ import annotations
 
@@ -51,6 +53,15 @@ STATUS_JSON_MAX_BYTES = 4096
 PLAN_MAX_ELEMENTS = 4096  # a whole leader plan is ~100 elements; the cap bounds decode time per sample
 _TRAJ_MAX_BYTES = 3 + 1 + 4 + 10 * 8 + PLAN_MAX_ELEMENTS * 4 * 8  # Trajectory.to_bytes() layout
 _NAME_RE = re.compile(r"[A-Za-z0-9_\-]{1,%d}" % NAME_MAX_CHARS)
+# Plausibility bounds (a value beyond them makes the payload malformed, like a non-finite one): no vehicle
+# of this fleet is 100 km from the world origin, flies 100 m/s, yaws 35 rad/s (the telemetry checks' rate
+# limit) or plans accelerations of 100 m/s^2; times are unix seconds (or any clock below 1e11 s).
+POS_MAX_M = 1.0e5
+SPEED_MAX_MPS = 100.0
+YAW_RATE_MAX_RADPS = 35.0
+ACC_MAX_MPS2 = 100.0
+ELEMENT_MAX_S = 1.0e6
+TIME_MAX_S = 1.0e11
 
 
 class MessageError(ValueError):
@@ -149,6 +160,36 @@ def _vec3(what: str, v: object) -> tuple[float, float, float]:
     if len(items) != 3:
         raise MessageError(f"{what} must be 3 numbers, got {len(items)}")
     return (_finite(what, items[0]), _finite(what, items[1]), _finite(what, items[2]))
+
+
+def _within(what: str, x: float, limit: float) -> float:
+    if not abs(x) <= limit:
+        raise MessageError(f"{what} = {x!r} is beyond the plausible {limit:g}")
+    return x
+
+
+def _vec_within(what: str, v: tuple[float, float, float], limit: float, norm: bool = False):
+    if norm:
+        _within(f"|{what}|", math.sqrt(sum(c * c for c in v)), limit)
+    else:
+        for c in v:
+            _within(what, c, limit)
+    return v
+
+
+def _plausible_trajectory(traj: Trajectory) -> None:
+    _within("trajectory t0_s", traj.t0_s, TIME_MAX_S)
+    _vec_within("trajectory pos0_ned_m", tuple(float(c) for c in traj.pos0_ned_m), POS_MAX_M)
+    for what, x, lim in (("v0_tau_mps", traj.v0_tau_mps, SPEED_MAX_MPS), ("v0_nu_mps", traj.v0_nu_mps, SPEED_MAX_MPS),
+                         ("a_max_mps2", traj.limits.a_max_mps2, ACC_MAX_MPS2),
+                         ("a_vert_max_mps2", traj.limits.a_vert_max_mps2, ACC_MAX_MPS2)):
+        if x is not None:
+            _within(f"trajectory {what}", float(x), lim)
+    for i, e in enumerate(traj.elements):
+        _within(f"element {i} v_tau_mps", float(e.v_tau_mps), SPEED_MAX_MPS)
+        _within(f"element {i} v_nu_mps", float(e.v_nu_mps), SPEED_MAX_MPS)
+        _within(f"element {i} omega_radps", float(e.omega_radps), YAW_RATE_MAX_RADPS)
+        _within(f"element {i} duration_s", float(e.duration_s), ELEMENT_MAX_S)
 
 
 def _enum(what: str, cls: type[enum.Enum], x: object):
@@ -268,8 +309,10 @@ class StateMsg:
         _enum("phase", Phase, self.phase)
         if self.v != VERSION:
             raise MessageError(f"version {self.v} cannot be built (this build writes {VERSION})")
-        _set(self, t_s=_finite("t_s", self.t_s), pos_ned_m=_vec3("pos_ned_m", self.pos_ned_m),
-             vel_ned_mps=_vec3("vel_ned_mps", self.vel_ned_mps), yaw_rad=_finite("yaw_rad", self.yaw_rad))
+        _set(self, t_s=_within("t_s", _finite("t_s", self.t_s), TIME_MAX_S),
+             pos_ned_m=_vec_within("pos_ned_m", _vec3("pos_ned_m", self.pos_ned_m), POS_MAX_M),
+             vel_ned_mps=_vec_within("vel_ned_mps", _vec3("vel_ned_mps", self.vel_ned_mps), SPEED_MAX_MPS, norm=True),
+             yaw_rad=_finite("yaw_rad", self.yaw_rad))
 
     def encode(self, pub_seq: int | None = None) -> bytes:
         """The payload; ``pub_seq`` (default ``self.pub_seq``) goes into the envelope."""
@@ -335,7 +378,8 @@ class PlanMsg:
             raise MessageError(f"bad trajectory: {exc}") from None
         if not traj.elements:
             raise MessageError("plan trajectory has no elements")
-        _set(self, t_s=_finite("t_s", self.t_s), trajectory_bytes=raw, trajectory=traj)
+        _plausible_trajectory(traj)
+        _set(self, t_s=_within("t_s", _finite("t_s", self.t_s), TIME_MAX_S), trajectory_bytes=raw, trajectory=traj)
 
     @staticmethod
     def from_trajectory(vehicle: str, t_s: float, seq: int, trajectory: Trajectory) -> "PlanMsg":
@@ -433,11 +477,13 @@ class StatusMsg:
         _enum("loss_action", LossAction, self.loss_action)
         if self.return_alt_m is not None and not _finite("return_alt_m", self.return_alt_m) >= 0:
             raise MessageError(f"return_alt_m must be >= 0, got {self.return_alt_m!r}")
+        if self.return_alt_m is not None:
+            _within("return_alt_m", float(self.return_alt_m), POS_MAX_M)
         if self.home_ned_m is not None:
-            _set(self, home_ned_m=_vec3("home_ned_m", self.home_ned_m))
+            _set(self, home_ned_m=_vec_within("home_ned_m", _vec3("home_ned_m", self.home_ned_m), POS_MAX_M))
         if self.return_alt_m is not None:
             _set(self, return_alt_m=float(self.return_alt_m))
-        vals = {"t_s": _finite("t_s", self.t_s),
+        vals = {"t_s": _within("t_s", _finite("t_s", self.t_s), TIME_MAX_S),
                 "setpoint_rate_hz": _finite("setpoint_rate_hz", self.setpoint_rate_hz)}
         for k in ("solve_ms", "link_age_s"):
             x = getattr(self, k)

@@ -322,7 +322,8 @@ class CompanionService:
         finally:
             self.events.write("end", outcome=outcome.value, phase=self.phase.value, failsafe=self.failsafe.value,
                               detail=self.detail,
-                              mavlink_drops=self.link.drop_counts() if self.link is not None else None)
+                              mavlink_drops=self.link.drop_counts() if self.link is not None else None,
+                              zenoh_drops=self.bus.drop_counts() if hasattr(self.bus, "drop_counts") else None)
             self.events.close()
         return outcome
 
@@ -576,7 +577,8 @@ class CompanionService:
                                   pos=pos, mode=tel.mode.name, armed=tel.armed, sp_rate_hz=round(rate, 2),
                                   sp_window_full=full_window, sent=sent, overruns=st.overruns if st else 0,
                                   jitter_p99_ms=_clean(st.jitter_p99_ms) if st else None,
-                                  hover_thrust=round(self.ctrl.hover_thrust_frac, 4), link_age_s=hb)
+                                  hover_thrust=round(self.ctrl.hover_thrust_frac, 4), link_age_s=hb,
+                                  drops={k: v for k, v in self._drop_counts().items() if v})
                 # the human log gets the same heartbeat, so it too shows how far a killed process got
                 log.info("status: phase %s, failsafe %s, mode %s, setpoints %.1f Hz, link age %s, solve %s, "
                          "drops %d", self.phase.value, self.failsafe.value, tel.mode.name, rate,
