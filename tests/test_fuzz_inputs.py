@@ -29,6 +29,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from pymavlink.dialects.v20 import common as mav
@@ -256,3 +257,287 @@ def test_a_flood_of_thousands_of_datagrams_from_both_addresses_leaves_the_stream
 
 # ----------------------------------------------------------------------------------------------------
 # Zenoh
+
+from companion.core.elements import Element, Trajectory  # noqa: E402
+from companion.onboard import messages as M  # noqa: E402
+from companion.onboard.bus import Kind, ZenohBus, key, zenoh_config  # noqa: E402
+from companion.onboard.config import ZenohConfig  # noqa: E402
+from companion.onboard.messages import FlightMode, MessageError, Phase, PlanMsg, StateMsg, StatusMsg  # noqa: E402
+from companion.scenario import Role  # noqa: E402
+from conftest import free_tcp_port  # noqa: E402
+
+FLEET = "tfuzz"
+BLOCK = zenoh.CongestionControl.BLOCK
+MEMBERS = ["leader", "f1", "f2"]
+_KIND_OF = {Kind.STATE: StateMsg, Kind.PLAN: PlanMsg, Kind.STATUS: StatusMsg}
+
+
+def _g_state(t: float) -> StateMsg:
+    return StateMsg("leader", t, (1.0, 2.0, -2.5), (0.5, 0.0, 0.0), 0.1, Role.LEADER, FlightMode.OFFBOARD, True,
+                    Phase.FORMATION)
+
+
+def _g_plan(t: float, seq: int) -> PlanMsg:
+    return PlanMsg.from_trajectory("leader", t, seq, Trajectory(t, (0.0, 0.0, -2.5), 0.0,
+                                                                (Element(1.0, 0.0, 0.1, 1.0),) * 5))
+
+
+def _g_status(t: float) -> StatusMsg:
+    return StatusMsg("leader", t, Phase.FORMATION, solve_ms=20.0, link_age_s=0.01, setpoint_rate_hz=60.0)
+
+
+_STATUS_OK = json.loads(_g_status(1.7e9).encode()[M._ENVELOPE.size + len("leader"):])
+_WRONG = st.one_of(st.text(max_size=20), st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3),
+                   st.integers(), max_size=2), st.booleans(), st.none(), st.integers(-10**30, 10**30),
+                   st.floats(allow_nan=False, allow_infinity=False))
+_NONFINITE_JSON = ["NaN", "Infinity", "-Infinity", "1e400", "-1e999"]
+
+
+def _env(kind: int, name: bytes = b"leader", version: int = M.VERSION, pub_seq: int = 0) -> bytes:
+    return M._ENVELOPE.pack(M.MAGIC, version, kind, pub_seq, len(name)) + name
+
+
+@st.composite
+def _bad_status(draw) -> bytes:
+    doc = dict(_STATUS_OK)
+    how = draw(st.sampled_from(["wrong_type", "bad_enum", "nonfinite", "unknown_field", "missing", "oversize",
+                                "not_object", "bad_drops"]))
+    f = draw(st.sampled_from(sorted(doc)))
+    if how == "wrong_type":
+        doc[f] = draw(_WRONG)
+    elif how == "bad_enum":
+        doc[draw(st.sampled_from(["phase", "failsafe", "solve_status", "loss_action"]))] = draw(
+            st.one_of(st.text(max_size=12), st.integers(), st.sampled_from(["FORMATION", "Hold", "none ", ""])))
+    elif how == "unknown_field":
+        doc[draw(st.text(min_size=1, max_size=10).filter(lambda k: k not in doc))] = 1
+    elif how == "missing":
+        doc.pop(draw(st.sampled_from(["t_s", "phase"])))
+    elif how == "oversize":
+        doc["detail"] = "x" * draw(st.integers(201, 6000))
+    elif how == "bad_drops":
+        doc["drops"] = draw(st.one_of(st.just([1, 2]), st.just({"Bad-Key": 1}), st.just({"x": -1}),
+                                      st.just({"x": 1.5}), st.just({f"r{i}": 1 for i in range(40)})))
+    body = json.dumps(doc, allow_nan=True)
+    if how == "nonfinite":
+        num = draw(st.sampled_from(["t_s", "solve_ms", "link_age_s", "setpoint_rate_hz"]))
+        body = body.replace(f'"{num}": {json.dumps(doc[num])}', f'"{num}": {draw(st.sampled_from(_NONFINITE_JSON))}')
+    if how == "not_object":
+        body = draw(st.sampled_from(["[1, 2]", '"status"', "null", "{", "{" * 5000, ""]))
+    return _env(M.MsgKind.STATUS) + body.encode()
+
+
+@st.composite
+def _bad_state(draw) -> bytes:
+    vals = [1.7e9, 1.0, 2.0, -2.5, 0.5, 0.0, 0.0, 0.1]
+    codes = [0, 5, 1, 4]
+    how = draw(st.sampled_from(["nonfinite", "implausible", "enum", "length"]))
+    if how == "nonfinite":
+        vals[draw(st.integers(0, 7))] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+    elif how == "implausible":
+        i = draw(st.integers(0, 6))
+        vals[i] = draw(st.sampled_from([1e300, -1e300, 1e12, 2e5])) if i else draw(st.sampled_from([1e300, -1e12]))
+    elif how == "enum":
+        codes[draw(st.integers(0, 3))] = draw(st.integers(9, 255))
+    body = M._STATE_BODY.pack(*vals, *codes)
+    if how == "length":
+        body = body[:draw(st.integers(0, len(body) - 1))] if draw(st.booleans()) else body + b"\x00"
+    return _env(M.MsgKind.STATE) + body
+
+
+@st.composite
+def _bad_plan(draw) -> bytes:
+    raw = bytearray(_g_plan(1.7e9, 1).trajectory_bytes)
+    how = draw(st.sampled_from(["nonfinite", "implausible", "count", "traj_version", "length", "oversize"]))
+    hdr, body, elem = 8, 80, 32
+    n_len = None
+    if how == "nonfinite":
+        off = draw(st.integers(0, (len(raw) - hdr) // 8 - 1)) * 8 + hdr
+        struct.pack_into("<d", raw, off, draw(st.sampled_from([math.nan, math.inf, -math.inf])))
+    elif how == "implausible":   # speed, yaw rate or duration of one element, or the start position
+        off = hdr + body + draw(st.integers(0, 4)) * elem + draw(st.integers(0, 3)) * 8
+        if draw(st.booleans()):
+            off = hdr + 8 * draw(st.integers(1, 3))
+        struct.pack_into("<d", raw, off, draw(st.sampled_from([1e300, -1e300, 1e7, -500.0])))
+    elif how == "count":
+        struct.pack_into("<I", raw, 4, draw(st.integers(0, 2**32 - 1).filter(lambda n: n != 5)))
+    elif how == "traj_version":
+        raw[3] = draw(st.integers(0, 255).filter(lambda v: v != raw[3]))
+    elif how == "length":
+        n_len = draw(st.integers(0, 2**32 - 1).filter(lambda n: n != len(raw)))
+    else:                        # more elements than any plan may have
+        n = M.PLAN_MAX_ELEMENTS + draw(st.integers(1, 3))
+        raw = raw[:hdr + body] + struct.pack("<4d", 1.0, 0.0, 0.0, 1.0) * n
+        struct.pack_into("<I", raw, 4, n)
+    return _env(M.MsgKind.PLAN) + M._PLAN_BODY.pack(1.7e9, 1, len(raw) if n_len is None else n_len) + bytes(raw)
+
+
+@st.composite
+def _bad_envelope(draw) -> bytes:
+    good = draw(st.sampled_from([_g_state(1.7e9).encode(), _g_plan(1.7e9, 1).encode(), _g_status(1.7e9).encode()]))
+    b = bytearray(good)
+    how = draw(st.sampled_from(["version", "kind", "magic", "name_len", "name_chars", "truncate", "trailing"]))
+    if how == "version":
+        b[2] = draw(st.integers(0, 255).filter(lambda v: v != M.VERSION))
+    elif how == "kind":
+        b[3] = draw(st.integers(4, 255) | st.just(0))
+    elif how == "magic":
+        b[0:2] = draw(st.binary(min_size=2, max_size=2).filter(lambda m: m != M.MAGIC))
+    elif how == "name_len":
+        b[8] = draw(st.integers(0, 255).filter(lambda n: n != len("leader")))
+    elif how == "name_chars":
+        b[9 + draw(st.integers(0, 5))] = draw(st.sampled_from(list(b"/*# \x00\xff")))
+    elif how == "truncate":
+        b = b[:draw(st.integers(0, len(b) - 1))]
+    else:
+        b += draw(st.binary(min_size=1, max_size=8))
+    return bytes(b)
+
+
+_HUGE = st.tuples(st.integers(60_000, 70_000), st.binary(min_size=1, max_size=16)).map(
+    lambda nb: (nb[1] * (nb[0] // len(nb[1]) + 1))[:nb[0]])   # oversize, cheap to generate
+ZPAYLOAD = st.one_of(st.binary(max_size=400), _HUGE, _bad_envelope(),
+                     _bad_state(), _bad_plan(), _bad_status())
+
+
+def _expected_verdict(kind: Kind, payload: bytes) -> str:
+    """What the bus must do with a fuzz payload on the leader's ``kind`` key (published after genuine ones
+    with pub_seq 0): the codec refuses it (malformed), it is of another kind (malformed), or it is a valid
+    message that cannot be newer than the genuine stream (replayed)."""
+    try:
+        msg = M.decode(payload)
+    except MessageError:
+        return "malformed"
+    if not isinstance(msg, _KIND_OF[kind]):
+        return "malformed"
+    return "foreign" if msg.vehicle != "leader" else "replayed"
+
+
+class _RecordingBus(ZenohBus):
+    """A bus that remembers every message it stored in its peer tables (to prove none was malformed)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.stored: list = []
+
+    def _on_sample(self, kind, sample):
+        before = self.stats.accepted
+        super()._on_sample(kind, sample)
+        if self.stats.accepted > before:
+            r = self.last_received(self._peer_of(str(sample.key_expr)) or "", kind)
+            if r is not None:
+                self.stored.append(r.msg)
+
+
+def _plain_cfgs(port: int):
+    ep = f"tcp/127.0.0.1:{port}"
+    return (ZenohConfig(listen=(ep,), lease_ms=500),
+            ZenohConfig(listen=("tcp/127.0.0.1:0",), connect=(ep,), lease_ms=500))
+
+
+def _tls_cfgs(port: int, fc):
+    import dataclasses
+
+    victim, attacker = _plain_cfgs(port)
+    ep = f"tls/127.0.0.1:{port}"
+    f2, ld = fc.members["f2"], fc.members["leader"]
+    victim = dataclasses.replace(victim, listen=(ep,), tls_ca=fc.ca, tls_cert=f2.cert, tls_key=f2.key,
+                                 access_control=True)
+    attacker = dataclasses.replace(attacker, listen=("tls/127.0.0.1:0",), connect=(ep,), tls_ca=fc.ca,
+                                   tls_cert=ld.cert, tls_key=ld.key)
+    return victim, attacker
+
+
+@pytest.fixture(scope="module")
+def fleet_certs(tmp_path_factory):
+    from companion.ground.certs import make_fleet_certs
+
+    return make_fleet_certs(tmp_path_factory.mktemp("fuzzcerts"), FLEET, MEMBERS, monitor=False)
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("secure", [True, False], ids=["mtls-member-cert", "plain-unsecured"])
+def test_fuzzed_payloads_on_a_members_own_keys_never_reach_the_peer_tables(secure, fleet_certs):
+    """The leader's own keys, written by a session holding the leader's certificate (secure fleet: mutual
+    TLS and access control let it through, as they would a compromised or buggy leader) or by anyone (an
+    unsecured fleet): f2's bus drops exactly what the codec refuses, by reason, never raises, and its
+    peer tables only ever hold the genuine messages published in between."""
+    port = free_tcp_port()
+    vcfg, acfg = _tls_cfgs(port, fleet_certs) if secure else _plain_cfgs(port)
+    genuine: list = []
+    expected = {"malformed": 0, "replayed": 0, "foreign": 0}
+    sent = [0]
+    with _RecordingBus(FLEET, "f2", vcfg, members=MEMBERS, vehicle_time=time.time) as bus, \
+            zenoh.open(zenoh_config(acfg)) as raw:
+        token = raw.liveliness().declare_token(key(FLEET, "leader", "alive"))
+        seq = [0]
+
+        def put_genuine():
+            seq[0] += 1
+            t = time.time()
+            for kind, msg in ((Kind.STATE, _g_state(t)), (Kind.PLAN, _g_plan(t, seq[0])),
+                              (Kind.STATUS, _g_status(t))):
+                raw.put(key(FLEET, "leader", kind), msg.encode(pub_seq=seq[0]), congestion_control=BLOCK)
+                genuine.append(msg)
+                sent[0] += 1
+        assert bus.wait_for(lambda b: "leader" in b.alive_peers(), 10.0)
+        ok = bus.wait_for(lambda b: (put_genuine(), all(b.last_received("leader", k) for k in Kind))[1], 10.0)
+        assert ok, bus.stats
+        time.sleep(0.3)
+        base, sent0 = bus.stats, sent[0]
+
+        @FUZZ
+        @given(payload=ZPAYLOAD, kind=st.sampled_from(list(Kind)), k=st.integers(0, 9))
+        def one(payload, kind, k):
+            raw.put(key(FLEET, "leader", kind), payload, congestion_control=BLOCK)   # lose none on the way
+            expected[_expected_verdict(kind, payload)] += 1
+            sent[0] += 1
+            if k == 0:
+                put_genuine()
+        one()
+        n_fuzz = sum(expected.values())
+        assert bus.wait_for(lambda b: b.stats.received - base.received >= sent[0] - sent0, 20.0), \
+            (bus.stats, sent[0] - sent0)
+        put_genuine()
+        assert bus.wait_for(lambda b: b.last_received("leader", Kind.STATE).msg == genuine[-3], 10.0)
+        time.sleep(0.2)
+        s = bus.stats
+        print(f"{'mtls' if secure else 'plain'}: {n_fuzz} fuzz payloads, expected {expected}, bus {s}")
+        assert s.callback_errors == 0
+        assert s.dropped_malformed - base.dropped_malformed == expected["malformed"]
+        assert s.dropped_replayed - base.dropped_replayed == expected["replayed"]
+        assert s.dropped_foreign - base.dropped_foreign == expected["foreign"]
+        assert expected["malformed"] > 0.9 * n_fuzz
+        for m in bus.stored:                      # only genuine messages ever reached the tables
+            assert any(m == g and type(m) is type(g) for g in genuine), m
+        now = time.monotonic()
+        assert bus.peer_state("leader", now, 5.0) == genuine[-3]
+        assert bus.peer_plan("leader", now, 5.0) == genuine[-2]
+        assert bus.peer_status("leader", now, 5.0) == genuine[-1]
+        drops = bus.drop_counts()                 # what the vehicle's status message carries
+        assert drops["zenoh_malformed"] == s.dropped_malformed and drops["zenoh_replayed"] == s.dropped_replayed
+        del token
+
+
+@FUZZ
+@given(field=st.sampled_from(["v_tau", "v_nu", "omega", "duration", "pos", "t0"]),
+       x=st.floats(allow_nan=False, allow_infinity=False).filter(lambda v: abs(v) > 1e6))
+def test_finite_but_impossible_plans_are_malformed_like_nan(field, x):
+    """Found by the fuzzing: a plan element of 1e300 m/s or a start 1e300 m away passed the codec (it is
+    finite) and reached peer_plan. The codec now bounds speeds, yaw rates, durations, positions, times."""
+    el = dict(v_tau=1.0, v_nu=0.0, omega=0.1, duration=1.0)
+    pos, t0 = (0.0, 0.0, -2.5), 1.7e9
+    if field in el:
+        el[field] = abs(x) if field == "duration" else x
+    elif field == "pos":
+        pos = (x, 0.0, -2.5)
+    else:
+        t0 = math.copysign(max(abs(x), 2 * M.TIME_MAX_S), x)
+    try:
+        tr = Trajectory(t0, pos, 0.0, (Element(el["v_tau"], el["v_nu"], el["omega"], el["duration"]),))
+    except ValueError:
+        return     # the trajectory itself refuses it
+    with pytest.raises(MessageError, match="plausible"):
+        PlanMsg.from_trajectory("leader", 1.7e9, 1, tr)
+    with pytest.raises(MessageError, match="plausible"):
+        StateMsg("leader", 1.7e9, pos if field == "pos" else (0.0, 0.0, x), (0.0, 0.0, 0.0), 0.0, Role.LEADER,
+                 FlightMode.OFFBOARD, True, Phase.FORMATION)
