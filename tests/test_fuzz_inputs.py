@@ -25,7 +25,6 @@ import json
 import math
 import socket
 import struct
-import threading
 import time
 
 import numpy as np
@@ -34,10 +33,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from pymavlink.dialects.v20 import common as mav
 
-from companion.core.elements import TrajState
+from companion.core.elements import Element, Trajectory, TrajState
+from companion.onboard import messages as M
+from companion.onboard.bus import Kind, ZenohBus, key, zenoh_config
+from companion.onboard.config import ZenohConfig
 from companion.onboard.mavlink_link import MavlinkLink, SetpointStreamer
+from companion.onboard.messages import FlightMode, MessageError, Phase, PlanMsg, StateMsg, StatusMsg
 from companion.onboard.setpoint import SetpointController
-from conftest import free_udp_ports
+from companion.scenario import Role
+from conftest import free_tcp_port, free_udp_ports
 from test_mavlink_attacks import Autopilot, _reframe
 
 FUZZ = settings(max_examples=250, deadline=None, derandomize=True, database=None,
@@ -257,14 +261,6 @@ def test_a_flood_of_thousands_of_datagrams_from_both_addresses_leaves_the_stream
 
 # ----------------------------------------------------------------------------------------------------
 # Zenoh
-
-from companion.core.elements import Element, Trajectory  # noqa: E402
-from companion.onboard import messages as M  # noqa: E402
-from companion.onboard.bus import Kind, ZenohBus, key, zenoh_config  # noqa: E402
-from companion.onboard.config import ZenohConfig  # noqa: E402
-from companion.onboard.messages import FlightMode, MessageError, Phase, PlanMsg, StateMsg, StatusMsg  # noqa: E402
-from companion.scenario import Role  # noqa: E402
-from conftest import free_tcp_port  # noqa: E402
 
 FLEET = "tfuzz"
 BLOCK = zenoh.CongestionControl.BLOCK
