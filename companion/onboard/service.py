@@ -673,7 +673,8 @@ class CompanionService:
 
     def _log_step(self, out: formation.StepOut, vt: float, t_plan: float, views: dict | None) -> None:
         """The JSONL ``step`` event: every formation step's action and reason, and (follower) how each peer
-        entered it (its use, the ages of its state and plan, liveliness, whether it was planning)."""
+        entered it (its use, null when the step solved nothing; the ages of its state and plan, liveliness,
+        whether it was planning, its mode)."""
         peers = None
         if views is not None:
             uses = out.obstacles.uses
