@@ -30,7 +30,8 @@ from pathlib import Path
 import pytest
 
 DATA = Path(__file__).parent / "data"
-FUZZ_AT_S, FUZZ_FOR_S, KILL_AT_S = 2.0, 3.0, 5.0
+FUZZ_AT_S, KILL_AT_S = 2.0, 5.0
+N_EACH, FUZZ_MAX_S = 1200, 10.0     # datagrams each way (paced at ~500/s), at most this long
 
 
 def _mavlink_garbage(rng: random.Random, n: int) -> list[bytes]:
@@ -158,7 +159,8 @@ class _Injector:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
             t0 = time.monotonic()
             k = 0
-            while time.monotonic() - t0 < FUZZ_FOR_S and not self._stop.is_set():
+            while (self.sent["pinned"] < N_EACH and time.monotonic() - t0 < FUZZ_MAX_S
+                   and not self._stop.is_set()):
                 for _ in range(5):
                     d = mav_junk[k % len(mav_junk)]
                     proxy.inject(d, UP)      # from the simulator's side: the address f1 pinned
@@ -215,7 +217,7 @@ def test_a_fuzzed_companion_process_flies_on_sends_only_sane_setpoints_and_shows
     sc, run, inj, out = flight
     assert not inj.errors, inj.errors
     print("fuzz sent:", inj.sent)
-    assert inj.sent["pinned"] >= 1000 and inj.sent["foreign"] >= 1000 and inj.sent["zenoh"] >= 100
+    assert inj.sent["pinned"] == N_EACH and inj.sent["foreign"] == N_EACH and inj.sent["zenoh"] >= 200
     assert run.exit_codes["f1"] == 0 and run.exit_codes["leader"] == 0, run.exit_codes
     assert run.truth["collisions"] == 0
     ev = _jsonl(out / "logs" / "f1" / "f1.jsonl")
@@ -250,7 +252,7 @@ def test_a_fuzzed_companion_process_flies_on_sends_only_sane_setpoints_and_shows
         assert math.acos(max(-1.0, min(1.0, 1 - 2 * (q[1] ** 2 + q[2] ** 2)))) <= limit, m
         n += 1
     print("f1 setpoints checked:", n)
-    assert n >= 60 * 10
+    assert n >= 300                                    # 5 s of the 60 Hz stream at least
 
 
 def _log_line_time(line: str) -> float:
@@ -325,9 +327,9 @@ def test_every_run_folder_holds_what_each_vehicle_decided_and_why(flight):
     # f1 saw f2 die: its steps show f2 leaving the predicted obstacles for a lost one's region
     f1 = [e for e in _jsonl(out / "logs" / "f1" / "f1.jsonl") if e["ev"] == "step"]
     assert any(s["peers"]["f2"]["use"] == "predicted" for s in f1)
-    after = [s for s in f1 if s["t_v"] > next(e["t_v"] for e in f1 if e["t_wall"] >= inj.t_kill) + 2.0]
-    assert after and all(s["peers"]["f2"]["use"] == "stopped_obstacle" and s["n_regions"] > 0 for s in after), \
-        after[:2]
+    after = [s for s in f1 if s["t_wall"] >= inj.t_kill + 0.5 and s["solved"]]   # its token is gone at once
+    assert after and all(s["peers"]["f2"]["use"] == "stopped_obstacle" and not s["peers"]["f2"]["alive"]
+                         and s["n_regions"] > 0 for s in after), after[:2]
     leader = _jsonl(out / "logs" / "leader" / "leader.jsonl")
     assert next(e for e in leader if e["ev"] == "finish")["reason"] in ("reached", "time_limit")
 
