@@ -198,6 +198,7 @@ def _alive(r: _Rig) -> None:
     assert link._rx_thread.is_alive() and link._hb_thread.is_alive()
     assert r.streamer.running and link.in_control and not link.link_lost and not link.offboard_lost_to_other
     assert link.stats["rx_handler_errors"] == 0 and r.streamer.stats().errors == 0
+    assert link.stats["tx_setpoints_refused"] == 0      # the controller never even produced a bad one
     assert link.wait_for(lambda t: t.pos_age_s < 0.2 and t.heartbeat_age_s < 0.5, 2.0) is not None
 
 
