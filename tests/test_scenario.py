@@ -392,7 +392,7 @@ def test_wide_formation_flies_over_the_narrow_gap_with_defaults():
     fs = sc.follower_settings()
     for v in sc.followers:
         # nobody squeezed past a wall: every follower kept its clearance
-        assert m["obstacle_clearance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+        assert m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
         tr = rec.track(v.name)
         at_wall = (tr.pos_ned_m[:, 0] > 7.5) & (tr.pos_ned_m[:, 0] < 9.5)
         assert (-tr.pos_ned_m[at_wall, 2]).min() > 5.0 + v.radius_m, v.name
