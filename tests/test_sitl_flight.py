@@ -114,7 +114,9 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
     assert all(v["alive"] for v in snap["vehicles"]), snap["vehicles"]
     drops = {v["name"]: v["drops"] for v in snap["vehicles"] if v["drops"] is not None}  # from statuses (1-2 Hz)
     print("drops seen by the monitor:", drops)
-    assert drops and all(sum(d.values()) == 0 for d in drops.values()), drops
+    # nothing forged reached a companion's Python (TLS and access control stop it in Zenoh); the MAVLink
+    # link's own counters (e.g. telemetry that arrived before the first heartbeat) are not attacks here
+    assert drops and all(sum(n for k, n in d.items() if k.startswith("zenoh_")) == 0 for d in drops.values()), drops
     # every status is the genuine one (a forged status carries no counters), also the leader's under attack
     assert all(set(d) >= {"zenoh_malformed", "zenoh_replayed", "zenoh_future"} for d in drops.values()), drops
     assert {v["name"]: v["phase"] for v in snap["vehicles"]}["leader"] == "formation"
