@@ -33,7 +33,8 @@ def test_px4_mode_decoding():
 def test_url_parsing():
     assert parse_url("udpin:127.0.0.1:14540") == ("udpin", "127.0.0.1", 14540)
     assert parse_url("udpout:10.0.0.2:14580") == ("udpout", "10.0.0.2", 14580)
-    for bad in ("tcp:1.2.3.4:5", "udpin:127.0.0.1", "udpin::5", "udpin:h:99999"):
+    assert parse_url("tcp:127.0.0.1:5760") == ("tcp", "127.0.0.1", 5760)   # ArduPilot SITL's SERIAL0
+    for bad in ("tcp:1.2.3.4", "tcp::5760", "udpin:127.0.0.1", "udpin::5", "udpin:h:99999"):
         with pytest.raises(ValueError):
             parse_url(bad)
 
@@ -489,5 +490,7 @@ def test_serial_link_over_a_pty_connects_and_sends_our_heartbeat():
 
 
 def test_unsupported_mavlink_url_is_refused():
-    with pytest.raises(ValueError, match="expected udpin"):
+    with pytest.raises(ValueError, match="expected tcp:HOST:PORT"):
         MavlinkLink("tcp:1.2.3.4", source_system=7)
+    with pytest.raises(ValueError, match="expected udpin"):
+        MavlinkLink("http://1.2.3.4:80", source_system=7)

@@ -230,3 +230,22 @@ def test_feed_forward_step_is_smoothed_and_then_reached():
     ctrl.reset()                                 # re-taking control starts from the reference itself
     again = track(ctrl, ref_state(acc=(a, 0, 0)))
     assert again.tilt_rad == pytest.approx(full, rel=1e-3)
+
+
+def test_tilt_compensation_is_applied_once_chosen_by_the_autopilot():
+    """PX4 wants the whole thrust (h / cos tilt in a level turn); ArduPilot boosts by 1/cos itself."""
+    import math as _m
+
+    from companion.onboard.mavlink_link import ArduPilotPersonality, Personality
+    from companion.onboard.setpoint import attitude_from_acc
+
+    acc = np.array([3.0, 0.0, 0.0])          # level acceleration: tilt atan(3/9.81)
+    _, t_px4, tilt, _ = attitude_from_acc(acc, 0.0, 0.5, tilt_compensation=Personality.thrust_tilt_compensation)
+    _, t_ap, tilt2, _ = attitude_from_acc(acc, 0.0, 0.5,
+                                          tilt_compensation=ArduPilotPersonality.thrust_tilt_compensation)
+    assert tilt == pytest.approx(tilt2) and tilt == pytest.approx(_m.atan(3.0 / 9.81))
+    assert t_px4 == pytest.approx(0.5 / _m.cos(tilt))
+    assert t_ap == pytest.approx(0.5)               # the autopilot's angle boost restores 0.5 / cos(tilt)
+    assert t_ap / _m.cos(tilt) == pytest.approx(t_px4)
+    # level hover: identical
+    assert attitude_from_acc(np.zeros(3), 0.0, 0.4, tilt_compensation=False)[1] == pytest.approx(0.4)

@@ -309,6 +309,23 @@ class FailsafeConfig:
         Then hover this long before landing, s (default 5.0).
     on_peer_lost : PeerLostAction
         ``"stopped_obstacle"``.
+    offboard_loss_actions : tuple of OffboardLossAction
+        What the autopilot may do when the companion's setpoints or heartbeats stop (the pre-flight
+        audit reads its parameters and refuses to take control otherwise): default ``["land", "hold"]``;
+        ``"return"`` is accepted only when the autopilot's return altitude clears every obstacle of the
+        scenario and the formation's altitude band by ``return_clearance_m``.
+    set_autopilot_params : bool
+        Default false: the audit only checks. True: the companion sets the failsafe parameters to the
+        first allowed action (and the thrust option on ArduPilot) before arming, and logs what it set.
+    setpoint_loss_max_s : float
+        Longest the autopilot may keep flying the last setpoint before its failsafe (PX4 COM_OF_LOSS_T,
+        ArduPilot GUID_TIMEOUT), s (default 3.0; PX4's default is 1.0).
+    gcs_loss_max_s : float
+        Longest ArduPilot may wait for the companion's heartbeat before its GCS failsafe
+        (FS_GCS_TIMEOUT), s (default 5.0).
+    return_clearance_m : float
+        Margin a return altitude must keep above every obstacle top and the formation's highest
+        altitude, m (default 1.0).
     """
 
     on_leader_lost: LeaderLostAction = LeaderLostAction.HOLD
@@ -320,6 +337,108 @@ class FailsafeConfig:
     mpc_tail_max_s: float = 2.0
     mpc_hover_s: float = 5.0
     on_peer_lost: PeerLostAction = PeerLostAction.STOPPED_OBSTACLE
+    offboard_loss_actions: tuple["OffboardLossAction", ...] = ()
+    set_autopilot_params: bool = False
+    setpoint_loss_max_s: float = 3.0
+    gcs_loss_max_s: float = 5.0
+    return_clearance_m: float = 1.0
+
+    def __post_init__(self):
+        if not self.offboard_loss_actions:
+            object.__setattr__(self, "offboard_loss_actions", (OffboardLossAction.LAND, OffboardLossAction.HOLD))
+
+
+class OffboardLossAction(enum.Enum):
+    """What an autopilot does on its own when the companion goes silent (its failsafe)."""
+
+    LAND = "land"        # land where it is
+    HOLD = "hold"        # hold position (PX4 Hold, ArduPilot Brake)
+    RETURN = "return"    # climb to the return altitude and fly home
+    NONE = "none"        # keeps flying or only levels: never acceptable
+    OTHER = "other"      # disarm, terminate, mission, ...: never acceptable
+
+
+# Per-autopilot start-up times (s): how long to wait for the first heartbeat, for readiness (position
+# estimate + pre-arm checks), and for arming to be accepted. ArduPilot on GPS needs ~42 s from boot before
+# it has a local position at all; PX4 ~5 s.
+AUTOPILOT_STARTUP_DEFAULTS_S = {
+    "px4": {"connect_timeout_s": 30.0, "autopilot_ready_timeout_s": 30.0, "arm_timeout_s": 15.0},
+    "ardupilot": {"connect_timeout_s": 30.0, "autopilot_ready_timeout_s": 90.0, "arm_timeout_s": 60.0},
+}
+
+
+@dataclass(frozen=True)
+class StartupBudgets:
+    """Every start-up wait of one vehicle, s (from ``StartupConfig.budgets``).
+
+    ``leader_wait_s`` (the leader waits this long for every follower hovering at its start, then starts
+    anyway) exceeds a follower's own start-up budget ``vehicle_startup_s`` (origin latch, arming,
+    take-off, offboard); ``follower_wait_s`` (a hovering follower waits this long for the leader's
+    first plan, then lands) exceeds the leader's start-up budget plus ``leader_wait_s`` and the start
+    delay. So one slow vehicle never makes another give up first.
+    """
+
+    connect_timeout_s: float
+    autopilot_ready_timeout_s: float
+    arm_timeout_s: float
+    takeoff_timeout_s: float
+    vehicle_startup_s: float
+    leader_wait_s: float
+    follower_wait_s: float
+
+
+@dataclass(frozen=True)
+class StartupConfig:
+    """The start-up sequence: waits, the frame latch and the take-off checks (``[startup]``).
+
+    Attributes
+    ----------
+    connect_timeout_s, autopilot_ready_timeout_s, arm_timeout_s : float or None
+        Waits for the first heartbeat, for readiness (local position and pre-arm checks) and for arming,
+        s; None (default): the autopilot's (``AUTOPILOT_STARTUP_DEFAULTS_S``: ArduPilot 30 / 90 / 60,
+        PX4 30 / 30 / 15).
+    takeoff_timeout_s : float
+        From the take-off command to the hover at the start altitude, s (default 40).
+    leader_wait_s : float or None
+        The leader's wait for every follower hovering at its start, s; None (default): derived, a
+        follower's start-up budget + 15 s. A value below a follower's budget is refused.
+    origin_window_s : float
+        Averaging window of the frame latch on the ground, s (default 1.0).
+    start_tol_xy_m, start_tol_z_m : float
+        How far from its expected local position a vehicle may stand and still count as on its start,
+        m (defaults 1.0 / 1.5).
+    rest_speed_mps : float
+        "At rest" (frame latch, stop fault, take-off hover): speed at or below this, m/s (default 0.4:
+        a real autopilot's hold wanders at 0.1-0.3 m/s under GPS noise).
+    alt_tol_m : float
+        Take-off altitude check tolerance on the estimated altitude, m (default 1.0: estimators err by up
+        to ~1 m vertically).
+    """
+
+    connect_timeout_s: float | None = None
+    autopilot_ready_timeout_s: float | None = None
+    arm_timeout_s: float | None = None
+    takeoff_timeout_s: float = 40.0
+    leader_wait_s: float | None = None
+    origin_window_s: float = 1.0
+    start_tol_xy_m: float = 1.0
+    start_tol_z_m: float = 1.5
+    rest_speed_mps: float = 0.4
+    alt_tol_m: float = 1.0
+
+    def follower_budget_s(self, autopilot: "Autopilot", offboard_s: float = 10.0) -> float:
+        d = AUTOPILOT_STARTUP_DEFAULTS_S[autopilot.value]
+        arm = self.arm_timeout_s if self.arm_timeout_s is not None else d["arm_timeout_s"]
+        return self.origin_window_s + 5.0 + arm + self.takeoff_timeout_s + offboard_s
+
+    def budgets(self, autopilot: "Autopilot", start_delay_s: float = 1.5) -> StartupBudgets:
+        """All waits, derived from each other (see ``StartupBudgets``)."""
+        d = AUTOPILOT_STARTUP_DEFAULTS_S[autopilot.value]
+        pick = lambda k: getattr(self, k) if getattr(self, k) is not None else d[k]  # noqa: E731
+        budget = self.follower_budget_s(autopilot)
+        lw = self.leader_wait_s if self.leader_wait_s is not None else budget + 15.0
+        return StartupBudgets(pick("connect_timeout_s"), pick("autopilot_ready_timeout_s"), pick("arm_timeout_s"),
+                              self.takeoff_timeout_s, budget, lw, budget + lw + start_delay_s + 15.0)
 
 
 @dataclass(frozen=True)
@@ -357,7 +476,7 @@ class VehicleConfig:
         ``[x_north_m, y_east_m, alt_up_m]``.
     scenario_path : Path
         The fleet's scenario (obstacles, goal, formation, planner settings).
-    limits, mpc, stream, zenoh, timeouts, failsafe, logging
+    limits, mpc, stream, zenoh, timeouts, failsafe, logging, startup
         See the classes.
     files : tuple of Path
         The files this config was read from (vehicle file first).
@@ -379,6 +498,7 @@ class VehicleConfig:
     failsafe: FailsafeConfig
     logging: LoggingConfig
     files: tuple[Path, ...] = ()
+    startup: StartupConfig = StartupConfig()
 
     @property
     def home_ned_m(self) -> tuple[float, float, float]:
@@ -418,7 +538,7 @@ class VehicleConfig:
 # schema: which keys exist (sections are tables; everything else is a leaf value)
 
 _SECTIONS = {"mavlink", "limits", "limits.geofence", "mpc", "stream", "zenoh", "timeouts", "failsafe",
-             "logging"}
+             "logging", "startup"}
 _OPEN_SECTIONS = ("mpc.leader", "mpc.follower")  # keys checked against the settings dataclasses
 _TOP_LEAVES = {"name", "role", "slot", "home", "scenario"}
 _LEAVES = _TOP_LEAVES | {
@@ -432,6 +552,7 @@ _LEAVES = _TOP_LEAVES | {
     *(f"timeouts.{f.name}" for f in dataclasses.fields(TimeoutsConfig)),
     *(f"failsafe.{f.name}" for f in dataclasses.fields(FailsafeConfig)),
     "logging.run_dir", "logging.level",
+    *(f"startup.{f.name}" for f in dataclasses.fields(StartupConfig)),
 }
 
 
@@ -707,7 +828,8 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     except ValueError:
         v = L.get("mavlink.url")
         _fail(v.file, v.key, f"{url!r} is not a MAVLink address this companion can open",
-              'use "udpin:HOST:PORT", "udpout:HOST:PORT", "serial:/dev/ttyX:BAUD" or "/dev/ttyX" (with baud)')
+              'use "udpin:HOST:PORT", "udpout:HOST:PORT", "tcp:HOST:PORT", "serial:/dev/ttyX:BAUD" or "/dev/ttyX" '
+              '(with baud)')
     mav = MavlinkConfig(
         url=url,
         baud=L.number("mavlink.baud", 921600, lo=1200, integer=True),
@@ -781,7 +903,24 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
         on_mpc_failure=L.choice("failsafe.on_mpc_failure", MpcFailureAction, fs_defaults.on_mpc_failure),
         mpc_tail_max_s=L.number("failsafe.mpc_tail_max_s", 2.0, lo=0, hi=60, unit="s"),
         mpc_hover_s=L.number("failsafe.mpc_hover_s", 5.0, lo=0, hi=600, unit="s"),
-        on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost))
+        on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost),
+        offboard_loss_actions=_loss_actions(L),
+        set_autopilot_params=L.boolean("failsafe.set_autopilot_params", False),
+        setpoint_loss_max_s=L.number("failsafe.setpoint_loss_max_s", 3.0, lo=0, lo_open=True, hi=10, unit="s"),
+        gcs_loss_max_s=L.number("failsafe.gcs_loss_max_s", 5.0, lo=0, lo_open=True, hi=30, unit="s"),
+        return_clearance_m=L.number("failsafe.return_clearance_m", 1.0, lo=0, hi=50, unit="m"))
+
+    su_kw = {f.name: L.number(f"startup.{f.name}", f.default, lo=0, lo_open=True, hi=600,
+                              unit="m/s" if f.name.endswith("_mps") else ("m" if f.name.endswith("_m") else "s"))
+             for f in dataclasses.fields(StartupConfig)}
+    startup = StartupConfig(**su_kw)
+    if startup.leader_wait_s is not None:
+        need = startup.follower_budget_s(mav.autopilot)
+        if startup.leader_wait_s <= need:
+            v = L.get("startup.leader_wait_s")
+            _fail(v.file, v.key, f"{startup.leader_wait_s:g} s does not exceed a follower's start-up budget "
+                  f"{need:g} s ({mav.autopilot.value}): the leader would start before its followers can be ready",
+                  f"set startup.leader_wait_s > {need:g} or remove it (derived)")
 
     level = L.string("logging.level", "INFO").upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
@@ -798,7 +937,19 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     return VehicleConfig(fleet=fleet, name=name, role=role, type=type_name, slot=slot, mavlink=mav,
                          home_cfg=home, scenario_path=scenario_path, limits=limits, mpc=mpc, stream=stream,
                          zenoh=zen, timeouts=timeouts, failsafe=failsafe, logging=logcfg,
-                         files=(vpath, fpath))
+                         files=(vpath, fpath), startup=startup)
+
+
+def _loss_actions(L: _Layers) -> tuple[OffboardLossAction, ...]:
+    v = L.get("failsafe.offboard_loss_actions")
+    if v is None:
+        return (OffboardLossAction.LAND, OffboardLossAction.HOLD)
+    ok = ("land", "hold", "return")
+    if (not isinstance(v.value, list) or not v.value or not all(isinstance(x, str) for x in v.value)
+            or any(x not in ok for x in v.value)):
+        _fail(v.file, v.key, f"expected a non-empty list of {', '.join(ok)}, got {v.value!r}",
+              'write offboard_loss_actions = ["land", "hold"]')
+    return tuple(OffboardLossAction(x) for x in v.value)
 
 
 def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot: Slot | None,

@@ -7,11 +7,17 @@ from __future__ import annotations
 
 
 def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
-    """Where the autopilot is: ``("udpin"|"udpout", host, port)`` or ``("serial", device, baud)``.
+    """Where the autopilot is: ``("udpin"|"udpout"|"tcp", host, port)`` or ``("serial", device, baud)``.
 
     ``udpin:HOST:PORT`` (listen, answer the vehicle's address), ``udpout:HOST:PORT`` (send there),
+    ``tcp:HOST:PORT`` (connect to a TCP server: ArduPilot SITL serves MAVLink on 5760 + 10 i),
     ``serial:/dev/ttyX:BAUD`` or a bare device path ``/dev/ttyX`` (baud from ``baud``, default 57600).
     """
+    if url.startswith("tcp:"):
+        host, _, port = url[len("tcp:"):].lstrip("/").rpartition(":")
+        if host and port.isdigit() and 0 < int(port) <= 65535:
+            return "tcp", host, int(port)
+        raise ValueError(f"MAVLink url {url!r}: expected tcp:HOST:PORT")
     for prefix in ("udpin:", "udpout:", "udp:"):
         if url.startswith(prefix):
             rest = url[len(prefix):].lstrip("/")
@@ -32,4 +38,4 @@ def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
             rate = -1
         if dev.startswith("/") and rate > 0:
             return "serial", dev, rate
-    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/X:BAUD or /dev/X")
+    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:/dev/X:BAUD or /dev/X")

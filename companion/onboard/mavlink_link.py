@@ -33,7 +33,8 @@ from dataclasses import dataclass
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mav
+# ardupilotmega is a superset of common: it also decodes ArduPilot's EKF_STATUS_REPORT (193)
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from companion.onboard.endpoint import parse_url
 from companion.onboard.vehicle_clock import VehicleClock
@@ -192,8 +193,12 @@ class LandedState(enum.IntEnum):
 
 
 class Personality:
-    """What differs between autopilots. PX4 is implemented and tested; ArduPilot is a marked stub."""
+    """What differs between autopilots, as data and small methods the link and the service consult
+    (never an if-chain through the service). This base class is PX4; ``ArduPilotPersonality`` is
+    ArduCopter; ``personality_for`` picks one by name. docs/AUTOPILOTS.md lists what each relies on.
+    """
 
+    name = "px4"
     autopilot = Autopilot.PX4
     #: DO_SET_MODE params (p1, p2, p3) for the mode that accepts SET_ATTITUDE_TARGET
     offboard_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 6.0, 0.0)
@@ -201,6 +206,24 @@ class Personality:
     #: PX4 refuses OFFBOARD without a running stream (and drops it after COM_OF_LOSS_T)
     needs_stream_before_offboard = True
     control_mode = FlightMode.OFFBOARD
+    #: (DO_SET_MODE params, mode) to be in before arming; None: arm in whatever mode (PX4: AUTO.LOITER)
+    mode_before_arm: tuple[tuple[float, float, float], FlightMode] | None = None
+    #: the mode a finished take-off ends in (the companion waits for it)
+    takeoff_end_mode = FlightMode.HOLD
+    #: NAV_TAKEOFF param 7: "amsl" (home altitude + climb) or "above_home"
+    takeoff_altitude_ref = "amsl"
+    #: the setpoint layer divides the thrust by cos(tilt) (False: the autopilot applies its angle boost)
+    thrust_tilt_compensation = True
+    #: control is ours from the first setpoint (the vehicle is already in its control mode)
+    control_from_first_setpoint = False
+    #: unknown parameter names get PARAM_ERROR (False: no answer at all; each read times out alone)
+    answers_unknown_params = True
+    #: parameter names
+    hover_thrust_param = "MPC_THR_HOVER"
+    failsafe_params: tuple[str, ...] = ("COM_OBL_RC_ACT", "COM_OF_LOSS_T", "RTL_RETURN_ALT")
+    thrust_params: tuple[str, ...] = ()
+    #: extra telemetry the readiness check needs (message id -> Hz)
+    extra_rates_hz: Mapping[int, float] = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0}
 
     def decode_mode(self, custom_mode: int) -> tuple[Px4MainMode, int, FlightMode]:
         return decode_px4_mode(custom_mode)
@@ -213,25 +236,102 @@ class Personality:
             return float(struct.unpack("<I", struct.pack("<f", raw))[0])
         return float(raw)
 
+    def encode_param(self, value: float, param_type: int) -> float:
+        """The PARAM_SET float for ``value`` (PX4: integers bytewise)."""
+        if param_type in (mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_INT8):
+            return struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
+        if param_type in (mav.MAV_PARAM_TYPE_UINT32, mav.MAV_PARAM_TYPE_UINT16, mav.MAV_PARAM_TYPE_UINT8):
+            return struct.unpack("<f", struct.pack("<I", int(round(value))))[0]
+        return float(value)
+
+    def takeoff_param7(self, alt_above_home_m: float, home_amsl_m: float | None) -> float:
+        """NAV_TAKEOFF param 7 for a climb of ``alt_above_home_m``."""
+        if self.takeoff_altitude_ref == "above_home":
+            return float(alt_above_home_m)
+        if home_amsl_m is None:
+            raise LinkError("home altitude unknown: cannot convert the takeoff altitude to AMSL")
+        return float(home_amsl_m) + float(alt_above_home_m)
+
+    def ready(self, tel: "VehicleTelemetry") -> tuple[bool, str]:
+        """Ready to arm: a local position, and the pre-arm bit when SYS_STATUS reports it."""
+        if tel.pos_ned_m is None:
+            return False, "no LOCAL_POSITION_NED yet"
+        if tel.prearm_ok is False:
+            return False, "pre-arm checks failing (SYS_STATUS)"
+        return True, "ready"
+
+    def thrust_settings(self, params: Mapping[str, float]) -> dict[str, float] | None:
+        """Parameters that would make SET_ATTITUDE_TARGET thrust mean normalised thrust, when it does
+        not yet (None: nothing to change; PX4's always is)."""
+        return None
+
 
 class ArduPilotPersonality(Personality):
-    """ArduCopter (optional, untested): GUIDED_NOGPS takes SET_ATTITUDE_TARGET, no stream-before-switch
-    rule, parameters travel as C-cast floats. Thrust semantics: unless GUID_OPTIONS bit 3 (8) is set,
-    "thrust" is a climb rate (0.5 = hold altitude); the service must read GUID_OPTIONS and either set the
-    bit or convert, and stream well inside GUID_TIMEOUT.
+    """ArduCopter: GUIDED before arming, take-off altitude above home, the vehicle stays GUIDED after
+    take-off and SET_ATTITUDE_TARGET is obeyed there at once (control is ours from the first setpoint);
+    integers are C-cast floats; unknown parameter names are never answered; thrust is a climb-rate demand
+    unless GUID_OPTIONS bit 3 (8) is set, and then ArduPilot applies its own angle boost.
     """
 
+    name = "ardupilot"
     autopilot = Autopilot.ARDUPILOT
-    offboard_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 20.0, 0.0)
-    hold_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 5.0, 0.0)
+    offboard_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0)    # GUIDED
+    hold_mode_params = (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 17.0, 0.0)       # BRAKE: no RC needed
     needs_stream_before_offboard = False
     control_mode = FlightMode.GUIDED
+    mode_before_arm = ((float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0), FlightMode.GUIDED)
+    takeoff_end_mode = FlightMode.GUIDED
+    takeoff_altitude_ref = "above_home"
+    thrust_tilt_compensation = False
+    control_from_first_setpoint = True
+    answers_unknown_params = False
+    hover_thrust_param = "MOT_THST_HOVER"
+    failsafe_params = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "MAV_GCS_SYSID", "GUID_TIMEOUT", "RTL_ALT")
+    thrust_params = ("GUID_OPTIONS",)
+    extra_rates_hz = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0}
+    #: GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb rate
+    GUID_OPTIONS_THRUST_BIT = 8
+    #: EKF_STATUS_REPORT flags that must all be set (attitude, velocities, relative and absolute position)
+    EKF_NEEDED = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT | mav.EKF_POS_HORIZ_REL
+                  | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_ABS)
+    EKF_BAD = mav.EKF_CONST_POS_MODE | mav.EKF_UNINITIALIZED
 
     def decode_mode(self, custom_mode: int) -> tuple[Px4MainMode, int, FlightMode]:
         return Px4MainMode.UNKNOWN, 0, _ARDUCOPTER.get(custom_mode, FlightMode.OTHER)
 
     def decode_param(self, raw: float, param_type: int) -> float:
         return float(raw)
+
+    def encode_param(self, value: float, param_type: int) -> float:
+        return float(value)
+
+    def ready(self, tel: "VehicleTelemetry") -> tuple[bool, str]:
+        ok, why = super().ready(tel)
+        if not ok:
+            return ok, why
+        if tel.prearm_ok is None:
+            return False, "no SYS_STATUS pre-arm bit yet"
+        if tel.ekf_flags is None:
+            return False, "no EKF_STATUS_REPORT yet"
+        missing = self.EKF_NEEDED & ~tel.ekf_flags
+        if missing or tel.ekf_flags & self.EKF_BAD:
+            return False, f"EKF not ready (flags 0x{tel.ekf_flags:x}, missing 0x{missing:x})"
+        return True, "ready"
+
+    def thrust_settings(self, params: Mapping[str, float]) -> dict[str, float] | None:
+        cur = int(params.get("GUID_OPTIONS", 0))
+        if cur & self.GUID_OPTIONS_THRUST_BIT:
+            return None
+        return {"GUID_OPTIONS": float(cur | self.GUID_OPTIONS_THRUST_BIT)}
+
+
+def personality_for(name: str) -> Personality:
+    """``"px4"`` or ``"ardupilot"`` -> a personality (ValueError otherwise)."""
+    table = {"px4": Personality, "ardupilot": ArduPilotPersonality}
+    try:
+        return table[name]()
+    except KeyError:
+        raise ValueError(f"unknown autopilot {name!r}: use one of {', '.join(table)}") from None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -266,6 +366,10 @@ class VehicleTelemetry:
     heartbeat_age_s, pos_age_s : float
         Local monotonic seconds since the last heartbeat / position (inf if never).
     autopilot : Autopilot
+    prearm_ok : bool or None
+        SYS_STATUS pre-arm bit (None: no SYS_STATUS reports it).
+    ekf_flags : int or None
+        Latest EKF_STATUS_REPORT flags (ArduPilot; None: never received).
     """
 
     time_boot_s: float | None
@@ -286,6 +390,8 @@ class VehicleTelemetry:
     heartbeat_age_s: float
     pos_age_s: float
     autopilot: Autopilot
+    prearm_ok: bool | None = None
+    ekf_flags: int | None = None
 
 
 class _State:
@@ -309,6 +415,8 @@ class _State:
         self.home_amsl_m = None
         self.home_from_gpi_amsl_m = None
         self.autopilot = Autopilot.UNKNOWN
+        self.prearm_ok = None
+        self.ekf_flags = None
 
 
 @dataclass(frozen=True)
@@ -376,6 +484,8 @@ class MavlinkLink:
         self._sp_run_start = None
         self._in_control = False
         self._control_taken = False
+        self._claim_on_setpoint = False
+        self._mismatch_logged = False
         self.vehicle_clock = VehicleClock()
         self.healthy = threading.Event()
         self._stop = threading.Event()
@@ -383,7 +493,16 @@ class MavlinkLink:
         self._tlog = open(tlog_path, "ab") if tlog_path is not None else None
         self.sock = None
         self.ser = None
-        if self._kind == "serial":
+        self.tcp = None
+        if self._kind == "tcp":
+            # a TCP connection is a byte stream like a serial line: frames may span reads (see _rx_loop)
+            try:
+                self.tcp = socket.create_connection((host, port), timeout=5.0)
+            except OSError as exc:
+                raise ConnectTimeout(f"cannot connect to {url}: {exc}") from exc
+            self.tcp.settimeout(0.1)
+            self._peer = (host, port)
+        elif self._kind == "serial":
             import serial  # pyserial; only needed for serial links
 
             # a serial line is a byte stream: frames may span reads (see _rx_loop)
@@ -428,6 +547,8 @@ class MavlinkLink:
         try:
             if self.ser is not None:
                 self.ser.write(buf)
+            elif self.tcp is not None:
+                self.tcp.sendall(buf)
             else:
                 self.sock.sendto(buf, peer)
             self.stats["tx_datagrams"] += 1
@@ -452,6 +573,8 @@ class MavlinkLink:
                 self.sock.close()
             if self.ser is not None:
                 self.ser.close()
+            if self.tcp is not None:
+                self.tcp.close()
         except OSError:
             pass
         with self._tlog_lock:
@@ -467,9 +590,18 @@ class MavlinkLink:
     # -- receive thread ----------------------------------------------------------------------------
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
-            if self.ser is not None:
+            if self.ser is not None or self.tcp is not None:
                 try:
-                    data = self.ser.read(4096)
+                    if self.tcp is not None:
+                        try:
+                            data = self.tcp.recv(4096)
+                        except socket.timeout:
+                            continue
+                        if not data:   # the server closed: the heartbeat timeout declares link loss
+                            time.sleep(0.1)
+                            continue
+                    else:
+                        data = self.ser.read(4096)
                 except Exception as exc:  # device unplugged: the heartbeat timeout declares link loss
                     if self._stop.is_set():
                         return
@@ -560,6 +692,10 @@ class MavlinkLink:
                     if self.personality is None:
                         self.personality = (ArduPilotPersonality() if s.autopilot == Autopilot.ARDUPILOT
                                             else Personality())
+                    elif s.autopilot != self.personality.autopilot and not self._mismatch_logged:
+                        self._mismatch_logged = True
+                        log.error("the heartbeat says autopilot %s but the link expects %s",
+                                  s.autopilot.name, self.personality.autopilot.name)
                 self._check_control_locked()
                 self._cond.notify_all()
             elif mtype == "LOCAL_POSITION_NED":
@@ -601,6 +737,12 @@ class MavlinkLink:
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
                 self._param_errors[pid.split("\0", 1)[0]] = now
                 self._cond.notify_all()
+            elif mtype == "SYS_STATUS":
+                bit = mav.MAV_SYS_STATUS_PREARM_CHECK
+                if msg.onboard_control_sensors_present & bit:
+                    s.prearm_ok = bool(msg.onboard_control_sensors_health & bit)
+            elif mtype == "EKF_STATUS_REPORT":
+                s.ekf_flags = int(msg.flags)
             elif mtype == "STATUSTEXT":
                 log.info("vehicle %s: %s", self.target_system, msg.text)
 
@@ -634,7 +776,8 @@ class MavlinkLink:
                 None if s.vel is None else s.vel.copy(), s.pos_tb,
                 None if s.quat is None else s.quat.copy(), None if s.rates is None else s.rates.copy(),
                 bool(s.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), mode, main, sub, s.custom_mode,
-                s.base_mode, s.system_status, s.landed, now - s.hb_rx, now - s.pos_rx, s.autopilot)
+                s.base_mode, s.system_status, s.landed, now - s.hb_rx, now - s.pos_rx, s.autopilot,
+                s.prearm_ok, s.ekf_flags)
 
     def vehicle_time_unix_s(self, local_s: float | None = None) -> float | None:
         """Vehicle time now (or at local monotonic ``local_s``), unix s, extrapolated between messages
@@ -816,6 +959,36 @@ class MavlinkLink:
             raise ParamError(missing, got)
         return got
 
+    def param_type(self, name: str) -> int | None:
+        """MAV_PARAM_TYPE of the last PARAM_VALUE for ``name`` (None if never read)."""
+        with self._lock:
+            v = self._params.get(name)
+        return None if v is None else v[1]
+
+    def set_param(self, name: str, value: float, timeout_s: float = 1.0, retries: int = 3) -> float:
+        """PARAM_SET ``name`` (type from its last read, else REAL32) and wait for the echo carrying
+        ``value``; returns the value read back. Raises ParamError when it never shows."""
+        target = self._require_target()
+        pers = self.personality or Personality()
+        ptype = self.param_type(name) or mav.MAV_PARAM_TYPE_REAL32
+        raw = pers.encode_param(value, ptype)
+        for _attempt in range(retries + 1):
+            with self._lock:
+                self._params.pop(name, None)
+            self._send(self._tx.param_set_encode(target, AUTOPILOT_COMPID, name.encode(), raw, ptype))
+            deadline = self.clock() + timeout_s
+            with self._cond:
+                while self.clock() < deadline:
+                    got = self._params.get(name)
+                    if got is not None:
+                        back = pers.decode_param(got[0], got[1])
+                        if math.isclose(back, value, rel_tol=1e-5, abs_tol=1e-6):
+                            log.info("parameter %s set to %g", name, back)
+                            return back
+                        break   # echoed something else: send again
+                    self._cond.wait(0.05)
+        raise ParamError([name], {})
+
     # -- flight commands ---------------------------------------------------------------------------
     def _command_ok(self, command: int, params, timeout_s: float = 3.0) -> None:
         res = self.command_long(command, params, timeout_s)
@@ -838,6 +1011,7 @@ class MavlinkLink:
     def disarm(self, force: bool = False, timeout_s: float = 3.0) -> None:
         """Disarm (force uses PX4's magic 21196) and wait for the heartbeat to show it."""
         self._in_control = False
+        self._claim_on_setpoint = False
         self._command_ok(mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else 0.0), timeout_s)
         self._confirm(lambda t: not t.armed, timeout_s, "disarmed")
 
@@ -852,13 +1026,13 @@ class MavlinkLink:
         return self._s.home_amsl_m if self._s.home_amsl_m is not None else self._s.home_from_gpi_amsl_m
 
     def takeoff(self, alt_above_home_m: float | None = None, timeout_s: float = 3.0) -> None:
-        """NAV_TAKEOFF; param 7 is AMSL (home + ``alt_above_home_m``) or NaN (PX4: MIS_TAKEOFF_ALT)."""
+        """NAV_TAKEOFF; param 7 as the personality wants it: PX4 AMSL (home + ``alt_above_home_m``) or NaN
+        (MIS_TAKEOFF_ALT); ArduPilot metres above home."""
+        pers = self.personality or Personality()
         alt = math.nan
         if alt_above_home_m is not None:
-            home = self.home_amsl_m()
-            if home is None:
-                raise LinkError("home altitude unknown: cannot convert the takeoff altitude to AMSL")
-            alt = home + float(alt_above_home_m)
+            home = self.home_amsl_m() if pers.takeoff_altitude_ref == "amsl" else None
+            alt = pers.takeoff_param7(alt_above_home_m, home)
         nan = math.nan
         self._command_ok(mav.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, nan, nan, nan, alt), timeout_s)
 
@@ -898,16 +1072,29 @@ class MavlinkLink:
             self._control_taken = False
         log.info("in control (%s)", pers.control_mode.name)
 
+    def set_mode(self, params: tuple[float, float, float], expected: FlightMode, timeout_s: float = 3.0) -> None:
+        """DO_SET_MODE with ``params`` and confirm ``expected`` in the heartbeat."""
+        self._command_ok(mav.MAV_CMD_DO_SET_MODE, params, timeout_s)
+        self._confirm(lambda t: t.mode == expected, timeout_s, expected.name)
+
+    def expect_control_from_setpoints(self) -> None:
+        """ArduPilot-style: the vehicle already is in its control mode, so the first setpoint sent from
+        now on makes us in control (and from then on a mode change means control was taken)."""
+        with self._lock:
+            self._claim_on_setpoint = True
+
     def hold(self, timeout_s: float = 3.0) -> None:
         """Leave control deliberately through HOLD (PX4 AUTO.LOITER) and confirm it."""
         pers = self.personality or Personality()
         self._in_control = False
+        self._claim_on_setpoint = False
         self._command_ok(mav.MAV_CMD_DO_SET_MODE, pers.hold_mode_params, timeout_s)
         self._confirm(lambda t: t.mode == FlightMode.HOLD, timeout_s, "HOLD")
 
     def land(self, timeout_s: float = 3.0) -> None:
         """Leave control deliberately through LAND (NAV_LAND) and confirm the mode."""
         self._in_control = False
+        self._claim_on_setpoint = False
         nan = math.nan
         self._command_ok(mav.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan), timeout_s)
         self._confirm(lambda t: t.mode == FlightMode.LAND, timeout_s, "LAND")
@@ -943,6 +1130,11 @@ class MavlinkLink:
                                                        [float(x) for x in q], *rates, thrust))
         now = self.clock()
         with self._lock:
+            if self._claim_on_setpoint:
+                self._claim_on_setpoint = False
+                self._in_control = True
+                self._control_taken = False
+                log.info("in control from the first setpoint (%s)", (self.personality or Personality()).name)
             if not self._sp_times or now - self._sp_times[-1] > 0.2:
                 self._sp_run_start = now   # a gap longer than 0.2 s starts a new run
             self._sp_times.append(now)

@@ -145,7 +145,7 @@ class AttitudeThrust:
 
 
 def attitude_from_acc(acc_ned_mps2, yaw_rad: float, hover_thrust_frac: float,
-                      limits: SetpointLimits = SetpointLimits(), g: float = G_MPS2):
+                      limits: SetpointLimits = SetpointLimits(), g: float = G_MPS2, tilt_compensation: bool = True):
     """Desired acceleration (NED) and yaw -> (R body->NED, thrust, tilt, saturated). Pure, no state.
 
     Parameters
@@ -156,6 +156,10 @@ def attitude_from_acc(acc_ned_mps2, yaw_rad: float, hover_thrust_frac: float,
         Desired heading, rad.
     hover_thrust_frac : float
         Normalised thrust that balances gravity.
+    tilt_compensation : bool
+        True (PX4): the thrust is the whole specific force along the body axis (``1/cos(tilt)`` at a
+        constant altitude). False (ArduPilot, which applies its own angle boost): only its vertical part,
+        so the ``1/cos(tilt)`` is applied once, by the autopilot.
     """
     a = np.array(acc_ned_mps2, float)
     saturated = False
@@ -184,6 +188,8 @@ def attitude_from_acc(acc_ned_mps2, yaw_rad: float, hover_thrust_frac: float,
     b2 /= np.linalg.norm(b2)        # |b3 x c| >= cos(tilt_max) > 0: never degenerate
     b1 = np.cross(b2, b3)
     R = np.column_stack([b1, b2, b3])
+    if not tilt_compensation:
+        f_along = -float(f[2])        # = f_along * cos(tilt): the autopilot divides by cos(tilt) itself
     thrust = hover_thrust_frac * f_along / g
     if thrust < limits.thrust_min or thrust > limits.thrust_max:
         thrust = min(limits.thrust_max, max(limits.thrust_min, thrust))
@@ -201,12 +207,16 @@ class SetpointController:
         Normalised thrust that balances gravity (PX4: MPC_THR_HOVER, refined online by
         :class:`HoverThrustEstimator`; update with :meth:`set_hover_thrust`).
     limits : SetpointLimits
+    tilt_compensation : bool
+        Whether the thrust includes ``1/cos(tilt)`` (see :func:`attitude_from_acc`); chosen by the
+        autopilot personality (``Personality.thrust_tilt_compensation``).
     """
 
     def __init__(self, gains: SetpointGains = SetpointGains(), hover_thrust_frac: float = 0.5,
-                 limits: SetpointLimits = SetpointLimits()):
+                 limits: SetpointLimits = SetpointLimits(), tilt_compensation: bool = True):
         self.gains = gains
         self.limits = limits
+        self.tilt_compensation = bool(tilt_compensation)
         self.hover_thrust_frac = 0.5
         self.set_hover_thrust(hover_thrust_frac)
         self.integ_z_mps2 = 0.0
@@ -228,7 +238,8 @@ class SetpointController:
     def hover_setpoint(self, yaw_rad: float | None = None) -> AttitudeThrust:
         """Level attitude at the hover thrust, flagged saturated (the safe output for bad input)."""
         yaw = yaw_rad if yaw_rad is not None and math.isfinite(yaw_rad) else self._last_yaw_rad
-        R, thrust, tilt, _ = attitude_from_acc(np.zeros(3), yaw, self.hover_thrust_frac, self.limits)
+        R, thrust, tilt, _ = attitude_from_acc(np.zeros(3), yaw, self.hover_thrust_frac, self.limits,
+                                               tilt_compensation=self.tilt_compensation)
         return AttitudeThrust(rotmat_to_quat(R), thrust, np.zeros(3), tilt, True, np.zeros(3))
 
     def step(self, t_s: float, dt_s: float, ref: TrajState, meas_pos_ned_m, meas_vel_ned_mps,
@@ -279,7 +290,8 @@ class SetpointController:
             self._a_ff = self._a_ff + (1.0 - math.exp(-dt / tau)) * (a_ref - self._a_ff)
         acc = self._a_ff + kp * e_p + kv * e_v
         acc[2] += self.integ_z_mps2
-        R, thrust, tilt, saturated = attitude_from_acc(acc, yaw, self.hover_thrust_frac, self.limits)
+        R, thrust, tilt, saturated = attitude_from_acc(acc, yaw, self.hover_thrust_frac, self.limits,
+                                                       tilt_compensation=self.tilt_compensation)
         if not saturated:
             # conditional integration: no wind-up while a limit binds
             lim = gn.int_z_limit_mps2
