@@ -9,9 +9,14 @@ Exit codes
 0  flew its part and landed (or executed the scenario's stop fault and landed with the fleet)
 1  the flight ended in a failsafe: link lost (commanding stopped, the autopilot's failsafe flies), mode
    taken by someone else, landed by a failsafe, or landing failed
-2  usage or configuration error (nothing connected, nothing flew)
+2  usage or configuration error (nothing flew): a bad config file, or the autopilot's settings disagree
+   with it (``mavlink.autopilot`` vs the heartbeat, the failsafe audit, ArduPilot's thrust option)
 3  the vehicle could not be made ready (no autopilot, fleet incomplete, arming/takeoff/offboard refused)
 130 interrupted (SIGINT/SIGTERM: left control through HOLD)
+
+A companion that finds its vehicle already armed, in the air or in RTL/LAND never takes it over: it
+publishes the vehicle's state and waits (exit 1 when the vehicle has landed). ``--rejoin`` is the
+operator's explicit order to take control of such a vehicle (logged).
 """
 from __future__ import annotations
 
@@ -30,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, required=True, help="the vehicle's deployment TOML file")
     p.add_argument("--log-dir", type=Path, default=None,
                    help="directory for <name>.log and <name>.jsonl (default: the config's logging.run_dir)")
+    p.add_argument("--rejoin", action="store_true",
+                   help="take control of a vehicle that is already flying (operator's decision; logged). Without "
+                        "it a companion that finds its vehicle armed, airborne or in a failsafe stays passive")
     return p
 
 
@@ -64,11 +72,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from companion.onboard.mavlink_link import LinkError
     from companion.onboard.service import CompanionService, Outcome, ServiceOptions, StartupError
+    from companion.onboard.startup import PreflightRefused
 
     # the setpoint streamer shares the interpreter with the planner: hand the GIL over every 1 ms
     # (default 5 ms) so that a planner thread busy in Python delays a 50 Hz tick by at most that
     sys.setswitchinterval(0.001)
-    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir))
+    if args.rejoin:
+        logging.getLogger("companion").warning("--rejoin: the operator allows this companion to take control of "
+                                               "a vehicle that is already flying")
+    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir, rejoin=args.rejoin))
 
     def on_signal(signum, _frame):
         logging.getLogger("companion").warning("signal %d: stopping", signum)
@@ -78,6 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         outcome = service.run()
+    except PreflightRefused as exc:
+        logging.getLogger("companion").error("refused before taking control: %s", exc)
+        print(f"formation-companion: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     except (StartupError, LinkError) as exc:
         logging.getLogger("companion").error("not ready to fly: %s", exc)
         return EXIT_STARTUP

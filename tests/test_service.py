@@ -22,6 +22,7 @@ from companion.onboard.messages import FlightMode, Phase, PlanMsg, StateMsg
 from companion.onboard.safety import PeerUse
 from companion.scenario import Role
 from companion.onboard.service import neighbours_from_bus
+from companion.ground.sitl import configure_sim_autopilots
 from tests.conftest import ROOT, free_tcp_port, free_udp_ports
 
 DATA = Path(__file__).parent / "data"
@@ -141,6 +142,7 @@ def test_link_loss_stops_commanding_and_the_autopilot_failsafe_takes_over(procs,
     truth = tmp_path / "truth.json"
     sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), "--truth", str(truth),
                        "--home-delay", "0.5"], "sim")
+    configure_sim_autopilots(sc, port_base)     # as a careful operator: COM_OBL_RC_ACT = Hold
     logs = tmp_path / "logs" / "leader"
     comp = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader")
     jl = logs / "leader.jsonl"
@@ -164,7 +166,7 @@ def test_link_loss_stops_commanding_and_the_autopilot_failsafe_takes_over(procs,
     # the streamer notices the silent link itself or is stopped by the supervisor's link-lost decision a
     # moment earlier (a race with no difference on the wire: either way nothing more is sent)
     assert stream["stop_reason"] in ("link_lost", "stopped")
-    # the sim, resumed, sees no more setpoints: its offboard-loss failsafe (COM_OBL_RC_ACT = 0: RTL) flies
+    # the sim, resumed, sees no more setpoints: its offboard-loss failsafe (COM_OBL_RC_ACT = 5: Hold) flies
     time.sleep(3.0)
     assert procs.stop(sim) == 0
     data = json.loads(truth.read_text())
@@ -186,6 +188,7 @@ def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp
     sim_port = free_udp_ports(1)[0]
     sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), "--truth", str(truth),
                        "--home-delay", "0.5", "--local-port-base", str(sim_port)], "sim")
+    configure_sim_autopilots(sc, port_base)
     logs = tmp_path / "logs" / "leader"
     comp = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader")
     jl = logs / "leader.jsonl"

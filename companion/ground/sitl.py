@@ -40,6 +40,7 @@ from typing import Callable
 
 import numpy as np
 
+from companion.ground import autopilot_setup
 from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config
 from companion.ground.fastloop import (FastLoopSettings, FlightRecord, LoopOutcome, PlanRecord, SolveRecord,
                                 VehicleTrack)
@@ -74,6 +75,13 @@ class SitlSettings:
         Extra simulator arguments (e.g. ``("--noise", "0.02")``).
     lease_ms : int
         Zenoh lease of every vehicle.
+    autopilot : str
+        ``"px4"`` (default) or ``"ardupilot"``: the simulator's personality (``python -m sim --autopilot``)
+        and every companion's ``mavlink.autopilot``.
+    configure_autopilots : bool
+        Set each simulated autopilot's failsafe (and ArduPilot's thrust option) as a careful operator
+        would (``autopilot_setup.operator_params``) before its companion starts (default true; false
+        leaves the simulator's defaults, which the companions' pre-flight audit refuses).
     """
 
     speedup: float = 1.0
@@ -84,6 +92,8 @@ class SitlSettings:
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
+    autopilot: str = "px4"
+    configure_autopilots: bool = True
 
 
 @dataclass(frozen=True)
@@ -234,7 +244,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     zport = free_tcp_port()
     cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=port_base,
                                       zenoh_endpoint=f"tcp/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
-                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz)
+                                      run_dir=logs, stream_rate_hz=settings.stream_rate_hz,
+                                      autopilot=settings.autopilot)
     for v in sc.vehicles:
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
@@ -249,9 +260,12 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     exit_codes: dict[str, int | None] = {}
     wall0 = time.monotonic()
     try:
+        ap_args = [] if settings.autopilot == "px4" else ["--autopilot", settings.autopilot]
         sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
                                   "--truth", str(truth_path), "--speedup", str(settings.speedup),
-                                  *settings.sim_args], out / "sim.log")
+                                  *ap_args, *settings.sim_args], out / "sim.log")
+        if settings.configure_autopilots:
+            configure_sim_autopilots(sc, port_base, settings.autopilot)
         comp = {v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
                                              str(logs / v.name)], logs / f"{v.name}.out")
                 for v in sc.vehicles}
@@ -293,6 +307,17 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     events = {n_: t.events for n_, t in tails.items()}
     rec = build_record(sc, truth, events, time.monotonic() - wall0)
     return SitlRun(rec, truth, exit_codes, events, out)
+
+
+def configure_sim_autopilots(sc: Scenario, port_base: int, autopilot: str = "px4") -> None:
+    """Set every simulated vehicle's failsafe as a careful operator would (before its companion binds the
+    vehicle's API port): vehicle ``i`` sends to ``port_base + i`` and has system id ``i + 1``."""
+    for i, v in enumerate(sc.vehicles):
+        try:
+            autopilot_setup.configure(f"udpin:127.0.0.1:{port_base + i}", v.sysid,
+                                      autopilot_setup.operator_params(autopilot, v.sysid), autopilot)
+        except autopilot_setup.SetupError as exc:
+            raise SitlError(f"cannot configure {v.name}'s autopilot: {exc}") from exc
 
 
 def _progress(sc: Scenario, tails: dict, wall_s: float, settings: SitlSettings) -> SitlProgress:

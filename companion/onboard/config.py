@@ -331,8 +331,8 @@ class FailsafeConfig:
     on_leader_lost: LeaderLostAction = LeaderLostAction.HOLD
     leader_lost_land_after_s: float = 10.0
     on_link_loss: LinkLossAction = LinkLossAction.STOP_COMMANDING
-    autopilot_expectation: str = ("PX4: offboard loss after COM_OF_LOSS_T, then COM_OBL_RC_ACT "
-                                  "(hold/land); ArduPilot: guided timeout / FS_GCS action")
+    autopilot_expectation: str = ("PX4: offboard loss after COM_OF_LOSS_T, then the COM_OBL_RC_ACT action; "
+                                  "ArduPilot: GUID_TIMEOUT, then the FS_GCS_ENABLE action (both audited)")
     on_mpc_failure: MpcFailureAction = MpcFailureAction.TAIL_THEN_HOVER_THEN_LAND
     mpc_tail_max_s: float = 2.0
     mpc_hover_s: float = 5.0
@@ -1072,7 +1072,7 @@ def _toml_doc(top: Mapping[str, Any], tables: Iterable[tuple[str, Mapping[str, A
 def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int = 14540,
                                zenoh_endpoint: str = "tcp/127.0.0.1:7447", fleet_name: str | None = None,
                                lease_ms: int = 1000, run_dir: str | Path | None = None,
-                               stream_rate_hz: float = 60.0) -> dict[str, Path]:
+                               stream_rate_hz: float = 60.0, autopilot: str = "px4") -> dict[str, Path]:
     """Write a fleet file and one vehicle file per scenario vehicle for a SITL run.
 
     Vehicle ``i`` (scenario order, MAVLink system id ``i + 1``) gets ``udpin:127.0.0.1:<port_base + i>``,
@@ -1099,6 +1099,8 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
         Parent of the per-vehicle log directories (default ``<out_dir>/logs``).
     stream_rate_hz : float
         Setpoint rate, Hz.
+    autopilot : str
+        ``mavlink.autopilot`` of every vehicle (``"px4"`` or ``"ardupilot"``).
 
     Returns
     -------
@@ -1114,7 +1116,7 @@ def fleet_configs_for_scenario(sc: Scenario, out_dir: str | Path, port_base: int
     fleet_text = _toml_doc({}, [
         ("fleet", {"name": fleet, "description": f"SITL run of scenario {sc.name} (generated)"}),
         ("all", {"scenario": Path(sc.path).resolve()}),
-        ("all.mavlink", {"autopilot": "px4", "source_component": 191}),
+        ("all.mavlink", {"autopilot": Autopilot(autopilot).value, "source_component": 191}),
         ("all.stream", {"rate_hz": stream_rate_hz}),
         ("all.zenoh", {"mode": "peer", "lease_ms": lease_ms, "multicast": False, "gossip": True,
                        "shm": False}),

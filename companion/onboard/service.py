@@ -78,7 +78,9 @@ from companion.onboard.config import VehicleConfig
 from companion.core.elements import Trajectory, TrajState
 from companion.core.frames import euler_from_quat
 from companion.onboard.mavlink_link import (CommandRejected, FlightMode as LinkMode, LandedState, LinkError, MavlinkLink,
-                                    ParamError, SetpointStreamer, StopReason)
+                                    ParamError, SetpointStreamer, StopReason, personality_for)
+from companion.onboard.frame_origin import FrameOffset, OriginSettings
+from companion.onboard import startup as su
 from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
 from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario
@@ -88,7 +90,6 @@ from companion.onboard.setpoint import (HoverEstimatorSettings, HoverThrustEstim
 log = logging.getLogger(__name__)
 
 HOVER_S = 1.0e4          # hover plans last "for ever"
-NEEDED_PARAMS = ("MPC_THR_HOVER", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 TELEMETRY_RATES_HZ = {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
                       mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, mav.MAVLINK_MSG_ID_SYSTEM_TIME: 2.0,
                       mav.MAVLINK_MSG_ID_HOME_POSITION: 1.0}
@@ -115,6 +116,7 @@ class Outcome(enum.Enum):
     STOPPED_FAULT = "stopped_fault"        # the scenario's stop fault was executed, then landed
     LINK_LOST = "link_lost"                # stopped commanding: the autopilot's failsafe flies it
     CONTROL_TAKEN = "control_taken"        # someone else took the mode: stopped commanding
+    PASSIVE = "passive"                    # found the vehicle flown by someone else: never took over
     INTERRUPTED = "interrupted"            # SIGINT/SIGTERM
     LAND_FAILED = "land_failed"            # could not land / disarm in time
 
@@ -131,10 +133,12 @@ class ServiceOptions:
     ----------
     log_dir : Path
         Where ``<name>.log`` and ``<name>.jsonl`` go.
-    connect_timeout_s, fleet_timeout_s, ready_timeout_s, takeoff_timeout_s, landing_timeout_s : float
-        Local seconds to wait for the autopilot heartbeat, for every vehicle alive on Zenoh, for every
-        vehicle hovering at its start (leader) / for the leader's first plan (followers), for the takeoff,
-        for the landing and disarm.
+    fleet_timeout_s, landing_timeout_s : float
+        Local seconds to wait for every vehicle alive on Zenoh, for the landing and disarm. The waits for
+        the autopilot, arming, take-off and the other vehicles are the config's ``[startup]``
+        (``StartupConfig.budgets``: per autopilot, and derived from each other between the roles).
+    rejoin : bool
+        The operator asked to take control of a vehicle that is already flying (``--rejoin``).
     offboard_after_s : float
         The attitude stream runs this long before OFFBOARD is requested (>= 1 s, MAVLINK.md B.4).
     start_delay_s : float
@@ -150,10 +154,7 @@ class ServiceOptions:
     """
 
     log_dir: Path
-    connect_timeout_s: float = 30.0
     fleet_timeout_s: float = 180.0
-    ready_timeout_s: float = 90.0
-    takeoff_timeout_s: float = 40.0
     landing_timeout_s: float = 60.0
     offboard_after_s: float = 1.2
     start_delay_s: float = 1.5
@@ -162,6 +163,7 @@ class ServiceOptions:
     state_rate_hz: float = 10.0
     status_rate_hz: float = 2.0
     pos_max_age_s: float = 0.5
+    rejoin: bool = False
 
 
 @dataclass(frozen=True)
@@ -227,9 +229,14 @@ class CompanionService:
         self.hover_target = scenario.hover_start_ned_m(cfg.name)
         self.yaw0 = scenario.start_yaw_rad
         self.goal = np.asarray(scenario.goal.pos_ned_m, float)
+        self.pers = personality_for(cfg.mavlink.autopilot.value)
+        self.budgets = cfg.startup.budgets(cfg.mavlink.autopilot, options.start_delay_s)
+        #: world = local + offset; assumed at the configured home until latched on the ground
+        self.frame = FrameOffset.assumed(self.home)
+        self.frame_path = Path(options.log_dir) / f"{cfg.name}.frame.json"
         self._link_factory = link_factory or (lambda: MavlinkLink(
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
-            cfg.timeouts.link_loss_s, clock=clock,
+            cfg.timeouts.link_loss_s, clock=clock, personality=self.pers,
             tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud))
         self._bus_factory = bus_factory or (lambda: ZenohBus(cfg.fleet, cfg.name, cfg.zenoh, clock=clock))
         self.events = EventLog(Path(options.log_dir) / f"{cfg.name}.jsonl", clock)
@@ -264,8 +271,10 @@ class CompanionService:
         self.ctrl = SetpointController(
             SetpointGains(kp_xy_ps2=cfg.stream.kp_xy_1ps2, kp_z_ps2=cfg.stream.kp_z_1ps2,
                           kv_xy_ps=cfg.stream.kv_xy_1ps, kv_z_ps=cfg.stream.kv_z_1ps),
-            0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad))
+            0.5, SetpointLimits(tilt_max_rad=cfg.limits.tilt_max_rad),
+            tilt_compensation=self.pers.thrust_tilt_compensation)
         self.hover_est: HoverThrustEstimator | None = None
+        self.failsafe_text: str | None = None     # the autopilot's audited failsafe, in words
 
     # -- public ---------------------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -335,74 +344,202 @@ class CompanionService:
             time.sleep(step_s)
 
     def _run_with(self, link: MavlinkLink, bus: ZenohBus) -> Outcome:
-        o = self.opts
+        o, b, pers = self.opts, self.budgets, self.pers
         try:
-            link.connect(o.connect_timeout_s)
+            tel = link.connect(b.connect_timeout_s)
         except LinkError as exc:
             raise StartupError(str(exc)) from exc
-        res = link.request_intervals(TELEMETRY_RATES_HZ, strict=False)
+        if tel.autopilot is not pers.autopilot:
+            raise su.PreflightRefused(
+                f"{self.cfg.files[0] if self.cfg.files else 'config'}: mavlink.autopilot: "
+                f"{self.cfg.mavlink.autopilot.value!r} but the vehicle's heartbeat says {tel.autopilot.name}; fix: set "
+                f"mavlink.autopilot to the autopilot on {self.cfg.mavlink.url}")
+        rates = {**TELEMETRY_RATES_HZ, **pers.extra_rates_hz}
+        res = link.request_intervals(rates, strict=False)
         bad = {k: v.name for k, v in res.items() if v.name != "ACCEPTED"}
         if bad:
             log.warning("message intervals not accepted: %s", bad)
+        # unknown names are answered with PARAM_ERROR by PX4 and not at all by ArduPilot: every name times
+        # out on its own, and only the hover thrust is needed to fly (the rest is audited below)
+        names = (pers.hover_thrust_param, *pers.failsafe_params, *pers.thrust_params)
         try:
-            params = link.read_params(NEEDED_PARAMS)
+            params = link.read_params(names)
         except ParamError as exc:
-            raise StartupError(f"cannot read {exc.missing}: the hover thrust is never guessed") from exc
+            params = exc.got
+        if pers.hover_thrust_param not in params:
+            raise StartupError(f"cannot read {pers.hover_thrust_param}: the hover thrust is never guessed")
         self.events.write("params", **params)
-        log.info("params %s; offboard loss: after COM_OF_LOSS_T %.1f s action COM_OBL_RC_ACT %d (%s)",
-                 params, params["COM_OF_LOSS_T"], int(params["COM_OBL_RC_ACT"]), self.cfg.failsafe.autopilot_expectation)
-        hover = float(params["MPC_THR_HOVER"])
-        self.ctrl.set_hover_thrust(hover)
+        hover = float(params[pers.hover_thrust_param])
+        self.ctrl.set_hover_thrust(min(0.9, max(0.1, hover)))
         self.hover_est = HoverThrustEstimator(HoverEstimatorSettings(initial=min(0.9, max(0.1, hover))))
-        tel = link.wait_for(lambda t: t.vehicle_time_unix_s is not None and t.pos_ned_m is not None
-                            and t.time_boot_s is not None, o.connect_timeout_s)
+        tel = link.wait_for(lambda t: t.vehicle_time_unix_s is not None and t.time_boot_s is not None,
+                            b.connect_timeout_s)
         if tel is None:
-            raise StartupError("no SYSTEM_TIME/LOCAL_POSITION_NED from the autopilot")
-        self.events.write("clock", boot_epoch_unix_s=tel.vehicle_time_unix_s - tel.time_boot_s,
-                          sysid=link.target_system)
+            raise StartupError("no SYSTEM_TIME from the autopilot")
+        boot_epoch = tel.vehicle_time_unix_s - tel.time_boot_s
+        self.events.write("clock", boot_epoch_unix_s=boot_epoch, sysid=link.target_system)
+        why = su.passive_reason(tel)
+        if why is not None and not o.rejoin:
+            return self._passive(link, why)
+        if why is None:
+            reading = su.audit_autopilot(link, pers, self.cfg, self.sc, params, self.events)
+        else:
+            reading = su.audit_autopilot(
+                link, pers, dataclasses.replace(self.cfg, failsafe=dataclasses.replace(
+                    self.cfg.failsafe, set_autopilot_params=False)), self.sc, params, self.events)
+        self.failsafe_text = reading.describe()
+        log.info("%s", self.failsafe_text)
+        self.events.write("failsafe_audit", action=reading.action.value, text=reading.describe())
+        if why is not None:
+            return self._rejoin(link, bus, why, boot_epoch)
+        tel = link.wait_for(lambda t: pers.ready(t)[0], b.autopilot_ready_timeout_s)
+        if tel is None:
+            raise StartupError(f"the autopilot is not ready after {b.autopilot_ready_timeout_s:g} s: "
+                               f"{pers.ready(link.telemetry())[1]}")
         link.healthy.set()
         self._start_thread(self._publisher, "publisher")
         self._set_phase(Phase.READY)
         # every vehicle of the fleet alive on Zenoh
-        if not bus.wait_for(lambda b: set(self.others) <= b.alive_peers(), o.fleet_timeout_s):
+        if not bus.wait_for(lambda b_: set(self.others) <= b_.alive_peers(), o.fleet_timeout_s):
             if self._stop_req.is_set():
                 return Outcome.INTERRUPTED
             raise StartupError(f"fleet incomplete after {o.fleet_timeout_s} s: alive {sorted(bus.alive_peers())}, "
                                f"need {sorted(self.others)}")
         self.events.write("fleet_alive", peers=sorted(bus.alive_peers()))
-        self._takeoff(link)
-        if self._stop_req.is_set():
-            return self._interrupted()
-        self._start_stream(link)
+        s = self.cfg.startup
+        try:
+            self.frame = su.latch_frame(link, OriginSettings(window_s=s.origin_window_s, rest_speed_mps=s.rest_speed_mps,
+                                                             start_tol_xy_m=s.start_tol_xy_m,
+                                                             start_tol_z_m=s.start_tol_z_m),
+                                        self.home, timeout_s=10.0, clock=self.clock, stop=self._stop_req.is_set)
+        except su.FrameRefused as exc:
+            raise StartupError(f"not taking off: {exc}") from exc
+        su.save_frame(self.frame_path, self.frame, boot_epoch)
+        self.events.write("frame", **self.frame.as_dict())
+        log.info("world frame latched: offset %s m (local position on the ground %s m, %d samples)",
+                 np.round(self.frame.offset_ned_m, 3).tolist(), np.round(self.frame.mean_local_ned_m, 3).tolist(),
+                 self.frame.samples)
+        try:
+            self._takeoff(link)
+            if self._stop_req.is_set():
+                return self._interrupted()
+            self._start_stream(link)
+        except (StartupError, LinkError) as exc:
+            self._abort_startup(link, str(exc))
+            raise
         return self._fly(link, bus)
 
+    def _passive(self, link: MavlinkLink, why: str) -> Outcome:
+        """Someone else flies the vehicle: never arm, take off or ask for control; publish its real state
+        (an obstacle to the others) until it is disarmed on the ground or the link is lost."""
+        log.error("passive: %s; this companion will not arm, take off or take control (restart it with "
+                  "--rejoin to take control)", why)
+        self.failsafe = Failsafe.AUTOPILOT
+        self.detail = f"passive: {why}"
+        self.events.write("passive", reason=why)
+        link.healthy.set()
+        self._start_thread(self._publisher, "publisher")
+        self._set_phase(Phase.STOPPED)
+        self._wait(lambda: (not link.telemetry().armed and link.telemetry().landed_state
+                            in (LandedState.ON_GROUND, LandedState.UNDEFINED)) or link.link_lost,
+                   1e9, 0.2)
+        if self._stop_req.is_set():
+            self.detail = "interrupted (passive)"
+            return Outcome.INTERRUPTED
+        return Outcome.PASSIVE
+
+    def _rejoin(self, link: MavlinkLink, bus: ZenohBus, why: str, boot_epoch: float) -> Outcome:
+        """``--rejoin``: the operator hands a flying vehicle back to the companion. It hovers where it is
+        (in the frame latched on the ground during this boot) and, as a follower, joins the formation."""
+        log.warning("rejoin requested by the operator (--rejoin): taking control although %s", why)
+        self.events.write("rejoin", reason=why)
+        frame = su.load_frame(self.frame_path, boot_epoch)
+        if frame is None:
+            raise StartupError(f"--rejoin: no world frame latched on the ground during this autopilot boot "
+                               f"({self.frame_path}); the vehicle's position in the shared frame is unknown: land it "
+                               "and start normally")
+        self.frame = frame
+        tel = link.telemetry()
+        if not tel.armed or tel.pos_ned_m is None:
+            raise StartupError("--rejoin: the vehicle is not armed and flying; start normally instead")
+        link.healthy.set()
+        self._start_thread(self._publisher, "publisher")
+        self._set_phase(Phase.HOLD)
+        self.hover_target = self.frame.to_world(tel.pos_ned_m)
+        if self.pers.mode_before_arm is not None:
+            params, mode = self.pers.mode_before_arm
+            link.set_mode(params, mode)
+        self._start_stream(link)
+        if self.is_leader:
+            self.detail = "rejoined: the leader lands (its formation cannot be resumed)"
+            return self._land(Failsafe.NONE)
+        return self._fly(link, bus)
+
+    def _abort_startup(self, link: MavlinkLink, why: str) -> None:
+        """A start-up step failed after arming: never leave the vehicle armed or hovering. In the air it
+        lands; on the ground it disarms."""
+        tel = link.telemetry()
+        if not tel.armed or link.link_lost:
+            return
+        self.events.write("startup_abort", reason=why, landed_state=tel.landed_state.name)
+        if self.streamer is not None:
+            self.streamer.stop()
+        try:
+            airborne = tel.landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF) or (
+                tel.pos_ned_m is not None and self.frame.to_world(tel.pos_ned_m)[2] < self.home[2] - 0.5)
+            if airborne:
+                log.error("start-up failed in the air (%s): landing", why)
+                self._set_phase(Phase.LANDING)
+                link.land()
+                if link.wait_for(lambda t: not t.armed, self.opts.landing_timeout_s) is not None:
+                    self._set_phase(Phase.LANDED)
+            else:
+                log.error("start-up failed on the ground (%s): disarming", why)
+                link.disarm()
+        except LinkError as exc:
+            log.error("could not land/disarm after the failed start-up: %s", exc)
+
     def _takeoff(self, link: MavlinkLink) -> None:
-        o = self.opts
+        b, pers, s = self.budgets, self.pers, self.cfg.startup
         self._set_phase(Phase.TAKEOFF)
-        deadline = self.clock() + 15.0
+        if pers.mode_before_arm is not None:   # ArduPilot: GUIDED before arming (no take-off from STABILIZE)
+            params, mode = pers.mode_before_arm
+            try:
+                link.set_mode(params, mode)
+            except LinkError as exc:
+                raise StartupError(f"cannot switch to {mode.name} before arming: {exc}") from exc
+        deadline = self.clock() + b.arm_timeout_s
         while True:   # prearm (home) may become valid a little after boot
             try:
                 link.arm()
                 break
             except CommandRejected as exc:
                 if self.clock() > deadline or self._stop_req.is_set():
-                    raise StartupError(f"arming refused: {exc}") from exc
+                    raise StartupError(f"arming refused for {b.arm_timeout_s:g} s: {exc}") from exc
                 time.sleep(0.3)
-        alt_above_home = float(self.home[2] - self.hover_target[2])
-        link.takeoff(alt_above_home)
-        self.events.write("takeoff", alt_above_home_m=alt_above_home)
-        ok = link.wait_for(lambda t: t.mode == LinkMode.HOLD and t.landed_state == LandedState.IN_AIR
-                           and t.pos_ned_m is not None and abs(-t.pos_ned_m[2] - alt_above_home) < 0.3
-                           and float(np.linalg.norm(t.vel_ned_mps)) < 0.3, o.takeoff_timeout_s)
+        climb = float(self.home[2] - self.hover_target[2])
+        try:
+            link.takeoff(climb)
+        except LinkError as exc:
+            raise StartupError(f"take-off refused: {exc}") from exc
+        # the target in the autopilot's own frame; its estimate of the altitude errs: allow alt_tol_m
+        target_local_z = float(self.frame.to_local(self.hover_target)[2])
+        self.events.write("takeoff", alt_above_home_m=climb, target_local_z_m=target_local_z)
+        ok = link.wait_for(lambda t: t.mode == pers.takeoff_end_mode and t.landed_state == LandedState.IN_AIR
+                           and t.pos_ned_m is not None and abs(t.pos_ned_m[2] - target_local_z) < s.alt_tol_m
+                           and float(np.linalg.norm(t.vel_ned_mps)) <= s.rest_speed_mps, b.takeoff_timeout_s)
         if ok is None:
             tel = link.telemetry()
-            raise StartupError(f"takeoff did not end hovering at {alt_above_home:.2f} m (mode {tel.mode.name}, "
-                               f"pos {tel.pos_ned_m})")
+            raise StartupError(f"takeoff did not end hovering at {climb:.2f} m above the start within "
+                               f"{b.takeoff_timeout_s:g} s (mode {tel.mode.name}, local pos {tel.pos_ned_m}, "
+                               f"target local z {target_local_z:.2f} +- {s.alt_tol_m:g} m)")
 
     def _start_stream(self, link: MavlinkLink) -> None:
         vt = link.vehicle_time_unix_s()
         self._plans = (None, Trajectory.hover(vt, self.hover_target, self.yaw0, HOVER_S, limits=self.limits))
         self.ctrl.reset()
+        if self.pers.control_from_first_setpoint:
+            link.expect_control_from_setpoints()   # ArduPilot: GUIDED already; the first setpoint takes control
         self.streamer = SetpointStreamer(link, self.cfg.stream.rate_hz, self._setpoint)
         self.streamer.start()
         t_stream = self.clock()
@@ -461,7 +598,7 @@ class CompanionService:
         ref = plan.sample(vt)
         dt = 0.02 if self._sp_last_t is None else vt - self._sp_last_t
         self._sp_last_t = vt
-        pos_w = tel.pos_ned_m + self.home
+        pos_w = self.frame.to_world(tel.pos_ned_m)
         sp = self.ctrl.step(vt, dt, ref, pos_w, tel.vel_ned_mps, tel.quat_wxyz)
         if link.in_control:
             err = float(np.linalg.norm(ref.pos_ned_m - pos_w))
@@ -469,7 +606,10 @@ class CompanionService:
             self._track_n += 1
             self._track_max = max(self._track_max, err)
             if tel.quat_wxyz is not None and self.hover_est is not None:
-                h = self.hover_est.update(vt, sp.thrust, tel.quat_wxyz, float(tel.vel_ned_mps[2]),
+                # the estimator's model is thrust * cos(tilt) = hover share; where the autopilot applies its
+                # own angle boost, the thrust it produces is ours / cos(tilt)
+                thr = sp.thrust if self.ctrl.tilt_compensation else sp.thrust / max(0.5, math.cos(sp.tilt_rad))
+                h = self.hover_est.update(vt, thr, tel.quat_wxyz, float(tel.vel_ned_mps[2]),
                                           tel.landed_state == LandedState.IN_AIR)
                 self.ctrl.set_hover_thrust(h)
         return sp
@@ -480,7 +620,7 @@ class CompanionService:
         if tel.pos_ned_m is None or tel.vel_ned_mps is None:
             return tel, None, None, 0.0
         yaw = euler_from_quat(tel.quat_wxyz)[2] if tel.quat_wxyz is not None else 0.0
-        return tel, tel.pos_ned_m + self.home, tel.vel_ned_mps.copy(), float(yaw)
+        return tel, self.frame.to_world(tel.pos_ned_m), tel.vel_ned_mps.copy(), float(yaw)
 
     def _publisher(self) -> None:
         period = 1.0 / self.opts.state_rate_hz
@@ -751,11 +891,11 @@ class CompanionService:
                         return False
                 return True
 
-            if not self._wait(ready, o.ready_timeout_s, 0.1):
+            if not self._wait(ready, self.budgets.leader_wait_s, 0.1):
                 if self._stop_req.is_set():
                     return self._interrupted()
                 log.warning("not every follower is hovering at its start after %.0f s: starting anyway",
-                            o.ready_timeout_s)
+                            self.budgets.leader_wait_s)
             vt = link.vehicle_time_unix_s()
             t0 = vt + o.start_delay_s
             res = self.leader_initial
@@ -812,7 +952,7 @@ class CompanionService:
                 lst = bus.peer_state(self.leader_name, self.clock(), self.cfg.timeouts.leader_lost_s)
                 if lst is not None and lst.phase in (Phase.LANDING, Phase.LANDED):
                     return self._land(Failsafe.NONE, normal=True)
-                if self.t_formation0 is None and self.clock() - t_wait0 > o.ready_timeout_s:
+                if self.t_formation0 is None and self.clock() - t_wait0 > self.budgets.follower_wait_s:
                     self.detail = "the leader never started the formation"
                     return self._land(Failsafe.LEADER_LOST)
                 if ft is not None and ft > self.sc.goal.time_limit_s + 30.0:
@@ -836,8 +976,8 @@ class CompanionService:
         self._set_phase(Phase.STOPPED)
         link = self.link
         if d.failsafe is Failsafe.LINK_LOST:
-            log.error("link lost: stopped commanding; the autopilot's failsafe (%s) flies the vehicle",
-                      self.cfg.failsafe.autopilot_expectation)
+            log.error("link lost: stopped commanding; the autopilot's own failsafe flies the vehicle: %s",
+                      self.failsafe_text or self.cfg.failsafe.autopilot_expectation)
             time.sleep(0.3)   # let the status go out
             return Outcome.LINK_LOST
         log.error("control taken by someone else (mode %s): stopped commanding", link.telemetry().mode.name)
@@ -863,7 +1003,8 @@ class CompanionService:
         if self.streamer is not None:
             self.streamer.stop()
         # publish the state until at rest (others place the stopped obstacle there), then nothing at all
-        self._wait(lambda: float(np.linalg.norm(link.telemetry().vel_ned_mps)) < 0.05, 4.0, 0.1)
+        rest = self.cfg.startup.rest_speed_mps     # a real hold wanders at a few tenths of a m/s
+        self._wait(lambda: float(np.linalg.norm(link.telemetry().vel_ned_mps)) <= rest, 4.0, 0.1)
         time.sleep(0.3)
         self.silent = True
         self.events.write("silent", t_v=link.vehicle_time_unix_s(), pos=self._world_state()[1])
