@@ -156,7 +156,7 @@ BAD = [
     ("geofence corners", FLEET + "[all.limits.geofence]\nmin = [0.0, 0.0, 0.0]\nmax = [1.0, -1.0, 1.0]\n", F1,
      "fleet", "all.limits.geofence.max", "must exceed"),
     ("client without router", FLEET, F1 + "[zenoh]\nmode = \"client\"\n", "f1", "zenoh.connect", "router"),
-    ("unusable MAVLink address", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', 'url = "tcp:127.0.0.1:5760"'),
+    ("unusable MAVLink address", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', 'url = "tcp:127.0.0.1"'),
      "f1", "mavlink.url", "serial:/dev/ttyX:BAUD"),
     ("integer expected", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"',
                                            'url = "udpin:127.0.0.1:14541"\nsource_system = 1.5'), "f1",
@@ -197,3 +197,30 @@ def test_fleet_configs_for_scenario_writes_loadable_sitl_files(tmp_path):
             assert c.zenoh.connect == ("tcp/127.0.0.1:17447",)
         assert c.logging.run_dir == (tmp_path / "fleet" / "logs" / v.name).resolve()
         assert c.role is (Role.LEADER if i == 0 else Role.FOLLOWER)
+
+
+def test_startup_waits_are_per_autopilot_and_derived_between_roles(tmp_path):
+    """The leader waits longer than a follower needs to get ready; a hovering follower waits longer than
+    the leader's whole start-up plus its wait (equal 90 s waits made one failure cascade)."""
+    from companion.onboard.config import Autopilot, StartupConfig
+
+    for ap in Autopilot:
+        b = StartupConfig().budgets(ap)
+        assert b.leader_wait_s > b.vehicle_startup_s
+        assert b.follower_wait_s > b.vehicle_startup_s + b.leader_wait_s
+    px4, ardu = StartupConfig().budgets(Autopilot.PX4), StartupConfig().budgets(Autopilot.ARDUPILOT)
+    assert ardu.autopilot_ready_timeout_s >= 60.0 > px4.autopilot_ready_timeout_s   # ArduPilot: ~42 s to a position
+    assert ardu.arm_timeout_s > px4.arm_timeout_s
+
+
+def test_a_leader_wait_shorter_than_a_followers_budget_is_refused(tmp_path):
+    from companion.onboard.config import ConfigError, load_vehicle_config
+
+    fleet = tmp_path / "fleet.toml"
+    fleet.write_text(FLEET + "[all.startup]\nleader_wait_s = 30.0\n")
+    (tmp_path / "f1.toml").write_text(F1)
+    with pytest.raises(ConfigError, match=r"startup.leader_wait_s.*follower's start-up budget.*fix: set"):
+        load_vehicle_config(tmp_path / "f1.toml")
+    fleet.write_text(FLEET + "[all.failsafe]\noffboard_loss_actions = [\"rtl\"]\n")
+    with pytest.raises(ConfigError, match=r"offboard_loss_actions.*land, hold, return"):
+        load_vehicle_config(tmp_path / "f1.toml")

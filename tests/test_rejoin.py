@@ -1,0 +1,102 @@
+"""Rejoin, never take over (real processes: the simulator and ``python -m companion`` over UDP MAVLink and
+Zenoh). A companion killed in flight and restarted while its vehicle flies the autopilot's failsafe must
+never arm, take off or ask for offboard by itself; it publishes the vehicle's real state and waits."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from companion import scenario
+from companion.onboard.bus import Kind, ZenohBus
+from companion.onboard.config import ZenohConfig, fleet_configs_for_scenario, load_vehicle_config
+from companion.onboard.messages import Phase
+from companion.ground.sitl import configure_sim_autopilots
+from tests.conftest import free_tcp_port, free_udp_ports
+
+DATA = Path(__file__).parent / "data"
+
+
+def _events(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def _wait(pred, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+def _commands(stats: dict, cmd: int) -> int:
+    return sum(v for k, v in stats.items() if k.startswith(f"cmd_{cmd}_"))
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over(procs, tmp_path):
+    from pymavlink.dialects.v20 import common as mav
+    from pymavlink import mavutil
+
+    sc = scenario.load(DATA / "sitl_solo.toml")
+    ports = free_udp_ports(1)
+    zport = free_tcp_port()
+    cfgs = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=ports[0],
+                                      zenoh_endpoint=f"tcp/127.0.0.1:{zport}", run_dir=tmp_path / "logs")
+    truth = tmp_path / "truth.json"
+    sim_port = free_udp_ports(1)[0]
+    sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(ports[0]), "--truth", str(truth),
+                       "--home-delay", "0.5", "--local-port-base", str(sim_port)], "sim")
+    configure_sim_autopilots(sc, ports[0])          # COM_OBL_RC_ACT = Hold, as a careful operator
+    logs = tmp_path / "logs" / "leader"
+    first = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader1")
+    jl = logs / "leader.jsonl"
+    assert _wait(lambda: any(e["ev"] == "phase" and e["phase"] == "formation" for e in _events(jl)), 90.0), \
+        first.log_path.read_text()[-3000:]
+    time.sleep(1.0)
+    os.killpg(first.pid, signal.SIGKILL)             # the companion dies in flight
+    first.wait(5.0)
+    time.sleep(2.5)                                  # the autopilot's offboard-loss failsafe engages (Hold)
+
+    cfg = load_vehicle_config(cfgs["leader"])
+    watcher_cfg = ZenohConfig(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{zport}",), lease_ms=1000)
+    jl.rename(logs / "leader-first.jsonl")
+    second = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader2")
+    with ZenohBus(cfg.fleet, "watcher", watcher_cfg) as bus:
+        # it publishes its vehicle's real state (armed, in the air, phase stopped): the others can avoid it
+        def seen_passive():
+            rec = bus.last_received("leader", Kind.STATE)
+            return rec is not None and rec.msg.phase is Phase.STOPPED and rec.msg.armed and rec.msg.pos_ned_m[2] < -1.5
+        assert _wait(seen_passive, 40.0), second.log_path.read_text()[-3000:]
+    ev = _events(jl)
+    passive = next(e for e in ev if e["ev"] == "passive")
+    assert "armed" in passive["reason"]
+    assert not any(e["ev"] in ("takeoff", "offboard_requested", "offboard", "stream_started") for e in ev)
+    assert "--rejoin" in second.log_path.read_text()
+    time.sleep(2.0)
+    assert second.poll() is None                     # still passive, still publishing
+    # the pilot lands it: the passive companion ends (exit 1) once it is disarmed on the ground
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{sim_port}", source_system=250, source_component=190)
+    try:
+        for _ in range(3):
+            gcs.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_LAND, 0, 0, 0, 0, float("nan"), float("nan"),
+                                      float("nan"), float("nan"))
+            time.sleep(0.3)
+    finally:
+        gcs.close()
+    assert second.wait(60.0) == 1, second.log_path.read_text()[-3000:]
+    assert next(e for e in _events(jl) if e["ev"] == "end")["outcome"] == "passive"
+    assert procs.stop(sim) == 0
+    st = json.loads(truth.read_text())["vehicles_detail"][0]["stats"]
+    # only the first companion's commands: one arm, one take-off, one offboard request; none after the restart
+    assert _commands(st, mav.MAV_CMD_COMPONENT_ARM_DISARM) == 1, st
+    assert _commands(st, mav.MAV_CMD_NAV_TAKEOFF) == 1, st
+    assert _commands(st, mav.MAV_CMD_DO_SET_MODE) == 1, st
