@@ -24,14 +24,14 @@ Vehicle file (``config/fleets/<fleet>/f1.toml``)::
     name = "f1"                   # must be a vehicle of the scenario, with the same role
     role = "follower"
     slot = [2.0, -2.0, 0.0]       # optional: default from the scenario
-    home = [-2.0, -2.0, 0.0]      # world position of the vehicle's home (its local-frame origin)
+    home = [-2.0, -2.0, 0.0]      # world position of the vehicle's surveyed start (the frame is latched there)
     [mavlink]
     url = "udpin:127.0.0.1:14541"
 
 The tables and their keys are the fields of the dataclasses below (``[mavlink]`` -> ``MavlinkConfig``,
 ``[limits]`` -> ``LimitsConfig`` with ``[limits.geofence]``, ``[mpc]`` with ``[mpc.leader]`` /
 ``[mpc.follower]`` / their ``.limits`` sub-tables, ``[stream]``, ``[zenoh]``, ``[timeouts]``,
-``[failsafe]``, ``[logging]``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
+``[failsafe]``, ``[logging]``, ``[startup]`` -> ``StartupConfig``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
 exposed in radians. Relative paths (``scenario``, ``logging.run_dir``, ``fleet_file``) are relative to
 the file that sets them.
 
@@ -472,8 +472,8 @@ class VehicleConfig:
         Followers: ``(p, q, r)`` m: p behind the leader along its path, q > 0 to its right, r > 0 above.
     mavlink : MavlinkConfig
     home_cfg : tuple of 3 floats
-        World position of the vehicle's home (its autopilot's local-frame origin),
-        ``[x_north_m, y_east_m, alt_up_m]``.
+        World position of the vehicle's surveyed start, ``[x_north_m, y_east_m, alt_up_m]``. The offset of
+        the autopilot's local frame is latched there on the ground (``frame_origin``), never assumed.
     scenario_path : Path
         The fleet's scenario (obstacles, goal, formation, planner settings).
     limits, mpc, stream, zenoh, timeouts, failsafe, logging, startup
@@ -502,7 +502,7 @@ class VehicleConfig:
 
     @property
     def home_ned_m(self) -> tuple[float, float, float]:
-        """World NED position of the home, m (add to LOCAL_POSITION_NED to get world NED)."""
+        """World NED position of the surveyed start, m (where the frame offset is latched)."""
         return tuple((cfg_to_ned(self.home_cfg) + 0.0).tolist())  # + 0.0: no -0.0 altitudes
 
     @property

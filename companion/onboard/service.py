@@ -4,17 +4,21 @@ Sequence (``CompanionService.run``)
 -----------------------------------
 1. Build the planner (leader: ``LeaderPlanner`` and its initial plan from the formation's start hover
    position, re-stamped later; follower: ``FollowerMPC``): a vehicle that cannot plan never takes off.
-2. Open the Zenoh bus (``with`` block), connect the MAVLink link, request the telemetry intervals, read
-   ``MPC_THR_HOVER`` / ``COM_OF_LOSS_T`` / ``COM_OBL_RC_ACT``, wait for vehicle time (SYSTEM_TIME).
+2. Open the Zenoh bus (``with`` block), connect the MAVLink link (the heartbeat must name
+   ``mavlink.autopilot``, whose ``Personality`` answers every autopilot-specific question), request the
+   telemetry intervals, read the hover thrust and failsafe parameters, wait for vehicle time. A vehicle
+   already armed, airborne or in RTL/LAND makes the service passive (``_passive``; ``--rejoin``:
+   ``_rejoin``). Audit the failsafe (``startup.audit_autopilot``), wait for readiness.
 3. Start the publisher thread (state at ``state_rate_hz``, status at ``status_rate_hz``), wait until every
-   scenario vehicle is alive on Zenoh (``fleet_timeout_s``).
-4. Arm, take off (AUTO.TAKEOFF) to the formation's start altitude (``[formation].start_alt_m``, followers
-   ``+ r``), wait for the hold at that altitude.
+   scenario vehicle is alive on Zenoh (``fleet_timeout_s``). Latch the world frame on the ground
+   (``startup.latch_frame``).
+4. Arm (ArduPilot: in GUIDED), take off to the formation's start altitude (``[formation].start_alt_m``,
+   followers ``+ r``), wait for the hover there. A failure from here on lands (or disarms) the vehicle.
 5. Start the attitude stream (``SetpointStreamer`` at ``stream.rate_hz``): the callback samples the
    current plan at vehicle time and ``SetpointController`` closes the loop on the measured world state
-   (LOCAL_POSITION_NED + ``home_ned_m``); the hover-thrust estimator is fed while in control. Only after
+   (LOCAL_POSITION_NED + the latched frame offset); the hover-thrust estimator is fed while in control. Only after
    the stream has run for ``offboard_after_s`` is OFFBOARD requested (``MavlinkLink.start_offboard``).
-6. Formation. The leader waits (``ready_timeout_s``) until every follower hovers at its start, then
+6. Formation. The leader waits (``StartupBudgets.leader_wait_s``) until every follower hovers at its start, then
    announces its initial plan starting ``start_delay_s`` later; that plan's ``t0`` is the formation's
    flight-time origin (``[[fault]].at_s`` counts from it). The planner thread re-plans every
    ``replan_period_s`` of vehicle time: the leader ``LeaderPlanner.replan`` (with the goal braking of the
