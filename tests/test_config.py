@@ -209,7 +209,7 @@ def test_startup_waits_are_per_autopilot_and_derived_between_roles(tmp_path):
         assert b.leader_wait_s > b.vehicle_startup_s
         assert b.follower_wait_s > b.vehicle_startup_s + b.leader_wait_s
     px4, ardu = StartupConfig().budgets(Autopilot.PX4), StartupConfig().budgets(Autopilot.ARDUPILOT)
-    assert ardu.autopilot_ready_timeout_s >= 60.0 > px4.autopilot_ready_timeout_s   # ArduPilot: ~42 s to a position
+    assert ardu.autopilot_ready_timeout_s > px4.autopilot_ready_timeout_s >= 30.0   # ArduPilot: ~42 s to a position
     assert ardu.arm_timeout_s > px4.arm_timeout_s
 
 

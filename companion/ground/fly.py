@@ -2,7 +2,8 @@
 
 Usage::
 
-    ./scripts/fly [SCENARIO] [--loop sitl|fast] [--out DIR] [--time-limit S] [--leader-period S]
+    ./scripts/fly [SCENARIO] [--loop sitl|fast|px4-sitl|ardupilot-sitl] [--autopilot px4|ardupilot]
+                  [--px4 DIR] [--ardupilot DIR] [--out DIR] [--time-limit S] [--leader-period S]
                   [--follower-period S] [--noise M] [--seed N] [--speedup K] [--quiet]
 
 ``SCENARIO`` is a name from ``config/scenarios`` (default ``leader_avoidance``) or a path to a TOML file.
@@ -14,7 +15,11 @@ ground truth), ``fleet/`` (the generated configs), ``logs/`` (per-vehicle logs a
 ``metrics.json`` gets the ground-truth collisions/separations/clearances and ``setpoint_rate_min_hz``.
 ``--noise``/``--seed`` become the simulator's sensor noise there, ``--time-limit`` is not used (the
 scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/ground/fastloop.py``): the closed loop without
-MAVLink, faster than real time.
+MAVLink, faster than real time. ``--autopilot px4|ardupilot`` picks the built-in simulator's personality
+(passed as ``python -m sim --autopilot``) and every companion's ``mavlink.autopilot``. ``px4-sitl`` /
+``ardupilot-sitl`` (``companion/ground/real_sitl.py``): real PX4 SIH / ArduCopter SITL builds (``--px4 DIR``,
+``--ardupilot DIR`` or ``FORMATION_PX4_DIR`` / ``FORMATION_ARDUPILOT_DIR``), one instance per vehicle, run
+in a private network namespace when ``unshare -rn`` is allowed; exit 2 when the build is missing.
 
 Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
 2 usage error or the requested loop is not available; 3 the scenario file is invalid.
@@ -38,7 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCENARIO = "leader_avoidance"
 #: The one place that picks the default loop.
 DEFAULT_LOOP = "sitl"
-LOOPS = ("sitl", "fast")
+LOOPS = ("sitl", "fast", "px4-sitl", "ardupilot-sitl")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BAD_SCENARIO = 0, 1, 2, 3
 
@@ -62,6 +67,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise")
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",
                    help="sitl loop: run the simulator K times faster than real time (default 1; 2 works on 2 cores)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                   help="sitl loop: the built-in simulator's autopilot personality (default px4)")
+    p.add_argument("--px4", type=Path, default=None, metavar="DIR",
+                   help="px4-sitl loop: PX4 SIH build directory (build/px4_sitl_sih); or FORMATION_PX4_DIR")
+    p.add_argument("--ardupilot", type=Path, default=None, metavar="DIR",
+                   help="ardupilot-sitl loop: ArduPilot tree with a built SITL copter; or FORMATION_ARDUPILOT_DIR")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return p
 
@@ -105,6 +116,28 @@ def main(argv: list[str] | None = None) -> int:
     from companion.ground import fastloop
     from companion.ground import report
 
+    launcher = None
+    if args.loop in ("px4-sitl", "ardupilot-sitl"):
+        from companion.ground import real_sitl
+
+        try:
+            launcher = real_sitl.launcher_for(args.loop, args.px4 if args.loop == "px4-sitl" else args.ardupilot)
+        except real_sitl.LoopUnavailable as exc:
+            err.print(f"[bold red]fly: loop not available:[/] {escape(str(exc))}", highlight=False)
+            return EXIT_USAGE
+        if not real_sitl.in_private_netns():
+            prefix = real_sitl.netns_prefix()
+            if prefix is not None:   # the instances bind fixed ports on every interface: isolate them
+                import subprocess
+
+                argv_ = list(argv) if argv is not None else sys.argv[1:]
+                if args.out is None:
+                    argv_ += ["--out", str(out)]
+                env = dict(os.environ, FORMATION_NETNS="1")
+                return subprocess.call([*prefix, sys.executable, "-m", "companion.ground.fly", *argv_],
+                                       env=env, cwd=base)
+            err.print("[yellow]fly: no private network namespace (unshare -rn not allowed): the autopilots use "
+                      "the host's loopback ports[/]")
     settings = fastloop.FastLoopSettings(leader_period_s=args.leader_period,
                                          follower_period_s=args.follower_period,
                                          tracking_noise_m=args.noise, seed=args.seed,
@@ -112,12 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     console.print(f"[bold]fly[/] {sc.name} ({args.loop} loop): {sc.description}", highlight=False)
     fs = sc.follower_settings()
     safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
-    if args.loop == "sitl":
+    if args.loop != "fast":
         from companion.ground import sitl
 
         extra = ("--noise", str(args.noise), "--seed", str(args.seed)) if args.noise > 0 else ()
-        st = sitl.SitlSettings(speedup=args.speedup, leader_period_s=args.leader_period,
-                               follower_period_s=args.follower_period, sim_args=extra)
+        st = sitl.SitlSettings(speedup=args.speedup if launcher is None else 1.0, leader_period_s=args.leader_period,
+                               follower_period_s=args.follower_period, sim_args=extra if launcher is None else (),
+                               autopilot=args.autopilot, launcher=launcher)
         try:
             run = _fly_sitl(sc, out, st, console, quiet=args.quiet)
         except sitl.SitlError as exc:

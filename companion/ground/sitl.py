@@ -82,6 +82,9 @@ class SitlSettings:
         Set each simulated autopilot's failsafe (and ArduPilot's thrust option) as a careful operator
         would (``autopilot_setup.operator_params``) before its companion starts (default true; false
         leaves the simulator's defaults, which the companions' pre-flight audit refuses).
+    launcher : real_sitl.AutopilotLauncher or None
+        None (default): the built-in simulator. Otherwise real autopilot software, one instance per
+        vehicle (``companion/ground/real_sitl.py``); ``autopilot`` is then the launcher's.
     """
 
     speedup: float = 1.0
@@ -94,6 +97,7 @@ class SitlSettings:
     lease_ms: int = 1000
     autopilot: str = "px4"
     configure_autopilots: bool = True
+    launcher: object | None = None
 
 
 @dataclass(frozen=True)
@@ -240,12 +244,23 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     if sc.path is None:
         raise SitlError("the scenario must come from a file (the simulator reads it)")
     n = len(sc.vehicles)
-    port_base = free_udp_block(n)
+    launcher = settings.launcher
+    autopilot = settings.autopilot if launcher is None else launcher.autopilot
+    if launcher is None:
+        port_base = free_udp_block(n)
+    else:
+        from companion.ground import real_sitl
+
+        port_base = launcher.port_base(n)
+        busy = real_sitl.free_port_check(range(port_base, port_base + n))
+        if busy:
+            raise SitlError(f"UDP ports {busy} are taken: another {autopilot} SITL run? (fly runs real loops in a "
+                            "private network namespace when unshare is available)")
     zport = free_tcp_port()
     cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=port_base,
                                       zenoh_endpoint=f"tcp/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
                                       run_dir=logs, stream_rate_hz=settings.stream_rate_hz,
-                                      autopilot=settings.autopilot)
+                                      autopilot=autopilot)
     for v in sc.vehicles:
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
@@ -259,13 +274,23 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     tails = {v.name: _Tail(logs / v.name / f"{v.name}.jsonl") for v in sc.vehicles}
     exit_codes: dict[str, int | None] = {}
     wall0 = time.monotonic()
+    recorder = None
     try:
-        ap_args = [] if settings.autopilot == "px4" else ["--autopilot", settings.autopilot]
-        sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
-                                  "--truth", str(truth_path), "--speedup", str(settings.speedup),
-                                  *ap_args, *settings.sim_args], out / "sim.log")
+        if launcher is None:
+            ap_args = [] if autopilot == "px4" else ["--autopilot", autopilot]
+            sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base),
+                                      "--truth", str(truth_path), "--speedup", str(settings.speedup),
+                                      *ap_args, *settings.sim_args], out / "sim.log")
+            sims = [sim]
+        else:
+            sims = []
+            for i, v in enumerate(sc.vehicles):
+                p = launcher.start(i, v.start_ned_m, out / "autopilots" / v.name)
+                procs.items.append(("sim", p))      # stopped after the companions, like the simulator
+                sims.append(p)
+            recorder = real_sitl.TruthRecorder(sc, launcher).start()
         if settings.configure_autopilots:
-            configure_sim_autopilots(sc, port_base, settings.autopilot)
+            configure_sim_autopilots(sc, port_base, autopilot)
         comp = {v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
                                              str(logs / v.name)], logs / f"{v.name}.out")
                 for v in sc.vehicles}
@@ -275,8 +300,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             time.sleep(0.5)
             for t in tails.values():
                 t.poll()
-            if sim.poll() is not None:
-                raise SitlError(f"the simulator exited with {sim.returncode}: see {out / 'sim.log'}")
+            dead = [p for p in sims if p.poll() is not None]
+            if dead:
+                raise SitlError(f"the simulator / an autopilot exited with {dead[0].returncode}: see "
+                                f"{out / 'sim.log' if launcher is None else out / 'autopilots'}")
             done = {name: p.poll() for name, p in comp.items()}
             snap = dataclasses.replace(_progress(sc, tails, time.monotonic() - wall0, settings),
                                        monitor_cmd=monitor_cmd)
@@ -301,6 +328,19 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 exit_codes[name] = p.returncode
         for t in tails.values():
             t.poll()
+        if recorder is not None:
+            recorder.stop()
+    if recorder is not None:
+        events_ = {n_: t.events for n_, t in tails.items()}
+        epochs = {n_: next(e["boot_epoch_unix_s"] for e in ev if e["ev"] == "clock")
+                  for n_, ev in events_.items() if any(e["ev"] == "clock" for e in ev)}
+        if not epochs:
+            raise SitlError(f"no companion reached its autopilot's clock; see {logs}")
+        epoch0 = epochs[next(n_ for n_ in events_ if n_ in epochs)]
+        try:
+            truth_path.write_text(json.dumps(recorder.truth(epochs, epoch0)))
+        except ValueError as exc:
+            raise SitlError(f"ground truth: {exc}") from exc
     if not truth_path.exists():
         raise SitlError(f"the simulator wrote no ground truth ({truth_path}); see {out / 'sim.log'}")
     truth = json.loads(truth_path.read_text())

@@ -360,9 +360,10 @@ class OffboardLossAction(enum.Enum):
 
 # Per-autopilot start-up times (s): how long to wait for the first heartbeat, for readiness (position
 # estimate + pre-arm checks), and for arming to be accepted. ArduPilot on GPS needs ~42 s from boot before
-# it has a local position at all; PX4 ~5 s.
+# it has a local position at all; PX4 ~5 s, but its estimate may wander for tens of seconds on a busy
+# machine before the frame can be latched (the latch retries for the ready time).
 AUTOPILOT_STARTUP_DEFAULTS_S = {
-    "px4": {"connect_timeout_s": 30.0, "autopilot_ready_timeout_s": 30.0, "arm_timeout_s": 15.0},
+    "px4": {"connect_timeout_s": 30.0, "autopilot_ready_timeout_s": 60.0, "arm_timeout_s": 15.0},
     "ardupilot": {"connect_timeout_s": 30.0, "autopilot_ready_timeout_s": 90.0, "arm_timeout_s": 60.0},
 }
 
@@ -396,7 +397,7 @@ class StartupConfig:
     connect_timeout_s, autopilot_ready_timeout_s, arm_timeout_s : float or None
         Waits for the first heartbeat, for readiness (local position and pre-arm checks) and for arming,
         s; None (default): the autopilot's (``AUTOPILOT_STARTUP_DEFAULTS_S``: ArduPilot 30 / 90 / 60,
-        PX4 30 / 30 / 15).
+        PX4 30 / 60 / 15).
     takeoff_timeout_s : float
         From the take-off command to the hover at the start altitude, s (default 40).
     leader_wait_s : float or None

@@ -415,7 +415,7 @@ class CompanionService:
             self.frame = su.latch_frame(link, OriginSettings(window_s=s.origin_window_s, rest_speed_mps=s.rest_speed_mps,
                                                              start_tol_xy_m=s.start_tol_xy_m,
                                                              start_tol_z_m=s.start_tol_z_m),
-                                        self.home, timeout_s=10.0, clock=self.clock, stop=self._stop_req.is_set)
+                                        self.home, timeout_s=self.budgets.autopilot_ready_timeout_s, clock=self.clock, stop=self._stop_req.is_set)
         except su.FrameRefused as exc:
             raise StartupError(f"not taking off: {exc}") from exc
         su.save_frame(self.frame_path, self.frame, boot_epoch)

@@ -118,8 +118,8 @@ def latch_frame(link: MavlinkLink, settings: OriginSettings, home_world_ned_m, t
                 stop=None) -> FrameOffset:
     """Average LOCAL_POSITION_NED over ``settings.window_s`` on the ground, disarmed or landed.
 
-    Retries for up to ``timeout_s`` while the vehicle moves or the estimate wanders (it may be settling);
-    raises FrameRefused with the last reason. Not at its start is refused at once.
+    Retries for up to ``timeout_s`` while the vehicle moves, the estimate wanders or stands off the start
+    (an estimator may take tens of seconds to settle); raises FrameRefused with the last reason.
     """
     latch = OriginLatch(settings, home_world_ned_m)
     deadline = clock() + max(timeout_s, settings.window_s * 1.5)
@@ -137,9 +137,7 @@ def latch_frame(link: MavlinkLink, settings: OriginSettings, home_world_ned_m, t
             try:
                 return latch.result(tel.pos_time_boot_s)
             except OriginError as exc:
-                last = str(exc)
-                if "not at its configured start" in last:
-                    raise FrameRefused(last) from exc
+                last = str(exc)     # an estimate that is still settling may wander: retry until timeout
                 next_try = now + 0.25
         if now > deadline or (stop is not None and stop()):
             raise FrameRefused(f"cannot latch the world frame within {timeout_s:g} s: {last}")

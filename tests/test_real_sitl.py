@@ -1,0 +1,91 @@
+"""Real autopilot software as the SITL loop (``./scripts/fly --loop px4-sitl|ardupilot-sitl``): the pure
+parts always, the flights only when a build is present (``FORMATION_PX4_DIR`` = a PX4 ``build/px4_sitl_sih``
+directory, ``FORMATION_ARDUPILOT_DIR`` = an ArduPilot tree with ``build/sitl/bin/arducopter``)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import scenario
+from companion.ground.real_sitl import (ArduCopterLauncher, GeoOrigin, LoopUnavailable, Px4SihLauncher,
+                                        launcher_for, truth_from_series)
+from tests.conftest import ROOT
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_geodetic_round_trip_and_missing_builds_say_why(tmp_path, monkeypatch):
+    o = GeoOrigin()
+    for p in ([0.0, 0.0, 0.0], [30.0, -4.0, -2.5], [-120.0, 75.0, -10.0]):
+        assert np.allclose(o.to_ned(*o.to_geo(p)), p, atol=1e-6)
+    monkeypatch.delenv("FORMATION_PX4_DIR", raising=False)
+    with pytest.raises(LoopUnavailable, match="--px4 DIR or set FORMATION_PX4_DIR"):
+        launcher_for("px4-sitl", None)
+    with pytest.raises(LoopUnavailable, match="missing bin/px4"):
+        Px4SihLauncher(tmp_path)
+    with pytest.raises(LoopUnavailable, match="build/sitl/bin/arducopter"):
+        ArduCopterLauncher(tmp_path)
+
+
+def test_fly_refuses_a_missing_build_with_exit_2(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-m", "companion.ground.fly", str(DATA / "sitl_solo.toml"), "--loop",
+                          "ardupilot-sitl", "--ardupilot", str(tmp_path), "--quiet", "--out", str(tmp_path / "o")],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    text = " ".join((res.stdout + res.stderr).split())     # rich wraps long lines
+    assert res.returncode == 2 and "not a usable ardupilot SITL build" in text, text
+
+
+def test_truth_from_series_finds_contacts_and_clearances():
+    sc = scenario.resolve("leader_avoidance")
+    sc = scenario.load(sc)
+    t = np.linspace(0.0, 10.0, 101)
+    series = {}
+    for k, v in enumerate(sc.vehicles):
+        p = np.tile(np.asarray(v.start_ned_m, float), (len(t), 1))
+        series[v.name] = (t + 0.01 * k, p)
+    first, second = sc.vehicles[0].name, sc.vehicles[1].name
+    series[second][1][50:] = series[first][1][50:] + [0.3, 0.0, 0.0]   # touches the first from t = 5 s
+    tr = truth_from_series(sc, series)
+    assert tr["collisions"] >= 1
+    c = next(c for c in tr["contacts"] if c["kind"] == "vehicle")
+    assert {c["a"], c["b"]} == {first, second} and c["t_start_s"] == pytest.approx(5.0, abs=0.11)
+    assert tr["track_columns"][0] == "t_s" and len(tr["track"][0]) == 1 + 3 * len(sc.vehicles)
+    assert tr["min_obstacle_clearance_by_pair_m"]
+
+
+def _fly_real(loop: str, flag: str, build: str, out: Path) -> tuple[int, dict]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-m", "companion.ground.fly", str(DATA / "sitl_solo.toml"), "--loop", loop,
+                          flag, build, "--quiet", "--out", str(out)], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=600)
+    m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+    return res.returncode, m | {"_stdout": res.stdout[-3000:]}
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("FORMATION_PX4_DIR"), reason="no PX4 SIH build: set FORMATION_PX4_DIR")
+def test_px4_sih_flies_a_leader_to_its_goal_and_lands(tmp_path):
+    rc, m = _fly_real("px4-sitl", "--px4", os.environ["FORMATION_PX4_DIR"], tmp_path / "run")
+    assert m.get("companion_exit_codes") == {"leader": 0}, m
+    assert m["collisions"] == []
+    # ground truth (SIH), not the vehicle's estimate: within the estimator's error of the goal
+    assert m["leader_goal_distance_m"] < 2.5, m
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("FORMATION_ARDUPILOT_DIR"),
+                    reason="no ArduCopter SITL build: set FORMATION_ARDUPILOT_DIR")
+def test_arducopter_sitl_flies_a_leader_to_its_goal_and_lands(tmp_path):
+    rc, m = _fly_real("ardupilot-sitl", "--ardupilot", os.environ["FORMATION_ARDUPILOT_DIR"], tmp_path / "run")
+    assert m.get("companion_exit_codes") == {"leader": 0}, m
+    assert m["collisions"] == []
+    assert m["leader_goal_distance_m"] < 2.5, m
