@@ -28,7 +28,7 @@ def _setup(tmp_path, procs, autopilot="px4"):
     truth = tmp_path / "truth.json"
     sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(ports[0]), "--truth", str(truth),
                        "--home-delay", "0.5"], "sim")
-    return cfgs["leader"], sim, truth
+    return cfgs["leader"], sim, truth, ports[0]
 
 
 def _run(cfg: Path, log_dir: Path, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
@@ -49,7 +49,7 @@ def _no_arming(procs, sim, truth):
 
 @pytest.mark.network
 def test_a_heartbeat_from_another_autopilot_than_configured_exits_2_before_arming(procs, tmp_path):
-    cfg, sim, truth = _setup(tmp_path, procs, autopilot="ardupilot")
+    cfg, sim, truth, _ = _setup(tmp_path, procs, autopilot="ardupilot")
     res = _run(cfg, tmp_path / "logs" / "leader")
     assert res.returncode == 2, res.stderr[-2000:]
     assert "mavlink.autopilot" in res.stderr and "'ardupilot'" in res.stderr and "PX4" in res.stderr
@@ -59,7 +59,7 @@ def test_a_heartbeat_from_another_autopilot_than_configured_exits_2_before_armin
 
 @pytest.mark.network
 def test_an_offboard_loss_failsafe_that_returns_is_refused_with_the_parameter_value_and_fix(procs, tmp_path):
-    cfg, sim, truth = _setup(tmp_path, procs)      # the simulator's default COM_OBL_RC_ACT = 0: Return
+    cfg, sim, truth, _ = _setup(tmp_path, procs)      # the simulator's default COM_OBL_RC_ACT = 0: Return
     res = _run(cfg, tmp_path / "logs" / "leader")
     assert res.returncode == 2, res.stderr[-2000:]
     err = res.stderr
@@ -69,7 +69,7 @@ def test_an_offboard_loss_failsafe_that_returns_is_refused_with_the_parameter_va
 
 @pytest.mark.network
 def test_the_operator_option_sets_the_failsafe_and_logs_it(procs, tmp_path):
-    cfg, sim, truth = _setup(tmp_path, procs)
+    cfg, sim, truth, _ = _setup(tmp_path, procs)
     cfg.write_text(cfg.read_text() + "\n[failsafe]\nset_autopilot_params = true\n")
     log_dir = tmp_path / "logs" / "leader"
     comp = procs.start(["-m", "companion", "--config", str(cfg), "--log-dir", str(log_dir)], "leader")
@@ -84,3 +84,24 @@ def test_the_operator_option_sets_the_failsafe_and_logs_it(procs, tmp_path):
     assert audit["action"] == "land" and "COM_OBL_RC_ACT = 4" in audit["text"]
     assert "COM_OBL_RC_ACT set to 4" in comp.log_path.read_text()
     procs.stop(comp)
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_a_start_up_failure_after_take_off_lands_the_vehicle_never_leaves_it_hovering(procs, tmp_path):
+    from companion.ground.sitl import configure_sim_autopilots
+
+    cfg, sim, truth, port = _setup(tmp_path, procs)
+    configure_sim_autopilots(scenario.load(DATA / "sitl_solo.toml"), port)
+    # a take-off that cannot finish in time: the check fails with the vehicle climbing
+    cfg.write_text(cfg.read_text() + "\n[startup]\ntakeoff_timeout_s = 1.5\n")
+    res = _run(cfg, tmp_path / "logs" / "leader", timeout_s=120.0)
+    assert res.returncode == 3, res.stderr[-2000:]
+    ev = _events(tmp_path / "logs" / "leader" / "leader.jsonl")
+    abort = next(e for e in ev if e["ev"] == "startup_abort")
+    assert "takeoff did not end hovering" in abort["reason"]
+    assert any(e["ev"] == "phase" and e["phase"] == "landed" for e in ev)
+    assert procs.stop(sim) == 0
+    veh = json.loads(truth.read_text())["vehicles_detail"][0]
+    assert not veh["armed"] and veh["final_mode"] == "LAND", veh
+    assert veh["stats"].get("cmd_21_accepted", 0) >= 1, veh["stats"]
