@@ -100,3 +100,41 @@ def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over
     assert _commands(st, mav.MAV_CMD_COMPONENT_ARM_DISARM) == 1, st
     assert _commands(st, mav.MAV_CMD_NAV_TAKEOFF) == 1, st
     assert _commands(st, mav.MAV_CMD_DO_SET_MODE) == 1, st
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path):
+    """``--rejoin`` takes control again without arming or taking off (a leader then lands)."""
+    from pymavlink.dialects.v20 import common as mav
+
+    sc = scenario.load(DATA / "sitl_solo.toml")
+    ports = free_udp_ports(1)
+    cfgs = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=ports[0],
+                                      zenoh_endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", run_dir=tmp_path / "logs")
+    truth = tmp_path / "truth.json"
+    sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(ports[0]), "--truth", str(truth),
+                       "--home-delay", "0.5"], "sim")
+    configure_sim_autopilots(sc, ports[0])
+    logs = tmp_path / "logs" / "leader"
+    first = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader1")
+    jl = logs / "leader.jsonl"
+    assert _wait(lambda: any(e["ev"] == "phase" and e["phase"] == "formation" for e in _events(jl)), 90.0), \
+        first.log_path.read_text()[-3000:]
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait(5.0)
+    time.sleep(2.5)                                  # in the autopilot's Hold
+    jl.rename(logs / "leader-first.jsonl")
+    second = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs), "--rejoin"],
+                         "leader2")
+    assert second.wait(90.0) == 1, second.log_path.read_text()[-3000:]
+    ev = _events(jl)
+    assert next(e for e in ev if e["ev"] == "rejoin")["reason"].startswith("the vehicle is already armed")
+    assert any(e["ev"] == "offboard" for e in ev) and not any(e["ev"] == "takeoff" for e in ev)
+    assert any(e["ev"] == "phase" and e["phase"] == "landed" for e in ev)
+    assert "--rejoin: the operator allows" in second.log_path.read_text()
+    assert procs.stop(sim) == 0
+    st = json.loads(truth.read_text())["vehicles_detail"][0]["stats"]
+    assert _commands(st, mav.MAV_CMD_COMPONENT_ARM_DISARM) == 1, st     # never armed again
+    assert _commands(st, mav.MAV_CMD_NAV_TAKEOFF) == 1, st
+    assert st.get("cmd_176_accepted", 0) >= 2, st                      # offboard again, then hold
