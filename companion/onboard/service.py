@@ -483,9 +483,12 @@ class CompanionService:
         """A start-up step failed after arming: never leave the vehicle armed or hovering. In the air it
         lands; on the ground it disarms."""
         tel = link.telemetry()
+        self.events.write("startup_abort", reason=why, landed_state=tel.landed_state.name, armed=tel.armed,
+                          link_lost=link.link_lost)
         if not tel.armed or link.link_lost:
+            log.error("start-up failed (%s); the vehicle is %s: nothing to land", why,
+                      "out of reach" if link.link_lost else "disarmed")
             return
-        self.events.write("startup_abort", reason=why, landed_state=tel.landed_state.name)
         if self.streamer is not None:
             self.streamer.stop()
         try:
