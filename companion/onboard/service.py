@@ -366,8 +366,8 @@ class CompanionService:
         # unknown names are answered with PARAM_ERROR by PX4 and not at all by ArduPilot: every name times
         # out on its own, and only the hover thrust is needed to fly (the rest is audited below)
         names = (pers.hover_thrust_param, *pers.failsafe_params, *pers.thrust_params)
-        try:
-            params = link.read_params(names)
+        try:   # a silent autopilot costs a timeout per retry for every unknown name: fewer retries there
+            params = link.read_params(names, retries=3 if pers.answers_unknown_params else 2)
         except ParamError as exc:
             params = exc.got
         if pers.hover_thrust_param not in params:
