@@ -322,14 +322,14 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 log.error("wall-clock limit reached: stopping the companions")
                 break
     finally:
+        if recorder is not None:
+            recorder.stop()       # before the autopilots go: their truth ends with the companions
         procs.stop_all()
         for name, p in procs.items:
             if name != "sim":
                 exit_codes[name] = p.returncode
         for t in tails.values():
             t.poll()
-        if recorder is not None:
-            recorder.stop()
     if recorder is not None:
         events_ = {n_: t.events for n_, t in tails.items()}
         epochs = {n_: next(e["boot_epoch_unix_s"] for e in ev if e["ev"] == "clock")
