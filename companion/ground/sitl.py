@@ -345,7 +345,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         raise SitlError(f"the simulator wrote no ground truth ({truth_path}); see {out / 'sim.log'}")
     truth = json.loads(truth_path.read_text())
     events = {n_: t.events for n_, t in tails.items()}
-    rec = build_record(sc, truth, events, time.monotonic() - wall0)
+    rec = build_record(sc, truth, events, time.monotonic() - wall0,
+                       loop="sitl" if launcher is None else launcher.loop)
     return SitlRun(rec, truth, exit_codes, events, out)
 
 
@@ -389,7 +390,7 @@ def _first(evts, ev):
     return next((e for e in evts if e["ev"] == ev), None)
 
 
-def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> FlightRecord:
+def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float, loop: str = "sitl") -> FlightRecord:
     """FlightRecord on the formation's flight-time axis from the ground truth and the companions' JSONL."""
     lead = events[sc.leader.name]
     clock = next((_first(e, "clock") for e in events.values() if _first(e, "clock")), None)
@@ -453,7 +454,7 @@ def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> Flig
     duration = float(t[-1])
     rtf = float(truth.get("run", {}).get("real_time_factor") or 1.0)
     setup = (start["t_wall"] - next(e["t_wall"] for e in lead if e["ev"] == "start"))
-    return FlightRecord(sc, "sitl", outcome, tuple(tracks), tuple(plans), tuple(solves), initial, path, stops,
+    return FlightRecord(sc, loop, outcome, tuple(tracks), tuple(plans), tuple(solves), initial, path, stops,
                         duration, duration / rtf if rtf > 0 else wall_s, FastLoopSettings(reproducible=False), setup)
 
 
