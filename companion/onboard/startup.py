@@ -43,13 +43,16 @@ def passive_reason(tel: VehicleTelemetry) -> str | None:
     """Why the companion must stay passive on a vehicle it just found, or None (free to start).
 
     Armed, in the air (landed state IN_AIR / TAKEOFF / LANDING), or in RTL / LAND (a failsafe's or a
-    pilot's choice) all mean someone else is flying it. HOLD on the ground disarmed is PX4's boot mode.
+    pilot's choice) unless disarmed on the ground, all mean someone else is flying it. HOLD on the
+    ground disarmed is PX4's boot mode.
     """
     if tel.armed:
         return f"the vehicle is already armed (mode {tel.mode.name}, landed state {tel.landed_state.name})"
     if tel.landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF, LandedState.LANDING):
         return f"the vehicle is in the air (landed state {tel.landed_state.name}, mode {tel.mode.name})"
-    if tel.mode in (FlightMode.RTL, FlightMode.LAND):
+    if tel.mode in (FlightMode.RTL, FlightMode.LAND) and tel.landed_state is not LandedState.ON_GROUND:
+        # disarmed and known to be on the ground it is safe (a new flight after a landing); otherwise
+        # the autopilot may still be flying its failsafe with a stale armed flag
         return f"the autopilot is in {tel.mode.name} (its own or a pilot's choice)"
     return None
 
