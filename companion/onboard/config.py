@@ -407,7 +407,8 @@ class StartupConfig:
         Averaging window of the frame latch on the ground, s (default 1.0).
     start_tol_xy_m, start_tol_z_m : float
         How far from its expected local position a vehicle may stand and still count as on its start,
-        m (defaults 1.0 / 1.5).
+        m (defaults 1.0 / 3.0: on a loaded machine PX4 SIH's estimate stood up to 2.5 m below its origin on
+        the ground; the vertical offset is latched, the horizontal one says where the vehicle is).
     rest_speed_mps : float
         "At rest" (frame latch, stop fault, take-off hover): speed at or below this, m/s (default 0.4:
         a real autopilot's hold wanders at 0.1-0.3 m/s under GPS noise).
@@ -423,7 +424,7 @@ class StartupConfig:
     leader_wait_s: float | None = None
     origin_window_s: float = 1.0
     start_tol_xy_m: float = 1.0
-    start_tol_z_m: float = 1.5
+    start_tol_z_m: float = 3.0
     rest_speed_mps: float = 0.4
     alt_tol_m: float = 1.0
 

@@ -53,7 +53,7 @@ class OriginSettings:
         Largest distance of a sample from the window's mean, m (default 0.5).
     start_tol_xy_m, start_tol_z_m : float
         How far (horizontally / vertically) the mean position may lie from ``expected_local_ned_m``, m
-        (defaults 1.0 / 1.5: an estimator's vertical error reaches ~1 m on the ground).
+        (defaults 1.0 / 3.0: an estimator's vertical error on the ground reached 2.5 m on a loaded machine).
     expected_local_ned_m : tuple of 3 float
         Where the start is expected in the autopilot's local frame (default the origin: the vehicle
         stands where the autopilot booted).
@@ -64,7 +64,7 @@ class OriginSettings:
     rest_speed_mps: float = 0.3
     max_spread_m: float = 0.5
     start_tol_xy_m: float = 1.0
-    start_tol_z_m: float = 1.5
+    start_tol_z_m: float = 3.0
     expected_local_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
