@@ -138,3 +138,43 @@ def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path):
     assert _commands(st, mav.MAV_CMD_COMPONENT_ARM_DISARM) == 1, st     # never armed again
     assert _commands(st, mav.MAV_CMD_NAV_TAKEOFF) == 1, st
     assert st.get("cmd_176_accepted", 0) >= 2, st                      # offboard again, then hold
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_a_follower_rejoins_the_formation_on_the_operators_order(procs, tmp_path):
+    """Trio: f1's companion is killed in flight (its autopilot holds), restarted with ``--rejoin``: it takes
+    control without arming or taking off, flies the formation to the end and lands with the fleet."""
+    from pymavlink.dialects.v20 import common as mav
+
+    sc = scenario.load(DATA / "sitl_trio.toml")
+    ports = free_udp_ports(len(sc.vehicles))
+    cfgs = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=ports[0],
+                                      zenoh_endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", run_dir=tmp_path / "logs")
+    truth = tmp_path / "truth.json"
+    sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(ports[0]), "--truth", str(truth),
+                       "--home-delay", "0.5"], "sim")
+    configure_sim_autopilots(sc, ports[0])
+    comps = {v.name: procs.start(["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
+                                  str(tmp_path / "logs" / v.name)], v.name) for v in sc.vehicles}
+    jl = {v.name: tmp_path / "logs" / v.name / f"{v.name}.jsonl" for v in sc.vehicles}
+    assert _wait(lambda: any(e["ev"] == "phase" and e["phase"] == "formation" for e in _events(jl["f1"])), 180.0), \
+        comps["f1"].log_path.read_text()[-3000:]
+    time.sleep(1.0)
+    os.killpg(comps["f1"].pid, signal.SIGKILL)
+    comps["f1"].wait(5.0)
+    time.sleep(2.5)
+    jl["f1"].rename(tmp_path / "logs" / "f1" / "f1-first.jsonl")
+    again = procs.start(["-m", "companion", "--config", str(cfgs["f1"]), "--log-dir", str(tmp_path / "logs" / "f1"),
+                         "--rejoin"], "f1-rejoin")
+    rcs = {"leader": comps["leader"].wait(240.0), "f2": comps["f2"].wait(60.0), "f1": again.wait(60.0)}
+    assert rcs == {"leader": 0, "f2": 0, "f1": 0}, (rcs, again.log_path.read_text()[-3000:])
+    ev = _events(jl["f1"])
+    assert any(e["ev"] == "rejoin" for e in ev) and not any(e["ev"] == "takeoff" for e in ev)
+    assert any(e["ev"] == "phase" and e["phase"] == "formation" for e in ev)
+    assert procs.stop(sim) == 0
+    data = json.loads(truth.read_text())
+    assert data["collisions"] == 0
+    f1 = next(d for d in data["vehicles_detail"] if d["name"] == "f1")
+    assert _commands(f1["stats"], mav.MAV_CMD_COMPONENT_ARM_DISARM) == 1, f1["stats"]    # never armed again
+    assert _commands(f1["stats"], mav.MAV_CMD_NAV_TAKEOFF) == 1 and not f1["armed"], f1
