@@ -3,7 +3,10 @@
 ``run(scenario, out_dir)``:
 
 1. picks a free block of UDP ports (one per vehicle) and a free TCP port for the Zenoh rendezvous;
-2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K``;
+2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K`` (with
+   ``--autopilot ardupilot`` for that personality), or with ``SitlSettings.launcher`` one real autopilot
+   instance per vehicle and a ground-truth recorder (``real_sitl``), then sets every autopilot's failsafe
+   parameters as a careful operator would (``configure_sim_autopilots``, ``autopilot_setup``);
 3. writes the fleet configs with ``config.fleet_configs_for_scenario`` into ``<out>/fleet/`` (re-plan
    periods appended as ``[mpc] replan_period_s`` when overridden);
 4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v>`` per vehicle
