@@ -69,6 +69,7 @@ def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over
     cfg = load_vehicle_config(cfgs["leader"])
     watcher_cfg = ZenohConfig(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{zport}",), lease_ms=1000)
     jl.rename(logs / "leader-first.jsonl")
+    (logs / "leader.tlog").rename(logs / "leader-first.tlog")
     second = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader2")
     with ZenohBus(cfg.fleet, "watcher", watcher_cfg) as bus:
         # it publishes its vehicle's real state (armed, in the air, phase stopped): the others can avoid it
@@ -94,6 +95,19 @@ def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over
         gcs.close()
     assert second.wait(60.0) == 1, second.log_path.read_text()[-3000:]
     assert next(e for e in _events(jl) if e["ev"] == "end")["outcome"] == "passive"
+    # everything the passive companion sent (its own tlog): telemetry requests and parameter reads only; no
+    # heartbeat (it would feed an ArduPilot GCS failsafe), no setpoint, no mode, arm or take-off command
+    sent = []
+    tlog = mavutil.mavlink_connection(str(logs / "leader.tlog"))
+    while (m := tlog.recv_match()) is not None:
+        if m.get_srcComponent() == 191:
+            sent.append(m)
+    tlog.close()
+    kinds = {m.get_type() for m in sent}
+    assert "PARAM_REQUEST_READ" in kinds     # the record holds what it sent
+    assert kinds <= {"COMMAND_LONG", "PARAM_REQUEST_READ"}, kinds
+    assert {m.command for m in sent if m.get_type() == "COMMAND_LONG"} <= {
+        mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAV_CMD_REQUEST_MESSAGE}
     assert procs.stop(sim) == 0
     st = json.loads(truth.read_text())["vehicles_detail"][0]["stats"]
     # only the first companion's commands: one arm, one take-off, one offboard request; none after the restart

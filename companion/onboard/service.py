@@ -441,7 +441,9 @@ class CompanionService:
         self.failsafe = Failsafe.AUTOPILOT
         self.detail = f"passive: {why}"
         self.events.write("passive", reason=why)
-        link.healthy.set()
+        # no companion heartbeat while passive: on ArduPilot it would feed the GCS failsafe (MAV_GCS_SYSID)
+        # and keep a vehicle without setpoints from landing
+        link.healthy.clear()
         self._start_thread(self._publisher, "publisher")
         self._set_phase(Phase.STOPPED)
         self._wait(lambda: (not link.telemetry().armed and link.telemetry().landed_state
