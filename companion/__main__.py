@@ -1,4 +1,4 @@
-"""``python -m companion --config FILE [--log-dir DIR] [--inject-faults]`` (console script ``formation-companion``).
+"""``python -m companion --config FILE [--log-dir DIR] [--inject-faults] [--rejoin]`` (console script ``formation-companion``).
 
 Runs one vehicle's companion service (``companion/onboard/service.py``). The config is loaded and validated
 before anything opens a socket: a bad file prints one message naming the file, the key and the fix and
@@ -13,9 +13,14 @@ Exit codes
 0  flew its part and landed (or executed the scenario's stop fault and landed with the fleet)
 1  the flight ended in a failsafe: link lost (commanding stopped, the autopilot's failsafe flies), mode
    taken by someone else, landed by a failsafe, or landing failed
-2  usage or configuration error (nothing connected, nothing flew)
+2  usage or configuration error (nothing flew): a bad config file, or the autopilot's settings disagree
+   with it (``mavlink.autopilot`` vs the heartbeat, the failsafe audit, ArduPilot's thrust option)
 3  the vehicle could not be made ready (no autopilot, fleet incomplete, arming/takeoff/offboard refused)
 130 interrupted (SIGINT/SIGTERM: left control through HOLD)
+
+A companion that finds its vehicle already armed, in the air or in RTL/LAND never takes it over: it
+publishes the vehicle's state and waits (exit 1 when the vehicle has landed). ``--rejoin`` is the
+operator's explicit order to take control of such a vehicle (logged).
 """
 from __future__ import annotations
 
@@ -36,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="directory for <name>.log and <name>.jsonl (default: the config's logging.run_dir)")
     p.add_argument("--inject-faults", action="store_true",
                    help="execute the scenario's [[fault]] tables (simulated fleets only; refused otherwise)")
+    p.add_argument("--rejoin", action="store_true",
+                   help="take control of a vehicle that is already flying (operator's decision; logged). Without "
+                        "it a companion that finds its vehicle armed, airborne or in a failsafe stays passive")
     return p
 
 
@@ -80,11 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     from companion.onboard.bus import BusError
     from companion.onboard.mavlink_link import LinkError
     from companion.onboard.service import CompanionService, Outcome, ServiceOptions, StartupError
+    from companion.onboard.startup import PreflightRefused
 
     # the setpoint streamer shares the interpreter with the planner: hand the GIL over every 1 ms
     # (default 5 ms) so that a planner thread busy in Python delays a 50 Hz tick by at most that
     sys.setswitchinterval(0.001)
-    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir, inject_faults=args.inject_faults))
+    if args.rejoin:
+        logging.getLogger("companion").warning("--rejoin: the operator allows this companion to take control of "
+                                               "a vehicle that is already flying")
+    service = CompanionService(cfg, sc, ServiceOptions(log_dir=log_dir, inject_faults=args.inject_faults,
+                                                       rejoin=args.rejoin))
 
     def on_signal(signum, _frame):
         logging.getLogger("companion").warning("signal %d: stopping", signum)
@@ -94,6 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         outcome = service.run()
+    except PreflightRefused as exc:
+        logging.getLogger("companion").error("refused before taking control: %s", exc)
+        print(f"formation-companion: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     except (StartupError, LinkError, BusError) as exc:
         logging.getLogger("companion").error("not ready to fly: %s", exc)
         return EXIT_STARTUP

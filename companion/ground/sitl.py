@@ -5,7 +5,11 @@
 1. picks a free block of UDP ports (one per vehicle) and a free TCP port for the Zenoh rendezvous, and
    (``secure``, the default) creates a fleet CA and one certificate per vehicle plus the monitor's in
    ``<out>/certs/`` (``companion.ground.certs``), so that the fleet speaks mutual TLS with access control;
-2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K``;
+2. starts ``python -m sim --world <scenario> --port-base P --truth <out>/truth.json --speedup K`` (with
+   ``--autopilot ardupilot`` for that personality), or with ``SitlSettings.launcher`` one real autopilot
+   instance per vehicle and a ground-truth recorder (``real_sitl``), then sets every autopilot's failsafe
+   parameters as a careful operator would (``configure_sim_autopilots``, ``autopilot_setup``; over the
+   signed link, through the MAVLink proxy or from the vehicle's host when those are in use);
 3. writes the fleet configs with ``config.fleet_configs_for_scenario`` into ``<out>/fleet/`` (re-plan
    periods appended as ``[mpc] replan_period_s`` when overridden);
 4. starts ``python -m companion --config <out>/fleet/<v>.toml --log-dir <out>/logs/<v> --inject-faults`` per vehicle
@@ -44,6 +48,7 @@ from typing import Callable
 
 import numpy as np
 
+from companion.ground import autopilot_setup
 from companion.ground.certs import make_fleet_certs
 from companion.ground.lifetime import die_with_parent
 from companion.onboard.config import fleet_configs_for_scenario, load_vehicle_config, sitl_fleet_name
@@ -101,6 +106,17 @@ class SitlSettings:
     kill_at_flight_s : tuple of (vehicle, flight time s)
         Fault injection from outside: the vehicle's companion process is killed (SIGKILL, no clean-up)
         at that flight time; its autopilot's offboard-loss failsafe then flies it.
+    autopilot : str
+        ``"px4"`` (default) or ``"ardupilot"``: the simulator's personality (``python -m sim --autopilot``)
+        and every companion's ``mavlink.autopilot``.
+    configure_autopilots : bool
+        Set each simulated autopilot's failsafe (and ArduPilot's thrust option) as a careful operator
+        would (``autopilot_setup.operator_params``) before its companion starts (default true; false
+        leaves the simulator's defaults, which the companions' pre-flight audit refuses).
+    launcher : real_sitl.AutopilotLauncher or None
+        None (default): the built-in simulator. Otherwise real autopilot software, one instance per
+        vehicle (``companion/ground/real_sitl.py``); ``autopilot`` is then the launcher's. Real autopilots
+        run unsigned (no ``mavlink_signing``), without ``placement`` and without the GCS watch.
     """
 
     speedup: float = 1.0
@@ -118,6 +134,9 @@ class SitlSettings:
     secure: bool = True
     vehicle_config_append: str = ""
     kill_at_flight_s: tuple[tuple[str, float], ...] = ()
+    autopilot: str = "px4"
+    configure_autopilots: bool = True
+    launcher: object | None = None
 
 
 @dataclass
@@ -302,12 +321,25 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     if sc.path is None:
         raise SitlError("the scenario must come from a file (the simulator reads it)")
     n = len(sc.vehicles)
-    port_base = free_udp_block(n)              # where the simulator sends vehicle i's link
+    launcher = settings.launcher
+    autopilot = settings.autopilot if launcher is None else launcher.autopilot
+    if launcher is None:
+        port_base = free_udp_block(n)          # where the simulator sends vehicle i's link
+    else:
+        from companion.ground import real_sitl
+
+        if settings.placement is not None:
+            raise SitlError("real autopilots (a launcher) cannot run in a host placement")
+        port_base = launcher.port_base(n)
+        busy = real_sitl.free_port_check(range(port_base, port_base + n))
+        if busy:
+            raise SitlError(f"UDP ports {busy} are taken: another {autopilot} SITL run? (fly runs real loops in a "
+                            "private network namespace when unshare is available)")
     comp_base = free_udp_block(n) if settings.mavlink_proxy else port_base   # where companion i listens
     zport = free_tcp_port()
     key_dir = None
     sign_args: tuple[str, ...] = ()
-    if settings.mavlink_signing:
+    if settings.mavlink_signing and launcher is None:     # real autopilot SITLs boot without keys
         from mavsign import key_path_for, write_key
         key_dir = out / "keys"
         key_dir.mkdir(mode=0o700, exist_ok=True)
@@ -325,7 +357,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     cfgs = fleet_configs_for_scenario(sc, out / "fleet", port_base=comp_base,
                                       zenoh_endpoint=f"{proto}/127.0.0.1:{zport}", lease_ms=settings.lease_ms,
                                       run_dir=logs, stream_rate_hz=settings.stream_rate_hz,
-                                      signing_key_dir=key_dir, certs_dir=out / "certs" if certs is not None else None)
+                                      signing_key_dir=key_dir, certs_dir=out / "certs" if certs is not None else None,
+                                      autopilot=autopilot)
     for v in sc.vehicles:
         per = settings.leader_period_s if v.role is Role.LEADER else settings.follower_period_s
         if per is not None:
@@ -351,6 +384,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     gcs = None
     comp: dict[str, subprocess.Popen] = {}
     wall0 = time.monotonic()
+    recorder = None
     try:
         if settings.mavlink_proxy:
             from companion.ground.netem import UdpProxy
@@ -360,15 +394,31 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         if placement is not None:
             for name, args in placement.relays(port_base):
                 procs.start(name, args, logs / f"{name}.out")
-        gcs_args: list[str] = []
-        if settings.wait_landed_s > 0:
-            from companion.ground.gcswatch import GcsWatch
-            gsock = placement.lab.udp_socket(placement.sim_host) if placement is not None else _udp_socket()
-            gcs = GcsWatch(gsock).start()
-            gcs_args = ["--gcs-port", str(gcs.port)]
-        sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), *gcs_args,
-                                  "--truth", str(truth_path), "--speedup", str(settings.speedup),
-                                  *sign_args, *settings.sim_args], out / "sim.log")
+        if launcher is None:
+            gcs_args: list[str] = []
+            if settings.wait_landed_s > 0:
+                from companion.ground.gcswatch import GcsWatch
+                gsock = placement.lab.udp_socket(placement.sim_host) if placement is not None else _udp_socket()
+                gcs = GcsWatch(gsock).start()
+                gcs_args = ["--gcs-port", str(gcs.port)]
+            ap_args = [] if autopilot == "px4" else ["--autopilot", autopilot]
+            sim = procs.start("sim", ["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), *gcs_args,
+                                      "--truth", str(truth_path), "--speedup", str(settings.speedup),
+                                      *ap_args, *sign_args, *settings.sim_args], out / "sim.log")
+            sims = [sim]
+        else:
+            sims = []
+            for i, v in enumerate(sc.vehicles):
+                p = launcher.start(i, v.start_ned_m, out / "autopilots" / v.name)
+                procs.items.append(("sim", p))      # stopped after the companions, like the simulator
+                sims.append(p)
+            sim = sims[0]
+            recorder = real_sitl.TruthRecorder(sc, launcher).start()
+        if settings.configure_autopilots:
+            # where each companion will listen: behind the proxy, or in its own host (placement)
+            urls = {v.name: load_vehicle_config(cfgs[v.name], check_scenario=False).mavlink.url for v in sc.vehicles}
+            configure_sim_autopilots(sc, comp_base, autopilot, signing_key_dir=key_dir, urls=urls,
+                                     prefix=placement.prefix if placement is not None else None)
         comp.update({v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
                                              str(logs / v.name), "--inject-faults"], logs / f"{v.name}.out")
                      for v in sc.vehicles})
@@ -393,8 +443,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             time.sleep(0.5)
             for t in tails.values():
                 t.poll()
-            if sim.poll() is not None:
-                raise SitlError(f"the simulator exited with {sim.returncode}: see {out / 'sim.log'}")
+            dead = [p for p in sims if p.poll() is not None]
+            if dead:
+                raise SitlError(f"the simulator / an autopilot exited with {dead[0].returncode}: see "
+                                f"{out / 'sim.log' if launcher is None else out / 'autopilots'}")
             done = {name: p.poll() for name, p in comp.items()}
             snap = dataclasses.replace(_progress(sc, tails, time.monotonic() - wall0, settings),
                                        monitor_cmd=monitor_cmd)
@@ -427,6 +479,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 log.error("wall-clock limit reached: stopping the companions")
                 break
     finally:
+        if recorder is not None:
+            recorder.stop()       # before the autopilots go: their truth ends with the companions
         procs.stop_all()
         for px in proxies.values():
             px.close()
@@ -436,12 +490,57 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             exit_codes[name] = p.returncode
         for t in tails.values():
             t.poll()
+    if recorder is not None:
+        events_ = {n_: t.events for n_, t in tails.items()}
+        epochs = {n_: next(e["boot_epoch_unix_s"] for e in ev if e["ev"] == "clock")
+                  for n_, ev in events_.items() if any(e["ev"] == "clock" for e in ev)}
+        if not epochs:
+            raise SitlError(f"no companion reached its autopilot's clock; see {logs}")
+        epoch0 = epochs[next(n_ for n_ in events_ if n_ in epochs)]
+        try:
+            truth_path.write_text(json.dumps(recorder.truth(epochs, epoch0)))
+        except ValueError as exc:
+            raise SitlError(f"ground truth: {exc}") from exc
     if not truth_path.exists():
         raise SitlError(f"the simulator wrote no ground truth ({truth_path}); see {out / 'sim.log'}")
     truth = json.loads(truth_path.read_text())
     events = {n_: t.events for n_, t in tails.items()}
-    rec = build_record(sc, truth, events, time.monotonic() - wall0)
+    rec = build_record(sc, truth, events, time.monotonic() - wall0,
+                       loop="sitl" if launcher is None else launcher.loop)
     return SitlRun(rec, truth, exit_codes, events, out)
+
+
+def configure_sim_autopilots(sc: Scenario, port_base: int, autopilot: str = "px4",
+                             signing_key_dir: str | Path | None = None, urls: dict | None = None,
+                             prefix: Callable[[str], list[str]] | None = None) -> None:
+    """Set every simulated vehicle's failsafe as a careful operator would, before its companion binds the
+    vehicle's API port: vehicle ``i`` (system id ``i + 1``) is reached at ``udpin:127.0.0.1:<port_base + i>``
+    or at ``urls[name]`` (e.g. behind a MAVLink proxy).
+
+    ``signing_key_dir`` (``<sysid>.key`` per vehicle): sign the parameter writes, for a simulator that drops
+    unsigned frames. ``prefix(name)``: run the setup as ``python -m companion.ground.autopilot_setup``
+    under that command prefix (the vehicle's network namespace in the multi-host SITL).
+    """
+    from mavsign import key_path_for, read_key
+
+    for i, v in enumerate(sc.vehicles):
+        url = (urls or {}).get(v.name, f"udpin:127.0.0.1:{port_base + i}")
+        key_file = key_path_for(signing_key_dir, v.sysid) if signing_key_dir is not None else None
+        if prefix is not None:
+            cmd = [*prefix(v.name), sys.executable, "-m", "companion.ground.autopilot_setup", "--url", url,
+                   "--sysid", str(v.sysid), "--autopilot", autopilot,
+                   *(["--signing-key", str(key_file)] if key_file is not None else [])]
+            env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
+                               preexec_fn=die_with_parent())
+            if r.returncode != 0:
+                raise SitlError(f"cannot configure {v.name}'s autopilot: {r.stderr.strip()[-500:]}")
+            continue
+        try:
+            autopilot_setup.configure(url, v.sysid, autopilot_setup.operator_params(autopilot, v.sysid), autopilot,
+                                      signing_key=read_key(key_file) if key_file is not None else None)
+        except autopilot_setup.SetupError as exc:
+            raise SitlError(f"cannot configure {v.name}'s autopilot: {exc}") from exc
 
 
 def _progress(sc: Scenario, tails: dict, wall_s: float, settings: SitlSettings) -> SitlProgress:
@@ -473,7 +572,7 @@ def _first(evts, ev):
     return next((e for e in evts if e["ev"] == ev), None)
 
 
-def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> FlightRecord:
+def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float, loop: str = "sitl") -> FlightRecord:
     """FlightRecord on the formation's flight-time axis from the ground truth and the companions' JSONL."""
     lead = events[sc.leader.name]
     clock = next((_first(e, "clock") for e in events.values() if _first(e, "clock")), None)
@@ -537,7 +636,7 @@ def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float) -> Flig
     duration = float(t[-1])
     rtf = float(truth.get("run", {}).get("real_time_factor") or 1.0)
     setup = (start["t_wall"] - next(e["t_wall"] for e in lead if e["ev"] == "start"))
-    return FlightRecord(sc, "sitl", outcome, tuple(tracks), tuple(plans), tuple(solves), initial, path, stops,
+    return FlightRecord(sc, loop, outcome, tuple(tracks), tuple(plans), tuple(solves), initial, path, stops,
                         duration, duration / rtf if rtf > 0 else wall_s, FastLoopSettings(reproducible=False), setup)
 
 
