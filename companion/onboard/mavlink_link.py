@@ -734,7 +734,7 @@ class MavlinkLink:
         if not stream and len(rx.buf) - rx.buf_index > 0:
             self.stats["rx_malformed"] += 1   # a truncated frame left behind
         now = self.clock()
-        udp = self._kind != "serial"
+        udp = self._kind in ("udpin", "udpout")   # serial and TCP: one connection, its own endpoint
         for msg in msgs:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
@@ -743,7 +743,7 @@ class MavlinkLink:
             if mtype.startswith("UNKNOWN"):
                 self.stats["rx_unknown_msgid"] += 1
                 continue
-            # 1. the pinned endpoint only (a UDP source address; a serial line is its own endpoint)
+            # 1. the pinned endpoint only (a UDP source address; a serial line or TCP connection is its own endpoint)
             if udp and self._pinned is not None and tuple(addr) != self._pinned:
                 self._count_drop("rx_foreign_endpoint", f"from {addr[0]}:{addr[1]}, not the pinned autopilot")
                 continue
@@ -768,7 +768,8 @@ class MavlinkLink:
                     if self._kind == "udpin":
                         self._peer = self._pinned  # answer the vehicle's address, and only that one
                     log.info("vehicle sysid %d pinned at %s:%d", src, *addr)
-                else:
+                else:   # a serial line or TCP connection: its one peer, found (never compared: see 1.)
+                    self._pinned = tuple(addr) if isinstance(addr, (tuple, list)) else addr
                     log.info("vehicle sysid %d found on %s", src, addr)
             self.stats["rx_messages"] += 1
             self._record(msg.get_msgbuf())
