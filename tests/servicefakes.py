@@ -23,7 +23,7 @@ from companion.core.elements import Trajectory
 from companion.core.follower import FollowerResult
 from companion.core.results import SolveStatus
 from companion.onboard.bus import Kind, Received
-from companion.onboard.mavlink_link import (Autopilot, FlightMode, LandedState, LinkError, Px4MainMode,
+from companion.onboard.mavlink_link import (Autopilot, FlightMode, LandedState, LinkError, ParamError, Px4MainMode,
                                             VehicleTelemetry)
 
 PARAMS = {"MPC_THR_HOVER": 0.5, "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0.0, "RTL_RETURN_ALT": 5.0}
@@ -49,6 +49,8 @@ class FakeLink:
         self._in_control = False
         self._taken = False
         self.commands: list[tuple[float, str]] = []   # (clock, what) of every command the service sent
+        self.params = dict(PARAMS)              # the autopilot's parameters (set_param changes them)
+        self._claim_on_setpoint = False
         self.setpoints = 0
         self.last_setpoint_s: float | None = None
 
@@ -89,7 +91,8 @@ class FakeLink:
         hb_age = 0.05 if self._hb_silent_since is None else now - self._hb_silent_since + 0.05
         return VehicleTelemetry(now, self._epoch + now, self.pos_ned_m.copy(), np.zeros(3), now,
                                 np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), self.armed, self.mode,
-                                Px4MainMode.UNKNOWN, 0, 0, 0, 0, self.landed, hb_age, hb_age, Autopilot.PX4)
+                                Px4MainMode.UNKNOWN, 0, 0, 0, 0, self.landed, hb_age, hb_age, Autopilot.PX4,
+                                prearm_ok=True)
 
     def vehicle_time_unix_s(self, local_s: float | None = None) -> float | None:
         return self._epoch + (self.clock() if local_s is None else local_s)
@@ -126,7 +129,26 @@ class FakeLink:
         return {k: SimpleNamespace(name="ACCEPTED") for k in rates_hz}
 
     def read_params(self, names, timeout_s: float = 1.0, retries: int = 3) -> dict[str, float]:
-        return {n: PARAMS[n] for n in names}
+        names = list(names)
+        got = {n: self.params[n] for n in names if n in self.params}
+        if len(got) < len(names):
+            raise ParamError([n for n in names if n not in got], got)
+        return got
+
+    def param_type(self, name: str) -> int | None:
+        return 9 if name in self.params else None          # MAV_PARAM_TYPE_REAL32
+
+    def set_param(self, name: str, value: float, timeout_s: float = 1.0, retries: int = 3) -> float:
+        self._cmd(f"param {name}")
+        self.params[name] = float(value)
+        return float(value)
+
+    def set_mode(self, params, expected: FlightMode, timeout_s: float = 3.0) -> None:
+        self._cmd(f"mode {expected.name}")
+        self.mode = expected
+
+    def expect_control_from_setpoints(self) -> None:
+        self._claim_on_setpoint = True
 
     def arm(self, timeout_s: float = 3.0) -> None:
         self._cmd("arm")
@@ -146,10 +168,12 @@ class FakeLink:
     def hold(self, timeout_s: float = 3.0) -> None:
         self._cmd("hold")
         self.mode, self._in_control = FlightMode.HOLD, False
+        self._claim_on_setpoint = False
 
     def land(self, timeout_s: float = 3.0) -> None:
         self._cmd("land")
         self.mode, self._in_control = FlightMode.LAND, False
+        self._claim_on_setpoint = False
 
         def touch_down():
             time.sleep(0.3)
@@ -161,6 +185,9 @@ class FakeLink:
         assert np.all(np.isfinite(quat_wxyz)) and np.isfinite(thrust), "a NaN setpoint was sent"
         self.setpoints += 1
         self.last_setpoint_s = self.clock()
+        if self._claim_on_setpoint:                # ArduPilot-style: the first setpoint takes control
+            self._claim_on_setpoint = False
+            self._in_control, self._taken = True, False
 
     def close(self) -> None:
         pass

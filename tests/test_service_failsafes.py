@@ -21,7 +21,8 @@ from companion import scenario
 from companion.core.elements import Element, Trajectory
 from companion.core.results import SolveStatus
 from companion.onboard.bus import Kind, ZenohBus
-from companion.onboard.config import Geofence, fleet_configs_for_scenario, load_vehicle_config
+from companion.onboard.config import (Geofence, OffboardLossAction, StartupConfig, fleet_configs_for_scenario,
+                                      load_vehicle_config)
 from companion.onboard.mavlink_link import FlightMode as LinkMode, MavlinkLink
 from companion.core.lost import LossAction
 from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
@@ -54,16 +55,20 @@ class Harness:
         paths = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=24540,
                                            zenoh_endpoint="tcp/127.0.0.1:1", run_dir=tmp_path / "logs")
         cfg = load_vehicle_config(paths["f1"])
-        cfg = dataclasses.replace(cfg, failsafe=dataclasses.replace(cfg.failsafe, **(failsafe or {})),
-                                  limits=dataclasses.replace(cfg.limits, geofence=geofence))
+        # the fake autopilot returns at 5 m on offboard loss (COM_OBL_RC_ACT = 0): clear of this scenario, allowed
+        failsafe = {"offboard_loss_actions": (OffboardLossAction.LAND, OffboardLossAction.HOLD,
+                                              OffboardLossAction.RETURN), **(failsafe or {})}
+        cfg = dataclasses.replace(cfg, failsafe=dataclasses.replace(cfg.failsafe, **failsafe),
+                                  limits=dataclasses.replace(cfg.limits, geofence=geofence),
+                                  startup=StartupConfig(connect_timeout_s=5.0, autopilot_ready_timeout_s=10.0,
+                                                        takeoff_timeout_s=5.0, origin_window_s=0.5))
         self.cfg, self.sc = cfg, sc
         self.link = FakeLink(cfg.home_ned_m, cfg.timeouts.link_loss_s)
         self.bus = FakeBus()
         self.bus.set_alive({"leader", "f2"})
         self.f2_alive = f2_alive
         self.log_dir = tmp_path / "logs" / "f1"
-        opts = ServiceOptions(self.log_dir, connect_timeout_s=5.0, fleet_timeout_s=5.0, ready_timeout_s=10.0,
-                              takeoff_timeout_s=5.0, landing_timeout_s=5.0, offboard_after_s=0.3,
+        opts = ServiceOptions(self.log_dir, fleet_timeout_s=5.0, landing_timeout_s=5.0, offboard_after_s=0.3,
                               start_delay_s=0.2)
         self.svc = _Service(cfg, sc, opts, link_factory=lambda: self.link, bus_factory=lambda: self.bus)
         self.feed_leader = threading.Event()
