@@ -317,6 +317,7 @@ def test_spoofed_mavlink_changes_nothing_for_a_signed_companion_process(procs, t
     sim = procs.start(["-m", "sim", "--world", str(sc.path), "--port-base", str(port_base), "--truth", str(truth),
                        "--home-delay", "0.5", "--local-port-base", str(sim_port), "--signing-key-dir", str(keys)],
                       "sim")
+    configure_sim_autopilots(sc, port_base, signing_key_dir=keys)   # signed PARAM_SETs: Hold on offboard loss
     logs = tmp_path / "logs" / "leader"
     comp = procs.start(["-m", "companion", "--config", str(cfgs["leader"]), "--log-dir", str(logs)], "leader")
     jl = logs / "leader.jsonl"

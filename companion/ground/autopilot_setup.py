@@ -72,10 +72,6 @@ def configure(url: str, sysid: int, params: Mapping[str, float], autopilot: str 
     """Set ``params`` on vehicle ``sysid`` reached at ``url``; returns the values read back."""
     bytewise = autopilot == "px4"
     m = mavutil.mavlink_connection(url, source_system=source_system, source_component=190)
-    if signing_key is not None:
-        from mavsign import enable_signing
-
-        enable_signing(m.mav, signing_key, 0, time.time())
     out: dict[str, float] = {}
     try:
         deadline = time.monotonic() + timeout_s
@@ -85,6 +81,11 @@ def configure(url: str, sysid: int, params: Mapping[str, float], autopilot: str 
                 break
             if time.monotonic() > deadline:
                 raise SetupError(f"no heartbeat from system {sysid} on {url} within {timeout_s:g} s")
+        if signing_key is not None:
+            # only now: pymavlink replaces its encoder when the first MAVLink 2 frame arrives (losing its keys)
+            from mavsign import enable_signing
+
+            enable_signing(m.mav, signing_key, 0, time.time())
         for name, value in params.items():
             ptype = None
             for _ in range(5):    # learn the type first (PX4 encodes integers bytewise)
