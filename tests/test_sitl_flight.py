@@ -114,7 +114,10 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
     assert all(v["alive"] for v in snap["vehicles"]), snap["vehicles"]
     drops = {v["name"]: v["drops"] for v in snap["vehicles"] if v["drops"] is not None}  # from statuses (1-2 Hz)
     print("drops seen by the monitor:", drops)
-    assert drops and all(sum(d.values()) == 0 for d in drops.values()), drops
+    # nothing dropped but the telemetry that reaches a companion before the autopilot's first heartbeat (the
+    # simulated autopilots are configured, and stream, before the companions bind: up to a second of it)
+    assert drops and all(sum(v for k, v in d.items() if k != "rx_before_heartbeat") == 0 for d in drops.values()), drops
+    assert all(d.get("rx_before_heartbeat", 0) < 300 for d in drops.values()), drops
     # every status is the genuine one (a forged status carries no counters), also the leader's under attack
     assert all(set(d) >= {"zenoh_malformed", "zenoh_replayed", "zenoh_future"} for d in drops.values()), drops
     assert {v["name"]: v["phase"] for v in snap["vehicles"]}["leader"] == "formation"
