@@ -10,11 +10,17 @@ import socket
 
 
 def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
-    """Where the autopilot is: ``("udpin"|"udpout", host, port)`` or ``("serial", device, baud)``.
+    """Where the autopilot is: ``("udpin"|"udpout"|"tcp", host, port)`` or ``("serial", device, baud)``.
 
     ``udpin:HOST:PORT`` (listen, answer the vehicle's address), ``udpout:HOST:PORT`` (send there),
+    ``tcp:HOST:PORT`` (connect to a TCP server: ArduPilot SITL serves MAVLink on 5760 + 10 i),
     ``serial:/dev/ttyX:BAUD`` or a bare device path ``/dev/ttyX`` (baud from ``baud``, default 57600).
     """
+    if url.startswith("tcp:"):
+        host, _, port = url[len("tcp:"):].lstrip("/").rpartition(":")
+        if host and port.isdigit() and 0 < int(port) <= 65535:
+            return "tcp", host, int(port)
+        raise ValueError(f"MAVLink url {url!r}: expected tcp:HOST:PORT")
     for prefix in ("udpin:", "udpout:", "udp:"):
         if url.startswith(prefix):
             rest = url[len(prefix):].lstrip("/")
@@ -35,11 +41,11 @@ def parse_url(url: str, baud: int | None = None) -> tuple[str, str, int]:
             rate = -1
         if dev.startswith("/") and rate > 0:
             return "serial", dev, rate
-    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/X:BAUD or /dev/X")
+    raise ValueError(f"MAVLink url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:/dev/X:BAUD or /dev/X")
 
 
 def check_udp_host(kind: str, host: str, port: int) -> str | None:
-    """Why a UDP address cannot work (None when it can), without opening a socket.
+    """Why a UDP (or ``tcp:``) address cannot work (None when it can), without opening a socket.
 
     The host must be an IPv4 address (``999.1.1.1`` is not one) or a name that resolves to one; the
     port must be 1..65535 (0 would make the companion listen on a port the autopilot cannot know, or
@@ -54,8 +60,8 @@ def check_udp_host(kind: str, host: str, port: int) -> str | None:
     if ip is not None:
         if ip.version != 4:
             return f"{host} is an IPv6 address (only IPv4 is supported)"
-        if kind == "udpout" and (ip.is_unspecified or ip.is_multicast):
-            return f"{host} is not an address a datagram can be sent to"
+        if kind in ("udpout", "tcp") and (ip.is_unspecified or ip.is_multicast):
+            return f"{host} is not an address a {'datagram can be sent' if kind == 'udpout' else 'connection can go'} to"
         return None
     if all(c.isdigit() or c == "." for c in host):
         return f"{host!r} is not a valid IPv4 address"
