@@ -31,8 +31,9 @@ from pymavlink import mavutil
 log = logging.getLogger(__name__)
 
 OPERATOR_PARAMS: dict[str, dict[str, float]] = {
-    # PX4: offboard loss after 1 s -> Hold (5); never Return through the formation
-    "px4": {"COM_OBL_RC_ACT": 5.0, "COM_OF_LOSS_T": 1.0},
+    # PX4: offboard loss after 1 s -> Land (4), as ArduCopter below: the vehicle ends on the ground where
+    # its peers model it (straight down), needs no operator, and never Returns through the formation
+    "px4": {"COM_OBL_RC_ACT": 4.0, "COM_OF_LOSS_T": 1.0},
     # ArduCopter: heartbeat loss of the companion (MAV_GCS_SYSID = its sysid) -> Land after 2 s; the
     # last attitude target is flown for at most GUID_TIMEOUT; GUID_OPTIONS bit 3: thrust means thrust
     "ardupilot": {"FS_GCS_ENABLE": 5.0, "FS_GCS_TIMEOUT": 2.0, "GUID_TIMEOUT": 1.0, "GUID_OPTIONS": 8.0},
