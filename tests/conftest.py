@@ -14,6 +14,11 @@ from companion.ground.sitl import free_tcp_port, free_udp_block, stop_process  #
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# The tests (and the companions they start) use compiled follower NLP functions when the cache already
+# has them, and never start the minutes-long background compile of the default "auto" mode
+# (companion/core/codecache.py); tests/test_codecache.py sets its own modes.
+os.environ.setdefault("FORMATION_MPC_COMPILE", "cached")
+
 
 def free_udp_ports(count: int) -> list[int]:
     """``count`` consecutive free UDP ports on 127.0.0.1 (a block, for ``--port-base``)."""

@@ -56,6 +56,7 @@ from typing import Sequence
 
 import numpy as np
 
+from companion.core import codecache
 from companion.core.elements import Element, Trajectory, TrajState, TransitionLimits
 from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
@@ -236,6 +237,10 @@ class FollowerSettings:
         Density of the independent feasibility check.
     interp_margin_m : float
         Margin for the cubic-Hermite interpolation of the interior samples, m.
+    compiled : str
+        Compiled NLP functions from the on-disk cache (``companion.core.codecache``): ``"auto"`` (load,
+        or build in the background for the next process), ``"cached"`` (load only), ``"wait"`` (build
+        now), ``"off"``. The environment variable ``FORMATION_MPC_COMPILE`` overrides it.
     jit : bool
         Opt-in: compile the NLP's functions to C (CasADi ``jit``, gcc -O1) when the problem is built.
         About 1.5x faster solves for a one-off compile of ~40 s (N = 10) in every new process; never
@@ -272,9 +277,12 @@ class FollowerSettings:
     check_samples_per_element: int = 10
     interp_margin_m: float = 0.02
     jit: bool = False
+    compiled: str = "auto"
 
     def __post_init__(self):
         problems = []
+        if self.compiled not in {m.value for m in codecache.CompileMode}:
+            problems.append(f"compiled must be one of {[m.value for m in codecache.CompileMode]}")
         if self.n_elements < 1:
             problems.append("n_elements must be >= 1")
         if not self.dt_s > 0:
@@ -460,6 +468,8 @@ class _Problem:
     sample_pos_fun: object = None
     g_kind: np.ndarray = None   # per constraint: "gap", "x0", "lift", "dv", "pen", "fd"
     lift_x: np.ndarray = None   # decision indices of the lifted sample positions (order of the "lift" rows)
+    compiled: bool = False      # the solver runs compiled functions from the on-disk cache
+    library: str | None = None  # that shared object
 
 
 _CACHE: dict = {}
@@ -614,15 +624,33 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     elif solver_name == "ipopt":
         opts.update({"ipopt": {"print_level": 0, "sb": "yes", "tol": s.tol, "mu_init": s.mu_init,
                                "max_iter": int(s.max_iter)}})
-    solver = ca.nlpsol("follower", solver_name, nlp, opts)
     f_fun = ca.Function("f", [W, P], [J])
     g_fun = ca.Function("g", [W, P], [G])
     spf = ca.Function("sample_pos", [W], [ca.horzcat(*sample_pos).T])
+    library = None
+    mode = codecache.effective_mode(s.compiled)
+    if solver_name == "fatrop" and not s.jit and mode is not codecache.CompileMode.OFF:
+        # compiled functions from the on-disk cache (companion.core.codecache): the key is the structure
+        structural = {k: v for k, v in opts.items() if k != "fatrop"}
+        key = codecache.structure_key(f_fun.serialize(), g_fun.serialize(), repr(sorted(structural.items())))
+        library = codecache.compiled_library(lambda: ca.nlpsol("follower", solver_name, nlp, opts),
+                                             "follower", key, mode)
+    solver = None
+    if library is not None:
+        try:
+            solver = ca.nlpsol("follower", solver_name, str(library), {**opts, "expand": False})
+        except Exception as exc:  # noqa: BLE001 - a damaged cache file: interpreted
+            log.warning("compiled follower NLP %s could not be loaded (%s): interpreted", library, exc)
+            library = None
+    if solver is None:
+        solver = ca.nlpsol("follower", solver_name, nlp, opts)
     build = time.perf_counter() - t_build
-    log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s", N, W.numel(), G.numel(), build)
+    log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s, %s", N, W.numel(), G.numel(), build,
+             f"compiled ({library})" if library is not None else ("jit" if s.jit else "interpreted"))
     lift_x = np.array([ui.start + _NC + i for ui in u_index for i in range(nu - _NC)], int)
     return _Problem(solver, f_fun, g_fun, W.numel(), G.numel(), P.numel(), np.array(lbg), np.array(ubg),
-                    x_index, u_index, layout, build, f_fun, spf, np.array(kind), lift_x)
+                    x_index, u_index, layout, build, f_fun, spf, np.array(kind), lift_x,
+                    library is not None, str(library) if library is not None else None)
 
 
 def get_problem(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:

@@ -48,12 +48,24 @@ def _obstacles(n: int, rng: np.random.Generator, leader: Trajectory, slot: Slot)
 
 
 def closed_loop(settings: FollowerSettings, n_steps: int, n_neigh: int, n_obs: int, seed: int = 0,
-                baseline: bool = False, exec_s: float | None = None):
-    """Follower re-planning every ``exec_s`` behind ``leader_with_turn``; returns per-solve records."""
+                baseline: bool | int = False, exec_s: float | None = None, blocking_box: bool = False,
+                stopped_ahead: bool = False):
+    """Follower re-planning every ``exec_s`` behind ``leader_with_turn``; returns per-solve records.
+
+    ``baseline``: also solve every instance (or every ``baseline``-th, an int > 1) with SLSQP.
+    Hard instances: ``blocking_box`` puts a 0.6 x 1.6 x 1.2 m box across the slot path 2.5 s of flight
+    ahead of the start (the detour path); ``stopped_ahead`` a stopped vehicle on the slot path 6 s ahead.
+    """
     rng = np.random.default_rng(seed)
     leader = leader_with_turn()
     slot = Slot(1.5, 1.0, 0.0)
     boxes = _obstacles(n_obs, rng, leader, slot)
+    stopped = ()
+    if blocking_box:
+        c = slot_target(leader, slot, 4.5).pos_ned_m
+        boxes.append(Box(tuple(c - [0.3, 0.8, 0.6]), tuple(c + [0.3, 0.8, 0.6]), "across"))
+    if stopped_ahead:
+        stopped = (slot_target(leader, slot, 8.0).pos_ned_m,)
     # neighbours: other formation members flying their own slots (predicted plans, moving)
     nslots = [Slot(1.5, -1.0, 0.0), Slot(3.0, 0.0, 0.0), Slot(0.0, 1.4, 0.5), Slot(3.0, 1.6, -0.4),
               Slot(1.5, 0.0, 1.2), Slot(4.0, -1.2, 0.3)][:n_neigh]
@@ -70,11 +82,13 @@ def closed_loop(settings: FollowerSettings, n_steps: int, n_neigh: int, n_obs: i
             st = slot_target(leader, ns, t)
             els = seed_elements(leader, ns, t, settings.n_elements, settings.dt_s)
             neigh.append(Trajectory(t, st.pos_ned_m, st.yaw_rad, els, None, None, settings.limits))
-        res = mpc.solve(t, state, leader, neigh, (), prev)
+        cpu0 = time.process_time()
+        res = mpc.solve(t, state, leader, neigh, stopped, prev)
         item = {"t": t, "status": res.status, "time_s": res.solve_time_s, "obj": res.objective,
-                "iters": res.iterations, "clear": res.min_clearance_m,
+                "cpu_s": time.process_time() - cpu0,
+                "iters": res.iterations, "clear": res.min_clearance_m, "compiled": mpc.problem.compiled,
                 "dev": float(np.linalg.norm(state.pos_ned_m - slot_target(leader, slot, t).pos_ned_m))}
-        if baseline:
+        if baseline and len(rec) % max(1, int(baseline)) == 0:
             # the same instance our returned plan solved (after any slot refill)
             inst = mpc.last_instances[-1] if mpc.last_instances else None
             good_b, f_b, wall_b = False, math.nan, math.nan
@@ -83,7 +97,7 @@ def closed_loop(settings: FollowerSettings, n_steps: int, n_neigh: int, n_obs: i
                 try:
                     tr_b = Trajectory(t, state.pos_ned_m, state.yaw_rad, els_b, inst.p[4], inst.p[5],
                                       settings.limits)
-                    objs_fn = lambda ts: _objects_at(np.asarray(ts), boxes, neigh, (), settings)
+                    objs_fn = lambda ts: _objects_at(np.asarray(ts), boxes, neigh, stopped, settings)
                     good_b = ok_b and mpc.check(tr_b, objs_fn, t, settings.r_a_m)[0]
                 except ValueError:
                     pass
@@ -101,11 +115,76 @@ def _pct(a, q):
     return float(np.percentile(a, q)) if a.size else math.nan
 
 
+def _stats(prefix: str, values) -> dict:
+    """``{prefix}_p50_ms``, ``_p99_ms``, ``_max_ms`` and ``_n`` of solve times in ms."""
+    v = [x for x in values if np.isfinite(x)]
+    return {f"{prefix}_p50_ms": _pct(v, 50), f"{prefix}_p99_ms": _pct(v, 99),
+            f"{prefix}_max_ms": float(np.max(v)) if v else math.nan, f"{prefix}_n": len(v)}
+
+
+def follower_n10_section(quick: bool) -> dict:
+    """The follower target case (issue 14): N = 10, 3 neighbours, 10 boxes, >= 200 closed-loop solves.
+
+    Five closed loops of 40 re-plans (different box layouts) plus hard instances: a box across the slot
+    path (detour), a stopped vehicle on the slot path, 6 neighbours, 30 boxes, and both. The p50/p99 are
+    over all solves (regular and hard); ``hard_*`` over the hard ones. The SLSQP baseline solves the same
+    NLP instances our solver solved (every ``k``-th regular one), in the same process, and the speed-up
+    is the ratio of the medians over those instances; the objective ratio says both reached the same
+    optimum. ``feasible_fraction``: OK or SUBOPTIMAL (not FALLBACK or INFEASIBLE).
+    """
+    s = FollowerSettings(n_elements=10)
+    n_hard = 24 if quick else 40
+    every = 4 if quick else 1
+    regular = [r for i in range(5) for r in closed_loop(s, 40, 3, 10, seed=1000 + i, baseline=every)]
+    hard_cases = {"box_across": dict(n_neigh=3, n_obs=10, blocking_box=True),
+                  "stopped_ahead": dict(n_neigh=3, n_obs=10, stopped_ahead=True),
+                  "nb6": dict(n_neigh=6, n_obs=10), "obs30": dict(n_neigh=3, n_obs=30),
+                  "nb6_obs30": dict(n_neigh=6, n_obs=30)}
+    hard = {}
+    for i, (name, kw) in enumerate(hard_cases.items()):
+        hard[name] = closed_loop(s, n_hard, seed=2000 + i, **kw)
+    every_rec = regular + [r for v in hard.values() for r in v]
+    ms = lambda recs: [r["time_s"] * 1e3 for r in recs]
+    ok = lambda r: r["status"] in (SolveStatus.OK, SolveStatus.SUBOPTIMAL)
+    out = _stats("follower_n10", ms(every_rec))
+    # CPU time of the same solves: on a loaded machine wall time includes waiting for a core
+    out.update(_stats("follower_n10_cpu", [r["cpu_s"] * 1e3 for r in every_rec]))
+    out.update(_stats("follower_n10_hard", ms([r for v in hard.values() for r in v])))
+    based = [r for r in regular if "base_time_s" in r]
+    b = _stats("follower_n10_baseline", [r["base_time_s"] * 1e3 for r in based])
+    ours_same = _pct(ms(based), 50)
+    ratio_obj = [r["ours_obj"] / r["base_obj"] for r in based
+                 if np.isfinite(r["base_obj"]) and np.isfinite(r["ours_obj"]) and r["base_obj"] > 0]
+    out.update(b)
+    out.update({"follower_n10_same_instances_p50_ms": ours_same,
+                "follower_n10_speedup_p50": b["follower_n10_baseline_p50_ms"] / ours_same,
+                "follower_n10_obj_ratio_median": _pct(ratio_obj, 50),
+                "follower_n10_baseline_feasible_fraction": float(np.mean([r["base_ok"] for r in based])),
+                "follower_n10_feasible_fraction": float(np.mean([ok(r) for r in every_rec])),
+                "follower_n10_iters_p50": _pct([r["iters"] for r in every_rec], 50),
+                "follower_n10_compiled": bool(every_rec[0]["compiled"])})
+    print(f"N = 10 target case ({'compiled' if out['follower_n10_compiled'] else 'interpreted'} NLP functions)")
+    print(f"{'set':14} {'n':>4} {'p50 ms':>7} {'p99':>7} {'max':>7} {'cpu p50':>7} {'feas':>5} {'iters p50':>9}")
+    for name, recs in [("regular", regular), *hard.items(), ("all", every_rec)]:
+        t_ = ms(recs)
+        print(f"{name:14} {len(t_):4d} {_pct(t_, 50):7.1f} {_pct(t_, 99):7.1f} {max(t_):7.1f} "
+              f"{_pct([r['cpu_s'] * 1e3 for r in recs], 50):7.1f} "
+              f"{np.mean([ok(r) for r in recs]):5.2f} {_pct([r['iters'] for r in recs], 50):9.0f}")
+        if name in hard:
+            out[f"follower_n10_hard_{name}_p50_ms"] = _pct(t_, 50)
+            out[f"follower_n10_hard_{name}_feasible_fraction"] = float(np.mean([ok(r) for r in recs]))
+    print(f"SLSQP baseline on {len(based)} of the same instances: p50 {b['follower_n10_baseline_p50_ms']:.1f} ms "
+          f"(ours {ours_same:.1f} ms, {out['follower_n10_speedup_p50']:.1f}x), objective ours/baseline median "
+          f"{out['follower_n10_obj_ratio_median']:.4f}, baseline feasible "
+          f"{out['follower_n10_baseline_feasible_fraction']:.2f}", flush=True)
+    return out
+
+
 def follower_section(quick: bool) -> dict:
     """Follower solve times over closed-loop re-plans, and the SLSQP baseline on the same instances."""
-    out = {}
+    out = follower_n10_section(quick)
     steps = 16 if quick else 40
-    grid = [(10, 3, 10), (5, 3, 10), (3, 3, 10)] if quick else \
+    grid = [(5, 3, 10), (3, 3, 10)] if quick else \
         [(n, nb, no) for n in (3, 5, 10) for nb, no in ((0, 3), (3, 10), (6, 30), (3, 30), (0, 10))]
     print(f"{'N':>3} {'nbr':>3} {'obs':>3} | {'p50 ms':>7} {'p90':>7} {'p99':>7} {'max':>7} {'feas':>5} |"
           f" {'SLSQP p50':>9} {'ratio':>6} {'obj ours/base (median)':>22} {'base feas':>9}")
@@ -133,6 +212,10 @@ def follower_section(quick: bool) -> dict:
                         f"{key}_baseline_feasible_fraction": bfeas})
             line += (f" {row[key + '_baseline_p50_ms']:9.1f} {row[key + '_speedup_p50']:6.1f}"
                      f" {row[key + '_obj_ratio_median']:22.3f} {bfeas:9.2f}")
+            if n == 10:   # the target case has its own keys (follower_n10_section)
+                print(line, flush=True)
+                out.update(row)
+                continue
             out.update({f"follower_n{n}_p50_ms": row[key + "_p50_ms"], f"follower_n{n}_p99_ms": row[key + "_p99_ms"],
                         f"follower_n{n}_baseline_p50_ms": row[key + "_baseline_p50_ms"],
                         f"follower_n{n}_feasible_fraction": feas,
@@ -334,3 +417,135 @@ def zenoh_tls_section(quick: bool) -> dict:
 
 
 SECTIONS["zenoh_tls"] = zenoh_tls_section
+
+
+# ----------------------------------------------------------------------------------------------
+# The fast loop's speed on every scenario (issue 14 item 4)
+# ----------------------------------------------------------------------------------------------
+def fastloop_section(quick: bool) -> dict:
+    """Real-time factor of ``./scripts/fly SCENARIO --loop fast`` on every file of ``config/scenarios/``.
+
+    Simulated flight seconds per wall second of the flight loop (set-up, i.e. building the planners and the
+    leader's initial plan, excluded: ``FlightRecord.real_time_factor``), reproducible settings (the
+    planners' wall-clock budgets lifted, as the tests fly it). ``fastloop_rtf_min`` is the slowest scenario.
+    """
+    from companion import scenario as scenario_mod
+    from companion.ground import fastloop
+    from companion.core.follower import get_problem
+
+    out: dict = {}
+    print(f"{'scenario':34} {'flight s':>8} {'wall s':>7} {'RTF':>6} {'setup s':>7} {'solves':>6} outcome  NLP")
+    for name in scenario_mod.available():
+        sc = scenario_mod.load(name)
+        rec = fastloop.run(sc, fastloop.FastLoopSettings())
+        compiled = get_problem(sc.follower_settings()).compiled if sc.followers else False
+        rtf = rec.real_time_factor
+        out[f"fastloop_{name}_rtf"] = rtf
+        print(f"{name:34} {rec.duration_s:8.1f} {rec.wall_time_s:7.1f} {rtf:6.1f} {rec.setup_time_s:7.1f} "
+              f"{len(rec.solves):6d} {rec.outcome.value:8} {'compiled' if compiled else 'interpreted'}",
+              flush=True)
+    rtfs = [v for k, v in out.items() if k.endswith("_rtf")]
+    out["fastloop_rtf_min"] = float(min(rtfs))
+    out["fastloop_rtf_p50"] = float(np.median(rtfs))
+    out["fastloop_rtf_n"] = len(rtfs)
+    return out
+
+
+SECTIONS["fastloop"] = fastloop_section
+
+
+# ----------------------------------------------------------------------------------------------
+# Whole companions in SITL: CPU of one companion, setpoint rate of a 7-vehicle fleet (issue 14 item 3)
+# ----------------------------------------------------------------------------------------------
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` (Linux ``/proc``), s; None when it is gone."""
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _sitl_flight(sc, out_dir) -> tuple[dict, dict]:
+    """Fly ``sc`` in SITL; returns (sitl metrics, CPU fraction of one core per companion over the formation)."""
+    from companion.ground import report, sitl
+
+    marks: dict = {}   # vehicle -> [(wall s, cpu s) at the formation's start, the latest sample]
+
+    def hook(ctx, snap):
+        if snap.flight_t_s is None:
+            return
+        now = time.monotonic()
+        for name, proc in ctx.companions.items():
+            if proc.poll() is not None:
+                continue
+            c = _cpu_seconds(proc.pid)
+            if c is None:
+                continue
+            marks.setdefault(name, [(now, c), (now, c)])[1] = (now, c)
+
+    run_ = sitl.run(sc, out_dir, sitl.SitlSettings(), hook=hook)
+    metrics = sitl.sitl_metrics(run_, report.compute_metrics(run_.record))
+    cpu = {n: (m[1][1] - m[0][1]) / (m[1][0] - m[0][0]) for n, m in marks.items() if m[1][0] > m[0][0] + 5.0}
+    return metrics, cpu
+
+
+def _seven_vehicle_scenario(path) -> None:
+    """``formation_keeping`` with three more followers: leader + 6 (the fleet of issue 14)."""
+    from companion import scenario as scenario_mod
+
+    src = scenario_mod.resolve("formation_keeping").read_text()
+    extra = "".join(f'\n[[vehicle]]\nname = "f{i}"\nrole = "follower"\nstart = [{sx}, {sy}, 0.0]\nradius_m = 0.35\n'
+                    f'slot = [{p}, {q}, {r}]\n'
+                    for i, (sx, sy, p, q, r) in enumerate([(-4.0, -3.5, 4.0, -3.5, 0.0), (-4.0, 3.5, 4.0, 3.5, 0.0),
+                                                            (-6.5, 0.0, 6.5, 0.0, 0.0)], start=4))
+    head, tail = src.split("[formation]", 1)
+    text = head + extra + "\n[formation]" + tail
+    text = text.replace('name = "formation_keeping"', 'name = "formation_keeping_7"')
+    path.write_text(text)
+
+
+def companion_section(quick: bool) -> dict:
+    """SITL flights with one companion process per vehicle and the simulator on this machine.
+
+    ``formation_keeping`` (leader + 3 followers, 60 Hz stream, re-plans every 0.5 s, N = 10): each
+    companion's CPU time over the formation (from the formation's start to its last sample, Linux
+    ``/proc``) divided by the wall time, as a fraction of one core; ``companion_cpu_fraction`` is the mean
+    over the followers. Then leader + 6 followers (``formation_keeping`` plus three slots):
+    ``e2e_7_setpoint_rate_min_hz`` is the fewest setpoints any vehicle sent in a 1 s window while it
+    streamed (``sitl_metrics``). Both depend on the machine's load: run them on a quiet machine.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from companion import scenario as scenario_mod
+
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        m, cpu = _sitl_flight(scenario_mod.load("formation_keeping"), Path(tmp) / "fk")
+        sc = scenario_mod.load("formation_keeping")
+        fol = [cpu[v.name] for v in sc.followers if v.name in cpu]
+        out.update({"companion_cpu_fraction": float(np.mean(fol)) if fol else math.nan,
+                    "companion_cpu_fraction_max": float(np.max(fol)) if fol else math.nan,
+                    "companion_cpu_fraction_n": len(fol),
+                    "companion_cpu_fraction_leader": cpu.get(sc.leader.name, math.nan),
+                    "e2e_4_setpoint_rate_min_hz": m.get("setpoint_rate_min_hz")})
+        print("formation_keeping (leader + 3), CPU fraction of one core per companion over the formation: "
+              + ", ".join(f"{k} {v:.3f}" for k, v in sorted(cpu.items()))
+              + f"; fewest setpoints in a 1 s window {m.get('setpoint_rate_min_hz')}", flush=True)
+        if not quick:
+            p7 = Path(tmp) / "formation_keeping_7.toml"
+            _seven_vehicle_scenario(p7)
+            m7, cpu7 = _sitl_flight(scenario_mod.load(p7), Path(tmp) / "fk7")
+            out.update({"e2e_7_setpoint_rate_min_hz": m7.get("setpoint_rate_min_hz"),
+                        "e2e_7_cpu_fraction_mean": float(np.mean(list(cpu7.values()))) if cpu7 else math.nan,
+                        "e2e_7_all_reached_goal": m7.get("all_reached_goal")})
+            print(f"leader + 6: fewest setpoints in a 1 s window {m7.get('setpoint_rate_min_hz')}, CPU per companion "
+                  + ", ".join(f"{k} {v:.3f}" for k, v in sorted(cpu7.items())), flush=True)
+    return out
+
+
+SECTIONS["companion"] = companion_section
