@@ -115,6 +115,17 @@ def _compile(c_path: Path, so_path: Path, cc: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _take_lock(lock: Path) -> bool:
+    """Create ``lock`` exclusively (a stale one is replaced); False when another process holds it."""
+    try:
+        if lock.exists() and time.time() - lock.stat().st_mtime > _LOCK_STALE_S:
+            lock.unlink(missing_ok=True)
+        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        return True
+    except FileExistsError:
+        return False
+
+
 def compiled_library(make_solver: Callable[[], object], name: str, key: str, mode: CompileMode) -> Path | None:
     """The shared object under ``key``, or None (run interpreted).
 
@@ -141,6 +152,13 @@ def compiled_library(make_solver: Callable[[], object], name: str, key: str, mod
         d.mkdir(parents=True, exist_ok=True)
         c_path = d / f"{name}_{key}.c"
         lock = d / f"{name}_{key}.lock"
+        if not _take_lock(lock):
+            if mode is CompileMode.WAIT:   # another process is compiling this structure: wait for it
+                while lock.exists() and not so.exists():
+                    time.sleep(1.0)
+                return so if so.exists() else None
+            log.info("compiled %s is being built by another process: interpreted for now", name)
+            return None
         if mode is CompileMode.WAIT:
             t0 = time.perf_counter()
             try:
@@ -148,22 +166,21 @@ def compiled_library(make_solver: Callable[[], object], name: str, key: str, mod
                 _compile(c_path, so, cc)
             finally:
                 c_path.unlink(missing_ok=True)
+                lock.unlink(missing_ok=True)
             log.info("compiled %s (%s) in %.1f s", name, so, time.perf_counter() - t0)
             return so
         # AUTO: one background compile per key (the lock), this process stays interpreted
         try:
-            if lock.exists() and time.time() - lock.stat().st_mtime > _LOCK_STALE_S:
-                lock.unlink(missing_ok=True)
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            os.close(fd)
-        except FileExistsError:
-            log.info("compiled %s is being built by another process: interpreted for now", name)
-            return None
-        _generate(make_solver(), c_path)
-        subprocess.Popen([sys.executable, "-m", "companion.core.codecache", "--compile", str(c_path), str(so),
-                          str(lock), cc], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                         stderr=open(d / f"{name}_{key}.log", "wb"), start_new_session=True,
-                         env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+            _generate(make_solver(), c_path)
+            with open(d / f"{name}_{key}.log", "wb") as err:
+                subprocess.Popen([sys.executable, "-m", "companion.core.codecache", "--compile", str(c_path),
+                                  str(so), str(lock), cc], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                 stderr=err, start_new_session=True,
+                                 env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+        except BaseException:
+            c_path.unlink(missing_ok=True)
+            lock.unlink(missing_ok=True)
+            raise
         log.warning("no compiled %s for this structure yet: compiling in the background (nice 19) into %s;"
                     " this process runs interpreted (build at install time: ./scripts/build-mpc)",
                     name, so)
@@ -175,6 +192,10 @@ def compiled_library(make_solver: Callable[[], object], name: str, key: str, mod
 def _background_main(c_path: str, so_path: str, lock: str, cc: str) -> int:
     try:
         os.nice(19)
+        try:   # with autogroup scheduling, the new session's group must be lowered too
+            Path("/proc/self/autogroup").write_text("19")
+        except OSError:
+            pass
         _compile(Path(c_path), Path(so_path), cc)
         return 0
     finally:

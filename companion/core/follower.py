@@ -37,7 +37,8 @@ else comes near the solution, the slots are refilled and the problem is re-solve
 
 Solver: CasADi ``nlpsol('fatrop')`` with automatic OCP structure detection, warm-started from the
 previous plan shifted by the elapsed elements; built once per settings and object-slot count and reused
-through parameters. Every returned plan is checked independently with ``companion.core.elements`` and exact
+through parameters. Its functions run compiled from the on-disk cache of ``companion.core.codecache`` when
+it holds this structure (``FollowerSettings.compiled``), else interpreted. Every returned plan is checked independently with ``companion.core.elements`` and exact
 distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
 (``INFEASIBLE``).
 
@@ -67,7 +68,7 @@ _FAR_M = 1.0e3   # unused object slots are parked this far away (penalty and con
 _NX = 8          # n, e, d, psi, v_tau_in, v_nu_in, m_o, m_fd
 _NC = 3          # controls proper: v_tau, v_nu, omega (then the lifted sample positions)
 _DETOUR_MIN_ALT_M = 0.5  # detour guesses never pass under an object lower than this (m above ground)
-_LIFT_SAMPLES = True  # interior samples as lifted variables (see the module docstring for the measurements)
+_LIFT_SAMPLES = True  # interior samples as lifted variables (measurements: docs/MPC.md)
 _REFILL_ROOM_M = 0.2  # re-solve with refilled object slots when an unconsidered object is this near the clearance
 
 
@@ -242,9 +243,9 @@ class FollowerSettings:
         or build in the background for the next process), ``"cached"`` (load only), ``"wait"`` (build
         now), ``"off"``. The environment variable ``FORMATION_MPC_COMPILE`` overrides it.
     jit : bool
-        Opt-in: compile the NLP's functions to C (CasADi ``jit``, gcc -O1) when the problem is built.
-        About 1.5x faster solves for a one-off compile of ~40 s (N = 10) in every new process; never
-        the default (tests and short runs would pay the compile).
+        Compile the NLP's functions with CasADi's ``jit`` in this process when the problem is built (a
+        compile in every process; ``compiled`` reuses one across processes). Takes precedence over
+        ``compiled``.
     """
 
     n_elements: int = 10

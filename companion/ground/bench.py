@@ -87,7 +87,8 @@ def closed_loop(settings: FollowerSettings, n_steps: int, n_neigh: int, n_obs: i
         item = {"t": t, "status": res.status, "time_s": res.solve_time_s, "obj": res.objective,
                 "cpu_s": time.process_time() - cpu0,
                 "iters": res.iterations, "clear": res.min_clearance_m, "compiled": mpc.problem.compiled,
-                "dev": float(np.linalg.norm(state.pos_ned_m - slot_target(leader, slot, t).pos_ned_m))}
+                "dev": float(np.linalg.norm(state.pos_ned_m - slot_target(leader, slot, t).pos_ned_m)),
+                "instances": tuple(mpc.last_instances)}
         if baseline and len(rec) % max(1, int(baseline)) == 0:
             # the same instance our returned plan solved (after any slot refill)
             inst = mpc.last_instances[-1] if mpc.last_instances else None
@@ -163,6 +164,31 @@ def follower_n10_section(quick: bool) -> dict:
                 "follower_n10_feasible_fraction": float(np.mean([ok(r) for r in every_rec])),
                 "follower_n10_iters_p50": _pct([r["iters"] for r in every_rec], 50),
                 "follower_n10_compiled": bool(every_rec[0]["compiled"])})
+    # the same NLP instances solved by the solver alone, compiled and interpreted functions alternately
+    # (CPU time, best of 2): what the compiled functions give, measured in this process
+    import dataclasses
+
+    from companion.core.follower import get_problem
+
+    solvers = {"compiled": get_problem(s).solver if out["follower_n10_compiled"] else None,
+               "interpreted": get_problem(dataclasses.replace(s, compiled="off")).solver}
+    cpu: dict = {k: [] for k in solvers}
+    for r in regular[::2]:
+        for inst in r["instances"]:
+            for k, sol in solvers.items():
+                if sol is None:
+                    continue
+                best = math.inf
+                for _ in range(2):
+                    c0 = time.process_time()
+                    sol(x0=inst.w0, p=inst.p, lbx=inst.lbx, ubx=inst.ubx, lbg=inst.lbg, ubg=inst.ubg)
+                    best = min(best, time.process_time() - c0)
+                cpu[k].append(best * 1e3)
+    out.update(_stats("follower_n10_solver_interpreted_cpu", cpu["interpreted"]))
+    if cpu["compiled"]:
+        out.update(_stats("follower_n10_solver_compiled_cpu", cpu["compiled"]))
+        out["follower_n10_compiled_speedup_p50"] = float(np.median(np.array(cpu["interpreted"]) /
+                                                                  np.array(cpu["compiled"])))
     print(f"N = 10 target case ({'compiled' if out['follower_n10_compiled'] else 'interpreted'} NLP functions)")
     print(f"{'set':14} {'n':>4} {'p50 ms':>7} {'p99':>7} {'max':>7} {'cpu p50':>7} {'feas':>5} {'iters p50':>9}")
     for name, recs in [("regular", regular), *hard.items(), ("all", every_rec)]:
@@ -177,6 +203,11 @@ def follower_n10_section(quick: bool) -> dict:
           f"(ours {ours_same:.1f} ms, {out['follower_n10_speedup_p50']:.1f}x), objective ours/baseline median "
           f"{out['follower_n10_obj_ratio_median']:.4f}, baseline feasible "
           f"{out['follower_n10_baseline_feasible_fraction']:.2f}", flush=True)
+    if cpu["compiled"]:
+        print(f"solver alone on {len(cpu['compiled'])} of the instances, CPU p50: compiled "
+              f"{out['follower_n10_solver_compiled_cpu_p50_ms']:.2f} ms, interpreted "
+              f"{out['follower_n10_solver_interpreted_cpu_p50_ms']:.2f} ms "
+              f"({out['follower_n10_compiled_speedup_p50']:.2f}x)", flush=True)
     return out
 
 
@@ -437,14 +468,20 @@ def fastloop_section(quick: bool) -> dict:
     print(f"{'scenario':34} {'flight s':>8} {'wall s':>7} {'RTF':>6} {'setup s':>7} {'solves':>6} outcome  NLP")
     for name in scenario_mod.available():
         sc = scenario_mod.load(name)
+        cpu0 = time.process_time()
         rec = fastloop.run(sc, fastloop.FastLoopSettings())
+        cpu_s = time.process_time() - cpu0
         compiled = get_problem(sc.follower_settings()).compiled if sc.followers else False
         rtf = rec.real_time_factor
         out[f"fastloop_{name}_rtf"] = rtf
+        # flight seconds per CPU second of this process, set-up included (conservative): what an idle
+        # core would give; the wall-clock factor above also counts waiting for a core on a loaded machine
+        out[f"fastloop_{name}_rtf_cpu"] = rec.duration_s / cpu_s if cpu_s > 0 else math.inf
         print(f"{name:34} {rec.duration_s:8.1f} {rec.wall_time_s:7.1f} {rtf:6.1f} {rec.setup_time_s:7.1f} "
-              f"{len(rec.solves):6d} {rec.outcome.value:8} {'compiled' if compiled else 'interpreted'}",
-              flush=True)
+              f"{len(rec.solves):6d} {rec.outcome.value:8} {'compiled' if compiled else 'interpreted'}"
+              f"  (flight s per CPU s {out[f'fastloop_{name}_rtf_cpu']:.1f})", flush=True)
     rtfs = [v for k, v in out.items() if k.endswith("_rtf")]
+    out["fastloop_rtf_cpu_min"] = float(min(v for k, v in out.items() if k.endswith("_rtf_cpu")))
     out["fastloop_rtf_min"] = float(min(rtfs))
     out["fastloop_rtf_p50"] = float(np.median(rtfs))
     out["fastloop_rtf_n"] = len(rtfs)
