@@ -217,15 +217,18 @@ class UdpProxy:
             ready, _, _ = select.select([self._front, self._back], [], [], wait)
             now = self._clock()
             for sock in ready:
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except OSError:
-                    continue
-                if sock is self._front:
-                    self._vehicle_addr = addr
-                    self._enqueue(UP, data, now)
-                else:
-                    self._enqueue(DOWN, data, now)
+                for _ in range(64):          # drain what is there: one wake-up per burst, not per datagram
+                    try:
+                        data, addr = sock.recvfrom(65535, socket.MSG_DONTWAIT)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        break
+                    if sock is self._front:
+                        self._vehicle_addr = addr
+                        self._enqueue(UP, data, now)
+                    else:
+                        self._enqueue(DOWN, data, now)
             self._deliver(self._clock())
 
     def _enqueue(self, direction: str, data: bytes, now: float) -> None:

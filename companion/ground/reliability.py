@@ -389,7 +389,7 @@ def _read_jsonl(path: Path) -> tuple[list[dict], int]:
 
 
 def outcome_from_run(sc, out_dir: Path, truth: dict, exit_codes: dict, t_inject_mono: float | None,
-                     killed: set[str]) -> RunOutcome:
+                     killed: set[str], faulted: str | None = None) -> RunOutcome:
     """Read a finished run's ground truth and logs into a ``RunOutcome``."""
     names = [v.name for v in sc.vehicles]
     final_alt = {}
@@ -411,8 +411,11 @@ def outcome_from_run(sc, out_dir: Path, truth: dict, exit_codes: dict, t_inject_
             continue
         for e in events:
             t = e.get("t_mono")
-            if e.get("ev") in REACTION_EVENTS and t is not None and t >= t_inject_mono:
-                d = t - t_inject_mono
+            if t is None or t < t_inject_mono:
+                continue
+            peer = (e.get("peers") or {}).get(faulted) if faulted and e.get("ev") == "step" else None
+            if e.get("ev") in REACTION_EVENTS or (isinstance(peer, dict) and peer.get("use") not in (None, "predicted")):
+                d = t - t_inject_mono                       # a reaction, or a peer no longer trusting its plan
                 detected = d if detected is None else min(detected, d)
                 break
     return RunOutcome(int(truth.get("collisions", 0)), truth.get("min_separation_m"),
@@ -424,7 +427,9 @@ def fly_fault(sc, fault: Fault, out_dir: Path, speedup: float = 1.0) -> RunOutco
     from companion.ground import sitl
 
     inj = fault.make(sc)
-    settings = sitl.SitlSettings(speedup=speedup, mavlink_proxy=fault.proxy, sim_args=fault.sim_args)
+    # only the faulted vehicle's MAVLink goes through a proxy (the others fly their links as always)
+    settings = sitl.SitlSettings(speedup=speedup, mavlink_proxy=(fault.vehicle,) if fault.proxy else False,
+                                 sim_args=fault.sim_args)
     lab = None
     try:
         if fault.multihost:
@@ -440,12 +445,12 @@ def fly_fault(sc, fault: Fault, out_dir: Path, speedup: float = 1.0) -> RunOutco
         log.error("%s: %s", fault.name, e)
         truth_path = out_dir / "truth.json"
         truth = json.loads(truth_path.read_text()) if truth_path.exists() else {}
-        return outcome_from_run(sc, out_dir, truth, {}, inj.t_inject_mono, set())
+        return outcome_from_run(sc, out_dir, truth, {}, inj.t_inject_mono, set(), fault.vehicle)
     finally:
         if lab is not None:
             lab.close()
     killed = {fault.vehicle} if isinstance(inj, (Kill, Freeze)) and fault.vehicle else set()
-    return outcome_from_run(sc, out_dir, res.truth, res.exit_codes, inj.t_inject_mono, killed)
+    return outcome_from_run(sc, out_dir, res.truth, res.exit_codes, inj.t_inject_mono, killed, fault.vehicle)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -95,9 +95,10 @@ class SitlSettings:
         After every companion has exited, how long (wall s, at speedup 1) the simulator keeps running
         until every vehicle is disarmed (a vehicle whose companion died flies its autopilot's failsafe
         home); watched on the simulator's GCS link (``companion.ground.gcswatch``). 0: do not wait.
-    mavlink_proxy : bool
-        Put an impairing UDP proxy (``companion.ground.netem``) between the simulator and each companion,
-        so a fault injector can drop, delay, duplicate or black out that vehicle's MAVLink traffic.
+    mavlink_proxy : bool or tuple of str
+        Put an impairing UDP proxy (``companion.ground.netem``) between the simulator and each companion
+        (True) or the named vehicles' companions, so a fault injector can drop, delay, duplicate or black
+        out that vehicle's MAVLink traffic.
     secure : bool
         Mutual TLS with per-vehicle certificates and Zenoh access control (default true); false: plain
         TCP, anyone on the host can join (for comparisons only).
@@ -127,7 +128,7 @@ class SitlSettings:
     landing_margin_s: float = 90.0
     sim_args: tuple[str, ...] = ()
     lease_ms: int = 1000
-    mavlink_proxy: bool = False
+    mavlink_proxy: bool | tuple[str, ...] = False
     placement: object = None     # companion.ground.multihost.HostPlacement: one network namespace per host
     wait_landed_s: float = 90.0
     mavlink_signing: bool = True
@@ -366,6 +367,13 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         if settings.vehicle_config_append:
             with open(cfgs[v.name], "a", encoding="utf-8") as f:
                 f.write("\n" + settings.vehicle_config_append + "\n")
+    proxied = ({v.name for v in sc.vehicles} if settings.mavlink_proxy is True
+               else set(settings.mavlink_proxy or ()))
+    for i, v in enumerate(sc.vehicles):
+        if settings.mavlink_proxy and v.name not in proxied:   # straight to the simulator, no proxy
+            text = cfgs[v.name].read_text()
+            cfgs[v.name].write_text(text.replace(f"udpin:127.0.0.1:{comp_base + i}\"",
+                                                 f"udpin:127.0.0.1:{port_base + i}\""))
     placement = settings.placement
     if placement is not None:
         for v in sc.vehicles:
@@ -389,8 +397,9 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
         if settings.mavlink_proxy:
             from companion.ground.netem import UdpProxy
             for i, v in enumerate(sc.vehicles):
-                proxies[v.name] = UdpProxy(("127.0.0.1", port_base + i), ("127.0.0.1", comp_base + i),
-                                           seed=i).start()
+                if v.name in proxied:
+                    proxies[v.name] = UdpProxy(("127.0.0.1", port_base + i), ("127.0.0.1", comp_base + i),
+                                               seed=i).start()
         if placement is not None:
             for name, args in placement.relays(port_base):
                 procs.start(name, args, logs / f"{name}.out")
