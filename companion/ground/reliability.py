@@ -515,6 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         print("reliability: --runs must be >= 1", file=sys.stderr)
         return 2
     base = ROOT / "runs" / f"reliability-{time.strftime('%Y%m%d-%H%M%S')}"
+    stamp = {"scenario": sc.name, "date": time.strftime("%Y-%m-%d"), "commit": _commit()}   # what flies
     rows = []
     from companion.ground.multihost import NetnsLab
 
@@ -529,7 +530,6 @@ def main(argv: list[str] | None = None) -> int:
         log.info("%s: %s", f.name, "pass" if rows[-1]["passed"] else f"FAIL {rows[-1]['why']}")
     out = args.out or base / "reliability.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    stamp = {"scenario": sc.name, "date": time.strftime("%Y-%m-%d"), "commit": _commit()}
     out.write_text(json.dumps([dict(r, **stamp) for r in rows], indent=1))
     print_table(rows)
     print(f"written: {out}")
