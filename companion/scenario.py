@@ -34,7 +34,10 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
 ``[[fault]]``
     ``vehicle`` (a vehicle's name), ``kind`` (``"stop"``: the vehicle stops in place, hovers there and stops
     publishing its plan, thesis 7.3), ``at_s`` (>= 0, flight time).
-``[expect]`` (optional; what the scenario tests and ``fly`` check against, see ``Expectations``)
+``[expect]`` (optional; what the scenario tests and ``fly`` check against, see ``Expectations``): the
+    bounds of the fast loop. ``[expect.sitl]`` (optional, same keys): the keys that differ in SITL (real
+    tracking, take-off and landing, ground truth); keys it does not name are ``[expect]``'s.
+    ``Scenario.expect_for(loop)`` gives a loop's bounds.
 
 Every validation error raises ``ScenarioError`` with a message naming the file, the key and the fix.
 Unknown keys are errors, so typos never pass silently.
@@ -150,6 +153,11 @@ class Expectations:
     leader_enters_unseen : bool
         The leader's flown path comes within the followers' critical radius of an obstacle it does not
         know (so the followers, not the leader, must avoid it; figs. 7.7-7.9).
+    surface_margin_m : float
+        Tracking margin of the clearances: every surface gap a follower keeps (to every other vehicle,
+        ``min_separation_m``, and to every box) must be at least the follower ``r_a_m`` minus this
+        (default: not checked). The planners keep r_a in their plans; a flown vehicle tracks its plan
+        only to within a margin (README, "Scenarios").
     """
 
     formation_error_rms_max_m: float = math.inf
@@ -157,6 +165,11 @@ class Expectations:
     all_reach_goal: bool = True
     no_collision: bool = True
     leader_enters_unseen: bool = False
+    surface_margin_m: float = math.inf
+
+
+#: The loops a scenario can be flown in; ``[expect.<loop>]`` overrides ``[expect]`` for that loop.
+LOOPS = ("fast", "sitl")
 
 
 @dataclass(frozen=True)
@@ -179,6 +192,14 @@ class Scenario:
     follower_overrides: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     faults: tuple[Fault, ...] = ()
     expect: Expectations = Expectations()
+    expect_by_loop: Mapping[str, Expectations] = field(default_factory=lambda: MappingProxyType({}))
+
+    def expect_for(self, loop: str) -> Expectations:
+        """The bounds of a flight in ``loop`` (``"fast"`` or ``"sitl"``): ``[expect]`` with the keys of
+        ``[expect.<loop>]`` replaced."""
+        if loop not in LOOPS:
+            raise ValueError(f"unknown loop {loop!r}; use one of {LOOPS}")
+        return self.expect_by_loop.get(loop, self.expect)
 
     @property
     def leader(self) -> VehicleSpec:
@@ -444,7 +465,7 @@ class _Validator:
         fo = self.settings_table(pl, "planner.follower")
 
         faults = self.faults(doc, vehicles)
-        expect = self.expectations(doc)
+        expect, expect_by_loop = self.expectations(doc)
         self.slots_apart(vehicles, fo)
 
         for b in obstacles:
@@ -458,7 +479,8 @@ class _Validator:
                         vehicles=tuple(vehicles), obstacles=tuple(obstacles), goal=goal,
                         start_alt_m=start_alt, start_yaw_rad=yaw, ground_alt_m=ground_alt,
                         leader_period_s=leader_period, follower_period_s=follower_period,
-                        leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect)
+                        leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect,
+                        expect_by_loop=MappingProxyType(expect_by_loop))
 
     def vehicles(self, doc, ground_alt: float) -> list[VehicleSpec]:
         raw = self.array_of_tables(doc, "vehicle")
@@ -591,15 +613,33 @@ class _Validator:
             out.append(Fault(veh, kind, self.number(t, key, "at_s", lo=0.0)))
         return out
 
-    def expectations(self, doc) -> Expectations:
+    def expectations(self, doc) -> tuple[Expectations, dict[str, Expectations]]:
+        """``[expect]`` and, per loop with an ``[expect.<loop>]`` sub-table, ``[expect]`` overridden by it."""
         fields_ = {f.name: f for f in dataclasses.fields(Expectations)}
-        t = self.table(doc, "expect", set(fields_), required=False)
-        kw = {}
-        for k, f in fields_.items():
-            if k not in t:
-                continue
-            if isinstance(f.default, bool):
-                kw[k] = self.boolean(t, "expect", k, f.default)
-            else:
-                kw[k] = self.number(t, "expect", k, lo=0.0, lo_open=True)
-        return Expectations(**kw)
+        t = self.table(doc, "expect", set(fields_) | set(LOOPS), required=False)
+
+        def read(tab, key, base: dict) -> dict:
+            kw = dict(base)
+            for k, f in fields_.items():
+                if k not in tab:
+                    continue
+                if isinstance(f.default, bool):
+                    kw[k] = self.boolean(tab, key, k, f.default)
+                elif k == "surface_margin_m":
+                    kw[k] = self.number(tab, key, k, lo=0.0)
+                else:
+                    kw[k] = self.number(tab, key, k, lo=0.0, lo_open=True)
+            return kw
+
+        base = read(t, "expect", {})
+        by_loop = {}
+        for loop in LOOPS:
+            if loop in t:
+                key = f"expect.{loop}"
+                sub = t[loop]
+                if not isinstance(sub, dict):
+                    self.fail(key, f"expected a table, got {type(sub).__name__}",
+                              f"write [{key}] with the keys that differ in the {loop} loop")
+                self.no_unknown(sub, key, set(fields_))
+                by_loop[loop] = Expectations(**read(sub, key, base))
+        return Expectations(**base), by_loop

@@ -122,6 +122,49 @@ def test_bad_files_name_file_key_and_fix(old, new, expect):
     assert "fix:" in msg
 
 
+
+EXPECT = """
+[expect]
+formation_error_rms_max_m = 0.4
+formation_error_max_max_m = 1.2
+[expect.sitl]
+formation_error_max_max_m = 1.5
+surface_margin_m = 0.1
+"""
+
+
+def test_expect_sitl_overrides_only_the_keys_it_names():
+    sc = loads(GOOD + EXPECT, "tiny.toml", check_settings=False)
+    fast, sitl = sc.expect_for("fast"), sc.expect_for("sitl")
+    assert fast == sc.expect
+    assert (fast.formation_error_rms_max_m, fast.formation_error_max_max_m) == (0.4, 1.2)
+    assert math.isinf(fast.surface_margin_m)                       # not checked in the fast loop
+    assert (sitl.formation_error_rms_max_m, sitl.formation_error_max_max_m) == (0.4, 1.5)
+    assert sitl.surface_margin_m == 0.1 and sitl.all_reach_goal and sitl.no_collision
+    plain = loads(GOOD + "[expect]\nformation_error_rms_max_m = 0.4\n", "tiny.toml", check_settings=False)
+    assert plain.expect_for("sitl") == plain.expect_for("fast") == plain.expect
+    with pytest.raises(ValueError):
+        sc.expect_for("hitl")
+
+
+@pytest.mark.parametrize("old,new,expect", [
+    ("[expect.sitl]", "[expect.hitl]", "expect.hitl: unknown key"),
+    ("surface_margin_m = 0.1", "surface_margin_m = -0.1", "expect.sitl.surface_margin_m: must be >= 0"),
+    ("surface_margin_m = 0.1", "surface_margn_m = 0.1", "expect.sitl.surface_margn_m: unknown key"),
+    ("surface_margin_m = 0.1", "surface_margin_m = true", "expect.sitl.surface_margin_m: expected a finite"),
+    ("formation_error_max_max_m = 1.5", "formation_error_max_max_m = 0", "expect.sitl.formation_error_max_max_m: "
+     "must be > 0"),
+    ("[expect.sitl]\nformation_error_max_max_m = 1.5\nsurface_margin_m = 0.1\n", "sitl = 1\n",
+     "expect.sitl: expected a table"),
+])
+def test_bad_expect_tables_name_file_key_and_fix(old, new, expect):
+    text = GOOD + EXPECT
+    assert old in text, old
+    with pytest.raises(ScenarioError) as ei:
+        loads(text.replace(old, new, 1), "config/scenarios/x.toml", check_settings=False)
+    msg = str(ei.value)
+    assert msg.startswith("config/scenarios/x.toml: ") and expect in msg and "fix:" in msg, msg
+
 @pytest.mark.parametrize("slot, expect", [
     ("[0.0, 0.0, 0.0]", "follower 'f1': slot [0.0, 0.0, 0.0] is 0.00 m from the leader 'lead', less than the two "
                         "radii plus r_a (0.80 m); fix: move the slot at least 0.80 m from [0, 0, 0]"),

@@ -196,13 +196,27 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
     return m
 
 
-def check_expectations(rec: FlightRecord, metrics: dict[str, Any], unseen_margin_m: float) -> list[str]:
+def follower_surface_gap_m(rec: FlightRecord, metrics: dict[str, Any]) -> float | None:
+    """The smallest surface gap a follower kept: to another vehicle (``min_separation_m``, every pair) or
+    to a box (its centre distance minus its radius), m; None when there is nothing to measure."""
+    gaps = [metrics["min_separation_m"]] if metrics.get("min_separation_m") is not None else []
+    by_vehicle = metrics.get("obstacle_centre_distance_by_vehicle_m") or {}
+    for v in rec.scenario.followers:
+        d = by_vehicle.get(v.name)
+        if d is not None:
+            gaps.append(d - v.radius_m)
+    return min(gaps) if gaps else None
+
+
+def check_expectations(rec: FlightRecord, metrics: dict[str, Any], unseen_margin_m: float,
+                       expect=None) -> list[str]:
     """Violations of the scenario's ``[expect]`` table, as readable sentences (empty: all met).
 
     ``unseen_margin_m``: the leader "enters" an unseen obstacle's region when its flown path comes closer
-    than this (the formation radius a leader that knew the obstacle would have kept).
+    than this (the formation radius a leader that knew the obstacle would have kept). ``expect``: the
+    bounds to check (``Scenario.expect_for(loop)``; default the scenario's ``[expect]``, the fast loop's).
     """
-    e = rec.scenario.expect
+    e = rec.scenario.expect if expect is None else expect
     bad = []
     if e.no_collision and metrics["collisions"]:
         bad.append(f"{len(metrics['collisions'])} collision(s): {metrics['collisions'][:3]}")
@@ -217,6 +231,12 @@ def check_expectations(rec: FlightRecord, metrics: dict[str, Any], unseen_margin
     if e.leader_enters_unseen and not (metrics["leader_min_distance_to_unseen_m"] < unseen_margin_m):
         bad.append(f"leader kept {metrics['leader_min_distance_to_unseen_m']:.2f} m >= {unseen_margin_m:.2f} m "
                    "from the unseen obstacles: the followers were never challenged")
+    if math.isfinite(e.surface_margin_m):
+        r_a_m = rec.scenario.follower_settings().r_a_m
+        gap = follower_surface_gap_m(rec, metrics)
+        if gap is not None and gap < r_a_m - e.surface_margin_m:
+            bad.append(f"a follower's surface gap was {gap:.2f} m < r_a {r_a_m:.2f} m - margin "
+                       f"{e.surface_margin_m:.2f} m")
     return bad
 
 
