@@ -34,3 +34,35 @@ def test_summary_takes_worst_and_median_of_each_metric(tmp_path):
     (tmp_path / "demo" / "fast-0" / "metrics.json").write_text(json.dumps(runs[0]))
     got = bounds.collect(tmp_path)
     assert sorted(got["demo"]) == ["fast", "sitl"] and len(got["demo"]["sitl"]) == 3
+
+
+def test_failed_runs_are_reported_apart_and_the_margin_comes_from_the_worst_gap():
+    good = {"formation_error_rms_m": 0.2, "formation_error_max_m": 0.8, "follower_surface_gap_m": 0.15,
+            "companion_exit_codes": {"leader": 0, "f1": 0}, "all_reached_goal": True, "collisions": []}
+    stalled = dict(good, formation_error_rms_m=3.0, follower_surface_gap_m=-1.0, outcome="time_limit",
+                   companion_exit_codes={"leader": 1, "f1": 1})
+    s = bounds.summarise([good, stalled], r_a_m=0.25)
+    assert s["n"] == 2 and s["n_valid"] == 1
+    assert s["invalid"] == [{"outcome": "time_limit", "exit_codes": {"leader": 1, "f1": 1}}]
+    assert s["formation_error_rms_m"]["worst"] == 0.2
+    # shortfall 0.10 m below r_a, x 1.2 = 0.12, rounded up to 0.15
+    assert s["follower_surface_gap_m"]["surface_margin_m"] == pytest.approx(0.15)
+    assert bounds.derived_surface_margin(0.5, 0.25) == bounds.MIN_SURFACE_MARGIN_M
+
+
+def test_expect_section_is_a_valid_expect_table_with_the_measurements_as_comments():
+    import tomllib
+
+    from companion.scenario import loads
+
+    s = bounds.summarise([{"formation_error_rms_m": 0.3, "formation_error_max_m": 1.0,
+                           "follower_surface_gap_m": 0.2, "all_reached_goal": True, "collisions": []}], 0.25)
+    text = bounds.expect_section("x", {"fast": s, "sitl": s}, {"commit": "abc1234", "started_utc": "2026-12-15 05:46"},
+                                 {"leader_enters_unseen": True})
+    doc = tomllib.loads(text)["expect"]
+    assert doc["formation_error_rms_max_m"] == pytest.approx(0.4) and doc["leader_enters_unseen"] is True
+    assert doc["sitl"]["surface_margin_m"] == pytest.approx(0.1)
+    assert "# 0.30 / 0.30 m" in text and "commit abc1234" in text
+    from tests.test_scenario import GOOD
+    sc = loads(GOOD + text, "x.toml", check_settings=False)
+    assert sc.expect_for("sitl").formation_error_max_max_m == pytest.approx(1.2)

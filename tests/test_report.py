@@ -137,13 +137,13 @@ def test_surface_margin_bounds_the_followers_gaps_to_vehicles_and_boxes():
     rec = _record()
     m = compute_metrics(rec)
     # the smallest follower gap is leader-f2 (sqrt(5) - 0.6 = 1.64 m); f2 keeps 0.7 m from the post
-    assert follower_surface_gap_m(rec, m) == pytest.approx(0.7)
+    assert follower_surface_gap_m(rec.scenario, m) == pytest.approx(0.7)
     r_a = rec.scenario.follower_settings().r_a_m
     e = rec.scenario.expect
     assert check_expectations(rec, m, 1.0, expect=dataclasses.replace(e, surface_margin_m=0.0)) == []
     near = _record(ylo=-3.0, yhi=-1.2)     # f2 at y = -1 passes 0.2 m from the post: a surface gap of -0.1 m
     mn = compute_metrics(near)
-    gap = follower_surface_gap_m(near, mn)
+    gap = follower_surface_gap_m(near.scenario, mn)
     assert gap == pytest.approx(-0.1)
     msgs = check_expectations(near, mn, 1.0, expect=dataclasses.replace(e, surface_margin_m=0.1))
     assert any("surface gap was -0.10 m < r_a" in s for s in msgs), msgs

@@ -4,6 +4,9 @@ Usage::
 
     python -m companion.ground.bounds fly --loop fast|sitl [--runs 5] [--out DIR] [--speedup K] [SCENARIO ...]
     python -m companion.ground.bounds summary DIR [--json FILE]
+    python -m companion.ground.bounds results DIR [--dest docs/results]
+    python -m companion.ground.bounds annotate DIR [SCENARIO ...]
+    python -m companion.ground.bounds table DIR
 
 ``fly`` flies each scenario (default: every file in ``config/scenarios/``) ``--runs`` times with
 ``./scripts/fly``'s entry point in a subprocess, one flight at a time, into
@@ -11,7 +14,13 @@ Usage::
 ``metrics.json`` is kept, so an interrupted series resumes where it stopped). ``DIR/meta.json`` records the
 commit and the date. ``summary`` reads every run folder under ``DIR`` and prints, per scenario and loop,
 the worst and the median of each bounded metric and the bound the project's rule derives from them
-(:func:`derived_bound`: the worst of the runs times :data:`MARGIN`, rounded up to 0.05 m).
+(:func:`derived_bound`: the worst of the runs times :data:`MARGIN`, rounded up to 0.05 m; the clearance's
+tracking margin from the worst follower surface gap, :func:`derived_surface_margin`). Runs in which a
+companion failed (exit code not 0) are left out of the statistics and counted apart. ``results`` writes
+``docs/results/<scenario>-<loop>.json`` (summary, every run's key numbers, the median run's full metrics,
+the commit and date); ``annotate`` rewrites each scenario's ``[expect]`` / ``[expect.sitl]`` tables
+(the last tables of the file) with the derived bounds and the measurements as comments; ``table`` prints
+the README's table.
 
 The statistics are pure functions of the metrics dictionaries (:func:`summarise`).
 """
@@ -33,12 +42,14 @@ ROOT = Path(__file__).resolve().parents[2]
 MARGIN = 1.2
 #: Bounds are rounded up to this step, m.
 STEP_M = 0.05
+#: The smallest tracking margin of the clearance bound, m (a margin of 0 would fail on sampling alone).
+MIN_SURFACE_MARGIN_M = 0.05
 
 #: Metrics with an upper bound (larger is worse) and their ``[expect]`` key.
 UPPER = {"formation_error_rms_m": "formation_error_rms_max_m",
          "formation_error_max_m": "formation_error_max_max_m"}
-#: Metrics where smaller is worse (reported, not bounded by the factor rule).
-LOWER = ("min_separation_m", "min_obstacle_clearance_m")
+#: Metrics where smaller is worse (reported; the follower gap gives ``surface_margin_m``).
+LOWER = ("follower_surface_gap_m", "min_separation_m", "min_obstacle_clearance_m")
 
 
 def derived_bound(worst: float, margin: float = MARGIN, step_m: float = STEP_M) -> float:
@@ -51,23 +62,52 @@ def derived_bound(worst: float, margin: float = MARGIN, step_m: float = STEP_M) 
     return round(math.ceil(x / step_m - 1e-9) * step_m, 10)
 
 
-def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Worst, median and derived bound of each bounded metric over ``runs`` (metrics.json dictionaries).
+def derived_surface_margin(worst_gap_m: float, r_a_m: float, margin: float = MARGIN,
+                           step_m: float = STEP_M, floor_m: float = MIN_SURFACE_MARGIN_M) -> float:
+    """The tracking margin of the clearance bound ``gap >= r_a - margin``: the worst shortfall below
+    ``r_a`` times ``margin``, rounded up to ``step_m``, at least ``floor_m``.
 
-    Returns ``{"n": n, "all_reached_goal": k, "collisions": c, metric: {"worst", "median", "bound"}}``;
-    for the LOWER metrics ``worst`` is the smallest value and there is no ``bound``.
+    >>> derived_surface_margin(0.10, 0.25), derived_surface_margin(0.40, 0.25)
+    (0.2, 0.05)
     """
-    out: dict[str, Any] = {"n": len(runs),
-                           "all_reached_goal": sum(bool(r.get("all_reached_goal")) for r in runs),
-                           "collisions": sum(len(r.get("collisions") or []) for r in runs)}
+    return max(floor_m, derived_bound(max(0.0, r_a_m - worst_gap_m), margin, step_m))
+
+
+def valid(run: dict[str, Any]) -> bool:
+    """A run counts for the statistics unless a companion exited with a failure (SITL: on a loaded
+    machine the simulator can stall past the companions' link-loss timeout; such runs measure the machine,
+    and are reported apart)."""
+    codes = run.get("companion_exit_codes")
+    return not codes or all(c == 0 for c in codes.values())
+
+
+def summarise(runs: list[dict[str, Any]], r_a_m: float | None = None) -> dict[str, Any]:
+    """Worst, median and derived bound of each bounded metric over the valid ``runs`` (metrics.json
+    dictionaries, with ``follower_surface_gap_m`` added by :func:`collect`).
+
+    Returns ``{"n": n, "n_valid": k, "invalid": [...], "all_reached_goal": ..., "collisions": ...,
+    metric: {"worst", "median", "bound"}}``; for the LOWER metrics ``worst`` is the smallest value and
+    the follower gap's entry has the derived ``surface_margin_m`` when ``r_a_m`` is given.
+    """
+    ok = [r for r in runs if valid(r)]
+    out: dict[str, Any] = {"n": len(runs), "n_valid": len(ok),
+                           "invalid": [{"outcome": r.get("outcome"), "exit_codes": r.get("companion_exit_codes")}
+                                       for r in runs if not valid(r)],
+                           "all_reached_goal": sum(bool(r.get("all_reached_goal")) for r in ok),
+                           "collisions": sum(len(r.get("collisions") or []) for r in ok)}
     for m in UPPER:
-        xs = [float(r[m]) for r in runs if r.get(m) is not None]
+        xs = [float(r[m]) for r in ok if r.get(m) is not None]
         if xs:
             out[m] = {"worst": max(xs), "median": statistics.median(xs), "bound": derived_bound(max(xs))}
     for m in LOWER:
-        xs = [float(r[m]) for r in runs if r.get(m) is not None]
+        xs = [float(r[m]) for r in ok if r.get(m) is not None]
         if xs:
             out[m] = {"worst": min(xs), "median": statistics.median(xs)}
+            if m == "follower_surface_gap_m" and r_a_m is not None:
+                out[m]["surface_margin_m"] = derived_surface_margin(min(xs), r_a_m)
+    rt = [r["sim_run"]["real_time_factor"] for r in ok if isinstance(r.get("sim_run"), dict)]
+    if rt:
+        out["sim_real_time_factor_median"] = statistics.median(rt)
     return out
 
 
@@ -111,17 +151,44 @@ def cmd_fly(args) -> int:
 
 
 def collect(out: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
-    """``{scenario: {loop: [metrics, ...]}}`` from the run folders under ``out``."""
+    """``{scenario: {loop: [metrics, ...]}}`` from the run folders under ``out``; each run gets
+    ``run_dir`` and, when its scenario loads, ``follower_surface_gap_m``."""
+    from companion import scenario as scenario_mod
+    from companion.ground.report import follower_surface_gap_m
+
     res: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    scs: dict[str, Any] = {}
     for p in sorted(Path(out).glob("*/*-*/metrics.json")):
         loop = p.parent.name.rsplit("-", 1)[0]
-        res.setdefault(p.parent.parent.name, {}).setdefault(loop, []).append(json.loads(p.read_text()))
+        name = p.parent.parent.name
+        m = json.loads(p.read_text())
+        m["run_dir"] = str(p.parent)
+        try:
+            sc = scs.setdefault(name, scenario_mod.load(name))
+            m["follower_surface_gap_m"] = follower_surface_gap_m(sc, m)
+        except (scenario_mod.ScenarioError, FileNotFoundError, KeyError):
+            pass
+        res.setdefault(name, {}).setdefault(loop, []).append(m)
     return res
 
 
+def _r_a_m(name: str) -> float | None:
+    from companion import scenario as scenario_mod
+
+    try:
+        return scenario_mod.load(name).follower_settings().r_a_m
+    except (scenario_mod.ScenarioError, FileNotFoundError):
+        return None
+
+
+def tables(out: Path) -> dict[str, dict[str, dict[str, Any]]]:
+    """``{scenario: {loop: summarise(...)}}`` of the runs under ``out``."""
+    return {sc: {loop: summarise(runs, _r_a_m(sc)) for loop, runs in loops.items()}
+            for sc, loops in collect(out).items()}
+
+
 def cmd_summary(args) -> int:
-    data = collect(Path(args.out))
-    table = {sc: {loop: summarise(runs) for loop, runs in loops.items()} for sc, loops in data.items()}
+    table = tables(Path(args.out))
     for sc, loops in table.items():
         for loop, s in sorted(loops.items()):
             cells = []
@@ -129,11 +196,125 @@ def cmd_summary(args) -> int:
                 if m in s:
                     v = s[m]
                     b = f" -> {v['bound']:.2f}" if "bound" in v else ""
+                    b += f" -> margin {v['surface_margin_m']:.2f}" if "surface_margin_m" in v else ""
                     cells.append(f"{m} worst {v['worst']:.2f} med {v['median']:.2f}{b}")
-            print(f"{sc:34s} {loop:4s} n={s['n']} goal={s['all_reached_goal']} coll={s['collisions']} | "
-                  + " | ".join(cells))
+            print(f"{sc:32s} {loop:4s} n={s['n']} valid={s['n_valid']} goal={s['all_reached_goal']} "
+                  f"coll={s['collisions']} | " + " | ".join(cells))
     if args.json:
         Path(args.json).write_text(json.dumps(table, indent=2) + "\n")
+    return 0
+
+
+def _meta(out: Path) -> dict[str, Any]:
+    p = Path(out) / "meta.json"
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def cmd_results(args) -> int:
+    """docs/results/<scenario>-<loop>.json: the summary, every run's key numbers and the full metrics of
+    the median run (by formation error RMS), with the commit and date they were measured at."""
+    out, meta = Path(args.out), _meta(Path(args.out))
+    dest = Path(args.dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    keys = ("outcome", "all_reached_goal", "formation_error_rms_m", "formation_error_max_m",
+            "follower_surface_gap_m", "min_separation_m", "min_obstacle_clearance_m", "setpoint_rate_min_hz",
+            "companion_exit_codes", "sim_run")
+    for sc, loops in collect(out).items():
+        for loop, runs in loops.items():
+            ok = sorted((r for r in runs if valid(r)), key=lambda r: r["formation_error_rms_m"])
+            median_run = ok[(len(ok) - 1) // 2] if ok else runs[0]
+            doc = {"scenario": sc, "loop": loop, "commit": meta.get("commit", "unknown"),
+                   "measured_utc": meta.get("started_utc"), "speedup": meta.get("speedup", {}).get(loop, 1.0),
+                   "rule": f"bound = worst of the valid runs x {MARGIN}, rounded up to {STEP_M} m",
+                   "summary": summarise(runs, _r_a_m(sc)),
+                   "runs": [{k: r.get(k) for k in keys} for r in runs],
+                   "median_run_metrics": {k: v for k, v in median_run.items() if k != "run_dir"}}
+            (dest / f"{sc}-{loop}.json").write_text(json.dumps(doc, indent=2) + "\n")
+            print(f"wrote {dest / f'{sc}-{loop}.json'}")
+    return 0
+
+
+def expect_section(name: str, table: dict[str, dict[str, Any]], meta: dict[str, Any],
+                   flags: dict[str, bool]) -> str:
+    """The ``[expect]`` (fast loop) and ``[expect.sitl]`` tables of scenario ``name`` from its summaries,
+    each bound with its measured worst / median as a comment. ``flags``: the boolean keys to keep."""
+    date = (meta.get("started_utc") or "")[:10]
+    commit = meta.get("commit", "unknown")
+    lines = []
+    for loop, header in (("fast", "[expect]"), ("sitl", "[expect.sitl]")):
+        s = table.get(loop)
+        if s is None or s["n_valid"] == 0:
+            continue
+        what = "fast loop" if loop == "fast" else f"SITL at {meta.get('speedup', {}).get('sitl', 1.0):g}x real time"
+        skipped = f"; {s['n'] - s['n_valid']} run(s) left out: a companion failed" if s["n"] > s["n_valid"] else ""
+        lines += ["", header] if lines else [header]
+        if loop == "fast":
+            lines.append("# bounds of the fast loop; [expect.sitl] below replaces the keys it names in SITL")
+        lines.append(f"# derived by ./scripts/bounds_runs: worst of the runs x {MARGIN}, rounded up to {STEP_M} m;")
+        lines.append(f"# {what}, {s['n_valid']} runs{skipped}, {date}, commit {commit}; comments: worst / median")
+        for metric, key in UPPER.items():
+            if metric in s:
+                v = s[metric]
+                lines.append(f"{key} = {v['bound']:.2f}".ljust(34) + f"# {v['worst']:.2f} / {v['median']:.2f} m")
+        g = s.get("follower_surface_gap_m")
+        if g and "surface_margin_m" in g:
+            lines.append(f"surface_margin_m = {g['surface_margin_m']:.2f}".ljust(34)
+                         + f"# follower surface gap {g['worst']:.2f} / {g['median']:.2f} m (r_a - margin)")
+        if loop == "fast":
+            lines += [f"{k} = {'true' if v else 'false'}" for k, v in flags.items()]
+    return "\n".join(lines) + "\n"
+
+
+def cmd_annotate(args) -> int:
+    """Rewrite the ``[expect]`` tables (the last tables of each file) from the runs under ``out``."""
+    import tomllib
+
+    out, meta = Path(args.out), _meta(Path(args.out))
+    table = tables(out)
+    for sc in _scenarios(args.scenarios):
+        if sc not in table:
+            continue
+        path = ROOT / "config" / "scenarios" / f"{sc}.toml"
+        text = path.read_text()
+        i = text.find("\n[expect]")
+        if i < 0:
+            print(f"{path}: no [expect] table, skipped")
+            continue
+        old = tomllib.loads(text).get("expect", {})
+        flags = {k: v for k, v in old.items() if isinstance(v, bool)}
+        path.write_text(text[:i + 1] + expect_section(sc, table[sc], meta, flags))
+        print(f"rewrote {path}")
+    return 0
+
+
+def markdown_table(table: dict[str, dict[str, dict[str, Any]]], loaded: dict[str, Any]) -> str:
+    """The README's bound table: per scenario and loop the bounds in force (``loaded``: scenario name ->
+    ``Scenario``) and the measured worst / median."""
+    rows = ["| scenario | loop | runs | bound RMS / max [m] | measured RMS worst / median [m] "
+            "| measured max worst / median [m] | follower gap worst [m] (bound r_a - margin) | contacts |",
+            "|---|---|---|---|---|---|---|---|"]
+    for sc in sorted(table):
+        for loop in ("fast", "sitl"):
+            s = table[sc].get(loop)
+            if not s or not s["n_valid"]:
+                continue
+            e = loaded[sc].expect_for(loop)
+            r_a = loaded[sc].follower_settings().r_a_m
+            rms, mx, g = s["formation_error_rms_m"], s["formation_error_max_m"], s.get("follower_surface_gap_m")
+            runs = f"{s['n_valid']}" + (f" (+{s['n'] - s['n_valid']} failed)" if s["n"] > s["n_valid"] else "")
+            gb = f"{r_a - e.surface_margin_m:.2f}" if math.isfinite(e.surface_margin_m) else "-"
+            rows.append(f"| `{sc}` | {loop} | {runs} | {e.formation_error_rms_max_m:.2f} / "
+                        f"{e.formation_error_max_max_m:.2f} | {rms['worst']:.2f} / {rms['median']:.2f} | "
+                        f"{mx['worst']:.2f} / {mx['median']:.2f} | "
+                        f"{g['worst']:.2f} ({gb}) | {s['collisions']} |" if g else "")
+    return "\n".join(rows) + "\n"
+
+
+def cmd_table(args) -> int:
+    from companion import scenario as scenario_mod
+
+    table = tables(Path(args.out))
+    print(markdown_table(table, {sc: scenario_mod.load(sc) for sc in table}), end="")
     return 0
 
 
@@ -149,8 +330,17 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("summary", help="worst/median per scenario and loop")
     s.add_argument("out")
     s.add_argument("--json", default=None)
+    r = sub.add_parser("results", help="write docs/results/<scenario>-<loop>.json")
+    r.add_argument("out")
+    r.add_argument("--dest", default=str(ROOT / "docs" / "results"))
+    a = sub.add_parser("annotate", help="rewrite the scenarios' [expect] tables from the runs")
+    a.add_argument("out")
+    a.add_argument("scenarios", nargs="*")
+    t = sub.add_parser("table", help="print the README's markdown bound table")
+    t.add_argument("out")
     args = p.parse_args(argv)
-    return cmd_fly(args) if args.cmd == "fly" else cmd_summary(args)
+    return {"fly": cmd_fly, "summary": cmd_summary, "results": cmd_results, "annotate": cmd_annotate,
+            "table": cmd_table}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -196,12 +196,13 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
     return m
 
 
-def follower_surface_gap_m(rec: FlightRecord, metrics: dict[str, Any]) -> float | None:
-    """The smallest surface gap a follower kept: to another vehicle (``min_separation_m``, every pair) or
-    to a box (its centre distance minus its radius), m; None when there is nothing to measure."""
+def follower_surface_gap_m(sc, metrics: dict[str, Any]) -> float | None:
+    """The smallest surface gap a follower of scenario ``sc`` kept: to another vehicle
+    (``min_separation_m``, every pair) or to a box (its centre distance minus its radius), m; None when
+    there is nothing to measure."""
     gaps = [metrics["min_separation_m"]] if metrics.get("min_separation_m") is not None else []
     by_vehicle = metrics.get("obstacle_centre_distance_by_vehicle_m") or {}
-    for v in rec.scenario.followers:
+    for v in sc.followers:
         d = by_vehicle.get(v.name)
         if d is not None:
             gaps.append(d - v.radius_m)
@@ -233,7 +234,7 @@ def check_expectations(rec: FlightRecord, metrics: dict[str, Any], unseen_margin
                    "from the unseen obstacles: the followers were never challenged")
     if math.isfinite(e.surface_margin_m):
         r_a_m = rec.scenario.follower_settings().r_a_m
-        gap = follower_surface_gap_m(rec, metrics)
+        gap = follower_surface_gap_m(rec.scenario, metrics)
         if gap is not None and gap < r_a_m - e.surface_margin_m:
             bad.append(f"a follower's surface gap was {gap:.2f} m < r_a {r_a_m:.2f} m - margin "
                        f"{e.surface_margin_m:.2f} m")
