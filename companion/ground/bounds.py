@@ -64,8 +64,8 @@ def derived_bound(worst: float, margin: float = MARGIN, step_m: float = STEP_M) 
 
 def derived_surface_margin(worst_gap_m: float, r_a_m: float, margin: float = MARGIN,
                            step_m: float = STEP_M, floor_m: float = MIN_SURFACE_MARGIN_M) -> float:
-    """The tracking margin of the clearance bound ``gap >= r_a - margin``: the worst shortfall below
-    ``r_a`` times ``margin``, rounded up to ``step_m``, at least ``floor_m``.
+    """The tracking margin of the clearance bound ``gap >= r_a - margin``: the worst shortfall of a
+    follower's surface gap below ``r_a`` times ``margin``, rounded up to ``step_m``, at least ``floor_m``.
 
     >>> derived_surface_margin(0.10, 0.25), derived_surface_margin(0.40, 0.25)
     (0.2, 0.05)
@@ -83,11 +83,13 @@ def valid(run: dict[str, Any]) -> bool:
 
 def summarise(runs: list[dict[str, Any]], r_a_m: float | None = None) -> dict[str, Any]:
     """Worst, median and derived bound of each bounded metric over the valid ``runs`` (metrics.json
-    dictionaries, with ``follower_surface_gap_m`` added by :func:`collect`).
+    dictionaries, with ``follower_surface_gap_m`` and ``follower_track_err_rms_m`` (the worst follower's
+    RMS distance from its plan, SITL only) added by :func:`collect`).
 
     Returns ``{"n": n, "n_valid": k, "invalid": [...], "all_reached_goal": ..., "collisions": ...,
     metric: {"worst", "median", "bound"}}``; for the LOWER metrics ``worst`` is the smallest value and
-    the follower gap's entry has the derived ``surface_margin_m`` when ``r_a_m`` is given.
+    the follower gap's entry has the median tracking error ``tracking_m`` and the derived
+    ``surface_margin_m`` when ``r_a_m`` is given.
     """
     ok = [r for r in runs if valid(r)]
     out: dict[str, Any] = {"n": len(runs), "n_valid": len(ok),
@@ -104,6 +106,8 @@ def summarise(runs: list[dict[str, Any]], r_a_m: float | None = None) -> dict[st
         if xs:
             out[m] = {"worst": min(xs), "median": statistics.median(xs)}
             if m == "follower_surface_gap_m" and r_a_m is not None:
+                tr = [float(r["follower_track_err_rms_m"]) for r in ok if r.get("follower_track_err_rms_m") is not None]
+                out[m]["tracking_m"] = statistics.median(tr) if tr else 0.0
                 out[m]["surface_margin_m"] = derived_surface_margin(min(xs), r_a_m)
     rt = [r["sim_run"]["real_time_factor"] for r in ok if isinstance(r.get("sim_run"), dict)]
     if rt:
@@ -166,6 +170,10 @@ def collect(out: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
         try:
             sc = scs.setdefault(name, scenario_mod.load(name))
             m["follower_surface_gap_m"] = follower_surface_gap_m(sc, m)
+            track = [(m.get("setpoint_by_vehicle") or {}).get(v.name, {}).get("track_err_rms_m")
+                     for v in sc.followers]
+            track = [x for x in track if x is not None]
+            m["follower_track_err_rms_m"] = max(track) if track else None
         except (scenario_mod.ScenarioError, FileNotFoundError, KeyError):
             pass
         res.setdefault(name, {}).setdefault(loop, []).append(m)
@@ -217,7 +225,8 @@ def cmd_results(args) -> int:
     dest = Path(args.dest)
     dest.mkdir(parents=True, exist_ok=True)
     keys = ("outcome", "all_reached_goal", "formation_error_rms_m", "formation_error_max_m",
-            "follower_surface_gap_m", "min_separation_m", "min_obstacle_clearance_m", "setpoint_rate_min_hz",
+            "follower_surface_gap_m", "follower_track_err_rms_m", "min_separation_m", "min_obstacle_clearance_m",
+            "setpoint_rate_min_hz",
             "companion_exit_codes", "sim_run")
     for sc, loops in collect(out).items():
         for loop, runs in loops.items():
@@ -258,8 +267,9 @@ def expect_section(name: str, table: dict[str, dict[str, Any]], meta: dict[str, 
                 lines.append(f"{key} = {v['bound']:.2f}".ljust(34) + f"# {v['worst']:.2f} / {v['median']:.2f} m")
         g = s.get("follower_surface_gap_m")
         if g and "surface_margin_m" in g:
+            track = f"; tracking error RMS {g['tracking_m']:.2f} m" if g.get("tracking_m") else ""
             lines.append(f"surface_margin_m = {g['surface_margin_m']:.2f}".ljust(34)
-                         + f"# follower surface gap {g['worst']:.2f} / {g['median']:.2f} m (r_a - margin)")
+                         + f"# follower surface gap {g['worst']:.2f} / {g['median']:.2f} m{track}")
         if loop == "fast":
             lines += [f"{k} = {'true' if v else 'false'}" for k, v in flags.items()]
     return "\n".join(lines) + "\n"

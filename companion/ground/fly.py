@@ -16,7 +16,8 @@ ground truth), ``fleet/`` (the generated configs), ``logs/`` (per-vehicle logs a
 scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/ground/fastloop.py``): the closed loop without
 MAVLink, faster than real time.
 
-Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
+Exit codes: 0 the flight reached the goal and met the scenario's bounds for its loop
+(``[expect]``, with ``[expect.sitl]`` in SITL); 1 it did not;
 2 usage error or the requested loop is not available; 3 the scenario file is invalid; 130 stopped by
 Ctrl-C, SIGTERM or SIGHUP (every process of the run stopped first).
 
