@@ -109,6 +109,15 @@ def summarise(runs: list[dict[str, Any]], r_a_m: float | None = None) -> dict[st
                 tr = [float(r["follower_track_err_rms_m"]) for r in ok if r.get("follower_track_err_rms_m") is not None]
                 out[m]["tracking_m"] = statistics.median(tr) if tr else 0.0
                 out[m]["surface_margin_m"] = derived_surface_margin(min(xs), r_a_m)
+    out["outcome_reached"] = sum(r.get("outcome") == "reached" for r in ok)
+    held = [r for r in ok if r.get("leader_lost_holds")]
+    if any("leader_lost_holds" in r for r in ok):
+        out["runs_with_leader_lost_holds"] = len(held)
+        quiet = [r for r in ok if not r.get("leader_lost_holds")]
+        if quiet:
+            out["quiet_runs"] = {m: {"worst": max(r[m] for r in quiet), "median": statistics.median(r[m] for r in quiet)}
+                                 for m in UPPER if all(r.get(m) is not None for r in quiet)}
+            out["quiet_runs"]["n"] = len(quiet)
     rt = [r["sim_run"]["real_time_factor"] for r in ok if isinstance(r.get("sim_run"), dict)]
     if rt:
         out["sim_real_time_factor_median"] = statistics.median(rt)
@@ -167,6 +176,10 @@ def collect(out: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
         name = p.parent.parent.name
         m = json.loads(p.read_text())
         m["run_dir"] = str(p.parent)
+        logs = sorted((p.parent / "logs").glob("*/*.jsonl"))
+        if logs:   # SITL: how often a follower held because the leader's plan had gone stale
+            m["leader_lost_holds"] = sum(ln.count('"failsafe": "leader_lost"') for f in logs
+                                         for ln in f.read_text().splitlines())
         try:
             sc = scs.setdefault(name, scenario_mod.load(name))
             m["follower_surface_gap_m"] = follower_surface_gap_m(sc, m)
@@ -226,7 +239,7 @@ def cmd_results(args) -> int:
     dest.mkdir(parents=True, exist_ok=True)
     keys = ("outcome", "all_reached_goal", "formation_error_rms_m", "formation_error_max_m",
             "follower_surface_gap_m", "follower_track_err_rms_m", "min_separation_m", "min_obstacle_clearance_m",
-            "setpoint_rate_min_hz",
+            "setpoint_rate_min_hz", "leader_lost_holds",
             "companion_exit_codes", "sim_run")
     for sc, loops in collect(out).items():
         for loop, runs in loops.items():
@@ -261,6 +274,12 @@ def expect_section(name: str, table: dict[str, dict[str, Any]], meta: dict[str, 
             lines.append("# bounds of the fast loop; [expect.sitl] below replaces the keys it names in SITL")
         lines.append(f"# derived by ./scripts/bounds_runs: worst of the runs x {MARGIN}, rounded up to {STEP_M} m;")
         lines.append(f"# {what}, {s['n_valid']} runs{skipped}, {date}, commit {commit}; comments: worst / median")
+        if s.get("runs_with_leader_lost_holds"):
+            q = s.get("quiet_runs")
+            rest = (f"; the other {q['n']}: RMS worst {q['formation_error_rms_m']['worst']:.2f}, max worst "
+                    f"{q['formation_error_max_m']['worst']:.2f} m" if q else "")
+            lines.append(f"# in {s['runs_with_leader_lost_holds']} of them followers held on a stale leader plan "
+                         f"(leader solves slowed by the machine's load){rest}")
         for metric, key in UPPER.items():
             if metric in s:
                 v = s[metric]
