@@ -265,7 +265,12 @@ def expect_section(name: str, table: dict[str, dict[str, Any]], meta: dict[str, 
     lines = []
     for loop, header in (("fast", "[expect]"), ("sitl", "[expect.sitl]")):
         s = table.get(loop)
-        if s is None or s["n_valid"] == 0:
+        if s is None:
+            continue
+        if s["n_valid"] == 0:
+            outcomes = ", ".join(sorted({str(r["outcome"]) for r in s["invalid"]}))
+            lines += ["", f"# no [expect.{loop}]: in all {s['n']} {loop} runs ({date}, commit {commit}) a companion "
+                      f"failed (outcomes: {outcomes}); {loop} flights are checked against [expect]"]
             continue
         what = "fast loop" if loop == "fast" else f"SITL at {meta.get('speedup', {}).get('sitl', 1.0):g}x real time"
         skipped = f"; {s['n'] - s['n_valid']} run(s) left out: a companion failed" if s["n"] > s["n_valid"] else ""
