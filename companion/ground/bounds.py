@@ -110,6 +110,7 @@ def summarise(runs: list[dict[str, Any]], r_a_m: float | None = None) -> dict[st
                 out[m]["tracking_m"] = statistics.median(tr) if tr else 0.0
                 out[m]["surface_margin_m"] = derived_surface_margin(min(xs), r_a_m)
     out["outcome_reached"] = sum(r.get("outcome") == "reached" for r in ok)
+    out["reached"] = sum(r.get("outcome") == "reached" and bool(r.get("all_reached_goal")) for r in ok)
     held = [r for r in ok if r.get("leader_lost_holds")]
     if any("leader_lost_holds" in r for r in ok):
         out["runs_with_leader_lost_holds"] = len(held)
@@ -325,12 +326,16 @@ def markdown_table(table: dict[str, dict[str, dict[str, Any]]], loaded: dict[str
     """The README's bound table: per scenario and loop the bounds in force (``loaded``: scenario name ->
     ``Scenario``) and the measured worst / median."""
     rows = ["| scenario | loop | runs | bound RMS / max [m] | measured RMS worst / median [m] "
-            "| measured max worst / median [m] | follower gap worst [m] (bound r_a - margin) | contacts |",
-            "|---|---|---|---|---|---|---|---|"]
+            "| measured max worst / median [m] | follower gap worst [m] (bound r_a - margin) | contacts "
+            "| reached goal |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for sc in sorted(table):
         for loop in ("fast", "sitl"):
             s = table[sc].get(loop)
-            if not s or not s["n_valid"]:
+            if not s:
+                continue
+            if not s["n_valid"]:
+                rows.append(f"| `{sc}` | {loop} | 0 (+{s['n']} failed) | no `[expect.{loop}]` | - | - | - | - | - |")
                 continue
             e = loaded[sc].expect_for(loop)
             r_a = loaded[sc].follower_settings().r_a_m
@@ -340,7 +345,8 @@ def markdown_table(table: dict[str, dict[str, dict[str, Any]]], loaded: dict[str
             rows.append(f"| `{sc}` | {loop} | {runs} | {e.formation_error_rms_max_m:.2f} / "
                         f"{e.formation_error_max_max_m:.2f} | {rms['worst']:.2f} / {rms['median']:.2f} | "
                         f"{mx['worst']:.2f} / {mx['median']:.2f} | "
-                        f"{g['worst']:.2f} ({gb}) | {s['collisions']} |" if g else "")
+                        f"{g['worst']:.2f} ({gb}) | {s['collisions']} | "
+                        f"{s['reached']} / {s['n_valid']} |" if g else "")
     return "\n".join(rows) + "\n"
 
 
