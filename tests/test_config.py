@@ -216,7 +216,7 @@ BAD = [
     ("geofence corners", FLEET + "[all.limits.geofence]\nmin = [0.0, 0.0, 0.0]\nmax = [1.0, -1.0, 1.0]\n", F1,
      "fleet", "all.limits.geofence.max", "must exceed"),
     ("client without router", FLEET, F1 + "[zenoh]\nmode = \"client\"\n", "f1", "zenoh.connect", "router"),
-    ("unusable MAVLink address", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', 'url = "tcp:127.0.0.1:5760"'),
+    ("unusable MAVLink address", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', 'url = "tcp:127.0.0.1"'),
      "f1", "mavlink.url", "serial:/dev/ttyX:BAUD"),
     ("MAVLink host not an address", FLEET, F1.replace("udpin:127.0.0.1:14541", "udpin:999.1.1.1:14540"), "f1",
      "mavlink.url", "not a valid IPv4 address"),
@@ -470,3 +470,30 @@ def test_a_listen_address_not_on_this_host_exits_3_without_a_traceback(fleet):
                        env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
     assert r.returncode == 3, r.stderr
     assert "Traceback" not in r.stderr and "cannot open the Zenoh session" in r.stderr and "fix: " in r.stderr
+
+
+def test_startup_waits_are_per_autopilot_and_derived_between_roles(tmp_path):
+    """The leader waits longer than a follower needs to get ready; a hovering follower waits longer than
+    the leader's whole start-up plus its wait (equal 90 s waits made one failure cascade)."""
+    from companion.onboard.config import Autopilot, StartupConfig
+
+    for ap in Autopilot:
+        b = StartupConfig().budgets(ap)
+        assert b.leader_wait_s > b.vehicle_startup_s
+        assert b.follower_wait_s > b.vehicle_startup_s + b.leader_wait_s
+    px4, ardu = StartupConfig().budgets(Autopilot.PX4), StartupConfig().budgets(Autopilot.ARDUPILOT)
+    assert ardu.autopilot_ready_timeout_s > px4.autopilot_ready_timeout_s >= 30.0   # ArduPilot: ~42 s to a position
+    assert ardu.arm_timeout_s > px4.arm_timeout_s
+
+
+def test_a_leader_wait_shorter_than_a_followers_budget_is_refused(tmp_path):
+    from companion.onboard.config import ConfigError, load_vehicle_config
+
+    fleet = tmp_path / "fleet.toml"
+    fleet.write_text(FLEET + "[all.startup]\nleader_wait_s = 30.0\n")
+    (tmp_path / "f1.toml").write_text(F1)
+    with pytest.raises(ConfigError, match=r"startup.leader_wait_s.*follower's start-up budget.*fix: set"):
+        load_vehicle_config(tmp_path / "f1.toml")
+    fleet.write_text(FLEET + "[all.failsafe]\noffboard_loss_actions = [\"rtl\"]\n")
+    with pytest.raises(ConfigError, match=r"offboard_loss_actions.*land, hold, return"):
+        load_vehicle_config(tmp_path / "f1.toml")

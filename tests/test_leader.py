@@ -95,6 +95,21 @@ def test_thales_trajectory_passes_through_waypoints_with_the_right_heading():
     assert np.dot(vel, seg[:2]) > 0
 
 
+def test_thales_from_a_hover_reaches_cruise_first_so_the_ramp_shifts_nothing():
+    # from rest the first speed ramp used to make the whole path lag by v^2 / (2 a) (~0.36 m at 1 m/s)
+    st = LeaderSettings(r_t_m=0.8, v_cruise_mps=1.0)
+    path = cfg_to_ned([[0, 0, 2], [6, 0, 2], [9, 4, 2], [14, 4, 2]])
+    lag = Trajectory(0.0, path[0], 0.0, thales_elements(path, 0.0, st, 0.0), 0.0, 0.0, st.limits)
+    assert np.linalg.norm(lag.sample(lag.t_end_s).pos_ned_m - path[-1]) > 0.2
+    els = thales_elements(path, 0.0, st, 0.0, v0_tau_mps=0.0)
+    assert els[0].omega_radps == 0.0 and els[0].v_tau_mps == st.v_cruise_mps
+    tr = Trajectory(0.0, path[0], 0.0, els, 0.0, 0.0, st.limits)
+    np.testing.assert_allclose(tr.sample(tr.t_end_s).pos_ned_m, path[-1], atol=1e-6)
+    pos = tr.sample_many(np.linspace(0, tr.t_end_s, 20001))[0]
+    for q in path[1:]:
+        assert np.min(np.linalg.norm(pos - q, axis=1)) < 2e-3
+
+
 def test_thales_climb_is_spread_over_the_segment():
     # The vertical speed accounts for the vertical ramp, so the altitudes are met (1 mm, sampling grid).
     st = LeaderSettings()
@@ -267,3 +282,64 @@ def test_solve_time_is_the_whole_planner_call_and_arriving_is_no_solve(wall_plan
     t_end = res.trajectory.t_end_s - 0.2
     arriving = planner.replan(t_end, res.trajectory.sample(t_end), res.trajectory, GOAL)
     assert not arriving.solved and arriving.iterations == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Receding horizon over a long flight
+# ---------------------------------------------------------------------------------------------
+def test_replans_keep_the_plan_end_where_the_initial_plan_put_it():
+    # A 20 m flight past a box, re-planned every 0.5 s from the state on the plan (as the fast loop does):
+    # the kept remainder is rigid, so an inexact join would move the end (mm per re-plan, until the goal
+    # check rejects re-plans). Every re-plan must be used and the end must stay put.
+    st = LeaderSettings(max_solve_time_s=100.0)
+    box = Box.from_corners(cfg_to_ned([6, -1.5, 0]), cfg_to_ned([8, 0.5, 3]), "box")
+    start, goal = cfg_to_ned([0, 0, 1.5]), cfg_to_ned([20, 1, 1.5])
+    planner = LeaderPlanner(st, [box])
+    res = planner.initial_plan(0.0, start, 0.0, goal)
+    assert res.status.usable, res.message
+    plan = res.trajectory
+    end0 = plan.sample(plan.t_end_s).pos_ned_m
+    t, statuses, drift = 0.0, [], []
+    while t + 0.5 < plan.t_end_s - 1.5:
+        t += 0.5
+        rr = planner.replan(t, plan.sample(t), plan, goal)
+        statuses.append(rr.status)
+        assert rr.status is not SolveStatus.FALLBACK, (t, rr.message)
+        plan = rr.trajectory
+        drift.append(float(np.linalg.norm(plan.sample(plan.t_end_s).pos_ned_m - end0)))
+    assert len(statuses) >= 20
+    assert max(drift) < 5e-3, max(drift)   # before: 0.15 m; per re-plan <= end_drift_tol_m (1 mm)
+    clear, _ = _dense_clearance(plan, [box])
+    assert clear >= st.r_a_m - 1e-3
+
+
+def test_arriving_plan_is_not_a_fallback(wall_plan):
+    # the last second: rest of the plan and a brake, which may overshoot the plan's end: still usable, OK
+    planner, res = wall_plan
+    t = res.trajectory.t_end_s - 0.6
+    rr = planner.replan(t, res.trajectory.sample(t), res.trajectory, GOAL)
+    assert rr.status is SolveStatus.OK, rr.message
+
+
+def test_capped_solve_that_fails_the_check_falls_back_on_the_rejoined_warm_start(wall_plan, monkeypatch):
+    # a solve stopped at its iteration cap on a bad iterate (here: a hard turn into the wall) must not cost
+    # the re-plan: the previous near part, flown from the perturbed state and polished onto the join, is used
+    planner, res = wall_plan
+
+    def capped(self, w0, p, *a, **k):
+        w = np.array(w0, float)
+        w[2 * self.n:3 * self.n] = 0.9          # every near element turning hard right
+        return w, False, 25, float("nan"), "Maximum_Iterations_Exceeded"
+
+    monkeypatch.setattr(leader_mod._LeaderNlp, "solve", capped)
+    t = 0.6
+    state = _perturbed(res.trajectory, t)
+    rr = planner.replan(t, state, res.trajectory, GOAL)
+    assert rr.status is SolveStatus.SUBOPTIMAL, rr.message
+    assert "re-joined" in rr.message
+    np.testing.assert_allclose(rr.trajectory.pos0_ned_m, state.pos_ned_m)
+    end = rr.trajectory.sample(rr.trajectory.t_end_s).pos_ned_m
+    prev_end = res.trajectory.sample(res.trajectory.t_end_s).pos_ned_m
+    assert np.linalg.norm(end - prev_end) < 1e-3
+    clear, _ = _dense_clearance(rr.trajectory, [WALL])
+    assert clear >= ST.r_a_m - 1e-3
