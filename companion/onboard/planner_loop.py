@@ -1,0 +1,312 @@
+"""The planner thread of a companion: one formation step per re-plan period, and what it does with it.
+
+``PlannerLoop`` is one part of ``CompanionService`` (``companion/onboard/service.py``). ``_build_planner``
+makes the leader's ``LeaderPlanner`` (and its initial plan) or the follower's ``FollowerMPC`` before
+anything connects; ``_planner_loop`` calls ``_plan_tick`` every ``replan_period_s`` of vehicle time,
+which runs the pure formation step (``companion.core.formation.leader_step`` / ``follower_step``) on the
+latest states and plans from the bus (``peer_views_from_bus``), adopts its plan, logs its solve and
+decision and asks the supervisor to land on a landing action. The leader keeps its flown history
+(``core.history.History``) and decides when the formation has finished (``_check_finish``); a follower
+that succeeds a lost leader flies the leader's last plan and finishes the formation as the leader would.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+
+import numpy as np
+
+from companion.core import formation
+from companion.core.lost import LossBehaviour, PeerMode
+from companion.onboard import safety
+from companion.onboard.bus import Kind
+from companion.onboard.events import _clean, traj_b64
+from companion.core.elements import Trajectory, TrajState
+from companion.onboard.messages import FlightMode, Phase
+from companion.onboard.supervisor import StartupError
+
+log = logging.getLogger(__name__)
+
+
+_PEER_MODE = {FlightMode.OFFBOARD: PeerMode.OFFBOARD, FlightMode.HOLD: PeerMode.HOLD, FlightMode.LAND: PeerMode.LAND,
+              FlightMode.RTL: PeerMode.RETURN}
+
+
+Neighbours = formation.Obstacles   # the other vehicles as this follower's MPC sees them (eq. 6.3)
+
+
+def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None) -> dict[str, formation.PeerView]:
+    """What the bus knows of each peer in ``names`` (``formation.PeerView``); ``now_s`` is the bus clock
+    (local monotonic). A peer that published a plan but never a state stands where that plan put it
+    when it was published."""
+    alive = bus.alive_peers()
+    out = {}
+    for n in names:
+        st = bus.last_received(n, Kind.STATE)
+        pl = bus.last_received(n, Kind.PLAN)
+        pos = None
+        if st is not None:
+            pos = np.asarray(st.msg.pos_ned_m, float)
+        elif pl is not None:
+            pos = np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float)
+        sts = bus.last_received(n, Kind.STATUS)
+        loss = LossBehaviour() if sts is None else LossBehaviour(sts.msg.loss_action, sts.msg.return_alt_m,
+                                                                 sts.msg.home_ned_m)
+        out[n] = formation.PeerView(
+            n, pos, None if st is None else now_s - st.recv_s, None if pl is None else pl.msg.trajectory,
+            None if pl is None else now_s - pl.recv_s, alive=n in alive,
+            planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name,
+            vel_ned_mps=None if st is None else np.asarray(st.msg.vel_ned_mps, float),
+            mode=PeerMode.OTHER if st is None else _PEER_MODE.get(st.msg.mode, PeerMode.OTHER), loss=loss)
+    return out
+
+
+def neighbours_from_bus(bus, names, now_s: float, timeouts) -> Neighbours:
+    """The peers in ``names`` as obstacles (``formation.peer_obstacles``) from the bus' latest values.
+
+    Fresh, alive, planning peers contribute their published plan; stale, dead, stopped or plan-less
+    peers heard before are static obstacles at their last known state position; unknown ones nothing.
+    ``now_s`` is the bus clock (local monotonic).
+    """
+    views = peer_views_from_bus(bus, names, now_s)
+    cfg = formation.StepConfig((0.0, 0.0, 0.0), 0.0, peer_stale_s=timeouts.peer_stale_s,
+                               plan_stale_s=timeouts.plan_stale_s)
+    return formation.peer_obstacles(list(views.values()), 0.0, cfg)
+
+
+def _round_or_none(x: float | None, nd: int = 3) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+class PlannerLoop:
+    """The planner thread of ``CompanionService``: formation steps, plan adoption, solve and decision logs."""
+
+    # -- set-up -----------------------------------------------------------------------------------------
+    def _build_planner(self) -> None:
+        sc, cfg = self.sc, self.cfg
+        t0 = time.perf_counter()
+        if self.is_leader:
+            from companion.core.leader import LeaderPlanner
+
+            ls = cfg.leader_settings(sc)
+            self.limits = ls.limits
+            self.planner = LeaderPlanner(ls, sc.obstacles)
+            res = self.planner.initial_plan(0.0, self.hover_target, self.yaw0, self.goal)
+            self._log_solve(0.0, res, used=res.status.usable, kind="initial")
+            if not res.status.usable or res.trajectory is None:
+                raise StartupError(f"the leader found no initial plan: {res.status.value} {res.message}")
+            self.leader_initial = res
+        else:
+            from companion.core.follower import FollowerMPC, Slot as MpcSlot
+
+            fs = cfg.follower_settings(sc)
+            radii = {v.name: v.radius_m for v in sc.vehicles}
+            others = max((r for n, r in radii.items() if n != cfg.name), default=self.spec.radius_m)
+            fs = dataclasses.replace(fs, radius_m=self.spec.radius_m, neighbour_radius_m=others)
+            self.limits = fs.limits
+            slot = cfg.slot
+            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.obstacles)
+        log.info("planner ready in %.2f s", time.perf_counter() - t0)
+
+    # -- planner thread ---------------------------------------------------------------------------------------
+    def _planner_loop(self) -> None:
+        next_local = self.clock()
+        while not self._planner_stop.is_set():
+            self._plan_tick()
+            rate = max(0.05, self.link.vehicle_clock.rate)
+            next_local += self.period_s / rate
+            now = self.clock()
+            if now > next_local + self.period_s / rate:
+                next_local = now   # far behind (slow solves): do not burst
+            self._planner_stop.wait(max(0.0, next_local - now))
+
+    def _adopt(self, plan: Trajectory) -> None:
+        prev, cur = self._plans
+        self._plans = (cur, plan)
+
+    def _plan_start_state(self, t_plan: float) -> tuple[TrajState, bool]:
+        """State at which the next plan starts: the current plan's prediction, or the measurement when the
+        vehicle is more than ``reset_m`` away from where its plan says (returns ``(state, reset)``)."""
+        cur = self._plans[1]
+        pred = cur.sample(t_plan)
+        tel, pos, vel, yaw = self._world_state()
+        if pos is None:
+            return pred, False
+        now_pred = cur.sample(self.link.vehicle_time_unix_s() or t_plan)
+        if float(np.linalg.norm(now_pred.pos_ned_m - pos)) <= self.opts.reset_m:
+            return pred, False
+        lead = max(0.0, t_plan - (self.link.vehicle_time_unix_s() or t_plan))
+        return TrajState(t_plan, pos + vel * lead, vel, np.zeros(3), pred.yaw_rad, 0.0), True
+
+    def _new_plan(self, vt: float, t_plan: float, traj: Trajectory, why: str) -> None:
+        self._adopt(traj)
+        self.plan_seq += 1
+        self.events.write("plan", t_v=vt, t_plan=t_plan, seq=self.plan_seq, why=why, traj=traj_b64(traj))
+
+    def _log_solve(self, t_plan: float, res, used: bool, kind: str | None = None) -> None:
+        self.last_solve = (float(res.solve_time_s), res.status)
+        kind = kind or ("replan" if getattr(res, "solved", True) else "non_solve")
+        self.events.write("solve", t_v=t_plan, kind=kind, status=res.status.value,
+                          solve_ms=float(res.solve_time_s) * 1e3,
+                          iterations=int(res.iterations), min_clearance_m=_clean(getattr(res, "min_clearance_m", None)),
+                          message=str(getattr(res, "message", ""))[:200], used=used)
+
+    def _decision(self, d: safety.Decision, vt: float | None) -> None:
+        self.failsafe = d.failsafe
+        if (d.action, d.failsafe) != self._last_decision:
+            self._last_decision = (d.action, d.failsafe)
+            self.detail = d.reason
+            self.events.write("decision", t_v=vt, action=d.action.value, failsafe=d.failsafe.value, reason=d.reason)
+            log.info("decision: %s (%s): %s", d.action.value, d.failsafe.value, d.reason)
+
+    def _apply_step(self, out: formation.StepOut, vt: float, t_plan: float, why: str,
+                    views: dict | None = None) -> None:
+        """Act on one formation step: log it (what it saw, what it chose and why) and its solve, adopt its
+        plan, report its decision, ask to land."""
+        self._mem = out.memory
+        self._log_step(out, vt, t_plan, views)
+        if out.result is not None:
+            self._log_solve(t_plan, out.result, used=not out.failed)
+        if out.plan is not None:
+            self._new_plan(vt, t_plan, out.plan, why if out.action is formation.Action.REPLAN else out.reason)
+        if out.action not in (formation.Action.WAIT, formation.Action.AT_GOAL):
+            d = safety.decision_from_step(out.action, out.reason)
+            self._decision(d, vt)
+            if out.action in formation.LANDING_ACTIONS:
+                self.land_request = (d.failsafe, d.reason)
+
+    def _log_step(self, out: formation.StepOut, vt: float, t_plan: float, views: dict | None) -> None:
+        """The JSONL ``step`` event: every formation step's action and reason, and (follower) how each peer
+        entered it (its use, null when the step solved nothing; the ages of its state and plan, liveliness,
+        whether it was planning, its mode)."""
+        peers = None
+        if views is not None:
+            uses = out.obstacles.uses
+            peers = {n: {"use": uses[n].value if n in uses else None, "alive": v.alive, "planning": v.planning,
+                         "state_age_s": _round_or_none(v.state_age_s), "plan_age_s": _round_or_none(v.plan_age_s),
+                         "mode": v.mode.value}
+                     for n, v in views.items()}
+        self.events.write("step", t_v=vt, t_plan=t_plan, action=out.action.value, reason=out.reason,
+                          failed=bool(out.failed), solved=out.result is not None, new_plan=out.plan is not None,
+                          acting_leader=out.acting_leader, peers=peers,
+                          n_predicted=len(out.obstacles.plans), n_stopped=len(out.obstacles.stopped_ned_m),
+                          n_regions=len(out.obstacles.regions))
+
+    def _plan_tick(self) -> None:
+        if self.phase is not Phase.FORMATION and not (not self.is_leader and self.phase is Phase.HOVER_START):
+            return
+        vt = self.link.vehicle_time_unix_s()
+        if vt is None:
+            return
+        t_plan = vt + self.opts.lookahead_s
+        if self.is_leader:
+            self._leader_tick(vt, t_plan)
+        else:
+            self._follower_tick(vt, t_plan)
+
+    # leader
+    def _leader_tick(self, vt: float, t_plan: float) -> None:
+        from companion.core.history import History
+
+        cur = self._plans[1]
+        st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
+        out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
+                                    lambda: self.planner.replan(t_plan, st, cur, self.goal))
+        self._apply_step(out, vt, t_plan, "replan")
+        if out.plan is not None:
+            if reset and out.action is formation.Action.REPLAN:
+                self._history = History(out.plan)
+                self.events.write("history_restart", t_v=vt)
+            else:
+                self._history.adopt(t_plan, out.plan)
+        if out.action is formation.Action.BRAKE_AT_GOAL:
+            self._arrived_v = vt
+            self.events.write("leader_arrived", t_v=vt)
+        elif out.action is formation.Action.AT_GOAL:
+            self._check_finish(vt)
+        self._publish_plan(vt, self._history.composite())
+
+    def _check_finish(self, vt: float, comp: Trajectory | None = None, names=None) -> None:
+        from companion.core.follower import Slot as MpcSlot, slot_target
+
+        if self.finish_reason is not None:
+            return
+        comp = self._history.composite() if comp is None else comp
+        names = self.followers if names is None else names
+        nb = neighbours_from_bus(self.bus, names, self.clock(), self.cfg.timeouts)
+        settled = True
+        for v in self.sc.followers:
+            if v.name not in names or nb.uses.get(v.name) is not formation.PeerUse.PREDICTED:
+                continue   # stopped, stale or lost: not waited for
+            st = self.bus.last_received(v.name, Kind.STATE)
+            tgt = slot_target(comp, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), vt).pos_ned_m
+            if float(np.linalg.norm(np.asarray(st.msg.pos_ned_m) - tgt)) > self.sc.goal.follower_tolerance_m:
+                settled = False
+        if settled:
+            self._settled_since = vt if self._settled_since is None else self._settled_since
+            if vt - self._settled_since >= self.sc.goal.settle_s:
+                self.finish_reason = "reached"
+        else:
+            self._settled_since = None
+        if self.finish_reason is None and vt - self.t_formation0 > self.sc.goal.time_limit_s:
+            self.finish_reason = "time_limit"
+        if self.finish_reason is not None:
+            self.events.write("finish", t_v=vt, reason=self.finish_reason)
+
+    # follower
+    def _follower_tick(self, vt: float, t_plan: float) -> None:
+        now = self.clock()
+        rec = self.bus.last_received(self.leader_name, Kind.PLAN)
+        if self.phase is Phase.HOVER_START:
+            if rec is None:
+                return   # waiting for the leader's initial plan (the supervisor times out)
+            self.t_formation0 = rec.msg.trajectory.t0_s
+            self.events.write("formation_start", t_v=vt, t0_v=self.t_formation0)
+            self._mem = formation.Memory(last_good_t_s=t_plan)
+            self._set_phase(Phase.FORMATION)
+        views = peer_views_from_bus(self.bus, self.others, now, self.leader_name)
+        leader = views[self.leader_name]
+        peers = [v for n, v in views.items() if n != self.leader_name]
+        st, reset = self._plan_start_state(t_plan)
+
+        def solve(leader_plan, obs, previous):
+            return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
+                                  regions=obs.regions)
+
+        def solve_lead(ref, obs, previous):
+            return self._leading_mpc().solve(t_plan, st, ref, obs.plans, obs.stopped_ned_m, previous,
+                                             regions=obs.regions)
+
+        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
+                                      me=self.cfg.name, solve_lead=solve_lead)
+        self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""), views)
+        if out.acting_leader != self.acting_leader and out.acting_leader is not None:
+            self.acting_leader = out.acting_leader
+            self.events.write("succession", t_v=vt, acting_leader=out.acting_leader)
+            log.warning("leader lost: %s leads the formation", out.acting_leader)
+        if out.lead_plan is not None:   # this follower leads: the formation follows the lost leader's plan
+            self._publish_plan(vt, out.lead_plan)
+            self._check_succession_finish(vt, out.lead_plan)
+        else:
+            self._publish_plan(vt, self._plans[1])
+
+    def _leading_mpc(self):
+        """The MPC a successor flies the lost leader's plan with: its slot is the leader's own place."""
+        if self._lead_mpc is None:
+            from companion.core.follower import FollowerMPC, Slot as MpcSlot
+
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.obstacles)
+        return self._lead_mpc
+
+    def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:
+        """A successor ends the formation as the leader would: braked at the goal (its reference hovers),
+        itself within tolerance of it, the others settled in their slots (``goal.settle_s``)."""
+        if self.finish_reason is not None or np.linalg.norm(ref.sample(vt).vel_ned_mps) > 1e-6:
+            return
+        _, pos, _, _ = self._world_state()
+        if pos is None or np.linalg.norm(pos - ref.sample(vt).pos_ned_m) > self.sc.goal.follower_tolerance_m:
+            self._settled_since = None
+            return
+        self._check_finish(vt, ref, [n for n in self.followers if n != self.cfg.name])
