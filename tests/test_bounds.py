@@ -66,3 +66,9 @@ def test_expect_section_is_a_valid_expect_table_with_the_measurements_as_comment
     from tests.test_scenario import GOOD
     sc = loads(GOOD + text, "x.toml", check_settings=False)
     assert sc.expect_for("sitl").formation_error_max_max_m == pytest.approx(1.2)
+
+
+def test_an_assembled_series_names_the_commit_of_each_scenario_and_loop():
+    meta = {"commit": "aaa1111", "commit_by": {"x/sitl": "bbb2222"}}
+    assert bounds.run_commit(meta, "x", "sitl") == "bbb2222"
+    assert bounds.run_commit(meta, "x", "fast") == "aaa1111" and bounds.run_commit({}, "x", "fast") == "unknown"

@@ -227,6 +227,12 @@ def cmd_summary(args) -> int:
     return 0
 
 
+def run_commit(meta: dict[str, Any], scenario: str, loop: str) -> str:
+    """The commit a scenario's runs in ``loop`` were flown on: ``meta["commit_by"]["<scenario>/<loop>"]``
+    (a series assembled from several measurements) or ``meta["commit"]``."""
+    return meta.get("commit_by", {}).get(f"{scenario}/{loop}", meta.get("commit", "unknown"))
+
+
 def _meta(out: Path) -> dict[str, Any]:
     p = Path(out) / "meta.json"
     return json.loads(p.read_text()) if p.exists() else {}
@@ -246,7 +252,7 @@ def cmd_results(args) -> int:
         for loop, runs in loops.items():
             ok = sorted((r for r in runs if valid(r)), key=lambda r: r["formation_error_rms_m"])
             median_run = ok[(len(ok) - 1) // 2] if ok else runs[0]
-            doc = {"scenario": sc, "loop": loop, "commit": meta.get("commit", "unknown"),
+            doc = {"scenario": sc, "loop": loop, "commit": run_commit(meta, sc, loop),
                    "measured_utc": meta.get("started_utc"), "speedup": meta.get("speedup", {}).get(loop, 1.0),
                    "rule": f"bound = worst of the valid runs x {MARGIN}, rounded up to {STEP_M} m",
                    "summary": summarise(runs, _r_a_m(sc)),
@@ -262,9 +268,9 @@ def expect_section(name: str, table: dict[str, dict[str, Any]], meta: dict[str, 
     """The ``[expect]`` (fast loop) and ``[expect.sitl]`` tables of scenario ``name`` from its summaries,
     each bound with its measured worst / median as a comment. ``flags``: the boolean keys to keep."""
     date = (meta.get("started_utc") or "")[:10]
-    commit = meta.get("commit", "unknown")
     lines = []
     for loop, header in (("fast", "[expect]"), ("sitl", "[expect.sitl]")):
+        commit = run_commit(meta, name, loop)
         s = table.get(loop)
         if s is None:
             continue
