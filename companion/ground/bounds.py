@@ -328,27 +328,29 @@ def cmd_annotate(args) -> int:
     return 0
 
 
-def markdown_table(table: dict[str, dict[str, dict[str, Any]]], loaded: dict[str, Any]) -> str:
+def markdown_table(table: dict[str, dict[str, dict[str, Any]]], loaded: dict[str, Any],
+                   meta: dict[str, Any] | None = None) -> str:
     """The README's bound table: per scenario and loop the bounds in force (``loaded``: scenario name ->
     ``Scenario``) and the measured worst / median."""
-    rows = ["| scenario | loop | runs | bound RMS / max [m] | measured RMS worst / median [m] "
+    meta = meta or {}
+    rows = ["| scenario | loop | commit | runs | bound RMS / max [m] | measured RMS worst / median [m] "
             "| measured max worst / median [m] | follower gap worst [m] (bound r_a - margin) | contacts "
             "| reached goal |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for sc in sorted(table):
         for loop in ("fast", "sitl"):
             s = table[sc].get(loop)
             if not s:
                 continue
             if not s["n_valid"]:
-                rows.append(f"| `{sc}` | {loop} | 0 (+{s['n']} failed) | no `[expect.{loop}]` | - | - | - | - | - |")
+                rows.append(f"| `{sc}` | {loop} | {run_commit(meta, sc, loop)} | 0 (+{s['n']} failed) | no `[expect.{loop}]` | - | - | - | - | - |")
                 continue
             e = loaded[sc].expect_for(loop)
             r_a = loaded[sc].follower_settings().r_a_m
             rms, mx, g = s["formation_error_rms_m"], s["formation_error_max_m"], s.get("follower_surface_gap_m")
             runs = f"{s['n_valid']}" + (f" (+{s['n'] - s['n_valid']} failed)" if s["n"] > s["n_valid"] else "")
             gb = f"{r_a - e.surface_margin_m:.2f}" if math.isfinite(e.surface_margin_m) else "-"
-            rows.append(f"| `{sc}` | {loop} | {runs} | {e.formation_error_rms_max_m:.2f} / "
+            rows.append(f"| `{sc}` | {loop} | {run_commit(meta, sc, loop)} | {runs} | {e.formation_error_rms_max_m:.2f} / "
                         f"{e.formation_error_max_max_m:.2f} | {rms['worst']:.2f} / {rms['median']:.2f} | "
                         f"{mx['worst']:.2f} / {mx['median']:.2f} | "
                         f"{g['worst']:.2f} ({gb}) | {s['collisions']} | "
@@ -360,7 +362,7 @@ def cmd_table(args) -> int:
     from companion import scenario as scenario_mod
 
     table = tables(Path(args.out))
-    print(markdown_table(table, {sc: scenario_mod.load(sc) for sc in table}), end="")
+    print(markdown_table(table, {sc: scenario_mod.load(sc) for sc in table}, _meta(Path(args.out))), end="")
     return 0
 
 
