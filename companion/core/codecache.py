@@ -17,7 +17,7 @@ Modes (``CompileMode``; the ``[mpc.follower] compiled`` setting, overridden by t
 - ``auto`` (default): load the cached object; if there is none, start one detached background compile
   (``nice 19``, one per key across processes, a lock file marks it) and run interpreted in this process;
 - ``cached``: load the cached object if there is one, never compile (the tests use this);
-- ``wait``: compile now if needed and wait for it (the install step: ``python -m companion.core.codecache``
+- ``wait``: compile now if needed and wait for it (the install step: ``python -m companion.ground.build_mpc``
   builds the default structures and every scenario's, ``./scripts/build-mpc``);
 - ``off``: always interpreted.
 
@@ -217,26 +217,10 @@ def build_for(settings: Sequence, names: Sequence[str]) -> list[tuple[str, bool,
     return out
 
 
-def main(argv: Sequence[str]) -> int:
-    """``python -m companion.core.codecache [SCENARIO ...]``: compile the default settings (N = 10, 5, 3)
-    and the follower settings of the given scenarios (default: every scenario in ``config/scenarios/``)."""
-    os.environ.pop(MODE_ENV, None)
-    from companion import scenario as scenario_mod
-    from companion.core.follower import FollowerSettings
-
-    names = [f"default N = {n}" for n in (10, 5, 3)]
-    settings = [FollowerSettings(n_elements=n) for n in (10, 5, 3)]
-    for sc_name in (argv or scenario_mod.available()):
-        sc = scenario_mod.load(sc_name)
-        if sc.followers:
-            names.append(f"scenario {sc.name}")
-            settings.append(sc.follower_settings())
-    res = build_for(settings, names)
-    return 0 if all(ok for _, ok, _ in res) else 1
-
-
 if __name__ == "__main__":
+    # the background compile (``_start_background``) runs this module with --compile; the install step
+    # is ``python -m companion.ground.build_mpc`` (``./scripts/build-mpc``)
     logging.basicConfig(level=logging.INFO)
     if len(sys.argv) >= 2 and sys.argv[1] == "--compile":
         sys.exit(_background_main(*sys.argv[2:6]))
-    sys.exit(main(sys.argv[1:]))
+    sys.exit("usage: python -m companion.ground.build_mpc [SCENARIO ...]")

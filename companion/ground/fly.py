@@ -21,7 +21,8 @@ MAVLink, faster than real time. ``--autopilot px4|ardupilot`` picks the built-in
 ``--ardupilot DIR`` or ``FORMATION_PX4_DIR`` / ``FORMATION_ARDUPILOT_DIR``), one instance per vehicle, run
 in a private network namespace when ``unshare -rn`` is allowed; exit 2 when the build is missing.
 
-Exit codes: 0 the flight reached the goal and met the scenario's ``[expect]`` table; 1 it did not;
+Exit codes: 0 the flight reached the goal and met the scenario's bounds for its loop
+(``[expect]``, with ``[expect.sitl]`` in SITL); 1 it did not;
 2 usage error or the requested loop is not available; 3 the scenario file is invalid; 130 stopped by
 Ctrl-C, SIGTERM or SIGHUP (every process of the run stopped first).
 
@@ -173,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rec = _fly_fast(sc, settings, console, quiet=args.quiet)
         m = report.write_report(rec, out, safety_radius_m=safety)
-    problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
+    problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m,
+                                          expect=sc.expect_for(args.loop))
     _summary(console, m, problems, out)
     ok = rec.outcome is fastloop.LoopOutcome.REACHED and not problems
     return EXIT_OK if ok else EXIT_FAILED
