@@ -18,8 +18,17 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
     false: only the followers' short-horizon planning sees it, thesis figs. 7.7-7.9).
 ``[formation]``
     ``start_alt_m`` (> 0): altitude (above the ground) at which the formation hovers at the start positions
-    before the flight starts (take-off is the SITL loop's job; the fast loop starts there).
+    before the flight starts (take-off is the SITL loop's job; the fast loop starts there). Every start
+    hover (followers ``+ r`` of their slot), and every slot at the goal's altitude, must clear the ground
+    by the vehicle's radius plus the follower clearance ``r_a_m``.
     ``start_yaw_deg`` (float, default: heading from the leader's start towards the goal): common yaw.
+    ``min_takeoff_alt_m`` (>= 0, default 2.5, PX4's ``MIS_TAKEOFF_ALT`` default): the lowest altitude the
+    autopilot's take-off climbs to. A vehicle whose start hover is lower takes off to this altitude and
+    then descends to its start hover in offboard (``Scenario.takeoff_alt_m``), so every start hover is
+    reachable on every autopilot.
+    ``landing_clearance_m`` (> 0, default 0.5): horizontal surface gap between landed vehicles; a vehicle
+    whose footprint overlaps a lower one's (a vertical column) moves sideways this far clear before it
+    descends (``Scenario.landing_offsets``, ``companion.core.landing``).
 ``[goal]``
     ``position = [x, y, alt]`` (config frame), ``radius_m`` (> 0): the leader has arrived when it is within
     this distance of the goal (thesis r_goal_max). ``follower_tolerance_m`` (> 0, default 1.0): a follower
@@ -179,6 +188,8 @@ class Scenario:
     follower_overrides: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     faults: tuple[Fault, ...] = ()
     expect: Expectations = Expectations()
+    min_takeoff_alt_m: float = 2.5
+    landing_clearance_m: float = 0.5
 
     @property
     def leader(self) -> VehicleSpec:
@@ -210,6 +221,38 @@ class Scenario:
         p = np.array(v.start_ned_m, float)
         p[2] = -(self.ground_alt_m + self.start_alt_m + (v.slot.r_m if v.slot is not None else 0.0))
         return p
+
+    def takeoff_alt_m(self, name: str) -> float:
+        """Altitude above the ground the take-off of ``name`` climbs to, m: its start hover's, raised to
+        ``[formation].min_takeoff_alt_m`` (the vehicle then descends to its start hover in offboard)."""
+        hover_alt = -float(self.hover_start_ned_m(name)[2]) - self.ground_alt_m
+        return max(hover_alt, self.min_takeoff_alt_m)
+
+    def landing_offsets(self) -> dict[str, np.ndarray]:
+        """Each vehicle's sideways move before it descends, ``(forward_m, right_m)`` in its own heading
+        (``companion.core.landing.landing_offsets`` of the slots, the leader at ``[0, 0, 0]``, keeping
+        ``[formation].landing_clearance_m`` between landed vehicles): zero for a vehicle whose footprint is
+        clear, so only stacked vehicles (a vertical column) move."""
+        from companion.core.landing import landing_offsets
+
+        layout = {v.name: ((v.slot.p_m, v.slot.q_m, v.slot.r_m) if v.slot is not None else (0.0, 0.0, 0.0))
+                  for v in self.vehicles}
+        return landing_offsets(layout, {v.name: v.radius_m for v in self.vehicles}, self.landing_clearance_m)
+
+    @property
+    def ground_z_ned_m(self) -> float:
+        """NED z of the ground (``-ground_alt_m``)."""
+        return -self.ground_alt_m
+
+    def follower_boxes(self) -> tuple[Box, ...]:
+        """The boxes a follower's MPC keeps clear of: the scenario's obstacles plus the ground
+        (``companion.core.obstacles.ground_box`` under the whole scenario area)."""
+        from companion.core.obstacles import ground_box
+
+        pts = [v.start_ned_m for v in self.vehicles] + [self.goal.pos_ned_m]
+        for b in self.obstacles:
+            pts += [b.lo_ned_m, b.hi_ned_m]
+        return (*self.obstacles, ground_box(self.ground_z_ned_m, np.asarray(pts, float)))
 
     def leader_settings(self):
         """``companion.core.leader.LeaderSettings`` with this scenario's ``[planner.leader]`` overrides."""
@@ -426,9 +469,13 @@ class _Validator:
         vehicles = self.vehicles(doc, ground_alt)
         obstacles = self.obstacles(doc)
         goal_pos, goal = self.goal(doc)
+        self._goal_alt_above_ground = goal_pos[2] - ground_alt
 
-        form = self.table(doc, "formation", {"start_alt_m", "start_yaw_deg"})
+        form = self.table(doc, "formation", {"start_alt_m", "start_yaw_deg", "min_takeoff_alt_m",
+                                             "landing_clearance_m"})
         start_alt = self.number(form, "formation", "start_alt_m", lo=0.0, lo_open=True)
+        min_takeoff = self.number(form, "formation", "min_takeoff_alt_m", 2.5, lo=0.0)
+        landing_clearance = self.number(form, "formation", "landing_clearance_m", 0.5, lo=0.0, lo_open=True)
         leader = next(v for v in vehicles if v.role is Role.LEADER)
         if "start_yaw_deg" in form:
             yaw = math.radians(self.number(form, "formation", "start_yaw_deg"))
@@ -446,6 +493,7 @@ class _Validator:
         faults = self.faults(doc, vehicles)
         expect = self.expectations(doc)
         self.slots_apart(vehicles, fo)
+        self.start_hovers_clear(vehicles, fo, start_alt)
 
         for b in obstacles:
             for v in vehicles:
@@ -458,7 +506,8 @@ class _Validator:
                         vehicles=tuple(vehicles), obstacles=tuple(obstacles), goal=goal,
                         start_alt_m=start_alt, start_yaw_rad=yaw, ground_alt_m=ground_alt,
                         leader_period_s=leader_period, follower_period_s=follower_period,
-                        leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect)
+                        leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect,
+                        min_takeoff_alt_m=min_takeoff, landing_clearance_m=landing_clearance)
 
     def vehicles(self, doc, ground_alt: float) -> list[VehicleSpec]:
         raw = self.array_of_tables(doc, "vehicle")
@@ -531,6 +580,32 @@ class _Validator:
                     self.fail(f"vehicle[{v.sysid - 1}].slot", f"follower {v.name!r}: slot {off.tolist()} is "
                               f"{d:.2f} m from the slot of {w.name!r}, less than the two radii plus r_a ({need:.2f} m)",
                               f"move one of the two slots at least {need:.2f} m apart")
+
+    def start_hovers_clear(self, vehicles: list[VehicleSpec], follower_overrides: Mapping[str, Any],
+                           start_alt: float) -> None:
+        """Every start hover (``start_alt_m``, followers ``+ r``) at least the vehicle's radius plus the
+        follower clearance ``r_a_m`` above the ground: the ground is an obstacle for every vehicle."""
+        from companion.core.follower import FollowerSettings
+
+        r_a = follower_overrides.get("r_a_m", FollowerSettings.r_a_m)
+        if not isinstance(r_a, (int, float)) or isinstance(r_a, bool):
+            return   # reported by the settings check
+        goal_alt = self._goal_alt_above_ground
+        for v in vehicles:
+            r = v.slot.r_m if v.slot is not None else 0.0
+            need = v.radius_m + float(r_a)
+            if goal_alt + r < need:
+                self.fail("goal.position", f"{v.name!r} would hover {goal_alt + r:.2f} m above the ground at the "
+                          f"goal (its slot's r = {r} m), less than its radius plus r_a ({need:.2f} m)",
+                          f"raise the goal's altitude by at least {need - goal_alt - r:.2f} m"
+                          + (" or the slot's r" if v.slot is not None else ""))
+            alt = start_alt + r
+            if alt < need:
+                key = f"vehicle[{v.sysid - 1}].slot" if v.slot is not None else "formation.start_alt_m"
+                self.fail(key, f"{v.name!r} would hover {alt:.2f} m above the ground at the start, less than "
+                          f"its radius plus r_a ({need:.2f} m)",
+                          f"raise [formation].start_alt_m to at least {start_alt + need - alt:.2f} m"
+                          + (" or the slot's r" if v.slot is not None else ""))
 
     def obstacles(self, doc) -> list[Box]:
         out = []

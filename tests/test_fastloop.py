@@ -158,3 +158,75 @@ def test_leader_loss_without_succession_the_followers_hold_then_land():
         tr = rec.track(name)
         after = tr.t_s > 4.0 + 10.0 + 1.5 + 3.0   # lost + leader_lost_land_after_s + braking: at rest
         assert np.all(np.linalg.norm(tr.vel_ned_mps[after], axis=1) < 1e-6)
+
+
+LOW = """
+[scenario]
+name = "low_slot"
+description = "a follower 1.8 m below the leader while the leader descends to a goal 2.5 m up"
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.35
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-2.0, 0.0, 0.0]
+radius_m = 0.35
+slot = [2.0, 0.0, -1.8]
+[formation]
+start_alt_m = 3.0
+start_yaw_deg = 0.0
+[goal]
+position = [12.0, 0.0, 2.5]
+radius_m = 0.5
+follower_tolerance_m = 1.0
+time_limit_s = 20.0
+settle_s = 1.0
+[planner.leader]
+r_f_m = 1.0
+r_a_m = 0.6
+r_s_m = 1.2
+v_cruise_mps = 1.2
+[planner.follower]
+n_elements = 5
+radius_m = 0.35
+r_a_m = 0.25
+r_s_m = 0.9
+v_tau_max_mps = 2.0
+"""
+
+
+def test_the_ground_is_an_obstacle_for_followers_and_the_metrics_check_it():
+    from companion.ground.report import compute_metrics
+
+    import dataclasses
+
+    sc = loads(LOW, "low_slot.toml")
+    # a goal 1.5 m up puts f1's slot 0.3 m underground there (the loader refuses such a file; the leader's
+    # own path may still dip that low on the way): f1 keeps clear of the ground instead of following it
+    sc = sc.with_overrides(goal=dataclasses.replace(sc.goal, pos_ned_m=(12.0, 0.0, -1.5)))
+    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
+    m = compute_metrics(rec)
+    f1 = rec.track("f1")
+    assert -f1.pos_ned_m[:, 2].max() - 0.35 >= 0.25 - 0.05, -f1.pos_ned_m[:, 2].max()
+    assert m["min_ground_clearance_m"] >= 0.2, m["min_ground_clearance_m"]
+    assert not [c for c in m["collisions"] if c["kind"] == "ground"], m["collisions"]
+    assert m["ground_clearance_by_vehicle_m"]["f1"] == pytest.approx(m["min_ground_clearance_m"])
+
+
+def test_ground_contact_is_a_collision_in_the_metrics():
+    from companion.ground.fastloop import FlightRecord, VehicleTrack
+    from companion.ground.report import compute_metrics
+
+    sc = loads(LOW, "low_slot.toml")
+    t = np.arange(0.0, 2.0, 0.1)
+    tracks = []
+    for name, alt in (("leader", 3.0), ("f1", -0.13)):
+        pos = np.tile([0.0, 0.0, -alt], (len(t), 1))
+        tracks.append(VehicleTrack(name, t, pos, np.zeros_like(pos), np.zeros(len(t))))
+    rec = FlightRecord(sc, "fast", LoopOutcome.TIME_LIMIT, tuple(tracks), (), (), None, None, {}, 2.0, 1.0)
+    m = compute_metrics(rec)
+    assert m["min_ground_clearance_m"] == pytest.approx(-0.13 - 0.35)
+    assert [c["a"] for c in m["collisions"] if c["kind"] == "ground"] == ["f1"]

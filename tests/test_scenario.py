@@ -282,3 +282,25 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
     # a follower meeting an unseen box head-on must go round it, not hover in front of it
     assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"], m["final_slot_error_m"]
     assert check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m) == []
+
+
+def test_start_hovers_and_goal_slots_clear_the_ground_and_the_takeoff_altitude_is_configurable():
+    low = GOOD.replace("start_alt_m = 2.0", "start_alt_m = 0.4")
+    with pytest.raises(ScenarioError, match="formation.start_alt_m: .* above the ground at the start"):
+        loads(low, "s.toml")
+    sc = loads(GOOD, "s.toml")
+    assert sc.min_takeoff_alt_m == 2.5   # PX4's MIS_TAKEOFF_ALT default
+    for v in sc.vehicles:   # a start hover below the minimum: take off to it, descend in offboard
+        hover = -sc.hover_start_ned_m(v.name)[2] - sc.ground_alt_m
+        assert sc.takeoff_alt_m(v.name) == pytest.approx(max(hover, 2.5))
+    sc = loads(GOOD.replace("start_alt_m = 2.0", "start_alt_m = 2.0\nmin_takeoff_alt_m = 1.0"), "s.toml")
+    assert sc.takeoff_alt_m(sc.leader.name) == pytest.approx(2.0)
+    with pytest.raises(ScenarioError, match="formation.min_takeoff_alt_m"):
+        loads(GOOD.replace("start_alt_m = 2.0", "start_alt_m = 2.0\nmin_takeoff_alt_m = -1.0"), "s.toml")
+    with pytest.raises(ScenarioError, match="goal.position: 'f1' would hover .* at the goal"):
+        loads(GOOD.replace("slot = [2.0, 1.0, 0.5]", "slot = [2.0, 1.0, -1.8]").replace(
+            "start_alt_m = 2.0", "start_alt_m = 3.0"), "s.toml")
+    # the ground is an obstacle for the followers' MPC: a box whose top face is the ground
+    g = sc.follower_boxes()[-1]
+    assert g.name == "ground" and g.lo_ned_m[2] == pytest.approx(sc.ground_z_ned_m)
+    assert g.distance(np.array([0.0, 0.0, -3.0])) == pytest.approx(3.0 + sc.ground_z_ned_m)

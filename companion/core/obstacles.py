@@ -5,6 +5,7 @@ distance to the box, smoothed for the optimiser.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,8 @@ class Box:
     hi_ned_m: tuple[float, float, float]
     name: str = ""
     known_to_leader: bool = True
+    velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    travel_m: float | None = None
 
     def __post_init__(self):
         lo, hi = np.asarray(self.lo_ned_m, float), np.asarray(self.hi_ned_m, float)
@@ -35,11 +38,62 @@ class Box:
             raise ValueError(f"box {self.name!r}: corners must be 3 finite numbers")
         if np.any(lo > hi):
             raise ValueError(f"box {self.name!r}: lo {lo} must be <= hi {hi} in every axis")
+        v = np.asarray(self.velocity_ned_mps, float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"box {self.name!r}: velocity must be 3 finite numbers")
+        if self.travel_m is not None and not (self.travel_m > 0 and math.isfinite(self.travel_m)):
+            raise ValueError(f"box {self.name!r}: travel_m must be > 0")
 
     @staticmethod
-    def from_corners(a, b, name: str = "", known_to_leader: bool = True) -> "Box":
+    def from_corners(a, b, name: str = "", known_to_leader: bool = True, velocity_ned_mps=(0.0, 0.0, 0.0),
+                     travel_m: float | None = None) -> "Box":
         a, b = np.asarray(a, float), np.asarray(b, float)
-        return Box(tuple(np.minimum(a, b)), tuple(np.maximum(a, b)), name, known_to_leader)
+        return Box(tuple(np.minimum(a, b)), tuple(np.maximum(a, b)), name, known_to_leader,
+                   tuple(float(x) for x in velocity_ned_mps), travel_m)
+
+    # -- motion: the corners above are the position at t = 0 (the flight's start) ----------------------
+    @property
+    def moving(self) -> bool:
+        return bool(np.any(np.asarray(self.velocity_ned_mps) != 0.0))
+
+    def offset_at(self, t_s) -> np.ndarray:
+        """Displacement from the t = 0 position at time(s) ``t_s``, shape (3,) or (n, 3), NED metres.
+
+        Constant velocity; with ``travel_m`` the box goes back and forth along its velocity between its
+        start position and ``travel_m`` metres from it (it bounces at both ends, same speed)."""
+        t = np.asarray(t_s, float)
+        v = np.asarray(self.velocity_ned_mps, float)
+        if self.travel_m is None or not self.moving:
+            return t[..., None] * v
+        speed = float(np.linalg.norm(v))
+        s = np.mod(speed * t, 2.0 * self.travel_m)
+        d = np.where(s <= self.travel_m, s, 2.0 * self.travel_m - s)
+        return d[..., None] * (v / speed)
+
+    def centers_at(self, ts) -> np.ndarray:
+        """Centres at times ``ts`` (n,), shape (n, 3)."""
+        return self.center + self.offset_at(np.asarray(ts, float).reshape(-1))
+
+    def at(self, t_s: float) -> "Box":
+        """The box where it is at ``t_s``, as a static box."""
+        o = self.offset_at(float(t_s))
+        return Box(tuple(np.asarray(self.lo_ned_m) + o), tuple(np.asarray(self.hi_ned_m) + o), self.name,
+                   self.known_to_leader)
+
+    def swept(self, t0_s: float, t1_s: float, dt_s: float = 0.25) -> "Box":
+        """A static box covering every position of this box over ``[t0_s, t1_s]`` (itself if static)."""
+        if not self.moving:
+            return self
+        ts = np.append(np.arange(t0_s, t1_s, dt_s), t1_s)
+        o = self.offset_at(ts)
+        return Box(tuple(np.asarray(self.lo_ned_m) + o.min(axis=0)), tuple(np.asarray(self.hi_ned_m) + o.max(axis=0)),
+                   self.name, self.known_to_leader)
+
+    def distance_at(self, p_ned_m, ts) -> np.ndarray:
+        """Signed distance of points ``p`` (n, 3) at times ``ts`` (n,) to the moving box, (n,)."""
+        p = np.asarray(p_ned_m, float).reshape(-1, 3)
+        d = np.abs(p - self.centers_at(ts)) - self.half_extent
+        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(np.max(d, axis=-1), 0.0)
 
     @property
     def center(self) -> np.ndarray:
@@ -52,7 +106,7 @@ class Box:
     def inflated(self, margin_m: float) -> "Box":
         m = np.full(3, float(margin_m))
         return Box(tuple(np.asarray(self.lo_ned_m) - m), tuple(np.asarray(self.hi_ned_m) + m),
-                   self.name, self.known_to_leader)
+                   self.name, self.known_to_leader, self.velocity_ned_mps, self.travel_m)
 
     def vertices(self) -> np.ndarray:
         """The 8 corners, shape (8, 3)."""
@@ -72,6 +126,24 @@ class Box:
 
     def contains(self, p_ned_m) -> np.ndarray:
         return self.distance(p_ned_m) <= 0.0
+
+
+GROUND_DEPTH_M = 100.0     # thickness of the ground box under the ground's surface
+GROUND_MARGIN_M = 1000.0   # the ground box reaches this far beyond the points it must cover
+
+
+def ground_box(ground_z_ned_m: float, points_ned_m, margin_m: float = GROUND_MARGIN_M) -> Box:
+    """The ground as a box obstacle: its top face at ``ground_z_ned_m`` (NED z of the ground), reaching
+    ``margin_m`` beyond the horizontal extent of ``points_ned_m`` (n, 3) and ``GROUND_DEPTH_M`` down.
+
+    Planners that keep clear of boxes (the follower MPC) then keep clear of the ground like of any
+    other obstacle: the clearance to it is the altitude above the ground minus the vehicle's radius.
+    """
+    p = np.asarray(points_ned_m, float).reshape(-1, 3)
+    lo_xy, hi_xy = p[:, :2].min(axis=0) - margin_m, p[:, :2].max(axis=0) + margin_m
+    z = float(ground_z_ned_m)
+    return Box((float(lo_xy[0]), float(lo_xy[1]), z), (float(hi_xy[0]), float(hi_xy[1]), z + GROUND_DEPTH_M),
+               "ground", True)
 
 
 def box_distance_smooth_casadi(p, box: Box, eps_m: float = 0.02):

@@ -23,6 +23,8 @@ What it models
   ``+ r`` of their slot), yaw ``[formation].start_yaw_deg``. Take-off is the SITL loop's job.
 - End: the leader is within ``goal.radius_m`` of the goal and every active follower within
   ``goal.follower_tolerance_m`` of its slot target, continuously for ``goal.settle_s``; or the time limit.
+  With ``FastLoopSettings.land`` the formation then lands (landing offsets, descent) and the record
+  goes on until every vehicle rests on the ground.
 
 Pure code: simulated time is a variable here; the wall clock is read only to measure solve times and the
 real-time factor. Progress goes to an optional callback (the CLI draws it).
@@ -78,6 +80,10 @@ class FastLoopSettings:
     succession : tuple of str
         Leader loss with succession (``companion.core.formation``): the followers in the order they take
         over (empty: the followers hold, then land, as ``on_leader_lost = "hold"``).
+    land : bool
+        After the formation has arrived, fly the landing too (``companion.core.landing``: stacked
+        vehicles move sideways by their landing offset, then everybody descends to the ground) and record
+        it, so that the metrics check the touch-downs (vehicle contacts while landing).
     reproducible : bool
         Lift the planners' wall-clock budgets (leader ``max_solve_time_s``, follower ``time_budget_s``)
         so that only their iteration caps bound a solve: the flight is then the same on a loaded and on
@@ -92,6 +98,7 @@ class FastLoopSettings:
     time_limit_s: float | None = None
     reproducible: bool = True
     succession: tuple[str, ...] = ()
+    land: bool = False
 
     def __post_init__(self):
         for name in ("leader_period_s", "follower_period_s", "time_limit_s"):
@@ -163,6 +170,9 @@ class FlightRecord:
     settings : FastLoopSettings
     setup_time_s : float
         Wall-clock time of the set-up: building the solvers and the leader's initial plan, s.
+    landing_t_s : float or None
+        When the recorded landing starts (``FastLoopSettings.land``; ``None``: the record ends at the
+        goal). Goal and formation metrics are taken at this time, contacts over the whole record.
     """
 
     scenario: Scenario
@@ -178,6 +188,7 @@ class FlightRecord:
     wall_time_s: float
     settings: FastLoopSettings = FastLoopSettings()
     setup_time_s: float = 0.0
+    landing_t_s: float | None = None
 
     @property
     def real_time_factor(self) -> float:
@@ -364,7 +375,7 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         others = max((r for n, r in radii.items() if n != v.name), default=v.radius_m)
         fs_v = dataclasses.replace(fs, radius_m=v.radius_m, neighbour_radius_m=others) \
             if hasattr(fs, "radius_m") else fs
-        veh.mpc = FollowerMPC(fs_v, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.obstacles)
+        veh.mpc = FollowerMPC(fs_v, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.follower_boxes())
 
     # The followers need the leader's trajectory over the last p metres it flew (slot_target), not only
     # its plan from now on: ``history`` holds the executed elements since t = 0, spliced exactly (the new
@@ -443,7 +454,7 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
                 def solve_lead(ref, obs, previous, veh=veh, st=st, v=v):
                     if veh.lead_mpc is None:   # built at the takeover: its slot is the leader's place
-                        veh.lead_mpc = FollowerMPC(veh.mpc.settings, MpcSlot(0.0, 0.0, 0.0), scenario.obstacles)
+                        veh.lead_mpc = FollowerMPC(veh.mpc.settings, MpcSlot(0.0, 0.0, 0.0), scenario.follower_boxes())
                     return veh.lead_mpc.solve(t, st, ref, obs.plans, obs.stopped_ned_m, previous,
                                               regions=obs.regions)
 
@@ -495,11 +506,39 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
             break
         t = t_next
 
+    landing_t = None
+    if settings.land and outcome is LoopOutcome.REACHED:
+        landing_t = _land(scenario, vehicles, next_rec, rec_dt, plans)
     tracks = tuple(_finish_track(v.name, vehicles[v.name].samples) for v in scenario.vehicles)
     return FlightRecord(scenario, "fast", outcome, tracks, tuple(plans), tuple(solves), leader_initial,
                         None if leader_path is None else np.asarray(leader_path, float),
                         dict(stop_times), float(tracks[0].t_s[-1]), time.perf_counter() - wall1, settings,
-                        setup_s)
+                        setup_s, landing_t)
+
+
+def _land(scenario: Scenario, vehicles: Mapping[str, "_Vehicle"], t_land: float, rec_dt: float,
+          plans: list) -> float:
+    """The formation lands (``FastLoopSettings.land``): every vehicle flies its landing trajectory from
+    ``t_land`` (``companion.core.landing``: the scenario's landing offset, then the descent; stopped
+    vehicles straight down), recorded until the last one rests on the ground. Returns ``t_land``."""
+    from companion.core.landing import landing_trajectory
+
+    offsets = scenario.landing_offsets()
+    t_end = t_land
+    for v in scenario.vehicles:
+        veh = vehicles[v.name]
+        st = veh.plan.sample(t_land)
+        off = np.zeros(2) if veh.stopped else offsets[v.name]
+        veh.plan = landing_trajectory(t_land, st.pos_ned_m, st.yaw_rad, off, scenario.ground_z_ned_m,
+                                      limits=veh.plan.limits)
+        plans.append(PlanRecord(v.name, t_land, veh.plan))
+        t_end = max(t_end, float(veh.plan.element_start_times_s[-1]) + 1.0)
+    t = t_land
+    while t <= t_end + 1e-9:
+        for veh in vehicles.values():
+            veh.samples.append((t, *_sample_row(veh.plan, t)))
+        t += rec_dt
+    return t_land
 
 
 def solve_kind(res) -> str:

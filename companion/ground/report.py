@@ -16,6 +16,12 @@ Metrics (all from the recorded tracks, independent of what the planners believed
     Smallest distance from any vehicle's centre to any box surface (the leader planner's ``r``; negative
     inside). ``min_follower_obstacle_centre_distance_m`` / ``min_leader_obstacle_centre_distance_m`` split
     it by role, ``obstacle_centre_distance_by_vehicle_m`` by vehicle.
+``min_ground_clearance_m``
+    Smallest surface gap between a vehicle and the ground over the recorded flight: altitude above
+    ``[world].ground_alt_m`` minus the vehicle's radius (negative: contact; ``ground_clearance_by_vehicle_m``
+    per vehicle). A negative gap is also a ``collisions`` entry of kind ``"ground"``. The record is the
+    formation flight (the fast loop starts hovering; the SITL record runs from the formation start to the
+    leader's landing), so take-off and touch-down are not ground contacts.
 ``all_reached_goal``
     At the end of the flight the leader is within ``goal.radius_m`` (r_goal_max) of the goal, and every
     follower that was not stopped by a fault is within ``goal.follower_tolerance_m`` of its slot target
@@ -96,6 +102,8 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
     n = min(len(rec.track(nm).t_s) for nm in names)
     pos = {nm: rec.track(nm).pos_ned_m[:n] for nm in names}
     t = rec.track(names[0]).t_s[:n]
+    landing_t = getattr(rec, "landing_t_s", None)
+    airborne = t < landing_t - 1e-9 if landing_t is not None else np.ones(len(t), bool)
     collisions = []
 
     # vehicle-vehicle
@@ -123,18 +131,35 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
                 collisions.append({"kind": "obstacle", "a": nm, "b": box.name, "t_s": float(t[hit[0]]),
                                    "worst_clearance_m": float(d[k])})
 
+    # the ground (an obstacle for every vehicle): surface gap = altitude above the ground - radius
+    ground_gap = {}
+    for nm in names:
+        gap = (-pos[nm][:, 2] - sc.ground_alt_m - radius[nm])[airborne]
+        k = int(np.argmin(gap)) if len(gap) else 0
+        ground_gap[nm] = float(gap[k]) if len(gap) else math.inf
+        hit = np.nonzero(gap < 0.0)[0]
+        if len(hit):
+            collisions.append({"kind": "ground", "a": nm, "b": "ground", "t_s": float(t[airborne][hit[0]]),
+                               "worst_clearance_m": ground_gap[nm]})
+
     # goal and formation
     lt = rec.track(sc.leader.name)
     goal = np.asarray(sc.goal.pos_ned_m)
-    leader_goal_d = float(np.linalg.norm(lt.pos_ned_m[-1] - goal))
+    def last(tr):   # the final sample before the recorded landing (the last one without)
+        if landing_t is None:
+            return len(tr.t_s) - 1
+        return max(int(np.searchsorted(tr.t_s, landing_t - 1e-9)) - 1, 0)
+
+    leader_goal_d = float(np.linalg.norm(lt.pos_ned_m[last(lt)] - goal))
     reached = {sc.leader.name: leader_goal_d <= sc.goal.radius_m}
     final_slot_err = {}
     for v in sc.followers:
         if v.name in rec.stop_times_s:
             continue
         tr = rec.track(v.name)
-        tgt = slot_target_from_track(lt.t_s, lt.pos_ned_m, lt.yaw_rad, v.slot, tr.t_s[-1])
-        final_slot_err[v.name] = float(np.linalg.norm(tr.pos_ned_m[-1] - tgt))
+        k = last(tr)
+        tgt = slot_target_from_track(lt.t_s, lt.pos_ned_m, lt.yaw_rad, v.slot, tr.t_s[k])
+        final_slot_err[v.name] = float(np.linalg.norm(tr.pos_ned_m[k] - tgt))
         reached[v.name] = final_slot_err[v.name] <= sc.goal.follower_tolerance_m
     ferr = formation_errors(rec)
     pooled = np.concatenate([e for e in ferr.values()]) if ferr else np.zeros(0)
@@ -168,6 +193,8 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         "min_leader_obstacle_centre_distance_m": _num(clear[sc.leader.name]),
         "min_follower_obstacle_centre_distance_m": _num(min(follower_clear) if follower_clear else math.inf),
         "obstacle_centre_distance_by_vehicle_m": {k: _num(v) for k, v in clear.items()},
+        "min_ground_clearance_m": _num(min(ground_gap.values(), default=math.inf)),
+        "ground_clearance_by_vehicle_m": {k: _num(v) for k, v in ground_gap.items()},
         "all_reached_goal": bool(all(reached.values())),
         "reached_goal": reached,
         "leader_goal_distance_m": leader_goal_d,

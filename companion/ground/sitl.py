@@ -24,6 +24,8 @@
 physics tick of the whole run, take-off and landing included; same definitions as the report: surface
 gap between vehicles, centre-to-box distance), ``setpoint_rate_min_hz`` (the lowest 1-second setpoint
 rate of any vehicle while it streamed), jitter, offboard rejections and the companions' exit codes.
+Ground contacts (``min_ground_clearance_m``, ``collisions`` of kind ``"ground"``) come from the 10 Hz
+ground-truth track of the formation flight, where no vehicle may touch the ground.
 """
 from __future__ import annotations
 
@@ -560,6 +562,8 @@ def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
         else:
             item["worst_clearance_m"] = c["min_distance_m"]
         coll.append(item)
+    # ground contacts during the formation flight (the truth's whole run has take-off and touch-down)
+    coll += [c for c in m["collisions_track_10hz"] if c.get("kind") == "ground"]
     m["collisions"] = coll
     best, pair = math.inf, None
     for key, d in truth.get("min_separation_by_pair_m", {}).items():

@@ -9,7 +9,8 @@ Sequence (``CompanionService.run``)
 3. Start the publisher thread (state at ``state_rate_hz``, status at ``status_rate_hz``), wait until every
    scenario vehicle is alive on Zenoh (``fleet_timeout_s``).
 4. Arm, take off (AUTO.TAKEOFF) to the formation's start altitude (``[formation].start_alt_m``, followers
-   ``+ r``), wait for the hold at that altitude.
+   ``+ r``; at least ``[formation].min_takeoff_alt_m``, the autopilot's minimum: a lower start hover is
+   reached in offboard, step 5), wait for the hold at that altitude.
 5. Start the attitude stream (``SetpointStreamer`` at ``stream.rate_hz``): the callback samples the
    current plan at vehicle time and ``SetpointController`` closes the loop on the measured world state
    (LOCAL_POSITION_NED + ``home_ned_m``); the hover-thrust estimator is fed while in control. Only after
@@ -23,8 +24,9 @@ Sequence (``CompanionService.run``)
    the formation step shared with the fast loop (``companion.core.formation``).
 7. End. The leader, hovering at the goal, waits until every active follower is within
    ``goal.follower_tolerance_m`` of its slot for ``goal.settle_s`` (or the time limit), then switches to
-   phase LANDING; followers land when they see the leader's LANDING/LANDED phase. Landing: HOLD, then
-   LAND, wait until disarmed.
+   phase LANDING; followers land when they see the leader's LANDING/LANDED phase. Landing: a vehicle of
+   a vertical column first moves sideways to its landing point (``Scenario.landing_offsets``), then
+   HOLD, then LAND, wait until disarmed.
 
 The leader's flown history (design choice)
 -------------------------------------------
@@ -350,7 +352,7 @@ class CompanionService:
             fs = dataclasses.replace(fs, radius_m=self.spec.radius_m, neighbour_radius_m=others)
             self.limits = fs.limits
             slot = cfg.slot
-            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.obstacles)
+            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.follower_boxes())
         log.info("planner ready in %.2f s", time.perf_counter() - t0)
 
     def _wait(self, pred: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> bool:
@@ -430,7 +432,9 @@ class CompanionService:
                 if self.clock() > deadline or self._stop_req.is_set():
                     raise StartupError(f"arming refused: {exc}") from exc
                 time.sleep(0.3)
-        alt_above_home = float(self.home[2] - self.hover_target[2])
+        # a start hover below the autopilot's minimum take-off altitude ([formation].min_takeoff_alt_m):
+        # take off to that altitude, then the offboard stream's start hover brings the vehicle down to it
+        alt_above_home = max(float(self.home[2] - self.hover_target[2]), float(self.sc.min_takeoff_alt_m))
         link.takeoff(alt_above_home)
         self.events.write("takeoff", alt_above_home_m=alt_above_home)
         ok = link.wait_for(lambda t: t.mode == LinkMode.HOLD and t.landed_state == LandedState.IN_AIR
@@ -763,7 +767,7 @@ class CompanionService:
         if self._lead_mpc is None:
             from companion.core.follower import FollowerMPC, Slot as MpcSlot
 
-            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.obstacles)
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.follower_boxes())
         return self._lead_mpc
 
     def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:
@@ -970,6 +974,27 @@ class CompanionService:
         out = self._land(Failsafe.NONE, normal=True, in_control=False)
         return Outcome.STOPPED_FAULT if out is Outcome.LANDED else out
 
+    def _landing_move(self, vt: float) -> None:
+        """Before a normal landing, a vehicle of a vertical column moves sideways to its landing point
+        (``Scenario.landing_offsets``, ``companion.core.landing``) in offboard, so that nobody lands onto
+        another vehicle; vehicles with a clear footprint descend where they hover."""
+        from companion.core.landing import landing_plan
+
+        off = self.sc.landing_offsets().get(self.cfg.name)
+        if off is None or float(np.linalg.norm(off)) < 0.05:
+            return
+        _, pos = self._world_state()[:2]
+        if pos is None:
+            return
+        cur = self._plans[1]
+        yaw = cur.sample(vt).yaw_rad if cur is not None else self.yaw0
+        plan = landing_plan(vt, np.asarray(pos, float), yaw, off, limits=self.limits)
+        self._plans = (cur, plan)
+        t_move = float(plan.element_start_times_s[-1]) - vt + 1.0
+        self.events.write("landing_move", t_v=vt, offset_m=[float(x) for x in off], move_s=t_move)
+        self._wait(lambda: self.link.link_lost or self._stop_req.is_set()
+                   or self.link.vehicle_time_unix_s() >= vt + t_move, t_move + 2.0, 0.05)
+
     def _land(self, fs: Failsafe, normal: bool = False, via_hold_s: float = 0.5, in_control: bool = True) -> Outcome:
         link = self.link
         self._planner_stop.set()
@@ -977,6 +1002,8 @@ class CompanionService:
         self._set_phase(Phase.LANDING)
         vt = link.vehicle_time_unix_s()
         self.events.write("landing", t_v=vt, failsafe=fs.value, normal=normal, detail=self.detail)
+        if normal and in_control and link.in_control and self.streamer is not None:
+            self._landing_move(vt)
         if in_control and link.in_control:
             try:
                 link.hold()

@@ -1,0 +1,171 @@
+"""Landing as a formation manoeuvre: every vehicle touches down clear of the others.
+
+A formation lands where it hovers at the goal. Vehicles whose footprints overlap (a vertical column:
+a follower straight above the leader or another follower) would land onto each other if they all
+descended straight down. :func:`landing_offsets` moves such vehicles sideways first: a deterministic
+rule of the scenario's slots alone, so every companion computes the same offsets without talking.
+
+How to use it
+-------------
+1. ``offsets = landing_offsets(layout, radii, clearance_m)`` once (``layout``: each vehicle's place in
+   the formation frame, ``(p, q, r)`` of its slot, the leader ``(0, 0, 0)``).
+2. At landing, a vehicle hovering at ``pos`` with yaw ``yaw`` calls :func:`landing_plan` with its offset:
+   a plan that turns towards its landing point, flies there at its altitude and stops (a plain hover
+   when its offset is zero); once the plan has ended it descends (the autopilot's LAND).
+
+Rule
+----
+Vehicles are placed lowest first (ties: the order given). A vehicle keeps its footprint when it is at
+least ``r_i + r_j + clearance_m`` horizontally from every footprint placed before it; otherwise it is
+moved to the nearest free point on rings of ``clearance_m`` steps around its slot, trying first the
+side away from the formation's centre, then the others (12 directions per ring). Vehicles placed later
+are higher, so a vehicle moving sideways at its altitude passes over the lower ones' descent.
+Pure code: no clock, no I/O.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from companion.core.elements import Element, Trajectory, TransitionLimits
+
+_DIRECTIONS = 12
+_MAX_RINGS = 40
+_LIMITS = TransitionLimits()
+
+
+def landing_offsets(layout: Mapping[str, Sequence[float]], radii: Mapping[str, float],
+                    clearance_m: float = 0.5) -> dict[str, np.ndarray]:
+    """Horizontal landing offset of every vehicle in the formation frame ``(forward_m, right_m)``.
+
+    Parameters
+    ----------
+    layout : mapping name -> (p, q, r)
+        Slot of each vehicle (p behind, q right, r up; the leader ``(0, 0, 0)``), in landing priority
+        order for vehicles at the same height.
+    radii : mapping name -> float
+        Vehicle radii, m.
+    clearance_m : float
+        Horizontal surface gap kept between landed vehicles, m (> 0; also the ring step).
+
+    Returns
+    -------
+    dict name -> array (2,)
+        Zero for vehicles that land straight down.
+    """
+    if not clearance_m > 0:
+        raise ValueError(f"landing clearance must be > 0, got {clearance_m}")
+    names = list(layout)
+    fp = {n: np.array([-float(layout[n][0]), float(layout[n][1])]) for n in names}   # forward, right
+    centre = np.mean([fp[n] for n in names], axis=0) if names else np.zeros(2)
+    order = sorted(names, key=lambda n: (float(layout[n][2]), names.index(n)))
+    placed: dict[str, np.ndarray] = {}
+
+    def free(n, xy):
+        return all(np.linalg.norm(xy - placed[m]) >= radii[n] + radii[m] + clearance_m - 1e-9 for m in placed)
+
+    out = {}
+    for n in order:
+        home = fp[n]
+        spot = home
+        if not free(n, home):
+            away = home - centre
+            a0 = math.atan2(away[1], away[0]) if np.linalg.norm(away) > 1e-6 else math.pi / 2   # right
+            spot = None
+            for k in range(1, _MAX_RINGS + 1):
+                ring = k * clearance_m
+                for j in sorted(range(_DIRECTIONS), key=lambda j: min(j, _DIRECTIONS - j)):
+                    a = a0 + 2 * math.pi * j / _DIRECTIONS
+                    cand = home + ring * np.array([math.cos(a), math.sin(a)])
+                    if free(n, cand):
+                        spot = cand
+                        break
+                if spot is not None:
+                    break
+            if spot is None:
+                raise ValueError(f"no landing place for {n!r} within {_MAX_RINGS * clearance_m} m")
+        placed[n] = spot
+        out[n] = spot - home
+    return out
+
+
+def landing_point(pos_ned_m, yaw_rad: float, offset_fr_m) -> np.ndarray:
+    """Where a vehicle at ``pos_ned_m`` heading ``yaw_rad`` lands with its formation-frame ``offset``
+    (NED, at its current altitude: it descends from there)."""
+    f, r = float(offset_fr_m[0]), float(offset_fr_m[1])
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    p = np.asarray(pos_ned_m, float).copy()
+    p[0] += f * c - r * s
+    p[1] += f * s + r * c
+    return p
+
+
+def landing_plan(t0_s: float, pos_ned_m, yaw_rad: float, offset_fr_m, speed_mps: float = 0.5,
+                 limits: TransitionLimits = _LIMITS, hover_s: float = 1.0e4) -> Trajectory:
+    """The sideways move before the descent: turn towards the landing point, fly there at the current
+    altitude at ``speed_mps``, stop and hover (a plain hover for a zero offset). Its end position is the
+    landing point within 1 cm; the move's duration is ``plan.element_start_times_s[-1] - t0_s``."""
+    target = landing_point(pos_ned_m, yaw_rad, offset_fr_m)
+    d = np.asarray(target - np.asarray(pos_ned_m, float))
+    dist = float(np.hypot(d[0], d[1]))
+    if dist < 0.05:
+        return Trajectory.hover(t0_s, pos_ned_m, yaw_rad, hover_s, limits=limits)
+    heading = math.atan2(d[1], d[0])
+    turn = (heading - yaw_rad + math.pi) % (2 * math.pi) - math.pi
+    t_turn = max(abs(turn) / 1.0, 0.1)   # at most 1 rad/s
+    turn_el = Element(0.0, 0.0, turn / t_turn, t_turn)
+
+    def plan(t_move):
+        return Trajectory(t0_s, pos_ned_m, yaw_rad, (turn_el, Element(speed_mps, 0.0, 0.0, t_move),
+                                                    Element(0.0, 0.0, 0.0, hover_s)), 0.0, 0.0, limits)
+
+    def along(t_move):   # distance covered along the heading once stopped
+        p = plan(t_move).sample(t0_s + t_turn + t_move + 30.0).pos_ned_m
+        return float(np.dot(p[:2] - np.asarray(pos_ned_m, float)[:2], [math.cos(heading), math.sin(heading)]))
+
+    lo, hi = 0.0, dist / speed_mps + 10.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if along(mid) < dist:
+            lo = mid
+        else:
+            hi = mid
+    return plan(0.5 * (lo + hi))
+
+
+def landing_trajectory(t0_s: float, pos_ned_m, yaw_rad: float, offset_fr_m, ground_z_ned_m: float,
+                       speed_mps: float = 0.5, descent_mps: float = 0.7, pause_s: float = 1.0,
+                       limits: TransitionLimits = _LIMITS, rest_s: float = 1.0e4) -> Trajectory:
+    """The whole landing as one plan (the fast loop's model of the autopilot's LAND): the sideways move
+    of :func:`landing_plan`, a pause of ``pause_s``, a descent at ``descent_mps`` that stops with the
+    vehicle's centre at the ground (within 1 cm), then rest. The descent starts at
+    ``landing_descent_start_s(plan)``."""
+    move = landing_plan(t0_s, pos_ned_m, yaw_rad, offset_fr_m, speed_mps, limits, hover_s=rest_s)
+    moving = move.elements[:-1]   # without its final hover
+    els0 = (*moving, Element(0.0, 0.0, 0.0, pause_s))
+    z0 = float(np.asarray(pos_ned_m, float)[2])
+    drop = float(ground_z_ned_m) - z0   # > 0: down
+    if drop <= 0.01:
+        return move
+
+    def plan(t_down):
+        return Trajectory(t0_s, pos_ned_m, yaw_rad, (*els0, Element(0.0, -descent_mps, 0.0, t_down),
+                                                    Element(0.0, 0.0, 0.0, rest_s)), 0.0, 0.0, limits)
+
+    t_start = t0_s + sum(e.duration_s for e in els0)
+    lo, hi = 0.0, drop / descent_mps + 10.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if plan(mid).sample(t_start + mid + 30.0).pos_ned_m[2] - z0 < drop:
+            lo = mid
+        else:
+            hi = mid
+    return plan(0.5 * (lo + hi))
+
+
+def landing_descent_start_s(plan: Trajectory) -> float:
+    """When the descent of a :func:`landing_trajectory` starts (its end for a plain hover), s."""
+    starts = plan.element_start_times_s
+    return float(starts[-2]) if len(starts) >= 2 else float(plan.t0_s)

@@ -1,0 +1,103 @@
+"""Landing as a formation manoeuvre: no vehicle lands onto another (companion.core.landing, fast loop)."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from companion.core.landing import landing_offsets, landing_plan, landing_point, landing_trajectory
+from companion.ground.fastloop import FastLoopSettings, LoopOutcome, run
+from companion.ground.report import compute_metrics
+from companion.scenario import loads
+
+
+def test_offsets_move_only_stacked_vehicles_and_separate_every_footprint():
+    layout = {"leader": (0, 0, 0), "f1": (0.0, 0.0, 1.5), "f2": (2.0, 2.0, 0.0), "f3": (2.0, 2.0, 3.0),
+              "f4": (2.0, -2.0, 0.0)}
+    radii = dict.fromkeys(layout, 0.35)
+    off = landing_offsets(layout, radii, 0.5)
+    assert np.allclose(off["leader"], 0) and np.allclose(off["f2"], 0) and np.allclose(off["f4"], 0)
+    assert np.linalg.norm(off["f1"]) > 0 and np.linalg.norm(off["f3"]) > 0
+    spots = {n: np.array([-layout[n][0], layout[n][1]]) + off[n] for n in layout}
+    for a, b in itertools.combinations(layout, 2):
+        assert np.linalg.norm(spots[a] - spots[b]) >= 0.35 + 0.35 + 0.5 - 1e-9, (a, b)
+    # deterministic: every companion computes the same offsets
+    assert all(np.array_equal(off[n], landing_offsets(layout, radii, 0.5)[n]) for n in layout)
+    with pytest.raises(ValueError):
+        landing_offsets(layout, radii, 0.0)
+
+
+def test_landing_plan_ends_at_the_landing_point_and_the_descent_at_the_ground():
+    pos, yaw, off = np.array([3.0, 1.0, -4.0]), 0.7, np.array([0.4, 1.2])
+    target = landing_point(pos, yaw, off)
+    assert np.linalg.norm(target[:2] - pos[:2]) == pytest.approx(np.linalg.norm(off))
+    p = landing_plan(10.0, pos, yaw, off)
+    np.testing.assert_allclose(p.sample(p.element_start_times_s[-1] + 5.0).pos_ned_m, target, atol=0.01)
+    full = landing_trajectory(10.0, pos, yaw, off, 0.0)
+    end = full.sample(full.element_start_times_s[-1] + 5.0).pos_ned_m
+    np.testing.assert_allclose(end, [target[0], target[1], 0.0], atol=0.01)
+    ts = np.linspace(10.0, full.element_start_times_s[-1] + 5.0, 400)
+    assert full.sample_many(ts)[0][:, 2].max() <= 0.0 + 0.01   # never below the ground
+
+
+COLUMN = """
+[scenario]
+name = "column"
+description = "vertical columns: f1 1.5 m straight above the leader, f3 1.5 m above f2"
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.35
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [0.0, -1.5, 0.0]
+radius_m = 0.35
+slot = [0.0, 0.0, 1.5]
+[[vehicle]]
+name = "f2"
+role = "follower"
+start = [-2.5, 0.0, 0.0]
+radius_m = 0.35
+slot = [2.5, 0.0, 0.0]
+[[vehicle]]
+name = "f3"
+role = "follower"
+start = [-2.5, 1.5, 0.0]
+radius_m = 0.35
+slot = [2.5, 0.0, 1.5]
+[formation]
+start_alt_m = 2.5
+start_yaw_deg = 0.0
+[goal]
+position = [8.0, 0.0, 2.5]
+radius_m = 0.5
+time_limit_s = 40.0
+settle_s = 1.0
+[planner.follower]
+n_elements = 5
+radius_m = 0.35
+r_a_m = 0.25
+r_s_m = 0.9
+v_tau_max_mps = 2.0
+"""
+
+
+def test_a_vertical_column_lands_without_stacking():
+    sc = loads(COLUMN, "column.toml")
+    rec = run(sc, FastLoopSettings(record_dt_s=0.1, land=True))
+    assert rec.outcome is LoopOutcome.REACHED and rec.landing_t_s is not None
+    m = compute_metrics(rec)
+    assert m["collisions"] == [], m["collisions"]   # no contact while landing, no ground contact before
+    # the landing starts where the loop judged the formation arrived (the metric's sample is up to one
+    # step later than the loop's check)
+    assert m["reached_goal"]["leader"] and max(m["final_slot_error_m"].values()) <= 1.0 + 0.1, m
+    assert m["min_separation_m"] >= 0.0
+    ends = {v.name: rec.track(v.name).pos_ned_m[-1] for v in sc.vehicles}
+    for n, p in ends.items():   # everybody rests on the ground
+        assert abs(p[2] - sc.ground_z_ned_m) < 0.02, (n, p)
+    for a, b in itertools.combinations(ends, 2):   # clear of each other by the landing clearance
+        d = float(np.hypot(*(ends[a][:2] - ends[b][:2])))
+        assert d >= 0.7 + sc.landing_clearance_m - 0.3, (a, b, d)
