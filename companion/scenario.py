@@ -16,6 +16,10 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
 ``[[obstacle]]``
     ``name`` (str), ``min``/``max`` (config-frame box corners), ``known_to_leader`` (bool, default true;
     false: only the followers' short-horizon planning sees it, thesis figs. 7.7-7.9).
+    Moving boxes: ``velocity_mps = [v_north, v_east, v_up]`` (default: static), the corners being its
+    position at flight time 0; ``travel_m`` (> 0, optional): it goes back and forth along its velocity
+    over this distance from its start (bounces at both ends), else it moves on for ever
+    (``companion.core.obstacles.Box.offset_at``).
 ``[formation]``
     ``start_alt_m`` (> 0): altitude (above the ground) at which the formation hovers at the start positions
     before the flight starts (take-off is the SITL loop's job; the fast loop starts there). Every start
@@ -611,7 +615,7 @@ class _Validator:
         out = []
         for i, t in enumerate(self.array_of_tables(doc, "obstacle")):
             key = f"obstacle[{i}]"
-            self.no_unknown(t, key, {"name", "min", "max", "known_to_leader"})
+            self.no_unknown(t, key, {"name", "min", "max", "known_to_leader", "velocity_mps", "travel_m"})
             name = self.string(t, key, "name", f"obstacle{i}")
             lo = self.vec3(t, key, "min", "[x_north_m, y_east_m, alt_up_m]")
             hi = self.vec3(t, key, "max", "[x_north_m, y_east_m, alt_up_m]")
@@ -619,7 +623,16 @@ class _Validator:
                 self.fail(f"{key}.max", f"max {list(hi)} must exceed min {list(lo)} in every axis",
                           "swap or correct the corners")
             known = self.boolean(t, key, "known_to_leader", True)
-            out.append(Box.from_corners(cfg_to_ned(lo), cfg_to_ned(hi), name, known))
+            vel = (0.0, 0.0, 0.0)
+            if "velocity_mps" in t:
+                vel = self.vec3(t, key, "velocity_mps", "[v_north_mps, v_east_mps, v_up_mps]")
+            travel = None
+            if "travel_m" in t:
+                travel = self.number(t, key, "travel_m", lo=0.0, lo_open=True)
+                if not any(vel):
+                    self.fail(f"{key}.travel_m", "a box without a velocity does not travel",
+                              "add velocity_mps = [v_north, v_east, v_up] or remove travel_m")
+            out.append(Box.from_corners(cfg_to_ned(lo), cfg_to_ned(hi), name, known, cfg_to_ned(vel), travel))
         return out
 
     def goal(self, doc):

@@ -7,7 +7,9 @@ goal's position against the boxes, and ignores the planning tables. It refuses e
 scenario loader refuses for its world content (docs/SIMULATOR.md, "World files"). Positions in files are ``[x_north_m, y_east_m, alt_up_m]``; internally NED.
 
 The ground truth is the independent judge of every flight: contacts are computed from the true
-positions and the configured vehicle sizes, never from what a companion reports.
+positions and the configured vehicle sizes, never from what a companion reports. Moving boxes
+(``velocity_mps``, optional ``travel_m``: back and forth over that distance) are judged where they are at
+each physics tick; their corners are their position at simulator time 0.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import numpy as np
 #: vehicle keys the simulator reads, and the companion-only keys it accepts without reading
 _VEHICLE_KEYS = {"name", "start", "radius_m", "yaw_deg"}
 _VEHICLE_COMPANION_KEYS = {"role", "slot", "config"}
-_OBSTACLE_KEYS = {"name", "min", "max", "known_to_leader"}
+_OBSTACLE_KEYS = {"name", "min", "max", "known_to_leader", "velocity_mps", "travel_m"}
 #: top-level tables of a scenario file (the simulator reads vehicle, obstacle, world and goal.position)
 _TOP_LEVEL = {"scenario", "world", "vehicle", "obstacle", "formation", "goal", "planner", "fault", "expect"}
 _WORLD_KEYS = {"ground_alt_m", "origin"}   # origin: the simulator's geodetic reference (lat, lon, alt AMSL)
@@ -47,14 +49,35 @@ class VehicleSpec:
 
 @dataclass(frozen=True)
 class BoxObstacle:
+    """A box; ``lo``/``hi`` are its corners at time 0. A moving box has a constant velocity (NED m/s) and,
+    with ``travel_m``, goes back and forth over that distance from its start along it."""
+
     name: str
     lo_ned_m: tuple[float, float, float]
     hi_ned_m: tuple[float, float, float]
+    velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    travel_m: float | None = None
 
-    def distance(self, p_ned: np.ndarray) -> np.ndarray:
-        """Signed distance from points ``(n,3)`` to the box (negative inside)."""
+    @property
+    def moving(self) -> bool:
+        return any(v != 0.0 for v in self.velocity_ned_mps)
+
+    def offset_at(self, t_s: float) -> np.ndarray:
+        """Displacement from the time-0 position at time ``t_s``, NED metres."""
+        v = np.asarray(self.velocity_ned_mps, float)
+        if not self.moving:
+            return np.zeros(3)
+        if self.travel_m is None:
+            return v * t_s
+        speed = float(np.linalg.norm(v))
+        s = math.fmod(speed * t_s, 2.0 * self.travel_m)
+        d = s if s <= self.travel_m else 2.0 * self.travel_m - s
+        return d * v / speed
+
+    def distance(self, p_ned: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Signed distance from points ``(n,3)`` to the box at time ``t_s`` (negative inside)."""
         lo, hi = np.asarray(self.lo_ned_m), np.asarray(self.hi_ned_m)
-        c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        c, h = 0.5 * (lo + hi) + self.offset_at(t_s), 0.5 * (hi - lo)
         d = np.abs(p_ned - c) - h
         return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(np.max(d, axis=-1), 0.0)
 
@@ -196,8 +219,20 @@ def loads_world(text: str, where: str = "<world>") -> World:
         if any(a >= b for a, b in zip(lo, hi)):
             raise WorldError(f"{where}.max: max {list(hi)} must exceed min {list(lo)} in every axis; fix: swap or "
                              f"correct the corners")
+        vel = (0.0, 0.0, 0.0)
+        if "velocity_mps" in o:
+            vel = _vec3(o["velocity_mps"], f"{where}.velocity_mps", "velocity_mps = [v_north, v_east, v_up]")
+        travel = None
+        if "travel_m" in o:
+            travel = _number(o["travel_m"], f"{where}.travel_m", "travel_m = <metres>")
+            if not travel > 0:
+                raise WorldError(f"{where}.travel_m: must be > 0, got {travel}; fix: use a value > 0")
+            if not any(vel):
+                raise WorldError(f"{where}.travel_m: a box without a velocity does not travel; fix: add "
+                                 f"velocity_mps = [v_north, v_east, v_up] or remove travel_m")
         a, b = cfg_to_ned(lo), cfg_to_ned(hi)
-        box = BoxObstacle(name, tuple(np.minimum(a, b)), tuple(np.maximum(a, b)))
+        box = BoxObstacle(name, tuple(np.minimum(a, b)), tuple(np.maximum(a, b)),
+                          tuple(float(x) for x in cfg_to_ned(vel)), travel)
         for k, v in enumerate(vehicles):
             if float(box.distance(np.asarray(v.start_ned_m)[None, :])[0]) <= v.radius_m:
                 raise WorldError(f"{path}: vehicle[{k}].start: vehicle {v.name!r} starts inside obstacle "
@@ -264,7 +299,7 @@ class GroundTruth:
             self._release("vehicle", {(self._iu[0][k], self._iu[1][k]) for k in np.flatnonzero(touching)}, t_s)
         hits = set()
         for j, box in enumerate(self.world.obstacles):
-            d = box.distance(pos_ned)
+            d = box.distance(pos_ned, t_s)   # a moving box where it is now
             np.minimum(self.min_obs[:, j], d, out=self.min_obs[:, j])
             for i in np.flatnonzero(d < self.radii):
                 hits.add((i, j))

@@ -71,6 +71,15 @@ BAD = [
     ("unknown_table", '[formation]', '[wrld]\nx = 1\n\n[formation]', "wrld"),
     ("ground_alt_not_number", '[formation]', '[world]\nground_alt_m = "low"\n\n[formation]', "world.ground_alt_m"),
     ("no_vehicle", None, None, "vehicle"),
+    ("moving_velocity_not_3_numbers", 'name = "wall"', 'name = "wall"\nvelocity_mps = [0.5, 0.0]',
+     "obstacle[0].velocity_mps"),
+    ("moving_velocity_nan", 'name = "wall"', 'name = "wall"\nvelocity_mps = [nan, 0.0, 0.0]',
+     "obstacle[0].velocity_mps"),
+    ("travel_without_velocity", 'name = "wall"', 'name = "wall"\ntravel_m = 4.0', "obstacle[0].travel_m"),
+    ("travel_not_positive", 'name = "wall"', 'name = "wall"\nvelocity_mps = [0.0, 0.5, 0.0]\ntravel_m = 0.0',
+     "obstacle[0].travel_m"),
+    ("travel_not_number", 'name = "wall"', 'name = "wall"\nvelocity_mps = [0.0, 0.5, 0.0]\ntravel_m = "far"',
+     "obstacle[0].travel_m"),
     ("not_toml", 'start_alt_m = 2.0', 'start_alt_m = = 2.0', "TOML"),
 ]
 
@@ -113,3 +122,26 @@ def test_both_refuse_each_bad_world(tmp_path, case, old, new, key):
     r = _run_sim(f)
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert str(f) in r.stderr and key in r.stderr and "fix" in r.stderr, r.stderr
+
+
+MOVING = BASE.replace('name = "wall"', 'name = "wall"\nvelocity_mps = [0.0, 0.5, 0.0]\ntravel_m = 4.0', 1)
+
+
+def test_both_accept_a_moving_box_and_agree_on_where_it_is(tmp_path):
+    import numpy as np
+
+    from sim.world import loads_world
+
+    sc = _companion_loads()(MOVING, "moving.toml", check_settings=False)
+    world = loads_world(MOVING, "moving.toml")
+    box, sbox = sc.obstacles[0], world.obstacles[0]
+    assert box.moving and sbox.moving
+    for t in (0.0, 3.0, 8.0, 11.5, 17.0):   # back and forth over 4 m at 0.5 m/s (period 16 s)
+        p = np.array([[10.5, 3.0, -1.0]])
+        assert float(box.distance_at(p, [t])[0]) == float(sbox.distance(p, t)[0])
+    assert float(np.linalg.norm(box.offset_at(8.0) - [0.0, 4.0, 0.0])) < 1e-9   # the far end
+    assert float(np.linalg.norm(box.offset_at(16.0))) < 1e-9                     # back at the start
+    f = tmp_path / "moving.toml"
+    f.write_text(MOVING)
+    r = _run_sim(f)
+    assert r.returncode == 0, r.stderr[-2000:]

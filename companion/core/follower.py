@@ -377,11 +377,12 @@ def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Traje
                 stopped: Sequence[np.ndarray], s: FollowerSettings, regions: Sequence[Box] = ()) -> _Objects:
     n_t = len(ts)
     cen, half, rad, mov, veh = [], [], [], [], []
-    for b in boxes:
-        cen.append(np.tile(b.center, (n_t, 1)))
+    for b in boxes:   # a moving box at its predicted positions at the same times (like a neighbour)
+        moving = bool(getattr(b, "moving", False))
+        cen.append(b.centers_at(ts) if moving else np.tile(b.center, (n_t, 1)))
         half.append(b.half_extent)
         rad.append(s.radius_m)
-        mov.append(False)
+        mov.append(moving)
         veh.append(False)
     for tr in neighbours:
         cen.append(tr.sample_many(ts)[0])

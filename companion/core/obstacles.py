@@ -128,6 +128,16 @@ class Box:
         return self.distance(p_ned_m) <= 0.0
 
 
+MOVING_HORIZON_S = 8.0     # a static planner (the leader's) avoids where moving boxes go this far ahead
+
+
+def predicted_boxes(boxes, t_s: float, horizon_s: float = MOVING_HORIZON_S) -> tuple[Box, ...]:
+    """The boxes as a planner without time in its obstacle model sees them at ``t_s``: static boxes as
+    they are, each moving box as the static box covering its predicted positions over
+    ``[t_s, t_s + horizon_s]`` (``Box.swept``). Same order and count as ``boxes``."""
+    return tuple(b.swept(t_s, t_s + horizon_s) if b.moving else b for b in boxes)
+
+
 GROUND_DEPTH_M = 100.0     # thickness of the ground box under the ground's surface
 GROUND_MARGIN_M = 1000.0   # the ground box reaches this far beyond the points it must cover
 

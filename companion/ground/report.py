@@ -123,7 +123,7 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
     clear = {nm: math.inf for nm in names}
     for box in sc.obstacles:
         for nm in names:
-            d = box.distance(pos[nm])
+            d = box.distance_at(pos[nm], t) if box.moving else box.distance(pos[nm])   # where it is then
             k = int(np.argmin(d))
             clear[nm] = min(clear[nm], float(d[k]))
             hit = np.nonzero(d < radius[nm])[0]
@@ -274,7 +274,8 @@ def plot_flight(rec: FlightRecord, path: Path, safety_radius_m: float | None = N
     """Write the thesis-style figure (3D view top-left, xz top-right, xy bottom-left) to ``path``.
 
     Axes are the config frame: x north, y east, z altitude up, metres. Known obstacles are grey boxes,
-    obstacles unknown to the leader orange. Circles of ``safety_radius_m`` (default: each vehicle's radius)
+    obstacles unknown to the leader orange; a moving box is drawn where it starts, its centre's path as a
+    dotted line and its outline at the end of the flight dashed. Circles of ``safety_radius_m`` (default: each vehicle's radius)
     are drawn round every vehicle at ``n_snapshots`` instants. The xy view leaves out boxes entirely above
     every flown path (they would hide the paths, as in the thesis' figures).
     """
@@ -324,6 +325,17 @@ def plot_flight(rec: FlightRecord, path: Path, safety_radius_m: float | None = N
         if lo[2] <= z_top:
             axy.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], facecolor=col,
                                     alpha=0.35, edgecolor="0.3", lw=0.6))
+        if b.moving:   # a moving box: its centre's path over the flight and its outline at the end
+            t_end = float(rec.tracks[0].t_s[-1]) if len(rec.tracks[0].t_s) else 0.0
+            ts = np.linspace(0.0, t_end, 200)
+            c = ned_to_cfg(b.centers_at(ts))
+            for ax, (i, j) in ((axy, (0, 1)), (axz, (0, 2))):
+                ax.plot(c[:, i], c[:, j], color="0.3", ls=":", lw=1.2)
+            ax3.plot(c[:, 0], c[:, 1], c[:, 2], color="0.3", ls=":", lw=1.2)
+            off = ned_to_cfg(b.offset_at(t_end))
+            if lo[2] <= z_top:
+                axy.add_patch(Rectangle((lo[0] + off[0], lo[1] + off[1]), hi[0] - lo[0], hi[1] - lo[1],
+                                        fill=False, edgecolor="0.3", ls="--", lw=0.8))
 
     # the leader's initial trajectory
     handles = []

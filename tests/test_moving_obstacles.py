@@ -1,0 +1,77 @@
+"""Moving boxes: their motion, the followers' and the leader's view of them, the metrics and a flight."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.core.follower import FollowerSettings, _objects_at
+from companion.core.obstacles import Box, predicted_boxes
+from companion.ground.fastloop import FastLoopSettings, FlightRecord, LoopOutcome, VehicleTrack, run
+from companion.ground.report import compute_metrics, plot_flight
+from companion.scenario import load
+
+
+def _box(**kw):
+    return Box((10.0, -1.0, -6.0), (11.0, 1.0, 0.0), "b", True, **kw)
+
+
+def test_a_moving_box_moves_at_constant_velocity_or_back_and_forth():
+    b = _box(velocity_ned_mps=(0.0, 0.5, 0.0))
+    np.testing.assert_allclose(b.centers_at([0.0, 4.0])[1] - b.center, [0.0, 2.0, 0.0])
+    s = _box(velocity_ned_mps=(0.0, 0.5, 0.0), travel_m=2.0)   # 4 s out, 4 s back
+    np.testing.assert_allclose(s.offset_at(np.array([2.0, 4.0, 6.0, 8.0]))[:, 1], [1.0, 2.0, 1.0, 0.0], atol=1e-12)
+    assert not _box().moving and _box().swept(0.0, 10.0) is not None
+    with pytest.raises(ValueError):
+        _box(velocity_ned_mps=(0.0, 0.5, 0.0), travel_m=-1.0)
+
+
+def test_the_leader_sees_where_a_moving_box_will_be_and_the_followers_where_it_is_then():
+    b = _box(velocity_ned_mps=(0.0, 0.5, 0.0))
+    (sw,) = predicted_boxes([b], 2.0, horizon_s=4.0)
+    assert sw.lo_ned_m[1] == pytest.approx(-1.0 + 1.0) and sw.hi_ned_m[1] == pytest.approx(1.0 + 3.0)
+    ts = np.array([0.0, 1.0, 2.0])
+    objs = _objects_at(ts, [b], [], [], FollowerSettings())
+    assert objs.moving[0]   # moving margin, like a neighbour
+    np.testing.assert_allclose(objs.centres[0][:, 1], [0.0, 0.5, 1.0])
+
+
+def test_contacts_with_a_moving_box_are_judged_where_it_is():
+    sc = load("moving_box")
+    box = sc.obstacles[0]
+    t = np.arange(0.0, 10.0, 0.1)
+    here = box.centers_at([6.0])[0] - np.array([0.0, 0.0, 1.0])   # where the box is at 6 s, inside it
+    tracks = [VehicleTrack(v.name, t, np.tile(here if v.name == "f1" else
+                                                  [-20.0 - 3 * i, 0.0, -3.0], (len(t), 1)),
+                           np.zeros((len(t), 3)), np.zeros(len(t))) for i, v in enumerate(sc.vehicles)]
+    rec = FlightRecord(sc, "fast", LoopOutcome.TIME_LIMIT, tuple(tracks), (), (), None, None, {}, 10.0, 1.0)
+    hits = [c for c in compute_metrics(rec)["collisions"] if c["kind"] == "obstacle"]
+    assert [c["a"] for c in hits] == ["f1"]
+    assert 3.0 < hits[0]["t_s"] < 6.0   # only once the box got there (a static box would hit at t = 0)
+
+
+@pytest.mark.slow
+def test_moving_box_scenario_fast_loop(tmp_path: Path):
+    sc = load("moving_box")
+    assert any(b.moving for b in sc.obstacles)
+    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
+    m = compute_metrics(rec)
+    assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"]
+    assert m["collisions"] == [], m["collisions"]
+    assert m["min_obstacle_clearance_m"] >= sc.follower_settings().r_a_m - 0.05
+    assert m["min_separation_m"] >= sc.follower_settings().r_a_m - 0.05
+    plot_flight(rec, tmp_path / "flight.png")
+    assert (tmp_path / "flight.png").stat().st_size > 10_000
+
+
+def test_the_simulator_ground_truth_judges_a_moving_box_where_it_is():
+    from sim.world import BoxObstacle, GroundTruth, VehicleSpec, World
+
+    box = BoxObstacle("b", (10.0, -1.0, -6.0), (11.0, 1.0, 0.0), (0.0, 0.5, 0.0))
+    gt = GroundTruth(World((VehicleSpec("v", (0.0, 0.0, 0.0), 0.3),), (box,)))
+    pos = np.array([[10.5, 3.0, -3.0]])   # 2 m east of the box at t = 0: reached at ~3.4 s
+    for k in range(100):
+        gt.update(k * 0.1, pos, np.array([True]))
+    (c,) = gt.contacts
+    assert c.kind == "obstacle" and 3.0 < c.t_start_s < 4.0
