@@ -35,6 +35,11 @@ Failed solves (the ladder)
     stop-and-hover) or, without one, its current plan (``TAIL``) for at most ``tail_max_s`` since the last
     good solve, then brakes to a hover (``HOVER``) for ``hover_s``, then lands (``LAND``). A good solve
     ends the ladder.
+Dead ends (followers)
+    A follower farther than ``stuck_err_m`` from its slot target that has not got ``stuck_progress_m``
+    closer for ``stuck_s`` (past its slot: it cannot fly backwards; or trapped among boxes) recovers
+    (``RECOVER``): its MPC flies a reference back to the slot target (``companion.core.recovery``: the
+    visibility-graph path, turning in place, straight legs) until it is within ``recover_done_m``.
 Leader lost (followers)
     The leader's plan older than ``leader_lost_s`` or its liveliness gone: brake to a hover
     (``LEADER_LOST_HOLD``), and land (``LEADER_LOST_LAND``) once it has been lost for
@@ -84,6 +89,7 @@ class Action(enum.Enum):
     LEADER_LOST_HOLD = "leader_lost_hold"  # follower: the leader is lost, hover in place
     LEADER_LOST_LAND = "leader_lost_land"  # follower: the leader is lost for too long, land
     SUCCEED = "succeed"                    # follower: the leader is lost; this follower leads now
+    RECOVER = "recover"                    # follower: stuck away from its slot, flying a way back
 
 
 #: actions after which the vehicle should leave the formation and land
@@ -121,6 +127,17 @@ class StepConfig:
         autopilot keeps the last setpoint.
     succession : tuple of str
         Leader loss with succession (empty: hold or land): followers in the order they take over.
+    stuck_s, stuck_err_m, stuck_progress_m : float
+        Dead ends: a follower farther than ``stuck_err_m`` from its slot target whose distance has not
+        shrunk by ``stuck_progress_m`` for ``stuck_s`` is stuck (past its slot, or in a pocket) and
+        recovers (``RECOVER``).
+    recover_done_m, recover_speed_mps, recover_clearance_m, recover_max_s : float
+        Recovery: the follower's MPC flies a reference back to its slot target
+        (``companion.core.recovery``: visibility-graph path round the boxes inflated by
+        ``recover_clearance_m``, turn in place then straight legs at ``recover_speed_mps``) until it is
+        within ``recover_done_m`` of its slot target, the reference has ended (the slot target moved on:
+        the MPC takes over again, and a new recovery starts if it is still stuck), or for at most
+        ``recover_max_s``.
     """
 
     goal_ned_m: tuple[float, float, float]
@@ -135,10 +152,19 @@ class StepConfig:
     max_solve_s: float = math.inf
     lost: LostLimits = LostLimits()
     succession: tuple[str, ...] = ()
+    stuck_s: float = 4.0
+    stuck_err_m: float = 1.0
+    stuck_progress_m: float = 0.2
+    recover_done_m: float = 0.5
+    recover_speed_mps: float = 1.0
+    recover_clearance_m: float = 0.9
+    recover_max_s: float = 60.0
 
     def __post_init__(self):
         for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
-                     "leader_lost_land_after_s", "tail_max_s", "hover_s", "max_solve_s"):
+                     "leader_lost_land_after_s", "tail_max_s", "hover_s", "max_solve_s", "stuck_s",
+                     "stuck_err_m", "stuck_progress_m", "recover_done_m", "recover_speed_mps",
+                     "recover_clearance_m", "recover_max_s"):
             v = getattr(self, name)
             if not v >= 0:
                 raise ValueError(f"StepConfig.{name} must be >= 0, got {v}")
@@ -217,6 +243,10 @@ class Memory:
     at_goal: bool = False
     hovering: bool = False
     reference: Trajectory | None = None   # successor: the lost leader's last plan it leads on
+    stuck_err_m: float | None = None      # dead ends: the slot error the progress is measured against
+    stuck_t_s: float | None = None        # ... and since when
+    recovery: Trajectory | None = None    # the reference back to the slot while recovering
+    recovery_t_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -465,7 +495,8 @@ def _braked_reference(t_s: float, ref: Trajectory, cfg: StepConfig) -> Trajector
 def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, cfg: StepConfig,
                   leader: PeerView, peers: Sequence[PeerView],
                   solve: Callable[[Trajectory, Obstacles, object], object], me: str = "",
-                  solve_lead: Callable[[Trajectory, Obstacles, object], object] | None = None) -> StepOut:
+                  solve_lead: Callable[[Trajectory, Obstacles, object], object] | None = None,
+                  slot=None, boxes: Sequence[Box] = ()) -> StepOut:
     """One follower step at time ``t_s`` (see the module docstring).
 
     Parameters
@@ -484,7 +515,13 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
         This vehicle's name (succession).
     solve_lead : callable, optional
         Like ``solve`` for an MPC whose slot is the leader's own place (``Slot(0, 0, 0)``): how a
-        successor flies the lost leader's plan. Required with ``cfg.succession``.
+        successor flies the lost leader's plan. Required with ``cfg.succession``; with ``slot`` also how
+        a stuck follower flies its recovery reference.
+    slot : companion.core.follower.Slot, optional
+        This follower's slot: with it (and ``solve_lead``) dead ends are watched and recovered from
+        (``StepConfig.stuck_s``).
+    boxes : sequence of Box
+        The static boxes the recovery reference goes round.
     """
     lost = leader_lost(leader, cfg)
     if lost is not None and cfg.succession and (leader.plan is not None or mem.reference is not None):
@@ -496,10 +533,44 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
         why = "leader lost: landing" if lost is Action.LEADER_LOST_LAND else "leader lost: hovering in place"
         return StepOut(lost, plan, mem2, reason=why)
     obs = peer_obstacles([*peers, leader], t_s, cfg)   # every vehicle is an obstacle, the leader included
+    if slot is not None and solve_lead is not None and leader.plan is not None:
+        mem = _watch_dead_end(t_s, state, mem, cfg, leader.plan, slot, boxes)
+        if mem.recovery is not None:
+            res = solve_lead(mem.recovery, obs, mem.previous)
+            failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
+            out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory,
+                               "recovering: flying back to the slot")
+            act = Action.RECOVER if out.action is Action.REPLAN else out.action
+            return replace(out, action=act, obstacles=obs)
     res = solve(leader.plan, obs, mem.previous)
     failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
     out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory, "mpc")
     return replace(out, obstacles=obs)
+
+
+def _watch_dead_end(t_s: float, state: TrajState, mem: Memory, cfg: StepConfig, leader_plan: Trajectory,
+                    slot, boxes: Sequence[Box]) -> Memory:
+    """Start, go on with or end a recovery (see ``StepConfig.stuck_s``)."""
+    from companion.core.follower import slot_target
+    from companion.core.recovery import recovery_reference
+
+    target = slot_target(leader_plan, slot, t_s).pos_ned_m
+    err = float(np.linalg.norm(np.asarray(state.pos_ned_m) - target))
+    if mem.recovery is not None:
+        arrived = t_s >= float(mem.recovery.element_start_times_s[-1]) + 1.0   # its final hover: slot moved on
+        if err <= cfg.recover_done_m or arrived or t_s - (mem.recovery_t_s or t_s) > cfg.recover_max_s:
+            return replace(mem, recovery=None, recovery_t_s=None, stuck_err_m=None, stuck_t_s=None)
+        return mem
+    if err <= cfg.stuck_err_m:
+        return replace(mem, stuck_err_m=None, stuck_t_s=None)
+    if mem.stuck_err_m is None or err < mem.stuck_err_m - cfg.stuck_progress_m:
+        return replace(mem, stuck_err_m=err, stuck_t_s=t_s)
+    if t_s - mem.stuck_t_s < cfg.stuck_s:
+        return mem
+    alt_min = -cfg.lost.ground_z_ned_m + cfg.recover_clearance_m   # never under the boxes through the ground
+    ref = recovery_reference(t_s, state.pos_ned_m, state.yaw_rad, target, boxes, cfg.recover_clearance_m,
+                             cfg.recover_speed_mps, alt_min_m=alt_min, limits=leader_plan.limits)
+    return replace(mem, recovery=ref, recovery_t_s=t_s, stuck_err_m=None, stuck_t_s=None)
 
 
 def _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead) -> StepOut | None:

@@ -47,7 +47,7 @@ import numpy as np
 from companion.core import formation
 from companion.core.elements import Trajectory, TrajState
 from companion.core.history import History
-from companion.core.lost import PeerMode
+from companion.core.lost import LostLimits, PeerMode
 from companion.core.obstacles import predicted_boxes
 from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario, Slot
@@ -391,7 +391,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     # the fast loop's formation step: the service's rules, with the budgets lifted (no slow solves)
     step_cfg = formation.StepConfig(tuple(goal), scenario.goal.radius_m,
                                     max_solve_s=math.inf if settings.reproducible else 1.0e3,
-                                    succession=tuple(settings.succession))
+                                    succession=tuple(settings.succession),
+                                    lost=dataclasses.replace(LostLimits(), ground_z_ned_m=scenario.ground_z_ned_m))
     acting: dict[str, str | None] = {"name": None}
 
     setup_s = time.perf_counter() - wall0
@@ -468,7 +469,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                                               regions=obs.regions)
 
                 out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve,
-                                              me=v.name, solve_lead=solve_lead)
+                                              me=v.name, solve_lead=solve_lead,
+                                              slot=veh.mpc.slot, boxes=scenario.obstacles)
                 veh.published = out.lead_plan
                 if out.acting_leader is not None and out.acting_leader != acting["name"]:
                     acting["name"] = out.acting_leader

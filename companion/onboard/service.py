@@ -750,7 +750,8 @@ class CompanionService:
                                              regions=obs.regions)
 
         out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
-                                      me=self.cfg.name, solve_lead=solve_lead)
+                                      me=self.cfg.name, solve_lead=solve_lead,
+                                      slot=self.mpc.slot, boxes=self.sc.obstacles)   # dead ends: recovery
         self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
         if out.acting_leader != self.acting_leader and out.acting_leader is not None:
             self.acting_leader = out.acting_leader
