@@ -133,6 +133,12 @@ def test_the_step_starts_a_recovery_only_without_progress():
     near = Trajectory.hover(0.0, (-1.8, 0.0, -3.0), 0.0, 1e4)
     mem = formation._watch_dead_end(9.0, near.sample(9.0), mem, cfg, leader, slot, ())
     assert mem.recovery is None
+    # a follower lagging at speed (a wide turn) is not stuck
+    mem = formation.Memory()
+    for t in (0.0, 2.0, 4.0, 6.0):
+        st = dataclasses.replace(here.sample(t), vel_ned_mps=np.array([1.2, 0.0, 0.0]))
+        mem = formation._watch_dead_end(t, st, mem, cfg, leader, slot, ())
+        assert mem.recovery is None
     # progress (closer by more than stuck_progress_m) resets the clock
     mem = formation.Memory()
     for t, x in ((0.0, 1.0), (3.0, 0.7), (6.0, 0.4)):

@@ -37,7 +37,8 @@ Failed solves (the ladder)
     ends the ladder.
 Dead ends (followers)
     A follower farther than ``stuck_err_m`` from its slot target that has not got ``stuck_progress_m``
-    closer for ``stuck_s`` (past its slot: it cannot fly backwards; or trapped among boxes) recovers
+    closer for ``stuck_s``, nearly at rest (below ``stuck_speed_mps``) all that time (past its slot: it
+    cannot fly backwards; or trapped among boxes) recovers
     (``RECOVER``): its MPC flies a reference back to the slot target (``companion.core.recovery``: the
     visibility-graph path, turning in place, straight legs) until it is within ``recover_done_m``.
 Leader lost (followers)
@@ -127,10 +128,11 @@ class StepConfig:
         autopilot keeps the last setpoint.
     succession : tuple of str
         Leader loss with succession (empty: hold or land): followers in the order they take over.
-    stuck_s, stuck_err_m, stuck_progress_m : float
+    stuck_s, stuck_err_m, stuck_progress_m, stuck_speed_mps : float
         Dead ends: a follower farther than ``stuck_err_m`` from its slot target whose distance has not
-        shrunk by ``stuck_progress_m`` for ``stuck_s`` is stuck (past its slot, or in a pocket) and
-        recovers (``RECOVER``).
+        shrunk by ``stuck_progress_m`` for ``stuck_s``, flying slower than ``stuck_speed_mps`` all that
+        time, is stuck (past its slot, or in a pocket) and recovers (``RECOVER``); a follower lagging
+        behind at speed (a wide turn) is not stuck.
     recover_done_m, recover_speed_mps, recover_clearance_m, recover_max_s : float
         Recovery: the follower's MPC flies a reference back to its slot target
         (``companion.core.recovery``: visibility-graph path round the boxes inflated by
@@ -155,6 +157,7 @@ class StepConfig:
     stuck_s: float = 4.0
     stuck_err_m: float = 1.0
     stuck_progress_m: float = 0.2
+    stuck_speed_mps: float = 0.3
     recover_done_m: float = 0.5
     recover_speed_mps: float = 1.0
     recover_clearance_m: float = 0.9
@@ -163,7 +166,7 @@ class StepConfig:
     def __post_init__(self):
         for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
                      "leader_lost_land_after_s", "tail_max_s", "hover_s", "max_solve_s", "stuck_s",
-                     "stuck_err_m", "stuck_progress_m", "recover_done_m", "recover_speed_mps",
+                     "stuck_err_m", "stuck_progress_m", "stuck_speed_mps", "recover_done_m", "recover_speed_mps",
                      "recover_clearance_m", "recover_max_s"):
             v = getattr(self, name)
             if not v >= 0:
@@ -561,7 +564,8 @@ def _watch_dead_end(t_s: float, state: TrajState, mem: Memory, cfg: StepConfig, 
         if err <= cfg.recover_done_m or arrived or t_s - (mem.recovery_t_s or t_s) > cfg.recover_max_s:
             return replace(mem, recovery=None, recovery_t_s=None, stuck_err_m=None, stuck_t_s=None)
         return mem
-    if err <= cfg.stuck_err_m:
+    moving = float(np.linalg.norm(np.asarray(state.vel_ned_mps))) > cfg.stuck_speed_mps
+    if err <= cfg.stuck_err_m or moving:
         return replace(mem, stuck_err_m=None, stuck_t_s=None)
     if mem.stuck_err_m is None or err < mem.stuck_err_m - cfg.stuck_progress_m:
         return replace(mem, stuck_err_m=err, stuck_t_s=t_s)
