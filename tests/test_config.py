@@ -330,7 +330,13 @@ def test_a_planner_within_the_limits_loads(fleet):
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "config" / "scenarios").glob("*.toml")))
 def test_generated_sitl_fleets_fit_the_default_limits(tmp_path, name):
     sc = scenario.load(ROOT / "config" / "scenarios" / f"{name}.toml")
-    for p in fleet_configs_for_scenario(sc, tmp_path / "fleet").values():
+    paths = fleet_configs_for_scenario(sc, tmp_path / "fleet").values()
+    if any(b.moving for b in sc.obstacles):   # the service refuses moving boxes (fast loop only, for now)
+        for p in paths:
+            with pytest.raises(ConfigError, match="moving boxes .* fix: remove velocity_mps"):
+                load_vehicle_config(p)
+        return
+    for p in paths:
         load_vehicle_config(p)
 
 

@@ -75,3 +75,9 @@ def test_the_simulator_ground_truth_judges_a_moving_box_where_it_is():
         gt.update(k * 0.1, pos, np.array([True]))
     (c,) = gt.contacts
     assert c.kind == "obstacle" and 3.0 < c.t_start_s < 4.0
+
+
+def test_sitl_refuses_moving_boxes_until_the_clocks_are_aligned(tmp_path: Path):
+    from companion.ground.fly import EXIT_USAGE, main
+
+    assert main(["moving_box", "--loop", "sitl", "--out", str(tmp_path / "run"), "--quiet"]) == EXIT_USAGE

@@ -116,6 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     console.print(f"[bold]fly[/] {sc.name} ({args.loop} loop): {sc.description}", highlight=False)
     fs = sc.follower_settings()
     safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
+    if args.loop == "sitl" and any(b.moving for b in sc.obstacles):
+        err.print(f"[bold red]fly: {escape(sc.name)} has moving boxes:[/] the SITL loop does not fly them yet "
+                  "(the simulator's and the companions' clocks for their motion are not aligned); fix: use "
+                  "--loop fast", highlight=False)
+        return EXIT_USAGE
     if args.loop == "sitl":
         from companion.ground import sitl
         from companion.ground.lifetime import stop_on_signals
