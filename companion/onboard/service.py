@@ -751,7 +751,7 @@ class CompanionService:
 
         out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
                                       me=self.cfg.name, solve_lead=solve_lead,
-                                      slot=self.mpc.slot, boxes=self.sc.obstacles)   # dead ends: recovery
+                                      slot=self._recovery_slot(), boxes=self.sc.obstacles)   # dead ends
         self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""))
         if out.acting_leader != self.acting_leader and out.acting_leader is not None:
             self.acting_leader = out.acting_leader
@@ -762,6 +762,13 @@ class CompanionService:
             self._check_succession_finish(vt, out.lead_plan)
         else:
             self._publish_plan(vt, self._plans[1])
+
+    def _recovery_slot(self):
+        """This follower's slot as the MPC's ``Slot`` (the formation step's dead-end watch needs it)."""
+        from companion.core.follower import Slot as MpcSlot
+
+        slot = self.cfg.slot
+        return None if slot is None else MpcSlot(slot.p_m, slot.q_m, slot.r_m)
 
     def _leading_mpc(self):
         """The MPC a successor flies the lost leader's plan with: its slot is the leader's own place."""
