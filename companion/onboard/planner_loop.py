@@ -107,7 +107,7 @@ class PlannerLoop:
             fs = dataclasses.replace(fs, radius_m=self.spec.radius_m, neighbour_radius_m=others)
             self.limits = fs.limits
             slot = cfg.slot
-            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.obstacles)
+            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.follower_boxes())
         log.info("planner ready in %.2f s", time.perf_counter() - t0)
 
     # -- planner thread ---------------------------------------------------------------------------------------
@@ -256,6 +256,13 @@ class PlannerLoop:
             self.events.write("finish", t_v=vt, reason=self.finish_reason)
 
     # follower
+    def _recovery_slot(self):
+        """This follower's slot as the MPC's ``Slot`` (the formation step's dead-end watch needs it)."""
+        from companion.core.follower import Slot as MpcSlot
+
+        slot = self.cfg.slot
+        return None if slot is None else MpcSlot(slot.p_m, slot.q_m, slot.r_m)
+
     def _follower_tick(self, vt: float, t_plan: float) -> None:
         now = self.clock()
         rec = self.bus.last_received(self.leader_name, Kind.PLAN)
@@ -280,7 +287,8 @@ class PlannerLoop:
                                              regions=obs.regions)
 
         out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
-                                      me=self.cfg.name, solve_lead=solve_lead)
+                                      me=self.cfg.name, solve_lead=solve_lead,
+                                      slot=self._recovery_slot(), boxes=self.sc.obstacles)   # dead ends
         self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""), views)
         if out.acting_leader != self.acting_leader and out.acting_leader is not None:
             self.acting_leader = out.acting_leader
@@ -297,7 +305,7 @@ class PlannerLoop:
         if self._lead_mpc is None:
             from companion.core.follower import FollowerMPC, Slot as MpcSlot
 
-            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.obstacles)
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.follower_boxes())
         return self._lead_mpc
 
     def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:

@@ -211,13 +211,16 @@ class Supervisor:
                 if self.clock() > deadline or self._stop_req.is_set():
                     raise StartupError(f"arming refused for {b.arm_timeout_s:g} s: {exc}") from exc
                 time.sleep(0.3)
-        climb = float(self.home[2] - self.hover_target[2])
+        # a start hover below the autopilot's minimum take-off altitude ([formation].min_takeoff_alt_m):
+        # take off to that altitude, then the offboard stream's start hover brings the vehicle down to it
+        climb = max(float(self.home[2] - self.hover_target[2]), float(self.sc.min_takeoff_alt_m))
         try:
             link.takeoff(climb)
         except LinkError as exc:
             raise StartupError(f"take-off refused: {exc}") from exc
         # the target in the autopilot's own frame; its estimate of the altitude errs: allow alt_tol_m
-        target_local_z = float(self.frame.to_local(self.hover_target)[2])
+        climb_to = np.array([self.hover_target[0], self.hover_target[1], self.home[2] - climb], float)
+        target_local_z = float(self.frame.to_local(climb_to)[2])
         self.events.write("takeoff", alt_above_home_m=climb, target_local_z_m=target_local_z)
         ok = link.wait_for(lambda t: t.mode == pers.takeoff_end_mode and t.landed_state == LandedState.IN_AIR
                            and t.pos_ned_m is not None and abs(t.pos_ned_m[2] - target_local_z) < s.alt_tol_m
@@ -455,6 +458,8 @@ class Supervisor:
         self._set_phase(Phase.LANDING)
         vt = link.vehicle_time_unix_s()
         self.events.write("landing", t_v=vt, failsafe=fs.value, normal=normal, detail=self.detail)
+        if normal and in_control and link.in_control and self.streamer is not None:
+            self._landing_move(vt)
         if in_control and link.in_control:
             try:
                 link.hold()
@@ -476,6 +481,27 @@ class Supervisor:
         self._set_phase(Phase.LANDED)
         time.sleep(0.3)   # the LANDED state goes out
         return Outcome.LANDED if normal else Outcome.LANDED_FAILSAFE
+
+    def _landing_move(self, vt: float) -> None:
+        """Before a normal landing, a vehicle of a vertical column moves sideways to its landing point
+        (``Scenario.landing_offsets``, ``companion.core.landing``) in offboard, so that nobody lands onto
+        another vehicle; vehicles with a clear footprint descend where they hover."""
+        from companion.core.landing import landing_plan
+
+        off = self.sc.landing_offsets().get(self.cfg.name)
+        if off is None or float(np.linalg.norm(off)) < 0.05:
+            return
+        _, pos = self._world_state()[:2]
+        if pos is None:
+            return
+        cur = self._plans[1]
+        yaw = cur.sample(vt).yaw_rad if cur is not None else self.yaw0
+        plan = landing_plan(vt, np.asarray(pos, float), yaw, off, limits=self.limits)
+        self._plans = (cur, plan)
+        t_move = float(plan.element_start_times_s[-1]) - vt + 1.0
+        self.events.write("landing_move", t_v=vt, offset_m=[float(x) for x in off], move_s=t_move)
+        self._wait(lambda: self.link.link_lost or self._stop_req.is_set()
+                   or self.link.vehicle_time_unix_s() >= vt + t_move, t_move + 2.0, 0.05)
 
     def _passive(self, link: MavlinkLink, why: str) -> Outcome:
         """Someone else flies the vehicle: never arm, take off or ask for control; publish its real state
