@@ -303,7 +303,9 @@ def test_random_field_values_with_valid_crc_never_crash_the_link_or_reach_teleme
         if tel.quat_wxyz is not None:
             assert abs(np.linalg.norm(tel.quat_wxyz) - 1) <= lim.quat_norm_tol
         vt = link.vehicle_time_unix_s()
-        assert vt is not None and abs(vt - time.time()) < 2.0
+        # never skewed: the clock is either the true one or, after the fuzz's own near-zero boot times from
+        # the pinned address looked like a reboot, unknown until the next plausible SYSTEM_TIME
+        assert vt is None or abs(vt - time.time()) < 2.0
         assert link._rx_thread.is_alive()
     finally:
         link.close()

@@ -104,6 +104,9 @@ def test_real_datagrams_both_ways_with_loss_and_a_blackout():
             px.set_settings(loss=0.0)
             comp.sendto(b"down", src)
             assert veh.recvfrom(65535)[0] == b"down"
+            deadline = time.monotonic() + 1.0            # the counter follows the send in the proxy's thread
+            while px.stats.delivered[DOWN] < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
             assert px.stats.delivered[DOWN] >= 1
             px.blackout(0.5)
             for i in range(20):

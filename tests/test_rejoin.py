@@ -42,9 +42,14 @@ def _commands(stats: dict, cmd: int) -> int:
 
 @pytest.mark.network
 @pytest.mark.slow
-def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over(procs, tmp_path):
+def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over(procs, tmp_path, monkeypatch):
     from pymavlink.dialects.v20 import common as mav
     from pymavlink import mavutil
+
+    from companion.ground import autopilot_setup
+
+    # this vehicle's operator chose Hold (the SITL default is Land): it stays airborne in its failsafe
+    monkeypatch.setitem(autopilot_setup.OPERATOR_PARAMS["px4"], "COM_OBL_RC_ACT", 5.0)
 
     sc = scenario.load(DATA / "sitl_solo.toml")
     ports = free_udp_ports(1)

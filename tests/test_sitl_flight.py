@@ -8,6 +8,7 @@ while streaming, OFFBOARD requested only after >= 1 s of stream and never reject
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -168,6 +169,8 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
 
 @pytest.mark.network
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("SITL_SUCCESSION"), reason=(
+    "opt-in (SITL_SUCCESSION=1, ~90 s): an expected failure, see the xfail reason"))
 @pytest.mark.xfail(strict=False, reason=(
     "known limitation: with the simulator's default offboard-loss action (return at 5 m) the dead leader's "
     "region (climb box round its last position, landing column at its home) contains both followers of this "
