@@ -10,9 +10,16 @@ says the block is there.
 1. the frame is MAVLink 2 and carries a signature block (else ``UNSIGNED``);
 2. the signature is right for the key (else ``BAD_SIGNATURE``);
 3. the timestamp is not further ahead of the local clock than ``max_skew_s`` (else ``FUTURE``);
-4. the timestamp is strictly later than the last accepted one of the same (sysid, compid, link id)
-   stream (else ``REPLAYED``); a stream seen for the first time must be no older than ``max_skew_s``
-   (else ``STALE``).
+4. the timestamp was never accepted before on the same (sysid, compid, link id) stream and is later
+   than the newest accepted one minus ``reorder_window_s`` (else ``REPLAYED``); a stream seen for the
+   first time must be no older than ``max_skew_s`` (else ``STALE``).
+
+Senders give every frame of a stream a new, increasing timestamp. The MAVLink signing rule in its strict
+form (later than the newest) drops every frame that a network delivers out of order: over a link with
+100 +/- 50 ms of delay jitter that was most of the autopilot's heartbeats, and the companion declared
+the link lost. A short window behind the newest timestamp (default 0.5 s), with every timestamp accepted
+inside it remembered, lets reordered frames through and still refuses every frame seen before; a
+frame older than the window is refused as a replay, as in the strict rule (``reorder_window_s = 0``).
 
 pymavlink's own check records the timestamp before it compares the signature, so one forged frame
 with a far-future timestamp makes it refuse the genuine sender from then on; here a forged frame is
@@ -20,6 +27,7 @@ rejected at step 2 and leaves nothing behind.
 """
 from __future__ import annotations
 
+import bisect
 import enum
 import hashlib
 import hmac
@@ -62,21 +70,30 @@ class Verifier:
     max_skew_s : float
         How far a timestamp may be ahead of the local clock, and how old a new stream's first
         timestamp may be, s (default 60).
+    reorder_window_s : float
+        How far behind the newest accepted timestamp of a stream a frame not seen before is still
+        accepted (a frame the network delivered out of order), s (default 0.5; 0 is the strict rule).
     """
 
-    def __init__(self, key: bytes, max_skew_s: float = 60.0):
+    def __init__(self, key: bytes, max_skew_s: float = 60.0, reorder_window_s: float = 0.5):
         if len(key) != 32:
             raise ValueError("a MAVLink signing key has 32 bytes")
         if not max_skew_s > 0:
             raise ValueError("max_skew_s must be > 0")
+        if not 0 <= reorder_window_s <= max_skew_s:
+            raise ValueError("reorder_window_s must be >= 0 and <= max_skew_s")
         self._key = bytes(key)
         self.max_skew_s = float(max_skew_s)
-        self._last: dict[tuple[int, int, int], int] = {}
+        self.reorder_window_s = float(reorder_window_s)
+        self._window = int(self.reorder_window_s * 100_000)
+        # per stream: the accepted timestamps inside the window, ascending (the newest last)
+        self._recent: dict[tuple[int, int, int], list[int]] = {}
         self.counts: Counter = Counter()
 
     def last_timestamp(self, sysid: int, compid: int, link_id: int) -> int | None:
-        """The last accepted timestamp of a stream (None if never)."""
-        return self._last.get((sysid, compid, link_id))
+        """The newest accepted timestamp of a stream (None if never)."""
+        recent = self._recent.get((sysid, compid, link_id))
+        return recent[-1] if recent else None
 
     def verify(self, frame: bytes, now_unix_s: float) -> Verdict:
         """Judge one whole frame received at local unix time ``now_unix_s``."""
@@ -97,11 +114,22 @@ class Verifier:
         if ts > now_ts + skew:
             return Verdict.FUTURE
         stream = (f[5], f[6], f[-13])
-        last = self._last.get(stream)
-        if last is None:
+        recent = self._recent.get(stream)
+        if recent is None:
             if ts < now_ts - skew:
                 return Verdict.STALE
-        elif ts <= last:
+            self._recent[stream] = [ts]
+            return Verdict.OK
+        newest = recent[-1]
+        if ts > newest:
+            recent.append(ts)
+            # forget what fell out of the window (frames that old are refused by the rule below)
+            del recent[:bisect.bisect_right(recent, ts - self._window)]
+            if not recent:
+                recent.append(ts)
+            return Verdict.OK
+        i = bisect.bisect_left(recent, ts)
+        if ts <= newest - self._window or (i < len(recent) and recent[i] == ts):
             return Verdict.REPLAYED
-        self._last[stream] = ts
+        recent.insert(i, ts)
         return Verdict.OK

@@ -1,5 +1,6 @@
 """MAVLink 2 signing (mavsign/): key files, verify-before-timestamp, replay and skew rules."""
 import os
+import random
 import stat
 import subprocess
 import sys
@@ -92,7 +93,8 @@ def test_replay_and_skew_rules():
     f2 = heartbeat(m, sink)
     assert v.verify(f2, now) is Verdict.OK
     assert v.verify(f2, now) is Verdict.REPLAYED          # the same frame again
-    assert v.verify(f1, now) is Verdict.REPLAYED          # an older one
+    assert v.verify(f1, now) is Verdict.OK                # an older one, never seen: reordered, inside the window
+    assert v.verify(f1, now) is Verdict.REPLAYED          # ... but only once
     fut, fsink = encoder(now=now + 60)                    # the genuine key, but 60 s ahead
     assert v.verify(heartbeat(fut, fsink), now) is Verdict.FUTURE
     old, osink = encoder(sysid=9, now=now - 60)           # a new stream starting 60 s in the past
@@ -101,6 +103,34 @@ def test_replay_and_skew_rules():
     other, osink2 = encoder(link_id=3, now=now - 5)
     assert v.verify(heartbeat(other, osink2), now) is Verdict.OK
     assert v.last_timestamp(1, 1, 3) is not None and v.last_timestamp(1, 1, 0) is not None
+
+
+def test_reordered_frames_pass_inside_the_window_and_replays_never_do():
+    now = time.time()
+    m, sink = encoder(now=now)
+    frames = []
+    for i in range(40):                                   # 40 frames, 20 ms apart on the sender's clock
+        stamp(m, now + 0.02 * i)
+        frames.append(heartbeat(m, sink))
+    # a network with 100 +/- 50 ms of jitter delivers them out of order
+    rng = random.Random(1)
+    arrival_s = [0.02 * i + rng.uniform(0.05, 0.15) for i in range(40)]
+    order = sorted(range(40), key=arrival_s.__getitem__)
+    assert order != sorted(order)
+    strict, windowed = Verifier(KEY, reorder_window_s=0.0), Verifier(KEY)
+    got_strict = [strict.verify(frames[i], now + 1) for i in order]
+    got = [windowed.verify(frames[i], now + 1) for i in order]
+    assert all(g is Verdict.OK for g in got)
+    assert sum(g is Verdict.REPLAYED for g in got_strict) > 5   # the strict rule loses many of them
+    # every one of them replayed, in any order, is refused
+    assert all(windowed.verify(frames[i], now + 1) is Verdict.REPLAYED for i in reversed(order))
+    # a frame older than the window is refused even if never seen
+    old = frames[0]
+    w2 = Verifier(KEY, reorder_window_s=0.1)
+    assert w2.verify(frames[-1], now + 1) is Verdict.OK          # 0.78 s newer than frames[0]
+    assert w2.verify(old, now + 1) is Verdict.REPLAYED
+    with pytest.raises(ValueError):
+        Verifier(KEY, max_skew_s=1.0, reorder_window_s=2.0)
 
 
 def _forged_far_future(genuine_frame: bytes, years: float = 10.0) -> bytes:

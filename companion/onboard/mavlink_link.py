@@ -419,12 +419,15 @@ class SigningSettings:
         Our outgoing link id, 0..255.
     max_skew_s : float
         Allowed distance of a frame's timestamp from our wall clock, s.
+    reorder_window_s : float
+        How far behind a stream's newest timestamp a frame not seen before is accepted, s.
     """
 
     key: bytes
     require: bool = True
     link_id: int = 0
     max_skew_s: float = 60.0
+    reorder_window_s: float = 0.5
 
 
 class _State:
@@ -548,7 +551,7 @@ class MavlinkLink:
         if signing is not None:
             from mavsign import Verifier
 
-            self._verifier = Verifier(signing.key, signing.max_skew_s)
+            self._verifier = Verifier(signing.key, signing.max_skew_s, signing.reorder_window_s)
         # the autopilot's address: frames from anywhere else are dropped, setpoints go nowhere else
         self._pinned = None
         if autopilot_endpoint is not None:
