@@ -86,6 +86,68 @@ def test_a_slow_solve_counts_as_failed():
     assert out.failed and out.action is F.Action.TAIL
 
 
+@dataclass(frozen=True)
+class LeaderRes:
+    status: SolveStatus
+    trajectory: Trajectory | None
+    solve_time_s: float = 0.05
+    message: str = "Solve_Succeeded"
+    min_clearance_m: float = 3.0
+
+
+def _late_leader_run(check_ok: bool, times=np.arange(1.0, 12.0, 0.5)):
+    """Leader steps every 0.5 s whose solves all come back usable but later than max_solve_s."""
+    cur = _cruise(dur=40.0)
+    mem, outs, checked = F.Memory(last_good_t_s=0.0), [], []
+
+    def check_tail(tail):
+        checked.append(tail.t0_s)
+        return (True, 2.5, "ok") if check_ok else (False, 0.1, "clearance 0.1 m < r_a 0.6 m")
+
+    for t in times:
+        out = F.leader_step(t, cur.sample(t), cur, mem, CFG,
+                            lambda: LeaderRes(SolveStatus.SUBOPTIMAL, cur.shifted_tail(t), solve_time_s=0.9),
+                            check_tail=check_tail)
+        mem = out.memory
+        outs.append(out)
+        if out.action in F.LANDING_ACTIONS:
+            break
+    return outs, checked
+
+
+def test_a_late_leader_solve_flies_the_checked_current_plan_and_never_lands_the_fleet():
+    outs, checked = _late_leader_run(check_ok=True)
+    assert len(outs) == 22 and len(checked) == 22          # 11 s of late solves, each tail checked again
+    assert all(o.action is F.Action.REPLAN and not o.failed and o.plan is None for o in outs)   # keeps its plan
+    assert all(o.result.status is SolveStatus.FALLBACK and "late (900 ms > max_solve_s 400 ms" in o.result.message
+               for o in outs)
+    assert all(o.result.solve_time_s == 0.9 for o in outs)   # the true solve time is kept for the logs
+    assert outs[-1].memory.last_good_t_s == pytest.approx(11.5)
+
+
+def test_a_late_leader_solve_whose_current_tail_fails_the_check_goes_down_the_ladder():
+    outs, _ = _late_leader_run(check_ok=False)
+    acts = [o.action for o in outs]
+    assert acts[0] is F.Action.TAIL and F.Action.HOVER in acts and acts[-1] is F.Action.LAND
+    assert "current tail fails the check" in outs[0].result.message
+
+
+def test_without_a_tail_check_a_late_leader_solve_is_a_failure():
+    cur = _cruise()
+    out = F.leader_step(1.0, cur.sample(1.0), cur, F.Memory(last_good_t_s=0.0), CFG,
+                        lambda: LeaderRes(SolveStatus.OK, cur.shifted_tail(1.0), solve_time_s=0.9))
+    assert out.failed and out.action is F.Action.TAIL
+
+
+def test_a_timely_leader_solve_is_adopted_and_its_tail_not_checked_again():
+    cur = _cruise()
+    new = cur.shifted_tail(1.0)
+    out = F.leader_step(1.0, cur.sample(1.0), cur, F.Memory(last_good_t_s=0.0), CFG,
+                        lambda: LeaderRes(SolveStatus.OK, new, solve_time_s=0.1),
+                        check_tail=lambda tail: pytest.fail("checked a timely solve"))
+    assert out.plan is new and not out.failed
+
+
 def test_no_tail_left_and_no_fallback_brakes_to_a_hover():
     short = _cruise(dur=1.2)
     out = F.follower_step(1.0, short.sample(1.0), short, F.Memory(last_good_t_s=0.5), CFG, _peer("leader", short),

@@ -105,6 +105,9 @@ def test_leader_fallback_keeps_flying_its_checked_plan_while_enough_of_it_remain
     long_enough = fs.mpc_tail_max_s + 5.0
     assert not leader_solve_failed(SolveStatus.FALLBACK, 0.05, long_enough, to, fs)
     assert leader_solve_failed(SolveStatus.FALLBACK, 0.05, fs.mpc_tail_max_s * 0.5, to, fs)
-    assert leader_solve_failed(SolveStatus.FALLBACK, to.max_solve_s + 1.0, long_enough, to, fs)  # too slow
+    # the fallback is the plan already flown: the time its check took does not make it worse
+    assert not leader_solve_failed(SolveStatus.FALLBACK, to.max_solve_s + 1.0, long_enough, to, fs)
+    assert leader_solve_failed(SolveStatus.FALLBACK, to.max_solve_s + 1.0, fs.mpc_tail_max_s * 0.5, to, fs)
+    assert leader_solve_failed(SolveStatus.OK, to.max_solve_s + 0.1, long_enough, to, fs)   # late: not adopted
     assert leader_solve_failed(SolveStatus.INFEASIBLE, 0.05, long_enough, to, fs)
     assert not leader_solve_failed(SolveStatus.OK, 0.05, long_enough, to, fs)

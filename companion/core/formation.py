@@ -31,6 +31,11 @@ Leader: goal braking
 Failed solves (the ladder)
     A solve fails when its plan is not usable, is a ``FALLBACK`` (the previous plan's tail; for the
     leader only once less than ``tail_max_s`` of it remains) or it took longer than ``max_solve_s``.
+    The leader's plan runs to the goal round the boxes it knows, so a late leader solve is not a
+    failure while its current plan is still good: a usable result slower than ``max_solve_s`` is not
+    adopted (its start has passed) and, when the step is given ``check_tail``, the tail of the current
+    plan is checked again instead and, if it passes, flown as the step's ``FALLBACK`` (logged as
+    such); a leader ``FALLBACK`` counts as failed only by what is left of it, never by its solve time.
     After a failure the vehicle flies the result's checked fallback (the tail, or the MPC's
     stop-and-hover) or, without one, its current plan (``TAIL``) for at most ``tail_max_s`` since the last
     good solve, then brakes to a hover (``HOVER``) for ``hover_s``, then lands (``LAND``). A good solve
@@ -353,10 +358,32 @@ def leader_solve_failed(status: SolveStatus, solve_s: float, plan_remaining_s: f
                         tail_max_s: float) -> bool:
     """The leader's :func:`solve_failed`: its ``FALLBACK`` is the checked tail of its previous plan, which
     runs to the goal round the (static) obstacles it knows; it fails only once less than ``tail_max_s``
-    of it remains."""
-    if status is SolveStatus.FALLBACK and (solve_s <= max_solve_s):
+    of it remains, however long the call took (the tail is the plan already being flown, so the time
+    it took to check it does not make it worse). Other results fail as in :func:`solve_failed`."""
+    if status is SolveStatus.FALLBACK:
         return not (plan_remaining_s >= tail_max_s)
     return solve_failed(status, solve_s, max_solve_s)
+
+
+def late_leader_result(res, t_s: float, current: Trajectory, max_solve_s: float,
+                       check_tail: Callable[[Trajectory], tuple[bool, float, str]]):
+    """A leader result that came too late (usable, not a ``FALLBACK``, slower than ``max_solve_s``)
+    becomes the ``FALLBACK`` of the current plan's tail from ``t_s`` when ``check_tail`` passes that tail
+    (``LeaderPlanner.check`` bound to the goal: ``(ok, min_clearance_m, reason)``); the solve time,
+    iterations and solver message are kept. Any other result is returned unchanged."""
+    if (res.status not in (SolveStatus.OK, SolveStatus.SUBOPTIMAL)
+            or float(res.solve_time_s) <= max_solve_s):
+        return res
+    if current.t_end_s <= t_s:
+        return res
+    tail = current.shifted_tail(t_s)
+    ok, clear, why = check_tail(tail)
+    if not ok:
+        return replace(res, message=f"{res.message}; late ({res.solve_time_s * 1e3:.0f} ms > max_solve_s "
+                                    f"{max_solve_s * 1e3:.0f} ms) and the current tail fails the check ({why})")
+    return replace(res, status=SolveStatus.FALLBACK, trajectory=tail, min_clearance_m=clear,
+                   message=f"late ({res.solve_time_s * 1e3:.0f} ms > max_solve_s {max_solve_s * 1e3:.0f} ms; "
+                           f"solver: {res.message}): flying the current plan, its tail checked again")
 
 
 def ladder(failed: bool, since_last_good_s: float | None, tail_max_s: float, hover_s: float) -> Action:
@@ -415,7 +442,8 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
 
 
 def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, cfg: StepConfig,
-                solve: Callable[[], object]) -> StepOut:
+                solve: Callable[[], object],
+                check_tail: Callable[[Trajectory], tuple[bool, float, str]] | None = None) -> StepOut:
     """One leader step at time ``t_s`` (see the module docstring).
 
     Parameters
@@ -431,6 +459,10 @@ def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, 
     solve : callable
         ``solve() -> LeaderResult`` (``LeaderPlanner.replan(t_s, state, current, goal)``), called only
         when a re-plan is due.
+    check_tail : callable, optional
+        ``check_tail(tail) -> (ok, min_clearance_m, reason)`` (``LeaderPlanner.check`` bound to the
+        goal): with it a late solve flies the current plan's checked tail (:func:`late_leader_result`);
+        without it a late solve is a failure.
     """
     if mem.at_goal:
         return StepOut(Action.AT_GOAL, None, mem, reason="hovering at the goal")
@@ -444,6 +476,8 @@ def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, 
         return StepOut(Action.BRAKE_AT_GOAL, brake, replace(mem, at_goal=True, hovering=True),
                        reason="goal: brake to a hover")
     res = solve()
+    if check_tail is not None:
+        res = late_leader_result(res, t_s, current, cfg.max_solve_s, check_tail)
     failed = leader_solve_failed(res.status, float(res.solve_time_s), current.t_end_s - t_s, cfg.max_solve_s,
                                  cfg.tail_max_s)
     adopt = None

@@ -432,7 +432,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
             if moving:
                 planner.boxes = predicted_boxes(known, t)
             out = formation.leader_step(t, st, leader.plan, leader.memory, step_cfg,
-                                        lambda: planner.replan(t, st, leader.plan, goal))
+                                        lambda: planner.replan(t, st, leader.plan, goal),
+                                        check_tail=lambda tail: planner.check(tail, goal))
             leader.memory = out.memory
             if out.result is not None:
                 record_solve(leader_name, t, out.result)

@@ -213,7 +213,8 @@ class PlannerLoop:
         cur = self._plans[1]
         st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
         out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
-                                    lambda: self.planner.replan(t_plan, st, cur, self.goal))
+                                    lambda: self.planner.replan(t_plan, st, cur, self.goal),
+                                    check_tail=lambda tail: self.planner.check(tail, self.goal))
         self._apply_step(out, vt, t_plan, "replan")
         if out.plan is not None:
             if reset and out.action is formation.Action.REPLAN:
