@@ -12,12 +12,7 @@ says the block is there.
 3. the timestamp is not further ahead of the local clock than ``max_skew_s`` (else ``FUTURE``);
 4. the timestamp is strictly later than the last accepted one of the same (sysid, compid, link id)
    stream (else ``REPLAYED``); a stream seen for the first time must be no older than ``max_skew_s``
-   (else ``STALE``). With ``reorder_window_s`` > 0 (default 0: strictly increasing, as the MAVLink
-   signing rules say) a frame up to that much older than the stream's newest is also accepted, once,
-   as ``REORDERED`` (authentic, but older than what was already accepted: a receiver uses it as proof
-   of life and for replies, never to overwrite newer state): a link that reorders (UDP, jitter) loses
-   no authenticated frame, and a replay is still refused because every accepted timestamp of the
-   window is remembered (a sender never repeats one).
+   (else ``STALE``).
 
 pymavlink's own check records the timestamp before it compares the signature, so one forged frame
 with a far-future timestamp makes it refuse the genuine sender from then on; here a forged frame is
@@ -28,7 +23,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
-from collections import Counter, deque
+from collections import Counter
 
 MAVLINK_EPOCH_UNIX_S = 1_420_070_400          # 2015-01-01 00:00:00 UTC
 SIGNATURE_BLOCK_LEN = 13
@@ -55,7 +50,6 @@ class Verdict(enum.Enum):
     FUTURE = "future"
     REPLAYED = "replayed"
     STALE = "stale"
-    REORDERED = "reordered"     # authentic, within the reorder window behind the stream's newest
 
 
 class Verifier:
@@ -68,24 +62,16 @@ class Verifier:
     max_skew_s : float
         How far a timestamp may be ahead of the local clock, and how old a new stream's first
         timestamp may be, s (default 60).
-    reorder_window_s : float
-        How much older than a stream's newest accepted timestamp a frame may be and still be accepted
-        (once, as ``REORDERED``), s (default 0: strictly increasing timestamps only).
     """
 
-    def __init__(self, key: bytes, max_skew_s: float = 60.0, reorder_window_s: float = 0.0):
+    def __init__(self, key: bytes, max_skew_s: float = 60.0):
         if len(key) != 32:
             raise ValueError("a MAVLink signing key has 32 bytes")
         if not max_skew_s > 0:
             raise ValueError("max_skew_s must be > 0")
-        if not 0.0 <= reorder_window_s <= max_skew_s:
-            raise ValueError("reorder_window_s must be in 0..max_skew_s")
         self._key = bytes(key)
         self.max_skew_s = float(max_skew_s)
-        self._window = int(float(reorder_window_s) * 100_000)
         self._last: dict[tuple[int, int, int], int] = {}
-        # per stream: the accepted timestamps still inside the window (a set to look up, a deque to age)
-        self._seen: dict[tuple[int, int, int], tuple[set, deque]] = {}
         self.counts: Counter = Counter()
 
     def last_timestamp(self, sysid: int, compid: int, link_id: int) -> int | None:
@@ -116,17 +102,6 @@ class Verifier:
             if ts < now_ts - skew:
                 return Verdict.STALE
         elif ts <= last:
-            seen = self._seen.get(stream)
-            if ts <= last - self._window or seen is None or ts in seen[0]:
-                return Verdict.REPLAYED
-            seen[0].add(ts)                 # accepted once; the stream's newest stays
-            seen[1].append(ts)
-            return Verdict.REORDERED
+            return Verdict.REPLAYED
         self._last[stream] = ts
-        if self._window:
-            seen = self._seen.setdefault(stream, (set(), deque()))
-            seen[0].add(ts)
-            seen[1].append(ts)
-            while seen[1] and seen[1][0] <= ts - self._window:
-                seen[0].discard(seen[1].popleft())
         return Verdict.OK

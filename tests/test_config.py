@@ -234,11 +234,6 @@ BAD = [
      "f1", "mavlink.signing_key_file", "python -m mavsign create"),
     ("require_signing without a key", FLEET, F1.replace("[stream]", "require_signing = true\n[stream]"),
      "f1", "mavlink.require_signing", "set signing_key_file"),
-    ("reorder window above the skew", FLEET, F1.replace("[stream]", "signing_max_skew_s = 0.2\n"
-                                                              "signing_reorder_window_s = 0.3\n[stream]"),
-     "f1", "mavlink.signing_reorder_window_s", "exceeds mavlink.signing_max_skew_s"),
-    ("reorder window too long", FLEET, F1.replace("[stream]", "signing_reorder_window_s = 9.0\n[stream]"),
-     "f1", "mavlink.signing_reorder_window_s", "maximum"),
     ("integer expected", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"',
                                            'url = "udpin:127.0.0.1:14541"\nsource_system = 1.5'), "f1",
      "mavlink.source_system", "integer"),
@@ -360,7 +355,6 @@ def test_signing_key_file_is_checked_for_size_and_permissions(fleet):
     os.chmod(key, 0o600)
     c = load_vehicle_config(p)
     assert c.mavlink.signing_key_file == key.resolve() and c.mavlink.require_signing
-    assert c.mavlink.signing_reorder_window_s == 0.5          # reordered frames within 0.5 s are kept
 
 
 def test_a_bad_mavlink_host_exits_2_with_one_line_and_no_traceback(fleet):

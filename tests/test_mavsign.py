@@ -103,32 +103,6 @@ def test_replay_and_skew_rules():
     assert v.last_timestamp(1, 1, 3) is not None and v.last_timestamp(1, 1, 0) is not None
 
 
-def test_a_reorder_window_accepts_each_late_frame_once_and_still_refuses_replays():
-    from mavsign import stamp
-
-    now = time.time()
-    m, sink = encoder(now=now)
-    frames = []
-    for k in range(10):                                   # one frame every 20 ms
-        stamp(m, now + 0.02 * k)
-        frames.append(heartbeat(m, sink))
-    order = [1, 0, 3, 2, 5, 4, 7, 6, 9, 8]                # a jittery link: every pair swapped
-    strict = Verifier(KEY)
-    assert [strict.verify(frames[i], now) for i in order].count(Verdict.REPLAYED) == 5   # the MAVLink rule
-    win = Verifier(KEY, reorder_window_s=0.1)
-    assert [win.verify(frames[i], now) for i in order] == [Verdict.OK, Verdict.REORDERED] * 5
-    assert win.counts["reordered"] == 5 and win.last_timestamp(1, 1, 0) == int.from_bytes(frames[9][-12:-6], "little")
-    assert win.verify(frames[8], now) is Verdict.REPLAYED      # a late frame again: refused
-    assert win.verify(frames[9], now) is Verdict.REPLAYED      # the newest again: refused
-    assert win.verify(frames[2], now) is Verdict.REPLAYED      # older than the window
-    fresh = Verifier(KEY, reorder_window_s=0.1)
-    assert fresh.verify(frames[9], now) is Verdict.OK
-    assert fresh.verify(frames[3], now) is Verdict.REPLAYED    # 120 ms older: outside the window
-    assert fresh.verify(frames[6], now) is Verdict.REORDERED   # 60 ms older: inside
-    with pytest.raises(ValueError):
-        Verifier(KEY, max_skew_s=1.0, reorder_window_s=2.0)
-
-
 def _forged_far_future(genuine_frame: bytes, years: float = 10.0) -> bytes:
     """The genuine frame with its timestamp pushed far ahead; the attacker cannot recompute the signature."""
     f = bytearray(genuine_frame)

@@ -150,10 +150,6 @@ class MavlinkConfig:
         With a key: drop every unsigned frame (default true; false only while provisioning).
     signing_max_skew_s : float
         Allowed distance of a signed frame's timestamp from our clock, s (default 60).
-    signing_reorder_window_s : float
-        A signed frame up to this much older than the newest of its stream is still accepted, once
-        (a UDP link that reorders loses no authenticated frame; replays stay refused), s (default 0.5,
-        0-5 and at most ``signing_max_skew_s``; 0: strictly increasing timestamps).
     """
 
     url: str
@@ -167,7 +163,6 @@ class MavlinkConfig:
     signing_key_file: Path | None = None
     require_signing: bool = True
     signing_max_skew_s: float = 60.0
-    signing_reorder_window_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -610,8 +605,7 @@ _TOP_LEAVES = {"name", "role", "slot", "home", "scenario"}
 _LEAVES = _TOP_LEAVES | {
     *(f"mavlink.{k}" for k in ("url", "baud", "source_system", "source_component", "autopilot",
                                 "target_system", "target_component", "autopilot_endpoint",
-                                "signing_key_file", "require_signing", "signing_max_skew_s",
-                                "signing_reorder_window_s")),
+                                "signing_key_file", "require_signing", "signing_max_skew_s")),
     *(f"limits.{k}" for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "tilt_max_deg",
                                "yaw_rate_max_degps")),
     "limits.geofence.min", "limits.geofence.max", "mpc.replan_period_s",
@@ -858,18 +852,13 @@ def _mavlink_security(L: "_Layers", url: str) -> dict:
     if rv is not None and key_file is None:
         _fail(rv.file, rv.key, "require_signing without a signing key", "set signing_key_file or remove require_signing")
     skew = L.number("mavlink.signing_max_skew_s", 60.0, lo=0.0, hi=3600.0, lo_open=True, unit="s")
-    window = L.number("mavlink.signing_reorder_window_s", min(0.5, skew), lo=0.0, hi=5.0, unit="s")
-    wv = L.get("mavlink.signing_reorder_window_s")
-    if wv is not None and window > skew:
-        _fail(wv.file, wv.key, f"{window} s exceeds mavlink.signing_max_skew_s {skew} s",
-              "set mavlink.signing_reorder_window_s <= mavlink.signing_max_skew_s")
     if kind == "udpin" and host == "0.0.0.0" and endpoint is None and key_file is None:
         _fail(v.file, v.key, f"{url!r} listens on every interface, and nothing (no autopilot_endpoint, no "
               "signing_key_file) tells the autopilot from a stranger on any of those networks",
               "listen on the address of the interface the autopilot is on (e.g. \"udpin:10.41.10.1:14540\"), "
               "or set mavlink.autopilot_endpoint or mavlink.signing_key_file")
     return dict(url=url, autopilot_endpoint=endpoint, signing_key_file=key_file, require_signing=require,
-                signing_max_skew_s=skew, signing_reorder_window_s=window)
+                signing_max_skew_s=skew)
 
 
 def load_vehicle_config(path: str | Path, check_scenario: bool = True) -> VehicleConfig:

@@ -53,10 +53,6 @@ AUTOPILOT_COMPID = 1
 TYPE_MASK_ATTITUDE_THRUST = 0b0000_0111     # ignore the three body rates: attitude + thrust
 TYPE_MASK_ATTITUDE_RATES_THRUST = 0
 _HEARTBEAT_PERIOD_S = 1.0
-# messages whose content is the autopilot's current state: one reordered behind a newer frame is not
-# believed (its heartbeat still proves the link alive)
-_STATE_MSGS = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "EXTENDED_SYS_STATE",
-                         "SYSTEM_TIME", "HOME_POSITION", "GLOBAL_POSITION_INT"})
 #: the tlog is flushed to the OS at least this often, s (a SIGKILL loses at most this much of it)
 TLOG_FLUSH_S = 0.5
 
@@ -423,15 +419,12 @@ class SigningSettings:
         Our outgoing link id, 0..255.
     max_skew_s : float
         Allowed distance of a frame's timestamp from our wall clock, s.
-    reorder_window_s : float
-        A frame up to this much older than its stream's newest is accepted once (``mavsign.Verifier``), s.
     """
 
     key: bytes
     require: bool = True
     link_id: int = 0
     max_skew_s: float = 60.0
-    reorder_window_s: float = 0.0
 
 
 class _State:
@@ -555,7 +548,7 @@ class MavlinkLink:
         if signing is not None:
             from mavsign import Verifier
 
-            self._verifier = Verifier(signing.key, signing.max_skew_s, signing.reorder_window_s)
+            self._verifier = Verifier(signing.key, signing.max_skew_s)
         # the autopilot's address: frames from anywhere else are dropped, setpoints go nowhere else
         self._pinned = None
         if autopilot_endpoint is not None:
@@ -791,11 +784,10 @@ class MavlinkLink:
                 self._count_drop("rx_foreign_endpoint", f"from {addr[0]}:{addr[1]}, not the pinned autopilot")
                 continue
             # 2. the signature, before anything in the frame is believed
-            authenticated = reordered = False
+            authenticated = False
             if self._verifier is not None:
                 verdict = self._verifier.verify(msg.get_msgbuf(), self.wall_clock())
-                reordered = verdict.value == "reordered"   # authentic but older than the newest accepted
-                authenticated = verdict.value == "ok" or reordered
+                authenticated = verdict.value == "ok"
                 if not authenticated and (self.signing.require or verdict.value != "unsigned"):
                     self._count_drop(f"rx_sig_{verdict.value}", f"{mtype} from {addr}: signature {verdict.value}")
                     continue
@@ -819,9 +811,7 @@ class MavlinkLink:
             self._record(msg.get_msgbuf())
             if not self._plausible(msg, mtype, now):
                 continue
-            if reordered:
-                self.stats["rx_reordered"] += 1
-            self._handle(msg, mtype, now, authenticated or self._verifier is None, stale=reordered)
+            self._handle(msg, mtype, now, authenticated or self._verifier is None)
 
     def _pin_candidate(self, msg, mtype: str, authenticated: bool) -> bool:
         """Whether a frame from a not yet pinned sender may pin it: a HEARTBEAT of an autopilot."""
@@ -913,17 +903,10 @@ class MavlinkLink:
         self._drop("epoch_step")
         return False
 
-    def _handle(self, msg, mtype: str, now: float, authenticated: bool = True, stale: bool = False) -> None:
+    def _handle(self, msg, mtype: str, now: float, authenticated: bool = True) -> None:
         s = self._s
         with self._cond:
-            if stale:   # reordered behind newer frames: proof of life and replies, never older state
-                if mtype in _STATE_MSGS:
-                    if (mtype == "HEARTBEAT" and msg.type not in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER)
-                            and authenticated):
-                        s.hb_rx = now
-                        self._cond.notify_all()
-                    return
-            tb = None if stale else getattr(msg, "time_boot_ms", None)
+            tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype != "SYSTEM_TIME":
                 s.time_boot_s = tb / 1000.0
                 self.vehicle_clock.add(now, s.time_boot_s)

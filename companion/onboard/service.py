@@ -342,7 +342,7 @@ def signing_settings(m) -> SigningSettings | None:
     from mavsign import read_key
 
     return SigningSettings(read_key(m.signing_key_file), require=m.require_signing,
-                           max_skew_s=m.signing_max_skew_s, reorder_window_s=m.signing_reorder_window_s)
+                           max_skew_s=m.signing_max_skew_s)
 
 
 def _stats_dict(st) -> dict:
