@@ -234,6 +234,8 @@ BAD = [
      "f1", "mavlink.signing_key_file", "python -m mavsign create"),
     ("require_signing without a key", FLEET, F1.replace("[stream]", "require_signing = true\n[stream]"),
      "f1", "mavlink.require_signing", "set signing_key_file"),
+    ("plan heartbeat not below leader_lost_s", FLEET, F1 + "[timeouts]\nplan_heartbeat_s = 1.5\n", "f1",
+     "timeouts.plan_heartbeat_s", "set timeouts.plan_heartbeat_s below both"),
     ("integer expected", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"',
                                            'url = "udpin:127.0.0.1:14541"\nsource_system = 1.5'), "f1",
      "mavlink.source_system", "integer"),

@@ -342,3 +342,38 @@ def test_succession_config_is_validated_naming_file_key_and_fix(tmp_path, value,
     assert str(f1.name) in msg and "failsafe.succession" in msg and problem in msg and "fix:" in msg, msg
     f1.write_text(f1.read_text().replace(f"succession = {value}", 'succession = ["f2", "f1"]'))
     assert load_vehicle_config(f1).failsafe.succession == ("f2", "f1")
+
+
+def test_a_long_solve_never_silences_the_plan_being_flown_until_that_plan_runs_out(harness):
+    """A solve that runs long (a starved machine) must not make the others take this vehicle for a lost
+    one: its plan keeper re-sends the plan it flies every ``plan_heartbeat_s``, the same plan under the
+    same number, until that plan runs out; the planner's next plan then goes out as usual."""
+    h = harness().start()
+    assert h.wait(lambda: len(h.svc.mpc.calls) >= 2, 5.0)
+    real, stalled = h.svc.mpc.solve, []
+
+    def slow_once(*a, **kw):
+        if not stalled:
+            stalled.append(time.monotonic())
+            time.sleep(4.5)
+        return real(*a, **kw)
+
+    h.svc.mpc.solve = slow_once
+    assert h.wait(lambda: len(stalled) == 1, 3.0)
+    t0 = stalled[0]
+    assert h.wait(lambda: time.monotonic() > t0 + 5.0, 7.0)
+    every_s = h.cfg.timeouts.plan_heartbeat_s
+    plans = [(t, m) for t, k, m in h.bus.published if k is Kind.PLAN]
+    before = [m for t, m in plans if t < t0][-1]
+    during = [(t, m) for t, m in plans if t0 <= t < t0 + 4.5]
+    assert during and all(m.seq == before.seq and m.t_s == before.t_s for _, m in during)   # the same plan
+    epoch = h.link.vehicle_time_unix_s() - time.monotonic()
+    runs_out = before.trajectory.t_end_s - epoch                    # local time the plan ends
+    assert t0 + 1.5 < runs_out < t0 + 4.0, (runs_out - t0)
+    times = [t0] + [t for t, _ in during if t < runs_out]
+    assert len(times) >= 3 and max(np.diff(times)) < every_s + 0.4, np.diff(times)   # never silent for long
+    assert not [t for t, _ in during if t > runs_out + 0.05]        # a plan that ran out is not re-sent
+    after = [m for t, m in plans if t >= t0 + 4.5]
+    assert after and after[-1].seq > before.seq                     # the planner publishes again
+    rep = h.events("plan_republished")
+    assert rep and rep[0]["seq"] == before.seq

@@ -318,7 +318,13 @@ class TimeoutsConfig:
     offboard_confirm_s : float
         Wait this long for the autopilot's HEARTBEAT to show offboard after the command (default 2.0).
     max_solve_s : float
-        A solve taking longer than this counts as a failure (default 0.4; <= the re-plan period).
+        A solve taking longer than this counts as a failure (default 0.4; <= the re-plan period). A
+        leader's late solve is not adopted; it flies its current plan on while that plan's tail passes
+        the planner's check again (``companion.core.formation.late_leader_result``).
+    plan_heartbeat_s : float
+        In formation flight a vehicle that has published no plan for this long (a solve still running)
+        publishes the plan it is flying again, so that the others never take a long solve for a lost
+        vehicle (default 0.5; below ``leader_lost_s`` and ``plan_stale_s``).
     """
 
     link_loss_s: float = 3.0
@@ -327,6 +333,7 @@ class TimeoutsConfig:
     plan_stale_s: float = 2.0
     offboard_confirm_s: float = 2.0
     max_solve_s: float = 0.4
+    plan_heartbeat_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -1013,6 +1020,11 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
         v = L.get("timeouts.leader_lost_s") or L.get("timeouts.peer_stale_s")
         _fail(v.file, v.key, f"leader_lost_s {to['leader_lost_s']} s is below peer_stale_s "
               f"{to['peer_stale_s']} s", "set timeouts.leader_lost_s >= timeouts.peer_stale_s")
+    if not to["plan_heartbeat_s"] < min(to["leader_lost_s"], to["plan_stale_s"]):
+        v = L.get("timeouts.plan_heartbeat_s") or L.get("timeouts.leader_lost_s") or L.get("timeouts.plan_stale_s")
+        _fail(v.file, v.key, f"plan_heartbeat_s {to['plan_heartbeat_s']} s is not below leader_lost_s "
+              f"{to['leader_lost_s']} s and plan_stale_s {to['plan_stale_s']} s (the others would take a long "
+              "solve for a lost vehicle)", "set timeouts.plan_heartbeat_s below both")
     if period is not None and to["max_solve_s"] > period:
         v = L.get("timeouts.max_solve_s") or L.get("mpc.replan_period_s")
         _fail(v.file, v.key, f"max_solve_s {to['max_solve_s']} s exceeds the re-plan period {period} s",

@@ -8,6 +8,8 @@ latest states and plans from the bus (``peer_views_from_bus``), adopts its plan,
 decision and asks the supervisor to land on a landing action. The leader keeps its flown history
 (``core.history.History``) and decides when the formation has finished (``_check_finish``); a follower
 that succeeds a lost leader flies the leader's last plan and finishes the formation as the leader would.
+The plan keeper thread (``_plan_keeper``) re-sends the plan being flown when the planner has published
+none for ``timeouts.plan_heartbeat_s`` (a long solve), until that plan runs out.
 """
 from __future__ import annotations
 
@@ -122,6 +124,35 @@ class PlannerLoop:
                 next_local = now   # far behind (slow solves): do not burst
             self._planner_stop.wait(max(0.0, next_local - now))
 
+    def _send_plan(self, vt: float, traj: Trajectory) -> None:
+        """Publish the plan this vehicle flies (``_publish_plan``) and remember it for ``_plan_keeper``."""
+        with self._plan_lock:
+            self._plan_sent = (self.clock(), vt, traj)
+            self._publish_plan(vt, traj)
+
+    def _plan_keeper(self) -> None:
+        """The plan keeper thread: in formation flight, a plan not published for
+        ``timeouts.plan_heartbeat_s`` (a solve still running on the planner thread) is published again:
+        the same plan, number and time it was made (receivers age plans by arrival). It is still the plan
+        being flown: the setpoint stream samples it until the planner adopts another. A plan that has run
+        out is not re-sent (a planner that hangs is then seen as lost, as before). Logs
+        ``plan_republished`` (the first time and every 20th). Ends with the planner thread."""
+        every_s = self.cfg.timeouts.plan_heartbeat_s
+        while not self._planner_stop.wait(every_s / 4.0):
+            vt_now = self.link.vehicle_time_unix_s()
+            with self._plan_lock:
+                sent = self._plan_sent
+                if sent is None or self.phase is not Phase.FORMATION or self.clock() - sent[0] < every_s:
+                    continue
+                if vt_now is None or vt_now >= sent[2].t_end_s:
+                    continue          # a plan that has run out is not re-sent: the others see it age
+                self._plan_sent = (self.clock(), sent[1], sent[2])
+                self._publish_plan(sent[1], sent[2])
+                self.plan_republished += 1
+                n = self.plan_republished
+            if n == 1 or n % 20 == 0:
+                self.events.write("plan_republished", t_v=sent[1], seq=self.plan_seq, count=n)
+
     def _adopt(self, plan: Trajectory) -> None:
         prev, cur = self._plans
         self._plans = (cur, plan)
@@ -227,7 +258,7 @@ class PlannerLoop:
             self.events.write("leader_arrived", t_v=vt)
         elif out.action is formation.Action.AT_GOAL:
             self._check_finish(vt)
-        self._publish_plan(vt, self._history.composite())
+        self._send_plan(vt, self._history.composite())
 
     def _check_finish(self, vt: float, comp: Trajectory | None = None, names=None) -> None:
         from companion.core.follower import Slot as MpcSlot, slot_target
@@ -296,10 +327,10 @@ class PlannerLoop:
             self.events.write("succession", t_v=vt, acting_leader=out.acting_leader)
             log.warning("leader lost: %s leads the formation", out.acting_leader)
         if out.lead_plan is not None:   # this follower leads: the formation follows the lost leader's plan
-            self._publish_plan(vt, out.lead_plan)
+            self._send_plan(vt, out.lead_plan)
             self._check_succession_finish(vt, out.lead_plan)
         else:
-            self._publish_plan(vt, self._plans[1])
+            self._send_plan(vt, self._plans[1])
 
     def _leading_mpc(self):
         """The MPC a successor flies the lost leader's plan with: its slot is the leader's own place."""

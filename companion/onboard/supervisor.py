@@ -309,8 +309,9 @@ class Supervisor:
             self.events.write("formation_start", t_v=vt, t0_v=t0)
             self._new_plan(vt, t0, plan, "initial")
             self._set_phase(Phase.FORMATION)
-            self._publish_plan(vt, self._history.composite())
+            self._send_plan(vt, self._history.composite())
         self._start_thread(self._planner_loop, "planner")
+        self._start_thread(self._plan_keeper, "plan_keeper")   # a long solve never silences the plan
 
         while True:
             time.sleep(0.05)
