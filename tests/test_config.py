@@ -236,6 +236,8 @@ BAD = [
      "f1", "mavlink.require_signing", "set signing_key_file"),
     ("plan heartbeat not below leader_lost_s", FLEET, F1 + "[timeouts]\nplan_heartbeat_s = 1.5\n", "f1",
      "timeouts.plan_heartbeat_s", "set timeouts.plan_heartbeat_s below both"),
+    ("link loss maximum below link_loss_s", FLEET, F1 + "[timeouts]\nlink_loss_max_s = 2.0\n", "f1",
+     "timeouts.link_loss_max_s", "between link_loss_s and 10"),
     ("integer expected", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"',
                                            'url = "udpin:127.0.0.1:14541"\nsource_system = 1.5'), "f1",
      "mavlink.source_system", "integer"),

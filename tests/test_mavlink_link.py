@@ -392,6 +392,35 @@ def test_link_loss_stops_the_streamer(simlink):
 
 @pytest.mark.network
 @pytest.mark.slow
+def test_a_simulator_slower_than_real_time_stretches_the_link_loss_wait_up_to_its_maximum(procs):
+    """At half real time the simulator's 1 Hz heartbeat comes every 2 s: link loss waits link_loss_s of
+    its time (here 3 s -> 6 s local, the maximum), so a slow simulator is not a lost link; a stopped one
+    still is."""
+    proc, ports, _ = start_sim(procs, 1, speedup=0.5)
+    link = MavlinkLink(f"udpin:127.0.0.1:{ports[0]}", source_system=200, link_loss_s=3.0, link_loss_max_s=6.0)
+    try:
+        link.connect(10.0)
+        link.request_intervals({mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0, mav.MAVLINK_MSG_ID_SYSTEM_TIME: 2.0},
+                               strict=False)
+        assert link.wait_for(lambda t: abs(link.vehicle_clock.rate - 0.5) < 0.05, 8.0) is not None, \
+            link.vehicle_clock.rate
+        t_end = time.monotonic() + 4.0             # heartbeats 2 s apart: never lost
+        while time.monotonic() < t_end:
+            assert not link.link_lost
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        try:
+            assert link.wait_for(lambda t: link.link_lost, 8.0) is not None
+            assert 6.0 - 2.1 <= time.monotonic() - t0 <= 6.0 + 0.5   # 6 s after the last heartbeat
+        finally:
+            os.killpg(proc.pid, signal.SIGCONT)
+    finally:
+        link.close()
+
+
+@pytest.mark.network
+@pytest.mark.slow
 def test_mode_taken_by_someone_else_stops_commanding(simlink):
     link, proc, truth, procs, sim_port = simlink
     tel = fly_to_hover(link, alt_m=3.2)   # param 7 = home AMSL + 3.2 m

@@ -111,3 +111,21 @@ def test_leader_fallback_keeps_flying_its_checked_plan_while_enough_of_it_remain
     assert leader_solve_failed(SolveStatus.OK, to.max_solve_s + 0.1, long_enough, to, fs)   # late: not adopted
     assert leader_solve_failed(SolveStatus.INFEASIBLE, 0.05, long_enough, to, fs)
     assert not leader_solve_failed(SolveStatus.OK, 0.05, long_enough, to, fs)
+
+
+def test_link_loss_counts_on_the_autopilots_clock_up_to_its_maximum():
+    import dataclasses
+    to = dataclasses.replace(TO, link_loss_s=3.0, link_loss_max_s=6.0)
+    act = S.link_action
+    assert act(2.9, to) is S.LinkAction.CONTINUE and act(3.1, to) is S.LinkAction.STOP_COMMANDING
+    # a simulator at 0.68x real time: its 1 Hz heartbeat comes every 1.5 s; 3 s of its time = 4.4 s here
+    assert act(4.3, to, 0.68) is S.LinkAction.CONTINUE and act(4.5, to, 0.68) is S.LinkAction.STOP_COMMANDING
+    assert act(5.9, to, 0.1) is S.LinkAction.CONTINUE and act(6.1, to, 0.1) is S.LinkAction.STOP_COMMANDING
+    assert act(3.1, to, 5.0) is S.LinkAction.STOP_COMMANDING            # a fast simulator never shortens it
+    assert act(3.1, to, float("nan")) is S.LinkAction.STOP_COMMANDING   # an unknown rate counts as 1
+    assert act(None, to, 0.5) is S.LinkAction.STOP_COMMANDING
+    d = S.decide(S.SafetyInputs(5.0, vehicle_rate=0.5), to)
+    assert d.action is S.Action.FLY
+    d = S.decide(S.SafetyInputs(6.5, vehicle_rate=0.5), to)
+    assert d.action is S.Action.STOP_COMMANDING and "> 6 s" in d.reason
+

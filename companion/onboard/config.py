@@ -307,7 +307,13 @@ class TimeoutsConfig:
     Attributes
     ----------
     link_loss_s : float
-        No autopilot message for this long -> link lost (3-5 s, docs/MAVLINK.md B.2; default 3).
+        No autopilot heartbeat for this long -> link lost (3-5 s, docs/MAVLINK.md B.2; default 3). Counted
+        on the autopilot's clock: while it runs slower than real time (a loaded simulator: its 1 Hz
+        heartbeat then comes less often in local time) the local wait is ``link_loss_s / rate``, at most
+        ``link_loss_max_s``.
+    link_loss_max_s : float
+        Longest local wait for the heartbeat however slow the autopilot's clock runs, s (default 6;
+        ``link_loss_s``-10).
     peer_stale_s : float
         A peer's state older than this is not used (default 1.0, as CTU MRS).
     leader_lost_s : float
@@ -328,6 +334,7 @@ class TimeoutsConfig:
     """
 
     link_loss_s: float = 3.0
+    link_loss_max_s: float = 6.0
     peer_stale_s: float = 1.0
     leader_lost_s: float = 1.5
     plan_stale_s: float = 2.0
@@ -1016,6 +1023,10 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     if not 3.0 <= to["link_loss_s"] <= 5.0:
         _fail(lk.file, lk.key, f"{to['link_loss_s']} s is outside 3-5 s (MAVLink heartbeat loss)",
               "set timeouts.link_loss_s between 3 and 5")
+    if not to["link_loss_s"] <= to["link_loss_max_s"] <= 10.0:
+        v = L.get("timeouts.link_loss_max_s") or lk
+        _fail(v.file, v.key, f"link_loss_max_s {to['link_loss_max_s']} s is outside link_loss_s "
+              f"({to['link_loss_s']} s) to 10 s", "set timeouts.link_loss_max_s between link_loss_s and 10")
     if to["leader_lost_s"] < to["peer_stale_s"]:
         v = L.get("timeouts.leader_lost_s") or L.get("timeouts.peer_stale_s")
         _fail(v.file, v.key, f"leader_lost_s {to['leader_lost_s']} s is below peer_stale_s "

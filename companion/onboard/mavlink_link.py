@@ -45,7 +45,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from companion.onboard import telemetry_checks as tc
 from companion.onboard.endpoint import parse_url
-from companion.onboard.vehicle_clock import VehicleClock
+from companion.onboard.vehicle_clock import VehicleClock, vehicle_timeout_s
 
 log = logging.getLogger(__name__)
 
@@ -476,7 +476,11 @@ class MavlinkLink:
     target_system : int or None
         Vehicle sysid; None: the first heartbeat from a compid-1 sender decides.
     link_loss_s : float
-        Heartbeat silence that counts as link loss (docs/MAVLINK.md B.2: 3-5 s).
+        Heartbeat silence that counts as link loss (docs/MAVLINK.md B.2: 3-5 s), in the autopilot's time:
+        while its clock runs slower than real time (a loaded simulator) the local wait stretches with it,
+        up to ``link_loss_max_s`` (``vehicle_clock.vehicle_timeout_s``).
+    link_loss_max_s : float or None
+        Longest local heartbeat silence before link loss, s (None: ``link_loss_s``, no stretch).
     clock : callable
         Monotonic clock in seconds (injected for tests); also the source of ``time_boot_ms``.
     tlog_path : path or None
@@ -507,7 +511,7 @@ class MavlinkLink:
                  tlog_path=None, baud: int | None = None, signing: SigningSettings | None = None,
                  autopilot_endpoint: tuple[str, int] | None = None,
                  limits: tc.TelemetryLimits | None = None, wall_clock: Callable[[], float] = time.time,
-                 tlog_flush_s: float = TLOG_FLUSH_S):
+                 tlog_flush_s: float = TLOG_FLUSH_S, link_loss_max_s: float | None = None):
         if not 1 <= source_system <= 255 or not 1 <= source_component <= 255:
             raise ValueError("source_system/source_component must be 1..255")
         if source_component == AUTOPILOT_COMPID:
@@ -519,6 +523,8 @@ class MavlinkLink:
         self.source_system, self.source_component = source_system, source_component
         self.target_system = target_system
         self.link_loss_s = float(link_loss_s)
+        self.link_loss_max_s = self.link_loss_s if link_loss_max_s is None else max(self.link_loss_s,
+                                                                                     float(link_loss_max_s))
         self.clock = clock
         self.personality = personality
         self._t0 = clock()
@@ -1026,8 +1032,9 @@ class MavlinkLink:
 
     @property
     def link_lost(self) -> bool:
-        """True when no vehicle heartbeat arrived for ``link_loss_s`` (or never)."""
-        return self.clock() - self._s.hb_rx > self.link_loss_s
+        """True when no vehicle heartbeat arrived for ``link_loss_s`` of vehicle time (or never)."""
+        return self.clock() - self._s.hb_rx > vehicle_timeout_s(self.link_loss_s, self.link_loss_max_s,
+                                                                 self.vehicle_clock.rate)
 
     @property
     def in_control(self) -> bool:

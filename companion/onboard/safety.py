@@ -8,7 +8,8 @@ nothing here reads a clock, logs or raises for a decision.
 Rules (the README's failsafe table, docs/ARCHITECTURE.md "Companion service")
 -----------------------------------------------------------------------------
 ``link_action``
-    No autopilot heartbeat for more than ``timeouts.link_loss_s`` -> ``STOP_COMMANDING``: the companion
+    No autopilot heartbeat for more than ``timeouts.link_loss_s`` of the autopilot's time (a slower than
+    real-time simulator stretches the local wait, up to ``timeouts.link_loss_max_s``) -> ``STOP_COMMANDING``: the companion
     sends nothing more and the autopilot's own offboard-loss failsafe (PX4 ``COM_OF_LOSS_T`` then
     ``COM_OBL_RC_ACT``) takes over.
 ``leader_action`` (followers)
@@ -46,6 +47,7 @@ from companion.core import formation
 from companion.core.formation import PeerUse
 from companion.onboard.config import FailsafeConfig, Geofence, LeaderLostAction, TimeoutsConfig
 from companion.onboard.messages import Failsafe, Phase
+from companion.onboard.vehicle_clock import vehicle_timeout_s
 from companion.core.results import SolveStatus
 
 
@@ -92,9 +94,16 @@ def _age_over(age_s: float | None, limit_s: float) -> bool:
     return age_s is None or not (age_s <= limit_s)
 
 
-def link_action(heartbeat_age_s: float | None, timeouts: TimeoutsConfig) -> LinkAction:
-    """Rule 1: autopilot heartbeat older than ``link_loss_s`` (or never) -> stop commanding."""
-    return LinkAction.STOP_COMMANDING if _age_over(heartbeat_age_s, timeouts.link_loss_s) else LinkAction.CONTINUE
+def link_timeout_s(timeouts: TimeoutsConfig, vehicle_rate: float = 1.0) -> float:
+    """Local seconds of heartbeat silence that mean link loss: ``link_loss_s`` of vehicle time at the
+    autopilot clock's ``vehicle_rate``, at most ``link_loss_max_s``, never below ``link_loss_s``."""
+    return vehicle_timeout_s(timeouts.link_loss_s, timeouts.link_loss_max_s, vehicle_rate)
+
+
+def link_action(heartbeat_age_s: float | None, timeouts: TimeoutsConfig, vehicle_rate: float = 1.0) -> LinkAction:
+    """Rule 1: autopilot heartbeat older than :func:`link_timeout_s` (or never) -> stop commanding."""
+    return (LinkAction.STOP_COMMANDING if _age_over(heartbeat_age_s, link_timeout_s(timeouts, vehicle_rate))
+            else LinkAction.CONTINUE)
 
 
 def leader_action(plan_age_s: float | None, alive: bool, timeouts: TimeoutsConfig,
@@ -166,6 +175,8 @@ class SafetyInputs:
         From ``leader_action`` (``FOLLOW`` for the leader itself).
     mpc : MpcAction
         From ``mpc_action``.
+    vehicle_rate : float
+        The autopilot clock's rate against local time (``VehicleClock.rate``; 1 on real hardware).
     """
 
     heartbeat_age_s: float | None
@@ -173,6 +184,7 @@ class SafetyInputs:
     fence: FenceAction = FenceAction.INSIDE
     leader: LeaderAction = LeaderAction.FOLLOW
     mpc: MpcAction = MpcAction.PLAN
+    vehicle_rate: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -186,9 +198,9 @@ class Decision:
 
 def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
     """Combine the rules with their priority (see the module docstring)."""
-    if link_action(inp.heartbeat_age_s, timeouts) is LinkAction.STOP_COMMANDING:
+    if link_action(inp.heartbeat_age_s, timeouts, inp.vehicle_rate) is LinkAction.STOP_COMMANDING:
         return Decision(Action.STOP_COMMANDING, Failsafe.LINK_LOST,
-                        f"no autopilot heartbeat for > {timeouts.link_loss_s} s")
+                        f"no autopilot heartbeat for > {link_timeout_s(timeouts, inp.vehicle_rate):.3g} s")
     if inp.control_taken:
         return Decision(Action.STOP_COMMANDING, Failsafe.AUTOPILOT, "the autopilot left offboard: never fight it")
     if inp.fence is FenceAction.LAND:

@@ -190,7 +190,7 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         self.frame_path = Path(options.log_dir) / f"{cfg.name}.frame.json"
         self._link_factory = link_factory or (lambda: MavlinkLink(
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
-            cfg.timeouts.link_loss_s, clock=clock, personality=self.pers,
+            cfg.timeouts.link_loss_s, clock=clock, personality=self.pers, link_loss_max_s=cfg.timeouts.link_loss_max_s,
             tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud,
             signing=signing_settings(cfg.mavlink), autopilot_endpoint=cfg.mavlink.autopilot_endpoint))
         # members: data and tokens of anyone else are dropped; vehicle time: far-future stamps are dropped

@@ -332,7 +332,8 @@ class Supervisor:
                                             0.0 if getattr(self, "_outside_since", None) is None
                                             else self.clock() - self._outside_since,
                                             self.cfg.failsafe.geofence_land_after_s)
-            d = safety.decide(safety.SafetyInputs(tel.heartbeat_age_s, control_taken, fence), self.cfg.timeouts)
+            d = safety.decide(safety.SafetyInputs(tel.heartbeat_age_s, control_taken, fence,
+                                                  vehicle_rate=link.vehicle_clock.rate), self.cfg.timeouts)
             if d.action is safety.Action.STOP_COMMANDING:
                 self._decision(d, vt)
                 return self._stop_commanding(d)

@@ -106,3 +106,12 @@ class VehicleClock:
         if tb is None or self._boot_epoch_unix_s is None:
             return None
         return self._boot_epoch_unix_s + tb
+
+
+def vehicle_timeout_s(timeout_s: float, max_s: float, rate: float) -> float:
+    """Local seconds to wait for something the autopilot sends on its own clock (its 1 Hz heartbeat):
+    ``timeout_s`` of vehicle time when that clock runs slower than real time (a loaded simulator,
+    ``rate`` < 1), at most ``max_s``; never less than ``timeout_s`` (a fast simulator, ``rate`` > 1,
+    does not shorten it)."""
+    r = rate if math.isfinite(rate) and rate > 0.0 else 1.0
+    return max(float(timeout_s), min(float(max_s), float(timeout_s) / min(1.0, r)))
