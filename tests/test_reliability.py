@@ -85,3 +85,47 @@ def test_every_fault_the_issue_names_is_there():
 def test_cli_refuses_unknown_faults(capsys):
     assert R.main(["--only", "meteor", "--scenario", str(ROOT / "tests" / "data" / "sitl_trio.toml")]) == 2
     assert "unknown fault" in capsys.readouterr().err
+
+
+def _tlog(n: int, t0_us: int = 1_797_000_000_000_000) -> list[bytes]:
+    """``n`` tlog records as the companion writes them (stamp + a signed-size MAVLink 2 HEARTBEAT)."""
+    from pymavlink.dialects.v20 import common as mav
+
+    m = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for k in range(n):
+        frame = m.heartbeat_encode(2, 12, 0, 0, 4).pack(m)
+        out.append((t0_us + 20_000 * k).to_bytes(8, "big") + frame)
+    return out
+
+
+def test_tlog_records_torn_or_unreadable_count_as_lost_and_a_kill_may_tear_one():
+    recs = _tlog(50)
+    clean = b"".join(recs)
+    assert R.tlog_lost(clean) == 0
+    torn_tail = clean + recs[0][:11]                       # the last record half written
+    assert R.tlog_lost(torn_tail) == 1 and R.tlog_lost(torn_tail, torn_allowed=1) == 0
+    # killed mid-record, then restarted: the new process appends after the torn record
+    restarted = b"".join(recs[:20]) + recs[20][:13] + b"".join(recs[21:])
+    assert R.tlog_lost(restarted) == 1 and R.tlog_lost(restarted, torn_allowed=1) == 0
+    garbage = b"".join(recs[:10]) + b"\x00garbage\xff" * 5 + b"".join(recs[10:30]) + b"\x01" * 40 + b"".join(recs[30:])
+    assert R.tlog_lost(garbage) == 2 and R.tlog_lost(garbage, torn_allowed=1) == 1
+
+
+def test_outcome_counts_a_missing_or_torn_tlog(tmp_path):
+    from companion.scenario import load
+
+    sc = load(ROOT / "tests" / "data" / "sitl_trio.toml")
+    truth = {"collisions": 0, "track": []}
+    for n in ("leader", "f1", "f2"):
+        d = tmp_path / "logs" / n
+        d.mkdir(parents=True)
+        (d / f"{n}.jsonl").write_text("\n".join(json.dumps(x) for x in (
+            {"ev": "start", "t_mono": 1.0}, {"ev": "clock", "t_mono": 2.0}, {"ev": "end", "t_mono": 20.0})) + "\n")
+    recs = _tlog(10)
+    (tmp_path / "logs" / "leader" / "leader.tlog").write_bytes(b"".join(recs))
+    (tmp_path / "logs" / "f1" / "f1.tlog").write_bytes(b"".join(recs) + recs[0][:9])   # torn, not killed
+    o = R.outcome_from_run(sc, tmp_path, truth, {"leader": 0, "f1": 0, "f2": 0}, None, killed=set())
+    assert o.data_lost == 2                        # f1's torn record, f2's tlog missing
+    o = R.outcome_from_run(sc, tmp_path, truth, {"leader": 0, "f1": 0, "f2": 0}, None, killed={"f1"})
+    assert o.data_lost == 1                        # a killed f1 may tear its last record

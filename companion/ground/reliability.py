@@ -13,6 +13,10 @@ vehicles over all runs), ``min_obstacle_clearance_m``, ``landed_safely`` (every 
 the end of every run), ``data_lost`` (unreadable or missing log records), ``exit_codes`` (per run),
 ``passed``, ``why`` (the first failed check) and ``run_dirs``.
 
+``data_lost`` counts the JSONL lines that do not parse, a missing ``end`` record of a companion that
+exited on its own, and the torn or unreadable records of each vehicle's tlog (``tlog_lost``; a
+companion killed with SIGKILL may leave one torn record where it died).
+
 The judging is pure (``judge``) and tested on synthetic outcomes; the flights are the tool's work.
 """
 from __future__ import annotations
@@ -388,6 +392,55 @@ def _read_jsonl(path: Path) -> tuple[list[dict], int]:
     return events, bad
 
 
+_TLOG_STAMP = 8            # a tlog record: 8-byte big-endian unix microseconds, then one MAVLink frame
+
+
+def _frame_len(data: bytes, i: int) -> int | None:
+    """Length of the MAVLink frame starting at ``data[i]`` from its header (None: not a frame start)."""
+    if i + 3 > len(data):
+        return None
+    if data[i] == 0xFD:                                   # MAVLink 2: 10-byte header, crc, signature
+        return 10 + data[i + 1] + 2 + (13 if data[i + 2] & 0x01 else 0)
+    if data[i] == 0xFE:                                   # MAVLink 1: 6-byte header, crc
+        return 6 + data[i + 1] + 2
+    return None
+
+
+def tlog_lost(data: bytes, torn_allowed: int = 0) -> int:
+    """Unreadable records of a tlog (the companion's ``<name>.tlog``), beyond ``torn_allowed``.
+
+    A record is readable when its stamp is within a day of the first and a MAVLink frame of the length
+    its header gives follows. After an unreadable stretch (a record torn by a killed process, followed by
+    its restarted successor's records, or garbage) reading resumes at the next readable record; each
+    stretch, and a torn last record, counts once.
+    """
+    def ok_at(i: int, t_ref: int | None) -> int | None:
+        n = _frame_len(data, i + _TLOG_STAMP)
+        if n is None or i + _TLOG_STAMP + n > len(data):
+            return None
+        ts = int.from_bytes(data[i:i + _TLOG_STAMP], "big")
+        if t_ref is not None and abs(ts - t_ref) > 86_400_000_000:
+            return None
+        return _TLOG_STAMP + n
+
+    i, bad, t_ref = 0, 0, None
+    while i < len(data):
+        n = ok_at(i, t_ref)
+        if n is not None:
+            t_ref = t_ref if t_ref is not None else int.from_bytes(data[i:i + _TLOG_STAMP], "big")
+            i += n
+            continue
+        bad += 1
+        j = i + 1       # resume at a record that is readable and followed by another (or the end)
+        while j < len(data):
+            m = ok_at(j, t_ref)
+            if m is not None and (j + m == len(data) or ok_at(j + m, t_ref) is not None):
+                break
+            j += 1
+        i = j
+    return max(0, bad - torn_allowed)
+
+
 def outcome_from_run(sc, out_dir: Path, truth: dict, exit_codes: dict, t_inject_mono: float | None,
                      killed: set[str], faulted: str | None = None) -> RunOutcome:
     """Read a finished run's ground truth and logs into a ``RunOutcome``."""
@@ -407,6 +460,11 @@ def outcome_from_run(sc, out_dir: Path, truth: dict, exit_codes: dict, t_inject_
         lost += bad
         if n not in killed and events and events[-1].get("ev") != "end" and exit_codes.get(n) not in (None,):
             lost += 1          # a companion that exited on its own must have written its last record
+        tlog = out_dir / "logs" / n / f"{n}.tlog"
+        if tlog.exists():
+            lost += tlog_lost(tlog.read_bytes(), torn_allowed=1 if n in killed else 0)
+        elif any(e.get("ev") == "clock" for e in events):
+            lost += 1          # it talked to its autopilot, but its MAVLink record is gone
         if t_inject_mono is None:
             continue
         for e in events:
