@@ -376,4 +376,4 @@ def test_a_long_solve_never_silences_the_plan_being_flown_until_that_plan_runs_o
     after = [m for t, m in plans if t >= t0 + 4.5]
     assert after and after[-1].seq > before.seq                     # the planner publishes again
     rep = h.events("plan_republished")
-    assert rep and rep[0]["seq"] == before.seq
+    assert [e for e in rep if e["seq"] == before.seq]               # logged once for the plan it re-sent

@@ -127,8 +127,8 @@ class PlannerLoop:
     def _send_plan(self, vt: float, traj: Trajectory) -> None:
         """Publish the plan this vehicle flies (``_publish_plan``) and remember it for ``_plan_keeper``."""
         with self._plan_lock:
-            self._plan_sent = (self.clock(), vt, traj)
-            self._publish_plan(vt, traj)
+            self._plan_sent = (self.clock(), vt, traj, self.plan_seq)
+            self._publish_plan(vt, traj, self.plan_seq)
 
     def _plan_keeper(self) -> None:
         """The plan keeper thread: in formation flight, a plan not published for
@@ -136,7 +136,7 @@ class PlannerLoop:
         the same plan, number and time it was made (receivers age plans by arrival). It is still the plan
         being flown: the setpoint stream samples it until the planner adopts another. A plan that has run
         out is not re-sent (a planner that hangs is then seen as lost, as before). Logs
-        ``plan_republished`` (the first time and every 20th). Ends with the planner thread."""
+        ``plan_republished`` once per plan it re-sends. Ends with the planner thread."""
         every_s = self.cfg.timeouts.plan_heartbeat_s
         while not self._planner_stop.wait(every_s / 4.0):
             vt_now = self.link.vehicle_time_unix_s()
@@ -146,12 +146,14 @@ class PlannerLoop:
                     continue
                 if vt_now is None or vt_now >= sent[2].t_end_s:
                     continue          # a plan that has run out is not re-sent: the others see it age
-                self._plan_sent = (self.clock(), sent[1], sent[2])
-                self._publish_plan(sent[1], sent[2])
+                self._plan_sent = (self.clock(), *sent[1:])
+                self._publish_plan(sent[1], sent[2], sent[3])
                 self.plan_republished += 1
-                n = self.plan_republished
-            if n == 1 or n % 20 == 0:
-                self.events.write("plan_republished", t_v=sent[1], seq=self.plan_seq, count=n)
+                first = sent[2] is not self._plan_rep_last
+                self._plan_rep_last = sent[2]
+            if first:       # once per plan that had to be re-sent (the count is the total so far)
+                self.events.write("plan_republished", t_v=sent[1], seq=sent[3], count=self.plan_republished,
+                                  vt_now=vt_now)
 
     def _adopt(self, plan: Trajectory) -> None:
         prev, cur = self._plans
@@ -245,7 +247,8 @@ class PlannerLoop:
         st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
         out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
                                     lambda: self.planner.replan(t_plan, st, cur, self.goal),
-                                    check_tail=lambda tail: self.planner.check(tail, self.goal))
+                                    # off its plan (a reset, > reset_m): its current plan is no longer what it flies; the ladder
+                                    check_tail=None if reset else lambda tail: self.planner.check(tail, self.goal))
         self._apply_step(out, vt, t_plan, "replan")
         if out.plan is not None:
             if reset and out.action is formation.Action.REPLAN:

@@ -110,7 +110,8 @@ class Publisher:
         except Exception:  # noqa: BLE001 - best effort: the land request is what matters
             log.exception("could not publish the thread failure")
 
-    def _publish_plan(self, vt: float, traj: Trajectory) -> None:
+    def _publish_plan(self, vt: float, traj: Trajectory, seq: int | None = None) -> None:
+        """Send a plan (``seq``: its number, default the current ``plan_seq``)."""
         if self.silent or not self.publish_plans:
             return
-        self.bus.publish_plan(PlanMsg.from_trajectory(self.cfg.name, vt, self.plan_seq, traj))
+        self.bus.publish_plan(PlanMsg.from_trajectory(self.cfg.name, vt, self.plan_seq if seq is None else seq, traj))

@@ -217,8 +217,9 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         self.land_request: tuple[Failsafe, str] | None = None
         self.plan_seq = 0
         self._plan_lock = threading.Lock()
-        self._plan_sent: tuple[float, float, Trajectory] | None = None   # (local s, vehicle s, plan) last sent
+        self._plan_sent: tuple[float, float, Trajectory, int] | None = None   # last sent: local s, vehicle s, plan, seq
         self.plan_republished = 0
+        self._plan_rep_last: Trajectory | None = None
         self.last_solve: tuple[float, SolveStatus] | None = None
         self._last_decision = None
         self._composite: Trajectory | None = None
