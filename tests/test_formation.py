@@ -95,8 +95,9 @@ class LeaderRes:
     min_clearance_m: float = 3.0
 
 
-def _late_leader_run(check_ok: bool, times=np.arange(1.0, 12.0, 0.5)):
-    """Leader steps every 0.5 s whose solves all come back usable but later than max_solve_s."""
+def _late_leader_run(check_ok: bool):
+    """Leader steps every 0.5 s for 11 s whose solves all come back usable but later than max_solve_s."""
+    times = np.arange(1.0, 12.0, 0.5)
     cur = _cruise(dur=40.0)
     mem, outs, checked = F.Memory(last_good_t_s=0.0), [], []
 

@@ -247,7 +247,7 @@ class PlannerLoop:
         st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
         out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
                                     lambda: self.planner.replan(t_plan, st, cur, self.goal),
-                                    # off its plan (a reset, > reset_m): its current plan is no longer what it flies; the ladder
+                                    # off its plan (a reset, > reset_m): not the plan it flies; the ladder
                                     check_tail=None if reset else lambda tail: self.planner.check(tail, self.goal))
         self._apply_step(out, vt, t_plan, "replan")
         if out.plan is not None:
