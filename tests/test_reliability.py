@@ -129,3 +129,14 @@ def test_outcome_counts_a_missing_or_torn_tlog(tmp_path):
     assert o.data_lost == 2                        # f1's torn record, f2's tlog missing
     o = R.outcome_from_run(sc, tmp_path, truth, {"leader": 0, "f1": 0, "f2": 0}, None, killed={"f1"})
     assert o.data_lost == 1                        # a killed f1 may tear its last record
+
+
+def test_the_simulators_speed_is_read_from_its_log(tmp_path):
+    log = tmp_path / "sim.log"
+    log.write_text("x INFO running 4 px4 vehicle(s) at 1x real time\n"
+                   "x INFO stopped after 43.5 s sim (0.73x real time, 20.9 % CPU, 7516 overruns); contacts: 0\n")
+    assert R.sim_realtime(log) == 0.73
+    assert R.sim_realtime(tmp_path / "absent.log") is None
+    f = R.Fault("x", "d", EXP, lambda s: R.Nothing(), "f1")
+    row = R.summarise(f, [_ok(sim_realtime=0.9), _ok(sim_realtime=0.52), _ok()])
+    assert row["sim_realtime_min"] == 0.52

@@ -11,7 +11,8 @@ Row keys (the JSON file is a list, one object per fault, each also stamped with 
 ``collisions`` (ground-truth contacts, all runs), ``min_separation_m`` (smallest surface gap between
 vehicles over all runs), ``min_obstacle_clearance_m``, ``landed_safely`` (every vehicle on the ground at
 the end of every run), ``data_lost`` (unreadable or missing log records), ``exit_codes`` (per run),
-``passed``, ``why`` (the first failed check) and ``run_dirs``.
+``passed``, ``why`` (the first failed check), ``run_dirs`` and ``sim_realtime_min`` (the slowest
+simulator speed against real time over the runs, from its log: a starved machine shows there).
 
 ``data_lost`` counts the JSONL lines that do not parse, a missing ``end`` record of a companion that
 exited on its own, and the torn or unreadable records of each vehicle's tlog (``tlog_lost``; a
@@ -62,6 +63,7 @@ class RunOutcome:
     data_lost: int
     injected: bool
     run_dir: str = ""
+    sim_realtime: float | None = None   # the simulator's speed against real time over the run (sim.log)
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,7 @@ def summarise(fault: "Fault", outcomes: list[RunOutcome]) -> dict:
         "passed": passed,
         "why": why,
         "run_dirs": [o.run_dir for o in outcomes],
+        "sim_realtime_min": min((o.sim_realtime for o in outcomes if o.sim_realtime is not None), default=None),
     }
 
 
@@ -478,7 +481,19 @@ def outcome_from_run(sc, out_dir: Path, truth: dict, exit_codes: dict, t_inject_
                 break
     return RunOutcome(int(truth.get("collisions", 0)), truth.get("min_separation_m"),
                       truth.get("min_obstacle_clearance_m"), final_alt, dict(exit_codes), detected, lost,
-                      t_inject_mono is not None, str(out_dir))
+                      t_inject_mono is not None, str(out_dir), sim_realtime(out_dir / "sim.log"))
+
+
+def sim_realtime(sim_log: Path) -> float | None:
+    """The simulator's speed against real time over a run, from its last line ("... (0.73x real time")."""
+    import re
+
+    try:
+        text = sim_log.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return None
+    found = re.findall(r"\(([0-9.]+)x real time", text)
+    return float(found[-1]) if found else None
 
 
 def fly_fault(sc, fault: Fault, out_dir: Path, speedup: float = 1.0) -> RunOutcome:
