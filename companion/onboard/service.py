@@ -190,7 +190,7 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         self.frame_path = Path(options.log_dir) / f"{cfg.name}.frame.json"
         self._link_factory = link_factory or (lambda: MavlinkLink(
             cfg.mavlink.url, cfg.mavlink.source_system, cfg.mavlink.source_component, cfg.mavlink.target_system,
-            cfg.timeouts.link_loss_s, clock=clock, personality=self.pers,
+            cfg.timeouts.link_loss_s, clock=clock, personality=self.pers, link_loss_max_s=cfg.timeouts.link_loss_max_s,
             tlog_path=Path(options.log_dir) / f"{cfg.name}.tlog", baud=cfg.mavlink.baud,
             signing=signing_settings(cfg.mavlink), autopilot_endpoint=cfg.mavlink.autopilot_endpoint))
         # members: data and tokens of anyone else are dropped; vehicle time: far-future stamps are dropped
@@ -216,6 +216,10 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         self.finish_reason: str | None = None    # leader: why the fleet lands
         self.land_request: tuple[Failsafe, str] | None = None
         self.plan_seq = 0
+        self._plan_lock = threading.Lock()
+        self._plan_sent: tuple[float, float, Trajectory, int] | None = None   # last sent: local s, vehicle s, plan, seq
+        self.plan_republished = 0
+        self._plan_rep_last: Trajectory | None = None
         self.last_solve: tuple[float, SolveStatus] | None = None
         self._last_decision = None
         self._composite: Trajectory | None = None

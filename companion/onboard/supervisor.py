@@ -309,8 +309,9 @@ class Supervisor:
             self.events.write("formation_start", t_v=vt, t0_v=t0)
             self._new_plan(vt, t0, plan, "initial")
             self._set_phase(Phase.FORMATION)
-            self._publish_plan(vt, self._history.composite())
+            self._send_plan(vt, self._history.composite())
         self._start_thread(self._planner_loop, "planner")
+        self._start_thread(self._plan_keeper, "plan_keeper")   # a long solve never silences the plan
 
         while True:
             time.sleep(0.05)
@@ -331,7 +332,8 @@ class Supervisor:
                                             0.0 if getattr(self, "_outside_since", None) is None
                                             else self.clock() - self._outside_since,
                                             self.cfg.failsafe.geofence_land_after_s)
-            d = safety.decide(safety.SafetyInputs(tel.heartbeat_age_s, control_taken, fence), self.cfg.timeouts)
+            d = safety.decide(safety.SafetyInputs(tel.heartbeat_age_s, control_taken, fence,
+                                                  vehicle_rate=link.vehicle_clock.rate), self.cfg.timeouts)
             if d.action is safety.Action.STOP_COMMANDING:
                 self._decision(d, vt)
                 return self._stop_commanding(d)
