@@ -58,6 +58,7 @@ class Verdict(enum.Enum):
     FUTURE = "future"
     REPLAYED = "replayed"
     STALE = "stale"
+    REORDERED = "reordered"     # authentic and new, but older than the stream's newest (inside the window)
 
 
 class Verifier:
@@ -132,4 +133,4 @@ class Verifier:
         if ts <= newest - self._window or (i < len(recent) and recent[i] == ts):
             return Verdict.REPLAYED
         recent.insert(i, ts)
-        return Verdict.OK
+        return Verdict.REORDERED

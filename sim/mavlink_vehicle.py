@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 MAX_DATAGRAMS_PER_TICK = 200      # flood cap per link and control tick; the rest is drained and counted
 STATUS_REPORT_PERIOD_S = 5.0
 PARTNER_TIMEOUT_S = 5.0
+#: setpoints: one the network reordered behind a newer one is dropped (the newer one is already applied)
+_SETPOINT_MSGS = frozenset({"SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"})
 MODE_VERDICT_DELAY_S = 0.02       # PX4's commander answers DO_SET_MODE a little after the receiver           # a link's telemetry moves to a new sender after this much silence
 
 #: default telemetry rates [Hz] (docs/MAVLINK.md A.4); SET_MESSAGE_INTERVAL changes them per link
@@ -223,7 +225,10 @@ class MavlinkVehicle:
                 continue
             if link.verifier is not None:   # signature first: nothing in a forged frame is believed
                 verdict = link.verifier.verify(msg.get_msgbuf(), time.time())
-                if verdict is not mavsign.Verdict.OK:
+                if verdict is mavsign.Verdict.REORDERED and msg.get_type() in _SETPOINT_MSGS:
+                    self.stats["dropped_reordered_setpoint"] += 1   # a newer setpoint was applied already
+                    continue
+                if verdict not in (mavsign.Verdict.OK, mavsign.Verdict.REORDERED):
                     self.stats[f"dropped_sig_{verdict.value}"] += 1
                     continue
             if link.remote == addr:

@@ -116,9 +116,10 @@ def _take_control(link, ap):
 def rig():
     made = []
 
-    def make(key=None, require=True, spoofer_key=None):
+    def make(key=None, require=True, spoofer_key=None, reorder_window_s=0.0):
         port = free_udp_ports(1)[0]
-        signing = SigningSettings(KEY, require=require) if key is not None else None
+        signing = (SigningSettings(KEY, require=require, reorder_window_s=reorder_window_s)
+                   if key is not None else None)
         link = MavlinkLink(f"udpin:127.0.0.1:{port}", source_system=200, link_loss_s=1.5, signing=signing)
         ap = Autopilot(port, key)
         sp = Spoofer(port, spoofer_key)
@@ -233,6 +234,60 @@ def test_signed_link_rejects_unsigned_and_forged_frames_and_survives_a_far_futur
         assert sps and {v.verify(m.get_msgbuf(), time.time()) for m in sps} == {Verdict.OK}
     finally:
         streamer.stop()
+
+
+def _late_frames(ap, behind_s):
+    """Genuine frames (the vehicle's key, its socket) stamped ``behind_s`` in the past, as a link that
+    reorders delivers them after newer ones: a heartbeat in another mode and an older position."""
+    late = mav.MAVLink(ap, srcSystem=1, srcComponent=1)
+    enable_signing(late, KEY, 0, 0.0)
+    late.signing.timestamp = int(ap.tx.signing.timestamp) - int(behind_s * 100_000)   # behind the newest sent
+    frames = [late.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                    mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 4).pack(late),
+              late.local_position_ned_encode(ap.tb_ms() - int(behind_s * 1000), 9.0, 9.0, -9.0, 0, 0, 0).pack(late)]
+    return frames
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("window_s", [0.0, 0.5])
+def test_reordered_signed_frames_prove_the_link_alive_but_never_overwrite_newer_state(rig, window_s):
+    link, ap, sp = rig(key=KEY, reorder_window_s=window_s)
+    streamer = _take_control(link, ap)
+    try:
+        frames = _late_frames(ap, 0.2)
+        for f in frames:
+            ap.write(f)
+        time.sleep(0.3)
+        if window_s:
+            assert link.stats["rx_reordered"] == 2 and not link.stats["rx_sig_replayed"]
+        else:      # the MAVLink rule: strictly increasing timestamps; a reordered frame is lost
+            assert link.stats["rx_sig_replayed"] == 2 and not link.stats["rx_reordered"]
+        # neither the older heartbeat's mode nor the older position is believed
+        assert link.in_control and not link.offboard_lost_to_other and streamer.running
+        assert np.allclose(link.telemetry().pos_ned_m, [1.0, 2.0, -3.0])
+        before = link.stats["rx_sig_replayed"]
+        for f in frames:                   # the same frames again: a replay, refused with any window
+            ap.write(f)
+        for f in _late_frames(ap, 0.9):    # older than the window
+            ap.write(f)
+        time.sleep(0.3)
+        assert link.stats["rx_sig_replayed"] == before + 4
+    finally:
+        streamer.stop()
+
+
+@pytest.mark.network
+def test_a_reordered_heartbeat_keeps_the_link_alive(rig):
+    link, ap, sp = rig(key=KEY, reorder_window_s=0.5)
+    link.connect(3.0)
+    ap._stop.set()                         # the autopilot's own heartbeats stop ...
+    ap.thread.join(1)
+    deadline = time.monotonic() + 2.5      # ... but late ones keep arriving, each after a newer frame
+    while time.monotonic() < deadline:
+        ap.write(_late_frames(ap, 0.1)[0])
+        time.sleep(0.3)
+    assert not link.link_lost and link.telemetry().heartbeat_age_s < 0.5
+    assert link.stats["rx_reordered"] >= 5
 
 
 @pytest.mark.network

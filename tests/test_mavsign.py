@@ -93,7 +93,7 @@ def test_replay_and_skew_rules():
     f2 = heartbeat(m, sink)
     assert v.verify(f2, now) is Verdict.OK
     assert v.verify(f2, now) is Verdict.REPLAYED          # the same frame again
-    assert v.verify(f1, now) is Verdict.OK                # an older one, never seen: reordered, inside the window
+    assert v.verify(f1, now) is Verdict.REORDERED         # an older one, never seen: reordered, inside the window
     assert v.verify(f1, now) is Verdict.REPLAYED          # ... but only once
     fut, fsink = encoder(now=now + 60)                    # the genuine key, but 60 s ahead
     assert v.verify(heartbeat(fut, fsink), now) is Verdict.FUTURE
@@ -120,7 +120,8 @@ def test_reordered_frames_pass_inside_the_window_and_replays_never_do():
     strict, windowed = Verifier(KEY, reorder_window_s=0.0), Verifier(KEY)
     got_strict = [strict.verify(frames[i], now + 1) for i in order]
     got = [windowed.verify(frames[i], now + 1) for i in order]
-    assert all(g is Verdict.OK for g in got)
+    assert all(g in (Verdict.OK, Verdict.REORDERED) for g in got)
+    assert any(g is Verdict.REORDERED for g in got)
     assert sum(g is Verdict.REPLAYED for g in got_strict) > 5   # the strict rule loses many of them
     # every one of them replayed, in any order, is refused
     assert all(windowed.verify(frames[i], now + 1) is Verdict.REPLAYED for i in reversed(order))

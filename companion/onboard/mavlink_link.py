@@ -53,6 +53,10 @@ AUTOPILOT_COMPID = 1
 TYPE_MASK_ATTITUDE_THRUST = 0b0000_0111     # ignore the three body rates: attitude + thrust
 TYPE_MASK_ATTITUDE_RATES_THRUST = 0
 _HEARTBEAT_PERIOD_S = 1.0
+# messages whose content is the autopilot's current state: one reordered behind a newer frame is not
+# believed (its heartbeat still proves the link alive)
+_STATE_MSGS = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "EXTENDED_SYS_STATE",
+                         "SYSTEM_TIME", "HOME_POSITION", "GLOBAL_POSITION_INT"})
 #: the tlog is flushed to the OS at least this often, s (a SIGKILL loses at most this much of it)
 TLOG_FLUSH_S = 0.5
 
@@ -793,10 +797,11 @@ class MavlinkLink:
                 self._count_drop("rx_foreign_endpoint", f"from {addr[0]}:{addr[1]}, not the pinned autopilot")
                 continue
             # 2. the signature, before anything in the frame is believed
-            authenticated = False
+            authenticated = reordered = False
             if self._verifier is not None:
                 verdict = self._verifier.verify(msg.get_msgbuf(), self.wall_clock())
-                authenticated = verdict.value == "ok"
+                reordered = verdict.value == "reordered"   # authentic but older than the newest accepted
+                authenticated = verdict.value == "ok" or reordered
                 if not authenticated and (self.signing.require or verdict.value != "unsigned"):
                     self._count_drop(f"rx_sig_{verdict.value}", f"{mtype} from {addr}: signature {verdict.value}")
                     continue
@@ -820,7 +825,9 @@ class MavlinkLink:
             self._record(msg.get_msgbuf())
             if not self._plausible(msg, mtype, now):
                 continue
-            self._handle(msg, mtype, now, authenticated or self._verifier is None)
+            if reordered:
+                self.stats["rx_reordered"] += 1
+            self._handle(msg, mtype, now, authenticated or self._verifier is None, stale=reordered)
 
     def _pin_candidate(self, msg, mtype: str, authenticated: bool) -> bool:
         """Whether a frame from a not yet pinned sender may pin it: a HEARTBEAT of an autopilot."""
@@ -912,10 +919,17 @@ class MavlinkLink:
         self._drop("epoch_step")
         return False
 
-    def _handle(self, msg, mtype: str, now: float, authenticated: bool = True) -> None:
+    def _handle(self, msg, mtype: str, now: float, authenticated: bool = True, stale: bool = False) -> None:
         s = self._s
         with self._cond:
-            tb = getattr(msg, "time_boot_ms", None)
+            if stale:   # reordered behind newer frames: proof of life and replies, never older state
+                if mtype in _STATE_MSGS:
+                    if (mtype == "HEARTBEAT" and msg.type not in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER)
+                            and authenticated):
+                        s.hb_rx = now
+                        self._cond.notify_all()
+                    return
+            tb = None if stale else getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype != "SYSTEM_TIME":
                 s.time_boot_s = tb / 1000.0
                 self.vehicle_clock.add(now, s.time_boot_s)
