@@ -343,7 +343,7 @@ class Trajectory:
     # -- construction of the pieces -----------------------------------------------------------
     def _build(self):
         lim = self.limits
-        cols = {k: [] for k in ("t_start", "dur", "xy0", "z0", "psi0", "vt0", "at", "vn0", "an", "om", "s0")}
+        rows = []   # one tuple per piece, in the order of the _Pieces fields
         t = self.t0_s
         xy = complex(self.pos0_ned_m[0], self.pos0_ned_m[1])
         z = self.pos0_ned_m[2]
@@ -354,9 +354,7 @@ class Trajectory:
 
         def add(dur, at, an, om):
             nonlocal t, xy, z, psi, vt, vn, s
-            for k, v in (("t_start", t), ("dur", dur), ("xy0", xy), ("z0", z), ("psi0", psi), ("vt0", vt),
-                         ("at", at), ("vn0", vn), ("an", an), ("om", om), ("s0", s)):
-                cols[k].append(v)
+            rows.append((t, dur, xy, z, psi, vt, at, vn, an, om, s))
             if not math.isfinite(dur):
                 return
             e1, e2 = _e1_e2_scalar(om * dur)
@@ -386,8 +384,9 @@ class Trajectory:
         # Virtual piece: extrapolation after the end (constant speeds, last yaw rate).
         om_last = self.elements[-1].omega_radps if self.elements else 0.0
         add(math.inf, 0.0, 0.0, om_last)
-        arr = {k: np.array(v, dtype=complex if k == "xy0" else float) for k, v in cols.items()}
-        object.__setattr__(self, "_pc", _Pieces(**arr))
+        cols = list(zip(*rows))
+        arr = [np.array(v, dtype=complex if i == 2 else float) for i, v in enumerate(cols)]
+        object.__setattr__(self, "_pc", _Pieces(*arr))
         object.__setattr__(self, "_elem_t", tuple(elem_t))
         object.__setattr__(self, "_end", (vt, vn))
 

@@ -382,38 +382,58 @@ class _Objects:
         return outside + inside - self.radius[:, None]
 
 
-def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Trajectory],
+@dataclass(frozen=True)
+class _BoxTable:
+    """Boxes as arrays (built once per follower): centres, half extents and the moving ones."""
+
+    boxes: tuple
+    centre: np.ndarray    # [n, 3]
+    half: np.ndarray      # [n, 3]
+    moving: tuple         # indices of moving boxes
+
+    @staticmethod
+    def of(boxes: Sequence[Box]) -> "_BoxTable":
+        boxes = tuple(boxes)
+        return _BoxTable(boxes, np.array([b.center for b in boxes], float).reshape(-1, 3),
+                         np.array([b.half_extent for b in boxes], float).reshape(-1, 3),
+                         tuple(i for i, b in enumerate(boxes) if getattr(b, "moving", False)))
+
+
+def _objects_at(ts: np.ndarray, boxes, neighbours: Sequence[Trajectory],
                 stopped: Sequence[np.ndarray], s: FollowerSettings, regions: Sequence[Box] = ()) -> _Objects:
+    """Every object of one solve at the times ``ts``: boxes (moving ones at their predicted centres),
+    neighbours at their predicted positions, stopped vehicles, lost vehicles' regions (in that order).
+
+    ``boxes`` is a sequence of ``Box`` or a ``_BoxTable`` of them (the same, without rebuilding arrays).
+    """
+    ts = np.asarray(ts, float)
     n_t = len(ts)
-    cen, half, rad, mov, veh = [], [], [], [], []
-    for b in boxes:   # a moving box at its predicted positions at the same times (like a neighbour)
-        moving = bool(getattr(b, "moving", False))
-        cen.append(b.centers_at(ts) if moving else np.tile(b.center, (n_t, 1)))
-        half.append(b.half_extent)
-        rad.append(s.radius_m)
-        mov.append(moving)
-        veh.append(False)
-    for tr in neighbours:
-        cen.append(tr.sample_many(ts)[0])
-        half.append(np.zeros(3))
-        rad.append(s.radius_m + s.neighbour_radius_m)
-        mov.append(True)
-        veh.append(True)
-    for p in stopped:
-        cen.append(np.tile(np.asarray(p, float).reshape(3), (n_t, 1)))
-        half.append(np.zeros(3))
-        rad.append(s.radius_m + s.neighbour_radius_m)
-        mov.append(False)
-        veh.append(True)
-    for b in regions:   # a lost vehicle's region: boxes of its possible centres, both radii added
-        cen.append(np.tile(b.center, (n_t, 1)))
-        half.append(b.half_extent)
-        rad.append(s.radius_m + s.neighbour_radius_m)
-        mov.append(False)
-        veh.append(True)
-    if not cen:
+    table = boxes if isinstance(boxes, _BoxTable) else _BoxTable.of(boxes)
+    n_b, n_v, n_s, n_r = len(table.boxes), len(neighbours), len(stopped), len(regions)
+    n = n_b + n_v + n_s + n_r
+    if n == 0:
         return _Objects(np.zeros((0, n_t, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
-    return _Objects(np.array(cen), np.array(half), np.array(rad), np.array(mov), np.array(veh))
+    cen = np.empty((n, n_t, 3))
+    half = np.zeros((n, 3))
+    rad = np.full(n, s.radius_m + s.neighbour_radius_m)
+    rad[:n_b] = s.radius_m
+    mov = np.zeros(n, bool)
+    veh = np.ones(n, bool)
+    veh[:n_b] = False
+    cen[:n_b] = table.centre[:, None, :]
+    half[:n_b] = table.half
+    for i in table.moving:   # a moving box at its predicted positions at the same times (like a neighbour)
+        cen[i] = table.boxes[i].centers_at(ts)
+        mov[i] = True
+    for i, tr in enumerate(neighbours, n_b):
+        cen[i] = tr.sample_many(ts)[0]
+        mov[i] = True
+    for i, q in enumerate(stopped, n_b + n_v):
+        cen[i] = np.asarray(q, float).reshape(3)
+    for i, b in enumerate(regions, n_b + n_v + n_s):   # a lost vehicle's region: both radii added
+        cen[i] = b.center
+        half[i] = b.half_extent
+    return _Objects(cen, half, rad, mov, veh)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -698,12 +718,14 @@ class FollowerMPC:
         self.settings = settings
         self.slot = slot
         self.obstacles = tuple(obstacles)
+        self._box_table = _BoxTable.of(self.obstacles)
         self.solver_name = solver_name
         self.problem = get_problem(settings, solver_name)
         self.last_instances: list = []  # NLP instances of the last solve (for baselines/diagnostics)
         self._seed_memo = None
         self._slot_memo = None
         self._traj_memo: dict = {}
+        self._ix: dict | None = None
 
     # -- times ---------------------------------------------------------------------------------
     def _sample_times(self, t_s: float) -> np.ndarray:
@@ -743,18 +765,55 @@ class FollowerMPC:
 
     def _clip(self, e: Element) -> Element:
         s = self.settings
-        return Element(float(np.clip(e.v_tau_mps, 0.0, s.v_tau_max_mps)),
-                       float(np.clip(e.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps)),
-                       float(np.clip(e.omega_radps, -s.omega_max_radps, s.omega_max_radps)), s.dt_s)
+        return Element(min(max(float(e.v_tau_mps), 0.0), s.v_tau_max_mps),
+                       min(max(float(e.v_nu_mps), -s.v_nu_max_mps), s.v_nu_max_mps),
+                       min(max(float(e.omega_radps), -s.omega_max_radps), s.omega_max_radps), s.dt_s)
 
     # -- instance --------------------------------------------------------------------------------
+    def _layout(self) -> dict:
+        """Index arrays of the parameter and decision vectors (once per follower).
+
+        The NLP's parameters are laid out per kind, stage after stage (``_build``): ``x0``, the slot
+        targets of every sample, the seed controls, the object centres, half extents and radii. Each kind
+        is one contiguous block, so an instance fills it with one vectorised assignment.
+        """
+        if self._ix is not None:
+            return self._ix
+        s, pr = self.settings, self.problem
+        N = s.n_elements
+        lay = pr.p_layout
+
+        def block(prefix, n):
+            start = lay[f"{prefix}0"][0]
+            size = 0
+            for k in range(n):
+                o, m = lay[f"{prefix}{k}"]
+                assert o == start + size, f"parameter block {prefix} is not contiguous"
+                size += m
+            return slice(start, start + size)
+
+        xs = np.array([xi.start for xi in pr.x_index], int)
+        us = np.array([ui.start for ui in pr.u_index], int)
+        lbx = np.full(pr.n_x, -np.inf)
+        ubx = np.full(pr.n_x, np.inf)
+        lbx[xs + 6] = 0.0
+        lbx[xs + 7] = 0.0
+        lbx[us[:, None] + np.arange(_NC)] = [0.0, -s.v_nu_max_mps, -s.omega_max_radps]
+        ubx[us[:, None] + np.arange(_NC)] = [s.v_tau_max_mps, s.v_nu_max_mps, s.omega_max_radps]
+        o, m = lay["x0"]
+        self._ix = {"x0": slice(o, o + m), "tgt": block("tgt", N + 1), "seed": block("seed", N),
+                    "oc": block("oc", N + 1), "oh": block("oh", N + 1), "or": block("or", N + 1),
+                    "xs": xs, "us": us, "lbx": lbx, "ubx": ubx,
+                    "nlift": (pr.u_index[0].stop - pr.u_index[0].start - _NC) if N else 0}
+        return self._ix
+
     def _instance(self, t_s, state, leader_plan, objs_fn, guess: list[Element], slots=None,
                   w_guess=None, bend=True, pos_guess=None, tgt=None) -> _Instance:
         s, pr = self.settings, self.problem
         N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
         ts = self._sample_times(t_s)
-        v0t = float(np.clip(state.v_tau_mps, -s.v_tau_max_mps, s.v_tau_max_mps))
-        v0n = float(np.clip(state.v_nu_mps, -s.v_nu_max_mps, s.v_nu_max_mps))
+        v0t = min(max(float(state.v_tau_mps), -s.v_tau_max_mps), s.v_tau_max_mps)
+        v0n = min(max(float(state.v_nu_mps), -s.v_nu_max_mps), s.v_nu_max_mps)
         x0 = np.array([*state.pos_ned_m, state.yaw_rad, v0t, v0n])
         guess = [self._clip(e) for e in guess]
         flat_t = np.concatenate([ts[:N].ravel(), ts[N, :1]])
@@ -769,72 +828,59 @@ class FollowerMPC:
         # -- choose the nearest objects per stage (from the guess, or given)
         if slots is None:
             slots = self._nearest(objs, g_samples[0])
-        p = np.zeros(pr.n_p)
-
-        def put(name, val):
-            o, n = pr.p_layout[name]
-            p[o:o + n] = np.asarray(val, float).ravel(order="F")
-
-        put("x0", x0)
+        ix = self._layout()
         tgt = self._slot_positions(leader_plan, flat_t) if tgt is None else np.asarray(tgt, float)
         seed = self._seed(leader_plan, t_s)
+        # -- parameters, assembled by blocks (the layout is contiguous per kind: see ``_layout``)
+        p = np.empty(pr.n_p)
+        p[ix["x0"]] = x0
+        p[ix["tgt"]] = tgt.ravel()
+        p[ix["seed"]] = np.array([(e.v_tau_mps, e.v_nu_mps, e.omega_radps) for e in seed[:N]], float).ravel()
         n_obj = objs.centres.shape[0]
-        for k in range(N + 1):
-            cols = range(k * S, k * S + S) if k < N else range(N * S, N * S + 1)
-            put(f"tgt{k}", tgt[list(cols)].T)
-            if k < N:
-                put(f"seed{k}", [seed[k].v_tau_mps, seed[k].v_nu_mps, seed[k].omega_radps])
-            oc = np.full((3 * len(cols), M), _FAR_M)
-            oh = np.zeros((3, M))
-            orr = np.zeros((1, M))
-            for m, oi in enumerate(slots[k]):
-                if oi < 0 or oi >= n_obj:
-                    continue
-                oc[:, m] = objs.centres[oi, list(cols), :].ravel()
-                oh[:, m] = objs.half[oi]
-                margin = s.moving_margin_m if objs.moving[oi] else s.static_margin_m
-                orr[0, m] = objs.radius[oi] + margin
-            put(f"oc{k}", oc)
-            put(f"oh{k}", oh)
-            put(f"or{k}", orr)
+        sl = np.asarray(slots, int)
+        sl = np.where((sl < 0) | (sl >= n_obj), n_obj, sl)   # an empty slot: a far, point-like object
+        cen = np.concatenate([objs.centres, np.full((1,) + objs.centres.shape[1:], _FAR_M)])
+        stage = cen[:, :N * S].reshape(n_obj + 1, N, S, 3)
+        oc_body = stage[sl[:N], np.arange(N)[:, None]]   # [N, M, S, 3]: per stage, per slot, its samples
+        p[ix["oc"]] = np.concatenate([oc_body.ravel(), cen[sl[N], N * S].ravel()])
+        half = np.concatenate([objs.half, np.zeros((1, 3))])
+        p[ix["oh"]] = half[sl].ravel()
+        rad = np.concatenate([objs.radius + np.where(objs.moving, s.moving_margin_m, s.static_margin_m), [0.0]])
+        p[ix["or"]] = rad[sl].ravel()
         # -- bounds
-        lbx = np.full(pr.n_x, -np.inf)
-        ubx = np.full(pr.n_x, np.inf)
+        lbx, ubx = ix["lbx"].copy(), ix["ubx"].copy()
         r_now = self._r_now(objs, state)
         r_need = s.r_a_m + s.static_margin_m
         # near (or inside) an object: do not get worse than now; no floor, so that the NLP asks for exactly
         # what the independent check accepts (min(r_a, r_now)) however deep the start is
         r_bound = r_need if r_now >= r_need + s.moving_margin_m else min(r_need, r_now - s.moving_margin_m)
-        pen_max = self._pen(r_bound)
+        pen_max = float(self._pen(r_bound))
         d_now = float(np.linalg.norm(np.asarray(state.pos_ned_m) - tgt[0]))
         fd_bound = max(s.r_fd_max_m, d_now + s.fd_relax_m)
-        for k in range(N + 1):
-            xi = pr.x_index[k]
-            lbx[xi.start + 6], ubx[xi.start + 6] = 0.0, pen_max
-            lbx[xi.start + 7], ubx[xi.start + 7] = 0.0, fd_bound
-            if k < N:
-                ui = pr.u_index[k]
-                lbx[ui.start:ui.start + _NC] = [0.0, -s.v_nu_max_mps, -s.omega_max_radps]
-                ubx[ui.start:ui.start + _NC] = [s.v_tau_max_mps, s.v_nu_max_mps, s.omega_max_radps]
+        xs, us = ix["xs"], ix["us"]
+        ubx[xs + 6] = pen_max
+        ubx[xs + 7] = fd_bound
         # -- initial guess: rolled-out states of the guess elements
         if w_guess is None:
             w0 = np.zeros(pr.n_x)
             g_pos_all, yaw = g_samples[0], g_samples[3][::S]
-            pos = g_pos_all[::S]
             if pos_guess is not None:  # positions given (a detour): the states start there
                 g_pos_all = np.asarray(pos_guess, float)
-                pos = g_pos_all[::S]
+            pos = g_pos_all[::S]
             clr = objs.clearance(g_pos_all)
             pen0 = min(float(np.max(self._pen(clr), initial=0.0)), pen_max) if clr.size else 0.0
             dev0 = min(float(np.max(np.linalg.norm(g_pos_all - tgt, axis=1))), fd_bound)
-            prev_v = [(v0t, v0n)] + [(e.v_tau_mps, e.v_nu_mps) for e in guess]
-            for k in range(N + 1):
-                w0[pr.x_index[k]] = [*pos[k], yaw[k], *prev_v[k], pen0, dev0]
-                if k < N:
-                    ui = pr.u_index[k]
-                    w0[ui.start:ui.start + _NC] = [guess[k].v_tau_mps, guess[k].v_nu_mps, guess[k].omega_radps]
-                    if ui.stop > ui.start + _NC:
-                        w0[ui.start + _NC:ui.stop] = g_pos_all[k * S + 1:k * S + S].ravel()
+            ctl = np.array([(e.v_tau_mps, e.v_nu_mps, e.omega_radps) for e in guess[:N]], float)
+            prev_v = np.concatenate([[[v0t, v0n]], ctl[:, :2]])
+            w0[xs[:, None] + np.arange(3)] = pos[:N + 1]
+            w0[xs + 3] = yaw[:N + 1]
+            w0[xs[:, None] + np.arange(4, 6)] = prev_v
+            w0[xs + 6] = pen0
+            w0[xs + 7] = dev0
+            w0[us[:, None] + np.arange(_NC)] = ctl
+            if ix["nlift"]:
+                w0[us[:, None] + _NC + np.arange(ix["nlift"])] = \
+                    g_pos_all[:N * S].reshape(N, S, 3)[:, 1:, :].reshape(N, -1)
         else:
             w0 = np.clip(w_guess, lbx, ubx)
         w0 = self._consistent_guess(w0, p, lbx, ubx)
@@ -1005,7 +1051,7 @@ class FollowerMPC:
 
         return (sp(s.r_s_m - r) / (delta + sp(r - s.r_a_m))) ** 2
 
-    def _nearest(self, objs: _Objects, pos: np.ndarray) -> np.ndarray:
+    def _nearest(self, objs: _Objects, pos: np.ndarray, clr: np.ndarray | None = None) -> np.ndarray:
         """The ``M`` objects per stage that enter the NLP (-1 = empty slot): [N + 1, M].
 
         Ranking: stopped vehicles within reach (clearance below ``r_s_m`` plus one element at full speed)
@@ -1018,17 +1064,15 @@ class FollowerMPC:
         out = np.full((N + 1, M), -1, int)
         if objs.centres.shape[0] == 0:
             return out
-        clr = objs.clearance(pos)  # [n_obj, N*S + 1]
-        stopped_vehicle = objs.stopped_vehicle
-        reach = s.r_s_m + s.v_tau_max_mps * s.dt_s
-        for k in range(N + 1):
-            cols = slice(k * S, k * S + S) if k < N else slice(N * S, N * S + 1)
-            # the stage's samples plus its end, so the object closest at the boundary is kept
-            cend = slice(cols.start, min(cols.stop + 1, clr.shape[1]))
-            dmin = clr[:, cend].min(axis=1)
-            first = stopped_vehicle & (dmin <= reach)
-            order = np.lexsort((dmin, ~first))[:M]
-            out[k, :len(order)] = order
+        if clr is None:
+            clr = objs.clearance(pos)  # [n_obj, N*S + 1]
+        # per stage: its samples plus its end, so the object closest at the boundary is kept
+        dmin = self._stage_min(clr).T   # [N + 1, n_obj]
+        first = objs.stopped_vehicle[None, :] & (dmin <= s.r_s_m + s.v_tau_max_mps * s.dt_s)
+        # stopped vehicles within reach first, then by clearance (a stable sort: ties keep the index order)
+        key = np.where(first, dmin - 1e9, dmin)
+        order = np.argsort(key, axis=1, kind="stable")[:, :M]
+        out[:, :order.shape[1]] = order
         return out
 
     # -- solve -------------------------------------------------------------------------------------
@@ -1082,7 +1126,7 @@ class FollowerMPC:
             ts = np.asarray(ts, float)
             key = ts.tobytes()
             if key not in memo:
-                memo[key] = _objects_at(ts, self.obstacles, nbrs, stp, s, rgn)
+                memo[key] = _objects_at(ts, self._box_table, nbrs, stp, s, rgn)
             return memo[key]
 
         try:
@@ -1170,15 +1214,26 @@ class FollowerMPC:
             return None
         ts = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
         pos = tr.sample_many(ts)[0]
-        new = self._nearest(objs, pos)
         clr = objs.clearance(pos)
-        S = s.samples_per_element
-        for k in range(s.n_elements + 1):
-            cols = slice(k * S, min(k * S + S + 1, clr.shape[1]))
-            near = np.nonzero(clr[:, cols].min(axis=1) < s.r_a_m + s.moving_margin_m + _REFILL_ROOM_M)[0]
-            if any(o not in slots[k] for o in near):
-                return new
+        near = self._stage_min(clr) < s.r_a_m + s.moving_margin_m + _REFILL_ROOM_M   # [n_obj, N + 1]
+        if not near.any():
+            return None
+        in_slot = np.zeros_like(near)
+        sl = np.asarray(slots, int)
+        k_idx, m_idx = np.nonzero((sl >= 0) & (sl < near.shape[0]))
+        in_slot[sl[k_idx, m_idx], k_idx] = True
+        if np.any(near & ~in_slot):
+            return self._nearest(objs, pos, clr)
         return None
+
+    def _stage_min(self, clr: np.ndarray) -> np.ndarray:
+        """Per object, the least clearance over each stage's samples and its end: ``[n_obj, N + 1]``."""
+        s = self.settings
+        N, S = s.n_elements, s.samples_per_element
+        out = np.empty((clr.shape[0], N + 1))
+        out[:, :N] = np.minimum(clr[:, :N * S].reshape(-1, N, S).min(axis=2), clr[:, S:N * S + 1:S])
+        out[:, N] = clr[:, N * S]
+        return out
 
     # -- independent check and fallback ----------------------------------------------------------
     def check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
