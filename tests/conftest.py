@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # The tests (and the companions they start) use compiled follower NLP functions when the cache already
 # has them, and never start the minutes-long background compile of the default "auto" mode
-# (companion/core/codecache.py); tests/test_codecache.py sets its own modes.
+# (companion/onboard/codecache.py); tests/test_codecache.py sets its own modes.
 os.environ.setdefault("FORMATION_MPC_COMPILE", "cached")
 
 

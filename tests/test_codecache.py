@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.core import codecache, follower
+from companion.core import follower
 from companion.core.elements import Element, Trajectory, TrajState
 from companion.core.follower import FollowerMPC, FollowerSettings, Slot
 from companion.core.obstacles import Box
+from companion.onboard import codecache
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = dict(n_elements=2, samples_per_element=1, n_object_slots=1)   # compiles in seconds
@@ -36,7 +37,7 @@ def cache(tmp_path, monkeypatch):
 def _solve(settings: FollowerSettings):
     leader = Trajectory(0.0, (0.0, 0.0, -2.0), 0.0, [Element(1.0, 0.0, 0.0, 60.0)])
     box = Box((4.0, 0.6, -3.0), (4.6, 1.4, -1.0), "b")
-    mpc = FollowerMPC(settings, Slot(1.5, 1.0, 0.0), [box])
+    mpc = FollowerMPC(settings, Slot(1.5, 1.0, 0.0), [box], compiled=codecache.loader(settings.compiled))
     st = TrajState(2.0, np.array([0.3, 0.9, -2.1]), np.array([1.0, 0.0, 0.0]), np.zeros(3), 0.0, 0.0)
     return mpc, mpc.solve(2.0, st, leader)
 
@@ -44,8 +45,9 @@ def _solve(settings: FollowerSettings):
 def _load_in_new_process(cache_root: Path) -> dict:
     code = ("import json, logging; logging.basicConfig(level=logging.INFO)\n"
             "from companion.core import follower as F\n"
+            "from companion.onboard import codecache\n"
             "pr = F.get_problem(F.FollowerSettings(n_elements=2, samples_per_element=1, n_object_slots=1, "
-            "compiled='cached'))\n"
+            "compiled='cached'), compiled=codecache.loader('cached'))\n"
             "print(json.dumps({'compiled': pr.compiled, 'library': pr.library}))\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT), **{codecache.CACHE_ENV: str(cache_root)})
     env.pop(codecache.MODE_ENV, None)
@@ -86,7 +88,7 @@ def test_another_structure_has_another_key(cache):
 
 def test_without_a_compiler_it_runs_interpreted_and_says_so(cache, monkeypatch, caplog):
     monkeypatch.setenv("CC", "no-such-compiler-xyz")
-    with caplog.at_level(logging.WARNING, logger="companion.core.codecache"):
+    with caplog.at_level(logging.WARNING, logger="companion.onboard.codecache"):
         mpc, res = _solve(FollowerSettings(**TINY, compiled="wait"))
     assert not mpc.problem.compiled and res.status.usable
     assert any("no C compiler" in r.getMessage() for r in caplog.records)
@@ -127,3 +129,11 @@ def test_auto_mode_compiles_in_the_background_for_the_next_process(cache):
         time.sleep(0.5)
     assert len(list(cache.glob("*.so"))) == 1 and not list(cache.glob("*.c"))
     assert _load_in_new_process(cache.parent)["compiled"]
+
+
+def test_the_core_compiles_nothing_without_a_loader(cache, monkeypatch):
+    """The planning core never compiles or reads the environment: without a loader it is interpreted,
+    whatever the setting and FORMATION_MPC_COMPILE say."""
+    monkeypatch.setenv(codecache.MODE_ENV, "wait")
+    pr = follower.get_problem(FollowerSettings(**TINY, compiled="wait"))
+    assert not pr.compiled and not cache.exists()

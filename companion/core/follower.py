@@ -37,27 +37,28 @@ else comes near the solution, the slots are refilled and the problem is re-solve
 
 Solver: CasADi ``nlpsol('fatrop')`` with automatic OCP structure detection, warm-started from the
 previous plan shifted by the elapsed elements; built once per settings and object-slot count and reused
-through parameters. Its functions run compiled from the on-disk cache of ``companion.core.codecache`` when
-it holds this structure (``FollowerSettings.compiled``), else interpreted. Every returned plan is checked independently with ``companion.core.elements`` and exact
+through parameters. Its functions run compiled when the caller passes a ``CompiledFunctions`` loader that
+finds a compiled object for this structure (the on-disk cache of ``companion.onboard.codecache``; the core
+itself never compiles nor touches files), else interpreted. Every returned plan is checked independently with ``companion.core.elements`` and exact
 distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
 (``INFEASIBLE``).
 
-Use: ``mpc = FollowerMPC(FollowerSettings(...), slot, boxes)`` once, then at every re-plan
+Use: ``mpc = FollowerMPC(FollowerSettings(...), slot, boxes, compiled=loader)`` once, then at every re-plan
 ``mpc.solve(t_s, state, leader_plan, neighbours, stopped, previous)`` -> ``FollowerResult`` (its
 ``status.usable`` says whether ``trajectory`` may be flown). Why this formulation, what each choice was
 measured to give, and the tuning history: docs/MPC.md.
 """
 from __future__ import annotations
 
+import enum
 import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from companion.core import codecache
 from companion.core.elements import Element, Trajectory, TrajState, TransitionLimits
 from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
@@ -70,6 +71,26 @@ _NC = 3          # controls proper: v_tau, v_nu, omega (then the lifted sample p
 _DETOUR_MIN_ALT_M = 0.5  # detour guesses never pass under an object lower than this (m above ground)
 _LIFT_SAMPLES = True  # interior samples as lifted variables (measurements: docs/MPC.md)
 _REFILL_ROOM_M = 0.2  # re-solve with refilled object slots when an unconsidered object is this near the clearance
+
+
+class CompileMode(str, enum.Enum):
+    """How the NLP's functions are compiled (``FollowerSettings.compiled``; carried out by the loader the
+    caller passes, ``companion.onboard.codecache``)."""
+
+    AUTO = "auto"
+    CACHED = "cached"
+    WAIT = "wait"
+    OFF = "off"
+
+
+CompiledFunctions = Callable[[str, tuple, Callable[[], object]], Optional[str]]
+"""A loader of compiled NLP functions: ``loader(name, structure, make_solver) -> path or None``.
+
+``structure`` is a tuple of strings that identifies the problem (the serialised objective and constraint
+functions and the options that shape them); ``make_solver()`` returns the interpreted ``nlpsol`` whose
+functions are to be compiled (called only when the loader generates code). The loader returns the path of
+a shared object holding them, or None (the problem then runs interpreted). It must never raise.
+"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -239,9 +260,9 @@ class FollowerSettings:
     interp_margin_m : float
         Margin for the cubic-Hermite interpolation of the interior samples, m.
     compiled : str
-        Compiled NLP functions from the on-disk cache (``companion.core.codecache``): ``"auto"`` (load,
-        or build in the background for the next process), ``"cached"`` (load only), ``"wait"`` (build
-        now), ``"off"``. The environment variable ``FORMATION_MPC_COMPILE`` overrides it.
+        A ``CompileMode`` for the loader of compiled NLP functions (``companion.onboard.codecache``):
+        ``"auto"`` (load, or build in the background for the next process), ``"cached"`` (load only),
+        ``"wait"`` (build now), ``"off"``. The core only carries it; the loader applies it.
     jit : bool
         Compile the NLP's functions with CasADi's ``jit`` in this process when the problem is built (a
         compile in every process; ``compiled`` reuses one across processes). Takes precedence over
@@ -282,8 +303,8 @@ class FollowerSettings:
 
     def __post_init__(self):
         problems = []
-        if self.compiled not in {m.value for m in codecache.CompileMode}:
-            problems.append(f"compiled must be one of {[m.value for m in codecache.CompileMode]}")
+        if self.compiled not in {m.value for m in CompileMode}:
+            problems.append(f"compiled must be one of {[m.value for m in CompileMode]}")
         if self.n_elements < 1:
             problems.append("n_elements must be >= 1")
         if not self.dt_s > 0:
@@ -497,7 +518,7 @@ class _Problem:
 _CACHE: dict = {}
 
 
-def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
+def _build(s: FollowerSettings, solver_name: str = "fatrop", compiled: CompiledFunctions | None = None) -> _Problem:
     import casadi as ca
 
     t_build = time.perf_counter()
@@ -650,13 +671,16 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
     g_fun = ca.Function("g", [W, P], [G])
     spf = ca.Function("sample_pos", [W], [ca.horzcat(*sample_pos).T])
     library = None
-    mode = codecache.effective_mode(s.compiled)
-    if solver_name == "fatrop" and not s.jit and mode is not codecache.CompileMode.OFF:
-        # compiled functions from the on-disk cache (companion.core.codecache): the key is the structure
+    if solver_name == "fatrop" and not s.jit and compiled is not None:
+        # compiled functions from the caller's loader: the structure identifies them (the fatrop options
+        # apply when the object is loaded, they are not part of it)
         structural = {k: v for k, v in opts.items() if k != "fatrop"}
-        key = codecache.structure_key(f_fun.serialize(), g_fun.serialize(), repr(sorted(structural.items())))
-        library = codecache.compiled_library(lambda: ca.nlpsol("follower", solver_name, nlp, opts),
-                                             "follower", key, mode)
+        structure = (f_fun.serialize(), g_fun.serialize(), repr(sorted(structural.items())))
+        try:
+            library = compiled("follower", structure, lambda: ca.nlpsol("follower", solver_name, nlp, opts))
+        except Exception as exc:  # noqa: BLE001 - a loader must not take the planner down
+            log.warning("compiled follower NLP unavailable (%s): interpreted", exc)
+            library = None
     solver = None
     if library is not None:
         try:
@@ -675,11 +699,15 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
                     library is not None, str(library) if library is not None else None)
 
 
-def get_problem(s: FollowerSettings, solver_name: str = "fatrop") -> _Problem:
-    """The built NLP for these settings (cached: built once per process and settings)."""
-    key = (s, solver_name, _LIFT_SAMPLES)
+def get_problem(s: FollowerSettings, solver_name: str = "fatrop",
+                compiled: CompiledFunctions | None = None) -> _Problem:
+    """The built NLP for these settings (cached: built once per process, settings and loader).
+
+    ``compiled``: the loader of compiled functions (``CompiledFunctions``), or None for interpreted ones.
+    """
+    key = (s, solver_name, _LIFT_SAMPLES, compiled)
     if key not in _CACHE:
-        _CACHE[key] = _build(s, solver_name)
+        _CACHE[key] = _build(s, solver_name, compiled)
     return _CACHE[key]
 
 
@@ -711,16 +739,18 @@ class FollowerMPC:
         Static obstacles this follower knows (NED).
     solver_name : str
         ``"fatrop"`` (default) or ``"ipopt"`` (for comparisons).
+    compiled : CompiledFunctions or None
+        Loader of the compiled NLP functions (``companion.onboard.codecache.loader``); None: interpreted.
     """
 
     def __init__(self, settings: FollowerSettings, slot: Slot, obstacles: Sequence[Box] = (),
-                 solver_name: str = "fatrop"):
+                 solver_name: str = "fatrop", compiled: CompiledFunctions | None = None):
         self.settings = settings
         self.slot = slot
         self.obstacles = tuple(obstacles)
         self._box_table = _BoxTable.of(self.obstacles)
         self.solver_name = solver_name
-        self.problem = get_problem(settings, solver_name)
+        self.problem = get_problem(settings, solver_name, compiled)
         self.last_instances: list = []  # NLP instances of the last solve (for baselines/diagnostics)
         self._seed_memo = None
         self._slot_memo = None
@@ -810,7 +840,7 @@ class FollowerMPC:
     def _instance(self, t_s, state, leader_plan, objs_fn, guess: list[Element], slots=None,
                   w_guess=None, bend=True, pos_guess=None, tgt=None) -> _Instance:
         s, pr = self.settings, self.problem
-        N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
+        N, S = s.n_elements, s.samples_per_element
         ts = self._sample_times(t_s)
         v0t = min(max(float(state.v_tau_mps), -s.v_tau_max_mps), s.v_tau_max_mps)
         v0n = min(max(float(state.v_nu_mps), -s.v_nu_max_mps), s.v_nu_max_mps)
@@ -1060,7 +1090,7 @@ class FollowerMPC:
         push it out of the slots: that is how a follower once passed a stopped one 1 cm apart.
         """
         s = self.settings
-        N, S, M = s.n_elements, s.samples_per_element, s.n_object_slots
+        N, M = s.n_elements, s.n_object_slots
         out = np.full((N + 1, M), -1, int)
         if objs.centres.shape[0] == 0:
             return out

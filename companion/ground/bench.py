@@ -15,6 +15,7 @@ from companion.core.follower import FollowerMPC, FollowerSettings, Slot, _object
     solve_instance_slsqp
 from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
+from companion.onboard import codecache
 
 
 # ----------------------------------------------------------------------------------------------
@@ -69,7 +70,7 @@ def closed_loop(settings: FollowerSettings, n_steps: int, n_neigh: int, n_obs: i
     # neighbours: other formation members flying their own slots (predicted plans, moving)
     nslots = [Slot(1.5, -1.0, 0.0), Slot(3.0, 0.0, 0.0), Slot(0.0, 1.4, 0.5), Slot(3.0, 1.6, -0.4),
               Slot(1.5, 0.0, 1.2), Slot(4.0, -1.2, 0.3)][:n_neigh]
-    mpc = FollowerMPC(settings, slot, boxes)
+    mpc = FollowerMPC(settings, slot, boxes, compiled=codecache.loader(settings.compiled))
     exec_s = settings.dt_s if exec_s is None else exec_s
     t = 2.0
     st0 = slot_target(leader, slot, t)
@@ -170,7 +171,8 @@ def follower_n10_section(quick: bool) -> dict:
 
     from companion.core.follower import get_problem
 
-    solvers = {"compiled": get_problem(s).solver if out["follower_n10_compiled"] else None,
+    solvers = {"compiled": get_problem(s, compiled=codecache.loader(s.compiled)).solver
+               if out["follower_n10_compiled"] else None,
                "interpreted": get_problem(dataclasses.replace(s, compiled="off")).solver}
     cpu: dict = {k: [] for k in solvers}
     for r in regular[::2]:
@@ -548,7 +550,8 @@ def fastloop_section(quick: bool) -> dict:
         cpu0 = time.process_time()
         rec = fastloop.run(sc, fastloop.FastLoopSettings())
         cpu_s = time.process_time() - cpu0
-        compiled = get_problem(sc.follower_settings()).compiled if sc.followers else False
+        fs = sc.follower_settings() if sc.followers else None
+        compiled = get_problem(fs, compiled=codecache.loader(fs.compiled)).compiled if fs else False
         rtf = rec.real_time_factor
         out[f"fastloop_{name}_rtf"] = rtf
         # flight seconds per CPU second of this process, set-up included (conservative): what an idle

@@ -1,6 +1,6 @@
 """``./scripts/build-mpc``: compile the follower MPC's functions once, at install time.
 
-The compiled code is cached on disk keyed by the problem's structure (``companion.core.codecache``), so
+The compiled code is cached on disk keyed by the problem's structure (``companion.onboard.codecache``), so
 no flight pays a compile; this command fills the cache for the default settings and every scenario's.
 """
 from __future__ import annotations
@@ -9,7 +9,7 @@ import os
 import sys
 from typing import Sequence
 
-from companion.core.codecache import MODE_ENV, build_for
+from companion.onboard.codecache import MODE_ENV, build_for
 
 
 def main(argv: Sequence[str]) -> int:

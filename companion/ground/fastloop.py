@@ -50,6 +50,7 @@ from companion.core.history import History
 from companion.core.lost import LostLimits, PeerMode
 from companion.core.obstacles import predicted_boxes
 from companion.core.results import SolveStatus
+from companion.onboard import codecache
 from companion.scenario import FaultKind, Role, Scenario, Slot
 
 log = logging.getLogger(__name__)
@@ -382,7 +383,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         others = max((r for n, r in radii.items() if n != v.name), default=v.radius_m)
         fs_v = dataclasses.replace(fs, radius_m=v.radius_m, neighbour_radius_m=others) \
             if hasattr(fs, "radius_m") else fs
-        veh.mpc = FollowerMPC(fs_v, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.follower_boxes())
+        veh.mpc = FollowerMPC(fs_v, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), scenario.follower_boxes(),
+                               compiled=codecache.loader(fs_v.compiled))
 
     # The followers need the leader's trajectory over the last p metres it flew (slot_target), not only
     # its plan from now on: ``history`` holds the executed elements since t = 0, spliced exactly (the new
@@ -464,7 +466,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
                 def solve_lead(ref, obs, previous, veh=veh, st=st, v=v):
                     if veh.lead_mpc is None:   # built at the takeover: its slot is the leader's place
-                        veh.lead_mpc = FollowerMPC(veh.mpc.settings, MpcSlot(0.0, 0.0, 0.0), scenario.follower_boxes())
+                        veh.lead_mpc = FollowerMPC(veh.mpc.settings, MpcSlot(0.0, 0.0, 0.0), scenario.follower_boxes(),
+                                                   compiled=codecache.loader(veh.mpc.settings.compiled))
                     return veh.lead_mpc.solve(t, st, ref, obs.plans, obs.stopped_ned_m, previous,
                                               regions=obs.regions)
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from companion.core import formation
 from companion.core.lost import LossBehaviour, PeerMode
-from companion.onboard import safety
+from companion.onboard import codecache, safety
 from companion.onboard.bus import Kind
 from companion.onboard.events import _clean, traj_b64
 from companion.core.elements import Trajectory, TrajState
@@ -107,7 +107,8 @@ class PlannerLoop:
             fs = dataclasses.replace(fs, radius_m=self.spec.radius_m, neighbour_radius_m=others)
             self.limits = fs.limits
             slot = cfg.slot
-            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.follower_boxes())
+            self.mpc = FollowerMPC(fs, MpcSlot(slot.p_m, slot.q_m, slot.r_m), sc.follower_boxes(),
+                                  compiled=codecache.loader(fs.compiled))
         log.info("planner ready in %.2f s", time.perf_counter() - t0)
 
     # -- planner thread ---------------------------------------------------------------------------------------
@@ -305,7 +306,8 @@ class PlannerLoop:
         if self._lead_mpc is None:
             from companion.core.follower import FollowerMPC, Slot as MpcSlot
 
-            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.follower_boxes())
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.follower_boxes(),
+                                         compiled=codecache.loader(self.mpc.settings.compiled))
         return self._lead_mpc
 
     def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:

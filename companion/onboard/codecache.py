@@ -1,4 +1,4 @@
-"""Compiled NLP functions, built once per problem structure and cached on disk.
+"""Compiled NLP functions, built once per problem structure and cached on disk (an adapter: files, gcc).
 
 The follower MPC's NLP functions (objective, constraints, their derivatives and the Lagrangian Hessian)
 can run as CasADi's interpreted SX virtual machine or as C compiled to a shared object. The compiled form
@@ -11,8 +11,12 @@ structure loads it in milliseconds.
 Directory: ``$FORMATION_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/formation-companion`` (default
 ``~/.cache/formation-companion``); files ``mpc/<name>_<key>.so``.
 
+Use: ``FollowerMPC(settings, slot, boxes, compiled=codecache.loader(settings.compiled))``. The planning
+core (``companion.core.follower``) never compiles, reads the environment or touches files: it hands the
+problem's structure to the loader it is given and loads the object the loader returns.
+
 Modes (``CompileMode``; the ``[mpc.follower] compiled`` setting, overridden by the environment variable
-``FORMATION_MPC_COMPILE`` when set):
+``FORMATION_MPC_COMPILE`` when set, read when a problem is built):
 
 - ``auto`` (default): load the cached object; if there is none, start one detached background compile
   (``nice 19``, one per key across processes, a lock file marks it) and run interpreted in this process;
@@ -22,12 +26,11 @@ Modes (``CompileMode``; the ``[mpc.follower] compiled`` setting, overridden by t
 - ``off``: always interpreted.
 
 Without a C compiler (``$CC``, default ``gcc``, not on the PATH) or when a compile fails, the problem runs
-interpreted and the reason is logged once. This module is the planning core's only file-system adapter;
-it never reads the clock for planning.
+interpreted and the reason is logged once. It never reads the clock for planning.
 """
 from __future__ import annotations
 
-import enum
+import functools
 import hashlib
 import logging
 import os
@@ -36,8 +39,11 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
+
+from companion.core.follower import CompileMode
 
 log = logging.getLogger(__name__)
 
@@ -47,13 +53,6 @@ FLAGS = ("-O1", "-fPIC", "-shared")
 _LOCK_STALE_S = 3600.0   # a lock older than this is from a compile that died: ignored
 # the functions an nlpsol loaded from a shared object looks up (the oracle and its derivatives)
 _FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
-
-
-class CompileMode(str, enum.Enum):
-    AUTO = "auto"
-    CACHED = "cached"
-    WAIT = "wait"
-    OFF = "off"
 
 
 def effective_mode(setting: str) -> CompileMode:
@@ -173,7 +172,7 @@ def compiled_library(make_solver: Callable[[], object], name: str, key: str, mod
         try:
             _generate(make_solver(), c_path)
             with open(d / f"{name}_{key}.log", "wb") as err:
-                subprocess.Popen([sys.executable, "-m", "companion.core.codecache", "--compile", str(c_path),
+                subprocess.Popen([sys.executable, "-m", "companion.onboard.codecache", "--compile", str(c_path),
                                   str(so), str(lock), cc], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                  stderr=err, start_new_session=True,
                                  env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
@@ -203,6 +202,36 @@ def _background_main(c_path: str, so_path: str, lock: str, cc: str) -> int:
         Path(lock).unlink(missing_ok=True)
 
 
+@dataclass(frozen=True)
+class Loader:
+    """The ``CompiledFunctions`` loader of ``companion.core.follower`` for one ``CompileMode`` setting.
+
+    Called with ``(name, structure, make_solver)``: the shared object for that structure (see the module
+    docstring for what the mode in force does), or None. Never raises.
+    """
+
+    setting: str
+
+    def __call__(self, name: str, structure: tuple, make_solver: Callable[[], object]) -> str | None:
+        mode = effective_mode(self.setting)
+        if mode is CompileMode.OFF:
+            return None
+        try:
+            key = structure_key(*structure)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("compiled %s unavailable (%s): interpreted", name, exc)
+            return None
+        so = compiled_library(make_solver, name, key, mode)
+        return str(so) if so is not None else None
+
+
+@functools.lru_cache(maxsize=None)
+def loader(setting: str = CompileMode.AUTO.value) -> Loader:
+    """The loader for a ``[mpc.follower] compiled`` setting (one object per setting, so that the core's
+    per-process problem cache finds it again)."""
+    return Loader(CompileMode(setting).value)
+
+
 def build_for(settings: Sequence, names: Sequence[str]) -> list[tuple[str, bool, str | None]]:
     """Install step: compile (and wait for) the follower NLP of each ``FollowerSettings``."""
     import dataclasses
@@ -211,7 +240,7 @@ def build_for(settings: Sequence, names: Sequence[str]) -> list[tuple[str, bool,
 
     out = []
     for name, s in zip(names, settings):
-        pr = get_problem(dataclasses.replace(s, compiled=CompileMode.WAIT.value))
+        pr = get_problem(dataclasses.replace(s, compiled=CompileMode.WAIT.value), compiled=loader(CompileMode.WAIT.value))
         out.append((name, pr.compiled, pr.library))
         print(f"{name}: {'compiled' if pr.compiled else 'interpreted'} {pr.library or ''}", flush=True)
     return out
