@@ -493,10 +493,14 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
         # -- record up to the next step ----------------------------------------------------------------
         t_next = t + step
+        ts_rec = []
         while next_rec < t_next - 1e-9:
-            for veh in vehicles.values():
-                veh.samples.append((next_rec, *_sample_row(veh.plan, next_rec)))
+            ts_rec.append(next_rec)
             next_rec += rec_dt
+        if ts_rec:   # every vehicle's plan sampled at all these times at once
+            for veh in vehicles.values():
+                pos, vel, _, yaw, _ = veh.plan.sample_many(ts_rec)
+                veh.samples.extend((tr, pos[i], vel[i], float(yaw[i])) for i, tr in enumerate(ts_rec))
 
         # -- end conditions ----------------------------------------------------------------------------
         lst = leader.plan.sample(t)
