@@ -196,3 +196,13 @@ def test_invalid_elements_rejected():
         Element(1.0, 0.0, 0.0, 0.0)
     with pytest.raises(ValueError):
         Element(float("nan"), 0.0, 0.0, 1.0)
+
+
+def test_sample_fast_is_sample_in_scalar_arithmetic():
+    """The 60 Hz stream's scalar sampler gives the same states as ``sample`` (before, inside, after)."""
+    tr = Trajectory(1.0, (0.0, 0.0, -2.0), 0.3, [Element(1.0, 0.1, 0.2, 0.5), Element(0.2, -0.3, -0.5, 0.5),
+                                                 Element(1.3, 0.0, 0.0, 1.0)], 0.8, 0.1)
+    for t in np.linspace(0.0, 5.0, 501):
+        a, b = tr.sample(t), tr.sample_fast(t)
+        for f in ("pos_ned_m", "vel_ned_mps", "acc_ned_mps2", "yaw_rad", "yaw_rate_radps", "t_s"):
+            np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=1e-12)

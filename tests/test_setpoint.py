@@ -398,3 +398,19 @@ def test_tilt_compensation_is_applied_once_chosen_by_the_autopilot():
     assert t_ap / _m.cos(tilt) == pytest.approx(t_px4)
     # level hover: identical
     assert attitude_from_acc(np.zeros(3), 0.0, 0.4, tilt_compensation=False)[1] == pytest.approx(0.4)
+
+
+def test_fast_rotation_helpers_match_the_frames_module():
+    """The stream's scalar rotation helpers give what companion.core.frames gives (w >= 0)."""
+    from companion.core.frames import quat_to_rotmat, rotmat_to_quat
+    from companion.onboard.setpoint import _cross, _last_row_of_rotmat, _rotmat_to_quat
+
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = quat_to_rotmat(q)
+        np.testing.assert_allclose(_rotmat_to_quat(R), rotmat_to_quat(R), atol=1e-12)
+        np.testing.assert_allclose(_last_row_of_rotmat(q), R[2], atol=1e-12)
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        np.testing.assert_allclose(_cross(a, b), np.cross(a, b), atol=1e-12)

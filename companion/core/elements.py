@@ -436,6 +436,34 @@ class Trajectory:
         pos, vel, acc, yaw, yr = self.sample_many([t_s])
         return TrajState(float(t_s), pos[0], vel[0], acc[0], float(yaw[0]), float(yr[0]))
 
+    def sample_fast(self, t_s: float) -> TrajState:
+        """``sample(t_s)`` in scalar arithmetic (about 10x cheaper for one time: the 60 Hz setpoint stream).
+
+        The same closed form as ``sample``; the values agree to rounding (~1e-15), not bit for bit, so
+        planners keep ``sample``/``sample_many``.
+        """
+        pc = self._pc
+        t = float(t_s)
+        before = t < self.t0_s
+        tc = self.t0_s if before else t
+        k = min(max(bisect.bisect_right(pc.t_start, tc) - 1, 0), len(pc.t_start) - 1)
+        tau = tc - float(pc.t_start[k])
+        psi0, om, vt0, at = float(pc.psi0[k]), float(pc.om[k]), float(pc.vt0[k]), float(pc.at[k])
+        vn0, an = float(pc.vn0[k]), float(pc.an[k])
+        e1, e2 = _e1_e2_scalar(om * tau)
+        xy = complex(pc.xy0[k]) + cmath.exp(1j * psi0) * (vt0 * tau * e1 + at * tau * tau * e2)
+        z = float(pc.z0[k]) - (vn0 * tau + 0.5 * an * tau * tau)
+        psi = psi0 + om * tau
+        rot = cmath.exp(1j * psi)
+        vt = vt0 + at * tau
+        vxy = vt * rot
+        if before:
+            axy, a_d, yr = 0j, 0.0, 0.0
+        else:
+            axy, a_d, yr = at * rot + 1j * om * vt * rot, -an, om
+        return TrajState(t, np.array([xy.real, xy.imag, z]), np.array([vxy.real, vxy.imag, -(vn0 + an * tau)]),
+                         np.array([axy.real, axy.imag, a_d if not before else 0.0]), psi, yr)
+
     def end_speeds(self) -> tuple[float, float]:
         """``(v_tau, v_nu)`` reached at the end, m/s."""
         return self._end

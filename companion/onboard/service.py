@@ -315,7 +315,7 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         if vt is None or cur is None:
             return None
         plan = prev if (prev is not None and vt < cur.t0_s) else cur
-        ref = plan.sample(vt)
+        ref = plan.sample_fast(vt)   # the scalar closed form: the stream runs at 60 Hz
         dt = 0.02 if self._sp_last_t is None else vt - self._sp_last_t
         self._sp_last_t = vt
         pos_w = self.frame.to_world(tel.pos_ned_m)

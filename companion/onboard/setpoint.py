@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.elements import TrajState
-from companion.core.frames import quat_to_rotmat, rotmat_to_quat, wrap_pi
+from companion.core.frames import rotmat_to_quat, wrap_pi
 
 # frames.rotmat_to_quat imports scipy lazily; that first import takes ~0.5 s on a busy core, which
 # must not happen inside the first tick of a 50 Hz setpoint stream, so pay for it at import time
@@ -61,6 +61,49 @@ log = logging.getLogger(__name__)
 
 G_MPS2 = 9.81
 _E3 = np.array([0.0, 0.0, 1.0])
+
+
+def _cross(a, b) -> np.ndarray:
+    """``a x b`` of two 3-vectors (``np.cross`` costs ~50 us of argument handling per call at 60 Hz)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _last_row_of_rotmat(q_wxyz) -> np.ndarray:
+    """The last row of ``quat_to_rotmat(q_wxyz)`` (body -> NED), i.e. the body components of NED down."""
+    w, x, y, z = (float(v) for v in q_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
+
+
+def _rotmat_to_quat(R) -> np.ndarray:
+    """Rotation matrix (body -> NED) -> unit quaternion ``[w, x, y, z]`` with w >= 0 (Shepperd's method:
+    the largest of the four diagonal combinations is the pivot), as ``companion.core.frames.rotmat_to_quat``
+    without its scipy call (~150 us per call)."""
+    r = [[float(v) for v in row] for row in R]
+    tr = r[0][0] + r[1][1] + r[2][2]
+    piv = max(tr, r[0][0], r[1][1], r[2][2])
+    if piv == tr:
+        w = 0.5 * math.sqrt(1.0 + tr)
+        s = 0.25 / w
+        q = (w, (r[2][1] - r[1][2]) * s, (r[0][2] - r[2][0]) * s, (r[1][0] - r[0][1]) * s)
+    elif piv == r[0][0]:
+        x = 0.5 * math.sqrt(1.0 + r[0][0] - r[1][1] - r[2][2])
+        s = 0.25 / x
+        q = ((r[2][1] - r[1][2]) * s, x, (r[0][1] + r[1][0]) * s, (r[0][2] + r[2][0]) * s)
+    elif piv == r[1][1]:
+        y = 0.5 * math.sqrt(1.0 - r[0][0] + r[1][1] - r[2][2])
+        s = 0.25 / y
+        q = ((r[0][2] - r[2][0]) * s, (r[0][1] + r[1][0]) * s, y, (r[1][2] + r[2][1]) * s)
+    else:
+        z = 0.5 * math.sqrt(1.0 - r[0][0] - r[1][1] + r[2][2])
+        s = 0.25 / z
+        q = ((r[1][0] - r[0][1]) * s, (r[0][2] + r[2][0]) * s, (r[1][2] + r[2][1]) * s, z)
+    n = math.sqrt(sum(v * v for v in q))
+    sign = 1.0 if q[0] >= 0.0 else -1.0
+    return np.array([sign * v / n for v in q])
 
 
 def _yaw_of(q_wxyz) -> float:
@@ -287,11 +330,11 @@ def attitude_from_acc(acc_ned_mps2, yaw_rad: float, hover_thrust_frac: float,
         saturated = True
     else:
         f_along = float(np.linalg.norm(f))
-    c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
-    b2 = np.cross(b3, c)
-    b2 /= np.linalg.norm(b2)        # |b3 x c| >= cos(tilt_max) > 0: never degenerate
-    b1 = np.cross(b2, b3)
-    R = np.column_stack([b1, b2, b3])
+    c = (math.cos(yaw_rad), math.sin(yaw_rad), 0.0)
+    b2 = _cross(b3, c)
+    b2 /= math.sqrt(float(b2 @ b2))   # |b3 x c| >= cos(tilt_max) > 0: never degenerate
+    b1 = _cross(b2, b3)
+    R = np.array([[b1[0], b2[0], b3[0]], [b1[1], b2[1], b3[1]], [b1[2], b2[2], b3[2]]])
     if not tilt_compensation:
         f_along = -float(f[2])        # = f_along * cos(tilt): the autopilot divides by cos(tilt) itself
     thrust = hover_thrust_frac * f_along / g
@@ -456,9 +499,9 @@ class SetpointController:
             self.integ_z_mps2 = min(ilim, max(-ilim, self.integ_z_mps2 + gn.ki_z_ps3 * e_p[2] * dt))
         self._last_yaw_rad = yaw_cmd
         # feed-forward body rates: the (limited) yaw rate about NED down, seen in the body frame
-        R_body = quat_to_rotmat(q_meas) if q_meas is not None else R
-        rates = R_body.T @ np.array([0.0, 0.0, yaw_rate])
-        return AttitudeThrust(rotmat_to_quat(R), thrust, rates, tilt, bool(bound), acc.copy(), frozenset(bound),
+        # R_body^T (0, 0, yaw_rate): the yaw rate times the last row of R_body
+        rates = (_last_row_of_rotmat(q_meas) if q_meas is not None else R[2].copy()) * yaw_rate
+        return AttitudeThrust(_rotmat_to_quat(R), thrust, rates, tilt, bool(bound), acc.copy(), frozenset(bound),
                               v_cmd, float(yaw_cmd))
 
     def _bad_input(self, t_s, yaw) -> AttitudeThrust:
