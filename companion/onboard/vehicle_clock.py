@@ -59,16 +59,21 @@ class VehicleClock:
             self._buckets.clear()     # the autopilot rebooted (or time_boot_ms wrapped)
             self.resets += 1
         b = int(local_s // self.s.bucket_s)
+        changed = True
         if self._buckets and self._buckets[-1][0] == b:
             _, l0, t0 = self._buckets[-1]
             # keep the least delayed: the largest time_boot for its local time
             if time_boot_s - self.rate * local_s > t0 - self.rate * l0:
                 self._buckets[-1] = (b, local_s, time_boot_s)
+            else:
+                changed = False
         else:
             self._buckets.append((b, local_s, time_boot_s))
         while self._buckets and self._buckets[0][1] < local_s - self.s.window_s:
             self._buckets.popleft()
-        self._fit()
+            changed = True
+        if changed or self._ref is None:   # the fit is a function of the buckets alone: refit only on a change
+            self._fit()
 
     def _fit(self) -> None:
         pts = list(self._buckets)
