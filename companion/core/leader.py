@@ -17,8 +17,8 @@ Pipeline
    start), so the initial plan costs one small solve whatever the route's length.
 4. ``replan``: the first ``k_near`` elements from the current state are re-optimised; they must join
    the previous plan's remainder at the same position, heading and speeds, so the far part stays where
-   it was. The optimiser meets the join within ``join_tol_m`` of its model; a chord-Newton polish on the
-   exact trajectory then puts it on the join to 1e-9 m, so the plan's end does not creep over hundreds of
+   it was. The optimiser meets the join exactly in its model (equality constraints); a chord-Newton polish
+   on the exact trajectory then puts it on the join to 1e-9 m, so the plan's end does not creep over hundreds of
    re-plans (``end_drift_tol_m`` rejects a re-plan whose end moved). Near the goal the near part ends
    where the previous plan ended. A failed or rejected solve returns the previous plan's tail with
    ``SolveStatus.FALLBACK``.
@@ -74,6 +74,8 @@ from companion.core.visgraph import shortest_path
 
 log = logging.getLogger(__name__)
 
+_SQP_TOL_PR = 1e-5       # sqpmethod: primal tolerance (m, rad of the join; m of clearance)
+_SQP_TOL_DU = 1e-2       # sqpmethod: dual tolerance (its convergence is linear near the optimum here)
 _FAR_M = 1.0e4          # centre of an unused obstacle slot (its constraint is then inactive)
 
 
@@ -145,18 +147,21 @@ class LeaderSettings:
         Smoothing of |.|, max and norms, m (1-3 cm).
     w_obstacle, w_goal, w_omega, w_length, w_time : float
         Objective weights of F_o (-), F_g (per m), sum |omega| (per rad/s), length (per m), time (per s).
-    join_tol_m, join_tol_rad : float
-        How exactly the optimiser's model of the re-optimised near part must meet the kept remainder
-        (position, heading); the result is then polished onto the join exactly (``_polish``).
     end_drift_tol_m : float
         A re-plan whose end moved further than this from the previous plan's end is rejected, m: the
         end stays where the initial plan put it over any number of re-plans.
     solver : str
-        ``"ipopt"`` (default), ``"fatrop"`` or ``"slsqp"`` (scipy, on exact CasADi derivatives).
+        Solver of the re-plans: ``"sqp"`` (default: CasADi ``sqpmethod``, exact Hessian regularised to
+        positive definite, dense QP solver daqp), ``"ipopt"``, ``"fatrop"`` or ``"slsqp"`` (scipy, on
+        exact CasADi derivatives: the benchmark's baseline).
+    solver_initial : str
+        Solver of ``initial_plan``'s near part (same choices; default ``"ipopt"``: it starts from the
+        Thales trajectory, further from the optimum than a re-plan's warm start).
     max_iter : int
         Iteration cap of a re-plan solve. Low on purpose (real-time iterations): a re-plan is warm-started
         from the previous plan and runs every re-plan period, so a capped solve (SUBOPTIMAL, still
-        checked) keeps improving the plan over the next re-plans.
+        checked) keeps improving the plan over the next re-plans. 10 suits ``"sqp"`` (about 0.4 ms per
+        iteration); IPOPT needs 20-30.
     max_iter_initial : int
         Iteration cap of ``initial_plan``'s near-part optimisation (its own solver instance; the
         re-plans' is built in the same call, so no re-plan in flight pays a build).
@@ -202,11 +207,10 @@ class LeaderSettings:
     w_omega: float = 0.2
     w_length: float = 0.3
     w_time: float = 0.3
-    join_tol_m: float = 0.01
-    join_tol_rad: float = 0.002
     end_drift_tol_m: float = 1e-3
-    solver: str = "ipopt"
-    max_iter: int = 25
+    solver: str = "sqp"
+    solver_initial: str = "ipopt"
+    max_iter: int = 10
     max_iter_initial: int = 100
     max_solve_time_s: float = 0.25
     tol: float = 1e-4
@@ -217,7 +221,7 @@ class LeaderSettings:
     def __post_init__(self):
         pos = ("r_f_m", "r_t_m", "t_max_s", "t_min_s", "r_a_m", "r_goal_max_m", "v_cruise_mps",
                "v_tau_max_mps", "v_nu_max_mps", "omega_max_radps", "a_lat_max_mps2", "eps_m",
-               "max_solve_time_s", "tol", "check_dt_s", "join_tol_m", "join_tol_rad", "end_drift_tol_m")
+               "max_solve_time_s", "tol", "check_dt_s", "end_drift_tol_m")
         for k in pos:
             if not getattr(self, k) > 0:
                 raise ValueError(f"LeaderSettings.{k} = {getattr(self, k)} must be > 0")
@@ -235,8 +239,9 @@ class LeaderSettings:
             raise ValueError("LeaderSettings: need 0 <= v_tau_min < v_cruise <= v_tau_max")
         if self.k_near < 2 or self.samples_per_element < 1 or self.max_boxes < 1:
             raise ValueError("LeaderSettings: k_near >= 2, samples_per_element >= 1, max_boxes >= 1")
-        if self.solver not in ("ipopt", "fatrop", "slsqp"):
-            raise ValueError(f"LeaderSettings.solver {self.solver!r}: use 'ipopt', 'fatrop' or 'slsqp'")
+        for k in ("solver", "solver_initial"):
+            if getattr(self, k) not in ("sqp", "ipopt", "fatrop", "slsqp"):
+                raise ValueError(f"LeaderSettings.{k} {getattr(self, k)!r}: use 'sqp', 'ipopt', 'fatrop' or 'slsqp'")
         if self.alt_max_m is not None and not self.alt_max_m > self.alt_min_m:
             raise ValueError("LeaderSettings: alt_max_m must be > alt_min_m")
 
@@ -502,8 +507,8 @@ class _LeaderNlp:
     """Single-shooting NLP over ``n`` elements; see the module docstring for the equations.
 
     Decision vector ``w = [v_tau(n), v_nu(n), omega(n), t(n), s_pen]``. Parameter vector ``p``:
-    start ``pos(3), psi, v_tau_in, v_nu_in``, target ``pos(3), psi, r_target, dpsi_max``, band
-    ``z_floor, z_ceil``, then ``max_boxes`` slots of ``centre(3), half(3)``.
+    start ``pos(3), psi, v_tau_in, v_nu_in``, join target ``pos(3), psi``, band ``z_floor, z_ceil``,
+    ``goal_weight``, then ``max_boxes`` slots of ``centre(3), half(3)``.
     """
 
     def __init__(self, n: int, st: LeaderSettings, solver: str, max_iter: int, n_slots: int,
@@ -517,14 +522,14 @@ class _LeaderNlp:
         eps = st.eps_m
         # SX: the expressions are scalar-heavy; SX evaluates them several times faster than MX.
         w = ca.SX.sym("w", 4 * n + 1)
-        p = ca.SX.sym("p", 15 + 6 * B)
+        p = ca.SX.sym("p", 13 + 6 * B)
         vt, vn, om, dt = w[0:n], w[n:2 * n], w[2 * n:3 * n], w[3 * n:4 * n]
         s_pen = w[4 * n]
         pos0, psi0, vt_in, vn_in = p[0:3], p[3], p[4], p[5]
-        tgt, psi_tgt, r_tgt, dpsi_max = p[6:9], p[9], p[10], p[11]
-        z_floor, z_ceil = p[12], p[13]
-        goal_weight = p[14]   # 1: pull the end towards the target (F_g); 0: the terminal constraint alone
-        boxes = [(p[15 + 6 * b:18 + 6 * b], p[18 + 6 * b:21 + 6 * b]) for b in range(B)]
+        tgt, psi_tgt = p[6:9], p[9]
+        z_floor, z_ceil = p[10], p[11]
+        goal_weight = p[12]   # 1: pull the end towards the target (F_g); 0: the terminal constraint alone
+        boxes = [(p[13 + 6 * b:16 + 6 * b], p[16 + 6 * b:19 + 6 * b]) for b in range(B)]
         a_tau = st.limits.a_tau_max_mps2
         a_nu = st.limits.a_vert_max_mps2
 
@@ -630,15 +635,21 @@ class _LeaderNlp:
         F_t = ca.sum1(dt)
         J = (st.w_obstacle * s_pen + st.w_goal * goal_weight * F_g + st.w_omega * F_a + st.w_length * length
              + st.w_time * F_t)
-        g_term = ca.vertcat(r_tgt * r_tgt - ca.sumsqr(end - tgt), dpsi_max * dpsi_max - (psi - psi_tgt) ** 2)
+        # the join as equalities (end position, end heading; the heading row is freed per solve when only
+        # the end is pinned): a ball |end - tgt| <= r has no gradient at its centre, and interior-point
+        # and SQP solvers crawl on it (IPOPT hit its 25-iteration cap in 51 of 60 bench re-plans)
+        g_term = ca.vertcat(end - tgt, psi - psi_tgt)
+        n_term = 4
         g = ca.vertcat(*g_clear, *g_pen, *g_zf, *g_zc, *g_lat, *g_ramp, g_term)
         n_s = n * (S + 1)
         r_min = st.r_a_m + st.clearance_margin_m
         lbg = np.concatenate([np.full(n_s * B, r_min), np.zeros(n_s * B), np.zeros(2 * n_s),
-                              np.full(n, -st.a_lat_max_mps2), np.zeros(n), np.zeros(2)])
+                              np.full(n, -st.a_lat_max_mps2), np.zeros(n), np.zeros(n_term)])
         ubg = np.concatenate([np.full(n_s * B, np.inf), np.full(n_s * B, np.inf), np.full(2 * n_s, np.inf),
-                              np.full(n, st.a_lat_max_mps2), np.full(n, np.inf), np.full(2, np.inf)])
+                              np.full(n, st.a_lat_max_mps2), np.full(n, np.inf),
+                              np.zeros(n_term)])
         self.lbg, self.ubg = lbg, ubg
+        self.i_heading = self.n_g_rows = len(lbg) - 1   # the join's heading row
         self.lbx = np.concatenate([np.full(n, st.v_tau_min_mps), np.full(n, -st.v_nu_max_mps),
                                    np.full(n, -st.omega_max_radps), np.full(n, st.t_min_s), [0.0]])
         self.ubx = np.concatenate([np.full(n, st.v_tau_max_mps), np.full(n, st.v_nu_max_mps),
@@ -660,6 +671,15 @@ class _LeaderNlp:
                     "ipopt.max_wall_time": float(st.max_solve_time_s) * (4.0 if initial else 1.0),
                     "ipopt.constr_viol_tol": 1e-4, "ipopt.bound_relax_factor": 1e-9}
             self.solver = ca.nlpsol("leader", "ipopt", nlp, opts)
+        elif solver == "sqp":
+            # SQP with the exact Hessian (regularised to positive definite) and the dense active-set QP
+            # solver daqp: a few iterations from the warm start (real-time iterations, docs/MPC.md §5)
+            opts = {"print_time": False, "print_header": False, "print_iteration": False,
+                    "print_status": False, "max_iter": max_iter, "tol_pr": _SQP_TOL_PR, "tol_du": _SQP_TOL_DU,
+                    "qpsol": "daqp", "qpsol_options": {"error_on_fail": False},
+                    "hessian_approximation": "exact", "convexify_strategy": "regularize",
+                    "convexify_margin": 1e-6}
+            self.solver = ca.nlpsol("leader", "sqpmethod", nlp, opts)
         elif solver == "fatrop":
             opts = {"print_time": False, "structure_detection": "none",
                     "fatrop.print_level": 0, "fatrop.max_iter": max_iter, "fatrop.tol": st.tol,
@@ -667,11 +687,28 @@ class _LeaderNlp:
             self.solver = ca.nlpsol("leader", "fatrop", nlp, opts)
         else:
             self.solver = None
-        # exact derivatives for the scipy SLSQP path (and the baseline benchmark)
-        self._fg = ca.Function("fg", [w, p], [J, ca.gradient(J, w), g, ca.jacobian(g, w)])
+        self._fg_fn = None
+
+    @property
+    def _fg(self):
+        """Objective, gradient, constraints and Jacobian (exact; the scipy SLSQP path), built on first use."""
+        if self._fg_fn is None:
+            import casadi as ca
+
+            w, J, g = self._w, self._J, self._g
+            self._fg_fn = ca.Function("fg", [w, self._p], [J, ca.gradient(J, w), g, ca.jacobian(g, w)])
+        return self._fg_fn
+
+    def g_bounds(self, pin_heading: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(lbg, ubg)`` for a solve: the join's heading row free when ``pin_heading`` is False."""
+        if pin_heading:
+            return self.lbg, self.ubg
+        lbg, ubg = self.lbg.copy(), self.ubg.copy()
+        lbg[self.i_heading], ubg[self.i_heading] = -np.inf, np.inf
+        return lbg, ubg
 
     # -- parameters -------------------------------------------------------------------------------
-    def params(self, pos0, psi0, vt_in, vn_in, tgt, psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil,
+    def params(self, pos0, psi0, vt_in, vn_in, tgt, psi_tgt, z_floor, z_ceil,
                boxes: Sequence[Box], goal_weight: float = 1.0) -> np.ndarray:
         B = self.n_slots
         slots = np.zeros((B, 6))
@@ -680,12 +717,14 @@ class _LeaderNlp:
             slots[b, 0:3] = box.center
             slots[b, 3:6] = box.half_extent
         return np.concatenate([np.asarray(pos0, float), [psi0, vt_in, vn_in], np.asarray(tgt, float),
-                               [psi_tgt, r_tgt, dpsi_max, z_floor, z_ceil, goal_weight], slots.ravel()])
+                               [psi_tgt, z_floor, z_ceil, goal_weight], slots.ravel()])
 
-    def violation(self, w, p) -> float:
+    def violation(self, w, p, lbg=None, ubg=None) -> float:
         """Largest constraint violation of ``w`` (bounds on ``g``), same units as the constraints."""
+        lbg = self.lbg if lbg is None else lbg
+        ubg = self.ubg if ubg is None else ubg
         g = np.asarray(self.f_g(w, p)).ravel()
-        return float(max(0.0, np.max(self.lbg - g), np.max(g - self.ubg)))
+        return float(max(0.0, np.max(lbg - g), np.max(g - ubg)))
 
     def pack(self, elements: Sequence[Element]) -> np.ndarray:
         arr = np.array([[e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s] for e in elements], float)
@@ -699,19 +738,25 @@ class _LeaderNlp:
                      for i in range(n))
 
     # -- solve ------------------------------------------------------------------------------------
-    def solve(self, w0, p, lbx=None, ubx=None, solver: str | None = None, max_iter: int | None = None):
+    def solve(self, w0, p, lbx=None, ubx=None, solver: str | None = None, max_iter: int | None = None,
+              lbg=None, ubg=None):
         """Returns ``(w, success, iterations, objective, message)``."""
         lbx = self.lbx if lbx is None else lbx
         ubx = self.ubx if ubx is None else ubx
+        lbg = self.lbg if lbg is None else lbg
+        ubg = self.ubg if ubg is None else ubg
         solver = solver or self.solver_name
         if solver == "slsqp" or self.solver is None:
             # the baseline runs to convergence (SLSQP needs 10-30 iterations here), not to our real-time cap
-            return self._solve_slsqp(w0, p, lbx, ubx, max_iter or max(100, self.st.max_iter))
-        args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
+            return self._solve_slsqp(w0, p, lbx, ubx, max(100, max_iter or 0), lbg, ubg)
+        args = dict(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         if self._lam is not None:  # dual warm start from the previous solve of this problem
             args["lam_x0"], args["lam_g0"] = self._lam
         sol = self.solver(**args)
-        stats = self.solver.stats()
+        try:
+            stats = self.solver.stats()
+        except RuntimeError:   # sqpmethod without a return status (a failed QP)
+            stats = {"success": False, "return_status": "solver failed"}
         w = np.asarray(sol["x"]).ravel()
         if stats.get("success", False):
             self._lam = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
@@ -720,7 +765,7 @@ class _LeaderNlp:
         return (w, bool(stats.get("success", False)), int(stats.get("iter_count", 0)),
                 float(sol["f"]), str(stats.get("return_status", "")))
 
-    def _solve_slsqp(self, w0, p, lbx, ubx, max_iter):
+    def _solve_slsqp(self, w0, p, lbx, ubx, max_iter, lbg, ubg):
         from scipy.optimize import minimize
 
         cache = {}
@@ -734,18 +779,22 @@ class _LeaderNlp:
                               np.asarray(jg.full() if hasattr(jg, "full") else jg))
             return cache[key]
 
-        lo_fin, up_fin = np.isfinite(self.lbg), np.isfinite(self.ubg)
+        eq = lbg == ubg
+        lo_fin, up_fin = np.isfinite(lbg) & ~eq, np.isfinite(ubg) & ~eq
 
         def cons(x):
             g = ev(x)[2]
-            return np.concatenate([g[lo_fin] - self.lbg[lo_fin], self.ubg[up_fin] - g[up_fin]])
+            return np.concatenate([g[lo_fin] - lbg[lo_fin], ubg[up_fin] - g[up_fin]])
 
         def cons_jac(x):
             jg = ev(x)[3]
             return np.vstack([jg[lo_fin], -jg[up_fin]])
 
+        cons_list = [{"type": "ineq", "fun": cons, "jac": cons_jac}]
+        if np.any(eq):   # the join: equalities, as in our solvers
+            cons_list.append({"type": "eq", "fun": lambda x: ev(x)[2][eq] - lbg[eq], "jac": lambda x: ev(x)[3][eq]})
         res = minimize(lambda x: ev(x)[0], np.clip(w0, lbx, ubx), jac=lambda x: ev(x)[1], method="SLSQP",
-                       bounds=list(zip(lbx, ubx)), constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                       bounds=list(zip(lbx, ubx)), constraints=cons_list,
                        options={"maxiter": max_iter, "ftol": self.st.tol})
         return np.asarray(res.x), bool(res.success), int(res.nit), float(res.fun), str(res.message)
 
@@ -786,7 +835,7 @@ class LeaderPlanner:
     # -- problems, built once per size --------------------------------------------------------------
     def _nlp(self, n: int, solver: str | None = None, initial: bool = False) -> _LeaderNlp:
         st = self.settings
-        solver = solver or st.solver
+        solver = solver or (st.solver_initial if initial else st.solver)
         key = (n, solver, initial)
         if key not in self._nlps:
             t0 = time.perf_counter()
@@ -814,8 +863,8 @@ class LeaderPlanner:
                 vt0: float, vn0: float, tgt_pos, tgt_psi: float | None, lbx, ubx) -> tuple[np.ndarray, float, float]:
         """Move the near part's end exactly onto the join (position, and heading when given).
 
-        The optimiser meets the join within ``join_tol_m`` / ``join_tol_rad`` of its own model (the
-        speed ramps are approximated there, see the module docstring); the kept remainder is rigid, so
+        The optimiser meets the join exactly in its own model, whose speed ramps are smoothed (see the
+        module docstring); the kept remainder is rigid, so
         any error at the join moves the plan's end (a heading error by its lever arm). Chord-Newton:
         residual from the exact ``Trajectory``, Jacobian from the model (``f_end_jac``), least-norm
         steps on the free variables, until the residual is below 1e-9 m / 1e-10 rad (2-3 steps).
@@ -931,7 +980,7 @@ class LeaderPlanner:
         if far:
             js = ref.sample(t_join)
             # The near part must end where the kept remainder starts, with its heading and speeds.
-            tgt, psi_tgt, r_tgt, dpsi = js.pos_ned_m + shift, js.yaw_rad, st.join_tol_m, st.join_tol_rad
+            tgt, psi_tgt = js.pos_ned_m + shift, js.yaw_rad
             last = near[-1]
             for off, val in ((0, last.v_tau_mps), (1, last.v_nu_mps)):
                 lbx[off * K + K - 1] = ubx[off * K + K - 1] = val
@@ -940,21 +989,22 @@ class LeaderPlanner:
             psi_tgt = psi_tgt + 2 * math.pi * round((psi_w - psi_tgt) / (2 * math.pi))
         else:
             # the near part is the whole rest: it ends at end_target
-            tgt, psi_tgt, r_tgt, dpsi = end_target, 0.0, st.join_tol_m, 1e3
+            tgt, psi_tgt = end_target, 0.0
         # the end is pinned (terminal constraint, then the polish): the goal-distance term only stiffens
-        p = nlp.params(pos, yaw, vt0, vn0, tgt, psi_tgt, r_tgt, dpsi, z_floor, z_ceil,
+        p = nlp.params(pos, yaw, vt0, vn0, tgt, psi_tgt, z_floor, z_ceil,
                        self._nearest_boxes(samples), goal_weight=0.0)
+        lbg, ubg = nlp.g_bounds(pin_heading=bool(far))
         t0 = time.perf_counter()
         w0 = np.clip(nlp.pack(near), lbx, ubx)
         # consistent epigraph warm start: s_pen at the warm start's largest penalty (not a constant)
         w0[-1] = float(np.clip(float(nlp.f_pen_max(w0, p)) + 1e-3, lbx[-1], ubx[-1]))
-        w, success, it_total, obj, msg = nlp.solve(w0, p, lbx, ubx, solver=solver)
+        w, success, it_total, obj, msg = nlp.solve(w0, p, lbx, ubx, solver=solver, lbg=lbg, ubg=ubg)
         for _ in range(1):
-            if success or not np.all(np.isfinite(w)) or nlp.violation(w, p) <= 1e-4:
+            if success or not np.all(np.isfinite(w)) or nlp.violation(w, p, lbg, ubg) <= 1e-4:
                 break
             # stopped at its iteration cap on an infeasible iterate (close to an obstacle): one more round
             # from there rather than a rejected plan
-            w, success, it2, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver)
+            w, success, it2, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver, lbg=lbg, ubg=ubg)
             it_total += it2
 
         def build(w_):

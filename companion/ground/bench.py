@@ -308,15 +308,17 @@ def leader_section(quick: bool) -> dict:
     """Leader planner: initial plans of two shipped scenarios, re-plan times against the SLSQP baseline,
     and the re-plans rejected on a long flight.
 
-    - ``leader_initial_big_ms``: ``big_obstacle``'s initial plan, first call of a new planner (its NLP
-      is built in the call; the solver library itself is loaded once per process, before, by a warm-up
-      on another planner). ``leader_initial_avoidance_ms``: ``leader_avoidance``'s, median of repeated
-      calls (``..._first_ms``: its first call).
+    - ``leader_initial_big_ms``: ``big_obstacle``'s initial plan, the first leader call of the process
+      (its NLPs are built and the solver plugins loaded in the call; ``..._cpu_ms`` its CPU time);
+      ``leader_initial_big_warm_ms``: the same on a new planner once the plugins are loaded.
+      ``leader_initial_avoidance_ms``: ``leader_avoidance``'s, median of repeated calls (``..._first_ms``:
+      its first call).
     - Re-plans: two layouts, ``wall`` (a box between start and goal 8 m apart) and ``big`` (an
       8 x 8 x 6 m block, start and goal 24 m apart, ceiling 5 m). The sequence follows the plan every
       0.5 s from a state perturbed by a few cm / 0.02 rad (seeded); at every step the same problem is
-      also solved with SLSQP (exact CasADi derivatives), which does not drive the sequence. Times are
-      ``perf_counter`` around the whole call. "usable" means not a FALLBACK.
+      also solved with SLSQP (the same NLP: objective, constraints and warm start; exact CasADi
+      derivatives; run to convergence), which does not drive the sequence. Times are ``perf_counter``
+      (wall) and ``thread_time`` (``*_cpu_*``) around the whole call. "usable" means not a FALLBACK.
     - ``leader_long_replan_rejected``: FALLBACKs among the re-plans of ``long_flight_replans`` on
       ``big_obstacle`` (target 0), with ``leader_long_end_drift_max_m``.
     """
@@ -327,32 +329,36 @@ def leader_section(quick: bool) -> dict:
 
     out: dict = {}
     print(f"{'layout':8} {'what':24} {'p50 ms':>8} {'p90':>8} {'p99':>8} {'max':>8}  notes")
-    # solver library warm-up (a different planner), so that the first calls below measure the planner
-    warm, ws, wy, wg = _leader_scenario_planner("formation_keeping")
-    warm.initial_plan(0.0, ws, wy, wg)
-
     planner, start, yaw, goal = _leader_scenario_planner("big_obstacle")
-    t0 = time.perf_counter()
+    c0, t0 = time.thread_time(), time.perf_counter()
     res = planner.initial_plan(0.0, start, yaw, goal)
     big_ms = (time.perf_counter() - t0) * 1e3
     out.update(leader_initial_big_ms=big_ms, leader_initial_big_n=1,
+               leader_initial_big_cpu_ms=(time.thread_time() - c0) * 1e3,
                leader_initial_big_status=res.status.value)
+    planner, start, yaw, goal = _leader_scenario_planner("big_obstacle")
+    t0 = time.perf_counter()
+    planner.initial_plan(0.0, start, yaw, goal)
+    out.update(leader_initial_big_warm_ms=(time.perf_counter() - t0) * 1e3)
     print(f"{'big_obs':8} {'initial, first call':24} {big_ms:8.1f} {'':8} {'':8} {big_ms:8.1f}  {res.status.value}, "
-          f"{len(res.trajectory.elements) if res.trajectory else 0} elements, it {res.iterations}")
+          f"{len(res.trajectory.elements) if res.trajectory else 0} elements, it {res.iterations}, "
+          f"CPU {out['leader_initial_big_cpu_ms']:.0f} ms, new planner {out['leader_initial_big_warm_ms']:.0f} ms")
     planner, start, yaw, goal = _leader_scenario_planner("leader_avoidance")
     t0 = time.perf_counter()
     res = planner.initial_plan(0.0, start, yaw, goal)
     first = (time.perf_counter() - t0) * 1e3
-    times = []
+    times, cpus = [], []
     for _ in range(3 if quick else 9):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         res = planner.initial_plan(0.0, start, yaw, goal)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpus.append((time.thread_time() - c0) * 1e3)
     out.update(leader_initial_avoidance_ms=float(np.median(times)), leader_initial_avoidance_max_ms=max(times),
                leader_initial_avoidance_n=len(times), leader_initial_avoidance_first_ms=first,
+               leader_initial_avoidance_cpu_ms=float(np.median(cpus)),
                leader_initial_avoidance_status=res.status.value)
     print(f"{'avoid':8} {'initial':24} {np.median(times):8.1f} {'':8} {'':8} {max(times):8.1f}  n={len(times)}, "
-          f"first call {first:.0f} ms, {res.status.value}")
+          f"first call {first:.0f} ms, CPU p50 {np.median(cpus):.0f} ms, {res.status.value}")
 
     layouts = {
         "wall": (LeaderSettings(max_solve_time_s=1e3),
@@ -364,6 +370,7 @@ def leader_section(quick: bool) -> dict:
     }
     rng = np.random.default_rng(7)
     rep_ms, base_ms, usable, base_usable, ratios, obj_rel = [], [], [], [], [], []
+    rep_cpu, base_cpu, cpu_ratios = [], [], []
     fat_ms, fat_usable = [], []
     for name, (st, boxes, start, goal) in layouts.items():
         planner = LeaderPlanner(st, boxes)
@@ -376,19 +383,23 @@ def leader_section(quick: bool) -> dict:
         step = 0
         max_steps = 8 if quick else 60
         rep, base = [], []
+        solver_name = planner.settings.solver
         while step < max_steps and t + 0.5 < prev.t_end_s - 1.0:
             t += 0.5
             step += 1
             s = prev.sample(t)
             state = TrajState(t, s.pos_ned_m + rng.normal(0, 0.03, 3), s.vel_ned_mps, s.acc_ned_mps2,
                               s.yaw_rad + rng.normal(0, 0.02), s.yaw_rate_radps)
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             rr = planner.replan(t, state, prev, goal)
             rep.append((time.perf_counter() - t0) * 1e3)
+            rep_cpu.append((time.thread_time() - c0) * 1e3)
             usable.append(rr.status.usable and rr.status is not SolveStatus.FALLBACK)
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             rb = planner.replan(t, state, prev, goal, solver="slsqp")
             base.append((time.perf_counter() - t0) * 1e3)
+            base_cpu.append((time.thread_time() - c0) * 1e3)
+            cpu_ratios.append(base_cpu[-1] / max(rep_cpu[-1], 1e-3))
             base_usable.append(rb.status.usable and rb.status is not SolveStatus.FALLBACK)
             if np.isfinite(rr.objective) and np.isfinite(rb.objective) and rb.objective > 0:
                 obj_rel.append(rr.objective / rb.objective)
@@ -401,7 +412,7 @@ def leader_section(quick: bool) -> dict:
             prev = rr.trajectory
         rep_ms += rep
         base_ms += base
-        for label, arr in (("replan ipopt", rep), ("replan slsqp baseline", base)):
+        for label, arr in ((f"replan {solver_name}", rep), ("replan slsqp baseline", base)):
             if arr:
                 q = np.percentile(arr, [50, 90, 99])
                 print(f"{name:8} {label:24} {q[0]:8.1f} {q[1]:8.1f} {q[2]:8.1f} {max(arr):8.1f}  n={len(arr)}")
@@ -416,6 +427,13 @@ def leader_section(quick: bool) -> dict:
                    leader_replan_baseline_ratio_p50=float(np.median(ratios)),
                    leader_replan_objective_vs_baseline_p50=float(np.median(obj_rel)) if obj_rel else None,
                    leader_replan_usable_fraction=float(np.mean(usable)),
+                   leader_replan_cpu_p50_ms=float(np.median(rep_cpu)),
+                   leader_replan_cpu_max_ms=float(np.max(rep_cpu)), leader_replan_cpu_n=len(rep_cpu),
+                   leader_replan_baseline_cpu_p50_ms=float(np.median(base_cpu)),
+                   leader_replan_baseline_cpu_max_ms=float(np.max(base_cpu)),
+                   leader_replan_baseline_cpu_n=len(base_cpu),
+                   leader_replan_baseline_cpu_ratio_p50=float(np.median(cpu_ratios)),
+                   leader_replan_solver=solver_name,
                    leader_replan_baseline_usable_fraction=float(np.mean(base_usable)))
     if fat_ms:
         out.update(leader_replan_fatrop_p50_ms=float(np.median(fat_ms)),
@@ -433,8 +451,11 @@ def leader_section(quick: bool) -> dict:
     print(f"{'big_obs':8} {'long flight re-plans':24} {out.get('leader_long_replan_p50_ms', math.nan):8.1f} "
           f"{'':8} {'':8} {out.get('leader_long_replan_max_ms', math.nan):8.1f}  n={lf['n']}, rejected "
           f"{lf['rejected']}, end moved <= {1e3 * (lf['end_drift_max_m'] or 0):.2f} mm {lf['reasons']}")
-    print(f"baseline/ipopt time ratio p50 {out.get('leader_replan_baseline_ratio_p50', float('nan')):.2f}, "
-          f"objective ipopt/slsqp p50 {out.get('leader_replan_objective_vs_baseline_p50') or float('nan'):.4f}, "
+    print(f"re-plan CPU p50 {out.get('leader_replan_cpu_p50_ms', float('nan')):.1f} ms, baseline "
+          f"{out.get('leader_replan_baseline_cpu_p50_ms', float('nan')):.1f} ms (thread_time); baseline/ours "
+          f"time ratio p50 {out.get('leader_replan_baseline_ratio_p50', float('nan')):.2f} wall, "
+          f"{out.get('leader_replan_baseline_cpu_ratio_p50', float('nan')):.2f} CPU, "
+          f"objective ours/slsqp p50 {out.get('leader_replan_objective_vs_baseline_p50') or float('nan'):.4f}, "
           f"usable (not fallback) {out.get('leader_replan_usable_fraction', float('nan')):.3f}")
     return out
 
