@@ -898,6 +898,21 @@ class LeaderPlanner:
         return w, err_p, err_a
 
     # -- checks ------------------------------------------------------------------------------------
+    def _checker(self, goal):
+        """``(accept, check)``: :meth:`check` against ``goal`` for ``_optimise_near`` and the caller,
+        the second returning the first's result for the same trajectory object (one check per plan)."""
+        memo: dict = {}
+
+        def accept(tr):
+            memo[id(tr)] = (tr, self.check(tr, goal))
+            return memo[id(tr)][1]
+
+        def checked(tr):
+            hit = memo.get(id(tr))
+            return hit[1] if hit is not None and hit[0] is tr else self.check(tr, goal)
+
+        return accept, checked
+
     def check(self, traj: Trajectory, goal_ned_m, t_from_s: float | None = None) -> tuple[bool, float, str]:
         """Independent check of a trajectory: finite, clearance, limits, band and goal.
 
@@ -1073,6 +1088,7 @@ class LeaderPlanner:
         st = self.settings
         pos = np.asarray(pos_ned_m, float).reshape(3)
         goal = np.asarray(goal_ned_m, float).reshape(3)
+        accept, checked = self._checker(goal)
         z_floor, _ = self._band(pos[2])
         gp = shortest_path(pos, goal, self._graph_boxes, alt_min_m=-z_floor, alt_max_m=st.alt_max_m,
                            edge_spacing_m=st.edge_spacing_m)
@@ -1086,13 +1102,13 @@ class LeaderPlanner:
         try:
             traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, yaw_rad, v0_tau_mps, v0_nu_mps, els,
                                                                   goal, None, initial=True,
-                                                                  accept=lambda tr: self.check(tr, goal))
+                                                                  accept=accept)
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader initial solve raised %r", exc)
             traj, success, it, obj, msg, dt = None, False, 0, float("nan"), f"solver error: {exc}", 0.0
         why = msg
         if traj is not None:
-            ok, clear, why = self.check(traj, goal)
+            ok, clear, why = checked(traj)
             if ok:
                 self._nlp(st.k_near)   # the re-plans' problem is built now, before the flight
                 status = SolveStatus.OK if success else SolveStatus.SUBOPTIMAL
@@ -1170,6 +1186,7 @@ class LeaderPlanner:
                                 float("nan"), clear, "arriving: rest of the plan, then hold"
                                 + ("" if ok else f" ({why})"), solved=False)
         end_prev = tail.sample(tail.t_end_s).pos_ned_m
+        accept, checked = self._checker(goal)
         if np.linalg.norm(end_prev - goal) > st.r_goal_max_m + st.check_tol_m:
             # the goal moved: a new global plan is needed
             res = self.initial_plan(t_s, pos, state.yaw_rad, goal, state.v_tau_mps, state.v_nu_mps)
@@ -1177,14 +1194,14 @@ class LeaderPlanner:
         try:
             traj, success, it, obj, msg, dt = self._optimise_near(t_s, pos, state.yaw_rad, state.v_tau_mps,
                                                                   state.v_nu_mps, els, end_prev, solver,
-                                                                  accept=lambda tr: self.check(tr, goal),
+                                                                  accept=accept,
                                                                   reference=tail)
         except Exception as exc:  # a solver crash must not take the service down
             log.warning("leader replan solve raised %r", exc)
             return fallback(f"solver error: {exc}")
         if traj is None:
             return fallback(msg, dt, it)
-        ok, clear, why = self.check(traj, goal)
+        ok, clear, why = checked(traj)
         if not ok:
             return fallback(f"solution rejected by the check: {why} (solver: {msg})", dt, it)
         status = SolveStatus.OK if success else SolveStatus.SUBOPTIMAL
