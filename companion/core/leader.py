@@ -50,8 +50,13 @@ solvers cycle).
 
 Constraints (thesis §5.2.2): ``r >= r_a + margin + (sample gap)/2`` at every sample for every (grown) box
 (smoothed true box distance, never spheres; the half sample gap makes the samples conservative for the
-continuous path), end within the terminal radius of the target, altitude band, ``|v_tau omega| <=
+continuous path), the end equal to the join target (position, and heading when a remainder is kept), altitude band, ``|v_tau omega| <=
 a_lat``, ramp inside its element, and simple bounds on the controls and durations.
+
+Solvers: a re-plan runs at most ``max_iter`` (10) iterations of CasADi's ``sqpmethod`` (exact Hessian
+regularised to positive definite, dense active-set QP solver daqp) from the previous plan; the initial
+plan's near part, which starts from the Thales trajectory, runs IPOPT (``solver_initial``). Each problem
+is built once per planner and element count, its data passed as parameters (docs/MPC.md §5).
 
 Every returned trajectory is checked independently with the exact box distance at dense samples of
 ``companion.core.elements.Trajectory`` (:meth:`LeaderPlanner.check`).
@@ -76,6 +81,7 @@ log = logging.getLogger(__name__)
 
 _SQP_TOL_PR = 1e-5       # sqpmethod: primal tolerance (m, rad of the join; m of clearance)
 _SQP_TOL_DU = 1e-2       # sqpmethod: dual tolerance (its convergence is linear near the optimum here)
+_POLISH_REACH_M = 1e-2   # a capped solve's join error (m, rad) left to the polish rather than re-solved
 _FAR_M = 1.0e4          # centre of an unused obstacle slot (its constraint is then inactive)
 
 
@@ -166,7 +172,7 @@ class LeaderSettings:
         Iteration cap of ``initial_plan``'s near-part optimisation (its own solver instance; the
         re-plans' is built in the same call, so no re-plan in flight pays a build).
     max_solve_time_s : float
-        Wall-time cap of one solve (instrumentation, IPOPT ``max_wall_time``), s.
+        Wall-time cap of one IPOPT solve (``max_wall_time``), s; the SQP is bounded by ``max_iter``.
     tol : float
         Solver tolerance.
     check_dt_s : float
@@ -719,12 +725,14 @@ class _LeaderNlp:
         return np.concatenate([np.asarray(pos0, float), [psi0, vt_in, vn_in], np.asarray(tgt, float),
                                [psi_tgt, z_floor, z_ceil, goal_weight], slots.ravel()])
 
-    def violation(self, w, p, lbg=None, ubg=None) -> float:
-        """Largest constraint violation of ``w`` (bounds on ``g``), same units as the constraints."""
+    def violation(self, w, p, lbg=None, ubg=None) -> tuple[float, float]:
+        """Largest constraint violation of ``w`` (bounds on ``g``, same units as the constraints):
+        ``(clearance, band, limits and ramps; the join)``."""
         lbg = self.lbg if lbg is None else lbg
         ubg = self.ubg if ubg is None else ubg
         g = np.asarray(self.f_g(w, p)).ravel()
-        return float(max(0.0, np.max(lbg - g), np.max(g - ubg)))
+        v = np.maximum(np.maximum(lbg - g, g - ubg), 0.0)
+        return float(np.max(v[:-4])), float(np.max(v[-4:]))
 
     def pack(self, elements: Sequence[Element]) -> np.ndarray:
         arr = np.array([[e.v_tau_mps, e.v_nu_mps, e.omega_radps, e.duration_s] for e in elements], float)
@@ -1015,8 +1023,11 @@ class LeaderPlanner:
         w0[-1] = float(np.clip(float(nlp.f_pen_max(w0, p)) + 1e-3, lbx[-1], ubx[-1]))
         w, success, it_total, obj, msg = nlp.solve(w0, p, lbx, ubx, solver=solver, lbg=lbg, ubg=ubg)
         for _ in range(1):
-            if success or not np.all(np.isfinite(w)) or nlp.violation(w, p, lbg, ubg) <= 1e-4:
+            if success or not np.all(np.isfinite(w)):
                 break
+            v_other, v_join = nlp.violation(w, p, lbg, ubg)
+            if v_other <= 1e-4 and v_join <= _POLISH_REACH_M:
+                break   # the polish puts the near part on the join exactly (Newton from mm)
             # stopped at its iteration cap on an infeasible iterate (close to an obstacle): one more round
             # from there rather than a rejected plan
             w, success, it2, obj, msg = nlp.solve(w, p, lbx, ubx, solver=solver, lbg=lbg, ubg=ubg)
