@@ -202,6 +202,25 @@ def test_replan_from_perturbed_state_is_usable(wall_plan):
     assert statuses.count(SolveStatus.FALLBACK) <= 1
 
 
+@pytest.mark.parametrize("solver", ["sqp", "ipopt", "slsqp"])
+def test_every_solver_rejoins_the_kept_remainder_exactly(wall_plan, solver):
+    # the default SQP, IPOPT and the benchmark's SLSQP baseline solve the same problem: from a perturbed
+    # state the near part is re-optimised, meets the kept remainder exactly, and the plan's end stays put
+    planner, res = wall_plan
+    prev = res.trajectory
+    end0 = prev.sample(prev.t_end_s).pos_ned_m
+    for k in range(3):
+        t = 0.6 * (k + 1)
+        rr = planner.replan(t, _perturbed(prev, t), prev, GOAL, solver=solver)
+        assert rr.status in (SolveStatus.OK, SolveStatus.SUBOPTIMAL), rr.message
+        assert math.isfinite(rr.objective) and rr.iterations > 0
+        tr = rr.trajectory
+        assert np.linalg.norm(tr.sample(tr.t_end_s).pos_ned_m - end0) <= ST.end_drift_tol_m * (k + 1)
+        clear, _ = _dense_clearance(tr, [WALL])
+        assert clear >= ST.r_a_m - 1e-3
+        prev = tr
+
+
 def test_forced_solver_failure_gives_finite_fallback(wall_plan, monkeypatch):
     planner, res = wall_plan
 
@@ -244,6 +263,9 @@ def test_settings_are_validated():
         LeaderSettings(r_a_m=1.0, r_s_m=0.5)
     with pytest.raises(ValueError, match="solver"):
         LeaderSettings(solver="cfsqp")
+    with pytest.raises(ValueError, match="solver_initial"):
+        LeaderSettings(solver_initial="cfsqp")
+    assert LeaderSettings().solver == "sqp"   # the re-plans' default (docs/MPC.md §5)
 
 
 def test_a_fallback_tail_that_fails_its_own_check_becomes_a_checked_stop_and_hover(wall_plan, monkeypatch):
