@@ -33,6 +33,11 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
     ``landing_clearance_m`` (> 0, default 0.5): horizontal surface gap between landed vehicles; a vehicle
     whose footprint overlaps a lower one's (a vertical column) moves sideways this far clear before it
     descends (``Scenario.landing_offsets``, ``companion.core.landing``).
+    ``downwash_depth_m`` (>= 0, default 3.0; 0: off) and ``downwash_radius_m`` (>= 0, default 0.0): the
+    downwash exclusion, a vertical column below every vehicle's centre this deep and this much wider than
+    the two vehicles' radii, which no follower's plan enters (``companion.core.formation.Downwash``; the
+    metrics report the time a vehicle spent in another's column, ``downwash_s``). No slot may sit in
+    another vehicle's column (on a straight path).
 ``[goal]``
     ``position = [x, y, alt]`` (config frame), ``radius_m`` (> 0): the leader has arrived when it is within
     this distance of the goal (thesis r_goal_max). ``follower_tolerance_m`` (> 0, default 1.0): a follower
@@ -213,6 +218,8 @@ class Scenario:
     expect: Expectations = Expectations()
     min_takeoff_alt_m: float = 2.5
     landing_clearance_m: float = 0.5
+    downwash_depth_m: float = 3.0
+    downwash_radius_m: float = 0.0
     expect_by_loop: Mapping[str, Expectations] = field(default_factory=lambda: MappingProxyType({}))
 
     def expect_for(self, loop: str) -> Expectations:
@@ -555,10 +562,12 @@ class _Validator:
         self._goal_alt_above_ground = goal_pos[2] - ground_alt
 
         form = self.table(doc, "formation", {"start_alt_m", "start_yaw_deg", "min_takeoff_alt_m",
-                                             "landing_clearance_m"})
+                                             "landing_clearance_m", "downwash_depth_m", "downwash_radius_m"})
         start_alt = self.number(form, "formation", "start_alt_m", lo=0.0, lo_open=True)
         min_takeoff = self.number(form, "formation", "min_takeoff_alt_m", 2.5, lo=0.0)
         landing_clearance = self.number(form, "formation", "landing_clearance_m", 0.5, lo=0.0, lo_open=True)
+        dw_depth = self.number(form, "formation", "downwash_depth_m", 3.0, lo=0.0)
+        dw_radius = self.number(form, "formation", "downwash_radius_m", 0.0, lo=0.0)
         leader = next(v for v in vehicles if v.role is Role.LEADER)
         if "start_yaw_deg" in form:
             yaw = math.radians(self.number(form, "formation", "start_yaw_deg"))
@@ -576,6 +585,7 @@ class _Validator:
         faults = self.faults(doc, vehicles)
         expect, expect_by_loop = self.expectations(doc)
         self.slots_apart(vehicles, fo)
+        self.slots_out_of_downwash(vehicles, dw_depth, dw_radius)
         self.start_hovers_clear(vehicles, fo, start_alt)
 
         for b in obstacles:
@@ -591,7 +601,8 @@ class _Validator:
                         leader_period_s=leader_period, follower_period_s=follower_period,
                         leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect,
                         expect_by_loop=MappingProxyType(expect_by_loop),
-                        min_takeoff_alt_m=min_takeoff, landing_clearance_m=landing_clearance)
+                        min_takeoff_alt_m=min_takeoff, landing_clearance_m=landing_clearance,
+                        downwash_depth_m=dw_depth, downwash_radius_m=dw_radius)
 
     def vehicles(self, doc, ground_alt: float) -> list[VehicleSpec]:
         raw = self.array_of_tables(doc, "vehicle")
@@ -664,6 +675,25 @@ class _Validator:
                     self.fail(f"vehicle[{v.sysid - 1}].slot", f"follower {v.name!r}: slot {off.tolist()} is "
                               f"{d:.2f} m from the slot of {w.name!r}, less than the two radii plus r_a ({need:.2f} m)",
                               f"move one of the two slots at least {need:.2f} m apart")
+
+    def slots_out_of_downwash(self, vehicles: list[VehicleSpec], depth_m: float, radius_m: float) -> None:
+        """No slot (the leader's at ``[0, 0, 0]``) inside another's downwash column on a straight path:
+        horizontally closer than the two radii plus ``radius_m`` and lower by up to ``depth_m``."""
+        spots = [(v, np.zeros(3) if v.role is Role.LEADER else np.array([v.slot.p_m, v.slot.q_m, v.slot.r_m]))
+                 for v in vehicles if v.role is Role.LEADER or v.slot is not None]
+        for v, a in spots:
+            for w, b in spots:
+                if w is v or v.role is Role.LEADER:
+                    continue
+                below = b[2] - a[2]   # r is up: v below w by this much
+                h = float(np.hypot(*(a[:2] - b[:2])))
+                need = v.radius_m + w.radius_m + radius_m
+                if 0.0 < below <= depth_m and h < need:
+                    self.fail(f"vehicle[{v.sysid - 1}].slot", f"follower {v.name!r}: slot {a.tolist()} is "
+                              f"{below:.2f} m below {w.name!r} and {h:.2f} m from its vertical, inside its downwash "
+                              f"column ({need:.2f} m wide, {depth_m:.2f} m deep)",
+                              f"move the slot at least {need:.2f} m sideways from {w.name!r} or more than "
+                              f"{depth_m:.2f} m below it (or change [formation].downwash_depth_m / downwash_radius_m)")
 
     def start_hovers_clear(self, vehicles: list[VehicleSpec], follower_overrides: Mapping[str, Any],
                            start_alt: float) -> None:

@@ -410,7 +410,7 @@ def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Traje
         half.append(b.half_extent)
         rad.append(s.radius_m + s.neighbour_radius_m)
         mov.append(False)
-        veh.append(True)
+        veh.append(not b.name.startswith("downwash"))   # a downwash column is ranked like a box
     if not cen:
         return _Objects(np.zeros((0, n_t, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
     return _Objects(np.array(cen), np.array(half), np.array(rad), np.array(mov), np.array(veh))

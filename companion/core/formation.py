@@ -100,6 +100,82 @@ FAILSAFE_ACTIONS = frozenset({Action.TAIL, Action.HOVER, Action.LAND, Action.LEA
                               Action.LEADER_LOST_LAND})
 
 
+DOWNWASH_PREFIX = "downwash"   # name prefix of the column boxes (ranked like boxes in the MPC's slots)
+
+
+@dataclass(frozen=True)
+class Downwash:
+    """The vertical exclusion column below every vehicle (no follower flies through another's downwash).
+
+    The column of a vehicle is the vertical prism below its centre, ``radius_m`` wide (half-width, on top
+    of both vehicles' radii, which the follower MPC adds to every vehicle-like object) and ``depth_m``
+    deep (cut at the ground). A follower keeps out of every other vehicle's column and keeps every other
+    vehicle out of its own: it neither flies under another vehicle nor over one, within ``depth_m``
+    (``downwash_columns``). A stopped or lost vehicle's columns are one box from ``depth_m`` above to
+    ``depth_m`` below its centre (or its lost region's box); a moving (predicted) vehicle's are the boxes
+    round the columns along its plan over ``horizon_s`` and start ``top_m`` below and above its centre
+    (closer, its own sphere keeps others away: a follower flying level beside or behind it is never
+    inside).
+
+    Attributes
+    ----------
+    depth_m : float
+        Depth of the column below a vehicle's centre, m (0: no column).
+    radius_m : float
+        Extra horizontal half-width beyond both radii, m.
+    top_m : float
+        A moving vehicle's column starts this far below its centre, m.
+    horizon_s : float
+        A moving vehicle's column covers its plan from now to this far ahead, s.
+    """
+
+    depth_m: float = 3.0
+    radius_m: float = 0.0
+    top_m: float = 1.2
+    horizon_s: float = 2.5
+
+    def __post_init__(self):
+        for k in ("depth_m", "radius_m", "top_m", "horizon_s"):
+            v = getattr(self, k)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"Downwash.{k} must be finite and >= 0, got {v}")
+
+
+def downwash_of(scenario) -> Downwash:
+    """The ``Downwash`` of a scenario (``[formation]`` ``downwash_depth_m`` / ``downwash_radius_m``)."""
+    return Downwash(depth_m=float(scenario.downwash_depth_m), radius_m=float(scenario.downwash_radius_m))
+
+
+def downwash_columns(lo_ned_m, hi_ned_m, dw: Downwash, ground_z_ned_m: float, gap_m: float,
+                     name: str) -> tuple[Box, ...]:
+    """The exclusion columns of a vehicle whose centre is somewhere in the box ``lo..hi`` (NED m): below
+    it (its downwash) from ``gap_m`` under its lowest point to ``dw.depth_m`` under it (cut at the
+    ground), and above it (where this follower's own downwash would hit it) from ``gap_m`` over its
+    highest point to ``dw.depth_m`` over it; both widened by ``dw.radius_m``. With ``gap_m == 0`` the two
+    are one box. Empty with depth 0."""
+    lo, hi = np.asarray(lo_ned_m, float), np.asarray(hi_ned_m, float)
+    if not dw.depth_m > gap_m:
+        return ()
+    w = dw.radius_m
+    xy_lo, xy_hi = (float(lo[0] - w), float(lo[1] - w)), (float(hi[0] + w), float(hi[1] + w))
+    z_bot = min(hi[2] + dw.depth_m, ground_z_ned_m)
+    z_top = lo[2] - dw.depth_m
+    if gap_m == 0.0:
+        return (Box((*xy_lo, float(z_top)), (*xy_hi, float(max(z_bot, hi[2]))), f"{DOWNWASH_PREFIX}: {name}"),)
+    out = [Box((*xy_lo, float(z_top)), (*xy_hi, float(lo[2] - gap_m)), f"{DOWNWASH_PREFIX}: above {name}")]
+    if z_bot > hi[2] + gap_m:
+        out.append(Box((*xy_lo, float(hi[2] + gap_m)), (*xy_hi, float(z_bot)), f"{DOWNWASH_PREFIX}: {name}"))
+    return tuple(out)
+
+
+def _plan_columns(p, t_s: float, cfg: "StepConfig") -> tuple[Box, ...]:
+    """The columns of a predicted peer: round its plan from ``t_s`` to ``t_s + horizon_s``."""
+    dw = cfg.downwash
+    ts = np.linspace(t_s, t_s + dw.horizon_s, max(2, int(math.ceil(dw.horizon_s / 0.25)) + 1))
+    pts = p.plan.sample_many(ts)[0]
+    return downwash_columns(pts.min(axis=0), pts.max(axis=0), dw, cfg.lost.ground_z_ned_m, dw.top_m, p.name)
+
+
 @dataclass(frozen=True)
 class StepConfig:
     """The thresholds of the formation step (seconds of vehicle time, metres).
@@ -140,6 +216,8 @@ class StepConfig:
         within ``recover_done_m`` of its slot target, the reference has ended (the slot target moved on:
         the MPC takes over again, and a new recovery starts if it is still stuck), or for at most
         ``recover_max_s``.
+    downwash : Downwash
+        The exclusion column below every other vehicle (``Downwash``; depth 0 turns it off).
     """
 
     goal_ned_m: tuple[float, float, float]
@@ -162,6 +240,7 @@ class StepConfig:
     recover_speed_mps: float = 1.0
     recover_clearance_m: float = 0.9
     recover_max_s: float = 60.0
+    downwash: Downwash = Downwash()
 
     def __post_init__(self):
         for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
@@ -220,6 +299,12 @@ class Obstacles:
     stopped_ned_m: tuple[np.ndarray, ...] = ()
     uses: Mapping[str, PeerUse] = field(default_factory=dict)
     regions: tuple[Box, ...] = ()   # lost (silent) peers: boxes of where their centres may be
+    columns: tuple[Box, ...] = ()   # every other vehicle's downwash column (``Downwash``)
+
+    @property
+    def boxes(self) -> tuple[Box, ...]:
+        """What the follower MPC's ``regions`` argument gets: the lost regions and the downwash columns."""
+        return self.regions + self.columns
 
 
 @dataclass(frozen=True)
@@ -317,26 +402,35 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
     published offboard-loss action). A peer that published a plan but never a state stands where that
     plan put it when it was published.
     """
-    plans, stopped, regions, uses = [], [], [], {}
+    plans, stopped, regions, columns, uses = [], [], [], [], {}
+    gz = cfg.lost.ground_z_ned_m
     for p in peers:
         use = classify_peer(p.state_age_s, p.plan_age_s, p.alive, p.planning, cfg.peer_stale_s,
                             cfg.plan_stale_s)
         uses[p.name] = use
         if use is PeerUse.PREDICTED:
             plans.append(p.plan)
+            columns.extend(_plan_columns(p, t_s, cfg))
         elif use is PeerUse.STOPPED_OBSTACLE:
             silent = (not p.alive) or _age_over(p.state_age_s, cfg.peer_stale_s)
             if p.pos_ned_m is not None and silent:
                 age = math.inf if p.state_age_s is None else p.state_age_s + cfg.lost.lookahead_s
                 t_seen = None if p.state_age_s is None else t_s - p.state_age_s
-                regions.extend(lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
-                                           plan=p.plan, t_seen_s=t_seen))
-            elif p.pos_ned_m is not None:
-                stopped.append(np.asarray(p.pos_ned_m, float).reshape(3))
-            elif p.plan is not None:
-                t_pub = t_s - (p.plan_age_s or 0.0)
-                stopped.append(np.asarray(p.plan.sample(t_pub).pos_ned_m, float))
-    return Obstacles(tuple(plans), tuple(stopped), uses, tuple(regions))
+                lost = lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
+                                   plan=p.plan, t_seen_s=t_seen)
+                regions.extend(lost)
+                for b in lost:
+                    columns.extend(downwash_columns(b.lo_ned_m, b.hi_ned_m, cfg.downwash, gz, 0.0, p.name))
+            else:
+                if p.pos_ned_m is not None:
+                    at = np.asarray(p.pos_ned_m, float).reshape(3)
+                elif p.plan is not None:
+                    at = np.asarray(p.plan.sample(t_s - (p.plan_age_s or 0.0)).pos_ned_m, float)
+                else:
+                    continue
+                stopped.append(at)
+                columns.extend(downwash_columns(at, at, cfg.downwash, gz, 0.0, p.name))
+    return Obstacles(tuple(plans), tuple(stopped), uses, tuple(regions), tuple(columns))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -513,7 +607,7 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
     solve : callable
         ``solve(leader_plan, obstacles, previous) -> FollowerResult`` (``FollowerMPC.solve`` with
         ``obstacles.plans`` as neighbours, ``obstacles.stopped_ned_m`` as stopped vehicles and
-        ``obstacles.regions`` as lost vehicles' regions).
+        ``obstacles.boxes`` as lost vehicles' regions and downwash columns).
     me : str
         This vehicle's name (succession).
     solve_lead : callable, optional

@@ -392,7 +392,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     step_cfg = formation.StepConfig(tuple(goal), scenario.goal.radius_m,
                                     max_solve_s=math.inf if settings.reproducible else 1.0e3,
                                     succession=tuple(settings.succession),
-                                    lost=dataclasses.replace(LostLimits(), ground_z_ned_m=scenario.ground_z_ned_m))
+                                    lost=dataclasses.replace(LostLimits(), ground_z_ned_m=scenario.ground_z_ned_m),
+                                    downwash=formation.downwash_of(scenario))
     acting: dict[str, str | None] = {"name": None}
 
     setup_s = time.perf_counter() - wall0
@@ -460,13 +461,13 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
                 def solve(leader_plan, obs, previous, veh=veh, st=st):
                     return veh.mpc.solve(t, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
-                                         regions=obs.regions)
+                                         regions=obs.boxes)
 
                 def solve_lead(ref, obs, previous, veh=veh, st=st, v=v):
                     if veh.lead_mpc is None:   # built at the takeover: its slot is the leader's place
                         veh.lead_mpc = FollowerMPC(veh.mpc.settings, MpcSlot(0.0, 0.0, 0.0), scenario.follower_boxes())
                     return veh.lead_mpc.solve(t, st, ref, obs.plans, obs.stopped_ned_m, previous,
-                                              regions=obs.regions)
+                                              regions=obs.boxes)
 
                 out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve,
                                               me=v.name, solve_lead=solve_lead,

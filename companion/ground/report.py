@@ -22,6 +22,12 @@ Metrics (all from the recorded tracks, independent of what the planners believed
     per vehicle). A negative gap is also a ``collisions`` entry of kind ``"ground"``. The record is the
     formation flight (the fast loop starts hovering; the SITL record runs from the formation start to the
     leader's landing), so take-off and touch-down are not ground contacts.
+``downwash_s`` / ``follower_downwash_s``
+    Seconds each vehicle's centre spent in another vehicle's downwash column over the recorded flight
+    (``[formation]`` ``downwash_depth_m`` / ``downwash_radius_m``): horizontally closer to the other's
+    centre than the two radii plus ``downwash_radius_m`` and lower than it by more than 0 and at most
+    ``downwash_depth_m`` (:func:`downwash_time_s`; from the ground truth in SITL). ``follower_downwash_s``
+    is the largest of the followers' (the quantity a flight asserts 0 for).
 ``all_reached_goal``
     At the end of the flight the leader is within ``goal.radius_m`` (r_goal_max) of the goal, and every
     follower that was not stopped by a fault is within ``goal.follower_tolerance_m`` of its slot target
@@ -342,6 +348,10 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         "initial_plan_ms": float(initial[0].solve_time_s * 1e3) if initial else None,
         "n_non_solves": int(n_non_solves),
     }
+    dw = downwash_time_s(t[airborne], {nm: pos[nm][airborne] for nm in names}, radius,
+                         float(getattr(sc, "downwash_depth_m", 3.0)), float(getattr(sc, "downwash_radius_m", 0.0)))
+    m["downwash_s"] = dw
+    m["follower_downwash_s"] = max((dw[v.name] for v in sc.followers), default=0.0)
     m["leader_min_distance_to_unseen_m"] = _num(min(
         (float(np.min(b.distance(lt.pos_ned_m))) for b in sc.obstacles if not b.known_to_leader),
         default=math.inf))
@@ -391,6 +401,27 @@ def check_expectations(rec: FlightRecord, metrics: dict[str, Any], unseen_margin
             bad.append(f"a follower's surface gap was {gap:.2f} m < r_a {r_a_m:.2f} m - margin "
                        f"{e.surface_margin_m:.2f} m")
     return bad
+
+
+def downwash_time_s(t_s, pos_ned_m: dict, radius_m: dict, depth_m: float, extra_radius_m: float) -> dict:
+    """Seconds each vehicle spent in another's downwash column (see the module docstring): ``t_s`` [n]
+    sample times, ``pos_ned_m`` name -> [n, 3] positions at them, ``radius_m`` name -> radius. A sample
+    counts for the time to the next one (the last for the median spacing)."""
+    t = np.asarray(t_s, float)
+    out = {nm: 0.0 for nm in pos_ned_m}
+    if len(t) == 0 or not depth_m > 0:
+        return out
+    dt = np.diff(t, append=t[-1] + (float(np.median(np.diff(t))) if len(t) > 1 else 0.0))
+    for a, pa in pos_ned_m.items():
+        inside = np.zeros(len(t), bool)
+        for b, pb in pos_ned_m.items():
+            if b == a:
+                continue
+            below = pa[:, 2] - pb[:, 2]   # NED: a lower than b by this much
+            h = np.hypot(pa[:, 0] - pb[:, 0], pa[:, 1] - pb[:, 1])
+            inside |= (below > 0.0) & (below <= depth_m) & (h < radius_m[a] + radius_m[b] + extra_radius_m)
+        out[a] = round(float(np.sum(dt[inside])), 3)
+    return out
 
 
 def _num(x):

@@ -280,11 +280,11 @@ class PlannerLoop:
 
         def solve(leader_plan, obs, previous):
             return self.mpc.solve(t_plan, st, leader_plan, obs.plans, obs.stopped_ned_m, previous,
-                                  regions=obs.regions)
+                                  regions=obs.boxes)
 
         def solve_lead(ref, obs, previous):
             return self._leading_mpc().solve(t_plan, st, ref, obs.plans, obs.stopped_ned_m, previous,
-                                             regions=obs.regions)
+                                             regions=obs.boxes)
 
         out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
                                       me=self.cfg.name, solve_lead=solve_lead,

@@ -209,10 +209,12 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
 
 
 def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, failsafe: FailsafeConfig,
-                limits=None, ground_alt_m: float = 0.0, succession=()) -> formation.StepConfig:
+                limits=None, ground_alt_m: float = 0.0, succession=(),
+                downwash: formation.Downwash = formation.Downwash()) -> formation.StepConfig:
     """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config; a lost
     peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``);
-    ``succession``: the follower order used with ``on_leader_lost = "succeed"``."""
+    ``succession``: the follower order used with ``on_leader_lost = "succeed"``; ``downwash``: the
+    scenario's downwash column (``formation.downwash_of``)."""
     from companion.core.lost import LostLimits
 
     lost = LostLimits(ground_z_ned_m=-float(ground_alt_m)) if limits is None else LostLimits(
@@ -224,7 +226,8 @@ def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, fail
         leader_lost_land_after_s=failsafe.leader_lost_land_after_s,
         leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND,
         tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, max_solve_s=timeouts.max_solve_s,
-        succession=tuple(succession) if failsafe.on_leader_lost is LeaderLostAction.SUCCEED else ())
+        succession=tuple(succession) if failsafe.on_leader_lost is LeaderLostAction.SUCCEED else (),
+        downwash=downwash)
 
 
 _STEP_DECISIONS = {

@@ -274,7 +274,8 @@ class Supervisor:
         self._mem = formation.Memory()
         self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe,
                                             self.cfg.limits, self.sc.ground_alt_m,
-                                            self.cfg.failsafe.succession or tuple(self.followers))
+                                            self.cfg.failsafe.succession or tuple(self.followers),
+                                            downwash=formation.downwash_of(self.sc))
         self.acting_leader: str | None = None   # after a leader loss with succession: who leads now
         self._lead_mpc = None
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name
