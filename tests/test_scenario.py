@@ -267,6 +267,7 @@ def _assert_expectations(sc, rec, m):
     problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
     assert problems == [], problems
     assert m["collisions"] == [] and m["all_reached_goal"]
+    assert m["follower_downwash_s"] == 0.0, m["downwash_s"]   # nobody flew in another's downwash column
     # every follower kept the clearance it plans with (surface to surface, small tolerance for sampling)
     fs = sc.follower_settings()
     for v in sc.followers:
@@ -296,7 +297,7 @@ def test_follower_failure_others_keep_clear_of_the_stopped_vehicle():
         after = tr.t_s >= t_stop
         gap = np.linalg.norm(tr.pos_ned_m[after] - stopped_at, axis=1) - 2 * 0.35
         assert gap.min() >= fs.r_a_m - 0.05, (other, gap.min())
-    # f1 flew in f2's line: it had to leave it to get past (the thesis' under-flight)
+    # f1 flew in f2's line: it had to leave it to get past, round f2's downwash column (not under it)
     f1 = rec.track("f1")
     near = np.abs(f1.pos_ned_m[:, 0] - stopped_at[0]) < 0.5
     off_line = np.linalg.norm(f1.pos_ned_m[near][:, 1:] - stopped_at[1:], axis=1)
@@ -311,7 +312,7 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
 
     sc, rec, m = _fly(name)
     # safety holds whatever the followers' route: no contact, every follower kept r_a from every box
-    assert m["collisions"] == []
+    assert m["collisions"] == [] and m["follower_downwash_s"] == 0.0, m["downwash_s"]
     fs = sc.follower_settings()
     for v in sc.followers:
         assert m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name

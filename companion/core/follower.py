@@ -406,10 +406,11 @@ def _objects_at(ts: np.ndarray, boxes: Sequence[Box], neighbours: Sequence[Traje
         mov.append(False)
         veh.append(True)
     for b in regions:   # a lost vehicle's region: boxes of its possible centres, both radii added
-        cen.append(np.tile(b.center, (n_t, 1)))
+        moving = bool(getattr(b, "moving", False))   # a moving vehicle's downwash column
+        cen.append(b.centers_at(ts) if moving else np.tile(b.center, (n_t, 1)))
         half.append(b.half_extent)
         rad.append(s.radius_m + s.neighbour_radius_m)
-        mov.append(False)
+        mov.append(moving)
         veh.append(not b.name.startswith("downwash"))   # a downwash column is ranked like a box
     if not cen:
         return _Objects(np.zeros((0, n_t, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))

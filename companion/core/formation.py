@@ -112,10 +112,9 @@ class Downwash:
     deep (cut at the ground). A follower keeps out of every other vehicle's column and keeps every other
     vehicle out of its own: it neither flies under another vehicle nor over one, within ``depth_m``
     (``downwash_columns``). A stopped or lost vehicle's columns are one box from ``depth_m`` above to
-    ``depth_m`` below its centre (or its lost region's box); a moving (predicted) vehicle's are the boxes
-    round the columns along its plan over ``horizon_s`` and start ``top_m`` below and above its centre
-    (closer, its own sphere keeps others away: a follower flying level beside or behind it is never
-    inside).
+    ``depth_m`` below its centre (or its lost region's box); a moving (predicted) vehicle's are two
+    boxes that move with its published plan (``FollowingBox``) from ``top_m`` to ``depth_m`` below and
+    above its centre (closer, its own sphere keeps others away).
 
     Attributes
     ----------
@@ -124,18 +123,16 @@ class Downwash:
     radius_m : float
         Extra horizontal half-width beyond both radii, m.
     top_m : float
-        A moving vehicle's column starts this far below its centre, m.
-    horizon_s : float
-        A moving vehicle's column covers its plan from now to this far ahead, s.
+        A moving vehicle's columns start this far below and above its centre, m (about both radii plus
+        r_a: where its own sphere's exclusion ends).
     """
 
     depth_m: float = 3.0
     radius_m: float = 0.0
     top_m: float = 1.2
-    horizon_s: float = 2.5
 
     def __post_init__(self):
-        for k in ("depth_m", "radius_m", "top_m", "horizon_s"):
+        for k in ("depth_m", "radius_m", "top_m"):
             v = getattr(self, k)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"Downwash.{k} must be finite and >= 0, got {v}")
@@ -168,12 +165,35 @@ def downwash_columns(lo_ned_m, hi_ned_m, dw: Downwash, ground_z_ned_m: float, ga
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class FollowingBox(Box):
+    """A box that moves with a vehicle's plan: its corners are where it is at ``t_ref_s`` and it keeps
+    its offset from ``plan`` at every other time (a moving vehicle's downwash column)."""
+
+    plan: Trajectory | None = None
+    t_ref_s: float = 0.0
+
+    @property
+    def moving(self) -> bool:
+        return self.plan is not None
+
+    def offset_at(self, t_s) -> np.ndarray:
+        if self.plan is None:
+            return np.zeros(np.shape(t_s) + (3,))
+        t = np.asarray(t_s, float)
+        ref = np.asarray(self.plan.sample(self.t_ref_s).pos_ned_m, float)
+        return (self.plan.sample_many(t.reshape(-1))[0] - ref).reshape(t.shape + (3,))
+
+
 def _plan_columns(p, t_s: float, cfg: "StepConfig") -> tuple[Box, ...]:
-    """The columns of a predicted peer: round its plan from ``t_s`` to ``t_s + horizon_s``."""
+    """The columns of a predicted peer: boxes that follow its plan, ``top_m`` to ``depth_m`` below and
+    above its centre."""
     dw = cfg.downwash
-    ts = np.linspace(t_s, t_s + dw.horizon_s, max(2, int(math.ceil(dw.horizon_s / 0.25)) + 1))
-    pts = p.plan.sample_many(ts)[0]
-    return downwash_columns(pts.min(axis=0), pts.max(axis=0), dw, cfg.lost.ground_z_ned_m, dw.top_m, p.name)
+    at = np.asarray(p.plan.sample(t_s).pos_ned_m, float)
+    out = []
+    for b in downwash_columns(at, at, dw, cfg.lost.ground_z_ned_m, dw.top_m, p.name):
+        out.append(FollowingBox(b.lo_ned_m, b.hi_ned_m, b.name, plan=p.plan, t_ref_s=float(t_s)))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
