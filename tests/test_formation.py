@@ -225,3 +225,32 @@ def test_succession_the_first_follower_alive_leads_on_the_lost_leaders_plan_and_
                           solve_lead=solve_lead)
     assert np.linalg.norm(end.lead_plan.sample(t + 30).vel_ned_mps) < 1e-9
     assert np.linalg.norm(end.lead_plan.sample(t + 30).pos_ned_m - np.array(succ.goal_ned_m)) <= 0.5
+
+
+def test_every_other_vehicle_brings_its_downwash_columns_which_move_with_its_plan():
+    from companion.core.follower import FollowerSettings, _objects_at
+
+    cfg = F.StepConfig((30, 0, -5), 0.5, lost=F.LostLimits(ground_z_ned_m=0.0))
+    plan = _cruise()   # 1 m/s north
+    moving = F.PeerView("f2", None, 0.1, plan, 0.1)
+    stopped = F.PeerView("f3", np.array([5.0, 2.0, -5.0]), 0.1, None, None, planning=False)
+    obs = F.peer_obstacles([moving, stopped], 2.0, cfg)
+    assert len(obs.plans) == 1 and len(obs.stopped_ned_m) == 1 and not obs.regions
+    below, above, still = sorted(obs.columns, key=lambda b: (b.moving is False, -b.hi_ned_m[2]))
+    z = plan.sample(2.0).pos_ned_m[2]
+    dw = cfg.downwash
+    assert below.moving and below.lo_ned_m[2] == pytest.approx(z + dw.top_m)   # starts top_m under it ...
+    assert below.hi_ned_m[2] == pytest.approx(min(z + dw.depth_m, 0.0))        # ... to depth_m or the ground
+    assert above.hi_ned_m[2] == pytest.approx(z - dw.top_m) and above.lo_ned_m[2] == pytest.approx(z - dw.depth_m)
+    # it moves with the plan: 3 s later it is 3 m further north
+    assert np.allclose(below.centers_at([5.0])[0] - below.center, plan.sample(5.0).pos_ned_m - plan.sample(2.0).pos_ned_m)
+    # a stopped vehicle's columns: one box from depth_m over to depth_m under its centre
+    assert not still.moving and still.lo_ned_m == (5.0, 2.0, -8.0) and still.hi_ned_m == (5.0, 2.0, -2.0)
+    assert obs.boxes == obs.regions + obs.columns
+    # the MPC sees a point under the hovering vehicle as inside (clearance < 0), one 1.5 m beside it as clear
+    s = FollowerSettings(radius_m=0.35, neighbour_radius_m=0.35)
+    objs = _objects_at(np.array([2.0]), (), (), (), s, regions=(still,))
+    assert objs.clearance(np.array([[5.0, 2.0, -3.0]]))[0, 0] < 0
+    assert objs.clearance(np.array([[5.0, 3.5, -3.0]]))[0, 0] == pytest.approx(1.5 - 0.7)
+    off = F.peer_obstacles([moving], 2.0, F.StepConfig((30, 0, -5), 0.5, downwash=F.Downwash(depth_m=0.0)))
+    assert off.columns == ()

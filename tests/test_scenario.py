@@ -177,6 +177,24 @@ def test_a_slot_on_the_leader_is_refused_naming_file_vehicle_and_fix(slot, expec
     assert msg.startswith("config/scenarios/x.toml: vehicle[1].slot: ") and expect in msg, msg
 
 
+def test_a_slot_in_another_vehicles_downwash_column_is_refused_and_the_column_is_configurable():
+    under = '\n[[vehicle]]\nname = "f2"\nrole = "follower"\nstart = [-2.0, 3.0, 0.0]\nradius_m = 0.3\n' \
+            "slot = [2.0, 1.3, -1.5]\n"   # 1.5 m under f1's slot [2.0, 1.0, 0.5] ... 2.0 m under it
+    text = _bad("[[obstacle]]", under + "\n[[obstacle]]")
+    with pytest.raises(ScenarioError) as ei:
+        loads(text, "config/scenarios/x.toml")
+    msg = str(ei.value)
+    assert msg.startswith("config/scenarios/x.toml: vehicle[2].slot: follower 'f2': slot [2.0, 1.3, -1.5] is "
+                          "2.00 m below 'f1'") and "inside its downwash column" in msg and "fix: move the slot" in msg, msg
+    # deeper than the column, or with the column off, it is accepted
+    ok = loads(text.replace("[formation]", "[formation]\ndownwash_depth_m = 1.5"), check_settings=False)
+    assert ok.downwash_depth_m == 1.5 and len(ok.followers) == 2
+    with pytest.raises(ScenarioError, match=r"formation.downwash_depth_m: .*fix:"):
+        loads(GOOD.replace("[formation]", "[formation]\ndownwash_depth_m = -1.0"), "x.toml")
+    with pytest.raises(ScenarioError, match=r"formation.downwash_radius_m: .*fix:"):
+        loads(GOOD.replace("[formation]", "[formation]\ndownwash_radius_m = \"wide\""), "x.toml")
+
+
 def test_two_followers_on_the_same_slot_are_refused():
     second = '\n[[vehicle]]\nname = "f2"\nrole = "follower"\nstart = [-2.0, 3.0, 0.0]\nradius_m = 0.3\n' \
              "slot = [2.0, 1.5, 0.5]\n"
@@ -302,6 +320,84 @@ def test_follower_failure_others_keep_clear_of_the_stopped_vehicle():
     near = np.abs(f1.pos_ned_m[:, 0] - stopped_at[0]) < 0.5
     off_line = np.linalg.norm(f1.pos_ned_m[near][:, 1:] - stopped_at[1:], axis=1)
     assert off_line.min() > 0.95
+
+
+_UNDER_A_HOVER = """[scenario]
+name = "under_a_hover"
+description = "f2 flies 1.5 m above f1's line and stops; f1's straight path passes under it"
+
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.35
+
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-4.0, 0.0, 0.0]
+radius_m = 0.35
+slot = [4.0, 0.0, 0.0]
+
+[[vehicle]]
+name = "f2"
+role = "follower"
+start = [-2.0, 0.0, 0.0]
+radius_m = 0.35
+slot = [2.0, 0.0, 1.5]
+
+[formation]
+start_alt_m = 2.0
+start_yaw_deg = 0.0
+{dw}
+
+[goal]
+position = [12.0, 0.0, 2.0]
+radius_m = 0.5
+time_limit_s = 50.0
+
+[planner.follower]
+n_elements = 5
+dt_s = 0.5
+radius_m = 0.35
+neighbour_radius_m = 0.35
+r_a_m = 0.25
+r_s_m = 0.9
+v_tau_max_mps = 2.0
+r_fd_max_m = 3.0
+
+[[fault]]
+vehicle = "f2"
+kind = "stop"
+at_s = 4.0
+"""
+
+
+@pytest.mark.slow
+def test_a_follower_whose_path_passes_under_a_hovering_vehicle_keeps_out_of_its_downwash(tmp_path):
+    """f2 flies 1.5 m above f1's line and stops there: f1's straight path to its slot passes under it.
+    Without the downwash column f1 flies through f2's downwash; with the default column it goes round
+    (or over) and spends no time in it, touching nobody."""
+    from companion.ground import fastloop, report
+
+    def fly(dw):
+        path = tmp_path / f"under{len(dw)}.toml"
+        path.write_text(_UNDER_A_HOVER.format(dw=dw))
+        sc = load(path)
+        rec = fastloop.run(sc)
+        return sc, rec, report.compute_metrics(rec)
+
+    sc, rec, m = fly("downwash_depth_m = 0.0")
+    names = [v.name for v in sc.vehicles]
+    n = min(len(rec.track(nm).t_s) for nm in names)
+    dw = report.downwash_time_s(rec.track(names[0]).t_s[:n], {nm: rec.track(nm).pos_ned_m[:n] for nm in names},
+                                {v.name: v.radius_m for v in sc.vehicles}, 3.0, 0.0)
+    assert dw["f1"] >= 0.3, dw                                  # the test's premise: straight under it
+    sc, rec, m = fly("")
+    assert sc.downwash_depth_m == 3.0                           # the documented default
+    assert m["downwash_s"]["f1"] == 0.0 and m["follower_downwash_s"] == 0.0, m["downwash_s"]
+    assert m["collisions"] == [] and m["all_reached_goal"], m["final_slot_error_m"]
+    assert m["min_separation_m"] >= sc.follower_settings().r_a_m - 0.05
 
 
 @pytest.mark.slow
