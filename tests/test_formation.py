@@ -254,3 +254,39 @@ def test_every_other_vehicle_brings_its_downwash_columns_which_move_with_its_pla
     assert objs.clearance(np.array([[5.0, 3.5, -3.0]]))[0, 0] == pytest.approx(1.5 - 0.7)
     off = F.peer_obstacles([moving], 2.0, F.StepConfig((30, 0, -5), 0.5, downwash=F.Downwash(depth_m=0.0)))
     assert off.columns == ()
+
+
+def test_a_successor_whose_lost_leader_was_hovering_short_of_the_goal_leads_on_to_the_goal():
+    """The lost leader's last plan was a stop-and-hover 14 m short of the goal (its solves were failing
+    when it died): the successor does not stop there (above where the dead leader lands) but leads on to
+    the goal round the static boxes, its reference still starting at the formation start."""
+    from companion.core.history import History
+    from companion.core.obstacles import Box
+
+    succ = F.StepConfig((20.0, 0.0, -2.5), 0.5, succession=("f1",))
+    h = History(_cruise())
+    h.adopt(4.0, Trajectory.stop_from_state(_cruise().sample(4.0), F.HOVER_S))
+    hovering = h.composite()          # stops near x = 4.25 m
+    lost = F.PeerView("leader", hovering.sample(6.0).pos_ned_m, 2.0, hovering, 2.0, alive=False, is_leader=True)
+    wall = Box((10.0, -1.0, -6.0), (11.0, 1.0, 0.0), "wall")   # across the straight line to the goal
+    got = {}
+
+    def solve_lead(ref, obs, prev):
+        got["ref"] = ref
+        return Res(SolveStatus.OK, ref)
+
+    mine = _cruise(t0=1.0, x0=-2.0)
+    out = F.follower_step(8.0, mine.sample(8.0), mine, F.Memory(last_good_t_s=7.5), succ, lost, [],
+                          lambda *a: Res(SolveStatus.OK, mine), me="f1", solve_lead=solve_lead, boxes=(wall,))
+    ref = out.lead_plan
+    assert out.action is F.Action.SUCCEED and ref is got["ref"]
+    assert ref.t0_s == hovering.t0_s                              # the others' slots see the path behind
+    ts = np.arange(8.0, 80.0, 0.1)
+    pos = ref.sample_many(ts)[0]
+    assert np.min(wall.distance(pos)) >= succ.recover_clearance_m - 1e-6   # round the wall
+    assert np.linalg.norm(pos[-1] - np.array(succ.goal_ned_m)) <= 0.5     # and on to the goal
+    # from then on the reference is kept (not extended again) and braked at the goal
+    t_end = float(ts[np.argmax(np.linalg.norm(pos - np.array(succ.goal_ned_m), axis=1) <= 0.5)])
+    end = F.follower_step(t_end, ref.sample(t_end), mine, out.memory, succ, lost, [], lambda *a: Res(SolveStatus.OK, mine),
+                          me="f1", solve_lead=solve_lead, boxes=(wall,))
+    assert np.linalg.norm(end.lead_plan.sample(t_end + 30).pos_ned_m - np.array(succ.goal_ned_m)) <= 0.5

@@ -47,7 +47,9 @@ Leader lost (followers)
     ``leader_lost_land_after_s`` (at once with ``leader_lost_land_at_once``). With ``succession`` (a
     follower order) the first follower of that order still alive and flying leads instead (``SUCCEED``):
     it takes the lost leader's last published plan, flies it at the leader's place (its MPC with slot
-    ``[0, 0, 0]``), applies the leader's goal braking to it and publishes it as the formation's leader plan;
+    ``[0, 0, 0]``), applies the leader's goal braking to it and publishes it as the formation's leader plan
+    (a plan that came to a hover short of the goal goes on to it along the visibility-graph path round
+    the static boxes, at ``recover_speed_mps``);
     the others re-slot on that plan. The switch happens at the first step after the loss is detected
     (``leader_lost_s`` + one period); without anybody able to lead, hold / land as above.
 """
@@ -591,6 +593,29 @@ def acting_leader(me: str, peers: Sequence[PeerView], cfg: StepConfig) -> str | 
     return None
 
 
+def _on_to_goal(t_s: float, ref: Trajectory, cfg: StepConfig, boxes: Sequence[Box]) -> Trajectory:
+    """A successor's reference that has come to a hover short of the goal (the lost leader's last plan
+    was a stop-and-hover: its solves were failing, or it braked for something) goes on to the goal: the
+    visibility-graph path round the static boxes (``companion.core.recovery``, inflated by
+    ``recover_clearance_m``, at ``recover_speed_mps``) spliced onto it, so that it still starts at the
+    formation start (the others' slots need the path behind it)."""
+    from companion.core.history import History
+    from companion.core.recovery import recovery_reference
+
+    st = ref.sample(t_s)
+    goal = np.asarray(cfg.goal_ned_m, float)
+    if float(np.linalg.norm(st.vel_ned_mps)) > 1e-6 or np.linalg.norm(st.pos_ned_m - goal) <= cfg.goal_radius_m:
+        return ref
+    if t_s < ref.t_end_s and float(np.linalg.norm(ref.sample(ref.t_end_s).pos_ned_m - st.pos_ned_m)) > 1e-3:
+        return ref   # at rest now but its plan moves on later
+    alt_min = -cfg.lost.ground_z_ned_m + cfg.recover_clearance_m
+    on = recovery_reference(t_s, st.pos_ned_m, st.yaw_rad, goal, boxes, cfg.recover_clearance_m,
+                            cfg.recover_speed_mps, alt_min_m=alt_min, limits=ref.limits)
+    h = History(ref)
+    h.adopt(t_s, on)
+    return h.composite()
+
+
 def _braked_reference(t_s: float, ref: Trajectory, cfg: StepConfig) -> Trajectory:
     """The leader's goal braking applied to a reference flown by a successor (once: the braked
     reference ends in a hover)."""
@@ -642,7 +667,7 @@ def follower_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory
     """
     lost = leader_lost(leader, cfg)
     if lost is not None and cfg.succession and (leader.plan is not None or mem.reference is not None):
-        out = _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead)
+        out = _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead, boxes)
         if out is not None:
             return out
     if lost is not None:
@@ -691,7 +716,8 @@ def _watch_dead_end(t_s: float, state: TrajState, mem: Memory, cfg: StepConfig, 
     return replace(mem, recovery=ref, recovery_t_s=t_s, stuck_err_m=None, stuck_t_s=None)
 
 
-def _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead) -> StepOut | None:
+def _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, solve_lead,
+                     boxes: Sequence[Box] = ()) -> StepOut | None:
     """Leader lost with succession: lead (first in order) or follow whoever leads now; ``None`` when
     nobody can lead (the caller then holds / lands as without succession)."""
     acting = acting_leader(me, peers, cfg)
@@ -701,7 +727,8 @@ def _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, so
     if acting == me:
         if solve_lead is None:
             raise ValueError("follower_step: succession needs solve_lead")
-        ref = _braked_reference(t_s, mem.reference if mem.reference is not None else leader.plan, cfg)
+        ref = mem.reference if mem.reference is not None else leader.plan
+        ref = _braked_reference(t_s, _on_to_goal(t_s, ref, cfg, boxes), cfg)
         mem = replace(mem, reference=ref)
         obs = peer_obstacles(everyone, t_s, cfg)
         res = solve_lead(ref, obs, mem.previous)
