@@ -238,6 +238,9 @@ class FollowerSettings:
         Density of the independent feasibility check.
     interp_margin_m : float
         Margin for the cubic-Hermite interpolation of the interior samples, m.
+    tracking_margin_m : float
+        Added to r_a in the NLP against every object (not in the independent check, which keeps
+        min(r_a, r_now)): room for the vehicles' tracking error, m (README "Clearance under load").
     compiled : str
         Compiled NLP functions from the on-disk cache (``companion.core.codecache``): ``"auto"`` (load,
         or build in the background for the next process), ``"cached"`` (load only), ``"wait"`` (build
@@ -277,6 +280,7 @@ class FollowerSettings:
     tol: float = 1e-4
     check_samples_per_element: int = 10
     interp_margin_m: float = 0.02
+    tracking_margin_m: float = 0.0
     jit: bool = False
     compiled: str = "auto"
 
@@ -298,6 +302,8 @@ class FollowerSettings:
             problems.append("limits and r_fd_max_m must be > 0")
         if self.max_iter < 0:
             problems.append("max_iter must be >= 0")
+        if not (self.tracking_margin_m >= 0 and self.r_a_m + self.tracking_margin_m < self.r_s_m):
+            problems.append("need tracking_margin_m >= 0 and r_a_m + tracking_margin_m < r_s_m")
         if problems:
             raise ValueError("FollowerSettings: " + "; ".join(problems))
 
@@ -307,15 +313,16 @@ class FollowerSettings:
 
     @property
     def static_margin_m(self) -> float:
-        """Tightening against static objects: own max speed * half a sample gap + smoothing, m."""
+        """Tightening against static objects: own max speed * half a sample gap + smoothing + the tracking
+        margin, m."""
         v = math.hypot(self.v_tau_max_mps, self.v_nu_max_mps)
-        return 0.5 * v * self.sample_gap_s + self.eps_m + self.interp_margin_m
+        return 0.5 * v * self.sample_gap_s + self.eps_m + self.interp_margin_m + self.tracking_margin_m
 
     @property
     def moving_margin_m(self) -> float:
-        """Tightening against moving vehicles (relative speed), m."""
+        """Tightening against moving vehicles (relative speed; plus the tracking margin), m."""
         v = math.hypot(self.v_tau_max_mps, self.v_nu_max_mps) + self.neighbour_speed_max_mps
-        return 0.5 * v * self.sample_gap_s + self.eps_m + self.interp_margin_m
+        return 0.5 * v * self.sample_gap_s + self.eps_m + self.interp_margin_m + self.tracking_margin_m
 
 
 @dataclass(frozen=True)
