@@ -94,7 +94,7 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     seen = plan.sample(t_seen).pos_ned_m
     (box,) = lost_region(seen, plan.sample(t_seen).vel_ned_mps, 5.0, PeerMode.OFFBOARD,
                          LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
-    dev = 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.plan_tracking_m
+    dev = 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.state_error_m   # exactly on its plan when last seen
     dv = LIM.a_dev_mps2 * LIM.keep_s
     brake_fwd = min(LIM.v_xy_max_mps, 1.0 + dv) ** 2 / (2 * LIM.a_max_mps2)   # braking along its motion
     brake_back = dv ** 2 / (2 * LIM.a_max_mps2)                              # and from the deviation only
@@ -103,6 +103,12 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     assert np.isclose(box.lo_ned_m[0], seen[0] - dev - brake_back)
     assert np.isclose(box.hi_ned_m[1], seen[1] + dev + brake_back)
     assert box.hi_ned_m[1] - box.lo_ned_m[1] < 2 * (LIM.v_xy_max_mps * LIM.keep_s)   # tighter than the speed box
+    # off its plan when last seen (0.2 m east, 0.3 m/s faster): the deviation starts from that error
+    (off,) = lost_region(seen + [0.0, 0.2, 0.0], plan.sample(t_seen).vel_ned_mps + [0.3, 0.0, 0.0], 5.0,
+                         PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
+    dev_off = 0.2 + 0.3 * LIM.keep_s + 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.state_error_m
+    brake_side = (0.3 + dv) ** 2 / (2 * LIM.a_max_mps2)
+    assert np.isclose(off.hi_ned_m[1], seen[1] + dev_off + brake_side)
     # a plan it was not flying (its last position far from it) is not trusted: the speed-limit box
     (far,) = lost_region(seen + [0.0, 3.0, 0.0], None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM,
                          plan=plan, t_seen_s=t_seen)

@@ -15,8 +15,9 @@ Model (:func:`lost_region`)
 ---------------------------
 - Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
   holding, landing or returning) the peer keeps its last attitude setpoint. With its last published plan
-  known it flies on along that plan with an error growing as ``0.5 a_dev t^2`` (``a_dev_mps2``: the
-  acceleration its last setpoint may differ from the plan's by), never further than its speed limits
+  known it flies on along that plan with an error growing from its error when last seen (position
+  ``e0``, velocity ``dv0``) as ``e0 + dv0 t + 0.5 a_dev t^2`` (``a_dev_mps2``: the acceleration its
+  last setpoint may differ from the plan's by; ``state_error_m`` added), never further than its speed limits
   allow from where it was seen. Without a plan it may go anywhere its speed limits allow: a box round its
   last position growing by ``v_xy_max_mps`` horizontally, ``v_up_max_mps`` up and ``v_down_max_mps`` down
   per second. An unknown action (or a mode a pilot chose) never stops the growth.
@@ -107,10 +108,15 @@ class LostLimits:
         follower MPC's horizon), s.
     a_dev_mps2 : float
         While it keeps its last setpoint, how much its acceleration may differ from its last published
-        plan's, m/s^2 (an assumption: the setpoint layer's feedback on the plan).
+        plan's, m/s^2. Measured in the project simulator (``./scripts/lostdev``, docs/ARCHITECTURE.md
+        "Lost vehicles: measured deviation"): at most 0.03 m/s^2 over ``keep_s`` in both personalities;
+        0.25 keeps room for wind gusts and real airframes.
     plan_tracking_m : float
-        Its plan is used only when its last position was within this of the plan (then also added to
-        the plan's box), m.
+        Its plan is used only when its last position was within this of the plan, m. Its distance from
+        the plan then (and its velocity's, when published) starts the deviation; without a published
+        velocity the deviation starts at this.
+    state_error_m : float
+        How far its true position may be from its published one (estimate and age), m.
     """
 
     v_xy_max_mps: float = 3.0
@@ -121,8 +127,9 @@ class LostLimits:
     keep_s: float = 1.4
     corridor_step_m: float = 1.0
     lookahead_s: float = 2.5
-    a_dev_mps2: float = 1.0
+    a_dev_mps2: float = 0.25
     plan_tracking_m: float = 0.5
+    state_error_m: float = 0.1
 
     def __post_init__(self):
         for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
@@ -166,11 +173,19 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
         # it flies on along its last plan, within a_dev of it (and never beyond the speed-limit box)
         ts = np.linspace(t_seen_s, t_seen_s + t_free, max(2, int(math.ceil(t_free / 0.1)) + 1))
         pts, vels = plan.sample_many(ts)[:2]
-        dev = 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.plan_tracking_m
+        # its error from the plan when last seen (position, and velocity when known) grows by at most
+        # a_dev: e(t) <= e0 + dv0 t + 0.5 a_dev t^2
+        seen = plan.sample(t_seen_s)
+        e0 = float(np.linalg.norm(seen.pos_ned_m - p))
+        if vel_ned_mps is None:
+            e0, dv0 = limits.plan_tracking_m, 0.0
+        else:
+            dv0 = float(np.linalg.norm(np.asarray(seen.vel_ned_mps, float) - v))
+        dev = e0 + dv0 * t_free + 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.state_error_m
         lo_p, hi_p = np.maximum(lo, pts.min(axis=0) - dev), np.minimum(hi, pts.max(axis=0) + dev)
         if np.all(lo_p <= hi_p):
             # braking from its plan's velocity plus the deviation, axis by axis in its direction
-            dv = limits.a_dev_mps2 * t_free
+            dv = dv0 + limits.a_dev_mps2 * t_free
             v_end = vels[-1]
             fwd = np.minimum(np.maximum(v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
             back = np.minimum(np.maximum(-v_end[:2], 0.0) + dv, limits.v_xy_max_mps)

@@ -7,8 +7,12 @@ compares the simulator's ground truth of the leader after its last message with 
 
 - ``dev0_m``: the deviation when it was last heard (its tracking error then);
 - ``dev_keep_m``: the largest deviation until its failsafe engages (``LostLimits.keep_s`` later);
-- ``a_dev_fit_mps2``: the smallest ``a`` with ``dev(t) <= dev0 + 0.5 a t^2`` over that time (what
-  ``a_dev_mps2`` must cover);
+- ``dv0_mps``: its velocity's distance from the plan's then;
+- ``a_dev_fit_mps2``: the smallest ``a`` with ``dev(t) <= dev0 + dv0 t + 0.5 a t^2`` over that time
+  (what ``a_dev_mps2`` must cover: the model of ``lost_region``);
+- ``dev_at_s_m``: the deviation 0.5 ... 4 s after it was last heard (after the failsafe engages it
+  brakes away from the plan, which flies on: that growth is the failsafe's, covered by the braking
+  term of the region, not by ``a_dev``);
 - ``outside_region_m``: how far the true position ever was outside the region the formation step
   predicted for it (``lost_region`` with the published loss action and the default ``LostLimits``),
   over ``--watch-s`` seconds (0: always inside).
@@ -61,8 +65,10 @@ def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
     dev = np.linalg.norm(p - plan.sample_many(tv)[0], axis=1)
     keep = tau <= lim.keep_s
     late = keep & (tau >= 0.3)
-    a_fit = float(np.max(2.0 * np.maximum(dev[late] - dev[0], 0.0) / tau[late] ** 2)) if np.any(late) else 0.0
     vel = np.gradient(p, tv, axis=0)
+    dv0 = float(np.linalg.norm(vel[0] - plan.sample(float(tv[0])).vel_ned_mps))
+    grow = dev[late] - dev[0] - dv0 * tau[late]
+    a_fit = float(np.max(2.0 * np.maximum(grow, 0.0) / tau[late] ** 2)) if np.any(late) else 0.0
     outside = 0.0
     p_seen, v_seen = p[0], vel[0]
     loss = LossBehaviour(action) if action is not LossAction.RETURN else LossBehaviour()
@@ -71,7 +77,9 @@ def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
                             t_seen_s=float(tv[0]))
         d = min(float(b.distance(p[j][None, :])[0]) for b in boxes)
         outside = max(outside, d)
-    return {"action": action.value, "dev0_m": round(float(dev[0]), 3),
+    profile = {f"{x:g}": round(float(np.interp(x, tau, dev)), 3) for x in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
+               if x <= tau[-1]}
+    return {"action": action.value, "dev0_m": round(float(dev[0]), 3), "dv0_mps": round(dv0, 3), "dev_at_s_m": profile,
             "dev_keep_m": round(float(dev[keep].max()), 3), "a_dev_fit_mps2": round(a_fit, 3),
             "outside_region_m": round(outside, 3), "speed_seen_mps": round(float(np.linalg.norm(v_seen)), 2)}
 
@@ -93,7 +101,7 @@ def main(argv=None) -> int:
     sc = scenario.load(SCENARIO)
     lim = LostLimits(ground_z_ned_m=sc.ground_z_ned_m)
     rows = []
-    print(f"{'autopilot':10} {'action':7} {'v_seen':>6} {'dev0':>6} {'dev@keep':>8} {'a_fit':>6} {'outside':>7}")
+    print(f"{'autopilot':10} {'action':7} {'v_seen':>6} {'dev0':>6} {'dev@keep':>8} {'a_fit':>6} {'outside':>7}  deviation at s after")
     for ap_name in a.autopilot:
         with tempfile.TemporaryDirectory(prefix="lostdev-") as tmp:
             run = sitl.run(sc, Path(tmp), sitl.SitlSettings(autopilot=ap_name,
@@ -101,7 +109,8 @@ def main(argv=None) -> int:
             row = {"autopilot": ap_name, **deviation_row(run, sc.leader.name, lim, a.watch_s)}
         rows.append(row)
         print(f"{ap_name:10} {row['action']:7} {row['speed_seen_mps']:6.2f} {row['dev0_m']:6.3f} "
-              f"{row['dev_keep_m']:8.3f} {row['a_dev_fit_mps2']:6.3f} {row['outside_region_m']:7.3f}", flush=True)
+              f"{row['dev_keep_m']:8.3f} {row['a_dev_fit_mps2']:6.3f} {row['outside_region_m']:7.3f}  "
+              f"{row['dev_at_s_m']}", flush=True)
     doc = {"scenario": sc.name, "kill_s": a.kill_s, "keep_s": lim.keep_s, "a_dev_mps2": lim.a_dev_mps2,
            "plan_tracking_m": lim.plan_tracking_m, "rows": rows}
     if a.out is not None:
