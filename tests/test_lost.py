@@ -103,12 +103,21 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     assert np.isclose(box.lo_ned_m[0], seen[0] - dev - brake_back)
     assert np.isclose(box.hi_ned_m[1], seen[1] + dev + brake_back)
     assert box.hi_ned_m[1] - box.lo_ned_m[1] < 2 * (LIM.v_xy_max_mps * LIM.keep_s)   # tighter than the speed box
-    # off its plan when last seen (0.2 m east, 0.3 m/s faster): the deviation starts from that error
+    # off its plan when last seen (0.2 m east, 0.3 m/s faster): it keeps the setpoint it was flying, from
+    # where it was at the speed it had
     (off,) = lost_region(seen + [0.0, 0.2, 0.0], plan.sample(t_seen).vel_ned_mps + [0.3, 0.0, 0.0], 5.0,
                          PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
-    dev_off = 0.2 + 0.3 * LIM.keep_s + 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.state_error_m
-    brake_side = (0.3 + dv) ** 2 / (2 * LIM.a_max_mps2)
-    assert np.isclose(off.hi_ned_m[1], seen[1] + dev_off + brake_side)
+    assert np.isclose(off.hi_ned_m[1], seen[1] + 0.2 + dev + brake_back)
+    fwd = min(LIM.v_xy_max_mps, 1.3 + dv) ** 2 / (2 * LIM.a_max_mps2)
+    assert np.isclose(off.hi_ned_m[0], seen[0] + 1.3 * LIM.keep_s + dev + fwd)
+    # hovering when last seen at the start of a plan that accelerates: it stays (its setpoint was a hover)
+    from companion.core.history import History
+    h = History(Trajectory.hover(0.0, P, 0.0, 3.0))
+    h.adopt(3.0, Trajectory(3.0, P, 0.0, [Element(2.0, 0.0, 0.0, 10.0)], v0_tau_mps=0.0))
+    go = h.composite()
+    (stay,) = lost_region(P, np.zeros(3), 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=go,
+                          t_seen_s=2.9)
+    assert stay.hi_ned_m[0] - P[0] < 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.state_error_m + 0.1
     # a plan it was not flying (its last position far from it) is not trusted: the speed-limit box
     (far,) = lost_region(seen + [0.0, 3.0, 0.0], None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM,
                          plan=plan, t_seen_s=t_seen)

@@ -15,9 +15,11 @@ Model (:func:`lost_region`)
 ---------------------------
 - Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
   holding, landing or returning) the peer keeps its last attitude setpoint. With its last published plan
-  known it flies on along that plan with an error growing from its error when last seen (position
-  ``e0``, velocity ``dv0``) as ``e0 + dv0 t + 0.5 a_dev t^2`` (``a_dev_mps2``: the acceleration its
-  last setpoint may differ from the plan's by; ``state_error_m`` added), never further than its speed limits
+  known (and its last position within ``plan_tracking_m`` of it) it keeps the setpoint it was flying:
+  from its published position and velocity on with the plan's acceleration at that time, within
+  ``0.5 a_dev t^2 + state_error_m`` of that (``a_dev_mps2``: how far its acceleration may drift from that
+  setpoint's; measured, docs/ARCHITECTURE.md); without a published velocity, along the plan within
+  ``plan_tracking_m + 0.5 a_dev t^2``. Never further than its speed limits
   allow from where it was seen. Without a plan it may go anywhere its speed limits allow: a box round its
   last position growing by ``v_xy_max_mps`` horizontally, ``v_up_max_mps`` up and ``v_down_max_mps`` down
   per second. An unknown action (or a mode a pilot chose) never stops the growth.
@@ -112,9 +114,8 @@ class LostLimits:
         "Lost vehicles: measured deviation"): at most 0.03 m/s^2 over ``keep_s`` in both personalities;
         0.25 keeps room for wind gusts and real airframes.
     plan_tracking_m : float
-        Its plan is used only when its last position was within this of the plan, m. Its distance from
-        the plan then (and its velocity's, when published) starts the deviation; without a published
-        velocity the deviation starts at this.
+        Its plan is used only when its last position was within this of the plan, m (without a
+        published velocity the deviation from the plan starts at this).
     state_error_m : float
         How far its true position may be from its published one (estimate and age), m.
     """
@@ -170,23 +171,24 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
     v_xy = limits.v_xy_max_mps if t_free > 0 else float(np.hypot(v[0], v[1]))
     if (plan is not None and t_seen_s is not None and t_free > 0
             and np.linalg.norm(plan.sample(t_seen_s).pos_ned_m - p) <= limits.plan_tracking_m):
-        # it flies on along its last plan, within a_dev of it (and never beyond the speed-limit box)
-        ts = np.linspace(t_seen_s, t_seen_s + t_free, max(2, int(math.ceil(t_free / 0.1)) + 1))
-        pts, vels = plan.sample_many(ts)[:2]
-        # its error from the plan when last seen (position, and velocity when known) grows by at most
-        # a_dev: e(t) <= e0 + dv0 t + 0.5 a_dev t^2
+        # it keeps the setpoint it was flying when last heard: from its published state on with the
+        # plan's acceleration then, within 0.5 a_dev t^2 of that (never beyond the speed-limit box)
         seen = plan.sample(t_seen_s)
-        e0 = float(np.linalg.norm(seen.pos_ned_m - p))
-        if vel_ned_mps is None:
-            e0, dv0 = limits.plan_tracking_m, 0.0
+        n = max(2, int(math.ceil(t_free / 0.1)) + 1)
+        if vel_ned_mps is None:   # no velocity published: along the plan, from its tracking bound
+            ts = np.linspace(t_seen_s, t_seen_s + t_free, n)
+            pts, vels = plan.sample_many(ts)[:2]
+            dev0, v_end = limits.plan_tracking_m, vels[-1]
         else:
-            dv0 = float(np.linalg.norm(np.asarray(seen.vel_ned_mps, float) - v))
-        dev = e0 + dv0 * t_free + 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.state_error_m
+            acc = np.asarray(seen.acc_ned_mps2, float)
+            tau = np.linspace(0.0, t_free, n)[:, None]
+            pts = p + v * tau + 0.5 * acc * tau ** 2
+            dev0, v_end = 0.0, v + acc * t_free
+        dev = dev0 + 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.state_error_m
         lo_p, hi_p = np.maximum(lo, pts.min(axis=0) - dev), np.minimum(hi, pts.max(axis=0) + dev)
         if np.all(lo_p <= hi_p):
-            # braking from its plan's velocity plus the deviation, axis by axis in its direction
-            dv = dv0 + limits.a_dev_mps2 * t_free
-            v_end = vels[-1]
+            # braking from that velocity plus the deviation, axis by axis in its direction
+            dv = limits.a_dev_mps2 * t_free
             fwd = np.minimum(np.maximum(v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
             back = np.minimum(np.maximum(-v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
             lo, hi = lo_p, hi_p

@@ -6,10 +6,11 @@ It flies the SITL test formation (``tests/data/sitl_trio.toml``) with the leader
 compares the simulator's ground truth of the leader after its last message with its last published plan:
 
 - ``dev0_m``: the deviation when it was last heard (its tracking error then);
-- ``dev_keep_m``: the largest deviation until its failsafe engages (``LostLimits.keep_s`` later);
-- ``dv0_mps``: its velocity's distance from the plan's then;
-- ``a_dev_fit_mps2``: the smallest ``a`` with ``dev(t) <= dev0 + dv0 t + 0.5 a t^2`` over that time
-  (what ``a_dev_mps2`` must cover: the model of ``lost_region``);
+- ``dev_keep_m``: the largest deviation from the plan until its failsafe engages (``keep_s`` later);
+- ``dev_setpoint_keep_m`` and ``a_dev_fit_mps2``: the largest distance, until the failsafe engages, from
+  where it would be keeping the setpoint it was flying (its position and velocity then, with its plan's
+  acceleration then: the model of ``lost_region``), and the smallest ``a`` with that distance
+  ``<= 0.5 a t^2`` (what ``a_dev_mps2`` must cover);
 - ``dev_at_s_m``: the deviation 0.5 ... 4 s after it was last heard (after the failsafe engages it
   brakes away from the plan, which flies on: that growth is the failsafe's, covered by the braking
   term of the region, not by ``a_dev``);
@@ -62,13 +63,14 @@ def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
         raise RuntimeError("the ground truth ends before the leader was last heard")
     tv, p = t_v[after], pos[after]
     tau = tv - tv[0]
-    dev = np.linalg.norm(p - plan.sample_many(tv)[0], axis=1)
+    dev = np.linalg.norm(p - plan.sample_many(tv)[0], axis=1)   # from the plan (for information)
+    vel = np.gradient(p, tv, axis=0)
+    acc = np.asarray(plan.sample(float(tv[0])).acc_ned_mps2, float)   # the setpoint it was flying
+    kept = p[0] + vel[0] * tau[:, None] + 0.5 * acc * tau[:, None] ** 2
+    dev_sp = np.linalg.norm(p - kept, axis=1)                         # from that setpoint, kept
     keep = tau <= lim.keep_s
     late = keep & (tau >= 0.3)
-    vel = np.gradient(p, tv, axis=0)
-    dv0 = float(np.linalg.norm(vel[0] - plan.sample(float(tv[0])).vel_ned_mps))
-    grow = dev[late] - dev[0] - dv0 * tau[late]
-    a_fit = float(np.max(2.0 * np.maximum(grow, 0.0) / tau[late] ** 2)) if np.any(late) else 0.0
+    a_fit = float(np.max(2.0 * np.maximum(dev_sp[late] - dev_sp[0], 0.0) / tau[late] ** 2)) if np.any(late) else 0.0
     outside = 0.0
     p_seen, v_seen = p[0], vel[0]
     loss = LossBehaviour(action) if action is not LossAction.RETURN else LossBehaviour()
@@ -79,7 +81,8 @@ def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
         outside = max(outside, d)
     profile = {f"{x:g}": round(float(np.interp(x, tau, dev)), 3) for x in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
                if x <= tau[-1]}
-    return {"action": action.value, "dev0_m": round(float(dev[0]), 3), "dv0_mps": round(dv0, 3), "dev_at_s_m": profile,
+    return {"action": action.value, "dev0_m": round(float(dev[0]), 3), "dev_setpoint_keep_m": round(float(dev_sp[keep].max()), 3),
+            "dev_at_s_m": profile,
             "dev_keep_m": round(float(dev[keep].max()), 3), "a_dev_fit_mps2": round(a_fit, 3),
             "outside_region_m": round(outside, 3), "speed_seen_mps": round(float(np.linalg.norm(v_seen)), 2)}
 
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
     sc = scenario.load(SCENARIO)
     lim = LostLimits(ground_z_ned_m=sc.ground_z_ned_m)
     rows = []
-    print(f"{'autopilot':10} {'action':7} {'v_seen':>6} {'dev0':>6} {'dev@keep':>8} {'a_fit':>6} {'outside':>7}  deviation at s after")
+    print(f"{'autopilot':10} {'action':7} {'v_seen':>6} {'dev0':>6} {'dev@keep':>8} {'sp_keep':>7} {'a_fit':>6} {'outside':>7}  deviation at s after")
     for ap_name in a.autopilot:
         with tempfile.TemporaryDirectory(prefix="lostdev-") as tmp:
             run = sitl.run(sc, Path(tmp), sitl.SitlSettings(autopilot=ap_name,
@@ -109,7 +112,7 @@ def main(argv=None) -> int:
             row = {"autopilot": ap_name, **deviation_row(run, sc.leader.name, lim, a.watch_s)}
         rows.append(row)
         print(f"{ap_name:10} {row['action']:7} {row['speed_seen_mps']:6.2f} {row['dev0_m']:6.3f} "
-              f"{row['dev_keep_m']:8.3f} {row['a_dev_fit_mps2']:6.3f} {row['outside_region_m']:7.3f}  "
+              f"{row['dev_keep_m']:8.3f} {row['dev_setpoint_keep_m']:7.3f} {row['a_dev_fit_mps2']:6.3f} {row['outside_region_m']:7.3f}  "
               f"{row['dev_at_s_m']}", flush=True)
     doc = {"scenario": sc.name, "kill_s": a.kill_s, "keep_s": lim.keep_s, "a_dev_mps2": lim.a_dev_mps2,
            "plan_tracking_m": lim.plan_tracking_m, "rows": rows}
