@@ -20,7 +20,7 @@ compares the simulator's ground truth of the leader after its last message with 
 
 Usage::
 
-    ./scripts/lostdev [--autopilot px4 ardupilot] [--kill-s 4] [--out FILE.json]
+    ./scripts/lostdev [--autopilot px4 ardupilot] [--kill-s 4] [--px4-sih BUILD_DIR] [--out FILE.json]
 
 Prints one row per flight and writes the rows as JSON. Real time: about a minute per flight.
 """
@@ -96,6 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--autopilot", nargs="+", default=["px4", "ardupilot"], choices=["px4", "ardupilot"])
     ap.add_argument("--kill-s", type=float, default=4.0, help="flight time of the kill, s (default 4)")
     ap.add_argument("--watch-s", type=float, default=6.0, help="how long the region is checked, s (default 6)")
+    ap.add_argument("--px4-sih", type=Path, default=None, metavar="DIR",
+                    help="also fly one real PX4 SIH build (companion/ground/real_sitl.py: .../build/px4_sitl_sih)")
     ap.add_argument("--out", type=Path, default=None, help="JSON file for the rows")
     a = ap.parse_args(argv)
     if not a.kill_s > 0 or not a.watch_s > 0:
@@ -105,10 +107,19 @@ def main(argv=None) -> int:
     lim = LostLimits(ground_z_ned_m=sc.ground_z_ned_m)
     rows = []
     print(f"{'autopilot':10} {'action':7} {'v_seen':>6} {'dev0':>6} {'dev@keep':>8} {'sp_keep':>7} {'a_fit':>6} {'outside':>7}  deviation at s after")
-    for ap_name in a.autopilot:
+    flights = [(n, sitl.SitlSettings(autopilot=n, kill_at_flight_s=((sc.leader.name, a.kill_s),))) for n in a.autopilot]
+    if a.px4_sih is not None:
+        from companion.ground import real_sitl
+
+        try:
+            launcher = real_sitl.launcher_for("px4-sitl", a.px4_sih)
+        except real_sitl.LoopUnavailable as exc:
+            print(f"lostdev: --px4-sih: {exc}", file=sys.stderr)
+            return 2
+        flights.append(("px4-sih", sitl.SitlSettings(launcher=launcher, kill_at_flight_s=((sc.leader.name, a.kill_s),))))
+    for ap_name, settings in flights:
         with tempfile.TemporaryDirectory(prefix="lostdev-") as tmp:
-            run = sitl.run(sc, Path(tmp), sitl.SitlSettings(autopilot=ap_name,
-                                                           kill_at_flight_s=((sc.leader.name, a.kill_s),)))
+            run = sitl.run(sc, Path(tmp), settings)
             row = {"autopilot": ap_name, **deviation_row(run, sc.leader.name, lim, a.watch_s)}
         rows.append(row)
         print(f"{ap_name:10} {row['action']:7} {row['speed_seen_mps']:6.2f} {row['dev0_m']:6.3f} "
