@@ -107,9 +107,17 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     # where it was at the speed it had
     (off,) = lost_region(seen + [0.0, 0.2, 0.0], plan.sample(t_seen).vel_ned_mps + [0.3, 0.0, 0.0], 5.0,
                          PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
-    assert np.isclose(off.hi_ned_m[1], seen[1] + 0.2 + dev + brake_back)
-    fwd = min(LIM.v_xy_max_mps, 1.3 + dv) ** 2 / (2 * LIM.a_max_mps2)
-    assert np.isclose(off.hi_ned_m[0], seen[0] + 1.3 * LIM.keep_s + dev + fwd)
+    # with the acceleration its setpoint layer last commanded: the plan's plus the feedback pulling it back
+    from companion.core.lost import last_command_mps2
+    a = last_command_mps2(plan.sample(t_seen), seen + [0.0, 0.2, 0.0], plan.sample(t_seen).vel_ned_mps + [0.3, 0, 0], LIM)
+    assert np.allclose(a, [-LIM.kv_xy_ps * 0.3, -LIM.kp_xy_ps2 * 0.2, 0.0])
+    k = LIM.keep_s
+    v_end = 1.3 + a[0] * k
+    fwd = min(LIM.v_xy_max_mps, max(v_end, 0.0) + dv) ** 2 / (2 * LIM.a_max_mps2)
+    x_far = max(1.3 * t + 0.5 * a[0] * t * t for t in np.linspace(0, k, 15))
+    assert np.isclose(off.hi_ned_m[0], seen[0] + x_far + dev + fwd, atol=0.02)
+    # pulled back west: its start is the furthest east, plus braking from the deviation only
+    assert np.isclose(off.hi_ned_m[1], seen[1] + 0.2 + dev + dv ** 2 / (2 * LIM.a_max_mps2), atol=0.02)
     # hovering when last seen at the start of a plan that accelerates: it stays (its setpoint was a hover)
     from companion.core.history import History
     h = History(Trajectory.hover(0.0, P, 0.0, 3.0))

@@ -16,7 +16,8 @@ Model (:func:`lost_region`)
 - Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
   holding, landing or returning) the peer keeps its last attitude setpoint. With its last published plan
   known (and its last position within ``plan_tracking_m`` of it) it keeps the setpoint it was flying:
-  from its published position and velocity on with the plan's acceleration at that time, within
+  from its published position and velocity on with the acceleration its setpoint layer last commanded
+  (the plan's then plus the feedback on its error, :func:`last_command_mps2`), within
   ``0.5 a_dev t^2 + state_error_m`` of that (``a_dev_mps2``: how far its acceleration may drift from that
   setpoint's; measured, docs/ARCHITECTURE.md); without a published velocity, along the plan within
   ``plan_tracking_m + 0.5 a_dev t^2``. Never further than its speed limits
@@ -118,6 +119,12 @@ class LostLimits:
         published velocity the deviation from the plan starts at this).
     state_error_m : float
         How far its true position may be from its published one (estimate and age), m.
+    kp_xy_ps2, kp_z_ps2, kv_xy_ps, kv_z_ps : float
+        The setpoint layer's feedback gains (``companion.onboard.setpoint.SetpointGains``): with them its
+        last commanded acceleration is its plan's plus the feedback on its error then
+        (:func:`last_command_mps2`).
+    a_cmd_max_mps2 : float
+        Horizontal acceleration its setpoint layer can command (its tilt limit), m/s^2.
     """
 
     v_xy_max_mps: float = 3.0
@@ -131,6 +138,11 @@ class LostLimits:
     a_dev_mps2: float = 0.25
     plan_tracking_m: float = 0.5
     state_error_m: float = 0.1
+    kp_xy_ps2: float = 2.0
+    kp_z_ps2: float = 3.0
+    kv_xy_ps: float = 2.5
+    kv_z_ps: float = 3.5
+    a_cmd_max_mps2: float = 3.6
 
     def __post_init__(self):
         for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
@@ -180,7 +192,7 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
             pts, vels = plan.sample_many(ts)[:2]
             dev0, v_end = limits.plan_tracking_m, vels[-1]
         else:
-            acc = np.asarray(seen.acc_ned_mps2, float)
+            acc = last_command_mps2(seen, p, v, limits)
             tau = np.linspace(0.0, t_free, n)[:, None]
             pts = p + v * tau + 0.5 * acc * tau ** 2
             dev0, v_end = 0.0, v + acc * t_free
@@ -218,6 +230,22 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
                       np.array([home_xy[0] + half_xy[0], home_xy[1] + half_xy[1], limits.ground_z_ned_m]),
                       limits, "lost: return landing"))
     return tuple(boxes)
+
+
+def last_command_mps2(seen, pos_ned_m, vel_ned_mps, limits: LostLimits) -> np.ndarray:
+    """The acceleration a vehicle's setpoint layer last commanded (and its autopilot keeps once the
+    companion is silent): its plan's at that time (``seen``: the plan's ``TrajState``) plus the feedback
+    on its position and velocity error (``LostLimits.kp_*`` / ``kv_*``, the setpoint layer's gains),
+    horizontally within ``a_cmd_max_mps2``."""
+    e_p = np.asarray(seen.pos_ned_m, float) - np.asarray(pos_ned_m, float)
+    e_v = np.asarray(seen.vel_ned_mps, float) - np.asarray(vel_ned_mps, float)
+    kp = np.array([limits.kp_xy_ps2, limits.kp_xy_ps2, limits.kp_z_ps2])
+    kv = np.array([limits.kv_xy_ps, limits.kv_xy_ps, limits.kv_z_ps])
+    a = np.asarray(seen.acc_ned_mps2, float) + kp * e_p + kv * e_v
+    h = float(np.hypot(a[0], a[1]))
+    if h > limits.a_cmd_max_mps2:
+        a[:2] *= limits.a_cmd_max_mps2 / h
+    return a
 
 
 def _box(lo, hi, limits: LostLimits, name: str) -> Box:

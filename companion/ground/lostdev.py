@@ -8,12 +8,14 @@ compares the simulator's ground truth of the leader after its last message with 
 - ``dev0_m``: the deviation when it was last heard (its tracking error then);
 - ``dev_keep_m``: the largest deviation from the plan until its failsafe engages (``keep_s`` later);
 - ``dev_setpoint_keep_m`` and ``a_dev_fit_mps2``: the largest distance, until the failsafe engages, from
-  where it would be keeping the setpoint it was flying (its position and velocity then, with its plan's
-  acceleration then: the model of ``lost_region``), and the smallest ``a`` with that distance
+  where it would be keeping the setpoint it was flying (its position and velocity then, with the
+  acceleration its setpoint layer last commanded, ``lost.last_command_mps2``: the model of ``lost_region``), and the smallest ``a`` with that distance
   ``<= 0.5 a t^2`` (what ``a_dev_mps2`` must cover);
 - ``dev_at_s_m``: the deviation 0.5 ... 4 s after it was last heard (after the failsafe engages it
   brakes away from the plan, which flies on: that growth is the failsafe's, covered by the braking
   term of the region, not by ``a_dev``);
+- ``plan_trusted``: its error then was within ``plan_tracking_m`` (the region uses that model only then;
+  otherwise the speed-limit box);
 - ``outside_region_m``: how far the true position ever was outside the region the formation step
   predicted for it (``lost_region`` with the published loss action and the default ``LostLimits``),
   over ``--watch-s`` seconds (0: always inside).
@@ -41,7 +43,7 @@ SCENARIO = ROOT / "tests" / "data" / "sitl_trio.toml"
 
 def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
     """The measurements of one flight (see the module docstring) from a ``sitl.SitlRun``."""
-    from companion.core.lost import LossAction, LossBehaviour, PeerMode, lost_region
+    from companion.core.lost import LossAction, LossBehaviour, PeerMode, last_command_mps2, lost_region
     from companion.onboard.events import traj_from_b64
 
     ev = run.events[leader]
@@ -65,7 +67,7 @@ def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
     tau = tv - tv[0]
     dev = np.linalg.norm(p - plan.sample_many(tv)[0], axis=1)   # from the plan (for information)
     vel = np.gradient(p, tv, axis=0)
-    acc = np.asarray(plan.sample(float(tv[0])).acc_ned_mps2, float)   # the setpoint it was flying
+    acc = last_command_mps2(plan.sample(float(tv[0])), p[0], vel[0], lim)   # the setpoint it was flying
     kept = p[0] + vel[0] * tau[:, None] + 0.5 * acc * tau[:, None] ** 2
     dev_sp = np.linalg.norm(p - kept, axis=1)                         # from that setpoint, kept
     keep = tau <= lim.keep_s
@@ -82,7 +84,7 @@ def deviation_row(run, leader: str, lim, watch_s: float) -> dict:
     profile = {f"{x:g}": round(float(np.interp(x, tau, dev)), 3) for x in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
                if x <= tau[-1]}
     return {"action": action.value, "dev0_m": round(float(dev[0]), 3), "dev_setpoint_keep_m": round(float(dev_sp[keep].max()), 3),
-            "dev_at_s_m": profile,
+            "dev_at_s_m": profile, "plan_trusted": bool(dev[0] <= lim.plan_tracking_m),
             "dev_keep_m": round(float(dev[keep].max()), 3), "a_dev_fit_mps2": round(a_fit, 3),
             "outside_region_m": round(outside, 3), "speed_seen_mps": round(float(np.linalg.norm(v_seen)), 2)}
 
