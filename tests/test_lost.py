@@ -125,7 +125,7 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     go = h.composite()
     (stay,) = lost_region(P, np.zeros(3), 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=go,
                           t_seen_s=2.9)
-    assert stay.hi_ned_m[0] - P[0] < 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.state_error_m + 0.1
+    assert stay.hi_ned_m[0] - P[0] <= dev + dv ** 2 / (2 * LIM.a_max_mps2) + 1e-9   # not along the plan
     # a plan it was not flying (its last position far from it) is not trusted: the speed-limit box
     (far,) = lost_region(seen + [0.0, 3.0, 0.0], None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM,
                          plan=plan, t_seen_s=t_seen)

@@ -169,7 +169,11 @@ def test_a_silent_peer_is_avoided_where_its_autopilot_will_take_it_and_each_vehi
     assert list(inspect.signature(FakeMPC.solve).parameters) == list(inspect.signature(FollowerMPC.solve).parameters)
     h = harness().start()
     assert h.wait(lambda: len(h.svc.mpc.calls) >= 2, 5.0)
-    assert not any(h.svc.mpc.regions)
+    def lost(boxes):   # the lost regions among the MPC's boxes (the others are downwash columns)
+        return [b for b in boxes if not b.name.startswith("downwash")]
+
+    assert not any(lost(r) for r in h.svc.mpc.regions)
+    assert any(h.svc.mpc.regions)              # every other vehicle's downwash columns
     # f1 publishes what its autopilot does on loss (the fake's COM_OBL_RC_ACT = 0: return at 5 m)
     st = h.bus.mine(Kind.STATUS)[-1]
     assert st.loss_action is LossAction.RETURN and st.return_alt_m == 5.0
@@ -178,7 +182,7 @@ def test_a_silent_peer_is_avoided_where_its_autopilot_will_take_it_and_each_vehi
     h.bus.set_alive({"leader"})
     n = len(h.svc.mpc.calls)
     assert h.wait(lambda: len(h.svc.mpc.calls) >= n + 2, 5.0)
-    regions = h.svc.mpc.regions[-1]
+    regions = lost(h.svc.mpc.regions[-1])
     assert regions, h.svc.mpc.calls[-3:]
     (box,) = regions                           # f2 said its autopilot lands: a column down to the ground
     assert box.hi_ned_m[2] == pytest.approx(-h.sc.ground_alt_m)

@@ -111,9 +111,9 @@ class LostLimits:
         follower MPC's horizon), s.
     a_dev_mps2 : float
         While it keeps its last setpoint, how much its acceleration may differ from its last published
-        plan's, m/s^2. Measured in the project simulator (``./scripts/lostdev``, docs/ARCHITECTURE.md
-        "Lost vehicles: measured deviation"): at most 0.03 m/s^2 over ``keep_s`` in both personalities;
-        0.25 keeps room for wind gusts and real airframes.
+        setpoint's, m/s^2. Measured in the project simulator (``./scripts/lostdev``, docs/ARCHITECTURE.md
+        "Lost vehicles: measured deviation"): up to 0.40 (ArduPilot personality, which levels after
+        ``GUID_TIMEOUT``) and 0.99 (PX4 personality, a vehicle 0.7 m off its plan) over ``keep_s``.
     plan_tracking_m : float
         Its plan is used only when its last position was within this of the plan, m (without a
         published velocity the deviation from the plan starts at this).
@@ -135,7 +135,7 @@ class LostLimits:
     keep_s: float = 1.4
     corridor_step_m: float = 1.0
     lookahead_s: float = 2.5
-    a_dev_mps2: float = 0.25
+    a_dev_mps2: float = 1.0
     plan_tracking_m: float = 0.5
     state_error_m: float = 0.1
     kp_xy_ps2: float = 2.0
