@@ -14,7 +14,10 @@ ground truth:
 - ``tracking_rms_m`` / ``tracking_max_m``: the worst follower's distance to its own plan (RMS, max: how
   far real tracking strays from what the planner kept clear), ``contacts`` and ``outcome``.
 
-Prints a table and writes ``{"rows": [...], "summary": {...}}`` as JSON. Each flight takes about a
+A run counts only when the formation reached the goal and every companion exited 0 (``flew``): on a
+starved machine the simulator can stall and every companion lose its autopilot link before take-off.
+Prints a table and writes ``{"rows": [...], "summary": {...}}`` as JSON (exit 0 when every run flew and
+met the targets, 1 otherwise, 2 on bad arguments). Each flight takes about a
 minute of real time; the numbers are pessimistic on a loaded machine by design.
 """
 from __future__ import annotations
@@ -67,18 +70,26 @@ def run_row(sc, run, metrics: dict) -> dict:
             "downwash_s": metrics.get("follower_downwash_s"),
             "tracking_rms_m": max(rms) if rms else None, "tracking_max_m": max(mx) if mx else None,
             "tracking_rms_by_follower_m": track,
-            "contacts": int(run.truth.get("collisions", 0)), "outcome": run.record.outcome.value}
+            "contacts": int(run.truth.get("collisions", 0)), "outcome": run.record.outcome.value,
+            "exit_codes": dict(run.exit_codes)}
+
+
+def flew(row: dict) -> bool:
+    """A run measures something only when the formation flew it to the goal with every companion exiting
+    0 (a run whose companions all lost their autopilot link, the simulator starved, flew nothing)."""
+    codes = row.get("exit_codes") or {}
+    return row.get("outcome") == "reached" and bool(codes) and all(c == 0 for c in codes.values())
 
 
 def summary(rows: list[dict]) -> dict:
-    """Worst and median margin, worst downwash time, and whether every run met the targets."""
+    """Worst and median margin, worst downwash time, and whether every run flew and met the targets."""
     m = [r["margin_m"] for r in rows if r.get("margin_m") is not None]
     dw = [r["downwash_s"] or 0.0 for r in rows]
-    return {"runs": len(rows), "margin_worst_m": min(m) if m else None,
+    return {"runs": len(rows), "runs_flown": sum(flew(r) for r in rows), "margin_worst_m": min(m) if m else None,
             "margin_median_m": statistics.median(m) if m else None, "downwash_worst_s": max(dw, default=None),
             "contacts": sum(r["contacts"] for r in rows),
             "passed": bool(rows) and len(m) == len(rows) and min(m) >= 0.0 and max(dw) == 0.0
-            and all(r["contacts"] == 0 for r in rows)}
+            and all(r["contacts"] == 0 for r in rows) and all(flew(r) for r in rows)}
 
 
 def main(argv=None) -> int:
@@ -127,8 +138,9 @@ def main(argv=None) -> int:
               f"{f(row['downwash_s'], 10, 2)} {f(row['tracking_rms_m'], 9)} {f(row['tracking_max_m'], 9)} "
               f"{row['contacts']:8d} {row['outcome']}", flush=True)
     s = summary(rows)
-    print(f"worst margin {s['margin_worst_m']} m, median {s['margin_median_m']} m, worst downwash "
-          f"{s['downwash_worst_s']} s, contacts {s['contacts']}: {'PASS' if s['passed'] else 'FAIL'}")
+    print(f"{s['runs_flown']} of {s['runs']} runs flown to the goal; worst margin {s['margin_worst_m']} m, median "
+          f"{s['margin_median_m']} m, worst downwash {s['downwash_worst_s']} s, contacts {s['contacts']}: "
+          f"{'PASS' if s['passed'] else 'FAIL'}")
     if a.out is not None:
         a.out.write_text(json.dumps({"scenario": sc.name, "hogs": a.hogs, "rows": rows, "summary": s}, indent=1))
     return 0 if s["passed"] else 1
