@@ -170,15 +170,16 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
 @pytest.mark.network
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("SITL_SUCCESSION"), reason=(
-    "opt-in (SITL_SUCCESSION=1, ~90 s): an expected failure, see the xfail reason"))
+    "opt-in (SITL_SUCCESSION=1, ~60-100 s) until it has passed on a quiet machine, see the xfail reason"))
 @pytest.mark.xfail(strict=False, reason=(
-    "known limitation: with the simulator's default offboard-loss action (return at 5 m) the dead leader's "
-    "region (climb box round its last position, landing column at its home) contains both followers of this "
-    "2 m formation, whose MPC then finds no plan that does not get closer and lands f2 by the failure ladder; "
-    "f1 does take over within the bound. Needs a measured a_dev / keep time and a hold or land loss action"))
+    "not yet seen passing: every vehicle publishes the Land the SITL runner configures (no Return region any "
+    "more); the successor no longer stops where the dead leader hovered (it goes on to the goal) and a silent "
+    "vehicle's region now starts from its last commanded acceleration; of 4 runs at load 7-18, 3 were void "
+    "(the starved simulator: every companion lost its autopilot link at once) and 1, before the region change, "
+    "had f1 at the goal with 0 contacts but f2 landed by the failure ladder from inside the dead leader's region"))
 def test_leader_companion_killed_the_first_follower_leads_the_formation_to_the_goal(tmp_path):
     """Leader loss with succession end to end: the leader's companion is killed (SIGKILL) mid-flight; its
-    autopilot flies its offboard-loss failsafe (the simulator's default: return at 5 m); f1, first in the
+    autopilot flies its offboard-loss failsafe (Land, as the SITL runner configures it); f1, first in the
     configured order, takes over the leader's last plan and leads f2 to the goal; nobody touches anybody."""
     sc = scenario.load(DATA / "sitl_trio.toml")
     kill_s = 4.0
