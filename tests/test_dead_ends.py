@@ -104,7 +104,9 @@ def test_a_follower_past_its_slot_turns_round_and_flies_back():
 def test_a_follower_trapped_in_a_pocket_flies_out_round_it():
     rec, m = _flies_home(POCKET, "pocket")
     f1 = rec.track("f1").pos_ned_m
-    assert f1[:, 0].max() > 12.0 and (f1[:, 1] < 1.0).any()   # it left the pocket (south-west) and went round
+    # it left the pocket and went round it (either side: west of it the leader's path and its downwash
+    # columns, east of it open air)
+    assert f1[:, 0].max() > 12.0 and ((f1[:, 1] < 1.0).any() or (f1[:, 1] > 5.0).any())
 
 
 def test_recovery_reference_goes_round_boxes_and_never_below_them():

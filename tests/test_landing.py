@@ -70,6 +70,7 @@ radius_m = 0.35
 slot = [2.5, 0.0, 1.5]
 [formation]
 start_alt_m = 2.5
+downwash_depth_m = 0.0   # a stacked formation (refused with the default downwash column)
 start_yaw_deg = 0.0
 [goal]
 position = [8.0, 0.0, 2.5]
