@@ -172,11 +172,13 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
 @pytest.mark.skipif(not os.environ.get("SITL_SUCCESSION"), reason=(
     "opt-in (SITL_SUCCESSION=1, ~60-100 s) until it has passed on a quiet machine, see the xfail reason"))
 @pytest.mark.xfail(strict=False, reason=(
-    "not yet seen passing: every vehicle publishes the Land the SITL runner configures (no Return region any "
-    "more); the successor no longer stops where the dead leader hovered (it goes on to the goal) and a silent "
-    "vehicle's region now starts from its last commanded acceleration; of 4 runs at load 7-18, 3 were void "
-    "(the starved simulator: every companion lost its autopilot link at once) and 1, before the region change, "
-    "had f1 at the goal with 0 contacts but f2 landed by the failure ladder from inside the dead leader's region"))
+    "known limitation: every vehicle publishes the Land the SITL runner configures (no Return region any more) "
+    "and the successor no longer stops where the dead leader hovered; but the dead leader's Land region "
+    "(its last commanded acceleration kept for keep_s = 1.4 s within a_dev = 1.0 m/s^2, plus braking: about "
+    "1.6 m round its path) can cover the goal and f2's slot: in the one valid run of 5 at load 7-18 (the "
+    "others: the starved simulator, every companion lost its autopilot link) f1 took over 1.0 s after the kill "
+    "with 0 contacts but ended 3.9 m from the goal (the leader landed 1.1 m from it) and f2, inside the region, "
+    "landed by the failure ladder"))
 def test_leader_companion_killed_the_first_follower_leads_the_formation_to_the_goal(tmp_path):
     """Leader loss with succession end to end: the leader's companion is killed (SIGKILL) mid-flight; its
     autopilot flies its offboard-loss failsafe (Land, as the SITL runner configures it); f1, first in the
