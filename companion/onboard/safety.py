@@ -210,7 +210,7 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
 
 def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, failsafe: FailsafeConfig,
                 limits=None, ground_alt_m: float = 0.0, succession=(),
-                downwash: formation.Downwash = formation.Downwash()) -> formation.StepConfig:
+                downwash: formation.Downwash | None = None) -> formation.StepConfig:
     """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config; a lost
     peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``);
     ``succession``: the follower order used with ``on_leader_lost = "succeed"``; ``downwash``: the
@@ -227,7 +227,7 @@ def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, fail
         leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND,
         tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, max_solve_s=timeouts.max_solve_s,
         succession=tuple(succession) if failsafe.on_leader_lost is LeaderLostAction.SUCCEED else (),
-        downwash=downwash)
+        downwash=formation.Downwash() if downwash is None else downwash)
 
 
 _STEP_DECISIONS = {
