@@ -94,7 +94,7 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     seen = plan.sample(t_seen).pos_ned_m
     (box,) = lost_region(seen, plan.sample(t_seen).vel_ned_mps, 5.0, PeerMode.OFFBOARD,
                          LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
-    dev = 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.plan_tracking_m
+    dev = 0.5 * LIM.a_dev_mps2 * LIM.keep_s ** 2 + LIM.state_error_m   # exactly on its plan when last seen
     dv = LIM.a_dev_mps2 * LIM.keep_s
     brake_fwd = min(LIM.v_xy_max_mps, 1.0 + dv) ** 2 / (2 * LIM.a_max_mps2)   # braking along its motion
     brake_back = dv ** 2 / (2 * LIM.a_max_mps2)                              # and from the deviation only
@@ -103,6 +103,29 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     assert np.isclose(box.lo_ned_m[0], seen[0] - dev - brake_back)
     assert np.isclose(box.hi_ned_m[1], seen[1] + dev + brake_back)
     assert box.hi_ned_m[1] - box.lo_ned_m[1] < 2 * (LIM.v_xy_max_mps * LIM.keep_s)   # tighter than the speed box
+    # off its plan when last seen (0.2 m east, 0.3 m/s faster): it keeps the setpoint it was flying, from
+    # where it was at the speed it had
+    (off,) = lost_region(seen + [0.0, 0.2, 0.0], plan.sample(t_seen).vel_ned_mps + [0.3, 0.0, 0.0], 5.0,
+                         PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=plan, t_seen_s=t_seen)
+    # with the acceleration its setpoint layer last commanded: the plan's plus the feedback pulling it back
+    from companion.core.lost import last_command_mps2
+    a = last_command_mps2(plan.sample(t_seen), seen + [0.0, 0.2, 0.0], plan.sample(t_seen).vel_ned_mps + [0.3, 0, 0], LIM)
+    assert np.allclose(a, [-LIM.kv_xy_ps * 0.3, -LIM.kp_xy_ps2 * 0.2, 0.0])
+    k = LIM.keep_s
+    v_end = 1.3 + a[0] * k
+    fwd = min(LIM.v_xy_max_mps, max(v_end, 0.0) + dv) ** 2 / (2 * LIM.a_max_mps2)
+    x_far = max(1.3 * t + 0.5 * a[0] * t * t for t in np.linspace(0, k, 15))
+    assert np.isclose(off.hi_ned_m[0], seen[0] + x_far + dev + fwd, atol=0.02)
+    # pulled back west: its start is the furthest east, plus braking from the deviation only
+    assert np.isclose(off.hi_ned_m[1], seen[1] + 0.2 + dev + dv ** 2 / (2 * LIM.a_max_mps2), atol=0.02)
+    # hovering when last seen at the start of a plan that accelerates: it stays (its setpoint was a hover)
+    from companion.core.history import History
+    h = History(Trajectory.hover(0.0, P, 0.0, 3.0))
+    h.adopt(3.0, Trajectory(3.0, P, 0.0, [Element(2.0, 0.0, 0.0, 10.0)], v0_tau_mps=0.0))
+    go = h.composite()
+    (stay,) = lost_region(P, np.zeros(3), 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM, plan=go,
+                          t_seen_s=2.9)
+    assert stay.hi_ned_m[0] - P[0] <= dev + dv ** 2 / (2 * LIM.a_max_mps2) + 1e-9   # not along the plan
     # a plan it was not flying (its last position far from it) is not trusted: the speed-limit box
     (far,) = lost_region(seen + [0.0, 3.0, 0.0], None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM,
                          plan=plan, t_seen_s=t_seen)

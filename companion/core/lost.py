@@ -15,8 +15,12 @@ Model (:func:`lost_region`)
 ---------------------------
 - Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
   holding, landing or returning) the peer keeps its last attitude setpoint. With its last published plan
-  known it flies on along that plan with an error growing as ``0.5 a_dev t^2`` (``a_dev_mps2``: the
-  acceleration its last setpoint may differ from the plan's by), never further than its speed limits
+  known (and its last position within ``plan_tracking_m`` of it) it keeps the setpoint it was flying:
+  from its published position and velocity on with the acceleration its setpoint layer last commanded
+  (the plan's then plus the feedback on its error, :func:`last_command_mps2`), within
+  ``0.5 a_dev t^2 + state_error_m`` of that (``a_dev_mps2``: how far its acceleration may drift from that
+  setpoint's; measured, docs/ARCHITECTURE.md); without a published velocity, along the plan within
+  ``plan_tracking_m + 0.5 a_dev t^2``. Never further than its speed limits
   allow from where it was seen. Without a plan it may go anywhere its speed limits allow: a box round its
   last position growing by ``v_xy_max_mps`` horizontally, ``v_up_max_mps`` up and ``v_down_max_mps`` down
   per second. An unknown action (or a mode a pilot chose) never stops the growth.
@@ -107,10 +111,20 @@ class LostLimits:
         follower MPC's horizon), s.
     a_dev_mps2 : float
         While it keeps its last setpoint, how much its acceleration may differ from its last published
-        plan's, m/s^2 (an assumption: the setpoint layer's feedback on the plan).
+        setpoint's, m/s^2. Measured in the project simulator (``./scripts/lostdev``, docs/ARCHITECTURE.md
+        "Lost vehicles: measured deviation"): up to 0.40 (ArduPilot personality, which levels after
+        ``GUID_TIMEOUT``) and 0.99 (PX4 personality, a vehicle 0.7 m off its plan) over ``keep_s``.
     plan_tracking_m : float
-        Its plan is used only when its last position was within this of the plan (then also added to
-        the plan's box), m.
+        Its plan is used only when its last position was within this of the plan, m (without a
+        published velocity the deviation from the plan starts at this).
+    state_error_m : float
+        How far its true position may be from its published one (estimate and age), m.
+    kp_xy_ps2, kp_z_ps2, kv_xy_ps, kv_z_ps : float
+        The setpoint layer's feedback gains (``companion.onboard.setpoint.SetpointGains``): with them its
+        last commanded acceleration is its plan's plus the feedback on its error then
+        (:func:`last_command_mps2`).
+    a_cmd_max_mps2 : float
+        Horizontal acceleration its setpoint layer can command (its tilt limit), m/s^2.
     """
 
     v_xy_max_mps: float = 3.0
@@ -123,6 +137,12 @@ class LostLimits:
     lookahead_s: float = 2.5
     a_dev_mps2: float = 1.0
     plan_tracking_m: float = 0.5
+    state_error_m: float = 0.1
+    kp_xy_ps2: float = 2.0
+    kp_z_ps2: float = 3.0
+    kv_xy_ps: float = 2.5
+    kv_z_ps: float = 3.5
+    a_cmd_max_mps2: float = 3.6
 
     def __post_init__(self):
         for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
@@ -163,15 +183,24 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
     v_xy = limits.v_xy_max_mps if t_free > 0 else float(np.hypot(v[0], v[1]))
     if (plan is not None and t_seen_s is not None and t_free > 0
             and np.linalg.norm(plan.sample(t_seen_s).pos_ned_m - p) <= limits.plan_tracking_m):
-        # it flies on along its last plan, within a_dev of it (and never beyond the speed-limit box)
-        ts = np.linspace(t_seen_s, t_seen_s + t_free, max(2, int(math.ceil(t_free / 0.1)) + 1))
-        pts, vels = plan.sample_many(ts)[:2]
-        dev = 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.plan_tracking_m
+        # it keeps the setpoint it was flying when last heard: from its published state on with the
+        # plan's acceleration then, within 0.5 a_dev t^2 of that (never beyond the speed-limit box)
+        seen = plan.sample(t_seen_s)
+        n = max(2, int(math.ceil(t_free / 0.1)) + 1)
+        if vel_ned_mps is None:   # no velocity published: along the plan, from its tracking bound
+            ts = np.linspace(t_seen_s, t_seen_s + t_free, n)
+            pts, vels = plan.sample_many(ts)[:2]
+            dev0, v_end = limits.plan_tracking_m, vels[-1]
+        else:
+            acc = last_command_mps2(seen, p, v, limits)
+            tau = np.linspace(0.0, t_free, n)[:, None]
+            pts = p + v * tau + 0.5 * acc * tau ** 2
+            dev0, v_end = 0.0, v + acc * t_free
+        dev = dev0 + 0.5 * limits.a_dev_mps2 * t_free ** 2 + limits.state_error_m
         lo_p, hi_p = np.maximum(lo, pts.min(axis=0) - dev), np.minimum(hi, pts.max(axis=0) + dev)
         if np.all(lo_p <= hi_p):
-            # braking from its plan's velocity plus the deviation, axis by axis in its direction
+            # braking from that velocity plus the deviation, axis by axis in its direction
             dv = limits.a_dev_mps2 * t_free
-            v_end = vels[-1]
             fwd = np.minimum(np.maximum(v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
             back = np.minimum(np.maximum(-v_end[:2], 0.0) + dv, limits.v_xy_max_mps)
             lo, hi = lo_p, hi_p
@@ -201,6 +230,22 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
                       np.array([home_xy[0] + half_xy[0], home_xy[1] + half_xy[1], limits.ground_z_ned_m]),
                       limits, "lost: return landing"))
     return tuple(boxes)
+
+
+def last_command_mps2(seen, pos_ned_m, vel_ned_mps, limits: LostLimits) -> np.ndarray:
+    """The acceleration a vehicle's setpoint layer last commanded (and its autopilot keeps once the
+    companion is silent): its plan's at that time (``seen``: the plan's ``TrajState``) plus the feedback
+    on its position and velocity error (``LostLimits.kp_*`` / ``kv_*``, the setpoint layer's gains),
+    horizontally within ``a_cmd_max_mps2``."""
+    e_p = np.asarray(seen.pos_ned_m, float) - np.asarray(pos_ned_m, float)
+    e_v = np.asarray(seen.vel_ned_mps, float) - np.asarray(vel_ned_mps, float)
+    kp = np.array([limits.kp_xy_ps2, limits.kp_xy_ps2, limits.kp_z_ps2])
+    kv = np.array([limits.kv_xy_ps, limits.kv_xy_ps, limits.kv_z_ps])
+    a = np.asarray(seen.acc_ned_mps2, float) + kp * e_p + kv * e_v
+    h = float(np.hypot(a[0], a[1]))
+    if h > limits.a_cmd_max_mps2:
+        a[:2] *= limits.a_cmd_max_mps2 / h
+    return a
 
 
 def _box(lo, hi, limits: LostLimits, name: str) -> Box:
