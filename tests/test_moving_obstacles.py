@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from companion.core.follower import FollowerSettings, _objects_at
-from companion.core.obstacles import Box, predicted_boxes
+from companion.core.obstacles import Box, predicted_boxes, windowed_boxes
 from companion.ground.fastloop import FastLoopSettings, FlightRecord, LoopOutcome, VehicleTrack, run
 from companion.ground.report import compute_metrics, plot_flight
-from companion.scenario import load
+from companion.scenario import load, loads
 
 
 def _box(**kw):
@@ -35,6 +35,84 @@ def test_the_leader_sees_where_a_moving_box_will_be_and_the_followers_where_it_i
     objs = _objects_at(ts, [b], [], [], FollowerSettings())
     assert objs.moving[0]   # moving margin, like a neighbour
     np.testing.assert_allclose(objs.centres[0][:, 1], [0.0, 0.5, 1.0])
+
+
+SHUTTLE = """
+[scenario]
+name = "shuttle_box"
+description = "a box shuttles 14 m back and forth across the leg at 1 m/s"
+scale = "1:1"
+[[vehicle]]
+name = "leader"
+role = "leader"
+start = [0.0, 0.0, 0.0]
+radius_m = 0.35
+[[vehicle]]
+name = "f1"
+role = "follower"
+start = [-2.0, -1.5, 0.0]
+radius_m = 0.35
+slot = [2.0, -1.5, 0.0]
+[[vehicle]]
+name = "f2"
+role = "follower"
+start = [-2.0, 1.5, 0.0]
+radius_m = 0.35
+slot = [2.0, 1.5, 0.0]
+[[obstacle]]
+name = "shuttle"
+min = [10.0, -8.0, 0.0]
+max = [11.0, -7.0, 8.0]
+velocity_mps = [0.0, 1.0, 0.0]
+travel_m = 14.0
+[formation]
+start_alt_m = 3.0
+start_yaw_deg = 0.0
+[goal]
+position = [22.0, 0.0, 3.0]
+radius_m = 0.5
+time_limit_s = 90.0
+"""
+
+
+def test_the_leader_sees_a_shuttling_box_where_it_will_be_as_it_passes():
+    b = Box((10.0, -8.0, -8.0), (11.0, -7.0, 0.0), "s", True, velocity_ned_mps=(0.0, 1.0, 0.0), travel_m=14.0)
+    (whole,) = predicted_boxes([b], 0.0)   # 8 s of a 1 m/s shuttle: 8 m of its 14 m range
+    ts = np.linspace(0.0, 8.0, 81)
+    ref = np.c_[2.0 * ts, np.zeros_like(ts), np.full_like(ts, -3.0)]   # passes x = 10.5 at t = 5.25 s
+    (seen,) = windowed_boxes([b], 0.0, ts, ref, reach_m=3.0, margin_s=1.0)
+    assert seen.hi_ned_m[1] - seen.lo_ned_m[1] < 0.7 * (whole.hi_ned_m[1] - whole.lo_ned_m[1])
+    for t in (4.5, 5.25, 6.0):   # where it is while the reference passes is inside what the leader sees
+        c = b.centers_at([t])[0]
+        assert seen.lo_ned_m[1] <= c[1] <= seen.hi_ned_m[1]
+    late = b.retimed(100.0)      # the same motion with its epoch in another time base
+    np.testing.assert_allclose(late.centers_at([105.25]), b.centers_at([5.25]))
+
+
+def test_the_leader_check_judges_a_moving_box_where_it_is_at_each_time():
+    from companion.core.elements import Trajectory
+    from companion.core.leader import LeaderPlanner, LeaderSettings
+
+    st = LeaderSettings()
+    b = Box((10.0, 3.0, -8.0), (11.0, 4.0, 0.0), "m", True, velocity_ned_mps=(0.0, -1.0, 0.0))
+    hover = Trajectory.hover(0.0, np.array([10.5, 0.0, -3.0]), 0.0, 20.0)   # the box reaches it at ~2 s
+    ok, clear, why = LeaderPlanner(st, [b]).check(hover, hover.pos0_ned_m)
+    assert not ok and clear < 0.0, why
+    ok, _, why = LeaderPlanner(st, [b.retimed(-10.0)]).check(hover, hover.pos0_ned_m)   # it passed long ago
+    assert ok, why
+
+
+@pytest.mark.slow
+def test_a_box_shuttling_across_the_leg_does_not_block_the_leader():
+    """The leader passes where the box is not at that time; with the whole 8 s sweep (the box over 8 m
+    of its 14 m range) it was blocked and the flight ended at its time limit."""
+    sc = loads(SHUTTLE, "shuttle_box.toml")
+    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
+    m = compute_metrics(rec)
+    assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"], rec.outcome
+    assert m["collisions"] == [], m["collisions"]
+    assert m["min_obstacle_clearance_m"] >= sc.follower_settings().r_a_m - 0.05
+    assert m["duration_s"] < 60.0
 
 
 def test_contacts_with_a_moving_box_are_judged_where_it_is():

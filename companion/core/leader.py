@@ -68,7 +68,7 @@ from typing import Sequence
 import numpy as np
 
 from companion.core.elements import Element, TrajState, Trajectory, TransitionLimits
-from companion.core.obstacles import Box
+from companion.core.obstacles import MOVING_HORIZON_S, Box, predicted_boxes, windowed_boxes
 from companion.core.results import SolveStatus
 from companion.core.visgraph import shortest_path
 
@@ -260,7 +260,7 @@ def grown_box(box: Box, horizontal_m: float, above_m: float, below_m: float) -> 
     """
     lo = np.asarray(box.lo_ned_m, float) - np.array([horizontal_m, horizontal_m, below_m])
     hi = np.asarray(box.hi_ned_m, float) + np.array([horizontal_m, horizontal_m, above_m])
-    return Box(tuple(lo), tuple(hi), box.name, box.known_to_leader)
+    return dataclasses.replace(box, lo_ned_m=tuple(lo), hi_ned_m=tuple(hi))   # a moving box keeps its motion
 
 
 @dataclass(frozen=True)
@@ -767,21 +767,48 @@ class LeaderPlanner:
     def __init__(self, settings: LeaderSettings, obstacles: Sequence[Box]):
         self.settings = settings
         self.boxes: tuple[Box, ...] = tuple(b for b in obstacles if b.known_to_leader)
-        st = settings
+        self._moving = any(b.moving for b in self.boxes)
+        self._set_view(predicted_boxes(self.boxes, 0.0) if self._moving else self.boxes)
+        # The obstacle set is fixed for a planner, so the slots are sized to it (unused slots cost time).
+        self._n_slots = max(1, min(settings.max_boxes, len(self.boxes)))
+        self._nlps: dict = {}
+
+    # -- moving boxes: the static view the graph and the optimiser plan against ----------------------------
+    def _set_view(self, view: Sequence[Box]) -> None:
+        """Grow the static boxes ``view`` (the known boxes, moving ones as static boxes) for the optimiser
+        (``_hold_boxes``) and the graph (``_graph_boxes``)."""
+        st = self.settings
         if st.hold_formation_clearance:
             # held by the optimiser and the check: r_a from these; the graph keeps a margin more
             # (a formation clearance below r_a holds r_a)
             self._hold_boxes = tuple(grown_box(b, max(0.0, st.r_f_m - st.r_a_m), max(0.0, st.r_f_up_m - st.r_a_m),
-                                               max(0.0, st.r_f_down_m - st.r_a_m)) for b in self.boxes)
+                                               max(0.0, st.r_f_down_m - st.r_a_m)) for b in view)
             gm = st.graph_margin_m
             self._graph_boxes = tuple(grown_box(b, st.r_f_m + gm, st.r_f_up_m + gm, st.r_f_down_m + gm)
-                                      for b in self.boxes)
+                                      for b in view)
         else:
-            self._hold_boxes = self.boxes
-            self._graph_boxes = tuple(grown_box(b, st.r_f_m, st.r_f_up_m, st.r_f_down_m) for b in self.boxes)
-        # The obstacle set is fixed for a planner, so the slots are sized to it (unused slots cost time).
-        self._n_slots = max(1, min(settings.max_boxes, len(self.boxes)))
-        self._nlps: dict = {}
+            self._hold_boxes = tuple(view)
+            self._graph_boxes = tuple(grown_box(b, st.r_f_m, st.r_f_up_m, st.r_f_down_m) for b in view)
+
+    def set_motion_epoch(self, t0_s: float) -> None:
+        """Moving boxes are at their corners at ``t0_s`` in the time base of the following calls (the
+        deployed leader plans at flight time 0, then re-plans in vehicle time from its formation start)."""
+        self.boxes = tuple(b.retimed(t0_s) if b.moving else b for b in self.boxes)
+
+    def _predict(self, t_s: float, ref_t_s, ref_pos_ned_m) -> None:
+        """The static view of the moving boxes for a plan starting at ``t_s`` that follows the reference
+        (``windowed_boxes``: each box where it will be while the reference passes near it)."""
+        st = self.settings
+        reach = max(st.r_f_m, st.r_f_up_m, st.r_f_down_m) + st.r_s_m + st.graph_margin_m
+        self._set_view(windowed_boxes(self.boxes, t_s, ref_t_s, ref_pos_ned_m, reach))
+
+    def _predict_straight(self, t_s: float, pos, goal) -> None:
+        """``_predict`` along the straight line to the goal at cruise speed (no plan yet)."""
+        pos, goal = np.asarray(pos, float), np.asarray(goal, float)
+        d = float(np.linalg.norm(goal - pos))
+        ts = t_s + np.linspace(0.0, MOVING_HORIZON_S, 41)
+        frac = np.minimum(self.settings.v_cruise_mps * (ts - t_s) / max(d, 1e-9), 1.0)
+        self._predict(t_s, ts, pos + frac[:, None] * (goal - pos))
 
     # -- problems, built once per size --------------------------------------------------------------
     def _nlp(self, n: int, solver: str | None = None, initial: bool = False) -> _LeaderNlp:
@@ -862,11 +889,24 @@ class LeaderPlanner:
         pos, vel, acc, yaw, yr = traj.sample_many(ts)
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(yaw))):
             return False, float("nan"), "not finite"
-        clear = min((float(np.min(b.distance(pos))) for b in self.boxes), default=float("inf"))
+        static = [b for b in self.boxes if not b.moving]
+        clear = min((float(np.min(b.distance(pos))) for b in static), default=float("inf"))
+        # moving boxes: where each is at every sample's time, over the prediction horizon
+        soon = ts <= t0 + MOVING_HORIZON_S
+        moving = [b for b in self.boxes if b.moving] if np.any(soon) else []
+        for b in moving:
+            clear = min(clear, float(np.min(b.distance_at(pos[soon], ts[soon]))))
         if clear < st.r_a_m - st.check_tol_m:
             return False, clear, f"clearance {clear:.3f} m < r_a {st.r_a_m} m"
         if st.hold_formation_clearance and self.boxes:
-            held = min(float(np.min(b.distance(pos))) for b in self._hold_boxes)
+            if not self._moving:
+                held = min(float(np.min(b.distance(pos))) for b in self._hold_boxes)
+            else:   # the hold boxes are the optimiser's static view: judge the moving boxes where they are
+                grow = (max(0.0, st.r_f_m - st.r_a_m), max(0.0, st.r_f_up_m - st.r_a_m),
+                        max(0.0, st.r_f_down_m - st.r_a_m))
+                held = min((float(np.min(grown_box(b, *grow).distance(pos))) for b in static), default=float("inf"))
+                for b in moving:
+                    held = min(held, float(np.min(grown_box(b, *grow).distance_at(pos[soon], ts[soon]))))
             if held < st.r_a_m - st.check_tol_m:
                 return False, clear, (f"formation clearance {st.r_a_m - held:.3f} m short (boxes grown by the "
                                       f"formation clearance r_f {st.r_f_m} m, above {st.r_f_up_m} m, below "
@@ -998,7 +1038,12 @@ class LeaderPlanner:
         """Graph path, Thales trajectory and optimisation of its near part from a state (see
         ``_initial_plan``); ``solve_time_s`` is the whole call."""
         t_call = time.perf_counter()
+        if self._moving:   # moving boxes where they will be as the leader flies straight to the goal
+            self._predict_straight(t_s, pos_ned_m, goal_ned_m)
         res = self._initial_plan(t_s, pos_ned_m, yaw_rad, goal_ned_m, v0_tau_mps, v0_nu_mps)
+        if self._moving and not res.status.usable:   # the detour changed the timing: their whole sweep
+            self._set_view(predicted_boxes(self.boxes, t_s))
+            res = self._initial_plan(t_s, pos_ned_m, yaw_rad, goal_ned_m, v0_tau_mps, v0_nu_mps)
         return dataclasses.replace(res, solve_time_s=time.perf_counter() - t_call)
 
     def _initial_plan(self, t_s: float, pos_ned_m, yaw_rad: float, goal_ned_m,
@@ -1061,6 +1106,9 @@ class LeaderPlanner:
                solver: str | None = None) -> LeaderResult:
         """Re-optimise the near part of the plan (see ``_replan``); ``solve_time_s`` is the whole call."""
         t_call = time.perf_counter()
+        if self._moving:   # moving boxes where they will be as the leader flies its plan
+            ts = np.linspace(t_s, max(t_s, min(previous.t_end_s, t_s + MOVING_HORIZON_S)), 41)
+            self._predict(t_s, ts, previous.sample_many(ts)[0])
         res = self._replan(t_s, state, previous, goal_ned_m, solver)
         return dataclasses.replace(res, solve_time_s=time.perf_counter() - t_call)
 

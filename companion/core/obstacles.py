@@ -5,6 +5,7 @@ distance to the box, smoothed for the optimiser.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -23,6 +24,14 @@ class Box:
         For logs and plots.
     known_to_leader : bool
         False for obstacles only the followers' short-horizon sensing sees (thesis figs. 7.7-7.9).
+    velocity_ned_mps : tuple of 3 floats
+        Constant velocity of a moving box, NED m/s (zeros: static).
+    travel_m : float or None
+        With a velocity: the box goes back and forth over this distance from its start along it.
+    t0_s : float
+        The time at which the box is at its corners (the motion's epoch), s, in the time base of the
+        code that asks where it is: 0 (the flight's start) in the scenario and the fast loop; the
+        deployed service re-bases it to vehicle time (``retimed``).
     """
 
     lo_ned_m: tuple[float, float, float]
@@ -31,6 +40,7 @@ class Box:
     known_to_leader: bool = True
     velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     travel_m: float | None = None
+    t0_s: float = 0.0
 
     def __post_init__(self):
         lo, hi = np.asarray(self.lo_ned_m, float), np.asarray(self.hi_ned_m, float)
@@ -43,6 +53,8 @@ class Box:
             raise ValueError(f"box {self.name!r}: velocity must be 3 finite numbers")
         if self.travel_m is not None and not (self.travel_m > 0 and math.isfinite(self.travel_m)):
             raise ValueError(f"box {self.name!r}: travel_m must be > 0")
+        if not math.isfinite(self.t0_s):
+            raise ValueError(f"box {self.name!r}: t0_s must be finite")
 
     @staticmethod
     def from_corners(a, b, name: str = "", known_to_leader: bool = True, velocity_ned_mps=(0.0, 0.0, 0.0),
@@ -51,17 +63,21 @@ class Box:
         return Box(tuple(np.minimum(a, b)), tuple(np.maximum(a, b)), name, known_to_leader,
                    tuple(float(x) for x in velocity_ned_mps), travel_m)
 
-    # -- motion: the corners above are the position at t = 0 (the flight's start) ----------------------
+    # -- motion: the corners above are the position at t = t0_s (0: the flight's start) -----------------
     @property
     def moving(self) -> bool:
         return bool(np.any(np.asarray(self.velocity_ned_mps) != 0.0))
 
+    def retimed(self, t0_s: float) -> "Box":
+        """The same box and motion with its epoch at ``t0_s`` (e.g. the flight's start in vehicle time)."""
+        return dataclasses.replace(self, t0_s=float(t0_s))
+
     def offset_at(self, t_s) -> np.ndarray:
-        """Displacement from the t = 0 position at time(s) ``t_s``, shape (3,) or (n, 3), NED metres.
+        """Displacement from the position at ``t0_s`` at time(s) ``t_s``, shape (3,) or (n, 3), NED metres.
 
         Constant velocity; with ``travel_m`` the box goes back and forth along its velocity between its
         start position and ``travel_m`` metres from it (it bounces at both ends, same speed)."""
-        t = np.asarray(t_s, float)
+        t = np.asarray(t_s, float) - self.t0_s
         v = np.asarray(self.velocity_ned_mps, float)
         if self.travel_m is None or not self.moving:
             return t[..., None] * v
@@ -105,8 +121,8 @@ class Box:
 
     def inflated(self, margin_m: float) -> "Box":
         m = np.full(3, float(margin_m))
-        return Box(tuple(np.asarray(self.lo_ned_m) - m), tuple(np.asarray(self.hi_ned_m) + m),
-                   self.name, self.known_to_leader, self.velocity_ned_mps, self.travel_m)
+        return dataclasses.replace(self, lo_ned_m=tuple(np.asarray(self.lo_ned_m) - m),
+                                   hi_ned_m=tuple(np.asarray(self.hi_ned_m) + m))
 
     def vertices(self) -> np.ndarray:
         """The 8 corners, shape (8, 3)."""
@@ -136,6 +152,44 @@ def predicted_boxes(boxes, t_s: float, horizon_s: float = MOVING_HORIZON_S) -> t
     they are, each moving box as the static box covering its predicted positions over
     ``[t_s, t_s + horizon_s]`` (``Box.swept``). Same order and count as ``boxes``."""
     return tuple(b.swept(t_s, t_s + horizon_s) if b.moving else b for b in boxes)
+
+
+MOVING_MARGIN_S = 2.0      # a planner's timing may shift this much: the windows of ``windowed_boxes`` grow by it
+
+
+def windowed_boxes(boxes, t_s: float, ref_t_s, ref_pos_ned_m, reach_m: float,
+                   horizon_s: float = MOVING_HORIZON_S, margin_s: float = MOVING_MARGIN_S) -> tuple[Box, ...]:
+    """The boxes as a planner without time in its obstacle model sees them at ``t_s``, given where it
+    expects to be when: its reference path ``ref_pos_ned_m`` (n, 3) at times ``ref_t_s`` (n,) (the plan
+    being flown, or the straight line to the goal).
+
+    A moving box matters only while the reference comes within ``reach_m`` of where the box *is at that
+    time*; it becomes the static box covering its positions over that window (grown by ``margin_s`` on
+    both sides, within ``[t_s, t_s + horizon_s]``), or over ``margin_s`` around the reference's closest
+    approach when it never comes that near. So a box shuttling back and forth across the leg is seen
+    where it will be when the planner passes, not over its whole shuttle range (``predicted_boxes``).
+    Static boxes are returned as they are; same order and count as ``boxes``.
+    """
+    ts = np.asarray(ref_t_s, float).reshape(-1)
+    pos = np.asarray(ref_pos_ned_m, float).reshape(-1, 3)
+    t_end = t_s + horizon_s
+    keep = (ts >= t_s - 1e-9) & (ts <= t_end + 1e-9)
+    ts, pos = ts[keep], pos[keep]
+    out = []
+    for b in boxes:
+        if not b.moving:
+            out.append(b)
+            continue
+        if len(ts) == 0:
+            out.append(b.swept(t_s, t_end))
+            continue
+        d = b.distance_at(pos, ts)
+        near = ts[d <= reach_m]
+        if len(near) == 0:
+            near = ts[[int(np.argmin(d))]]
+        lo, hi = max(t_s, float(near.min()) - margin_s), min(t_end, float(near.max()) + margin_s)
+        out.append(b.swept(lo, max(lo, hi)))
+    return tuple(out)
 
 
 GROUND_DEPTH_M = 100.0     # thickness of the ground box under the ground's surface

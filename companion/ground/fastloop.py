@@ -15,8 +15,9 @@ What it models
   the other followers' latest predicted trajectories (as published at the *start* of the step: all
   followers plan concurrently, as on separate computers), stopped vehicles' positions as obstacles.
 - Moving boxes (``velocity_mps``): the followers' MPC sees each at its predicted positions at its own
-  sample times (like a neighbour's plan); the leader re-plans against the static boxes covering their
-  predicted positions over the next ``companion.core.obstacles.MOVING_HORIZON_S`` (``predicted_boxes``).
+  sample times (like a neighbour's plan); the leader plans against each as the static box covering its
+  predicted positions while its plan passes near it (``companion.core.obstacles.windowed_boxes``) and
+  checks its plans against where the box is at each sample's time.
 - Faults: ``stop`` freezes the vehicle where it is at ``at_s`` (hover in place); from then on it publishes
   no plan and the others see it only as a stopped obstacle (thesis 7.3).
 - Failed solves follow the formation step's ladder (checked fallback or tail, then hover, then land); a
@@ -48,7 +49,6 @@ from companion.core import formation
 from companion.core.elements import Trajectory, TrajState
 from companion.core.history import History
 from companion.core.lost import LostLimits, PeerMode
-from companion.core.obstacles import predicted_boxes
 from companion.core.results import SolveStatus
 from companion.scenario import FaultKind, Role, Scenario, Slot
 
@@ -357,10 +357,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     # -- leader's initial plan --------------------------------------------------------------------
     leader_name = scenario.leader.name
     leader = vehicles[leader_name]
-    # moving boxes: the leader plans against where they will be (predicted_boxes), refreshed every re-plan
-    moving = any(b.moving for b in scenario.obstacles)
-    planner = LeaderPlanner(ls, predicted_boxes(scenario.obstacles, 0.0) if moving else scenario.obstacles)
-    known = tuple(b for b in scenario.obstacles if b.known_to_leader)
+    # moving boxes: the leader plans against where they will be as it passes (it predicts them itself at
+    # every plan, companion.core.obstacles.windowed_boxes); the time base is the flight's (box epoch 0)
+    planner = LeaderPlanner(ls, scenario.obstacles)
     p0, yaw0 = starts[leader_name]
     res = planner.initial_plan(0.0, p0, yaw0, goal)
     record_solve(leader_name, 0.0, res, "initial")
@@ -429,8 +428,6 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         if not leader.stopped and t >= next_leader - 1e-9:
             next_leader += lp
             st = perturbed(leader.plan.sample(t))
-            if moving:
-                planner.boxes = predicted_boxes(known, t)
             out = formation.leader_step(t, st, leader.plan, leader.memory, step_cfg,
                                         lambda: planner.replan(t, st, leader.plan, goal))
             leader.memory = out.memory
