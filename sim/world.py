@@ -9,7 +9,9 @@ scenario loader refuses for its world content (docs/SIMULATOR.md, "World files")
 The ground truth is the independent judge of every flight: contacts are computed from the true
 positions and the configured vehicle sizes, never from what a companion reports. Moving boxes
 (``velocity_mps``, optional ``travel_m``: back and forth over that distance) are judged where they are at
-each physics tick; their corners are their position at simulator time 0.
+each physics tick; their corners are their position at simulator time ``[world].motion_start_s`` (default 0;
+the simulator's time is every simulated autopilot's ``time_boot``, so the companions, which read the same
+file, know it too).
 """
 from __future__ import annotations
 
@@ -26,7 +28,8 @@ _VEHICLE_COMPANION_KEYS = {"role", "slot", "config"}
 _OBSTACLE_KEYS = {"name", "min", "max", "known_to_leader", "velocity_mps", "travel_m"}
 #: top-level tables of a scenario file (the simulator reads vehicle, obstacle, world and goal.position)
 _TOP_LEVEL = {"scenario", "world", "vehicle", "obstacle", "formation", "goal", "planner", "fault", "expect"}
-_WORLD_KEYS = {"ground_alt_m", "origin"}   # origin: the simulator's geodetic reference (lat, lon, alt AMSL)
+_WORLD_KEYS = {"ground_alt_m", "origin", "motion_start_s"}   # origin: the simulator's geodetic reference
+#                                                                (lat, lon, alt AMSL)
 
 
 class WorldError(ValueError):
@@ -49,28 +52,30 @@ class VehicleSpec:
 
 @dataclass(frozen=True)
 class BoxObstacle:
-    """A box; ``lo``/``hi`` are its corners at time 0. A moving box has a constant velocity (NED m/s) and,
-    with ``travel_m``, goes back and forth over that distance from its start along it."""
+    """A box; ``lo``/``hi`` are its corners at sim time ``t0_s``. A moving box has a constant velocity (NED
+    m/s) and, with ``travel_m``, goes back and forth over that distance from its start along it."""
 
     name: str
     lo_ned_m: tuple[float, float, float]
     hi_ned_m: tuple[float, float, float]
     velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     travel_m: float | None = None
+    t0_s: float = 0.0
 
     @property
     def moving(self) -> bool:
         return any(v != 0.0 for v in self.velocity_ned_mps)
 
     def offset_at(self, t_s: float) -> np.ndarray:
-        """Displacement from the time-0 position at time ``t_s``, NED metres."""
+        """Displacement from the position at ``t0_s`` at time ``t_s``, NED metres."""
         v = np.asarray(self.velocity_ned_mps, float)
         if not self.moving:
             return np.zeros(3)
+        t = t_s - self.t0_s
         if self.travel_m is None:
-            return v * t_s
+            return v * t
         speed = float(np.linalg.norm(v))
-        s = math.fmod(speed * t_s, 2.0 * self.travel_m)
+        s = float(np.mod(speed * t, 2.0 * self.travel_m))
         d = s if s <= self.travel_m else 2.0 * self.travel_m - s
         return d * v / speed
 
@@ -156,6 +161,9 @@ def loads_world(text: str, where: str = "<world>") -> World:
     if unknown:
         raise WorldError(f"{path}: world.{min(unknown)}: unknown key; fix: use only {sorted(_WORLD_KEYS)}")
     ground_alt = _number(world_tab.get("ground_alt_m", 0.0), f"{path}: world.ground_alt_m", "ground_alt_m = 0")
+    motion_start = _number(world_tab.get("motion_start_s", 0.0), f"{path}: world.motion_start_s", "motion_start_s = 0")
+    if motion_start < 0:
+        raise WorldError(f"{path}: world.motion_start_s: must be >= 0, got {motion_start}; fix: use a value >= 0")
     if ground_alt != 0.0:
         raise WorldError(f"{path}: world.ground_alt_m: {ground_alt} is not supported by the simulator, whose "
                          f"ground is at altitude 0; fix: set it to 0 and shift every altitude by {-ground_alt}")
@@ -232,9 +240,9 @@ def loads_world(text: str, where: str = "<world>") -> World:
                                  f"velocity_mps = [v_north, v_east, v_up] or remove travel_m")
         a, b = cfg_to_ned(lo), cfg_to_ned(hi)
         box = BoxObstacle(name, tuple(np.minimum(a, b)), tuple(np.maximum(a, b)),
-                          tuple(float(x) for x in cfg_to_ned(vel)), travel)
+                          tuple(float(x) for x in cfg_to_ned(vel)), travel, motion_start)
         for k, v in enumerate(vehicles):
-            if float(box.distance(np.asarray(v.start_ned_m)[None, :])[0]) <= v.radius_m:
+            if float(box.distance(np.asarray(v.start_ned_m)[None, :], box.t0_s)[0]) <= v.radius_m:   # at its corners
                 raise WorldError(f"{path}: vehicle[{k}].start: vehicle {v.name!r} starts inside obstacle "
                                  f"{name!r}; fix: move the start or the obstacle")
         obstacles.append(box)
@@ -242,7 +250,7 @@ def loads_world(text: str, where: str = "<world>") -> World:
     if isinstance(goal, dict) and "position" in goal:
         g = cfg_to_ned(_vec3(goal["position"], f"{path}: goal.position", "position = [x, y, alt]"))
         for box in obstacles:
-            if float(box.distance(g[None, :])[0]) <= 0.0:
+            if float(box.distance(g[None, :], box.t0_s)[0]) <= 0.0:
                 raise WorldError(f"{path}: goal.position: inside obstacle {box.name!r}; fix: move the goal out "
                                  f"of the box")
     origin = world_tab.get("origin", [47.397742, 8.545594, 488.0])
