@@ -7,7 +7,11 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
     ``name`` (str, required), ``description`` (str), ``scale`` (str: how the thesis figure was scaled and
     which safety radii were chosen).
 ``[world]``
-    ``ground_alt_m`` (float, default 0): the ground's altitude, config frame.
+    ``ground_alt_m`` (float, default 0): the ground's altitude, config frame. ``motion_start_s`` (>= 0,
+    default 0): in SITL, moving boxes are at their corners this long after the autopilots' boot (the
+    simulator's time, every simulated autopilot's ``time_boot``); the leader then starts the formation
+    at that instant (or as soon after it as every follower hovers at its start), so the flight is the
+    fast loop's, whose formation starts at flight time 0 with the boxes at their corners.
 ``[[vehicle]]`` (>= 1, exactly one leader)
     ``name`` (unique str), ``role`` (``"leader"`` | ``"follower"``), ``start = [x_north_m, y_east_m, alt_up_m]``
     (on the ground), ``radius_m`` (> 0, physical size), followers only: ``slot = [p_m, q_m, r_m]``
@@ -213,6 +217,7 @@ class Scenario:
     expect: Expectations = Expectations()
     min_takeoff_alt_m: float = 2.5
     landing_clearance_m: float = 0.5
+    motion_start_s: float = 0.0
     expect_by_loop: Mapping[str, Expectations] = field(default_factory=lambda: MappingProxyType({}))
 
     def expect_for(self, loop: str) -> Expectations:
@@ -546,8 +551,9 @@ class _Validator:
         description = self.string(meta, "scenario", "description", "")
         scale = self.string(meta, "scenario", "scale", "")
 
-        world = self.table(doc, "world", {"ground_alt_m"}, required=False)
+        world = self.table(doc, "world", {"ground_alt_m", "motion_start_s"}, required=False)
         ground_alt = self.number(world, "world", "ground_alt_m", 0.0)
+        motion_start = self.number(world, "world", "motion_start_s", 0.0, lo=0.0)
 
         vehicles = self.vehicles(doc, ground_alt)
         obstacles = self.obstacles(doc)
@@ -591,7 +597,8 @@ class _Validator:
                         leader_period_s=leader_period, follower_period_s=follower_period,
                         leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect,
                         expect_by_loop=MappingProxyType(expect_by_loop),
-                        min_takeoff_alt_m=min_takeoff, landing_clearance_m=landing_clearance)
+                        min_takeoff_alt_m=min_takeoff, landing_clearance_m=landing_clearance,
+                        motion_start_s=motion_start)
 
     def vehicles(self, doc, ground_alt: float) -> list[VehicleSpec]:
         raw = self.array_of_tables(doc, "vehicle")

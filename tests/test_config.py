@@ -331,11 +331,6 @@ def test_a_planner_within_the_limits_loads(fleet):
 def test_generated_sitl_fleets_fit_the_default_limits(tmp_path, name):
     sc = scenario.load(ROOT / "config" / "scenarios" / f"{name}.toml")
     paths = fleet_configs_for_scenario(sc, tmp_path / "fleet").values()
-    if any(b.moving for b in sc.obstacles):   # the service refuses moving boxes (fast loop only, for now)
-        for p in paths:
-            with pytest.raises(ConfigError, match="moving boxes .* fix: remove velocity_mps"):
-                load_vehicle_config(p)
-        return
     for p in paths:
         load_vehicle_config(p)
 

@@ -155,7 +155,30 @@ def test_the_simulator_ground_truth_judges_a_moving_box_where_it_is():
     assert c.kind == "obstacle" and 3.0 < c.t_start_s < 4.0
 
 
-def test_sitl_refuses_moving_boxes_until_the_clocks_are_aligned(tmp_path: Path):
+@pytest.mark.network
+@pytest.mark.slow
+def test_moving_box_scenario_in_sitl_touches_nothing(tmp_path: Path):
+    """The simulator moves the box on its time (the autopilots' time_boot); the companions know where it is
+    from the same file (``[world].motion_start_s``) and their autopilots' boot epoch; the leader starts the
+    formation when it is at its corners. The simulator's ground truth judges every contact (60-90 s)."""
+    from companion.ground import report, sitl
+
+    sc = load("moving_box")
+    run_ = sitl.run(sc, tmp_path, sitl.SitlSettings())
+    m = sitl.sitl_metrics(run_, report.compute_metrics(run_.record))
+    lead = run_.events[sc.leader.name]
+    (mv,) = [e for e in lead if e["ev"] == "moving_boxes"]
+    assert abs(mv["late_s"]) < 1.0, mv   # the formation started with the box at its corners
+    assert run_.exit_codes == {v.name: 0 for v in sc.vehicles}, run_.exit_codes
+    assert run_.truth["collisions"] == 0 and m["collisions"] == [], m["collisions"]
+    assert run_.record.outcome is LoopOutcome.REACHED and m["all_reached_goal"], m["reached_goal"]
+    box = run_.record.scenario.obstacles[0]
+    assert box.moving and box.t0_s == pytest.approx(0.0, abs=1.0)   # the record's flight-time axis
+
+
+def test_only_the_project_simulator_flies_moving_boxes(tmp_path: Path, capsys):
     from companion.ground.fly import EXIT_USAGE, main
 
-    assert main(["moving_box", "--loop", "sitl", "--out", str(tmp_path / "run"), "--quiet"]) == EXIT_USAGE
+    assert main(["moving_box", "--loop", "px4-sitl", "--out", str(tmp_path / "run"), "--quiet"]) == EXIT_USAGE
+    err = " ".join(capsys.readouterr().err.split())
+    assert "moving boxes" in err and "fix: use --loop sitl or --loop fast" in err, err

@@ -145,3 +145,29 @@ def test_both_accept_a_moving_box_and_agree_on_where_it_is(tmp_path):
     f.write_text(MOVING)
     r = _run_sim(f)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_both_start_a_moving_box_at_the_motion_start(tmp_path):
+    """``[world].motion_start_s``: the simulator's box (on sim time, every simulated autopilot's time_boot)
+    and the companion's box (re-based to vehicle time: boot epoch + motion_start_s) are at the same place."""
+    import numpy as np
+
+    from sim.world import loads_world
+
+    text = "[world]\nmotion_start_s = 10.0\n" + MOVING
+    sc = _companion_loads()(text, "moving.toml", check_settings=False)
+    world = loads_world(text, "moving.toml")
+    assert sc.motion_start_s == 10.0
+    boot_epoch_unix_s = 1.8e9
+    box = sc.obstacles[0].retimed(boot_epoch_unix_s + sc.motion_start_s)
+    sbox = world.obstacles[0]
+    p = np.array([[10.5, 3.0, -1.0]])
+    for t_sim in (0.0, 10.0, 13.0, 21.5):
+        assert abs(float(box.distance_at(p, [boot_epoch_unix_s + t_sim])[0]) - float(sbox.distance(p, t_sim)[0])) < 1e-6
+    assert float(sbox.distance(p, 10.0)[0]) == float(sc.obstacles[0].distance(p[0]))   # at its corners then
+    for bad in ("-1.0", '"soon"'):
+        t = text.replace("motion_start_s = 10.0", f"motion_start_s = {bad}")
+        with pytest.raises(ValueError):
+            _companion_loads()(t, "moving.toml", check_settings=False)
+        with pytest.raises(ValueError):
+            loads_world(t, "moving.toml")

@@ -108,6 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.noise < 0:
         err.print(f"[bold red]fly: --noise must be >= 0, got {args.noise}[/]")
         return EXIT_USAGE
+    if args.loop not in ("fast", "sitl") and any(b.moving for b in sc.obstacles):
+        err.print(f"[bold red]fly: {escape(sc.name)} has moving boxes:[/] only this project's simulator moves "
+                  "them (its time is every simulated autopilot's time_boot, [world].motion_start_s); fix: use "
+                  "--loop sitl or --loop fast", highlight=False)
+        return EXIT_USAGE
 
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = args.out if args.out is not None else ROOT / "runs" / f"{sc.name}-{stamp}"
@@ -150,11 +155,6 @@ def main(argv: list[str] | None = None) -> int:
     console.print(f"[bold]fly[/] {sc.name} ({args.loop} loop): {sc.description}", highlight=False)
     fs = sc.follower_settings()
     safety = getattr(fs, "r_a_m", 0.0) + max(v.radius_m for v in sc.vehicles)
-    if args.loop != "fast" and any(b.moving for b in sc.obstacles):
-        err.print(f"[bold red]fly: {escape(sc.name)} has moving boxes:[/] the SITL loop does not fly them yet "
-                  "(the simulator's and the companions' clocks for their motion are not aligned); fix: use "
-                  "--loop fast", highlight=False)
-        return EXIT_USAGE
     if args.loop != "fast":
         from companion.ground import sitl
         from companion.ground.lifetime import stop_on_signals

@@ -647,6 +647,9 @@ def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float, loop: s
     duration = float(t[-1])
     rtf = float(truth.get("run", {}).get("real_time_factor") or 1.0)
     setup = (start["t_wall"] - next(e["t_wall"] for e in lead if e["ev"] == "start"))
+    if any(b.moving for b in sc.obstacles):   # on the flight-time axis: at their corners at motion_start_s
+        sc = sc.with_overrides(obstacles=tuple(b.retimed(sc.motion_start_s - t0_sim) if b.moving else b
+                                               for b in sc.obstacles))
     return FlightRecord(sc, loop, outcome, tuple(tracks), tuple(plans), tuple(solves), initial, path, stops,
                         duration, duration / rtf if rtf > 0 else wall_s, FastLoopSettings(reproducible=False), setup)
 

@@ -1144,11 +1144,6 @@ def _check_against_scenario(L: _Layers, path: Path, name: str, role: Role, slot:
         sc = scenario.load(path, check_settings=False)
     except ScenarioError as exc:
         _fail(sv.file, sv.key, f"the scenario is invalid ({exc})", "correct the scenario file")
-    moving = [b.name for b in sc.obstacles if b.moving]
-    if moving:   # the companions' and the simulator's clocks for the boxes' motion are not aligned yet
-        _fail(sv.file, sv.key, f"scenario {sc.name!r} has moving boxes ({', '.join(moving)}), which the deployed "
-              "service does not support yet (only the fast loop flies them)",
-              "remove velocity_mps from the boxes, or fly the scenario with ./scripts/fly --loop fast")
     try:
         spec = sc.vehicle(name)
     except KeyError:

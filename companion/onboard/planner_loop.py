@@ -255,6 +255,12 @@ class PlannerLoop:
         if self.finish_reason is not None:
             self.events.write("finish", t_v=vt, reason=self.finish_reason)
 
+    def _in_vehicle_time(self, boxes):
+        """``boxes`` with the moving ones' epoch in vehicle time (``motion_epoch_v``): the MPC samples them
+        at its plan's vehicle times."""
+        e_v = self.motion_epoch_v()
+        return tuple(b.retimed(e_v) if b.moving and e_v is not None else b for b in boxes)
+
     # follower
     def _recovery_slot(self):
         """This follower's slot as the MPC's ``Slot`` (the formation step's dead-end watch needs it)."""
@@ -271,6 +277,10 @@ class PlannerLoop:
                 return   # waiting for the leader's initial plan (the supervisor times out)
             self.t_formation0 = rec.msg.trajectory.t0_s
             self.events.write("formation_start", t_v=vt, t0_v=self.t_formation0)
+        if not getattr(self, "_mpc_in_vehicle_time", False):   # once, also when rejoining in flight
+            self.mpc.obstacles = self._in_vehicle_time(self.mpc.obstacles)
+            self._mpc_in_vehicle_time = self.motion_epoch_v() is not None or not any(
+                b.moving for b in self.sc.obstacles)
             self._mem = formation.Memory(last_good_t_s=t_plan)
             self._set_phase(Phase.FORMATION)
         views = peer_views_from_bus(self.bus, self.others, now, self.leader_name)
@@ -305,7 +315,8 @@ class PlannerLoop:
         if self._lead_mpc is None:
             from companion.core.follower import FollowerMPC, Slot as MpcSlot
 
-            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0), self.sc.follower_boxes())
+            self._lead_mpc = FollowerMPC(self.mpc.settings, MpcSlot(0.0, 0.0, 0.0),
+                                         self._in_vehicle_time(self.sc.follower_boxes()))
         return self._lead_mpc
 
     def _check_succession_finish(self, vt: float, ref: Trajectory) -> None:

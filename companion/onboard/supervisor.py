@@ -126,6 +126,7 @@ class Supervisor:
         if tel is None:
             raise StartupError("no SYSTEM_TIME from the autopilot")
         boot_epoch = tel.vehicle_time_unix_s - tel.time_boot_s
+        self.boot_epoch_unix_s = boot_epoch
         self.events.write("clock", boot_epoch_unix_s=boot_epoch, sysid=link.target_system)
         why = su.passive_reason(tel)
         if why is not None and not o.rejoin:
@@ -262,6 +263,33 @@ class Supervisor:
             self.events.write("phase", phase=phase.value, t_v=vt)
             log.info("phase %s", phase.value)
 
+    def motion_epoch_v(self) -> float | None:
+        """Vehicle time (unix s) at which the scenario's moving boxes are at their corners: the autopilot's
+        boot plus ``[world].motion_start_s`` (the simulator moves them on its time, every simulated
+        autopilot's ``time_boot``); None without moving boxes or before SYSTEM_TIME."""
+        if not any(b.moving for b in self.sc.obstacles) or getattr(self, "boot_epoch_unix_s", None) is None:
+            return None
+        return self.boot_epoch_unix_s + self.sc.motion_start_s
+
+    def _initial_for_moving_boxes(self, t0_v: float, e_v: float):
+        """The leader's initial plan for a formation starting at ``t0_v`` among boxes at their corners at
+        ``e_v``: the start-up plan when they start together, else planned again with the boxes where
+        they are by then; the planner then re-plans in vehicle time."""
+        res = self.leader_initial
+        late_s = t0_v - e_v
+        if late_s > 0.05:
+            self.planner.set_motion_epoch(-late_s)    # flight time 0 = t0_v
+            again = self.planner.initial_plan(0.0, self.hover_target, self.yaw0, self.goal)
+            self._log_solve(0.0, again, used=again.status.usable, kind="initial")
+            if again.status.usable and again.trajectory is not None:
+                res = again
+            else:
+                log.warning("initial plan with the boxes %.1f s on failed (%s): flying the start-up plan",
+                            late_s, again.message)
+        self.planner.set_motion_epoch(e_v)
+        self.events.write("moving_boxes", t0_v=t0_v, motion_epoch_v=e_v, late_s=late_s)
+        return res
+
     def _flight_time(self, vt: float | None) -> float | None:
         if vt is None or self.t_formation0 is None:
             return None
@@ -295,9 +323,17 @@ class Supervisor:
                     return self._interrupted()
                 log.warning("not every follower is hovering at its start after %.0f s: starting anyway",
                             self.budgets.leader_wait_s)
+            e_v = self.motion_epoch_v()
+            if e_v is not None:   # moving boxes: start when they are at their corners (the fast loop's flight)
+                rate = max(0.05, link.vehicle_clock.rate)
+                vt = link.vehicle_time_unix_s()
+                self._wait(lambda: link.vehicle_time_unix_s() + o.start_delay_s >= e_v,
+                           max(0.0, e_v - vt) / rate + 5.0)
+                if self._stop_req.is_set():
+                    return self._interrupted()
             vt = link.vehicle_time_unix_s()
             t0 = vt + o.start_delay_s
-            res = self.leader_initial
+            res = self.leader_initial if e_v is None else self._initial_for_moving_boxes(t0, e_v)
             plan = restamp(res.trajectory, t0)
             self.t_formation0 = t0
             self._history = History(plan)
