@@ -83,7 +83,7 @@ log = logging.getLogger(__name__)
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
 
-FOLLOWER_SPEED_MARGIN = 1.5     # follower top speed >= this x the leader's cruise (Scenario.follower_defaults)
+FOLLOWER_SPEED_MARGIN = 2.5     # follower top speed >= this x the leader's cruise (Scenario.follower_defaults)
 DEFAULT_V_XY_MAX_MPS = 3.0      # the vehicle's horizontal speed limit when no deployment config says otherwise
 
 
@@ -324,7 +324,7 @@ class Scenario:
         """Follower settings derived from the leader (used where ``[planner.follower]`` leaves them out).
 
         A follower that detours or falls behind must catch up: its top speed ``v_tau_max_mps`` is at
-        least ``FOLLOWER_SPEED_MARGIN`` (1.5) times the leader's cruise speed, never below the
+        least ``FOLLOWER_SPEED_MARGIN`` (2.5) times the leader's cruise speed, never below the
         ``FollowerSettings`` default and never above the vehicle's horizontal speed limit
         ``v_xy_max_mps`` (the deployment config's ``[limits] v_xy_max_mps``, 3.0 m/s by default).
         ``neighbour_speed_max_mps`` (the followers' margin against moving vehicles) follows it.

@@ -11,7 +11,11 @@ followers starting on the ground under their slots, the formation hovering 3 m u
 - the number of vehicles (3-7) and the slots (a V of the first ``n - 1`` of ``SLOTS``);
 - the leg's length (24-32 m) and the obstacles' sizes and places.
 
-Obstacles never cover a start, a start hover or the goal (``_clear``), so every generated file loads.
+Obstacles never cover a start, a start hover or the goal (``_clear``), so every generated file loads, and
+they stay ``formation_clearance_m`` horizontally clear of the leader's start and the goal: the formation
+hovers there with followers up to ``max |q|`` beside the leader (in any heading), so a box nearer than the
+leader's formation clearance (``Scenario.leader_defaults``: ``max |q| + radius + r_s``, plus the graph's
+margin) leaves no room for the formation to start or to arrive (the leader finds no path).
 ``tests/test_generated_scenarios.py`` flies them; the README reports the success rate.
 """
 from __future__ import annotations
@@ -28,18 +32,33 @@ START_ALT_M = 3.0
 KINDS = ("forest", "gap", "wall", "turn")
 
 
+def formation_clearance_m(slots) -> float:
+    """How far boxes keep (horizontally) from the leader's start and the goal: the leader's derived
+    formation clearance ``r_f`` plus its graph margin, plus 0.1 m, m."""
+    from companion.core.follower import FollowerSettings
+    from companion.core.leader import LeaderSettings
+
+    q = max(abs(s[1]) for s in slots)
+    return q + RADIUS_M + FollowerSettings.r_s_m + LeaderSettings.graph_margin_m + 0.1
+
+
 def _box(name: str, lo, hi) -> str:
     lo = [round(float(x), 2) for x in lo]
     hi = [round(float(x), 2) for x in hi]
     return f'[[obstacle]]\nname = "{name}"\nmin = {lo}\nmax = {hi}\n'
 
 
-def _clear(lo, hi, points, margin_m: float) -> bool:
-    """The box ``[lo, hi]`` (config frame) stays ``margin_m`` horizontally clear of every point."""
+def _clear(lo, hi, points, margin_m: float, wide=(), wide_margin_m: float = 0.0) -> bool:
+    """The box ``[lo, hi]`` (config frame) stays ``margin_m`` horizontally clear of every point of
+    ``points``, and every point of ``wide`` stays outside the box grown by ``wide_margin_m`` in x and y
+    (as the leader's graph grows it: square corners)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     for p in points:
         d = np.maximum(np.maximum(lo[:2] - p[:2], p[:2] - hi[:2]), 0.0)
         if float(np.hypot(*d)) < margin_m:
+            return False
+    for p in wide:
+        if float(np.max(np.maximum(lo[:2] - p[:2], p[:2] - hi[:2]))) < wide_margin_m:
             return False
     return True
 
@@ -60,6 +79,7 @@ def generate(seed: int) -> str:
     goal_xy = np.array([corner, 0.0]) + (length - corner) * np.array([math.cos(heading), math.sin(heading)])
     starts = [np.array([-p, q]) for p, q, _ in slots]
     keep_clear = [np.zeros(2), goal_xy, *starts]
+    room = ([np.zeros(2), goal_xy], formation_clearance_m(slots))   # the formation at its start and goal
     boxes: list[str] = []
     if kind == "forest":
         k = int(rng.integers(4, 10))
@@ -70,7 +90,7 @@ def generate(seed: int) -> str:
             c = np.array([rng.uniform(6.0, length - 5.0), rng.uniform(-7.0, 7.0)])
             half = rng.uniform(0.4, 1.0, 2)
             lo, hi = [*(c - half), 0.0], [*(c + half), float(rng.uniform(4.0, 8.0))]
-            if any(np.linalg.norm(c - o) < 4.0 for o in centres) or not _clear(lo, hi, keep_clear, 3.0):
+            if any(np.linalg.norm(c - o) < 4.0 for o in centres) or not _clear(lo, hi, keep_clear, 3.0, *room):
                 continue
             centres.append(c)
             boxes.append(_box(f"tree{len(centres)}", lo, hi))
@@ -88,7 +108,7 @@ def generate(seed: int) -> str:
         c = np.array([corner - 4.0, side * 5.0])
         half = rng.uniform(1.0, 2.0, 2)
         lo, hi = [*(c - half), 0.0], [*(c + half), float(rng.uniform(5.0, 9.0))]
-        if _clear(lo, hi, keep_clear, 3.0):
+        if _clear(lo, hi, keep_clear, 3.0, *room):
             boxes.append(_box("corner", lo, hi))
     lines = [f'[scenario]\nname = "gen{seed}"\ndescription = "generated: {kind}, {n} vehicles, seed {seed}"\n'
              f'scale = "random (tests/scenario_gen.py)"\n']

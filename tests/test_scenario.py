@@ -392,13 +392,15 @@ def test_leader_clearance_is_derived_from_the_slots_and_radii():
 def test_follower_top_speed_has_a_margin_over_the_leader_cruise():
     from companion.core.follower import FollowerSettings
 
-    sc = loads(WIDE + "[planner.leader]\nv_cruise_mps = 1.6\nv_tau_max_mps = 2.0\n", "wide.toml")
+    sc = loads(WIDE + "[planner.leader]\nv_cruise_mps = 1.1\nv_tau_max_mps = 2.0\n", "wide.toml")
     fs = sc.follower_settings()
-    assert fs.v_tau_max_mps == pytest.approx(sm.FOLLOWER_SPEED_MARGIN * 1.6)
+    assert fs.v_tau_max_mps == pytest.approx(sm.FOLLOWER_SPEED_MARGIN * 1.1)
     assert fs.neighbour_speed_max_mps >= fs.v_tau_max_mps
     # never above the vehicle's limit, never below the follower default
     assert sc.follower_defaults(v_xy_max_mps=2.0)["v_tau_max_mps"] == 2.0
-    assert loads(WIDE, "wide.toml").follower_settings().v_tau_max_mps == FollowerSettings().v_tau_max_mps
+    slow = loads(WIDE + "[planner.leader]\nv_cruise_mps = 0.5\n", "wide.toml")
+    assert slow.follower_settings().v_tau_max_mps == FollowerSettings().v_tau_max_mps
+    assert loads(WIDE, "wide.toml").follower_settings().v_tau_max_mps == pytest.approx(sm.FOLLOWER_SPEED_MARGIN * 1.0)
     # the file's own value wins
     sc2 = loads(WIDE + "[planner.leader]\nv_cruise_mps = 1.6\nv_tau_max_mps = 2.0\n"
                 "[planner.follower]\nv_tau_max_mps = 1.7\n", "wide.toml")
