@@ -16,7 +16,7 @@ import pytest
 from companion.ground.fastloop import FastLoopSettings, run
 from companion.ground.report import compute_metrics
 from companion.scenario import loads
-from scenario_gen import generate, kind_of
+from scenario_gen import SLOTS, formation_clearance_m, generate, kind_of
 
 RMS_BOUND_M = 1.5    # pooled formation error, cruise phase
 MAX_BOUND_M = 4.0
@@ -47,6 +47,23 @@ def test_generated_files_are_deterministic_and_load():
         sc = loads(generate(seed), f"gen{seed}.toml")
         assert 3 <= len(sc.vehicles) <= 7
     assert {kind_of(s) for s in range(4)} == {"forest", "gap", "wall", "turn"}
+
+
+def test_generated_boxes_leave_the_formation_room_at_its_start_and_goal():
+    """No box inside the leader's formation clearance (as its graph grows boxes: square corners) round the
+    leader's start or the goal: else the formation has no room there and the leader finds no path."""
+    import numpy as np
+
+    for seed in range(24):
+        sc = loads(generate(seed), f"gen{seed}.toml")
+        slots = [(v.slot.p_m, v.slot.q_m, v.slot.r_m) for v in sc.followers]
+        room = formation_clearance_m(slots)
+        assert room <= sc.leader_settings().r_f_m + sc.leader_settings().graph_margin_m + 0.1 + 1e-9
+        for p in (np.asarray(sc.leader.start_ned_m), np.asarray(sc.goal.pos_ned_m)):
+            for b in sc.obstacles:
+                gap = np.max(np.maximum(np.asarray(b.lo_ned_m)[:2] - p[:2], p[:2] - np.asarray(b.hi_ned_m)[:2]))
+                assert gap >= room - 0.01, (seed, b.name, gap, room)
+    assert formation_clearance_m(SLOTS) > 5.0
 
 
 @pytest.mark.parametrize("seed", [1, 2])
