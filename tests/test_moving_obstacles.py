@@ -182,3 +182,40 @@ def test_only_the_project_simulator_flies_moving_boxes(tmp_path: Path, capsys):
     assert main(["moving_box", "--loop", "px4-sitl", "--out", str(tmp_path / "run"), "--quiet"]) == EXIT_USAGE
     err = " ".join(capsys.readouterr().err.split())
     assert "moving boxes" in err and "fix: use --loop sitl or --loop fast" in err, err
+
+
+def test_the_companions_place_the_boxes_in_vehicle_time_and_a_late_leader_plans_again():
+    """Without SITL: the service's epoch of the moving boxes is its autopilot's boot epoch plus
+    ``[world].motion_start_s``; a leader starting the formation after it plans its initial plan again
+    with the box where it is by then."""
+    from companion.core.leader import LeaderPlanner
+    from companion.onboard.planner_loop import PlannerLoop
+    from companion.onboard.supervisor import Supervisor
+
+    class _Events:
+        def __init__(self):
+            self.rows = []
+
+        def write(self, ev, **kw):
+            self.rows.append((ev, kw))
+
+    class _Service(Supervisor, PlannerLoop):
+        pass
+
+    sc = load("moving_box")
+    s = _Service.__new__(_Service)
+    s.sc, s.events, s.boot_epoch_unix_s = sc, _Events(), 1.8e9
+    s.hover_target, s.yaw0 = sc.hover_start_ned_m("leader"), sc.start_yaw_rad
+    s.goal = np.asarray(sc.goal.pos_ned_m, float)
+    s._log_solve = lambda *a, **k: None
+    e_v = s.motion_epoch_v()
+    assert e_v == 1.8e9 + sc.motion_start_s
+    (box,) = [b for b in s._in_vehicle_time(sc.follower_boxes()) if b.moving]
+    np.testing.assert_allclose(box.centers_at([e_v + 4.0]), sc.obstacles[0].centers_at([4.0]), atol=1e-6)
+    s.planner = LeaderPlanner(sc.leader_settings(), sc.obstacles)
+    s.leader_initial = s.planner.initial_plan(0.0, s.hover_target, s.yaw0, s.goal)
+    assert s._initial_for_moving_boxes(e_v, e_v) is s.leader_initial          # on time: the start-up plan
+    again = s._initial_for_moving_boxes(e_v + 20.0, e_v)                       # 20 s late: the box is 10 m east
+    assert again is not s.leader_initial and again.status.usable
+    assert s.planner.boxes[0].t0_s == e_v                                      # re-plans in vehicle time
+    assert [kw["late_s"] for ev, kw in s.events.rows if ev == "moving_boxes"] == [0.0, 20.0]
