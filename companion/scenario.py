@@ -7,7 +7,11 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
     ``name`` (str, required), ``description`` (str), ``scale`` (str: how the thesis figure was scaled and
     which safety radii were chosen).
 ``[world]``
-    ``ground_alt_m`` (float, default 0): the ground's altitude, config frame.
+    ``ground_alt_m`` (float, default 0): the ground's altitude, config frame. ``motion_start_s`` (>= 0,
+    default 0): in SITL, moving boxes are at their corners this long after the autopilots' boot (the
+    simulator's time, every simulated autopilot's ``time_boot``); the leader then starts the formation
+    at that instant (or as soon after it as every follower hovers at its start), so the flight is the
+    fast loop's, whose formation starts at flight time 0 with the boxes at their corners.
 ``[[vehicle]]`` (>= 1, exactly one leader)
     ``name`` (unique str), ``role`` (``"leader"`` | ``"follower"``), ``start = [x_north_m, y_east_m, alt_up_m]``
     (on the ground), ``radius_m`` (> 0, physical size), followers only: ``slot = [p_m, q_m, r_m]``
@@ -84,7 +88,7 @@ log = logging.getLogger(__name__)
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
 
-FOLLOWER_SPEED_MARGIN = 1.5     # follower top speed >= this x the leader's cruise (Scenario.follower_defaults)
+FOLLOWER_SPEED_MARGIN = 2.5     # follower top speed >= this x the leader's cruise (Scenario.follower_defaults)
 DEFAULT_V_XY_MAX_MPS = 3.0      # the vehicle's horizontal speed limit when no deployment config says otherwise
 
 
@@ -220,6 +224,7 @@ class Scenario:
     landing_clearance_m: float = 0.5
     downwash_depth_m: float = 3.0
     downwash_radius_m: float = 0.0
+    motion_start_s: float = 0.0
     expect_by_loop: Mapping[str, Expectations] = field(default_factory=lambda: MappingProxyType({}))
 
     def expect_for(self, loop: str) -> Expectations:
@@ -326,7 +331,7 @@ class Scenario:
         """Follower settings derived from the leader (used where ``[planner.follower]`` leaves them out).
 
         A follower that detours or falls behind must catch up: its top speed ``v_tau_max_mps`` is at
-        least ``FOLLOWER_SPEED_MARGIN`` (1.5) times the leader's cruise speed, never below the
+        least ``FOLLOWER_SPEED_MARGIN`` (2.5) times the leader's cruise speed, never below the
         ``FollowerSettings`` default and never above the vehicle's horizontal speed limit
         ``v_xy_max_mps`` (the deployment config's ``[limits] v_xy_max_mps``, 3.0 m/s by default).
         ``neighbour_speed_max_mps`` (the followers' margin against moving vehicles) follows it.
@@ -553,8 +558,9 @@ class _Validator:
         description = self.string(meta, "scenario", "description", "")
         scale = self.string(meta, "scenario", "scale", "")
 
-        world = self.table(doc, "world", {"ground_alt_m"}, required=False)
+        world = self.table(doc, "world", {"ground_alt_m", "motion_start_s"}, required=False)
         ground_alt = self.number(world, "world", "ground_alt_m", 0.0)
+        motion_start = self.number(world, "world", "motion_start_s", 0.0, lo=0.0)
 
         vehicles = self.vehicles(doc, ground_alt)
         obstacles = self.obstacles(doc)
@@ -602,7 +608,8 @@ class _Validator:
                         leader_overrides=lo, follower_overrides=fo, faults=tuple(faults), expect=expect,
                         expect_by_loop=MappingProxyType(expect_by_loop),
                         min_takeoff_alt_m=min_takeoff, landing_clearance_m=landing_clearance,
-                        downwash_depth_m=dw_depth, downwash_radius_m=dw_radius)
+                        downwash_depth_m=dw_depth, downwash_radius_m=dw_radius,
+                        motion_start_s=motion_start)
 
     def vehicles(self, doc, ground_alt: float) -> list[VehicleSpec]:
         raw = self.array_of_tables(doc, "vehicle")
