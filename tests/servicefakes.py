@@ -276,6 +276,7 @@ class FakeMPC:
         # the parameters of the real solve, in order (checked by the tests)
         self.calls: list[tuple[float, int, int]] = []   # (t_s, predicted neighbours, stopped neighbours)
         self.regions: list[tuple] = []                   # the lost vehicles' regions of every call
+        self.obstacles: tuple = ()                       # the boxes it knows (re-timed by the planner loop)
 
     def solve(self, t_s, state, leader_plan, neighbours=(), stopped=(), previous=None, regions=()):
         self.calls.append((t_s, len(neighbours), len(stopped)))

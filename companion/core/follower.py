@@ -753,12 +753,22 @@ class FollowerMPC:
         Loader of the compiled NLP functions (``companion.onboard.codecache.loader``); None: interpreted.
     """
 
+    @property
+    def obstacles(self) -> tuple:
+        """The static and moving boxes this follower knows; setting them (e.g. re-timed into vehicle time)
+        rebuilds their array table."""
+        return self._obstacles
+
+    @obstacles.setter
+    def obstacles(self, boxes: Sequence[Box]) -> None:
+        self._obstacles = tuple(boxes)
+        self._box_table = _BoxTable.of(self._obstacles)
+
     def __init__(self, settings: FollowerSettings, slot: Slot, obstacles: Sequence[Box] = (),
                  solver_name: str = "fatrop", compiled: CompiledFunctions | None = None):
         self.settings = settings
         self.slot = slot
-        self.obstacles = tuple(obstacles)
-        self._box_table = _BoxTable.of(self.obstacles)
+        self.obstacles = obstacles
         self.solver_name = solver_name
         self.problem = get_problem(settings, solver_name, compiled)
         self.last_instances: list = []  # NLP instances of the last solve (for baselines/diagnostics)
