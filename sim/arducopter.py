@@ -2,8 +2,9 @@
 
 The counterpart of :class:`sim.flightstack.FlightStack` (PX4) with the same interface, used by the
 MAVLink layer through :mod:`sim.personality`. Inputs are the reported (estimated) state and decoded
-setpoints; :meth:`ArduCopterStack.update` returns an inner-loop :class:`~sim.flightstack.Command`.
-Time ``t_s`` is always sim time, an argument. The behaviour (docs/SIMULATOR.md, "ArduCopter"):
+setpoints; :meth:`ArduCopterStack.update` returns an inner-loop :class:`~sim.stack_base.Command`. The
+mode/arming skeleton both stacks share is :class:`sim.stack_base.StackBase`. Time ``t_s`` is always sim
+time, an argument. The behaviour (docs/SIMULATOR.md, "ArduCopter"):
 
 - boots disarmed in STABILIZE; the EKF origin and home are set ``home_delay_s`` after boot, the
   position estimate (LOCAL_POSITION_NED, pre-arm bit) is ready ``ready_delay_s`` after boot; arming is
@@ -27,27 +28,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .autopilot import (
-    PositionControllerState,
-    PositionGains,
-    quat_to_rotmat,
-    thrust_from_velocity,
-    velocity_setpoint,
-)
-from .flightstack import (
+from .autopilot import PositionControllerState, PositionGains, quat_to_rotmat, thrust_from_velocity, velocity_setpoint
+from .physics import G_MPS2
+from .stack_base import (
     INT8,
     INT16,
     INT32,
-    INT_KINDS,
-    POS_CTRL_PERIOD_S,
     REAL32,
     AttitudeSetpoint,
     Command,
-    LandedState,
     PositionSetpoint,
+    StackBase,
     Verdict,
+    level,
+    yaw_of,
 )
-from .physics import G_MPS2
 
 LAND_DETECT_S = 1.0            # ArduCopter's land detector trigger time
 HOVER_LEARN_TAU_S = 10.0       # AP_Motors hover-throttle learning time constant
@@ -102,7 +97,7 @@ def default_params(sysid: int, hover_param: float) -> dict[str, tuple[float, str
 
 
 @dataclass
-class ArduCopterStack:
+class ArduCopterStack(StackBase):
     sysid: int
     home_ned_m: np.ndarray
     hover_frac: float                      # MOT_THST_HOVER at boot (the physics may hover elsewhere)
@@ -112,55 +107,28 @@ class ArduCopterStack:
     gains: PositionGains = field(default_factory=PositionGains)
 
     LAND_MODE, RTL_MODE, HOLD_MODE = CopterMode.LAND, CopterMode.RTL, CopterMode.LOITER
+    REFUSED = Verdict.FAILED
+    DISARM_DENIED_TEXT = "Disarm: not landed"
+    TILT_PARAM, TILT_PARAM_PER_DEG, TILT_RANGE_DEG = "ANGLE_MAX", 100.0, (10.0, 80.0)   # ANGLE_MAX in cdeg
 
     def __post_init__(self):
-        if not self.params:
-            self.params = default_params(self.sysid, self.hover_frac)
-        self.home_ned_m = np.array(self.home_ned_m, float)
+        self._init_state(CopterMode.STABILIZE)
         self.origin_ned_m = self.home_ned_m.copy()   # replaced by the first fix (home_delay_s)
-        self.mode = CopterMode.STABILIZE
-        self.armed = False
-        self.landed = True                # ArduPilot's land_complete
         self.ground_since_s = 0.0
-        self.landed_since_s = 0.0
         self.auto_armed = False           # set by a take-off; a landed vehicle may then lift off by setpoint
-        self.home_valid = False
-        self.ready = False
-        self.att_sp: AttitudeSetpoint | None = None
-        self.pos_sp: PositionSetpoint | None = None
-        self.last_setpoint_s = -math.inf
         self.guided = "hold"              # GUIDED sub mode: hold, takeoff, pos, vel, angle
-        self.hold_target: np.ndarray | None = None
-        self.hold_yaw = 0.0
-        self.rtl_phase = "climb"
         self.rtl_z = 0.0
-        self.pc_state = PositionControllerState.zero()
         self.vz_integ = 0.0
         self.thr_hover = float(self.hover_frac)
-        self.failsafe = False
         self.gcs_last_s: float | None = None
-        self.events: list[str] = []
-        self.mode_changes = 0
-        self.last_thrust = 0.0
-        self._pos_cmd: Command | None = None
-        self._pos_next_s = 0.0
-        self._pos_key = None
         self._yaw = 0.0
 
-    # -- parameters --------------------------------------------------------------------------
-    def param(self, name: str) -> float:
-        return self.params[name][0]
+    def _default_params(self) -> dict[str, tuple[float, str]]:
+        return default_params(self.sysid, self.hover_frac)
 
-    def set_param(self, name: str, value: float) -> bool:
-        if name not in self.params or not math.isfinite(value):
-            return False
-        kind = self.params[name][1]
-        if kind in INT_KINDS:
-            value = float(round(value))
-        self.params[name] = (float(value), kind)
+    def _on_param_set(self, name: str, value: float) -> None:
         if name == "MOT_THST_HOVER":
-            self.thr_hover = min(max(float(value), 0.1), 0.9)
-        return True
+            self.thr_hover = min(max(value, 0.1), 0.9)
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -177,20 +145,15 @@ class ArduCopterStack:
     def attitude_target_echo(self):
         return None   # ArduPilot does not stream ATTITUDE_TARGET by default
 
-    def landed_state(self) -> LandedState:
-        if self.landed:
-            return LandedState.ON_GROUND
-        if self.mode == CopterMode.GUIDED and self.guided == "takeoff":
-            return LandedState.TAKEOFF
-        if self.mode == CopterMode.LAND or (self.mode == CopterMode.RTL and self.rtl_phase == "land"):
-            return LandedState.LANDING
-        return LandedState.IN_AIR
+    def _taking_off(self) -> bool:
+        return self.mode == CopterMode.GUIDED and self.guided == "takeoff"
+
+    def _on_home(self, pos_ned_m: np.ndarray) -> None:
+        self.origin_ned_m = pos_ned_m   # EKF origin: the first GPS fix of the boot
+        self.home_ned_m = self.origin_ned_m.copy()
 
     def _set_mode(self, mode: CopterMode, pos_ned_m, yaw_rad, t_s: float) -> None:
-        if mode != self.mode:
-            self.mode_changes += 1
-        self.mode = mode
-        self.pc_state = PositionControllerState(self.pc_state.integ_ned_mps2.copy())
+        self._enter_mode(mode)
         self.hold_target = np.array(pos_ned_m, float)
         self.hold_yaw = yaw_rad
         self.guided = "hold"
@@ -203,41 +166,28 @@ class ArduCopterStack:
             self.rtl_phase = "climb"
 
     # -- commands ----------------------------------------------------------------------------
-    def request_arm(self, arm: bool, force: bool, t_s: float) -> Verdict:
-        if arm:
-            if self.armed:
-                return Verdict.ACCEPTED
-            if not force:
-                if not self.ready:
-                    self.events.append("PreArm: Need Position Estimate" if self.home_valid
-                                       else "PreArm: EKF attitude is bad")
-                    return Verdict.FAILED
-                if self.mode not in ARMABLE:
-                    self.events.append("Arm: Mode not armable")
-                    return Verdict.FAILED
-            self.armed = True
-            self.auto_armed = False
-            self.failsafe = False
-            self.landed_since_s = t_s
-            self.pc_state = PositionControllerState.zero()
-            self.vz_integ = 0.0
-            if self._last_pos is not None and self.home_valid:
-                self.home_ned_m = self._last_pos.copy()   # ArduPilot resets home at arming
-            return Verdict.ACCEPTED
-        if not self.armed:
-            return Verdict.ACCEPTED
-        if not self.landed and not force:
-            self.events.append("Disarm: not landed")
+    def _arm_refusal(self, t_s: float) -> Verdict | None:
+        if not self.ready:
+            self.events.append("PreArm: Need Position Estimate" if self.home_valid
+                               else "PreArm: EKF attitude is bad")
             return Verdict.FAILED
-        self._disarm()
-        return Verdict.ACCEPTED
+        if self.mode not in ARMABLE:
+            self.events.append("Arm: Mode not armable")
+            return Verdict.FAILED
+        return None
+
+    def _on_arm(self, t_s: float) -> None:
+        self.auto_armed = False
+        self.landed_since_s = t_s
+        self.vz_integ = 0.0
+        if self._last_pos is not None and self.home_valid:
+            self.home_ned_m = self._last_pos.copy()   # ArduPilot resets home at arming
 
     _last_pos: np.ndarray | None = None
 
     def _disarm(self) -> None:
-        self.armed = False
+        super()._disarm()
         self.auto_armed = False
-        self.last_thrust = 0.0
 
     def request_mode(self, mode: CopterMode, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
         if mode == self.mode:
@@ -263,15 +213,6 @@ class ArduCopterStack:
         self.hold_yaw = yaw_rad
         self.pc_state = PositionControllerState.zero()
         return Verdict.ACCEPTED
-
-    def request_land(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
-        return self.request_mode(CopterMode.LAND, pos_ned_m, yaw_rad, t_s)
-
-    def request_rtl(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
-        return self.request_mode(CopterMode.RTL, pos_ned_m, yaw_rad, t_s)
-
-    def request_hold(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
-        return self.request_mode(CopterMode.LOITER, pos_ned_m, yaw_rad, t_s)
 
     def on_attitude_setpoint(self, sp: AttitudeSetpoint) -> bool:
         """Obeyed in GUIDED and GUIDED_NOGPS only; elsewhere ignored (returns False)."""
@@ -304,36 +245,32 @@ class ArduCopterStack:
     def update(self, t_s: float, dt_s: float, pos_ned_m, vel_ned_mps, quat_wxyz, on_ground: bool) -> Command:
         """Advance the state machine by one control tick and return the inner-loop command."""
         self._last_pos = np.asarray(pos_ned_m, float)
-        if not self.home_valid and t_s >= self.home_delay_s:
-            self.home_valid = True
-            self.origin_ned_m = np.array(pos_ned_m, float)   # EKF origin: the first GPS fix of the boot
-            self.home_ned_m = self.origin_ned_m.copy()
-        if not self.ready and t_s >= self.ready_delay_s:
-            self.ready = True
-        w, x, y, z = quat_wxyz
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        self._latch_home_and_ready(t_s, pos_ned_m)
+        yaw = yaw_of(quat_wxyz)
+        _, x, y, _ = quat_wxyz
         cos_tilt = 1.0 - 2.0 * (x * x + y * y)
         self._yaw = yaw
         self._land_detector(t_s, on_ground)
         self._gcs_failsafe(t_s, pos_ned_m, yaw)
         self._auto_disarm(t_s)
         if not self.armed:
-            return _level(yaw, 0.0)
+            return level(yaw, 0.0)
         if self.landed and not self._wants_liftoff():
-            return _level(yaw, 0.05)    # spinning at ground idle
+            return level(yaw, 0.05)    # spinning at ground idle
         if self.landed:
             self.vz_integ = 0.0
         self._learn_hover(dt_s, vel_ned_mps, cos_tilt)
         if self.mode == CopterMode.STABILIZE:
-            return _level(yaw, 0.0)     # no pilot: throttle stick at zero
+            return level(yaw, 0.0)     # no pilot: throttle stick at zero
         if self.mode in ANGLE_MODES and self.guided == "angle":
             return self._angle(t_s, dt_s, vel_ned_mps, yaw, cos_tilt)
-        key = (self.mode, self.rtl_phase, self.guided)
-        if self._pos_cmd is None or t_s >= self._pos_next_s - 1e-9 or key != self._pos_key:
-            self._pos_cmd = self._position(t_s, POS_CTRL_PERIOD_S, np.asarray(pos_ned_m), np.asarray(vel_ned_mps))
-            self._pos_next_s = t_s + POS_CTRL_PERIOD_S
-            self._pos_key = (self.mode, self.rtl_phase, self.guided)
-        return self._pos_cmd
+        return self._position_tick(t_s, pos_ned_m, vel_ned_mps, yaw)
+
+    def _pos_ctrl_key(self) -> tuple:
+        return (self.mode, self.rtl_phase, self.guided)
+
+    def _position_command(self, t_s, period_s, pos_ned_m, vel_ned_mps, yaw_rad) -> Command:
+        return self._position(t_s, period_s, np.asarray(pos_ned_m), np.asarray(vel_ned_mps))
 
     def _wants_liftoff(self) -> bool:
         if self.mode == CopterMode.GUIDED and self.guided == "takeoff":
@@ -366,8 +303,7 @@ class ArduCopterStack:
     def _auto_disarm(self, t_s: float) -> None:
         if not self.armed or not self.landed:
             return
-        landing = self.mode == CopterMode.LAND or (self.mode == CopterMode.RTL and self.rtl_phase == "land")
-        if landing:
+        if self._landing():
             self.events.append("Landed, disarming")
             self._disarm()
         elif t_s - self.landed_since_s >= self.param("DISARM_DELAY") > 0:
@@ -436,13 +372,6 @@ class ArduCopterStack:
             return Command(np.eye(3), sp.rates_radps, True, thrust)
         return Command(quat_to_rotmat(sp.quat_wxyz), sp.rates_radps if sp.rates_used else _ZERO3, False, thrust)
 
-    def _gains(self) -> PositionGains:
-        tilt = math.radians(min(max(self.param("ANGLE_MAX") / 100.0, 10.0), 80.0))
-        if tilt != self.gains.tilt_max_rad:
-            from dataclasses import replace
-            self.gains = replace(self.gains, tilt_max_rad=tilt)
-        return self.gains
-
     def _vel_sp(self, pos, target):
         return velocity_setpoint(pos, target, np.zeros(3), self.param("WPNAV_SPEED") / 100,
                                  self.param("WPNAV_SPEED_UP") / 100, self.param("WPNAV_SPEED_DN") / 100,
@@ -503,8 +432,3 @@ def _boost(throttle: float, cos_tilt: float) -> float:
     inverted_factor = min(max(10.0 * cos_tilt, 0.0), 1.0)
     return float(np.clip(throttle * inverted_factor / min(max(cos_tilt, ANGLE_BOOST_MIN_COS), 1.0), 0.0, 1.0))
 
-
-def _level(yaw: float, thrust: float) -> Command:
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return Command(R, _ZERO3, False, thrust)

@@ -3,7 +3,8 @@
 Inputs are the vehicle's reported (estimated) state and the setpoints/commands the MAVLink layer decoded;
 the output of :meth:`FlightStack.update` is an attitude (or body-rate) command and a normalised thrust
 for the inner loop. Time ``t_s`` is always sim time, an argument. Behaviour follows PX4 as described in
-docs/SIMULATOR.md (the ArduCopter counterpart is :mod:`sim.arducopter`):
+docs/SIMULATOR.md (the ArduCopter counterpart is :mod:`sim.arducopter`; the mode/arming skeleton both
+share is :class:`sim.stack_base.StackBase`):
 
 - boot disarmed in AUTO.LOITER; home and the prearm bit become valid ``home_delay_s`` after boot;
 - OFFBOARD is accepted only while setpoints arrived within COM_OF_LOSS_T; when the stream stops for
@@ -20,7 +21,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .autopilot import (PositionControllerState, PositionGains, quat_to_rotmat, thrust_from_velocity, velocity_setpoint)
+from .autopilot import PositionGains, quat_to_rotmat, thrust_from_velocity, velocity_setpoint
+from .stack_base import (  # noqa: F401  (the shared types, also importable from here)
+    INT8,
+    INT16,
+    INT32,
+    INT_KINDS,
+    POS_CTRL_PERIOD_S,
+    REAL32,
+    AttitudeSetpoint,
+    Command,
+    LandedState,
+    PositionSetpoint,
+    StackBase,
+    Verdict,
+    level,
+    yaw_of,
+)
 
 
 class Mode(enum.Enum):
@@ -48,33 +65,6 @@ class Mode(enum.Enum):
         return None
 
 
-class LandedState(enum.IntEnum):
-    """MAV_LANDED_STATE."""
-
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
-
-
-class Verdict(enum.Enum):
-    """Outcome of a command, mapped to MAV_RESULT by the MAVLink layer."""
-
-    ACCEPTED = 0
-    TEMPORARILY_REJECTED = 1
-    DENIED = 2
-    UNSUPPORTED = 3
-    FAILED = 4
-
-
-POS_CTRL_PERIOD_S = 0.02
-REAL32, INT32 = "REAL32", "INT32"
-INT8, INT16 = "INT8", "INT16"
-INT_KINDS = (INT8, INT16, INT32)
-_ZERO3 = np.zeros(3)
-_ZERO3.setflags(write=False)
-
-
 def default_params(sysid: int, hover_frac: float) -> dict[str, tuple[float, str]]:
     """The parameter set (name -> (value, type)). Every one of them changes behaviour."""
     return {
@@ -97,38 +87,7 @@ def default_params(sysid: int, hover_frac: float) -> dict[str, tuple[float, str]
 
 
 @dataclass
-class AttitudeSetpoint:
-    """Decoded SET_ATTITUDE_TARGET: NED->body quaternion, body rates, which fields count."""
-
-    t_s: float
-    quat_wxyz: np.ndarray | None      # None: attitude ignored (type_mask bit 7)
-    rates_radps: np.ndarray           # zero where ignored
-    rates_used: bool
-    thrust: float | None              # None: thrust ignored (bit 6): keep the previous one
-
-
-@dataclass
-class PositionSetpoint:
-    """Decoded SET_POSITION_TARGET_LOCAL_NED: NaN fields are unused."""
-
-    t_s: float
-    pos_ned_m: np.ndarray
-    vel_ned_mps: np.ndarray
-    yaw_rad: float
-
-
-@dataclass
-class Command:
-    """What the inner loop gets for one tick."""
-
-    R_des: np.ndarray
-    rates_des: np.ndarray
-    use_rates: bool
-    thrust: float
-
-
-@dataclass
-class FlightStack:
+class FlightStack(StackBase):
     sysid: int
     home_ned_m: np.ndarray
     hover_frac: float
@@ -138,51 +97,22 @@ class FlightStack:
     ready_delay_s: float | None = None          # prearm ok from here (None: with home)
     origin_offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # EKF origin minus start
 
-    #: the modes the MAVLink layer's land / RTL / loiter commands select
     LAND_MODE, RTL_MODE, HOLD_MODE = Mode.LAND, Mode.RTL, Mode.LOITER
+    REFUSED = Verdict.TEMPORARILY_REJECTED
+    DISARM_DENIED_TEXT = "Disarming denied: not landed"
+    LAND_NEEDS_ARMED = True
+    TILT_PARAM, TILT_RANGE_DEG = "MPC_TILTMAX_AIR", (5.0, 70.0)
 
     def __post_init__(self):
-        if not self.params:
-            self.params = default_params(self.sysid, self.hover_frac)
-        self.home_ned_m = np.array(self.home_ned_m, float)
+        self._init_state(Mode.LOITER)
         # local frame (LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED) origin, world NED, fixed per boot
         self.origin_ned_m = self.home_ned_m + np.asarray(self.origin_offset_ned_m, float)
-        self.ready = False
-        self.mode = Mode.LOITER
-        self.armed = False
-        self.landed = True
-        self.landed_since_s = 0.0
         self.armed_at_s = None
         self.has_flown_since_arm = False
-        self.home_valid = False
-        self.att_sp: AttitudeSetpoint | None = None
-        self.pos_sp: PositionSetpoint | None = None
-        self.last_setpoint_s = -math.inf
-        self.last_thrust = 0.0
-        self.hold_target: np.ndarray | None = None
-        self.hold_yaw = 0.0
         self.takeoff_target: np.ndarray | None = None
-        self.rtl_phase = "climb"
-        self.pc_state = PositionControllerState.zero()
-        self.failsafe = False
-        self.events: list[str] = []   # STATUSTEXT-worthy events for the MAVLink layer to send
-        self.mode_changes = 0
-        self._pos_cmd: Command | None = None
-        self._pos_next_s = 0.0
-        self._pos_key = None
 
-    # -- parameters --------------------------------------------------------------------------
-    def param(self, name: str) -> float:
-        return self.params[name][0]
-
-    def set_param(self, name: str, value: float) -> bool:
-        if name not in self.params or not math.isfinite(value):
-            return False
-        kind = self.params[name][1]
-        if kind in INT_KINDS:
-            value = float(int(round(value)))
-        self.params[name] = (float(value), kind)
-        return True
+    def _default_params(self) -> dict[str, tuple[float, str]]:
+        return default_params(self.sysid, self.hover_frac)
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -203,29 +133,11 @@ class FlightStack:
     def on_heartbeat(self, sysid: int, t_s: float) -> None:
         """PX4 has no GCS-heartbeat failsafe here (offboard loss is judged by the setpoint stream)."""
 
-    def request_land(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
-        return self.request_mode(Mode.LAND, pos_ned_m, yaw_rad, t_s) if self.armed else Verdict.TEMPORARILY_REJECTED
-
-    def request_rtl(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
-        return self.request_mode(Mode.RTL, pos_ned_m, yaw_rad, t_s) if self.armed else Verdict.TEMPORARILY_REJECTED
-
-    def request_hold(self, pos_ned_m, yaw_rad, t_s: float) -> Verdict:
-        return self.request_mode(Mode.LOITER, pos_ned_m, yaw_rad, t_s)
-
-    def landed_state(self) -> LandedState:
-        if self.landed:
-            return LandedState.ON_GROUND
-        if self.mode == Mode.TAKEOFF:
-            return LandedState.TAKEOFF
-        if self.mode == Mode.LAND or (self.mode == Mode.RTL and self.rtl_phase == "land"):
-            return LandedState.LANDING
-        return LandedState.IN_AIR
+    def _taking_off(self) -> bool:
+        return self.mode == Mode.TAKEOFF
 
     def _set_mode(self, mode: Mode, pos_ned_m, yaw_rad, t_s: float) -> None:
-        if mode != self.mode:
-            self.mode_changes += 1
-        self.mode = mode
-        self.pc_state = PositionControllerState(self.pc_state.integ_ned_mps2.copy())
+        self._enter_mode(mode)
         if mode in (Mode.LOITER, Mode.POSCTL):
             self.hold_target = np.array(pos_ned_m, float)
             self.hold_yaw = yaw_rad
@@ -236,39 +148,26 @@ class FlightStack:
             self.hold_yaw = yaw_rad
 
     # -- commands ----------------------------------------------------------------------------
-    def request_arm(self, arm: bool, force: bool, t_s: float) -> Verdict:
-        if arm:
-            if self.armed:
-                return Verdict.ACCEPTED
-            if not force:
-                if not self.prearm_ok:
-                    self.events.append("Arming denied: prearm checks (home not set)")
-                    return Verdict.TEMPORARILY_REJECTED
-                if not self.landed:
-                    return Verdict.TEMPORARILY_REJECTED
-                if self.mode in (Mode.LAND, Mode.RTL):
-                    self.events.append(f"Arming denied: not in {self.mode.name}")
-                    return Verdict.TEMPORARILY_REJECTED
-                if self.mode == Mode.OFFBOARD and not self.offboard_stream_ok(t_s):
-                    return Verdict.TEMPORARILY_REJECTED
-            self.armed = True
-            self.armed_at_s = t_s
-            self.has_flown_since_arm = False
-            self.failsafe = False
-            self.pc_state = PositionControllerState.zero()
-            return Verdict.ACCEPTED
-        if not self.armed:
-            return Verdict.ACCEPTED
-        if not self.landed and not force:
-            self.events.append("Disarming denied: not landed")
+    def _arm_refusal(self, t_s: float) -> Verdict | None:
+        if not self.prearm_ok:
+            self.events.append("Arming denied: prearm checks (home not set)")
             return Verdict.TEMPORARILY_REJECTED
-        self._disarm()
-        return Verdict.ACCEPTED
+        if not self.landed:
+            return Verdict.TEMPORARILY_REJECTED
+        if self.mode in (Mode.LAND, Mode.RTL):
+            self.events.append(f"Arming denied: not in {self.mode.name}")
+            return Verdict.TEMPORARILY_REJECTED
+        if self.mode == Mode.OFFBOARD and not self.offboard_stream_ok(t_s):
+            return Verdict.TEMPORARILY_REJECTED
+        return None
+
+    def _on_arm(self, t_s: float) -> None:
+        self.armed_at_s = t_s
+        self.has_flown_since_arm = False
 
     def _disarm(self) -> None:
-        self.armed = False
+        super()._disarm()
         self.armed_at_s = None
-        self.last_thrust = 0.0
 
     def offboard_stream_ok(self, t_s: float) -> bool:
         return t_s - self.last_setpoint_s <= self.param("COM_OF_LOSS_T")
@@ -318,13 +217,8 @@ class FlightStack:
     # -- the periodic update -----------------------------------------------------------------
     def update(self, t_s: float, dt_s: float, pos_ned_m, vel_ned_mps, quat_wxyz, on_ground: bool) -> Command:
         """Advance the state machine by one control tick and return the inner-loop command."""
-        if not self.home_valid and t_s >= self.home_delay_s:
-            self.home_valid = True
-            self.home_ned_m = np.array(pos_ned_m, float)   # home: the estimated position at that time
-        if not self.ready and t_s >= (self.home_delay_s if self.ready_delay_s is None else self.ready_delay_s):
-            self.ready = True
-        w, x, y, z = quat_wxyz
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        self._latch_home_and_ready(t_s, pos_ned_m)   # home: the estimated position at that time
+        yaw = yaw_of(quat_wxyz)
         self._landed_detector(t_s, on_ground)
         self._auto_disarm(t_s)
         # offboard loss failsafe
@@ -346,16 +240,15 @@ class FlightStack:
         if self.mode == Mode.OFFBOARD and self.pos_sp is None:
             return self._offboard(t_s, dt_s, pos_ned_m, vel_ned_mps, yaw)
         # the position controller runs at POS_CTRL_PERIOD_S (50 Hz, like PX4's), the attitude loop every tick
-        key = (self.mode, self.rtl_phase)
-        if self._pos_cmd is None or t_s >= self._pos_next_s - 1e-9 or key != self._pos_key:
-            period = POS_CTRL_PERIOD_S
-            if self.mode == Mode.OFFBOARD:
-                self._pos_cmd = self._offboard(t_s, period, pos_ned_m, vel_ned_mps, yaw)
-            else:
-                self._pos_cmd = self._auto(t_s, period, pos_ned_m, vel_ned_mps, yaw)
-            self._pos_next_s = t_s + period
-            self._pos_key = (self.mode, self.rtl_phase)
-        return self._pos_cmd
+        return self._position_tick(t_s, pos_ned_m, vel_ned_mps, yaw)
+
+    def _pos_ctrl_key(self) -> tuple:
+        return (self.mode, self.rtl_phase)
+
+    def _position_command(self, t_s, period_s, pos_ned_m, vel_ned_mps, yaw_rad) -> Command:
+        if self.mode == Mode.OFFBOARD:
+            return self._offboard(t_s, period_s, pos_ned_m, vel_ned_mps, yaw_rad)
+        return self._auto(t_s, period_s, pos_ned_m, vel_ned_mps, yaw_rad)
 
     def _landed_detector(self, t_s: float, on_ground: bool) -> None:
         if on_ground:
@@ -378,9 +271,7 @@ class FlightStack:
             self._disarm()
 
     def _idle(self, yaw: float, thrust: float = 0.0) -> Command:
-        c, s = math.cos(yaw), math.sin(yaw)
-        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        return Command(R, _ZERO3, False, thrust)
+        return level(yaw, thrust)
 
     def _offboard(self, t_s, dt_s, pos, vel, yaw) -> Command:
         if self.pos_sp is not None:
@@ -402,13 +293,6 @@ class FlightStack:
             return Command(np.eye(3), sp.rates_radps, True, self.last_thrust)
         return Command(quat_to_rotmat(sp.quat_wxyz), sp.rates_radps if sp.rates_used else np.zeros(3),
                        False, self.last_thrust)
-
-    def _gains(self) -> PositionGains:
-        tilt = math.radians(min(max(self.param("MPC_TILTMAX_AIR"), 5.0), 70.0))
-        if tilt != self.gains.tilt_max_rad:
-            from dataclasses import replace
-            self.gains = replace(self.gains, tilt_max_rad=tilt)
-        return self.gains
 
     def _vel_sp(self, pos, target, vff, vz_dn=None):
         return velocity_setpoint(pos, target, vff, self.param("MPC_XY_VEL_MAX"), self.param("MPC_Z_VEL_MAX_UP"),
