@@ -2,10 +2,29 @@
 
 Followers place their slots on this composite trajectory (thesis eq. 6.1 looks back along the path the
 leader actually flew), so it must splice plans exactly at the instant the leader switched.
+
+Usage::
+
+    h = History(initial_plan)
+    restarted = h.follow(t_s, new_plan)    # splice, or start afresh when new_plan does not continue it
+    slot_target(h.composite(), slot, t_s)
+
+The composite is integrated from the first plan's start through the executed elements, so a plan can be
+spliced only if it starts where the composite is at the switch (position and velocity, within
+:data:`CONTINUITY_TOL_M` / :data:`CONTINUITY_TOL_MPS`). A plan from the measured state (a leader that
+was reset to its measurement, and any plan made from that state: a slow solve's plan, a stop-and-hover)
+does not; :meth:`History.follow` then starts the history afresh from it, as after a reset.
 """
 from __future__ import annotations
 
+import numpy as np
+
 from companion.core.elements import Element, Trajectory
+
+#: How far a new plan may start from the composite and still be spliced onto it, m and m/s (numerical
+#: agreement: a plan made from the current plan's prediction starts on it to about 1e-9).
+CONTINUITY_TOL_M = 1e-3
+CONTINUITY_TOL_MPS = 1e-3
 
 
 class History:
@@ -22,6 +41,26 @@ class History:
         self.done.extend(elements_until(self.plan, t_s))
         self.plan = plan
         self._cache = None
+
+    def continues(self, t_s: float, plan: Trajectory) -> bool:
+        """Does ``plan`` start, at ``t_s``, where the composite is (position and velocity)?"""
+        a, b = self.composite().sample(t_s), plan.sample(t_s)
+        return (float(np.linalg.norm(np.asarray(a.pos_ned_m) - np.asarray(b.pos_ned_m))) <= CONTINUITY_TOL_M
+                and float(np.linalg.norm(np.asarray(a.vel_ned_mps) - np.asarray(b.vel_ned_mps)))
+                <= CONTINUITY_TOL_MPS)
+
+    def follow(self, t_s: float, plan: Trajectory, restart: bool = False) -> bool:
+        """The leader switched to ``plan`` at ``t_s``: splice it (:meth:`adopt`) if it continues the
+        composite, else (or with ``restart``) start the history afresh from ``plan``. Returns True when
+        the history restarted."""
+        if not restart and self.continues(t_s, plan):
+            self.adopt(t_s, plan)
+            return False
+        self.first = plan
+        self.done = []
+        self.plan = plan
+        self._cache = plan
+        return True
 
     def composite(self) -> Trajectory:
         if self._cache is None:

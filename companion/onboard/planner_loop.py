@@ -208,19 +208,16 @@ class PlannerLoop:
 
     # leader
     def _leader_tick(self, vt: float, t_plan: float) -> None:
-        from companion.core.history import History
-
         cur = self._plans[1]
         st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
         out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
                                     lambda: self.planner.replan(t_plan, st, cur, self.goal))
         self._apply_step(out, vt, t_plan, "replan")
         if out.plan is not None:
-            if reset and out.action is formation.Action.REPLAN:
-                self._history = History(out.plan)
-                self.events.write("history_restart", t_v=vt)
-            else:
-                self._history.adopt(t_plan, out.plan)
+            # a plan from the measured state (a reset) cannot be spliced onto the flown history: restart it
+            # (also when the step flies that plan as a failed solve's fallback or brakes from that state)
+            if self._history.follow(t_plan, out.plan, restart=reset and out.action is formation.Action.REPLAN):
+                self.events.write("history_restart", t_v=vt, action=out.action.value)
         if out.action is formation.Action.BRAKE_AT_GOAL:
             self._arrived_v = vt
             self.events.write("leader_arrived", t_v=vt)
