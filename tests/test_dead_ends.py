@@ -15,9 +15,9 @@ from companion.core.elements import Trajectory
 from companion.core.follower import Slot
 from companion.core.obstacles import Box
 from companion.core.recovery import recovery_reference
-from companion.ground.fastloop import FastLoopSettings, LoopOutcome, run
-from companion.ground.report import compute_metrics
+from companion.ground.fastloop import LoopOutcome
 from companion.scenario import loads
+from fastflight import fly_fast
 
 OVERSHOOT = """
 [scenario]
@@ -86,9 +86,8 @@ settle_s = 1.0
 
 
 def _flies_home(text: str, name: str):
-    sc = loads(text, f"{name}.toml")
-    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
-    m = compute_metrics(rec)
+    f = fly_fast(loads(text, f"{name}.toml"), record_dt_s=0.1)
+    sc, rec, m = f.scenario, f.record, f.metrics
     assert rec.outcome is LoopOutcome.REACHED, (rec.outcome, m["final_slot_error_m"])
     assert m["all_reached_goal"] and m["collisions"] == [], m
     if sc.obstacles:

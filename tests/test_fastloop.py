@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 
 from companion.core.elements import Element, Trajectory
+from companion.core.follower import Slot, slot_target
 from companion.core.history import History
 from companion.core.history import elements_until as _elements_until
 from companion.ground.fastloop import FastLoopSettings, LoopOutcome, run
 from companion.scenario import loads
+from fastflight import fly_fast
 
 
 def _replan_from(plan: Trajectory, t_s: float, elements) -> Trajectory:
@@ -38,6 +40,31 @@ def test_history_composite_reproduces_every_plan_in_force():
     # arc length is continuous across the splices: the slot target p metres back is well defined
     assert comp.arc_length_at(7.0) == pytest.approx(
         a.arc_length_at(1.3) + b.arc_length_at(4.1) + c.arc_length_at(7.0), rel=1e-9)
+
+
+def test_a_plan_from_the_measured_state_restarts_the_history_instead_of_shifting_the_slots():
+    # the leader flies north at 1.5 m/s; at 2.0 s it is measured 0.7 m ahead of its plan and its next plan
+    # starts there (a reset, then a slow solve flown as the failed solve's fallback: not a REPLAN action)
+    a = Trajectory(0.0, (0.0, 0.0, -2.5), 0.0, (Element(1.5, 0.0, 0.0, 20.0),), 1.5, 0.0)
+    st = a.sample(2.0)
+    ahead = Trajectory(2.0, st.pos_ned_m + np.array([0.7, 0.0, 0.0]), 0.0, (Element(1.5, 0.0, 0.0, 10.0),), 1.5, 0.0)
+    spliced = History(a)
+    spliced.adopt(2.0, ahead)          # what the service did: the composite integrates the controls ...
+    miss = spliced.composite().sample(8.0).pos_ned_m - ahead.sample(8.0).pos_ned_m
+    assert np.linalg.norm(miss) == pytest.approx(0.7, abs=1e-6)   # ... and runs 0.7 m behind the leader
+    h = History(a)
+    assert not h.continues(2.0, ahead)
+    assert h.follow(2.0, ahead) is True                           # restarted from the measured plan
+    np.testing.assert_allclose(h.composite().sample(8.0).pos_ned_m, ahead.sample(8.0).pos_ned_m, atol=1e-9)
+    # the followers' slots sit on the path the leader really flies (4 m behind it, 1.2 m up)
+    tgt = slot_target(h.composite(), Slot(4.0, 0.0, 1.2), 8.0).pos_ned_m
+    np.testing.assert_allclose(tgt, ahead.sample(8.0).pos_ned_m + np.array([-4.0, 0.0, -1.2]), atol=1e-6)
+    # a plan made from the current plan's prediction continues it and is spliced, history kept
+    b = _replan_from(ahead, 4.0, [Element(1.5, 0.0, 0.2, 3.0)])
+    assert h.continues(4.0, b) and h.follow(4.0, b) is False
+    assert h.composite().t0_s == 2.0
+    np.testing.assert_allclose(h.composite().sample(3.0).pos_ned_m, ahead.sample(3.0).pos_ned_m, atol=1e-9)
+    assert h.follow(5.0, b.shifted_tail(5.0), restart=True) is True   # a reset re-plan restarts it always
 
 
 def test_elements_until_cuts_and_extends():
@@ -130,10 +157,8 @@ def _trio_with_leader_stop(at_s: float = 4.0):
 
 
 def test_leader_loss_with_succession_the_first_follower_leads_the_formation_to_the_goal():
-    from companion.ground.report import compute_metrics
-
-    sc = _trio_with_leader_stop(4.0)
-    rec = run(sc, FastLoopSettings(succession=("f1", "f2"), time_limit_s=60.0))
+    f = fly_fast(_trio_with_leader_stop(4.0), succession=("f1", "f2"), time_limit_s=60.0)
+    sc, rec, m = f.scenario, f.record, f.metrics
     assert rec.outcome is LoopOutcome.REACHED
     goal = np.asarray(sc.goal.pos_ned_m)
     f1 = rec.track("f1")
@@ -141,7 +166,6 @@ def test_leader_loss_with_succession_the_first_follower_leads_the_formation_to_t
     # it took over within a bounded time: moving towards the leader's place from the first step after the loss
     lead_plans = [p for p in rec.plans if p.vehicle == "f1" and p.t_s > 4.0]
     assert lead_plans and lead_plans[0].t_s <= 4.0 + 2 * sc.follower_period_s
-    m = compute_metrics(rec)
     assert m["collisions"] == [], m["collisions"]
     assert m["min_separation_m"] >= sc.follower_settings().r_a_m - 0.05, m["min_separation_m"]
     leader_stop = rec.track("leader").pos_ned_m[-1]
@@ -199,16 +223,14 @@ v_tau_max_mps = 2.0
 
 
 def test_the_ground_is_an_obstacle_for_followers_and_the_metrics_check_it():
-    from companion.ground.report import compute_metrics
-
     import dataclasses
 
     sc = loads(LOW, "low_slot.toml")
     # a goal 1.5 m up puts f1's slot 0.3 m underground there (the loader refuses such a file; the leader's
     # own path may still dip that low on the way): f1 keeps clear of the ground instead of following it
     sc = sc.with_overrides(goal=dataclasses.replace(sc.goal, pos_ned_m=(12.0, 0.0, -1.5)))
-    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
-    m = compute_metrics(rec)
+    f = fly_fast(sc, record_dt_s=0.1)
+    rec, m = f.record, f.metrics
     f1 = rec.track("f1")
     assert -f1.pos_ned_m[:, 2].max() - 0.35 >= 0.25 - 0.05, -f1.pos_ned_m[:, 2].max()
     assert m["min_ground_clearance_m"] >= 0.2, m["min_ground_clearance_m"]

@@ -13,9 +13,8 @@ import os
 
 import pytest
 
-from companion.ground.fastloop import FastLoopSettings, run
-from companion.ground.report import compute_metrics
 from companion.scenario import loads
+from fastflight import fly_fast
 from scenario_gen import generate, kind_of
 
 RMS_BOUND_M = 1.5    # pooled formation error, cruise phase
@@ -25,9 +24,8 @@ SEP_SLACK_M = 0.05
 
 def fly(seed: int) -> tuple[list[str], dict]:
     """Problems (empty: success) and the metrics of the generated scenario ``seed``."""
-    sc = loads(generate(seed), f"gen{seed}.toml")
-    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
-    m = compute_metrics(rec)
+    f = fly_fast(loads(generate(seed), f"gen{seed}.toml"), record_dt_s=0.1)
+    sc, rec, m = f.scenario, f.record, f.metrics
     r_a = sc.follower_settings().r_a_m
     bad = []
     if m["collisions"]:

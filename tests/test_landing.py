@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from companion.core.landing import landing_offsets, landing_plan, landing_point, landing_trajectory
-from companion.ground.fastloop import FastLoopSettings, LoopOutcome, run
-from companion.ground.report import compute_metrics
+from companion.ground.fastloop import LoopOutcome
 from companion.scenario import loads
+from fastflight import fly_fast
 
 
 def test_offsets_move_only_stacked_vehicles_and_separate_every_footprint():
@@ -86,10 +86,9 @@ v_tau_max_mps = 2.0
 
 
 def test_a_vertical_column_lands_without_stacking():
-    sc = loads(COLUMN, "column.toml")
-    rec = run(sc, FastLoopSettings(record_dt_s=0.1, land=True))
+    f = fly_fast(loads(COLUMN, "column.toml"), record_dt_s=0.1, land=True)
+    sc, rec, m = f.scenario, f.record, f.metrics
     assert rec.outcome is LoopOutcome.REACHED and rec.landing_t_s is not None
-    m = compute_metrics(rec)
     assert m["collisions"] == [], m["collisions"]   # no contact while landing, no ground contact before
     # the landing starts where the loop judged the formation arrived (the metric's sample is up to one
     # step later than the loop's check)

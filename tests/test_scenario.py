@@ -14,6 +14,7 @@ import pytest
 from companion import scenario as sm
 from companion.core.frames import cfg_to_ned
 from companion.scenario import FaultKind, Role, ScenarioError, load, loads
+from fastflight import assert_followers_keep_clearance, fly_fast
 
 GOOD = """
 [scenario]
@@ -249,42 +250,30 @@ def test_shipped_scenarios_match_the_thesis_experiments():
 # flights (slow)
 
 
-def _fly(name):
-    from companion.ground import fastloop
-    from companion.ground import report
-
-    sc = load(name)
-    rec = fastloop.run(sc)
-    m = report.compute_metrics(rec)
-    return sc, rec, m
-
-
-def _assert_expectations(sc, rec, m):
+def _assert_expectations(f):
     from companion.ground import report
     from companion.ground.fastloop import LoopOutcome
 
+    sc, rec, m = f.scenario, f.record, f.metrics
     assert rec.outcome is LoopOutcome.REACHED, (rec.outcome, m["reached_goal"], m["final_slot_error_m"])
     problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m)
     assert problems == [], problems
     assert m["collisions"] == [] and m["all_reached_goal"]
     # every follower kept the clearance it plans with (surface to surface, small tolerance for sampling)
-    fs = sc.follower_settings()
-    for v in sc.followers:
-        assert m["obstacle_centre_distance_by_vehicle_m"][v.name] is None or \
-            m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+    assert_followers_keep_clearance(f)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["formation_keeping", "leader_avoidance", "big_obstacle"])
 def test_flight_reaches_goal_in_formation(name):
-    sc, rec, m = _fly(name)
-    _assert_expectations(sc, rec, m)
+    _assert_expectations(fly_fast(name))
 
 
 @pytest.mark.slow
 def test_follower_failure_others_keep_clear_of_the_stopped_vehicle():
-    sc, rec, m = _fly("follower_failure")
-    _assert_expectations(sc, rec, m)
+    f = fly_fast("follower_failure")
+    _assert_expectations(f)
+    sc, rec = f.scenario, f.record
     t_stop = rec.stop_times_s["f2"]
     f2 = rec.track("f2")
     k = int(np.searchsorted(f2.t_s, t_stop))
@@ -309,12 +298,11 @@ def test_unseen_obstacles_followers_not_leader_avoid(name):
     from companion.ground.fastloop import LoopOutcome
     from companion.ground.report import check_expectations, formation_errors
 
-    sc, rec, m = _fly(name)
+    f = fly_fast(name)
+    sc, rec, m = f.scenario, f.record, f.metrics
     # safety holds whatever the followers' route: no contact, every follower kept r_a from every box
     assert m["collisions"] == []
-    fs = sc.follower_settings()
-    for v in sc.followers:
-        assert m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
+    assert_followers_keep_clearance(f, measured=True)
     # the leader's path passes inside the formation radius of an obstacle it did not know ...
     assert m["leader_min_distance_to_unseen_m"] < sc.formation_radius_m
     # ... and it did not avoid it: its flown path is the straight line of its plan
@@ -425,17 +413,14 @@ def test_wide_formation_does_not_plan_through_a_narrow_gap():
 
 @pytest.mark.slow
 def test_wide_formation_flies_over_the_narrow_gap_with_defaults():
-    from companion.ground import fastloop, report
+    from companion.ground.fastloop import LoopOutcome
 
-    sc = loads(WIDE, "wide.toml")
-    rec = fastloop.run(sc)
-    m = report.compute_metrics(rec)
-    assert rec.outcome is fastloop.LoopOutcome.REACHED, m["final_slot_error_m"]
+    f = fly_fast(loads(WIDE, "wide.toml"))
+    sc, rec, m = f.scenario, f.record, f.metrics
+    assert rec.outcome is LoopOutcome.REACHED, m["final_slot_error_m"]
     assert m["collisions"] == [] and m["all_reached_goal"]
-    fs = sc.follower_settings()
+    assert_followers_keep_clearance(f, measured=True)   # nobody squeezed past a wall
     for v in sc.followers:
-        # nobody squeezed past a wall: every follower kept its clearance
-        assert m["obstacle_centre_distance_by_vehicle_m"][v.name] - v.radius_m >= fs.r_a_m - 0.05, v.name
         tr = rec.track(v.name)
         at_wall = (tr.pos_ned_m[:, 0] > 7.5) & (tr.pos_ned_m[:, 0] < 9.5)
         assert (-tr.pos_ned_m[at_wall, 2]).min() > 5.0 + v.radius_m, v.name
