@@ -8,7 +8,8 @@ Each flight must land every vehicle with exit code 0, reach the goal in formatio
 ``Scenario.expect_for("sitl")``: the formation error bounds derived from repeated SITL runs and the
 clearance bound: every surface gap a follower keeps, to every vehicle and every box, at least the
 follower ``r_a`` minus the scenario's ``surface_margin_m`` (the tracking margin measured in SITL; README,
-"Scenarios").
+"Scenarios"). Each flight takes under a minute of wall time at 1x real time (take-off, about 20 s of
+formation flight, landing; measured 40 s and 55 s, 1.5 min for both, at load 8-15).
 """
 from __future__ import annotations
 
@@ -21,9 +22,7 @@ from companion.ground.fastloop import LoopOutcome
 
 @pytest.mark.network
 @pytest.mark.slow
-# unseen_obstacles has [expect.sitl] bounds too, but 1 run in 5 ran to its time limit with the leader outside its
-# goal radius (measured at load 8-20): flown by ./scripts/bounds_runs, not here, until that is fixed
-@pytest.mark.parametrize("name", ["leader_avoidance"])
+@pytest.mark.parametrize("name", ["leader_avoidance", "unseen_obstacles"])
 def test_scenario_flown_in_sitl_meets_its_sitl_bounds(name, tmp_path):
     sc = scenario.load(name)
     expect = sc.expect_for("sitl")
