@@ -9,7 +9,7 @@ Each flight must land every vehicle with exit code 0, reach the goal in formatio
 clearance bound: every surface gap a follower keeps, to every vehicle and every box, at least the
 follower ``r_a`` minus the scenario's ``surface_margin_m`` (the tracking margin measured in SITL; README,
 "Scenarios"). Each flight takes under a minute of wall time at 1x real time (take-off, about 20 s of
-formation flight, landing; measured 40 s and 55 s, 1.5 min for both, at load 8-15).
+formation flight, landing); both together took 1.5 and 1.8 min at load 8-15.
 """
 from __future__ import annotations
 
