@@ -14,7 +14,7 @@ import pytest
 
 from companion import scenario
 from companion.ground.real_sitl import (ArduCopterLauncher, GeoOrigin, LoopUnavailable, Px4SihLauncher,
-                                        launcher_for, truth_from_series)
+                                        kill_response, launcher_for, truth_from_series)
 from tests.conftest import ROOT
 
 DATA = Path(__file__).parent / "data"
@@ -60,10 +60,30 @@ def test_truth_from_series_finds_contacts_and_clearances():
     assert tr["min_obstacle_clearance_by_pair_m"]
 
 
-def _fly_real(loop: str, flag: str, build: str, out: Path) -> tuple[int, dict]:
+def test_kill_response_reads_detection_drift_and_landing_from_the_truth():
+    # flies north at 1.5 m/s, killed at 10 s; flies on for 1.5 s, brakes over 1 s, then descends at 0.7 m/s
+    t = np.arange(0.0, 30.0, 0.1)
+    n = np.where(t < 11.5, 1.5 * t, 17.25 + 1.5 * np.minimum(t - 11.5, 1.0) - 0.75 * np.minimum(t - 11.5, 1.0) ** 2)
+    d = np.where(t < 12.5, -2.5, np.minimum(0.0, -2.5 + 0.7 * (t - 12.5)))
+    truth = {"track_columns": ["t_s", "leader_n", "leader_e", "leader_d"],
+             "track": [[float(a), float(b), 0.0, float(c)] for a, b, c in zip(t, n, d)]}
+    r = kill_response(truth, "leader", 10.0)
+    assert r.kill_speed_mps == pytest.approx(1.5, abs=0.05)
+    assert r.detect_s == pytest.approx(2.5, abs=0.15)          # the descent began 2.5 s after the kill
+    assert r.stop_s == pytest.approx(2.5, abs=0.15)
+    assert r.land_s == pytest.approx(2.5 + (2.5 - 0.3) / 0.7, abs=0.2)   # within 0.3 m of the ground
+    assert r.flown_on_m == pytest.approx(18.0 - 15.0, abs=0.05) and r.landing_pos_ned_m[2] == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="does not cover the kill"):
+        kill_response(truth, "leader", 40.0)
+    # still in the air at the end of the track: no landing
+    truth["track"] = [row[:3] + [-2.5] for row in truth["track"]]
+    assert kill_response(truth, "leader", 10.0).land_s is None
+
+
+def _fly_real(loop: str, flag: str, build: str, out: Path, *extra: str) -> tuple[int, dict]:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     res = subprocess.run([sys.executable, "-m", "companion.ground.fly", str(DATA / "sitl_solo.toml"), "--loop", loop,
-                          flag, build, "--quiet", "--out", str(out)], cwd=ROOT, env=env, capture_output=True,
+                          flag, build, "--quiet", "--out", str(out), *extra], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=600)
     m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
     return res.returncode, m | {"_stdout": res.stdout[-3000:]}
@@ -89,3 +109,45 @@ def test_arducopter_sitl_flies_a_leader_to_its_goal_and_lands(tmp_path):
     assert m.get("companion_exit_codes") == {"leader": 0}, m
     assert m["collisions"] == []
     assert m["leader_goal_distance_m"] < 2.5, m
+
+
+#: the killed-companion flights: the leader cruises at 1.2 m/s when its companion is SIGKILLed
+KILL_AT_FLIGHT_S = 8.0
+#: what an operator may expect from the SITL loop's failsafes (COM_OF_LOSS_T 1 s -> Land; FS_GCS_TIMEOUT
+#: 2 s -> Land, GUID_TIMEOUT 1 s): the landing begins within 5 s, the vehicle lands within 40 s, at most
+#: 6 m from where it was when its companion died
+KILL_DETECT_MAX_S, KILL_LAND_MAX_S, KILL_FLOWN_ON_MAX_M = 5.0, 40.0, 6.0
+
+
+def _assert_failsafe_landed(m: dict) -> dict:
+    assert m.get("companion_exit_codes") == {"leader": -9}, m        # SIGKILL, no clean-up
+    assert m["collisions"] == [] or all(c.get("kind") == "ground" for c in m["collisions"]), m
+    (k,) = m["killed_companions"]
+    assert "error" not in k, k
+    assert k["kill_speed_mps"] > 0.5, k                                # it was flying when killed
+    assert k["detect_s"] is not None and k["detect_s"] <= KILL_DETECT_MAX_S, k
+    assert k["land_s"] is not None and k["land_s"] <= KILL_LAND_MAX_S, k
+    assert k["flown_on_m"] <= KILL_FLOWN_ON_MAX_M, k
+    assert abs(k["landing_pos_ned_m"][2]) < 0.3, k                     # on the ground (truth)
+    return k
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("FORMATION_ARDUPILOT_DIR"),
+                    reason="no ArduCopter SITL build: set FORMATION_ARDUPILOT_DIR")
+def test_arducopter_lands_a_vehicle_whose_companion_was_killed(tmp_path):
+    rc, m = _fly_real("ardupilot-sitl", "--ardupilot", os.environ["FORMATION_ARDUPILOT_DIR"], tmp_path / "run",
+                      "--kill-companion", f"leader:{KILL_AT_FLIGHT_S:g}")
+    k = _assert_failsafe_landed(m)
+    print("ArduCopter SITL, killed companion:", json.dumps(k))
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("FORMATION_PX4_DIR"), reason="no PX4 SIH build: set FORMATION_PX4_DIR")
+def test_px4_sih_lands_a_vehicle_whose_companion_was_killed(tmp_path):
+    rc, m = _fly_real("px4-sitl", "--px4", os.environ["FORMATION_PX4_DIR"], tmp_path / "run",
+                      "--kill-companion", f"leader:{KILL_AT_FLIGHT_S:g}")
+    k = _assert_failsafe_landed(m)
+    print("PX4 SIH, killed companion:", json.dumps(k))

@@ -4,7 +4,9 @@ Usage::
 
     ./scripts/fly [SCENARIO] [--loop sitl|fast|px4-sitl|ardupilot-sitl] [--autopilot px4|ardupilot]
                   [--px4 DIR] [--ardupilot DIR] [--out DIR] [--time-limit S] [--leader-period S]
-                  [--follower-period S] [--noise M] [--seed N] [--speedup K] [--quiet]
+                  [--follower-period S] [--noise M] [--seed N] [--speedup K]
+                  [--estimator-error on|off] [--origin-offset on|off] [--kill-companion VEHICLE:S]
+                  [--quiet]
 
 ``SCENARIO`` is a name from ``config/scenarios`` (default ``leader_avoidance``) or a path to a TOML file.
 The default output directory is ``runs/<scenario>-<YYYYmmdd-HHMMSS>/`` in the repository.
@@ -14,12 +16,17 @@ per vehicle over real UDP MAVLink and Zenoh; the run directory also holds ``trut
 ground truth), ``fleet/`` (the generated configs), ``logs/`` (per-vehicle logs and JSONL) and
 ``metrics.json`` gets the ground-truth collisions/separations/clearances and ``setpoint_rate_min_hz``.
 ``--noise``/``--seed`` become the simulator's sensor noise there, ``--time-limit`` is not used (the
-scenario's ``goal.time_limit_s`` is). ``fast`` (``companion/ground/fastloop.py``): the closed loop without
-MAVLink, faster than real time. ``--autopilot px4|ardupilot`` picks the built-in simulator's personality
+scenario's ``goal.time_limit_s`` is); ``--estimator-error on|off`` and ``--origin-offset on|off`` are
+passed to the simulator (``python -m sim``; default: its own defaults, ``sim/estimator.py``; other
+loops refuse them, exit 2). ``fast`` (``companion/ground/fastloop.py``): the closed loop without MAVLink,
+faster than real time. ``--autopilot px4|ardupilot`` picks the built-in simulator's personality
 (passed as ``python -m sim --autopilot``) and every companion's ``mavlink.autopilot``. ``px4-sitl`` /
 ``ardupilot-sitl`` (``companion/ground/real_sitl.py``): real PX4 SIH / ArduCopter SITL builds (``--px4 DIR``,
 ``--ardupilot DIR`` or ``FORMATION_PX4_DIR`` / ``FORMATION_ARDUPILOT_DIR``), one instance per vehicle, run
 in a private network namespace when ``unshare -rn`` is allowed; exit 2 when the build is missing.
+``--kill-companion VEHICLE:S`` (SITL loops) kills that companion (SIGKILL) at flight time S; on real
+autopilots ``metrics.json`` then says what the autopilot's failsafe did (``killed_companions``: time to
+the failsafe's descent, distance flown on, landing point, from the ground truth).
 
 Exit codes: 0 the flight reached the goal and met the scenario's bounds for its loop
 (``[expect]``, with ``[expect.sitl]`` in SITL); 1 it did not;
@@ -36,6 +43,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import logging
+import math
 import os
 import shutil
 import sys
@@ -74,6 +82,15 @@ def _parser() -> argparse.ArgumentParser:
                    help="sitl loop: run the simulator K times faster than real time (default 1; 2 works on 2 cores)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
                    help="sitl loop: the built-in simulator's autopilot personality (default px4)")
+    p.add_argument("--estimator-error", choices=("on", "off"), default=None,
+                   help="sitl loop: the simulator's estimator error (python -m sim --estimator-error; "
+                        "default: the simulator's default)")
+    p.add_argument("--origin-offset", choices=("on", "off"), default=None,
+                   help="sitl loop: the simulator's local-origin offset (python -m sim --origin-offset; "
+                        "default: the simulator's default)")
+    p.add_argument("--kill-companion", action="append", default=[], metavar="VEHICLE:S",
+                   help="SITL loops: SIGKILL that vehicle's companion at flight time S (repeatable); its "
+                        "autopilot's failsafe then flies it (metrics: killed_companions on real autopilots)")
     p.add_argument("--px4", type=Path, default=None, metavar="DIR",
                    help="px4-sitl loop: PX4 SIH build directory (build/px4_sitl_sih); or FORMATION_PX4_DIR")
     p.add_argument("--ardupilot", type=Path, default=None, metavar="DIR",
@@ -107,6 +124,18 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     if args.noise < 0:
         err.print(f"[bold red]fly: --noise must be >= 0, got {args.noise}[/]")
+        return EXIT_USAGE
+    try:
+        kills = parse_kills(args.kill_companion, [v.name for v in sc.vehicles])
+    except ValueError as exc:
+        err.print(f"[bold red]fly: --kill-companion: {escape(str(exc))}[/]")
+        return EXIT_USAGE
+    if kills and args.loop == "fast":
+        err.print("[bold red]fly: --kill-companion needs a SITL loop (the fast loop has no companions)[/]")
+        return EXIT_USAGE
+    if args.loop != "sitl" and (args.estimator_error or args.origin_offset):
+        err.print(f"[bold red]fly: --estimator-error / --origin-offset are options of the built-in simulator: "
+                  f"use them with --loop sitl, not --loop {args.loop}[/]")
         return EXIT_USAGE
 
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -160,9 +189,10 @@ def main(argv: list[str] | None = None) -> int:
         from companion.ground.lifetime import stop_on_signals
 
         extra = ("--noise", str(args.noise), "--seed", str(args.seed)) if args.noise > 0 else ()
+        extra += sim_realism_args(args.estimator_error, args.origin_offset)
         st = sitl.SitlSettings(speedup=args.speedup if launcher is None else 1.0, leader_period_s=args.leader_period,
                                follower_period_s=args.follower_period, sim_args=extra if launcher is None else (),
-                               autopilot=args.autopilot, launcher=launcher)
+                               autopilot=args.autopilot, launcher=launcher, kill_at_flight_s=kills)
         try:
             with stop_on_signals():   # SIGTERM/SIGHUP stop the run like Ctrl-C: every process is stopped
                 run = _fly_sitl(sc, out, st, console, quiet=args.quiet)
@@ -184,6 +214,32 @@ def main(argv: list[str] | None = None) -> int:
     _summary(console, m, problems, out)
     ok = rec.outcome is fastloop.LoopOutcome.REACHED and not problems
     return EXIT_OK if ok else EXIT_FAILED
+
+
+def parse_kills(items: list[str], vehicles: list[str]) -> tuple[tuple[str, float], ...]:
+    """``["f1:8", ...]`` -> ``(("f1", 8.0), ...)``; ValueError naming the bad item and the fix."""
+    out = []
+    for it in items:
+        name, sep, t = it.rpartition(":")
+        try:
+            t_s = float(t)
+        except ValueError:
+            t_s = math.nan
+        if not sep or name not in vehicles or not (math.isfinite(t_s) and t_s >= 0):
+            raise ValueError(f"{it!r}: expected VEHICLE:FLIGHT_S with VEHICLE one of {', '.join(vehicles)} and "
+                             "FLIGHT_S >= 0 (e.g. leader:8)")
+        out.append((name, t_s))
+    return tuple(out)
+
+
+def sim_realism_args(estimator_error: str | None, origin_offset: str | None) -> tuple[str, ...]:
+    """The simulator options for ``--estimator-error`` / ``--origin-offset`` (None: the simulator's default)."""
+    out: tuple[str, ...] = ()
+    if estimator_error is not None:
+        out += ("--estimator-error", estimator_error)
+    if origin_offset is not None:
+        out += ("--origin-offset", origin_offset)
+    return out
 
 
 def _log_to(path: Path) -> None:

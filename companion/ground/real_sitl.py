@@ -206,6 +206,8 @@ class TruthRecorder:
     def __init__(self, sc: Scenario, launcher: AutopilotLauncher):
         self.sc, self.launcher = sc, launcher
         self.samples: dict[str, list[tuple[float, str, np.ndarray]]] = {v.name: [] for v in sc.vehicles}
+        #: per vehicle: its clock (unix) minus the host's, once SYSTEM_TIME arrived on the truth link
+        self.offsets: dict[str, float] = {}
         self._ground: dict[str, float] = {}
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._run, args=(i, v.name), daemon=True, name=f"truth-{v.name}")
@@ -255,6 +257,7 @@ class TruthRecorder:
                 t = msg.get_type()
                 if t == "SYSTEM_TIME" and msg.time_unix_usec > 0:
                     offset = msg.time_unix_usec * 1e-6 - time.time()
+                    self.offsets[name] = offset
                 elif t == "HIL_STATE_QUATERNION":
                     pos = world(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
                     self.samples[name].append((time.time() + (offset or 0.0), "unix", pos))
@@ -265,6 +268,37 @@ class TruthRecorder:
                     self.samples[name].append((time.time() + offset, "unix", pos))
         finally:
             m.close()
+
+    def vehicle_time(self, name: str, host_unix_s: float) -> float:
+        """A host time as vehicle ``name``'s clock (the axis its samples are stamped on)."""
+        return host_unix_s + self.offsets.get(name, 0.0)
+
+    def landed(self, name: str, settle_s: float = 3.0, alt_tol_m: float = 0.3, move_tol_m: float = 0.1) -> bool:
+        """Whether vehicle ``name`` has stood on the ground for the last ``settle_s`` by its ground truth:
+        every sample within ``alt_tol_m`` of its start altitude and within ``move_tol_m`` of the others."""
+        rows = self.samples[name]
+        if not rows:
+            return False
+        start_d = float(next(v for v in self.sc.vehicles if v.name == name).start_ned_m[2])
+        t_last = rows[-1][0]
+        if self.vehicle_time(name, time.time()) - t_last > 1.0:
+            return False                       # the truth stopped coming: unknown
+        recent = [p for t, _, p in reversed(rows[-2000:]) if t >= t_last - settle_s]
+        if len(recent) < 3 or rows[0][0] > t_last - settle_s:
+            return False
+        pos = np.array(recent)
+        return bool(np.all(pos[:, 2] > start_d - alt_tol_m)
+                    and np.linalg.norm(pos - pos.mean(axis=0), axis=1).max() <= move_tol_m)
+
+    def wait_all_landed(self, timeout_s: float, poll_s: float = 0.5, stop=None) -> bool:
+        """Wait up to ``timeout_s`` (wall) until every vehicle is :meth:`landed`; True if they are."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if all(self.landed(v.name) for v in self.sc.vehicles):
+                return True
+            if time.monotonic() > deadline or (stop is not None and stop()):
+                return False
+            time.sleep(poll_s)
 
     def truth(self, boot_epochs: dict[str, float], epoch0: float, period_s: float = 0.1) -> dict:
         """``truth.json`` content on the loop's time axis (vehicle unix time - ``epoch0``)."""
@@ -325,6 +359,72 @@ def truth_from_series(sc: Scenario, series: dict[str, tuple[np.ndarray, np.ndarr
         "track_columns": ["t_s"] + [f"{n}_{a}" for n in names for a in ("n", "e", "d")], "track": track,
         "run": {"real_time_factor": 1.0}, "vehicles_detail": [],
     }
+
+
+@dataclass(frozen=True)
+class KillResponse:
+    """What the autopilot's failsafe did with a vehicle after its companion was killed (ground truth).
+
+    Times are s after the kill; positions world NED, m. ``detect_s``: the failsafe's landing began (first
+    moment after which the vehicle descends faster than ``descent_mps`` for ``sustain_s``); ``stop_s``:
+    its horizontal speed first fell below ``stop_speed_mps``; ``land_s``: it first stood within
+    ``alt_tol_m`` of its start altitude; ``flown_on_m``: horizontal distance from the kill point to the
+    landing point (``path_m``: the horizontal path length in between). None: did not happen in the track.
+    """
+
+    vehicle: str
+    t_kill_s: float
+    kill_pos_ned_m: tuple[float, float, float]
+    kill_speed_mps: float
+    detect_s: float | None
+    stop_s: float | None
+    land_s: float | None
+    landing_pos_ned_m: tuple[float, float, float] | None
+    flown_on_m: float | None
+    path_m: float | None
+
+    def as_dict(self) -> dict:
+        return {k: (round(v, 3) if isinstance(v, float) else
+                    [round(float(x), 3) for x in v] if isinstance(v, tuple) else v)
+                for k, v in self.__dict__.items()}
+
+
+def kill_response(truth: dict, vehicle: str, t_kill_s: float, start_d_m: float = 0.0, descent_mps: float = 0.2,
+                  sustain_s: float = 0.5, stop_speed_mps: float = 0.2, alt_tol_m: float = 0.3) -> KillResponse:
+    """Analyse ``truth.json`` content (its ``track``) after vehicle ``vehicle``'s companion was killed at
+    ``t_kill_s`` (the track's time axis). Pure: no clock, no I/O."""
+    cols = truth["track_columns"]
+    k = cols.index(f"{vehicle}_n")
+    tr = np.asarray(truth["track"], float)
+    t, pos = tr[:, 0], tr[:, k:k + 3]
+    if len(t) < 3 or t_kill_s < t[0] or t_kill_s > t[-1]:
+        raise ValueError(f"the ground truth ({t[0] if len(t) else 0:.1f}-{t[-1] if len(t) else 0:.1f} s) does not "
+                         f"cover the kill at {t_kill_s:.1f} s")
+    vel = np.gradient(pos, t, axis=0)
+    p_kill = np.array([np.interp(t_kill_s, t, pos[:, j]) for j in range(3)])
+    after = t >= t_kill_s
+    ta, pa, va = t[after], pos[after], vel[after]
+    kill_speed = float(np.hypot(*va[0, :2]))
+    dt = float(np.median(np.diff(t)))
+    n_sus = max(1, int(round(sustain_s / dt)))
+    down = va[:, 2] > descent_mps
+    detect = None
+    for j in range(len(ta) - n_sus + 1):
+        if down[j:j + n_sus].all():
+            detect = float(ta[j] - t_kill_s)
+            break
+    slow = np.flatnonzero(np.hypot(va[:, 0], va[:, 1]) < stop_speed_mps)
+    stop = float(ta[slow[0]] - t_kill_s) if len(slow) else None
+    on_ground = np.flatnonzero(pa[:, 2] > start_d_m - alt_tol_m)
+    land = landing = flown = path = None
+    if len(on_ground):
+        j = int(on_ground[0])
+        land = float(ta[j] - t_kill_s)
+        landing = tuple(float(x) for x in pa[-1])          # where it stands at the end of the track
+        flown = float(np.hypot(*(pa[-1, :2] - p_kill[:2])))
+        path = float(np.sum(np.hypot(*np.diff(pa[:, :2], axis=0).T)))
+    return KillResponse(vehicle, float(t_kill_s), tuple(float(x) for x in p_kill), kill_speed, detect, stop, land,
+                        landing, flown, path)
 
 
 def free_port_check(ports) -> list[int]:

@@ -96,7 +96,9 @@ class SitlSettings:
     wait_landed_s : float
         After every companion has exited, how long (wall s, at speedup 1) the simulator keeps running
         until every vehicle is disarmed (a vehicle whose companion died flies its autopilot's failsafe
-        home); watched on the simulator's GCS link (``companion.ground.gcswatch``). 0: do not wait.
+        home); watched on the simulator's GCS link (``companion.ground.gcswatch``); with real autopilots
+        (a launcher), until each vehicle's ground truth stands still on the ground
+        (``real_sitl.TruthRecorder.landed``). 0: do not wait.
     mavlink_proxy : bool or tuple of str
         Put an impairing UDP proxy (``companion.ground.netem``) between the simulator and each companion
         (True) or the named vehicles' companions, so a fault injector can drop, delay, duplicate or black
@@ -108,7 +110,9 @@ class SitlSettings:
         TOML appended to every generated vehicle file (e.g. a ``[failsafe]`` table for a test).
     kill_at_flight_s : tuple of (vehicle, flight time s)
         Fault injection from outside: the vehicle's companion process is killed (SIGKILL, no clean-up)
-        at that flight time; its autopilot's offboard-loss failsafe then flies it.
+        at that flight time; its autopilot's offboard-loss failsafe then flies it. With real autopilots
+        the kill times go into ``truth.json`` (``kills``, on its time axis) and ``sitl_metrics`` adds
+        ``killed_companions``: what the failsafe did by the ground truth (``real_sitl.kill_response``).
     autopilot : str
         ``"px4"`` (default) or ``"ardupilot"``: the simulator's personality (``python -m sim --autopilot``)
         and every companion's ``mavlink.autopilot``.
@@ -393,6 +397,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
     proxies: dict = {}
     gcs = None
     comp: dict[str, subprocess.Popen] = {}
+    kills: list[tuple[str, float]] = []       # (vehicle, host unix time) of each companion killed
     wall0 = time.monotonic()
     recorder = None
     try:
@@ -469,6 +474,7 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                 if snap.flight_t_s is not None and snap.flight_t_s >= at_s and comp[name].poll() is None:
                     log.warning("killing %s's companion at flight time %.1f s", name, snap.flight_t_s)
                     comp[name].kill()
+                    kills.append((name, time.time()))
             if progress is not None:
                 progress(snap)
             if hook is not None:
@@ -482,6 +488,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
                                  settings.wait_landed_s / settings.speedup)
                         if not gcs.wait_all_disarmed(sysids, settings.wait_landed_s / settings.speedup):
                             log.warning("not every vehicle was disarmed: %s", gcs.views)
+                elif recorder is not None and settings.wait_landed_s > 0:
+                    # a vehicle whose companion died flies its autopilot's failsafe: judged by the truth
+                    if not recorder.wait_all_landed(settings.wait_landed_s):
+                        log.warning("not every vehicle stood on the ground after %.0f s", settings.wait_landed_s)
                 break
             if t_formation0_wall is None and any(rc is not None and rc != 0 for rc in done.values()):
                 bad = {k: v for k, v in done.items() if v is not None}
@@ -509,7 +519,10 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             raise SitlError(f"no companion reached its autopilot's clock; see {logs}")
         epoch0 = epochs[next(n_ for n_ in events_ if n_ in epochs)]
         try:
-            truth_path.write_text(json.dumps(recorder.truth(epochs, epoch0)))
+            tr_ = recorder.truth(epochs, epoch0)
+            tr_["kills"] = [{"vehicle": k_, "t_s": round(recorder.vehicle_time(k_, h_) - epoch0, 3)}
+                            for k_, h_ in kills]
+            truth_path.write_text(json.dumps(tr_))
         except ValueError as exc:
             raise SitlError(f"ground truth: {exc}") from exc
     if not truth_path.exists():
@@ -724,6 +737,19 @@ def sitl_metrics(run_: SitlRun, metrics: dict) -> dict:
     m["offboard_rejected"] = {d["name"]: d["stats"].get("cmd_176_temporarily_rejected", 0) for d in det}
     m["final_modes"] = {d["name"]: {"mode": d["final_mode"], "armed": d["armed"]} for d in det}
     m["companion_exit_codes"] = dict(run_.exit_codes)
+    if truth.get("kills"):      # real autopilots: what each failsafe did after its companion was killed
+        from companion.ground.real_sitl import kill_response
+
+        starts = {v.name: float(v.start_ned_m[2]) for v in sc.vehicles}
+        out_ = []
+        for k in truth["kills"]:
+            try:
+                r = kill_response(truth, k["vehicle"], k["t_s"], starts[k["vehicle"]]).as_dict()
+            except ValueError as exc:
+                r = {"vehicle": k["vehicle"], "error": str(exc)}
+            r["t_kill_flight_s"] = round(k["t_s"] - t0_sim, 3)
+            out_.append(r)
+        m["killed_companions"] = out_
     m["sim_run"] = truth.get("run", {})
     return m
 
