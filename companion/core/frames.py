@@ -63,3 +63,53 @@ def rotmat_to_quat(R) -> np.ndarray:
     x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
     q = np.array([w, x, y, z])
     return q if q[0] >= 0 else -q
+
+
+# --- geodetic <-> local NED (flat earth around a fleet origin) ---------------------------------------
+
+#: WGS-84 semi-major axis, m, and first eccentricity squared
+WGS84_A_M = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+class GeodeticFrame:
+    """A local NED frame tangent to the WGS-84 ellipsoid at a geodetic origin (flat earth).
+
+    ``to_ned`` scales latitude / longitude differences by the ellipsoid's meridional and prime-vertical
+    radii of curvature at the origin and takes altitude differences as down: within 500 m of the origin
+    the horizontal error against an exact geodetic conversion is below 0.05 m (it grows with the square
+    of the distance: ~0.2 m at 1 km), and the vertical error is the earth's curvature drop,
+    d^2 / (2 R): 0.02 m at 500 m, 0.08 m at 1 km. Altitudes are AMSL as the autopilots report them; the
+    frame is only as good as the origin's survey.
+
+    Parameters
+    ----------
+    lat_deg, lon_deg : float
+        Origin, degrees (WGS-84).
+    alt_amsl_m : float
+        Origin altitude above mean sea level, m (the world frame's ground, altitude 0).
+    """
+
+    def __init__(self, lat_deg: float, lon_deg: float, alt_amsl_m: float):
+        if not (np.isfinite([lat_deg, lon_deg, alt_amsl_m]).all() and -90.0 < lat_deg < 90.0
+                and -180.0 <= lon_deg <= 180.0):
+            raise ValueError(f"bad geodetic origin {lat_deg!r}, {lon_deg!r}, {alt_amsl_m!r}")
+        self.lat_deg, self.lon_deg, self.alt_amsl_m = float(lat_deg), float(lon_deg), float(alt_amsl_m)
+        s = np.sin(np.radians(self.lat_deg))
+        w = np.sqrt(1.0 - WGS84_E2 * s * s)
+        self.m_per_rad_north = WGS84_A_M * (1.0 - WGS84_E2) / w ** 3          # meridional radius M
+        self.m_per_rad_east = WGS84_A_M / w * np.cos(np.radians(self.lat_deg))  # N cos(lat)
+
+    def to_ned(self, lat_deg, lon_deg, alt_amsl_m) -> np.ndarray:
+        """Geodetic (scalars or arrays) -> NED metres, shape ``(..., 3)``."""
+        dlat = np.radians(np.asarray(lat_deg, float) - self.lat_deg)
+        dlon = np.radians((np.asarray(lon_deg, float) - self.lon_deg + 180.0) % 360.0 - 180.0)
+        return np.stack([dlat * self.m_per_rad_north, dlon * self.m_per_rad_east,
+                         self.alt_amsl_m - np.asarray(alt_amsl_m, float)], axis=-1)
+
+    def to_geodetic(self, pos_ned_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """NED metres ``(..., 3)`` -> (lat_deg, lon_deg, alt_amsl_m)."""
+        p = np.asarray(pos_ned_m, float)
+        return (self.lat_deg + np.degrees(p[..., 0] / self.m_per_rad_north),
+                self.lon_deg + np.degrees(p[..., 1] / self.m_per_rad_east),
+                self.alt_amsl_m - p[..., 2])

@@ -31,7 +31,9 @@ Vehicle file (``config/fleets/<fleet>/f1.toml``)::
 The tables and their keys are the fields of the dataclasses below (``[mavlink]`` -> ``MavlinkConfig``,
 ``[limits]`` -> ``LimitsConfig`` with ``[limits.geofence]``, ``[mpc]`` with ``[mpc.leader]`` /
 ``[mpc.follower]`` / their ``.limits`` sub-tables, ``[stream]``, ``[zenoh]``, ``[timeouts]``,
-``[failsafe]``, ``[logging]``, ``[startup]`` -> ``StartupConfig``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
+``[failsafe]``, ``[logging]``, ``[startup]`` -> ``StartupConfig``, ``[geodetic]`` -> ``origin = [lat_deg,
+lon_deg, alt_amsl_m]`` of the world frame and ``start_tol_xy_m`` / ``start_tol_z_m``, checked against the
+vehicle's GPS before take-off, ``frame_origin.GeoStartSettings``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
 exposed in radians. Relative paths (``scenario``, ``logging.run_dir``, ``fleet_file``) are relative to
 the file that sets them.
 
@@ -557,6 +559,7 @@ class VehicleConfig:
     files: tuple[Path, ...] = ()
     simulated: bool = False
     startup: StartupConfig = StartupConfig()
+    geodetic: object = None     # frame_origin.GeoStartSettings, or None: no [geodetic] (local check only)
 
     @property
     def home_ned_m(self) -> tuple[float, float, float]:
@@ -599,7 +602,7 @@ class VehicleConfig:
 # schema: which keys exist (sections are tables; everything else is a leaf value)
 
 _SECTIONS = {"mavlink", "limits", "limits.geofence", "mpc", "stream", "zenoh", "timeouts", "failsafe",
-             "logging", "startup"}
+             "logging", "startup", "geodetic"}
 _OPEN_SECTIONS = ("mpc.leader", "mpc.follower")  # keys checked against the settings dataclasses
 _TOP_LEAVES = {"name", "role", "slot", "home", "scenario"}
 _LEAVES = _TOP_LEAVES | {
@@ -615,7 +618,12 @@ _LEAVES = _TOP_LEAVES | {
     *(f"failsafe.{f.name}" for f in dataclasses.fields(FailsafeConfig)),
     "logging.run_dir", "logging.level",
     *(f"startup.{f.name}" for f in dataclasses.fields(StartupConfig)),
+    "geodetic.origin", "geodetic.start_tol_xy_m", "geodetic.start_tol_z_m",
 }
+
+#: a fleet origin farther than this from a vehicle's start is refused: the flat-earth conversion
+#: (``companion.core.frames.GeodeticFrame``) is documented for a few hundred metres
+GEODETIC_MAX_RANGE_M = 1000.0
 
 
 @dataclass(frozen=True)
@@ -1049,6 +1057,8 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
                   f"{need:g} s ({mav.autopilot.value}): the leader would start before its followers can be ready",
                   f"set startup.leader_wait_s > {need:g} or remove it (derived)")
 
+    geodetic = _geodetic(L, home)
+
     level = L.string("logging.level", "INFO").upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
         v = L.get("logging.level")
@@ -1065,7 +1075,36 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     return VehicleConfig(fleet=fleet, name=name, role=role, type=type_name, slot=slot, mavlink=mav,
                          home_cfg=home, scenario_path=scenario_path, limits=limits, mpc=mpc, stream=stream,
                          zenoh=zen, timeouts=timeouts, failsafe=failsafe, logging=logcfg,
-                         files=(vpath, fpath), startup=startup)
+                         files=(vpath, fpath), startup=startup, geodetic=geodetic)
+
+
+def _geodetic(L: _Layers, home_cfg) -> object:
+    """``[geodetic]``: the fleet's geodetic origin and the start tolerances, or None when absent."""
+    from companion.onboard.frame_origin import GeoStartSettings
+
+    o = L.get("geodetic.origin")
+    tol_keys = [k for k in ("geodetic.start_tol_xy_m", "geodetic.start_tol_z_m") if L.get(k) is not None]
+    if o is None:
+        if tol_keys:
+            v = L.get(tol_keys[0])
+            _fail(v.file, v.key, "a start tolerance without a fleet origin",
+                  "add origin = [lat_deg, lon_deg, alt_amsl_m] to [geodetic], or remove the tolerance")
+        return None
+    lat, lon, alt = L.vec3("geodetic.origin", "[lat_deg, lon_deg, alt_amsl_m]")
+    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -500.0 <= alt <= 9000.0):
+        _fail(o.file, o.key, f"[{lat}, {lon}, {alt}] is not a position on earth (latitude in (-90, 90), longitude "
+              "in [-180, 180] degrees, altitude -500..9000 m AMSL)", "write origin = [lat_deg, lon_deg, alt_amsl_m] "
+              "of the surveyed point the world frame starts from")
+    dist = math.hypot(home_cfg[0], home_cfg[1])
+    if dist > GEODETIC_MAX_RANGE_M:
+        v = L.get("home")
+        _fail(v.file, v.key, f"home is {dist:.0f} m from the fleet's geodetic origin ({o.file}: {o.key}); the "
+              f"flat-earth frame is used within {GEODETIC_MAX_RANGE_M:g} m", "choose a fleet origin near the "
+              "starts (every home within 1 km of it)")
+    return GeoStartSettings(lat, lon, alt,
+                            L.number("geodetic.start_tol_xy_m", 2.0, lo=0, lo_open=True, hi=100, unit="m"),
+                            L.number("geodetic.start_tol_z_m", 5.0, lo=0, lo_open=True, hi=100, unit="m"),
+                            source=f"{o.file}: {o.key}")
 
 
 def _loss_actions(L: _Layers) -> tuple[OffboardLossAction, ...]:

@@ -196,3 +196,96 @@ class OriginLatch:
         p = np.array([b[1] for b in self._buf])
         v = np.array([b[2] for b in self._buf])
         return latch_offset(t, p, v, self.home, self.settings, t_now_s)
+
+
+# --- the start checked against the fleet's geodetic origin --------------------------------------------
+
+
+@dataclass(frozen=True)
+class GeoStartSettings:
+    """How the vehicle's GPS position is checked against its configured start (config ``[geodetic]``).
+
+    Attributes
+    ----------
+    origin_lat_deg, origin_lon_deg, origin_alt_amsl_m : float
+        The fleet's geodetic origin: where the world frame's origin (ground, altitude 0) lies.
+    start_tol_xy_m, start_tol_z_m : float
+        How far (horizontally / vertically) the vehicle's geodetic position, in the world frame, may lie
+        from its configured ``home``, m (defaults 2.0 / 5.0: GPS without RTK errs by metres, vertically
+        most).
+    source : str
+        Where the origin was configured (``file: key``), for messages.
+    """
+
+    origin_lat_deg: float
+    origin_lon_deg: float
+    origin_alt_amsl_m: float
+    start_tol_xy_m: float = 2.0
+    start_tol_z_m: float = 5.0
+    source: str = "geodetic.origin"
+
+
+@dataclass(frozen=True)
+class GeoStart:
+    """The geodetic check's result: the vehicle's position in the world frame and what it came from."""
+
+    pos_world_ned_m: tuple[float, float, float]
+    distance_xy_m: float
+    distance_z_m: float
+    source: str           # "GLOBAL_POSITION_INT", "GPS_GLOBAL_ORIGIN" or "HOME_POSITION"
+    samples: int
+
+    def as_dict(self) -> dict:
+        return {"pos_world_ned_m": [round(x, 3) for x in self.pos_world_ned_m],
+                "distance_xy_m": round(self.distance_xy_m, 3), "distance_z_m": round(self.distance_z_m, 3),
+                "source": self.source, "samples": self.samples}
+
+
+def geodetic_start(settings: GeoStartSettings, home_world_ned_m, *, global_pos_lla=None, gps_origin_lla=None,
+                   home_lla_local=None, mean_local_ned_m=None) -> GeoStart:
+    """Where the vehicle stands in the fleet's world frame by its geodetic position, checked against
+    ``home_world_ned_m``. Pure.
+
+    Sources, the first available wins: ``global_pos_lla`` (GLOBAL_POSITION_INT samples ``(n, 3)`` of lat
+    deg, lon deg, alt AMSL m, on the ground: averaged); ``gps_origin_lla`` (GPS_GLOBAL_ORIGIN: the local
+    frame's geodetic origin) plus ``mean_local_ned_m`` (the latched mean local position); ``home_lla_local``
+    (HOME_POSITION: ``(lat, lon, alt, x, y, z)``, home geodetic and in the local frame) plus
+    ``mean_local_ned_m``.
+
+    Raises
+    ------
+    OriginError
+        No geodetic source, or the vehicle is farther from its start than the tolerances.
+    """
+    from companion.core.frames import GeodeticFrame
+
+    s = settings
+    frame = GeodeticFrame(s.origin_lat_deg, s.origin_lon_deg, s.origin_alt_amsl_m)
+    mean_local = None if mean_local_ned_m is None else np.asarray(mean_local_ned_m, float).reshape(3)
+    pos = None
+    g = None if global_pos_lla is None else np.asarray(global_pos_lla, float).reshape(-1, 3)
+    if g is not None:
+        g = g[np.isfinite(g).all(axis=1)]
+    if g is not None and len(g):
+        pos, src, n = frame.to_ned(g[:, 0], g[:, 1], g[:, 2]).mean(axis=0), "GLOBAL_POSITION_INT", len(g)
+    elif gps_origin_lla is not None and mean_local is not None and np.isfinite(gps_origin_lla).all():
+        pos, src, n = frame.to_ned(*gps_origin_lla) + mean_local, "GPS_GLOBAL_ORIGIN", 1
+    elif home_lla_local is not None and mean_local is not None and np.isfinite(home_lla_local).all():
+        h = np.asarray(home_lla_local, float)
+        pos, src, n = frame.to_ned(*h[:3]) + (mean_local - h[3:6]), "HOME_POSITION", 1
+    if pos is None:
+        raise OriginError(f"no geodetic position from the autopilot (GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN or "
+                          f"HOME_POSITION) to check the start against {s.source}; fix: wait for a GPS fix, or "
+                          "remove [geodetic] from the config to check the start by the local frame only")
+    home = np.asarray(home_world_ned_m, float).reshape(3)
+    dxy = float(np.hypot(*(pos[:2] - home[:2])))
+    dz = float(abs(pos[2] - home[2]))
+    if dxy > s.start_tol_xy_m or dz > s.start_tol_z_m:
+        raise OriginError(
+            f"the vehicle is not at its configured start by its geodetic position ({src}): in the fleet's "
+            f"frame ({s.source} = [{s.origin_lat_deg:.7f}, {s.origin_lon_deg:.7f}, {s.origin_alt_amsl_m:.2f}]) it "
+            f"stands at {_fmt(pos)} m, {dxy:.2f} m horizontally and {dz:.2f} m vertically from home {_fmt(home)} "
+            f"(NED; tolerances geodetic.start_tol_xy_m = {s.start_tol_xy_m:g} / geodetic.start_tol_z_m = "
+            f"{s.start_tol_z_m:g} m); fix: put the vehicle on its surveyed start, or correct 'home' or "
+            f"{s.source}")
+    return GeoStart(tuple(float(x) for x in pos), dxy, dz, src, n)

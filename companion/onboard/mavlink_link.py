@@ -427,6 +427,28 @@ class SigningSettings:
     max_skew_s: float = 60.0
 
 
+@dataclass(frozen=True)
+class GeodeticTelemetry:
+    """The latest geodetic messages; each None until received.
+
+    Attributes
+    ----------
+    global_lla : (lat_deg, lon_deg, alt_amsl_m) or None
+        GLOBAL_POSITION_INT (the vehicle's estimated position; 0, 0 = no fix is ignored).
+    global_time_boot_s : float or None
+        Its ``time_boot_ms``, s.
+    gps_origin_lla : (lat_deg, lon_deg, alt_amsl_m) or None
+        GPS_GLOBAL_ORIGIN: the local frame's geodetic origin.
+    home_lla_local : (lat_deg, lon_deg, alt_amsl_m, x_m, y_m, z_m) or None
+        HOME_POSITION: home geodetic and in the local frame.
+    """
+
+    global_lla: tuple | None
+    global_time_boot_s: float | None
+    gps_origin_lla: tuple | None
+    home_lla_local: tuple | None
+
+
 class _State:
     """Mutable latest values, written by the receive thread under the link's lock."""
 
@@ -447,6 +469,10 @@ class _State:
         self.landed = LandedState.UNDEFINED
         self.home_amsl_m = None
         self.home_from_gpi_amsl_m = None
+        self.global_lla = None          # GLOBAL_POSITION_INT (lat deg, lon deg, alt AMSL m), its time_boot s
+        self.global_tb = None
+        self.gps_origin_lla = None      # GPS_GLOBAL_ORIGIN
+        self.home_lla_local = None      # HOME_POSITION (lat, lon, alt AMSL, x, y, z local)
         self.autopilot = Autopilot.UNKNOWN
         self.prearm_ok = None
         self.ekf_flags = None
@@ -858,6 +884,8 @@ class MavlinkLink:
             reason = tc.check_altitude_amsl(msg.altitude / 1000.0, lim)
         elif mtype == "GLOBAL_POSITION_INT":
             reason = tc.check_altitude_amsl((msg.alt - msg.relative_alt) / 1000.0, lim)
+        elif mtype == "GPS_GLOBAL_ORIGIN":
+            reason = tc.check_altitude_amsl(msg.altitude / 1000.0, lim)
         elif mtype == "SYSTEM_TIME" and msg.time_unix_usec > 0:
             reason = tc.check_unix_time(msg.time_unix_usec * 1e-6, lim)
         elif mtype == "PARAM_VALUE":
@@ -953,9 +981,16 @@ class MavlinkLink:
                 s.time_boot_s = msg.time_boot_ms / 1000.0
             elif mtype == "HOME_POSITION":
                 s.home_amsl_m = msg.altitude / 1000.0
+                s.home_lla_local = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude / 1000.0,
+                                    float(msg.x), float(msg.y), float(msg.z))
                 self._cond.notify_all()
             elif mtype == "GLOBAL_POSITION_INT":
                 s.home_from_gpi_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+                if msg.lat != 0 or msg.lon != 0:       # 0, 0: no fix yet
+                    s.global_lla = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt / 1000.0)
+                    s.global_tb = msg.time_boot_ms / 1000.0
+            elif mtype == "GPS_GLOBAL_ORIGIN":
+                s.gps_origin_lla = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude / 1000.0)
             elif mtype == "COMMAND_ACK":
                 ts = getattr(msg, "target_system", 0)
                 tc = getattr(msg, "target_component", 0)
@@ -1013,6 +1048,12 @@ class MavlinkLink:
                 bool(s.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED), mode, main, sub, s.custom_mode,
                 s.base_mode, s.system_status, s.landed, now - s.hb_rx, now - s.pos_rx, s.autopilot,
                 s.prearm_ok, s.ekf_flags)
+
+    def geodetic(self) -> GeodeticTelemetry:
+        """The latest geodetic messages (GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN, HOME_POSITION)."""
+        s = self._s
+        with self._lock:
+            return GeodeticTelemetry(s.global_lla, s.global_tb, s.gps_origin_lla, s.home_lla_local)
 
     def vehicle_time_unix_s(self, local_s: float | None = None) -> float | None:
         """Vehicle time now (or at local monotonic ``local_s``), unix s, extrapolated between messages

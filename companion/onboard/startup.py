@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Callable
 
 from companion.onboard.config import VehicleConfig
-from companion.onboard.frame_origin import FrameOffset, OriginError, OriginLatch, OriginSettings
+from companion.onboard.frame_origin import (FrameOffset, GeoStart, GeoStartSettings, OriginError, OriginLatch,
+                                            OriginSettings, geodetic_start)
 from companion.onboard.mavlink_link import (FlightMode, LandedState, MavlinkLink, ParamError, Personality,
                                             VehicleTelemetry)
 from companion.onboard import preflight
@@ -118,13 +119,18 @@ def audit_autopilot(link: MavlinkLink, pers: Personality, cfg: VehicleConfig, sc
 
 def latch_frame(link: MavlinkLink, settings: OriginSettings, home_world_ned_m, timeout_s: float,
                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
-                stop=None) -> FrameOffset:
+                stop=None, geodetic: GeoStartSettings | None = None, geo_out: list | None = None) -> FrameOffset:
     """Average LOCAL_POSITION_NED over ``settings.window_s`` on the ground, disarmed or landed.
 
-    Retries for up to ``timeout_s`` while the vehicle moves, the estimate wanders or stands off the start
-    (an estimator may take tens of seconds to settle); raises FrameRefused with the last reason.
+    With ``geodetic`` (config ``[geodetic]``) the vehicle's geodetic position over the same window
+    (GLOBAL_POSITION_INT, else GPS_GLOBAL_ORIGIN or HOME_POSITION with the local mean) must also put it
+    on its start in the fleet's frame (``frame_origin.geodetic_start``); the result is appended to
+    ``geo_out``. Retries for up to ``timeout_s`` while the vehicle moves, the estimate wanders or stands
+    off the start (an estimator may take tens of seconds to settle); raises FrameRefused with the last
+    reason.
     """
     latch = OriginLatch(settings, home_world_ned_m)
+    geo_rows: list[tuple[float, tuple]] = []        # (time_boot_s, lat, lon, alt) of GLOBAL_POSITION_INT
     deadline = clock() + max(timeout_s, settings.window_s * 1.5)
     last = "no samples"
     next_try = clock() + settings.window_s
@@ -135,10 +141,24 @@ def latch_frame(link: MavlinkLink, settings: OriginSettings, home_world_ned_m, t
                                f"{'armed' if tel.armed else tel.landed_state.name}")
         if tel.pos_ned_m is not None and tel.vel_ned_mps is not None and tel.pos_time_boot_s is not None:
             latch.add(tel.pos_time_boot_s, tel.pos_ned_m, tel.vel_ned_mps)
+        geo = link.geodetic() if geodetic is not None else None
+        if geo is not None and geo.global_lla is not None and geo.global_time_boot_s is not None and (
+                not geo_rows or geo.global_time_boot_s > geo_rows[-1][0]):
+            geo_rows.append((geo.global_time_boot_s, geo.global_lla))
+            del geo_rows[:-500]
         now = clock()
         if now >= next_try and tel.pos_time_boot_s is not None:
             try:
-                return latch.result(tel.pos_time_boot_s)
+                frame = latch.result(tel.pos_time_boot_s)
+                if geodetic is not None:
+                    t_now = tel.pos_time_boot_s
+                    recent = [lla for t, lla in geo_rows if t_now - settings.window_s - 0.5 < t <= t_now + 0.5]
+                    g = geodetic_start(geodetic, home_world_ned_m, global_pos_lla=recent or None,
+                                       gps_origin_lla=geo.gps_origin_lla, home_lla_local=geo.home_lla_local,
+                                       mean_local_ned_m=frame.mean_local_ned_m)
+                    if geo_out is not None:
+                        geo_out.append(g)
+                return frame
             except OriginError as exc:
                 last = str(exc)     # an estimate that is still settling may wander: retry until timeout
                 next_try = now + 0.25

@@ -104,6 +104,9 @@ class Supervisor:
                 f"{self.cfg.mavlink.autopilot.value!r} but the vehicle's heartbeat says {tel.autopilot.name}; fix: set "
                 f"mavlink.autopilot to the autopilot on {self.cfg.mavlink.url}")
         rates = {**TELEMETRY_RATES_HZ, **pers.extra_rates_hz}
+        if self.cfg.geodetic is not None:     # the start is also checked by GPS (config [geodetic])
+            rates[mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] = 5.0
+            rates[mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = 1.0
         res = link.request_intervals(rates, strict=False)
         bad = {k: v.name for k, v in res.items() if v.name != "ACCEPTED"}
         if bad:
@@ -157,13 +160,19 @@ class Supervisor:
                                f"need {sorted(self.others)}")
         self.events.write("fleet_alive", peers=sorted(bus.alive_peers()))
         s = self.cfg.startup
+        geo: list = []
         try:
             self.frame = su.latch_frame(link, OriginSettings(window_s=s.origin_window_s, rest_speed_mps=s.rest_speed_mps,
                                                              start_tol_xy_m=s.start_tol_xy_m,
                                                              start_tol_z_m=s.start_tol_z_m),
-                                        self.home, timeout_s=self.budgets.autopilot_ready_timeout_s, clock=self.clock, stop=self._stop_req.is_set)
+                                        self.home, timeout_s=self.budgets.autopilot_ready_timeout_s, clock=self.clock,
+                                        stop=self._stop_req.is_set, geodetic=self.cfg.geodetic, geo_out=geo)
         except su.FrameRefused as exc:
             raise StartupError(f"not taking off: {exc}") from exc
+        if geo:
+            self.events.write("geodetic_start", **geo[-1].as_dict())
+            log.info("at its start by %s: %.2f m horizontally, %.2f m vertically from home in the fleet's frame",
+                     geo[-1].source, geo[-1].distance_xy_m, geo[-1].distance_z_m)
         su.save_frame(self.frame_path, self.frame, boot_epoch)
         self.events.write("frame", **self.frame.as_dict())
         log.info("world frame latched: offset %s m (local position on the ground %s m, %d samples)",
