@@ -52,7 +52,7 @@ DEFAULT_RATES_HZ = {
 }
 #: messages that may be requested or given an interval but are not streamed by default
 ON_REQUEST = {mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mav.MAVLINK_MSG_ID_HOME_POSITION,
-              mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE}
+              mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN}
 
 EKF_STATUS_REPORT = 193          # ardupilotmega dialect; ArduPilot personality only
 
@@ -641,6 +641,10 @@ class MavlinkVehicle:
                 h = st.home_ned_m - st.origin_ned_m   # home in the local frame
                 tx.send(tx.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), h[0], h[1], h[2],
                                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(t_s * 1e6)))
+        elif mid == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            if st.home_valid:   # the local frame's origin, geodetic (both autopilots set it with the EKF origin)
+                lat, lon, alt = self.world.ned_to_geodetic(st.origin_ned_m)
+                tx.send(tx.gps_global_origin_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(t_s * 1e6)))
         elif mid == EKF_STATUS_REPORT and EKF_STATUS_REPORT in self.pers.on_request_msgs:
             self._send_ekf_status(tx, st)
         elif mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:

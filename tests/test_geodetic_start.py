@@ -5,8 +5,6 @@ personalities over real UDP MAVLink."""
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +15,7 @@ from companion.core.frames import GeodeticFrame
 from companion.ground import report, sitl
 from companion.onboard.config import ConfigError, load_vehicle_config
 from companion.onboard.frame_origin import GeoStartSettings, OriginError, geodetic_start
-from tests.test_config import F1, FLEET, fleet  # noqa: F401  (fleet: the fixture)
+from tests.test_config import F1, FLEET
 
 DATA = Path(__file__).parent / "data"
 #: the simulator's geodetic reference when the world file gives none (sim/world.py)
@@ -96,6 +94,21 @@ def test_a_geodetic_origin_loads_with_default_tolerances(fleet):
     assert load_vehicle_config(fleet(FLEET, v), check_scenario=False).geodetic is None
 
 
+@pytest.fixture
+def fleet(tmp_path, monkeypatch):
+    """Writes a fleet file and one vehicle file in tmp_path/x (messages then say x/f1.toml)."""
+    monkeypatch.chdir(tmp_path)
+    d = tmp_path / "x"
+    d.mkdir()
+
+    def write(fleet_text=FLEET, vehicle_text=F1):
+        (d / "fleet.toml").write_text(fleet_text)
+        (d / "f1.toml").write_text(vehicle_text)
+        return d / "f1.toml"
+
+    return write
+
+
 def _geodetic_table(lat, lon, alt) -> str:
     return f"[geodetic]\norigin = [{lat!r}, {lon!r}, {alt!r}]\n"
 
@@ -140,3 +153,45 @@ def test_a_companion_at_its_geodetic_start_flies_with_an_origin_offset_and_estim
     fr = next(e for e in run.events["leader"] if e["ev"] == "frame")
     if autopilot == "px4":   # the local origin was off the start and the latch took it out
         assert math.dist(fr["mean_local_ned_m"], (0.0, 0.0, 0.0)) > 0.05, fr
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_the_link_reads_the_simulators_geodetic_messages_and_each_source_finds_the_start(procs, autopilot):
+    """Every source of the geodetic check, from the simulator's messages over real UDP: GLOBAL_POSITION_INT,
+    GPS_GLOBAL_ORIGIN (asked for) with the local position, HOME_POSITION with the local position; on PX4
+    with the local origin off the start."""
+    import time
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from companion.onboard.mavlink_link import MavlinkLink
+    from tests.simharness import start_sim
+
+    extra = ["--origin-offset", "on", "--seed", "4"] + (["--autopilot", "ardupilot", "--ready-delay", "1.0"]
+                                                         if autopilot == "ardupilot" else [])
+    proc, ports, truth = start_sim(procs, 1, *extra, speedup=1.0)
+    link = MavlinkLink(f"udpin:127.0.0.1:{ports[0]}", source_system=200, source_component=191)
+    try:
+        link.connect(15.0)
+        link.request_intervals({mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0, mav.MAVLINK_MSG_ID_HOME_POSITION: 1.0,
+                                mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}, strict=False)
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:
+            g, tel = link.geodetic(), link.telemetry()
+            if None not in (g.global_lla, g.gps_origin_lla, g.home_lla_local, tel.pos_ned_m):
+                break
+            time.sleep(0.1)
+    finally:
+        link.close()
+    assert None not in (g.global_lla, g.gps_origin_lla, g.home_lla_local, tel.pos_ned_m), (g, tel)
+    s = GeoStartSettings(*SIM_ORIGIN, start_tol_xy_m=0.2, start_tol_z_m=0.3)
+    home = np.zeros(3)                       # the simulator's vehicle 0 starts at the world origin
+    local = tel.pos_ned_m
+    for kw in ({"global_pos_lla": [g.global_lla]}, {"gps_origin_lla": g.gps_origin_lla},
+               {"home_lla_local": g.home_lla_local}):
+        r = geodetic_start(s, home, mean_local_ned_m=local, **kw)
+        assert r.distance_xy_m < 0.2 and r.distance_z_m < 0.3, (kw, r)
+    if autopilot == "px4":                   # the local origin is off the start, the geodetic origin says so
+        assert np.linalg.norm(local) > 0.05
+        assert np.allclose(GeodeticFrame(*SIM_ORIGIN).to_ned(*g.gps_origin_lla), -local, atol=0.05)

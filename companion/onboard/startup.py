@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 from companion.onboard.config import VehicleConfig
-from companion.onboard.frame_origin import (FrameOffset, GeoStart, GeoStartSettings, OriginError, OriginLatch,
+from companion.onboard.frame_origin import (FrameOffset, GeoStartSettings, OriginError, OriginLatch,
                                             OriginSettings, geodetic_start)
 from companion.onboard.mavlink_link import (FlightMode, LandedState, MavlinkLink, ParamError, Personality,
                                             VehicleTelemetry)
