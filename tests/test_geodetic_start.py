@@ -127,7 +127,8 @@ def test_a_companion_off_its_geodetic_start_refuses_to_take_off(tmp_path, autopi
     text = (tmp_path / "logs" / "leader.out").read_text()
     assert "not at its configured start by its geodetic position (GLOBAL_POSITION_INT)" in text, text[-3000:]
     assert "geodetic.origin" in text and "fix:" in text
-    assert "arm" not in [e.get("ev") for e in _events(tmp_path)]
+    evs = _events(tmp_path)
+    assert evs and not any(e["ev"] in ("frame", "takeoff") or e.get("phase") == "takeoff" for e in evs)
 
 
 def _events(out: Path) -> list[dict]:
@@ -179,12 +180,12 @@ def test_the_link_reads_the_simulators_geodetic_messages_and_each_source_finds_t
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline:
             g, tel = link.geodetic(), link.telemetry()
-            if None not in (g.global_lla, g.gps_origin_lla, g.home_lla_local, tel.pos_ned_m):
+            if all(x is not None for x in (g.global_lla, g.gps_origin_lla, g.home_lla_local, tel.pos_ned_m)):
                 break
             time.sleep(0.1)
     finally:
         link.close()
-    assert None not in (g.global_lla, g.gps_origin_lla, g.home_lla_local, tel.pos_ned_m), (g, tel)
+    assert all(x is not None for x in (g.global_lla, g.gps_origin_lla, g.home_lla_local, tel.pos_ned_m)), (g, tel)
     s = GeoStartSettings(*SIM_ORIGIN, start_tol_xy_m=0.2, start_tol_z_m=0.3)
     home = np.zeros(3)                       # the simulator's vehicle 0 starts at the world origin
     local = tel.pos_ned_m
