@@ -119,13 +119,17 @@ def _geodetic_table(lat, lon, alt) -> str:
 def test_a_companion_off_its_geodetic_start_refuses_to_take_off(tmp_path, autopilot):
     sc = scenario.load(DATA / "sitl_solo.toml")
     lat, lon, alt = SIM_ORIGIN
-    wrong = _geodetic_table(lat, lon + 1e-4, alt)          # the fleet's origin 7.5 m west of the world's
+    # the fleet's origin 7.5 m west of the world's; the latch retries for the ready wait (the GPS may
+    # settle), 20 s here
+    wrong = _geodetic_table(lat, lon + 1e-4, alt) + "[startup]\nautopilot_ready_timeout_s = 20.0\n"
     speed = 4.0 if autopilot == "ardupilot" else 1.0       # ArduCopter's 40 s readiness at 4x
-    with pytest.raises(sitl.SitlError, match=r"exited before the formation started: \{'leader': 3\}"):
+    with pytest.raises(sitl.SitlError, match="formation never started"):
         sitl.run(sc, tmp_path, sitl.SitlSettings(autopilot=autopilot, vehicle_config_append=wrong, speedup=speed,
                                                  sim_args=("--origin-offset", "on")))
     text = (tmp_path / "logs" / "leader.out").read_text()
+    assert "not ready to fly" in text, text[-3000:]          # the exit-3 path (companion/__main__.py)
     assert "not at its configured start by its geodetic position (GLOBAL_POSITION_INT)" in text, text[-3000:]
+    assert "7.5" in text and "m horizontally" in text
     assert "geodetic.origin" in text and "fix:" in text
     evs = _events(tmp_path)
     assert evs and not any(e["ev"] in ("frame", "takeoff") or e.get("phase") == "takeoff" for e in evs)

@@ -124,7 +124,7 @@ def _assert_failsafe_landed(m: dict) -> dict:
     assert m["collisions"] == [] or all(c.get("kind") == "ground" for c in m["collisions"]), m
     (k,) = m["killed_companions"]
     assert "error" not in k, k
-    assert k["kill_speed_mps"] > 0.5, k                                # it was flying when killed
+    assert k["kill_pos_ned_m"][2] < -1.0, k                            # it was in the air when killed
     assert k["detect_s"] is not None and k["detect_s"] <= KILL_DETECT_MAX_S, k
     assert k["land_s"] is not None and k["land_s"] <= KILL_LAND_MAX_S, k
     assert k["flown_on_m"] <= KILL_FLOWN_ON_MAX_M, k

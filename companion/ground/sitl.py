@@ -434,7 +434,8 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
             # where each companion will listen: behind the proxy, or in its own host (placement)
             urls = {v.name: load_vehicle_config(cfgs[v.name], check_scenario=False).mavlink.url for v in sc.vehicles}
             configure_sim_autopilots(sc, comp_base, autopilot, signing_key_dir=key_dir, urls=urls,
-                                     prefix=placement.prefix if placement is not None else None)
+                                     prefix=placement.prefix if placement is not None else None,
+                                     extra_params=getattr(launcher, "extra_params", None))
         comp.update({v.name: procs.start(v.name, ["-m", "companion", "--config", str(cfgs[v.name]), "--log-dir",
                                              str(logs / v.name), "--inject-faults"], logs / f"{v.name}.out")
                      for v in sc.vehicles})
@@ -536,14 +537,16 @@ def run(sc: Scenario, out_dir: str | Path, settings: SitlSettings = SitlSettings
 
 def configure_sim_autopilots(sc: Scenario, port_base: int, autopilot: str = "px4",
                              signing_key_dir: str | Path | None = None, urls: dict | None = None,
-                             prefix: Callable[[str], list[str]] | None = None) -> None:
+                             prefix: Callable[[str], list[str]] | None = None,
+                             extra_params: dict | None = None) -> None:
     """Set every simulated vehicle's failsafe as a careful operator would, before its companion binds the
     vehicle's API port: vehicle ``i`` (system id ``i + 1``) is reached at ``udpin:127.0.0.1:<port_base + i>``
     or at ``urls[name]`` (e.g. behind a MAVLink proxy).
 
     ``signing_key_dir`` (``<sysid>.key`` per vehicle): sign the parameter writes, for a simulator that drops
     unsigned frames. ``prefix(name)``: run the setup as ``python -m companion.ground.autopilot_setup``
-    under that command prefix (the vehicle's network namespace in the multi-host SITL).
+    under that command prefix (the vehicle's network namespace in the multi-host SITL). ``extra_params``:
+    set these too (a real autopilot's parameters the simulator does not have, ``launcher.extra_params``).
     """
     from mavsign import key_path_for, read_key
 
@@ -561,7 +564,8 @@ def configure_sim_autopilots(sc: Scenario, port_base: int, autopilot: str = "px4
                 raise SitlError(f"cannot configure {v.name}'s autopilot: {r.stderr.strip()[-500:]}")
             continue
         try:
-            autopilot_setup.configure(url, v.sysid, autopilot_setup.operator_params(autopilot, v.sysid), autopilot,
+            params = {**autopilot_setup.operator_params(autopilot, v.sysid), **(extra_params or {})}
+            autopilot_setup.configure(url, v.sysid, params, autopilot,
                                       signing_key=read_key(key_file) if key_file is not None else None)
         except autopilot_setup.SetupError as exc:
             raise SitlError(f"cannot configure {v.name}'s autopilot: {exc}") from exc
