@@ -113,10 +113,11 @@ def test_arducopter_sitl_flies_a_leader_to_its_goal_and_lands(tmp_path):
 
 #: the killed-companion flights: the leader cruises at 1.2 m/s when its companion is SIGKILLed
 KILL_AT_FLIGHT_S = 8.0
-#: what an operator may expect from the SITL loop's failsafes (COM_OF_LOSS_T 1 s -> Land; FS_GCS_TIMEOUT
-#: 2 s -> Land, GUID_TIMEOUT 1 s): the landing begins within 5 s, the vehicle lands within 40 s, at most
-#: 6 m from where it was when its companion died
-KILL_DETECT_MAX_S, KILL_LAND_MAX_S, KILL_FLOWN_ON_MAX_M = 5.0, 40.0, 6.0
+#: what an operator may expect from the SITL loop's failsafes (PX4: COM_OF_LOSS_T 1 s -> Land; ArduCopter:
+#: FS_GCS_TIMEOUT 2 s -> Land, which a failsafe enters with a 4 s pause before descending, GUID_TIMEOUT
+#: 1 s): the descent begins within 8 s, the vehicle lands within 40 s, at most 6 m from where it was when
+#: its companion died (measured: PX4 SIH 2.6 s / 14.3 s / 1.8 m, ArduCopter 6.1 s / 10.4 s / 3.3 m)
+KILL_DETECT_MAX_S, KILL_LAND_MAX_S, KILL_FLOWN_ON_MAX_M = 8.0, 40.0, 6.0
 
 
 def _assert_failsafe_landed(m: dict) -> dict:
