@@ -42,6 +42,26 @@ def test_fly_refuses_a_missing_build_with_exit_2(tmp_path):
     assert res.returncode == 2 and "not a usable ardupilot SITL build" in text, text
 
 
+@pytest.mark.parametrize("args, words", [
+    (["--loop", "fast", "--estimator-error", "on"], "options of the built-in simulator"),
+    (["--loop", "sitl", "--kill-companion", "nobody:3"], "expected VEHICLE:FLIGHT_S"),
+    (["--loop", "fast", "--kill-companion", "leader:3"], "needs a SITL loop"),
+])
+def test_fly_refuses_misused_simulator_and_kill_options_with_exit_2(tmp_path, args, words):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-m", "companion.ground.fly", str(DATA / "sitl_solo.toml"), *args, "--quiet",
+                          "--out", str(tmp_path / "o")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    text = " ".join((res.stdout + res.stderr).split())
+    assert res.returncode == 2 and words in text, text
+
+
+def test_fly_passes_the_estimator_options_to_the_simulator():
+    from companion.ground.fly import sim_realism_args
+
+    assert sim_realism_args("on", "off") == ("--estimator-error", "on", "--origin-offset", "off")
+    assert sim_realism_args(None, None) == ()
+
+
 def test_truth_from_series_finds_contacts_and_clearances():
     sc = scenario.resolve("leader_avoidance")
     sc = scenario.load(sc)
