@@ -146,10 +146,12 @@ def _events(out: Path) -> list[dict]:
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_a_companion_at_its_geodetic_start_flies_with_an_origin_offset_and_estimator_error(tmp_path, autopilot):
     sc = scenario.load(DATA / "sitl_solo.toml")
-    speed = 2.0
+    # ArduCopter: real time (its GCS failsafe counts sim seconds against the companion's wall-clock
+    # heartbeats) with a 10 s readiness instead of 40 s
+    speed, extra = (1.0, ("--ready-delay", "10")) if autopilot == "ardupilot" else (2.0, ())
     run = sitl.run(sc, tmp_path, sitl.SitlSettings(
         autopilot=autopilot, vehicle_config_append=_geodetic_table(*SIM_ORIGIN), speedup=speed,
-        sim_args=("--origin-offset", "on", "--estimator-error", "on", "--seed", "5")))
+        sim_args=("--origin-offset", "on", "--estimator-error", "on", "--seed", "5", *extra)))
     m = sitl.sitl_metrics(run, report.compute_metrics(run.record))
     assert run.exit_codes == {"leader": 0}, run.exit_codes
     assert m["collisions"] == [] and m["all_reached_goal"], m["reached_goal"]
