@@ -136,7 +136,7 @@ KILL_AT_FLIGHT_S = 8.0
 #: what an operator may expect from the SITL loop's failsafes (PX4: COM_OF_LOSS_T 1 s -> Land; ArduCopter:
 #: FS_GCS_TIMEOUT 2 s -> Land, which a failsafe enters with a 4 s pause before descending, GUID_TIMEOUT
 #: 1 s): the descent begins within 8 s, the vehicle lands within 40 s, at most 6 m from where it was when
-#: its companion died (measured: PX4 SIH 2.6 s / 14.3 s / 1.8 m, ArduCopter 6.1 s / 10.4 s / 3.3 m)
+#: its companion died (measured: PX4 SIH 2.6 s / 14.3 s / 1.8 m, ArduCopter 5.7-6.1 s / 10.1-10.4 s / 2.9-3.3 m)
 KILL_DETECT_MAX_S, KILL_LAND_MAX_S, KILL_FLOWN_ON_MAX_M = 8.0, 40.0, 6.0
 
 
