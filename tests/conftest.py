@@ -20,6 +20,15 @@ ROOT = Path(__file__).resolve().parent.parent
 os.environ.setdefault("FORMATION_MPC_COMPILE", "cached")
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``./scripts/test`` runs two workers, ``--dist loadgroup``) every test that starts
+    real processes over loopback (``network``) runs in one group, one after another on one worker: they fly
+    at real time and must not compete with each other for the 2 cores; the pure tests run beside them."""
+    for item in items:
+        if item.get_closest_marker("network") is not None:
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
 def free_udp_ports(count: int) -> list[int]:
     """``count`` consecutive free UDP ports on 127.0.0.1 (a block, for ``--port-base``)."""
     base = free_udp_block(count)

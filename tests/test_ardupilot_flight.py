@@ -31,7 +31,9 @@ def test_a_leader_flies_on_the_arducopter_personality_and_lands(tmp_path):
     if not _sim_has_ardupilot():
         pytest.skip("the simulator has no ArduPilot personality (python -m sim --autopilot ardupilot)")
     sc = scenario.load(DATA / "sitl_solo.toml")
-    run = sitl.run(sc, tmp_path, sitl.SitlSettings(autopilot="ardupilot"))
+    # the personality's readiness (40 s, as ArduCopter SITL) shortened to 10 s: the companion still waits
+    # for it (pre-arm and EKF_STATUS_REPORT), which tests/test_sim_ardupilot.py checks with short delays too
+    run = sitl.run(sc, tmp_path, sitl.SitlSettings(autopilot="ardupilot", sim_args=("--ready-delay", "10")))
     m = sitl.sitl_metrics(run, report.compute_metrics(run.record))
     assert run.exit_codes == {"leader": 0}, run.exit_codes
     assert m["collisions"] == [] and m["all_reached_goal"], m["reached_goal"]
