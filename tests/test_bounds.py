@@ -48,6 +48,7 @@ def test_failed_runs_are_reported_apart_and_the_margin_comes_from_the_worst_gap(
     # shortfall 0.10 m below r_a, x 1.2 = 0.12, rounded up to 0.15
     assert s["follower_surface_gap_m"]["surface_margin_m"] == pytest.approx(0.15)
     assert bounds.derived_surface_margin(0.5, 0.25) == bounds.MIN_SURFACE_MARGIN_M
+    assert bounds.derived_surface_margin(0.02, 0.25) == 0.25     # capped: the bound never allows contact
 
 
 def test_expect_section_is_a_valid_expect_table_with_the_measurements_as_comments():

@@ -65,12 +65,14 @@ def derived_bound(worst: float, margin: float = MARGIN, step_m: float = STEP_M) 
 def derived_surface_margin(worst_gap_m: float, r_a_m: float, margin: float = MARGIN,
                            step_m: float = STEP_M, floor_m: float = MIN_SURFACE_MARGIN_M) -> float:
     """The tracking margin of the clearance bound ``gap >= r_a - margin``: the worst shortfall of a
-    follower's surface gap below ``r_a`` times ``margin``, rounded up to ``step_m``, at least ``floor_m``.
+    follower's surface gap below ``r_a`` times ``margin``, rounded up to ``step_m``, at least ``floor_m``
+    and never more than ``r_a`` itself: a bound never allows contact (``gap >= 0``), however close the
+    measured runs came.
 
-    >>> derived_surface_margin(0.10, 0.25), derived_surface_margin(0.40, 0.25)
-    (0.2, 0.05)
+    >>> derived_surface_margin(0.10, 0.25), derived_surface_margin(0.40, 0.25), derived_surface_margin(0.02, 0.25)
+    (0.2, 0.05, 0.25)
     """
-    return max(floor_m, derived_bound(max(0.0, r_a_m - worst_gap_m), margin, step_m))
+    return min(r_a_m, max(floor_m, derived_bound(max(0.0, r_a_m - worst_gap_m), margin, step_m)))
 
 
 def valid(run: dict[str, Any]) -> bool:
