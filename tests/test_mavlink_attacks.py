@@ -277,6 +277,31 @@ def test_reordered_signed_frames_prove_the_link_alive_but_never_overwrite_newer_
 
 
 @pytest.mark.network
+def test_a_reordered_heartbeat_newer_than_the_last_heartbeat_is_believed(rig):
+    """Over a jittery link a heartbeat is often overtaken by telemetry sent after it: it is still the newest
+    heartbeat, so its mode is believed (a HOLD or a failsafe mode must not go unseen)."""
+    link, ap, sp = rig(key=KEY, reorder_window_s=0.5)
+    streamer = _take_control(link, ap)
+    try:
+        ap._stop.set()                     # the autopilot's own heartbeats stop; its telemetry goes on
+        ap.thread.join(1)
+        gap_ts = int(ap.tx.signing.timestamp) + 500   # a timestamp left unused by the autopilot's encoder ...
+        ap.tx.signing.timestamp += 1000
+        time.sleep(0.2)                               # ... which then sends telemetry stamped after it
+        late = mav.MAVLink(ap, srcSystem=1, srcComponent=1)
+        enable_signing(late, KEY, 0, 0.0)
+        late.signing.timestamp = gap_ts      # newer than the last heartbeat, older than the newest telemetry
+        ap.write(late.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                       mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 4).pack(late))
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and not link.offboard_lost_to_other:
+            time.sleep(0.05)
+        assert link.offboard_lost_to_other, (dict(link.stats), link.telemetry())   # the new mode was seen
+    finally:
+        streamer.stop()
+
+
+@pytest.mark.network
 def test_a_reordered_heartbeat_keeps_the_link_alive(rig):
     link, ap, sp = rig(key=KEY, reorder_window_s=0.5)
     link.connect(3.0)

@@ -53,8 +53,8 @@ AUTOPILOT_COMPID = 1
 TYPE_MASK_ATTITUDE_THRUST = 0b0000_0111     # ignore the three body rates: attitude + thrust
 TYPE_MASK_ATTITUDE_RATES_THRUST = 0
 _HEARTBEAT_PERIOD_S = 1.0
-# messages whose content is the autopilot's current state: one reordered behind a newer frame is not
-# believed (its heartbeat still proves the link alive)
+# messages whose content is the autopilot's current state: one reordered behind a newer frame of the same
+# message is not believed (its heartbeat still proves the link alive)
 _STATE_MSGS = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "EXTENDED_SYS_STATE",
                          "SYSTEM_TIME", "HOME_POSITION", "GLOBAL_POSITION_INT"})
 #: the tlog is flushed to the OS at least this often, s (a SIGKILL loses at most this much of it)
@@ -588,6 +588,7 @@ class MavlinkLink:
             from mavsign import Verifier
 
             self._verifier = Verifier(signing.key, signing.max_skew_s, signing.reorder_window_s)
+        self._newest_ts_by_type: dict[str, int] = {}   # signing timestamp of the newest frame of each type
         # the autopilot's address: frames from anywhere else are dropped, setpoints go nowhere else
         self._pinned = None
         if autopilot_endpoint is not None:
@@ -826,8 +827,14 @@ class MavlinkLink:
             authenticated = reordered = False
             if self._verifier is not None:
                 verdict = self._verifier.verify(msg.get_msgbuf(), self.wall_clock())
-                reordered = verdict.value == "reordered"   # authentic but older than the newest accepted
-                authenticated = verdict.value == "ok" or reordered
+                authenticated = verdict.value in ("ok", "reordered")
+                if authenticated:
+                    # stale: older than a frame of the same message already believed (a HEARTBEAT overtaken
+                    # by telemetry is still the newest heartbeat, and its mode is believed)
+                    ts = int.from_bytes(msg.get_msgbuf()[-12:-6], "little")
+                    reordered = ts <= self._newest_ts_by_type.get(mtype, -1)
+                    if not reordered:
+                        self._newest_ts_by_type[mtype] = ts
                 if not authenticated and (self.signing.require or verdict.value != "unsigned"):
                     self._count_drop(f"rx_sig_{verdict.value}", f"{mtype} from {addr}: signature {verdict.value}")
                     continue
