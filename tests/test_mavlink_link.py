@@ -351,7 +351,7 @@ def test_full_sequence_hold_position_in_offboard_then_land(simlink, record_prope
     assert not link.offboard_lost_to_other   # we left deliberately
     streamer.stop()
     st = streamer.stats()
-    record_property("streamer", st)
+    record_property("streamer", repr(st))   # plain text: test reports cross processes (pytest-xdist)
     print(f"streamer: {st}; hold max err {max(errs):.3f} m")
     assert st.rate_hz >= 49.5 and st.errors == 0 and math.isfinite(st.jitter_p99_ms)
     tel = link.wait_for(lambda t: not t.armed, 15.0)
