@@ -121,7 +121,8 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
     assert all(d.get("rx_before_heartbeat", 0) < 300 for d in drops.values()), drops
     # every status is the genuine one (a forged status carries no counters), also the leader's under attack
     assert all(set(d) >= {"zenoh_malformed", "zenoh_replayed", "zenoh_future"} for d in drops.values()), drops
-    assert {v["name"]: v["phase"] for v in snap["vehicles"]}["leader"] == "formation"
+    # the first snapshot with statuses: in formation flight, or already landing when the monitor was slow
+    assert {v["name"]: v["phase"] for v in snap["vehicles"]}["leader"] in ("formation", "landing")
     fleet = (tmp_path / "fleet" / "fleet.toml").read_text()
     assert "access_control = true" in fleet and "tls_ca" in fleet
     assert 'listen = ["tls/127.0.0.1:' in (tmp_path / "fleet" / "leader.toml").read_text()
