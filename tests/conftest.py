@@ -22,10 +22,10 @@ os.environ.setdefault("FORMATION_MPC_COMPILE", "cached")
 
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (``./scripts/test`` runs two workers, ``--dist loadgroup``) every test that starts
-    real processes over loopback (``network``) runs in one group, one after another on one worker: real-time
+    real processes over loopback (``network``, or the ``procs`` fixture) runs in one group, one after another on one worker: real-time
     flights must not compete with each other for the 2 cores; the pure tests run beside them."""
     for item in items:
-        if item.get_closest_marker("network") is not None:
+        if item.get_closest_marker("network") is not None or "procs" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("realtime"))
 
 
