@@ -92,7 +92,9 @@ def test_state_and_plan_from_another_process_arrive_and_die_with_it(procs):
     port = free_tcp_port()
     with ZenohBus(FLEET, "leader", _cfg(port, True)) as bus:
         p = _peer(procs, port, "p1")
-        assert bus.wait_for(lambda b: b.last_received("p1", Kind.PLAN) is not None, 20.0), \
+        # the peer's first plan can arrive before its first state (a slow start under load): wait for both
+        assert bus.wait_for(lambda b: b.last_received("p1", Kind.PLAN) is not None
+                            and b.peer_state("p1", time.monotonic(), max_age_s=0.5) is not None, 20.0), \
             p.log_path.read_text()
         assert "p1" in bus.alive_peers()
         now = time.monotonic()

@@ -285,8 +285,9 @@ def test_a_reordered_heartbeat_newer_than_the_last_heartbeat_is_believed(rig):
     try:
         ap._stop.set()                     # the autopilot's own heartbeats stop; its telemetry goes on
         ap.thread.join(1)
-        gap_ts = int(ap.tx.signing.timestamp) + 500   # a timestamp left unused by the autopilot's encoder ...
-        ap.tx.signing.timestamp += 1000
+        with ap.tx._send_lock:                        # the telemetry thread still sends through it
+            gap_ts = int(ap.tx.signing.timestamp) + 500   # a timestamp left unused by the autopilot's encoder ...
+            ap.tx.signing.timestamp += 1000
         time.sleep(0.2)                               # ... which then sends telemetry stamped after it
         late = mav.MAVLink(ap, srcSystem=1, srcComponent=1)
         enable_signing(late, KEY, 0, 0.0)

@@ -40,6 +40,20 @@ def test_url_parsing():
 
 
 # -- a scripted fake autopilot (fast, no sim) --------------------------------------------------------
+class _OneSender(mav.MAVLink):
+    """pymavlink stamps a frame (sequence, signing timestamp) and writes it without a lock; the fake's threads
+    share one encoder, so without this two frames could leave in the opposite order of their stamps, which a
+    real autopilot's single sender never does (a signed link then rightly calls the later one a replay)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._send_lock = threading.Lock()
+
+    def send(self, mavmsg, force_mavlink1=False):
+        with self._send_lock:
+            super().send(mavmsg, force_mavlink1=force_mavlink1)
+
+
 class FakeAutopilot:
     """A socket that speaks as sysid 1 compid 1 and records what it receives."""
 
@@ -48,7 +62,7 @@ class FakeAutopilot:
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
         self.dest = ("127.0.0.1", link_port)
-        self.tx = mav.MAVLink(self, srcSystem=1, srcComponent=1)
+        self.tx = _OneSender(self, srcSystem=1, srcComponent=1)
         self.rx = mav.MAVLink(None)
         self.rx.robust_parsing = True
         self.received = []
