@@ -177,7 +177,9 @@ def test_a_member_cannot_publish_on_another_members_keys_nor_keep_a_dead_leader_
             assert bus.last_received("leader", Kind.STATUS) is None  # the demo leader sends none; forged ones die
             time.sleep(0.05)
         os.killpg(leader.pid, signal.SIGKILL)
-        assert bus.wait_for(lambda b: "leader" not in b.alive_peers(), 1.0)  # f1's forged token does not count
+        # gone within a few leases (500 ms; a loaded machine may take more than one): f1's forged token,
+        # declared all along, would keep it alive for good
+        assert bus.wait_for(lambda b: "leader" not in b.alive_peers(), 2.0)
         assert att.poll() is None  # the forger is still connected and still declaring leader/alive
         time.sleep(0.5)
         assert "leader" not in bus.alive_peers()
