@@ -20,12 +20,24 @@ ROOT = Path(__file__).resolve().parent.parent
 os.environ.setdefault("FORMATION_MPC_COMPILE", "cached")
 
 
+def _realtime(item) -> bool:
+    return item.get_closest_marker("network") is not None or "procs" in getattr(item, "fixturenames", ())
+
+
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (``./scripts/test`` runs two workers, ``--dist loadgroup``) every test that starts
-    real processes over loopback (``network``, or the ``procs`` fixture) runs in one group, one after another on one worker: real-time
-    flights must not compete with each other for the 2 cores; the pure tests run beside them."""
+    """Under pytest-xdist (``./scripts/test`` runs two workers, ``--dist loadgroup``) the tests that start
+    real processes run in two groups, each one test after another on its own worker: ``fleet`` (marked
+    ``fleet``: companions flying against a simulator in real time, about 0.7 of a core each) and
+    ``realtime`` (the other ``network`` tests and those using the ``procs`` fixture: a simulator or a
+    Zenoh peer against a fake, mostly waiting). The pure tests fill in around them. So a fleet never
+    flies beside another fleet, and every real-time test has at most one other test beside it, as when
+    all of them were one group (the suite then took 14:25, all of it waiting on that group; two groups
+    with fleets in both failed three of them, one with a ground-truth contact). xdist hands out the largest work units first,
+    so the two groups start at once on different workers."""
     for item in items:
-        if item.get_closest_marker("network") is not None or "procs" in getattr(item, "fixturenames", ()):
+        if item.get_closest_marker("fleet") is not None:
+            item.add_marker(pytest.mark.xdist_group("fleet"))
+        elif _realtime(item):
             item.add_marker(pytest.mark.xdist_group("realtime"))
 
 

@@ -25,6 +25,7 @@ def _sim_has_ardupilot() -> bool:
     return "--autopilot" in res.stdout and "ardupilot" in res.stdout
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_a_leader_flies_on_the_arducopter_personality_and_lands(tmp_path):

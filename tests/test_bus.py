@@ -96,7 +96,7 @@ def test_state_and_plan_from_another_process_arrive_and_die_with_it(procs):
         assert bus.wait_for(lambda b: b.last_received("p1", Kind.PLAN) is not None
                             and b.peer_state("p1", time.monotonic(), max_age_s=0.5) is not None, 20.0), \
             p.log_path.read_text()
-        assert "p1" in bus.alive_peers()
+        assert bus.wait_for(lambda b: "p1" in b.alive_peers(), 5.0)   # its token may come after its data
         now = time.monotonic()
         st = bus.peer_state("p1", now, max_age_s=0.5)
         assert isinstance(st, StateMsg) and st.vehicle == "p1" and st.phase is Phase.FORMATION

@@ -115,6 +115,7 @@ def test_the_flag_on_a_fleet_that_is_not_simulated_exits_2_before_any_socket_ope
         watch.close()
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 def test_the_flag_on_a_simulated_fleet_lets_the_service_start(tmp_path):
     """The SITL driver's way: simulated fleet + --inject-faults gets past the gate (the service starts and

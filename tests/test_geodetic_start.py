@@ -113,6 +113,7 @@ def _geodetic_table(lat, lon, alt) -> str:
     return f"[geodetic]\norigin = [{lat!r}, {lon!r}, {alt!r}]\n"
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
@@ -141,6 +142,7 @@ def _events(out: Path) -> list[dict]:
     return [json.loads(line) for line in p.read_text().splitlines() if line.strip()] if p.exists() else []
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])

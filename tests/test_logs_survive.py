@@ -209,6 +209,7 @@ def _jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in text.splitlines()]
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_a_fuzzed_companion_process_flies_on_sends_only_sane_setpoints_and_shows_its_counters(flight):
@@ -260,6 +261,7 @@ def _log_line_time(line: str) -> float:
     return time.mktime(stamp.timetuple()) + stamp.microsecond * 1e-6
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_a_companion_killed_with_sigkill_loses_at_most_the_last_second_of_each_log(flight):
@@ -289,6 +291,7 @@ def test_a_companion_killed_with_sigkill_loses_at_most_the_last_second_of_each_l
     assert not any(e["ev"] == "end" for e in ev)                # it really died without cleaning up
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_every_run_folder_holds_what_each_vehicle_decided_and_why(flight):

@@ -8,9 +8,10 @@ import pytest
 
 from companion.core.follower import FollowerSettings, _objects_at
 from companion.core.obstacles import Box, predicted_boxes, windowed_boxes
-from companion.ground.fastloop import FastLoopSettings, FlightRecord, LoopOutcome, VehicleTrack, run
+from companion.ground.fastloop import FlightRecord, LoopOutcome, VehicleTrack
 from companion.ground.report import compute_metrics, plot_flight
 from companion.scenario import load, loads
+from fastflight import SAMPLING_SLACK_M, fly_fast
 
 
 def _box(**kw):
@@ -106,12 +107,11 @@ def test_the_leader_check_judges_a_moving_box_where_it_is_at_each_time():
 def test_a_box_shuttling_across_the_leg_does_not_block_the_leader():
     """The leader passes where the box is not at that time; with the whole 8 s sweep (the box over 8 m
     of its 14 m range) it was blocked and the flight ended at its time limit."""
-    sc = loads(SHUTTLE, "shuttle_box.toml")
-    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
-    m = compute_metrics(rec)
-    assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"], rec.outcome
+    f = fly_fast(loads(SHUTTLE, "shuttle_box.toml"), record_dt_s=0.1)
+    m = f.metrics
+    assert f.outcome is LoopOutcome.REACHED and m["all_reached_goal"], f.outcome
     assert m["collisions"] == [], m["collisions"]
-    assert m["min_obstacle_clearance_m"] >= sc.follower_settings().r_a_m - 0.05
+    assert m["min_obstacle_clearance_m"] >= f.scenario.follower_settings().r_a_m - SAMPLING_SLACK_M
     assert m["duration_s"] < 60.0
 
 
@@ -131,15 +131,14 @@ def test_contacts_with_a_moving_box_are_judged_where_it_is():
 
 @pytest.mark.slow
 def test_moving_box_scenario_fast_loop(tmp_path: Path):
-    sc = load("moving_box")
-    assert any(b.moving for b in sc.obstacles)
-    rec = run(sc, FastLoopSettings(record_dt_s=0.1))
-    m = compute_metrics(rec)
-    assert rec.outcome is LoopOutcome.REACHED and m["all_reached_goal"]
+    f = fly_fast("moving_box", record_dt_s=0.1)
+    assert any(b.moving for b in f.scenario.obstacles)
+    m, r_a = f.metrics, f.scenario.follower_settings().r_a_m
+    assert f.outcome is LoopOutcome.REACHED and m["all_reached_goal"]
     assert m["collisions"] == [], m["collisions"]
-    assert m["min_obstacle_clearance_m"] >= sc.follower_settings().r_a_m - 0.05
-    assert m["min_separation_m"] >= sc.follower_settings().r_a_m - 0.05
-    plot_flight(rec, tmp_path / "flight.png")
+    assert m["min_obstacle_clearance_m"] >= r_a - SAMPLING_SLACK_M
+    assert m["min_separation_m"] >= r_a - SAMPLING_SLACK_M
+    plot_flight(f.record, tmp_path / "flight.png")
     assert (tmp_path / "flight.png").stat().st_size > 10_000
 
 
@@ -155,6 +154,7 @@ def test_the_simulator_ground_truth_judges_a_moving_box_where_it_is():
     assert c.kind == "obstacle" and 3.0 < c.t_start_s < 4.0
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_moving_box_scenario_in_sitl_touches_nothing(tmp_path: Path):

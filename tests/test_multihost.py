@@ -56,6 +56,7 @@ def test_hosts_reach_each_other_only_while_their_link_is_up():
     assert not any(n in listed for n in names)    # everything made is removed
 
 
+@pytest.mark.fleet
 @needs_netns
 @pytest.mark.slow
 @pytest.mark.network

@@ -106,6 +106,7 @@ def _cleanup(p: subprocess.Popen, pids: set[int]) -> None:
     p.wait(10.0)
 
 
+@pytest.mark.fleet
 @pytest.mark.slow
 @pytest.mark.network
 def test_a_killed_driver_takes_the_simulator_and_every_companion_with_it(tmp_path):
@@ -123,6 +124,7 @@ def test_a_killed_driver_takes_the_simulator_and_every_companion_with_it(tmp_pat
         _cleanup(p, kids)
 
 
+@pytest.mark.fleet
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])

@@ -86,6 +86,7 @@ def test_the_operator_option_sets_the_failsafe_and_logs_it(procs, tmp_path):
     procs.stop(comp)
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_a_start_up_failure_after_take_off_lands_the_vehicle_never_leaves_it_hovering(procs, tmp_path):

@@ -109,6 +109,7 @@ def _fly_real(loop: str, flag: str, build: str, out: Path, *extra: str) -> tuple
     return res.returncode, m | {"_stdout": res.stdout[-3000:]}
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("FORMATION_PX4_DIR"), reason="no PX4 SIH build: set FORMATION_PX4_DIR")
@@ -124,6 +125,7 @@ def test_px4_sih_flies_a_leader_to_its_goal_and_lands(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("FORMATION_ARDUPILOT_DIR"),
                     reason="no ArduCopter SITL build: set FORMATION_ARDUPILOT_DIR")
+@pytest.mark.fleet
 def test_arducopter_sitl_flies_a_leader_to_its_goal_and_lands(tmp_path):
     rc, m = _fly_real("ardupilot-sitl", "--ardupilot", os.environ["FORMATION_ARDUPILOT_DIR"], tmp_path / "run")
     assert m.get("companion_exit_codes") == {"leader": 0}, m
@@ -157,6 +159,7 @@ def _assert_failsafe_landed(m: dict) -> dict:
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("FORMATION_ARDUPILOT_DIR"),
                     reason="no ArduCopter SITL build: set FORMATION_ARDUPILOT_DIR")
+@pytest.mark.fleet
 def test_arducopter_lands_a_vehicle_whose_companion_was_killed(tmp_path):
     rc, m = _fly_real("ardupilot-sitl", "--ardupilot", os.environ["FORMATION_ARDUPILOT_DIR"], tmp_path / "run",
                       "--kill-companion", f"leader:{KILL_AT_FLIGHT_S:g}")
@@ -164,6 +167,7 @@ def test_arducopter_lands_a_vehicle_whose_companion_was_killed(tmp_path):
     print("ArduCopter SITL, killed companion:", json.dumps(k))
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("FORMATION_PX4_DIR"), reason="no PX4 SIH build: set FORMATION_PX4_DIR")

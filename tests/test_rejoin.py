@@ -40,6 +40,7 @@ def _commands(stats: dict, cmd: int) -> int:
     return sum(v for k, v in stats.items() if k.startswith(f"cmd_{cmd}_"))
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over(procs, tmp_path, monkeypatch):
@@ -121,6 +122,7 @@ def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over
     assert _commands(st, mav.MAV_CMD_DO_SET_MODE) == 1, st
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path):
@@ -159,6 +161,7 @@ def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path):
     assert st.get("cmd_176_accepted", 0) >= 2, st                      # offboard again, then hold
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_a_follower_rejoins_the_formation_on_the_operators_order(procs, tmp_path):

@@ -147,6 +147,7 @@ def _events(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_link_loss_stops_commanding_and_the_autopilot_failsafe_takes_over(procs, tmp_path):
@@ -189,6 +190,7 @@ def test_link_loss_stops_commanding_and_the_autopilot_failsafe_takes_over(procs,
     assert data["collisions"] == 0
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_mode_taken_by_someone_else_stops_commanding_and_never_fights(procs, tmp_path):
@@ -288,6 +290,7 @@ def test_a_worker_thread_failure_is_a_failsafe_with_its_reason_on_the_bus(tmp_pa
     assert any(e.get("ev") == "thread_failed" and e.get("thread") == "publisher" for e in ev)
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_spoofed_mavlink_changes_nothing_for_a_signed_companion_process(procs, tmp_path):

@@ -51,6 +51,7 @@ def _stream_before_offboard(run):
         assert not d["armed"], d     # landed and disarmed
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_property):
@@ -151,6 +152,7 @@ def test_leader_and_two_followers_fly_the_formation_end_to_end(tmp_path, record_
         assert not {k: v for k, v in d["stats"].items() if k.startswith("dropped_sig")}, d["stats"]
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path):

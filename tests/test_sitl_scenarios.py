@@ -20,6 +20,7 @@ from companion.ground import report, sitl
 from companion.ground.fastloop import LoopOutcome
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["leader_avoidance", "unseen_obstacles"])

@@ -168,7 +168,8 @@ def test_a_member_cannot_publish_on_another_members_keys_nor_keep_a_dead_leader_
         att = _attacker(procs, "f1_forger", "--connect", ep, "--tls", str(fc.ca), str(m.cert), str(m.key),
                         "--target", "leader", "--own", "f1", "--duration", "3")
         assert bus.wait_for(lambda b: b.last_received("f1", Kind.STATE) is not None, 15.0), att.log_path.read_text()
-        assert "f1" in bus.alive_peers()  # its own token is allowed
+        # its own token is allowed (its state can arrive before the token does)
+        assert bus.wait_for(lambda b: "f1" in b.alive_peers(), 5.0), att.log_path.read_text()
         t_end = time.monotonic() + 1.5
         while time.monotonic() < t_end:  # while the forgeries flow, the leader's data stays genuine
             st = bus.last_received("leader", Kind.STATE).msg
@@ -275,7 +276,7 @@ def test_a_secure_fleet_peer_in_another_process_links_and_delivers(procs, certs)
     with ZenohBus(FLEET, "f2", _tls_cfg(fc, "f2", ep), members=MEMBERS) as bus:
         p = _member_peer(procs, fc, "f1", ep)
         assert bus.wait_for(lambda b: b.last_received("f1", Kind.PLAN) is not None, 20.0), p.log_path.read_text()
-        assert "f1" in bus.alive_peers()
+        assert bus.wait_for(lambda b: "f1" in b.alive_peers(), 5.0)   # its token may come after its data
         assert bus.stats.dropped_malformed == 0 and bus.stats.dropped_replayed == 0
 
 
