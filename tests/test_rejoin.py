@@ -40,6 +40,15 @@ def _commands(stats: dict, cmd: int) -> int:
     return sum(v for k, v in stats.items() if k.startswith(f"cmd_{cmd}_"))
 
 
+def _operator_chose_hold(monkeypatch) -> None:
+    """The operator chose Hold for offboard loss (the SITL default is Land): a vehicle whose companion was
+    killed stays airborne in its failsafe until the restarted companion is up, however long that takes
+    (with Land it could be on the ground first on a loaded machine: a rejoin is then refused)."""
+    from companion.ground import autopilot_setup
+
+    monkeypatch.setitem(autopilot_setup.OPERATOR_PARAMS["px4"], "COM_OBL_RC_ACT", 5.0)
+
+
 @pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
@@ -47,10 +56,7 @@ def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over
     from pymavlink.dialects.v20 import common as mav
     from pymavlink import mavutil
 
-    from companion.ground import autopilot_setup
-
-    # this vehicle's operator chose Hold (the SITL default is Land): it stays airborne in its failsafe
-    monkeypatch.setitem(autopilot_setup.OPERATOR_PARAMS["px4"], "COM_OBL_RC_ACT", 5.0)
+    _operator_chose_hold(monkeypatch)
 
     sc = scenario.load(DATA / "sitl_solo.toml")
     ports = free_udp_ports(1)
@@ -125,9 +131,11 @@ def test_a_companion_restarted_while_its_vehicle_is_in_failsafe_never_takes_over
 @pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
-def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path):
+def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path, monkeypatch):
     """``--rejoin`` takes control again without arming or taking off (a leader then lands)."""
     from pymavlink.dialects.v20 import common as mav
+
+    _operator_chose_hold(monkeypatch)
 
     sc = scenario.load(DATA / "sitl_solo.toml")
     ports = free_udp_ports(1)
@@ -164,10 +172,12 @@ def test_rejoin_is_the_operators_explicit_order_and_is_logged(procs, tmp_path):
 @pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
-def test_a_follower_rejoins_the_formation_on_the_operators_order(procs, tmp_path):
+def test_a_follower_rejoins_the_formation_on_the_operators_order(procs, tmp_path, monkeypatch):
     """Trio: f1's companion is killed in flight (its autopilot holds), restarted with ``--rejoin``: it takes
     control without arming or taking off, flies the formation to the end and lands with the fleet."""
     from pymavlink.dialects.v20 import common as mav
+
+    _operator_chose_hold(monkeypatch)
 
     sc = scenario.load(DATA / "sitl_trio.toml")
     ports = free_udp_ports(len(sc.vehicles))

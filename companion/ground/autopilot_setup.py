@@ -5,7 +5,7 @@ itself only audits these parameters (and refuses to fly on unsafe ones) unless i
 ``failsafe.set_autopilot_params = true``.
 
 :data:`OPERATOR_PARAMS` holds, per autopilot, what this project's SITL flights use: the offboard-loss
-failsafe holds (PX4) or lands (ArduPilot) a vehicle whose companion went silent, within bounded times,
+failsafe lands a vehicle whose companion went silent (PX4 and ArduPilot alike), within bounded times,
 and ArduPilot's attitude-target thrust means thrust. README "Deployment" lists the same values.
 
 ``configure(url, sysid, params, autopilot)`` listens on ``url`` (``udpin:HOST:PORT``, where the vehicle
