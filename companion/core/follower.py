@@ -900,9 +900,10 @@ class FollowerMPC:
         # -- bounds
         lbx, ubx = ix["lbx"].copy(), ix["ubx"].copy()
         r_now = self._r_now(objs, state)
+        # near (or inside) an object: do not get worse than now; no floor, so that the NLP asks for what the
+        # independent check accepts (``required_clearance``: min(r_a, r_now), or no deeper than braking at
+        # once into an object it is already closer than r_a to) however deep the start is
         r_need = s.r_a_m + s.static_margin_m
-        # near (or inside) an object: do not get worse than now; no floor, so that the NLP asks for exactly
-        # what the independent check accepts (min(r_a, r_now)) however deep the start is
         r_bound = r_need if r_now >= r_need + s.moving_margin_m else min(r_need, r_now - s.moving_margin_m)
         pen_max = float(self._pen(r_bound))
         d_now = float(np.linalg.norm(np.asarray(state.pos_ned_m) - tgt[0]))
@@ -1219,12 +1220,11 @@ class FollowerMPC:
 
     def _checks(self, t_s, state, objs_fn, els, f) -> bool:
         """Does a solution pass the independent check (as ``_finish`` will apply it)?"""
-        s = self.settings
         if not math.isfinite(f):
             return False
-        r_now = self._r_now(objs_fn(self._flat_times(t_s)), state)
         try:
-            return self.check(self._trajectory(t_s, state, els), objs_fn, t_s, min(s.r_a_m, r_now))[0]
+            return self.check(self._trajectory(t_s, state, els), objs_fn, t_s,
+                              self.required_clearance(t_s, state, objs_fn))[0]
         except ValueError:
             return False
 
@@ -1249,8 +1249,50 @@ class FollowerMPC:
     @staticmethod
     def _r_now(objs: _Objects, state) -> float:
         """Current clearance (m) from objects evaluated at sample times whose first one is now."""
+        return float(np.min(FollowerMPC._r_now_each(objs, state), initial=np.inf))
+
+    @staticmethod
+    def _r_now_each(objs: _Objects, state) -> np.ndarray:
+        """Current clearance (m) to each object ``[n_obj]`` (objects evaluated at times whose first is now)."""
         now = _Objects(objs.centres[:, :1], objs.half, objs.radius, objs.moving, objs.vehicle)
-        return float(np.min(now.clearance(np.asarray(state.pos_ned_m, float)[None, :]), initial=np.inf))
+        return now.clearance(np.asarray(state.pos_ned_m, float)[None, :])[:, 0]
+
+    def _stop_plan(self, t_s: float, state) -> Trajectory:
+        """Braking at once to a hover from ``state`` over the horizon (the fallback's stop-and-hover)."""
+        s = self.settings
+        return Trajectory.stop_from_state(TrajState(t_s, np.asarray(state.pos_ned_m, float),
+                                                    np.asarray(state.vel_ned_mps, float), np.zeros(3),
+                                                    float(state.yaw_rad), 0.0),
+                                          duration_s=s.n_elements * s.dt_s, limits=s.limits)
+
+    def required_clearance(self, t_s: float, state, objs_fn) -> np.ndarray:
+        """The clearance (m) a plan from ``state`` at ``t_s`` must keep from each object ``[n_obj]``.
+
+        ``min(r_a, r_now)`` from every object (``r_now``: the current clearance, to the nearest object);
+        from a static object the follower is already closer than ``r_a`` to (a lost vehicle's region or a
+        downwash column that grew over it, a box it was pushed towards) no less than braking at once keeps
+        (the stop-and-hover's least clearance to it): its speed towards it cannot be undone faster, so the
+        check asks for no plan that goes deeper than braking would and no plan that goes deeper than now
+        where braking would not. Memoised within one solve.
+        """
+        s = self.settings
+        key = ("required", id(objs_fn), float(t_s), tuple(np.asarray(state.pos_ned_m, float)),
+               tuple(np.asarray(state.vel_ned_mps, float)), float(state.yaw_rad))
+        hit = self._traj_memo.get(key)
+        if hit is not None and hit[0] is objs_fn:
+            return hit[1]
+        n = s.n_elements * s.check_samples_per_element + 1
+        ts = np.linspace(t_s, t_s + s.n_elements * s.dt_s, n)
+        objs = objs_fn(ts)
+        each = self._r_now_each(objs, state)
+        req = np.full(each.shape, min(s.r_a_m, float(np.min(each, initial=np.inf))))
+        inside = (each < s.r_a_m) & ~np.asarray(objs.moving, bool)
+        if np.any(inside):
+            stop = self._stop_plan(t_s, state)
+            braked = objs.clearance(stop.sample_many(ts)[0])[inside].min(axis=1)
+            req[inside] = np.minimum(req[inside], braked)
+        self._traj_memo[key] = (objs_fn, req)
+        return req
 
     def _refill(self, objs_fn, t_s, state, els, slots):
         s = self.settings
@@ -1288,7 +1330,7 @@ class FollowerMPC:
     # -- independent check and fallback ----------------------------------------------------------
     def check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
         """Independent feasibility check of a plan with ``companion.core.elements`` and exact distances."""
-        key = ("check", id(traj), id(objs_fn), float(t_s), float(r_required))
+        key = ("check", id(traj), id(objs_fn), float(t_s), np.asarray(r_required, float).tobytes())
         hit = self._traj_memo.get(key)
         if hit is not None and hit[0] is traj and hit[1] is objs_fn:  # the same plan checked twice in a solve
             return hit[2]
@@ -1311,14 +1353,16 @@ class FollowerMPC:
             if not (-tol <= e.v_tau_mps <= s.v_tau_max_mps + tol and abs(e.v_nu_mps) <= s.v_nu_max_mps + tol
                     and abs(e.omega_radps) <= s.omega_max_radps + tol):
                 return False, rmin, f"control out of bounds: {e}"
-        if rmin < r_required - 1e-3:
-            return False, rmin, f"clearance {rmin:.3f} m < required {r_required:.3f} m"
+        req = np.broadcast_to(np.asarray(r_required, float), clr.shape[:1])
+        short = clr.min(axis=1) - req if clr.size else np.zeros(0)
+        if short.size and float(short.min()) < -1e-3:
+            o = int(np.argmin(short))
+            return False, rmin, f"clearance {float(clr[o].min()):.3f} m < required {float(req[o]):.3f} m"
         return True, rmin, "ok"
 
     def _finish(self, t_start, t_s, state, els, f, ok, iters, msg, objs_fn, previous) -> FollowerResult:
         s = self.settings
-        r_now = self._r_now(objs_fn(self._flat_times(t_s)), state)
-        r_required = min(s.r_a_m, r_now)
+        r_required = self.required_clearance(t_s, state, objs_fn)
         if els is not None and all(math.isfinite(v) for e in els for v in (e.v_tau_mps, e.v_nu_mps,
                                                                              e.omega_radps)):
             try:
@@ -1337,11 +1381,75 @@ class FollowerMPC:
             msg = f"{msg}; check failed: {why}"
         return self._fallback(t_start, t_s, state, iters, msg, objs_fn, previous, r_required)
 
+    def _escape(self, t_s: float, state, objs_fn, r_required) -> tuple[Trajectory, float, str] | None:
+        """A way out of the static objects the follower is already closer than ``r_a`` to, or ``None``.
+
+        Candidates: turn (at up to ``omega_max``) towards the outward direction of the nearest such object
+        (its clearance gradient) and fly that way at the current speed or at half ``v_tau_max``, level or
+        climbing / descending at ``v_nu_max`` the way the gradient points; and braking while climbing /
+        descending. Each passes the solution's check (``r_required``) or is dropped; of those left, the
+        one furthest from those objects at its end, returned as ``(plan, min_clearance_m, what)``.
+        """
+        s = self.settings
+        n = s.n_elements * s.check_samples_per_element + 1
+        ts = np.linspace(t_s, t_s + s.n_elements * s.dt_s, n)
+        objs = objs_fn(ts)
+        each = self._r_now_each(objs, state)
+        inside = np.nonzero((each < s.r_a_m) & ~np.asarray(objs.moving, bool))[0]
+        if inside.size == 0:
+            return None
+        o = int(inside[np.argmin(each[inside])])
+        p0 = np.asarray(state.pos_ned_m, float)
+        one = _Objects(objs.centres[o:o + 1, :1], objs.half[o:o + 1], objs.radius[o:o + 1],
+                       objs.moving[o:o + 1], None)
+        h = 0.05
+        grad = np.array([(one.clearance((p0 + h * e)[None, :])[0, 0] - one.clearance((p0 - h * e)[None, :])[0, 0])
+                         / (2 * h) for e in np.eye(3)])
+        yaw0 = float(state.yaw_rad)
+        v0 = float(np.clip(state.v_tau_mps, 0.0, s.v_tau_max_mps))
+        up = -s.v_nu_max_mps if grad[2] > 0 else s.v_nu_max_mps   # v_nu is positive up; grad in NED z
+        verticals = (0.0, up) if abs(grad[2]) > 1e-6 else (0.0,)
+        cands = []
+        if float(np.hypot(grad[0], grad[1])) > 0.1:
+            psi = math.atan2(grad[1], grad[0])
+            for v in sorted({round(v0, 6), round(0.5 * s.v_tau_max_mps, 6)}):
+                for vz in verticals:
+                    els, yaw = [], yaw0
+                    for _ in range(s.n_elements):
+                        turn = math.remainder(psi - yaw, 2 * math.pi)
+                        om = float(np.clip(turn / s.dt_s, -s.omega_max_radps, s.omega_max_radps))
+                        els.append(Element(v, vz, om, s.dt_s))
+                        yaw += om * s.dt_s
+                    cands.append((els, f"turn to {math.degrees(psi):.0f} deg at {v:.2f} m/s, v_nu {vz:+.2f} m/s"))
+        if abs(grad[2]) > 1e-6:
+            cands.append(([Element(0.0, up, 0.0, s.dt_s)] * s.n_elements, f"brake, v_nu {up:+.2f} m/s"))
+        best = None
+        for els, what in cands:
+            try:
+                tr = self._trajectory(t_s, state, els)
+                ok, rmin, _ = self.check(tr, objs_fn, t_s, r_required)
+            except ValueError:
+                continue
+            if not ok:
+                continue
+            end = tr.sample(tr.t_end_s).pos_ned_m
+            score = float(objs_fn(np.array([tr.t_end_s])).clearance(end[None, :])[inside, 0].min())
+            if best is None or score > best[0]:
+                best = (score, tr, rmin, what)
+        return None if best is None else (best[1], best[2], best[3])
+
     def _fallback(self, t_start, t_s, state, iters, msg, objs_fn, previous, r_required) -> FollowerResult:
-        """The previous plan's tail if it passes the same check as a solution (``r_required`` against the
-        current objects); else a stop-and-hover, checked too (its message says when even that is below
+        """Closer than ``r_a`` to a static object (a lost vehicle's region or a downwash column that grew
+        over it): the best checked way out of it (``_escape``); else the previous plan's tail if it passes
+        the same check as a solution (``r_required`` against the current objects); else a stop-and-hover,
+        checked too (its message says when even that is below
         ``r_required``: braking at once is then the shortest way out, and the ladder takes over)."""
         s = self.settings
+        esc = self._escape(t_s, state, objs_fn, r_required)
+        if esc is not None:
+            log.warning("follower fallback: escaping the object it is inside (%s)", msg)
+            return FollowerResult(SolveStatus.FALLBACK, esc[0], esc[0].elements, time.perf_counter() - t_start,
+                                  iters, math.nan, esc[1], f"{msg}; escape: {esc[2]}", t_s)
         if previous is not None and previous.status.usable and previous.trajectory.t_end_s > t_s:
             tail = previous.trajectory.shifted_tail(t_s)
             ok, rmin, why = self.check(tail, objs_fn, t_s, r_required)
@@ -1350,10 +1458,7 @@ class FollowerMPC:
                 return FollowerResult(SolveStatus.FALLBACK, tail, tail.elements, time.perf_counter() - t_start,
                                       iters, math.nan, rmin, msg, t_s)
             msg = f"{msg}; the previous tail fails the check ({why}): stop and hover"
-        hov = Trajectory.stop_from_state(TrajState(t_s, np.asarray(state.pos_ned_m, float),
-                                                   np.asarray(state.vel_ned_mps, float), np.zeros(3),
-                                                   float(state.yaw_rad), 0.0),
-                                         duration_s=s.n_elements * s.dt_s, limits=s.limits)
+        hov = self._stop_plan(t_s, state)
         ok, rmin, why = self.check(hov, objs_fn, t_s, r_required)
         if not ok:
             msg = f"{msg}; the stop-and-hover fails the check too ({why})"

@@ -542,6 +542,8 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
                 if "fails the check" in str(getattr(res, "message", "")):
                     why += " (the previous tail fails the clearance)"
                 return StepOut(act, fb, replace(mem, hovering=True), res, True, why)
+            if "escape:" in str(getattr(res, "message", "")):
+                return StepOut(act, fb, mem, res, True, "solve failed: flying the checked way out of a region it is in")
             return StepOut(act, fb, mem, res, True, "solve failed: flying the checked tail of the last plan")
         if current.t_end_s > t_s + TAIL_MIN_S:
             return StepOut(act, None, mem, res, True, "solve failed: flying the last plan's tail")
