@@ -1444,7 +1444,6 @@ class FollowerMPC:
         the same check as a solution (``r_required`` against the current objects); else a stop-and-hover,
         checked too (its message says when even that is below
         ``r_required``: braking at once is then the shortest way out, and the ladder takes over)."""
-        s = self.settings
         esc = self._escape(t_s, state, objs_fn, r_required)
         if esc is not None:
             log.warning("follower fallback: escaping the object it is inside (%s)", msg)
