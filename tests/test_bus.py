@@ -190,3 +190,35 @@ def test_a_session_that_cannot_open_raises_bus_error_naming_the_endpoint_and_the
     with pytest.raises(BusError, match=r"tcp/192.0.2.1:7447.*fix: listen on an address of this host"):
         bus.open()
     assert not bus.is_open
+
+
+def test_the_plan_a_peer_flew_when_its_last_state_came_is_kept_while_newer_plans_arrive():
+    # a companion that no longer hears its autopilot stops publishing states but may go on publishing
+    # plans: the receivers keep the plan that was its latest when its last state came
+    from companion.core.elements import Element, Trajectory
+
+    port = free_tcp_port()
+    with ZenohBus(FLEET, "leader", _cfg(port, True)) as a, ZenohBus(FLEET, "f1", _cfg(port, False)) as b:
+        assert b.wait_for(lambda bus: "leader" in bus.alive_peers(), 5.0)
+        t = 1.7e9
+
+        def plan(seq: int, vt: float) -> PlanMsg:
+            return PlanMsg.from_trajectory("leader", vt, seq, Trajectory(vt, (seq, 0.0, -2.0), 0.0,
+                                                                         [Element(1.0, 0.0, 0.0, 5.0)]))
+
+        def last(kind):
+            r = b.last_received("leader", kind)
+            return None if r is None else r.msg
+
+        assert b.plan_at_last_state("leader") is None
+        a.publish_plan(plan(1, t))
+        assert _wait(lambda: last(Kind.PLAN) is not None, 5.0)
+        a.publish_state(_state("leader", t + 0.1))
+        assert _wait(lambda: last(Kind.STATE) is not None, 5.0)
+        assert b.plan_at_last_state("leader").msg.seq == 1
+        a.publish_plan(plan(2, t + 0.5))          # no state any more
+        assert _wait(lambda: last(Kind.PLAN) is not None and last(Kind.PLAN).seq == 2, 5.0)
+        assert b.plan_at_last_state("leader").msg.seq == 1
+        a.publish_state(_state("leader", t + 0.6))  # heard again: the plan it flies now
+        assert _wait(lambda: last(Kind.STATE).t_s == t + 0.6, 5.0)
+        assert b.plan_at_last_state("leader").msg.seq == 2

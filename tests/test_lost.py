@@ -1,6 +1,8 @@
 """Lost vehicles modelled by what their autopilot will do (companion.core.lost)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,25 @@ def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():
     (far,) = lost_region(seen + [0.0, 3.0, 0.0], None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.HOLD), LIM,
                          plan=plan, t_seen_s=t_seen)
     assert np.isclose(far.hi_ned_m[1] - far.lo_ned_m[1], 2 * (LIM.v_xy_max_mps * LIM.keep_s + 2.0 ** 2 / 4.0))
+
+
+def test_a_peer_that_publishes_plans_it_cannot_fly_is_modelled_by_the_plan_it_flew_when_last_seen():
+    # a MAVLink blackout: its companion is alive and goes on publishing plans (from its stale position),
+    # which its autopilot never receives; the autopilot keeps the setpoint of the plan it was flying
+    from companion.core.elements import Element, Trajectory
+
+    flown = Trajectory(0.0, P, 0.0, [Element(1.0, 0.0, 0.0, 20.0)])             # north at 1 m/s
+    t_seen, t_now = 2.0, 4.0
+    seen = flown.sample(t_seen)
+    later = Trajectory(3.5, seen.pos_ned_m + [0.0, 3.0, 0.0], 1.57, [Element(2.0, 0.0, 0.0, 20.0)])   # east
+    cfg = F.StepConfig((0, 0, 0), 0.5, lost=LIM)
+    peer = F.PeerView("f1", seen.pos_ned_m, t_now - t_seen, later, 0.05, mode=PeerMode.OFFBOARD,
+                      loss=LossBehaviour(LossAction.LAND), vel_ned_mps=seen.vel_ned_mps, state_plan=flown)
+    obs = F.peer_obstacles([peer], t_now, cfg)
+    expect = lost_region(seen.pos_ned_m, seen.vel_ned_mps, t_now - t_seen + LIM.lookahead_s, PeerMode.OFFBOARD,
+                         LossBehaviour(LossAction.LAND), LIM, plan=flown, t_seen_s=t_seen)
+    assert obs.regions == expect
+    # the newer plan, if it were trusted, would not be: it starts 3 m off where the peer was (speed-limit box)
+    wrong = F.peer_obstacles([dataclasses.replace(peer, state_plan=None)], t_now, cfg).regions
+    width = lambda b: b.hi_ned_m[1] - b.lo_ned_m[1]   # noqa: E731
+    assert width(wrong[0]) > width(expect[0]) + 3.0

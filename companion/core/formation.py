@@ -303,6 +303,10 @@ class PeerView:
         What its autopilot was doing when last heard (offboard, hold, land, return, other).
     loss : LossBehaviour
         Its published offboard-loss action (and return altitude, home).
+    state_plan : Trajectory or None
+        The plan that was its latest when its latest state arrived (``None``: not known; ``plan`` is used).
+        A silent peer's region follows this one: a companion that no longer hears its autopilot (a MAVLink
+        blackout) may go on publishing plans its vehicle never receives.
     """
 
     name: str
@@ -316,6 +320,7 @@ class PeerView:
     vel_ned_mps: np.ndarray | None = None
     mode: PeerMode = PeerMode.OFFBOARD
     loss: LossBehaviour = LossBehaviour()
+    state_plan: Trajectory | None = None
 
 
 @dataclass(frozen=True)
@@ -426,7 +431,7 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
     A peer still heard but not planning (stopped, holding, landing) is a stopped obstacle at its latest
     position. A *silent* peer (state stale or liveliness gone) is modelled by what its autopilot will do
     (``companion.core.lost.lost_region``: boxes growing with the time since it was last heard, following its
-    published offboard-loss action). A peer that published a plan but never a state stands where that
+    published offboard-loss action and the plan it was flying then, ``PeerView.state_plan``). A peer that published a plan but never a state stands where that
     plan put it when it was published.
     """
     plans, stopped, regions, columns, uses = [], [], [], [], {}
@@ -443,8 +448,9 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
             if p.pos_ned_m is not None and silent:
                 age = math.inf if p.state_age_s is None else p.state_age_s + cfg.lost.lookahead_s
                 t_seen = None if p.state_age_s is None else t_s - p.state_age_s
+                flown = p.state_plan if p.state_plan is not None else p.plan   # the plan flown when last seen
                 lost = lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
-                                   plan=p.plan, t_seen_s=t_seen)
+                                   plan=flown, t_seen_s=t_seen)
                 regions.extend(lost)
                 for b in lost:
                     columns.extend(downwash_columns(b.lo_ned_m, b.hi_ned_m, cfg.downwash, gz, 0.0, p.name))

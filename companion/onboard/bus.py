@@ -227,6 +227,7 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._latest: dict[tuple[str, Kind], Received] = {}
+        self._plan_at_state: dict[str, Received | None] = {}   # a peer's latest plan when its latest state came
         self._alive: set[str] = set()
         self._counts = {f: 0 for f in BusStats.__dataclass_fields__}
         self._prefix = f"{KEY_ROOT}/{fleet}/"
@@ -338,6 +339,13 @@ class ZenohBus:
         with self._lock:
             return self._latest.get((name, kind))
 
+    def plan_at_last_state(self, name: str) -> Received | None:
+        """The plan of ``name`` that was its latest when its latest state arrived (``None``: none then):
+        the plan its vehicle was flying when last heard, which later plans (a companion still publishing
+        while it no longer hears its autopilot) do not replace."""
+        with self._lock:
+            return self._plan_at_state.get(name)
+
     def alive_peers(self) -> frozenset[str]:
         """Names of the other vehicles whose liveliness token exists now."""
         with self._lock:
@@ -442,6 +450,8 @@ class ZenohBus:
             return
         with self._changed:
             self._latest[(name, kind)] = Received(msg, now)
+            if kind is Kind.STATE:
+                self._plan_at_state[name] = self._latest.get((name, Kind.PLAN))
             self._counts["accepted"] += 1
             self._changed.notify_all()
 

@@ -42,7 +42,8 @@ Neighbours = formation.Obstacles   # the other vehicles as this follower's MPC s
 def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None) -> dict[str, formation.PeerView]:
     """What the bus knows of each peer in ``names`` (``formation.PeerView``); ``now_s`` is the bus clock
     (local monotonic). A peer that published a plan but never a state stands where that plan put it
-    when it was published."""
+    when it was published. ``state_plan`` is the plan that was its latest when its latest state came (the
+    bus' ``plan_at_last_state``): a silent peer's autopilot keeps flying that one."""
     alive = bus.alive_peers()
     out = {}
     for n in names:
@@ -53,6 +54,8 @@ def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None
             pos = np.asarray(st.msg.pos_ned_m, float)
         elif pl is not None:
             pos = np.asarray(pl.msg.trajectory.sample(pl.msg.t_s).pos_ned_m, float)
+        at_state = getattr(bus, "plan_at_last_state", None)
+        ps = at_state(n) if at_state is not None and st is not None else None
         sts = bus.last_received(n, Kind.STATUS)
         loss = LossBehaviour() if sts is None else LossBehaviour(sts.msg.loss_action, sts.msg.return_alt_m,
                                                                  sts.msg.home_ned_m)
@@ -61,7 +64,8 @@ def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None
             None if pl is None else now_s - pl.recv_s, alive=n in alive,
             planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name,
             vel_ned_mps=None if st is None else np.asarray(st.msg.vel_ned_mps, float),
-            mode=PeerMode.OTHER if st is None else _PEER_MODE.get(st.msg.mode, PeerMode.OTHER), loss=loss)
+            mode=PeerMode.OTHER if st is None else _PEER_MODE.get(st.msg.mode, PeerMode.OTHER), loss=loss,
+            state_plan=None if ps is None else ps.msg.trajectory)
     return out
 
 
