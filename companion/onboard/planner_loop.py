@@ -218,7 +218,8 @@ class PlannerLoop:
     def _log_step(self, out: formation.StepOut, vt: float, t_plan: float, views: dict | None) -> None:
         """The JSONL ``step`` event: every formation step's action and reason, and (follower) how each peer
         entered it (its use, null when the step solved nothing; the ages of its state and plan, liveliness,
-        whether it was planning, its mode)."""
+        whether it was planning, its mode) and the lost peers' regions it kept clear of (world NED corners of
+        their centres' boxes, the first 8)."""
         peers = None
         if views is not None:
             uses = out.obstacles.uses
@@ -230,7 +231,10 @@ class PlannerLoop:
                           failed=bool(out.failed), solved=out.result is not None, new_plan=out.plan is not None,
                           acting_leader=out.acting_leader, peers=peers,
                           n_predicted=len(out.obstacles.plans), n_stopped=len(out.obstacles.stopped_ned_m),
-                          n_regions=len(out.obstacles.regions))
+                          n_regions=len(out.obstacles.regions),
+                          regions=[{"name": b.name, "lo": [round(float(x), 2) for x in b.lo_ned_m],
+                                    "hi": [round(float(x), 2) for x in b.hi_ned_m]}
+                                   for b in out.obstacles.regions[:8]] or None)
 
     def _plan_tick(self) -> None:
         if self.phase is not Phase.FORMATION and not (not self.is_leader and self.phase is Phase.HOVER_START):
