@@ -40,7 +40,9 @@ previous plan shifted by the elapsed elements; built once per settings and objec
 through parameters. Its functions run compiled when the caller passes a ``CompiledFunctions`` loader that
 finds a compiled object for this structure (the on-disk cache of ``companion.onboard.codecache``; the core
 itself never compiles nor touches files), else interpreted. Every returned plan is checked independently with ``companion.core.elements`` and exact
-distances; a failed check falls back to the previous plan's tail (``FALLBACK``) or a stop-and-hover
+distances against ``required_clearance`` (``min(r_a, r_now)``; from a static object it is already closer
+than ``r_a`` to, no less than braking at once keeps); a failed check falls back, inside such an object, to
+a checked way out of it (``FALLBACK``), else to the previous plan's tail (``FALLBACK``) or a stop-and-hover
 (``INFEASIBLE``).
 
 Use: ``mpc = FollowerMPC(FollowerSettings(...), slot, boxes, compiled=loader)`` once, then at every re-plan
