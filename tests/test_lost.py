@@ -154,3 +154,22 @@ def test_a_peer_that_publishes_plans_it_cannot_fly_is_modelled_by_the_plan_it_fl
     wrong = F.peer_obstacles([dataclasses.replace(peer, state_plan=None)], t_now, cfg).regions
     width = lambda b: b.hi_ned_m[1] - b.lo_ned_m[1]   # noqa: E731
     assert width(wrong[0]) > width(expect[0]) + 3.0
+
+
+def test_the_plan_is_sampled_at_the_last_states_own_time_stamp_not_at_its_age_on_another_clock():
+    # the simulator at 0.7x real time: 2 s of arrival age are 1.4 s of vehicle time; sampled at t - 2 s
+    # the plan would be 0.6 m behind where the peer was (beyond plan_tracking_m: the speed-limit box)
+    from companion.core.elements import Element, Trajectory
+
+    flown = Trajectory(0.0, P, 0.0, [Element(1.0, 0.0, 0.0, 20.0)])
+    t_stamp, t_now, age_wall = 3.0, 4.4, 2.0
+    seen = flown.sample(t_stamp)
+    cfg = F.StepConfig((0, 0, 0), 0.5, lost=LIM)
+    peer = F.PeerView("f1", seen.pos_ned_m, age_wall, flown, 0.05, mode=PeerMode.OFFBOARD,
+                      loss=LossBehaviour(LossAction.LAND), vel_ned_mps=seen.vel_ned_mps, state_t_s=t_stamp)
+    expect = lost_region(seen.pos_ned_m, seen.vel_ned_mps, age_wall + LIM.lookahead_s, PeerMode.OFFBOARD,
+                         LossBehaviour(LossAction.LAND), LIM, plan=flown, t_seen_s=t_stamp)
+    assert F.peer_obstacles([peer], t_now, cfg).regions == expect
+    by_age = F.peer_obstacles([dataclasses.replace(peer, state_t_s=None)], t_now, cfg).regions
+    width = lambda b: b.hi_ned_m[1] - b.lo_ned_m[1]   # noqa: E731
+    assert width(by_age[0]) > width(expect[0]) + 3.0

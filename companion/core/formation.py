@@ -307,6 +307,11 @@ class PeerView:
         The plan that was its latest when its latest state arrived (``None``: not known; ``plan`` is used).
         A silent peer's region follows this one: a companion that no longer hears its autopilot (a MAVLink
         blackout) may go on publishing plans its vehicle never receives.
+    state_t_s : float or None
+        The time stamp of its last state (vehicle time, like the plans; ``None``: the step's ``t_s`` less
+        ``state_age_s``). Where a silent peer's plan is sampled for the moment it was last seen: its age is
+        measured by arrival on this vehicle's clock, which differs from vehicle time when the simulator runs
+        slower than real time.
     """
 
     name: str
@@ -321,6 +326,7 @@ class PeerView:
     mode: PeerMode = PeerMode.OFFBOARD
     loss: LossBehaviour = LossBehaviour()
     state_plan: Trajectory | None = None
+    state_t_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -448,6 +454,8 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
             if p.pos_ned_m is not None and silent:
                 age = math.inf if p.state_age_s is None else p.state_age_s + cfg.lost.lookahead_s
                 t_seen = None if p.state_age_s is None else t_s - p.state_age_s
+                if p.state_t_s is not None and p.state_age_s is not None and math.isfinite(p.state_t_s):
+                    t_seen = float(p.state_t_s)   # the plans' own time base
                 flown = p.state_plan if p.state_plan is not None else p.plan   # the plan flown when last seen
                 lost = lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
                                    plan=flown, t_seen_s=t_seen)

@@ -65,7 +65,7 @@ def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None
             planning=st is None or st.msg.phase not in safety.NOT_PLANNING_PHASES, is_leader=n == leader_name,
             vel_ned_mps=None if st is None else np.asarray(st.msg.vel_ned_mps, float),
             mode=PeerMode.OTHER if st is None else _PEER_MODE.get(st.msg.mode, PeerMode.OTHER), loss=loss,
-            state_plan=None if ps is None else ps.msg.trajectory)
+            state_plan=None if ps is None else ps.msg.trajectory, state_t_s=None if st is None else float(st.msg.t_s))
     return out
 
 
