@@ -138,3 +138,17 @@ def test_when_the_mpc_fails_inside_a_region_its_fallback_is_a_checked_way_out(mp
     # the formation step flies it as the failed solve's checked fallback (reported as a way out)
     out = F._after_solve(t, st, res.trajectory, F.Memory(last_good_t_s=t), res, True, CFG, None, "mpc")
     assert out.action is F.Action.TAIL and out.plan is res.trajectory and "way out" in out.reason
+
+
+def test_while_solves_go_on_failing_inside_a_region_the_ladder_flies_the_way_out_instead_of_hovering(mpc):
+    broken = FollowerMPC(dataclasses.replace(S, max_iter=0), SLOT, [])
+    t = T_SEEN + 1.6
+    st = _state(t, -0.8)
+    obs = F.peer_obstacles([_f1(t)], t, CFG)
+    res = broken.solve(t, st, LEADER, obs.plans, obs.stopped_ned_m, None, regions=obs.boxes)
+    late = F.Memory(last_good_t_s=t - CFG.tail_max_s - 1.0)           # the hover stage of the ladder
+    out = F._after_solve(t, st, res.trajectory, late, res, True, CFG, None, "mpc")
+    assert out.action is F.Action.HOVER and out.plan is res.trajectory and "way out" in out.reason
+    # ... and the landing stage still lands (the ladder stays bounded)
+    done = F.Memory(last_good_t_s=t - CFG.tail_max_s - CFG.hover_s - 1.0)
+    assert F._after_solve(t, st, res.trajectory, done, res, True, CFG, None, "mpc").action is F.Action.LAND

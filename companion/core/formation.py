@@ -39,7 +39,8 @@ Failed solves (the ladder)
     After a failure the vehicle flies the result's checked fallback (the tail, or the MPC's
     stop-and-hover) or, without one, its current plan (``TAIL``) for at most ``tail_max_s`` since the last
     good solve, then brakes to a hover (``HOVER``) for ``hover_s``, then lands (``LAND``). A good solve
-    ends the ladder.
+    ends the ladder. Inside a lost peer's region or a downwash column (it grew over the follower) the
+    MPC's fallback is a checked way out of it, flown in ``TAIL`` and, instead of the hover, in ``HOVER``.
 Dead ends (followers)
     A follower farther than ``stuck_err_m`` from its slot target that has not got ``stuck_progress_m``
     closer for ``stuck_s``, nearly at rest (below ``stuck_speed_mps``) all that time (past its slot: it
@@ -536,6 +537,12 @@ def _hover(mem: Memory, state: TrajState, limits) -> tuple[Trajectory | None, Me
     return Trajectory.stop_from_state(state, HOVER_S, limits), replace(mem, hovering=True)
 
 
+def _is_escape(res) -> bool:
+    """The solve failed inside a region and its result is the MPC's checked way out of it."""
+    return (getattr(res, "trajectory", None) is not None and res.status is SolveStatus.FALLBACK
+            and "escape:" in str(getattr(res, "message", "")))
+
+
 def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory, res, failed: bool,
                  cfg: StepConfig, adopt: Trajectory | None, reason_ok: str) -> StepOut:
     """The ladder applied to one solve's outcome (shared by both roles)."""
@@ -556,7 +563,7 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
                 if "fails the check" in str(getattr(res, "message", "")):
                     why += " (the previous tail fails the clearance)"
                 return StepOut(act, fb, replace(mem, hovering=True), res, True, why)
-            if "escape:" in str(getattr(res, "message", "")):
+            if _is_escape(res):
                 return StepOut(act, fb, mem, res, True, "solve failed: flying the checked way out of a region it is in")
             return StepOut(act, fb, mem, res, True, "solve failed: flying the checked tail of the last plan")
         if current.t_end_s > t_s + TAIL_MIN_S:
@@ -564,6 +571,9 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
         plan, mem = _hover(mem, state, current.limits)
         return StepOut(act, plan, mem, res, True, "solve failed and the tail ran out: hover")
     if act is Action.HOVER:
+        if _is_escape(res):   # hovering inside a lost peer's region or a column is worse than leaving it
+            return StepOut(act, res.trajectory, replace(mem, hovering=False), res, True,
+                           "solves failing: flying the checked way out of a region it is in, not hovering there")
         plan, mem = _hover(mem, state, current.limits)
         return StepOut(act, plan, mem, res, True, "solves failing: hovering")
     return StepOut(act, None, mem, res, True, "solves failing: landing")
