@@ -157,12 +157,13 @@ def test_a_peer_that_publishes_plans_it_cannot_fly_is_modelled_by_the_plan_it_fl
 
 
 def test_the_plan_is_sampled_at_the_last_states_own_time_stamp_not_at_its_age_on_another_clock():
-    # the simulator at 0.7x real time: 2 s of arrival age are 1.4 s of vehicle time; sampled at t - 2 s
-    # the plan would be 0.6 m behind where the peer was (beyond plan_tracking_m: the speed-limit box)
+    # the simulator at 0.5x real time: 2 s of arrival age are 1 s of vehicle time; sampled at t - 2 s
+    # the plan would be 1 m behind where the peer was (beyond plan_tracking_m: the speed-limit box)
     from companion.core.elements import Element, Trajectory
 
     flown = Trajectory(0.0, P, 0.0, [Element(1.0, 0.0, 0.0, 20.0)])
-    t_stamp, t_now, age_wall = 3.0, 4.4, 2.0
+    t_stamp, t_now, age_wall = 3.0, 4.0, 2.0
+    assert 1.0 > LIM.plan_tracking_m
     seen = flown.sample(t_stamp)
     cfg = F.StepConfig((0, 0, 0), 0.5, lost=LIM)
     peer = F.PeerView("f1", seen.pos_ned_m, age_wall, flown, 0.05, mode=PeerMode.OFFBOARD,

@@ -1386,11 +1386,13 @@ class FollowerMPC:
     def _escape(self, t_s: float, state, objs_fn, r_required) -> tuple[Trajectory, float, str] | None:
         """A way out of the static objects the follower is already closer than ``r_a`` to, or ``None``.
 
-        Candidates: turn (at up to ``omega_max``) towards the outward direction of the nearest such object
-        (its clearance gradient) and fly that way at the current speed or at half ``v_tau_max``, level or
-        climbing / descending at ``v_nu_max`` the way the gradient points; and braking while climbing /
-        descending. Each passes the solution's check (``r_required``) or is dropped; of those left, the
-        one furthest from those objects at its end, returned as ``(plan, min_clearance_m, what)``.
+        Candidates: turn (at up to ``omega_max``) towards a heading and fly it, level or climbing at
+        ``v_nu_max``, at the current speed, half ``v_tau_max`` or ``v_tau_max``; the headings are the
+        outward direction of the nearest such object (its clearance gradient) and the eight compass
+        points; plus braking while climbing. Never down: the regions and columns it can be inside reach
+        the ground or another vehicle below. Each passes the solution's check (``r_required``) or is
+        dropped; of those left, the one furthest from those objects at its end (the least clearance to
+        any of them), returned as ``(plan, min_clearance_m, what)``.
         """
         s = self.settings
         n = s.n_elements * s.check_samples_per_element + 1
@@ -1407,24 +1409,25 @@ class FollowerMPC:
         h = 0.05
         grad = np.array([(one.clearance((p0 + h * e)[None, :])[0, 0] - one.clearance((p0 - h * e)[None, :])[0, 0])
                          / (2 * h) for e in np.eye(3)])
+        headings = [k * math.pi / 4 for k in range(8)]
+        if float(np.hypot(grad[0], grad[1])) > 0.1:
+            headings.insert(0, math.atan2(grad[1], grad[0]))
         yaw0 = float(state.yaw_rad)
         v0 = float(np.clip(state.v_tau_mps, 0.0, s.v_tau_max_mps))
-        up = -s.v_nu_max_mps if grad[2] > 0 else s.v_nu_max_mps   # v_nu is positive up; grad in NED z
-        verticals = (0.0, up) if abs(grad[2]) > 1e-6 else (0.0,)
-        cands = []
-        if float(np.hypot(grad[0], grad[1])) > 0.1:
-            psi = math.atan2(grad[1], grad[0])
-            for v in sorted({round(v0, 6), round(0.5 * s.v_tau_max_mps, 6)}):
-                for vz in verticals:
+        speeds = sorted({round(v0, 6), round(0.5 * s.v_tau_max_mps, 6), round(s.v_tau_max_mps, 6)})
+        cands = [([Element(0.0, s.v_nu_max_mps, 0.0, s.dt_s)] * s.n_elements,
+                  f"brake, climb at {s.v_nu_max_mps:.2f} m/s")]
+        for psi in headings:
+            for v in speeds:
+                for vz in (0.0, s.v_nu_max_mps):
                     els, yaw = [], yaw0
                     for _ in range(s.n_elements):
                         turn = math.remainder(psi - yaw, 2 * math.pi)
                         om = float(np.clip(turn / s.dt_s, -s.omega_max_radps, s.omega_max_radps))
                         els.append(Element(v, vz, om, s.dt_s))
                         yaw += om * s.dt_s
-                    cands.append((els, f"turn to {math.degrees(psi):.0f} deg at {v:.2f} m/s, v_nu {vz:+.2f} m/s"))
-        if abs(grad[2]) > 1e-6:
-            cands.append(([Element(0.0, up, 0.0, s.dt_s)] * s.n_elements, f"brake, v_nu {up:+.2f} m/s"))
+                    cands.append((els, f"turn to {math.degrees(psi):.0f} deg at {v:.2f} m/s, climb {vz:.2f} m/s"))
+        t_end = np.array([t_s + s.n_elements * s.dt_s])
         best = None
         for els, what in cands:
             try:
@@ -1434,9 +1437,9 @@ class FollowerMPC:
                 continue
             if not ok:
                 continue
-            end = tr.sample(tr.t_end_s).pos_ned_m
-            score = float(objs_fn(np.array([tr.t_end_s])).clearance(end[None, :])[inside, 0].min())
-            if best is None or score > best[0]:
+            end = tr.sample(float(t_end[0])).pos_ned_m
+            score = float(objs_fn(t_end).clearance(end[None, :])[inside, 0].min())
+            if best is None or score > best[0] + 1e-9:
                 best = (score, tr, rmin, what)
         return None if best is None else (best[1], best[2], best[3])
 

@@ -116,7 +116,9 @@ class LostLimits:
         ``GUID_TIMEOUT``) and 0.99 (PX4 personality, a vehicle 0.7 m off its plan) over ``keep_s``.
     plan_tracking_m : float
         Its plan is used only when its last position was within this of the plan, m (without a
-        published velocity the deviation from the plan starts at this).
+        published velocity the deviation from the plan starts at this). 0.75 m: the model held in the
+        measured flight of a vehicle 0.72 m off its plan (docs/ARCHITECTURE.md "Lost vehicles: measured
+        deviation"); followers under load are often 0.5 m off theirs.
     state_error_m : float
         How far its true position may be from its published one (estimate and age), m.
     kp_xy_ps2, kp_z_ps2, kv_xy_ps, kv_z_ps : float
@@ -136,7 +138,7 @@ class LostLimits:
     corridor_step_m: float = 1.0
     lookahead_s: float = 2.5
     a_dev_mps2: float = 1.0
-    plan_tracking_m: float = 0.5
+    plan_tracking_m: float = 0.75
     state_error_m: float = 0.1
     kp_xy_ps2: float = 2.0
     kp_z_ps2: float = 3.0
