@@ -1330,8 +1330,10 @@ class FollowerMPC:
         return out
 
     # -- independent check and fallback ----------------------------------------------------------
-    def check(self, traj: Trajectory, objs_fn, t_s: float, r_required: float) -> tuple[bool, float, str]:
-        """Independent feasibility check of a plan with ``companion.core.elements`` and exact distances."""
+    def check(self, traj: Trajectory, objs_fn, t_s: float, r_required) -> tuple[bool, float, str]:
+        """Independent feasibility check of a plan with ``companion.core.elements`` and exact distances:
+        its clearance to every object at least ``r_required`` (m; a float, or one per object as
+        ``required_clearance`` gives) less 1 mm, its controls within their bounds."""
         key = ("check", id(traj), id(objs_fn), float(t_s), np.asarray(r_required, float).tobytes())
         hit = self._traj_memo.get(key)
         if hit is not None and hit[0] is traj and hit[1] is objs_fn:  # the same plan checked twice in a solve
