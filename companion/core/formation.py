@@ -39,7 +39,8 @@ Failed solves (the ladder)
     After a failure the vehicle flies the result's checked fallback (the tail, or the MPC's
     stop-and-hover) or, without one, its current plan (``TAIL``) for at most ``tail_max_s`` since the last
     good solve, then brakes to a hover (``HOVER``) for ``hover_s``, then lands (``LAND``). A good solve
-    ends the ladder.
+    ends the ladder. Inside a lost peer's region or a downwash column (it grew over the follower) the
+    MPC's fallback is a checked way out of it, flown in ``TAIL`` and, instead of the hover, in ``HOVER``.
 Dead ends (followers)
     A follower farther than ``stuck_err_m`` from its slot target that has not got ``stuck_progress_m``
     closer for ``stuck_s``, nearly at rest (below ``stuck_speed_mps``) all that time (past its slot: it
@@ -303,6 +304,15 @@ class PeerView:
         What its autopilot was doing when last heard (offboard, hold, land, return, other).
     loss : LossBehaviour
         Its published offboard-loss action (and return altitude, home).
+    state_plan : Trajectory or None
+        The plan that was its latest when its latest state arrived (``None``: not known; ``plan`` is used).
+        A silent peer's region follows this one: a companion that no longer hears its autopilot (a MAVLink
+        blackout) may go on publishing plans its vehicle never receives.
+    state_t_s : float or None
+        The time stamp of its last state (vehicle time, like the plans; ``None``: the step's ``t_s`` less
+        ``state_age_s``). Where a silent peer's plan is sampled for the moment it was last seen: its age is
+        measured by arrival on this vehicle's clock, which differs from vehicle time when the simulator runs
+        slower than real time.
     """
 
     name: str
@@ -316,6 +326,8 @@ class PeerView:
     vel_ned_mps: np.ndarray | None = None
     mode: PeerMode = PeerMode.OFFBOARD
     loss: LossBehaviour = LossBehaviour()
+    state_plan: Trajectory | None = None
+    state_t_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -426,7 +438,7 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
     A peer still heard but not planning (stopped, holding, landing) is a stopped obstacle at its latest
     position. A *silent* peer (state stale or liveliness gone) is modelled by what its autopilot will do
     (``companion.core.lost.lost_region``: boxes growing with the time since it was last heard, following its
-    published offboard-loss action). A peer that published a plan but never a state stands where that
+    published offboard-loss action and the plan it was flying then, ``PeerView.state_plan``). A peer that published a plan but never a state stands where that
     plan put it when it was published.
     """
     plans, stopped, regions, columns, uses = [], [], [], [], {}
@@ -443,8 +455,11 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
             if p.pos_ned_m is not None and silent:
                 age = math.inf if p.state_age_s is None else p.state_age_s + cfg.lost.lookahead_s
                 t_seen = None if p.state_age_s is None else t_s - p.state_age_s
+                if p.state_t_s is not None and p.state_age_s is not None and math.isfinite(p.state_t_s):
+                    t_seen = float(p.state_t_s)   # the plans' own time base
+                flown = p.state_plan if p.state_plan is not None else p.plan   # the plan flown when last seen
                 lost = lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
-                                   plan=p.plan, t_seen_s=t_seen)
+                                   plan=flown, t_seen_s=t_seen)
                 regions.extend(lost)
                 for b in lost:
                     columns.extend(downwash_columns(b.lo_ned_m, b.hi_ned_m, cfg.downwash, gz, 0.0, p.name))
@@ -522,6 +537,12 @@ def _hover(mem: Memory, state: TrajState, limits) -> tuple[Trajectory | None, Me
     return Trajectory.stop_from_state(state, HOVER_S, limits), replace(mem, hovering=True)
 
 
+def _is_escape(res) -> bool:
+    """The solve failed inside a region and its result is the MPC's checked way out of it."""
+    return (getattr(res, "trajectory", None) is not None and res.status is SolveStatus.FALLBACK
+            and "escape:" in str(getattr(res, "message", "")))
+
+
 def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory, res, failed: bool,
                  cfg: StepConfig, adopt: Trajectory | None, reason_ok: str) -> StepOut:
     """The ladder applied to one solve's outcome (shared by both roles)."""
@@ -542,12 +563,17 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
                 if "fails the check" in str(getattr(res, "message", "")):
                     why += " (the previous tail fails the clearance)"
                 return StepOut(act, fb, replace(mem, hovering=True), res, True, why)
+            if _is_escape(res):
+                return StepOut(act, fb, mem, res, True, "solve failed: flying the checked way out of a region it is in")
             return StepOut(act, fb, mem, res, True, "solve failed: flying the checked tail of the last plan")
         if current.t_end_s > t_s + TAIL_MIN_S:
             return StepOut(act, None, mem, res, True, "solve failed: flying the last plan's tail")
         plan, mem = _hover(mem, state, current.limits)
         return StepOut(act, plan, mem, res, True, "solve failed and the tail ran out: hover")
     if act is Action.HOVER:
+        if _is_escape(res):   # hovering inside a lost peer's region or a column is worse than leaving it
+            return StepOut(act, res.trajectory, replace(mem, hovering=False), res, True,
+                           "solves failing: flying the checked way out of a region it is in, not hovering there")
         plan, mem = _hover(mem, state, current.limits)
         return StepOut(act, plan, mem, res, True, "solves failing: hovering")
     return StepOut(act, None, mem, res, True, "solves failing: landing")
