@@ -24,11 +24,15 @@ operator's explicit order to take control of such a vehicle (logged).
 """
 from __future__ import annotations
 
-import argparse
-import logging
-import signal
-import sys
-from pathlib import Path
+from companion.threads import single_threaded_numerics
+
+single_threaded_numerics()   # before anything imports numpy (companion/threads.py says why)
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 EXIT_OK, EXIT_FAILSAFE, EXIT_CONFIG, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 

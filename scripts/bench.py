@@ -5,13 +5,17 @@ returns the numbers that go into the JSON file. Sections are listed in each modu
 """
 from __future__ import annotations
 
-import argparse
-import importlib
-import json
-import platform
-import sys
-import time
-from pathlib import Path
+from companion.threads import single_threaded_numerics
+
+single_threaded_numerics()   # before numpy loads (companion/threads.py): a spinning BLAS worker skews CPU times
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 MODULES = ("sim.bench", "companion.ground.bench")
 
