@@ -206,3 +206,19 @@ def test_sample_fast_is_sample_in_scalar_arithmetic():
         a, b = tr.sample(t), tr.sample_fast(t)
         for f in ("pos_ned_m", "vel_ned_mps", "acc_ned_mps2", "yaw_rad", "yaw_rate_radps", "t_s"):
             np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=1e-12)
+
+
+def test_vectorised_kernels_agree_with_the_scalar_ones_on_small_large_and_mixed_arguments():
+    """``_e1_e2`` takes the power series below ``|x| = 0.2`` and the closed form above, on any mix of both
+    (all small, all large, mixed, zero, any shape)."""
+    from companion.core.elements import _e1_e2, _e1_e2_scalar
+
+    rng = np.random.default_rng(3)
+    cases = [np.zeros(5), rng.uniform(-0.19, 0.19, 7), rng.uniform(0.3, 6.0, 6) * rng.choice([-1, 1], 6),
+             np.array([0.0, 0.05, -0.15, 0.2, 0.25, -3.0, 1e-9]), rng.uniform(-1, 1, (3, 4)), np.float64(0.1)]
+    for x in cases:
+        e1, e2 = _e1_e2(x)
+        assert np.shape(e1) == np.shape(x) and np.shape(e2) == np.shape(x)
+        for xi, a, b in zip(np.ravel(x), np.ravel(e1), np.ravel(e2)):
+            s1, s2 = _e1_e2_scalar(float(xi))
+            assert abs(a - s1) <= 1e-15 and abs(b - s2) <= 1e-15

@@ -353,3 +353,20 @@ def test_a_successor_whose_lost_leader_was_hovering_short_of_the_goal_leads_on_t
     end = F.follower_step(t_end, ref.sample(t_end), mine, out.memory, succ, lost, [], lambda *a: Res(SolveStatus.OK, mine),
                           me="f1", solve_lead=solve_lead, boxes=(wall,))
     assert np.linalg.norm(end.lead_plan.sample(t_end + 30).pos_ned_m - np.array(succ.goal_ned_m)) <= 0.5
+
+
+def test_the_mpc_sees_a_moving_vehicles_columns_where_its_plan_puts_them_at_every_sample_time():
+    """``_objects_at`` samples a peer's plan once for the peer and its columns: the columns' centres are the
+    ones ``centers_at`` gives, sample for sample (the same numbers, not just close ones)."""
+    from companion.core.follower import FollowerSettings, _objects_at
+
+    cfg = F.StepConfig((30, 0, -5), 0.5, lost=F.LostLimits(ground_z_ned_m=0.0))
+    plan = Trajectory(0.0, (0.0, 0.0, -5.0), 0.0, [Element(1.0, 0.0, 0.3, 3.0), Element(1.5, 0.2, 0.0, 3.0)])
+    obs = F.peer_obstacles([F.PeerView("f2", None, 0.1, plan, 0.1)], 2.0, cfg)
+    assert len(obs.columns) == 2 and all(b.moving for b in obs.columns)
+    ts = np.linspace(2.0, 6.0, 41)
+    objs = _objects_at(ts, (), obs.plans, (), FollowerSettings(), regions=obs.boxes)
+    assert np.array_equal(objs.centres[0], plan.sample_many(ts)[0])
+    for k, b in enumerate(obs.boxes, 1):
+        assert np.array_equal(objs.centres[k], b.centers_at(ts))
+        assert np.array_equal(b.centers_from(plan.sample_many(ts)[0]), b.centers_at(ts))

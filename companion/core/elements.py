@@ -171,20 +171,29 @@ def _e1_e2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``E1(x) = int_0^1 exp(i x u) du`` and ``E2(x) = int_0^1 u exp(i x u) du``, complex, any shape."""
     x = np.asarray(x, dtype=float)
     small = np.abs(x) < _SERIES_X
-    xs = np.where(small, x, 0.0)
-    # Power series for small |x|: the closed forms cancel catastrophically there.
-    e1s = np.zeros(x.shape, complex)
-    e2s = np.zeros(x.shape, complex)
-    term = np.ones(x.shape, complex)  # (i x)^n / n!
-    for n in range(_SERIES_TERMS):
-        e1s = e1s + term / (n + 1)
-        e2s = e2s + term / (n + 2)
-        term = term * (1j * xs) / (n + 1)
+    any_small = bool(small.any())
+    all_small = any_small and bool(small.all())
+    if any_small:
+        # Power series for small |x|: the closed forms cancel catastrophically there. E1 and E2 are summed
+        # as one [2, ...] array (the same operations per element as two separate sums, in fewer calls).
+        xs = np.where(small, x, 0.0)
+        ixs = 1j * xs
+        e12 = np.zeros((2,) + x.shape, complex)
+        term = np.ones(x.shape, complex)  # (i x)^n / n!
+        den = np.empty((2,) + (1,) * x.ndim)
+        for n in range(_SERIES_TERMS):
+            den[0], den[1] = n + 1, n + 2
+            e12 = e12 + term / den
+            term = term * ixs / (n + 1)
+        if all_small:
+            return e12[0], e12[1]
     xl = np.where(small, 1.0, x)
     ex = np.exp(1j * xl)
     e1l = (ex - 1.0) / (1j * xl)
     e2l = ex / (1j * xl) + (ex - 1.0) / (xl * xl)
-    return np.where(small, e1s, e1l), np.where(small, e2s, e2l)
+    if not any_small:
+        return e1l, e2l
+    return np.where(small, e12[0], e1l), np.where(small, e12[1], e2l)
 
 
 def _arc_kernel(tau: np.ndarray, vt0, at, vn0, an) -> np.ndarray:

@@ -453,14 +453,24 @@ def _objects_at(ts: np.ndarray, boxes, neighbours: Sequence[Trajectory],
     for i in table.moving:   # a moving box at its predicted positions at the same times (like a neighbour)
         cen[i] = table.boxes[i].centers_at(ts)
         mov[i] = True
+    plan_pos: dict = {}   # id(plan) -> its positions at ts: a peer's plan and its downwash columns share them
+
+    def positions(tr):
+        if id(tr) not in plan_pos:
+            plan_pos[id(tr)] = (tr, tr.sample_many(ts)[0])
+        return plan_pos[id(tr)][1]
+
     for i, tr in enumerate(neighbours, n_b):
-        cen[i] = tr.sample_many(ts)[0]
+        cen[i] = positions(tr)
         mov[i] = True
     for i, q in enumerate(stopped, n_b + n_v):
         cen[i] = np.asarray(q, float).reshape(3)
     for i, b in enumerate(regions, n_b + n_v + n_s):   # a lost vehicle's region: both radii added
         moving = bool(getattr(b, "moving", False))      # a moving vehicle's downwash column
-        cen[i] = b.centers_at(ts) if moving else b.center
+        if moving and getattr(b, "plan", None) is not None and hasattr(b, "centers_from"):
+            cen[i] = b.centers_from(positions(b.plan))   # a column following a plan (formation.FollowingBox)
+        else:
+            cen[i] = b.centers_at(ts) if moving else b.center
         half[i] = b.half_extent
         mov[i] = moving
         veh[i] = not b.name.startswith("downwash")      # a downwash column is ranked like a box

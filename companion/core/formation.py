@@ -63,6 +63,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
@@ -184,12 +185,21 @@ class FollowingBox(Box):
     def moving(self) -> bool:
         return self.plan is not None
 
+    @cached_property
+    def _ref_ned_m(self) -> np.ndarray:
+        """The plan's position at ``t_ref_s`` (computed once per box)."""
+        return np.asarray(self.plan.sample(self.t_ref_s).pos_ned_m, float)
+
     def offset_at(self, t_s) -> np.ndarray:
         if self.plan is None:
             return np.zeros(np.shape(t_s) + (3,))
         t = np.asarray(t_s, float)
-        ref = np.asarray(self.plan.sample(self.t_ref_s).pos_ned_m, float)
-        return (self.plan.sample_many(t.reshape(-1))[0] - ref).reshape(t.shape + (3,))
+        return (self.plan.sample_many(t.reshape(-1))[0] - self._ref_ned_m).reshape(t.shape + (3,))
+
+    def centers_from(self, plan_pos_ned_m: np.ndarray) -> np.ndarray:
+        """``centers_at(ts)`` given the plan's positions ``[n, 3]`` at those times (``plan.sample_many(ts)[0]``,
+        shared with the peer itself and its other column)."""
+        return self.center + (plan_pos_ned_m - self._ref_ned_m)
 
 
 def _plan_columns(p, t_s: float, cfg: "StepConfig") -> tuple[Box, ...]:
