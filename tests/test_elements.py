@@ -222,3 +222,14 @@ def test_vectorised_kernels_agree_with_the_scalar_ones_on_small_large_and_mixed_
         for xi, a, b in zip(np.ravel(x), np.ravel(e1), np.ravel(e2)):
             s1, s2 = _e1_e2_scalar(float(xi))
             assert abs(a - s1) <= 1e-15 and abs(b - s2) <= 1e-15
+
+
+def test_positions_many_is_the_position_output_of_sample_many():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        els = [Element(rng.uniform(0, 3), rng.uniform(-1, 1), rng.uniform(-1, 1) * rng.integers(0, 2), rng.uniform(0.1, 2))
+               for _ in range(int(rng.integers(0, 6)))]
+        tr = _traj(els, t0_s=1.0, v0_tau_mps=rng.uniform(0, 2), v0_nu_mps=0.0)
+        ts = np.sort(rng.uniform(0.0, tr.t_end_s + 2.0, 37))   # before the start, during, after the end
+        assert np.array_equal(tr.positions_many(ts), tr.sample_many(ts)[0])
+        assert np.array_equal(tr.positions_many(2.0), tr.sample_many([2.0])[0])

@@ -266,6 +266,19 @@ class _Pieces:
     s0: np.ndarray      # arc length at the start of the piece
 
 
+def _eval_pos(pc: _Pieces, idx: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Closed-form positions ``[n, 3]`` of piece ``idx`` at local time ``tau`` (``_eval``'s first output)."""
+    psi0, om, vt0, at = pc.psi0[idx], pc.om[idx], pc.vt0[idx], pc.at[idx]
+    vn0, an = pc.vn0[idx], pc.an[idx]
+    e1, e2 = _e1_e2(om * tau)
+    rot0 = np.exp(1j * psi0)
+    xy = pc.xy0[idx] + rot0 * (vt0 * tau * e1 + at * tau * tau * e2)
+    z = pc.z0[idx] - (vn0 * tau + 0.5 * an * tau * tau)
+    pos = np.empty((np.size(tau), 3))
+    pos[:, 0], pos[:, 1], pos[:, 2] = xy.real, xy.imag, z
+    return pos
+
+
 def _eval(pc: _Pieces, idx: np.ndarray, tau: np.ndarray):
     """Closed-form state of piece ``idx`` at local time ``tau`` (arrays)."""
     psi0, om, vt0, at = pc.psi0[idx], pc.om[idx], pc.vt0[idx], pc.at[idx]
@@ -439,6 +452,14 @@ class Trajectory:
             acc[before] = 0.0
             yr[before] = 0.0
         return pos, vel, acc, yaw, yr
+
+    def positions_many(self, ts) -> np.ndarray:
+        """Positions ``[n, 3]`` (NED m) at times ``ts``: ``sample_many(ts)[0]`` without the other outputs."""
+        ts = np.atleast_1d(np.asarray(ts, dtype=float))
+        pc = self._pc
+        tc = np.where(ts < self.t0_s, self.t0_s, ts)
+        idx = np.clip(np.searchsorted(pc.t_start, tc, side="right") - 1, 0, len(pc.t_start) - 1)
+        return _eval_pos(pc, idx, tc - pc.t_start[idx])
 
     def sample(self, t_s: float) -> TrajState:
         """State at absolute time ``t_s`` (see the module docstring for times out of range)."""

@@ -457,7 +457,7 @@ def _objects_at(ts: np.ndarray, boxes, neighbours: Sequence[Trajectory],
 
     def positions(tr):
         if id(tr) not in plan_pos:
-            plan_pos[id(tr)] = (tr, tr.sample_many(ts)[0])
+            plan_pos[id(tr)] = (tr, tr.positions_many(ts))
         return plan_pos[id(tr)][1]
 
     for i, tr in enumerate(neighbours, n_b):
@@ -864,6 +864,9 @@ class FollowerMPC:
         self._ix = {"x0": slice(o, o + m), "tgt": block("tgt", N + 1), "seed": block("seed", N),
                     "oc": block("oc", N + 1), "oh": block("oh", N + 1), "or": block("or", N + 1),
                     "xs": xs, "us": us, "lbx": lbx, "ubx": ubx,
+                    # the constraint rows and epigraph variables _consistent_guess adjusts
+                    "g_lift": pr.g_kind == "lift", "g_pen": pr.g_kind == "pen", "g_fd": pr.g_kind == "fd",
+                    "x_pen": xs + 6, "x_fd": xs + 7,
                     "nlift": (pr.u_index[0].stop - pr.u_index[0].start - _NC) if N else 0}
         return self._ix
 
@@ -956,14 +959,13 @@ class FollowerMPC:
         starts up to several penalty units infeasible and spends 10-40 iterations on short steps.
         """
         pr = self.problem
-        kind = pr.g_kind
+        ix = self._layout()
         w = np.array(w0, float)
         g = np.asarray(pr.nlp_g(w, p)).ravel()
-        w[pr.lift_x] -= g[kind == "lift"]
+        w[pr.lift_x] -= g[ix["g_lift"]]
         g = np.asarray(pr.nlp_g(w, p)).ravel()
-        mo = np.array([xi.start + 6 for xi in pr.x_index])
-        for col, what in ((mo, "pen"), (mo + 1, "fd")):
-            need = float(np.max(g[kind == what] + w[col[0]], initial=0.0))  # constraint rows: value - m
+        for col, rows in ((ix["x_pen"], ix["g_pen"]), (ix["x_fd"], ix["g_fd"])):
+            need = float(np.max(g[rows] + w[col[0]], initial=0.0))  # constraint rows: value - m
             w[col] = np.clip(need, lbx[col], ubx[col])
         return w
 
@@ -981,7 +983,7 @@ class FollowerMPC:
         # detect on the leader-derived seed flown from here (the previous plan may already be braking)
         seed = [self._clip(e) for e in self._seed(leader_plan, t_s)]
         s_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
-        pos = s_traj.sample_many(flat_t)[0]
+        pos = s_traj.positions_many(flat_t)
         clr = objs.clearance(pos)
         o, j = np.unravel_index(np.argmin(clr), clr.shape)
         if clr[o, j] >= s.r_a_m + s.moving_margin_m or j == 0:
@@ -1052,7 +1054,7 @@ class FollowerMPC:
         ramp = np.clip(tau / t_first, 0.0, 1.0)[:, None]
         prev_pos = None
         if previous is not None and previous.status.usable:
-            prev_pos = previous.trajectory.sample_many(flat_t)[0]
+            prev_pos = previous.trajectory.positions_many(flat_t)
         best = None
         for name, u in dirs.items():
             # distance along u to leave the inflated box, from every blocked sample
@@ -1273,7 +1275,7 @@ class FollowerMPC:
         except ValueError:
             return None
         ts = np.concatenate([self._sample_times(t_s)[:s.n_elements].ravel(), [t_s + s.n_elements * s.dt_s]])
-        pos = tr.sample_many(ts)[0]
+        pos = tr.positions_many(ts)
         clr = objs.clearance(pos)
         near = self._stage_min(clr) < s.r_a_m + s.moving_margin_m + _REFILL_ROOM_M   # [n_obj, N + 1]
         if not near.any():

@@ -180,6 +180,7 @@ class FollowingBox(Box):
 
     plan: Trajectory | None = None
     t_ref_s: float = 0.0
+    ref_ned_m: tuple | None = field(default=None, compare=False)   # plan.sample(t_ref_s).pos_ned_m, if known
 
     @property
     def moving(self) -> bool:
@@ -187,17 +188,19 @@ class FollowingBox(Box):
 
     @cached_property
     def _ref_ned_m(self) -> np.ndarray:
-        """The plan's position at ``t_ref_s`` (computed once per box)."""
+        """The plan's position at ``t_ref_s`` (``ref_ned_m``, or sampled once per box)."""
+        if self.ref_ned_m is not None:
+            return np.asarray(self.ref_ned_m, float)
         return np.asarray(self.plan.sample(self.t_ref_s).pos_ned_m, float)
 
     def offset_at(self, t_s) -> np.ndarray:
         if self.plan is None:
             return np.zeros(np.shape(t_s) + (3,))
         t = np.asarray(t_s, float)
-        return (self.plan.sample_many(t.reshape(-1))[0] - self._ref_ned_m).reshape(t.shape + (3,))
+        return (self.plan.positions_many(t.reshape(-1)) - self._ref_ned_m).reshape(t.shape + (3,))
 
     def centers_from(self, plan_pos_ned_m: np.ndarray) -> np.ndarray:
-        """``centers_at(ts)`` given the plan's positions ``[n, 3]`` at those times (``plan.sample_many(ts)[0]``,
+        """``centers_at(ts)`` given the plan's positions ``[n, 3]`` at those times (``plan.positions_many(ts)``,
         shared with the peer itself and its other column)."""
         return self.center + (plan_pos_ned_m - self._ref_ned_m)
 
@@ -209,7 +212,8 @@ def _plan_columns(p, t_s: float, cfg: "StepConfig") -> tuple[Box, ...]:
     at = np.asarray(p.plan.sample(t_s).pos_ned_m, float)
     out = []
     for b in downwash_columns(at, at, dw, cfg.lost.ground_z_ned_m, dw.top_m, p.name):
-        out.append(FollowingBox(b.lo_ned_m, b.hi_ned_m, b.name, plan=p.plan, t_ref_s=float(t_s)))
+        out.append(FollowingBox(b.lo_ned_m, b.hi_ned_m, b.name, plan=p.plan, t_ref_s=float(t_s),
+                                ref_ned_m=tuple(float(v) for v in at)))
     return tuple(out)
 
 

@@ -1036,7 +1036,7 @@ class LeaderPlanner:
         shift = end_target - ref.sample(ref.t_end_s).pos_ned_m
         t_join = t_s + sum(e.duration_s for e in near)
         nlp = self._nlp(K, solver, initial)
-        samples = ref.sample_many(np.linspace(t_s, min(t_join + 1.0, ref.t_end_s), 30))[0]
+        samples = ref.positions_many(np.linspace(t_s, min(t_join + 1.0, ref.t_end_s), 30))
         samples = np.vstack([samples, np.asarray(pos, float)])
         z_floor, z_ceil = self._band(float(pos[2]))
         lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
@@ -1185,7 +1185,7 @@ class LeaderPlanner:
         t_call = time.perf_counter()
         if self._moving:   # moving boxes where they will be as the leader flies its plan
             ts = np.linspace(t_s, max(t_s, min(previous.t_end_s, t_s + MOVING_HORIZON_S)), 41)
-            self._predict(t_s, ts, previous.sample_many(ts)[0])
+            self._predict(t_s, ts, previous.positions_many(ts))
         res = self._replan(t_s, state, previous, goal_ned_m, solver)
         return dataclasses.replace(res, solve_time_s=time.perf_counter() - t_call)
 
