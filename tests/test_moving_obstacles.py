@@ -1,6 +1,7 @@
 """Moving boxes: their motion, the followers' and the leader's view of them, the metrics and a flight."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -219,3 +220,18 @@ def test_the_companions_place_the_boxes_in_vehicle_time_and_a_late_leader_plans_
     assert again is not s.leader_initial and again.status.usable
     assert s.planner.boxes[0].t0_s == e_v                                      # re-plans in vehicle time
     assert [kw["late_s"] for ev, kw in s.events.rows if ev == "moving_boxes"] == [0.0, 20.0]
+
+
+@pytest.mark.parametrize("kw", [dict(lo_ned_m=(0.0, 0.0, math.nan)), dict(hi_ned_m=(1.0, -1.0, 1.0)),
+                                dict(lo_ned_m=(0.0, 0.0)), dict(velocity_ned_mps=(0.0, math.inf, 0.0)),
+                                dict(velocity_ned_mps=(0.0, 0.0)), dict(travel_m=0.0), dict(travel_m=math.nan),
+                                dict(t0_s=math.inf), dict(lo_ned_m=[0.0, 0.0, 2.0]), dict(hi_ned_m=np.array([1.0, 1.0, -1.0]))])
+def test_a_bad_box_is_refused_however_its_corners_are_given(kw):
+    """Corners and velocity as plain tuples take a scalar check, anything else the general one: both refuse
+    the same boxes (and accept the same ones)."""
+    good = dict(lo_ned_m=(0.0, 0.0, 0.0), hi_ned_m=(1.0, 1.0, 1.0), name="b")
+    Box(**good)
+    Box(**dict(good, lo_ned_m=(0, 0, 0), velocity_ned_mps=(0.5, 0, 0), travel_m=2.0))
+    Box(**dict(good, lo_ned_m=np.zeros(3), hi_ned_m=[1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError):
+        Box(**dict(good, **kw))

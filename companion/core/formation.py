@@ -209,7 +209,7 @@ def _plan_columns(p, t_s: float, cfg: "StepConfig") -> tuple[Box, ...]:
     """The columns of a predicted peer: boxes that follow its plan, ``top_m`` to ``depth_m`` below and
     above its centre."""
     dw = cfg.downwash
-    at = np.asarray(p.plan.sample(t_s).pos_ned_m, float)
+    at = p.plan.positions_many(t_s)[0]   # = plan.sample(t_s).pos_ned_m
     out = []
     for b in downwash_columns(at, at, dw, cfg.lost.ground_z_ned_m, dw.top_m, p.name):
         out.append(FollowingBox(b.lo_ned_m, b.hi_ned_m, b.name, plan=p.plan, t_ref_s=float(t_s),

@@ -43,6 +43,8 @@ class Box:
     t0_s: float = 0.0
 
     def __post_init__(self):
+        if self._plain_valid():
+            return
         lo, hi = np.asarray(self.lo_ned_m, float), np.asarray(self.hi_ned_m, float)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
             raise ValueError(f"box {self.name!r}: corners must be 3 finite numbers")
@@ -62,6 +64,20 @@ class Box:
         a, b = np.asarray(a, float), np.asarray(b, float)
         return Box(tuple(np.minimum(a, b)), tuple(np.maximum(a, b)), name, known_to_leader,
                    tuple(float(x) for x in velocity_ned_mps), travel_m)
+
+    def _plain_valid(self) -> bool:
+        """The checks of ``__post_init__`` in scalar arithmetic, for corners and velocity given as tuples of 3
+        plain numbers (the common case: boxes made per formation step); False: let the general checks
+        decide (and raise)."""
+        fields = (self.lo_ned_m, self.hi_ned_m, self.velocity_ned_mps)
+        if not all(type(f) is tuple and len(f) == 3 and all(type(v) in (float, int) for v in f) for f in fields):
+            return False
+        if not all(math.isfinite(v) for f in fields for v in f):
+            return False
+        if any(a > b for a, b in zip(self.lo_ned_m, self.hi_ned_m)):
+            return False
+        return (self.travel_m is None or (self.travel_m > 0 and math.isfinite(self.travel_m))) and \
+            math.isfinite(self.t0_s)
 
     # -- motion: the corners above are the position at t = t0_s (0: the flight's start) -----------------
     @property
