@@ -206,3 +206,30 @@ def test_sample_fast_is_sample_in_scalar_arithmetic():
         a, b = tr.sample(t), tr.sample_fast(t)
         for f in ("pos_ned_m", "vel_ned_mps", "acc_ned_mps2", "yaw_rad", "yaw_rate_radps", "t_s"):
             np.testing.assert_allclose(getattr(b, f), getattr(a, f), rtol=0, atol=1e-12)
+
+
+def test_vectorised_kernels_agree_with_the_scalar_ones_on_small_large_and_mixed_arguments():
+    """``_e1_e2`` takes the power series below ``|x| = 0.2`` and the closed form above, on any mix of both
+    (all small, all large, mixed, zero, any shape)."""
+    from companion.core.elements import _e1_e2, _e1_e2_scalar
+
+    rng = np.random.default_rng(3)
+    cases = [np.zeros(5), rng.uniform(-0.19, 0.19, 7), rng.uniform(0.3, 6.0, 6) * rng.choice([-1, 1], 6),
+             np.array([0.0, 0.05, -0.15, 0.2, 0.25, -3.0, 1e-9]), rng.uniform(-1, 1, (3, 4)), np.float64(0.1)]
+    for x in cases:
+        e1, e2 = _e1_e2(x)
+        assert np.shape(e1) == np.shape(x) and np.shape(e2) == np.shape(x)
+        for xi, a, b in zip(np.ravel(x), np.ravel(e1), np.ravel(e2)):
+            s1, s2 = _e1_e2_scalar(float(xi))
+            assert abs(a - s1) <= 1e-15 and abs(b - s2) <= 1e-15
+
+
+def test_positions_many_is_the_position_output_of_sample_many():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        els = [Element(rng.uniform(0, 3), rng.uniform(-1, 1), rng.uniform(-1, 1) * rng.integers(0, 2), rng.uniform(0.1, 2))
+               for _ in range(int(rng.integers(0, 6)))]
+        tr = _traj(els, t0_s=1.0, v0_tau_mps=rng.uniform(0, 2), v0_nu_mps=0.0)
+        ts = np.sort(rng.uniform(0.0, tr.t_end_s + 2.0, 37))   # before the start, during, after the end
+        assert np.array_equal(tr.positions_many(ts), tr.sample_many(ts)[0])
+        assert np.array_equal(tr.positions_many(2.0), tr.sample_many([2.0])[0])

@@ -171,20 +171,29 @@ def _e1_e2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``E1(x) = int_0^1 exp(i x u) du`` and ``E2(x) = int_0^1 u exp(i x u) du``, complex, any shape."""
     x = np.asarray(x, dtype=float)
     small = np.abs(x) < _SERIES_X
-    xs = np.where(small, x, 0.0)
-    # Power series for small |x|: the closed forms cancel catastrophically there.
-    e1s = np.zeros(x.shape, complex)
-    e2s = np.zeros(x.shape, complex)
-    term = np.ones(x.shape, complex)  # (i x)^n / n!
-    for n in range(_SERIES_TERMS):
-        e1s = e1s + term / (n + 1)
-        e2s = e2s + term / (n + 2)
-        term = term * (1j * xs) / (n + 1)
+    any_small = bool(small.any())
+    all_small = any_small and bool(small.all())
+    if any_small:
+        # Power series for small |x|: the closed forms cancel catastrophically there. E1 and E2 are summed
+        # as one [2, ...] array (the same operations per element as two separate sums, in fewer calls).
+        xs = np.where(small, x, 0.0)
+        ixs = 1j * xs
+        e12 = np.zeros((2,) + x.shape, complex)
+        term = np.ones(x.shape, complex)  # (i x)^n / n!
+        den = np.empty((2,) + (1,) * x.ndim)
+        for n in range(_SERIES_TERMS):
+            den[0], den[1] = n + 1, n + 2
+            e12 = e12 + term / den
+            term = term * ixs / (n + 1)
+        if all_small:
+            return e12[0], e12[1]
     xl = np.where(small, 1.0, x)
     ex = np.exp(1j * xl)
     e1l = (ex - 1.0) / (1j * xl)
     e2l = ex / (1j * xl) + (ex - 1.0) / (xl * xl)
-    return np.where(small, e1s, e1l), np.where(small, e2s, e2l)
+    if not any_small:
+        return e1l, e2l
+    return np.where(small, e12[0], e1l), np.where(small, e12[1], e2l)
 
 
 def _arc_kernel(tau: np.ndarray, vt0, at, vn0, an) -> np.ndarray:
@@ -255,6 +264,19 @@ class _Pieces:
     an: np.ndarray
     om: np.ndarray
     s0: np.ndarray      # arc length at the start of the piece
+
+
+def _eval_pos(pc: _Pieces, idx: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Closed-form positions ``[n, 3]`` of piece ``idx`` at local time ``tau`` (``_eval``'s first output)."""
+    psi0, om, vt0, at = pc.psi0[idx], pc.om[idx], pc.vt0[idx], pc.at[idx]
+    vn0, an = pc.vn0[idx], pc.an[idx]
+    e1, e2 = _e1_e2(om * tau)
+    rot0 = np.exp(1j * psi0)
+    xy = pc.xy0[idx] + rot0 * (vt0 * tau * e1 + at * tau * tau * e2)
+    z = pc.z0[idx] - (vn0 * tau + 0.5 * an * tau * tau)
+    pos = np.empty((np.size(tau), 3))
+    pos[:, 0], pos[:, 1], pos[:, 2] = xy.real, xy.imag, z
+    return pos
 
 
 def _eval(pc: _Pieces, idx: np.ndarray, tau: np.ndarray):
@@ -430,6 +452,14 @@ class Trajectory:
             acc[before] = 0.0
             yr[before] = 0.0
         return pos, vel, acc, yaw, yr
+
+    def positions_many(self, ts) -> np.ndarray:
+        """Positions ``[n, 3]`` (NED m) at times ``ts``: ``sample_many(ts)[0]`` without the other outputs."""
+        ts = np.atleast_1d(np.asarray(ts, dtype=float))
+        pc = self._pc
+        tc = np.where(ts < self.t0_s, self.t0_s, ts)
+        idx = np.clip(np.searchsorted(pc.t_start, tc, side="right") - 1, 0, len(pc.t_start) - 1)
+        return _eval_pos(pc, idx, tc - pc.t_start[idx])
 
     def sample(self, t_s: float) -> TrajState:
         """State at absolute time ``t_s`` (see the module docstring for times out of range)."""
