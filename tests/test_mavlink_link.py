@@ -12,7 +12,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from companion.core.elements import TrajState
-from companion.onboard.mavlink_link import (Autopilot, CommandRejected, FlightMode, LandedState, MavlinkLink,
+from companion.onboard.mavlink_link import (Autopilot, CommandRejected, CommandTimeout, FlightMode, LandedState, MavlinkLink,
                                     ModeNotConfirmed, MavResult,
                                     OffboardNotReady, ParamError, Px4MainMode, SetpointInvalid, SetpointStreamer,
                                     StopReason, decode_px4_mode, parse_url)
@@ -160,6 +160,32 @@ def test_retransmits_until_acked_and_ignores_acks_for_others(fake):
     assert link.command_long(400, (1,), timeout_s=2.0, retries=3) == MavResult.DENIED
     assert seen[:2] == [0, 1]
     assert link.stats["rx_ack_for_other"] >= 1
+
+
+def test_a_land_whose_acks_are_all_lost_is_done_when_the_heartbeat_shows_land(fake):
+    """Over a lossy link (issue 12, 20 % loss each way) the autopilot may land while every ACK is lost: the
+    heartbeat's mode is the confirmation. With the effect unseen it is still a timeout, and a refusal is
+    still a refusal."""
+    link, ap = fake
+    link.connect(3.0)
+    land_mode = (6 << 24) | (4 << 16)
+
+    def lands_silently(m):
+        if m.command == mav.MAV_CMD_NAV_LAND:
+            ap.custom_mode = land_mode            # takes effect; the ACK is "lost"
+    ap.on_command = lands_silently
+    link.land(timeout_s=1.0)
+    assert link.telemetry().mode == FlightMode.LAND
+    assert link.stats[f"cmd_{mav.MAV_CMD_NAV_LAND}_ack_lost_effect_seen"] == 1
+
+    ap.custom_mode = (3 << 24) | (4 << 16)        # loiter again; now nothing happens and nothing answers
+    assert link.wait_for(lambda t: t.mode != FlightMode.LAND, 2.0) is not None
+    ap.on_command = lambda m: None
+    with pytest.raises(CommandTimeout):
+        link.land(timeout_s=0.6)
+    ap.on_command = lambda m: ap.ack(m.command, mav.MAV_RESULT_DENIED, m)
+    with pytest.raises(CommandRejected):
+        link.land(timeout_s=0.6)
 
 
 def test_send_attitude_target_validates_and_sends_nothing_when_bad(fake):

@@ -1307,6 +1307,24 @@ class MavlinkLink:
         if res != MavResult.ACCEPTED:
             raise CommandRejected(command, res)
 
+    def _command_seen(self, command: int, params, timeout_s: float, predicate, what: str) -> VehicleTelemetry:
+        """A mode command whose effect the heartbeat shows: sent as ``_command_ok``, then confirmed by the
+        heartbeat. Over a lossy link every ACK can be lost while the command took effect (20 % loss each
+        way: each send is answered with probability 0.64, all four of ``command_long`` lost 1.7 % of the
+        time); when no ACK came but the heartbeat shows ``what`` within ``timeout_s``, the command is done
+        (counted as ``cmd_<command>_ack_lost_effect_seen`` and logged). A refusal (an ACK that is not
+        ACCEPTED) still raises, as does a timeout with the effect unseen."""
+        try:
+            self._command_ok(command, params, timeout_s)
+        except CommandTimeout as exc:
+            tel = self.wait_for(predicate, timeout_s)
+            if tel is None:
+                raise
+            self.stats[f"cmd_{command}_ack_lost_effect_seen"] += 1
+            log.warning("%s; the heartbeat shows %s: taken as done", exc, what)
+            return tel
+        return self._confirm(predicate, timeout_s, what)
+
     def _confirm(self, predicate, timeout_s: float, what: str) -> VehicleTelemetry:
         tel = self.wait_for(predicate, timeout_s)
         if tel is None:
@@ -1400,16 +1418,16 @@ class MavlinkLink:
         pers = self.personality or Personality()
         self._in_control = False
         self._claim_on_setpoint = False
-        self._command_ok(mav.MAV_CMD_DO_SET_MODE, pers.hold_mode_params, timeout_s)
-        self._confirm(lambda t: t.mode == FlightMode.HOLD, timeout_s, "HOLD")
+        self._command_seen(mav.MAV_CMD_DO_SET_MODE, pers.hold_mode_params, timeout_s,
+                           lambda t: t.mode == FlightMode.HOLD, "HOLD")
 
     def land(self, timeout_s: float = 3.0) -> None:
         """Leave control deliberately through LAND (NAV_LAND) and confirm the mode."""
         self._in_control = False
         self._claim_on_setpoint = False
         nan = math.nan
-        self._command_ok(mav.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan), timeout_s)
-        self._confirm(lambda t: t.mode == FlightMode.LAND, timeout_s, "LAND")
+        self._command_seen(mav.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan), timeout_s,
+                           lambda t: t.mode == FlightMode.LAND, "LAND")
 
     # -- setpoints ---------------------------------------------------------------------------------
     def send_attitude_target(self, quat_wxyz, thrust: float, body_rates=None) -> None:
