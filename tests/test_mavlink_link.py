@@ -188,6 +188,36 @@ def test_a_land_whose_acks_are_all_lost_is_done_when_the_heartbeat_shows_land(fa
         link.land(timeout_s=0.6)
 
 
+def test_drop_counts_can_be_read_while_the_receive_thread_adds_counters(fake):
+    """The publisher reads the drop counters while the receive thread creates new ones (a new kind of drop):
+    reading never fails (it once ended a leader's publisher thread)."""
+    link, _ = fake
+    stop = threading.Event()
+
+    def new_counters():
+        i = 0
+        while not stop.is_set():
+            if i < 20_000:                          # new counters: the dict grows
+                link.stats[f"rx_sig_test_{i}"] += 1
+            else:                                   # then one comes and goes: it keeps changing size
+                link.stats["rx_sig_test_tmp"] += 1
+                del link.stats["rx_sig_test_tmp"]
+            i += 1
+
+    t = threading.Thread(target=new_counters, daemon=True)
+    t.start()
+    try:
+        end = time.monotonic() + 0.5
+        reads = 0
+        while time.monotonic() < end:
+            assert all(v >= 1 for v in link.drop_counts().values())
+            reads += 1
+    finally:
+        stop.set()
+        t.join(1.0)
+    assert reads > 0 and len(link.drop_counts()) > 100
+
+
 def test_send_attitude_target_validates_and_sends_nothing_when_bad(fake):
     link, ap = fake
     link.connect(3.0)

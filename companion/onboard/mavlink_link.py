@@ -887,7 +887,9 @@ class MavlinkLink:
         """Every receive-side drop counter (foreign endpoint, signature, range, time, malformed), by name."""
         keep = ("rx_foreign_endpoint", "rx_sig_", "rx_range_", "rx_malformed", "rx_unknown_msgid", "rx_other_source",
                 "rx_unauthenticated", "rx_not_an_autopilot", "rx_before_heartbeat", "rx_handler_errors")
-        return {k: int(v) for k, v in self.stats.items() if k.startswith(keep) and v}
+        # a copy first: the receive thread adds counters while the publisher reads them (iterating the live
+        # dict raised "dictionary changed size during iteration" and ended a leader's publisher thread)
+        return {k: int(v) for k, v in dict(self.stats).items() if k.startswith(keep) and v}
 
     def _drop(self, reason: str) -> bool:
         self.stats["rx_range_dropped"] += 1
