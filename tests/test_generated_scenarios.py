@@ -1,4 +1,4 @@
-"""Held-out scenarios (``tests/scenario_gen.py``) flown in the fast loop with the planners' defaults.
+"""Held-out scenarios (``companion/ground/scenario_gen.py``) flown in the fast loop with the planners' defaults.
 
 Every flight must end with 0 collisions (vehicles, boxes, the ground), every vehicle at the goal, the
 smallest surface separation between vehicles at least the followers' ``r_a`` (less 5 cm for the
@@ -15,7 +15,7 @@ import pytest
 
 from companion.scenario import loads
 from fastflight import fly_fast
-from scenario_gen import SLOTS, formation_clearance_m, generate, kind_of
+from companion.ground.scenario_gen import SLOTS, formation_clearance_m, generate, kind_of
 
 RMS_BOUND_M = 1.5    # pooled formation error, cruise phase
 MAX_BOUND_M = 4.0

@@ -16,11 +16,24 @@ they stay ``formation_clearance_m`` horizontally clear of the leader's start and
 hovers there with followers up to ``max |q|`` beside the leader (in any heading), so a box nearer than the
 leader's formation clearance (``Scenario.leader_defaults``: ``max |q| + radius + r_s``, plus the graph's
 margin) leaves no room for the formation to start or to arrive (the leader finds no path).
-``tests/test_generated_scenarios.py`` flies them; the README reports the success rate.
+Usage::
+
+    ./scripts/gen-scenario --seed 7 --out gen7.toml     # write one scenario, then fly it:
+    ./scripts/fly gen7.toml --loop sitl --out runs/gen7
+    ./scripts/gen-scenario --seed 7                     # print it
+
+    from companion.ground.scenario_gen import generate
+    text = generate(7)                                  # the TOML text; companion.scenario.loads reads it
+
+``tests/test_generated_scenarios.py`` flies them in the fast loop and ``tests/test_generated_sitl.py`` in
+SITL (``companion/ground/heldout_sitl.py``); the README reports the success rates.
 """
 from __future__ import annotations
 
+import argparse
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -111,7 +124,7 @@ def generate(seed: int) -> str:
         if _clear(lo, hi, keep_clear, 3.0, *room):
             boxes.append(_box("corner", lo, hi))
     lines = [f'[scenario]\nname = "gen{seed}"\ndescription = "generated: {kind}, {n} vehicles, seed {seed}"\n'
-             f'scale = "random (tests/scenario_gen.py)"\n']
+             f'scale = "random (companion/ground/scenario_gen.py)"\n']
     lines.append(f'[[vehicle]]\nname = "leader"\nrole = "leader"\nstart = [0.0, 0.0, 0.0]\nradius_m = {RADIUS_M}\n')
     for i, ((p, q, r), st) in enumerate(zip(slots, starts)):
         lines.append(f'[[vehicle]]\nname = "f{i + 1}"\nrole = "follower"\nstart = [{st[0]}, {st[1]}, 0.0]\n'
@@ -124,4 +137,40 @@ def generate(seed: int) -> str:
 
 
 def kind_of(seed: int) -> str:
+    """The kind of scenario ``seed`` generates (``forest``, ``gap``, ``wall`` or ``turn``)."""
     return KINDS[seed % len(KINDS)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``./scripts/gen-scenario --seed K [--out FILE]``: write (or print) the scenario of seed K.
+
+    Exit codes: 0 written, 2 usage error (a negative seed, an output folder that does not exist)."""
+    p = argparse.ArgumentParser(prog="gen-scenario", description="Write a seeded random scenario nobody tuned "
+                                "(forest, gap, wall or turn by seed %% 4) as a scenario TOML file.")
+    p.add_argument("--seed", type=int, required=True, help="seed (>= 0); the kind is seed %% 4: "
+                   + ", ".join(f"{i} {k}" for i, k in enumerate(KINDS)))
+    p.add_argument("--out", type=Path, default=None, help="file to write (default: print to stdout)")
+    args = p.parse_args(argv)
+    if args.seed < 0:
+        print(f"gen-scenario: --seed must be >= 0, got {args.seed}", file=sys.stderr)
+        return 2
+    text = generate(args.seed)
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    out = args.out
+    if not out.is_absolute():
+        import os
+
+        out = Path(os.environ.get("FLY_CWD", os.getcwd())) / out
+    if not out.parent.is_dir():
+        print(f"gen-scenario: the folder of --out {out} does not exist; fix: create it or pick another path",
+              file=sys.stderr)
+        return 2
+    out.write_text(text)
+    print(f"wrote {out} (seed {args.seed}: {kind_of(args.seed)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
