@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import os
 import subprocess
 import sys
 from dataclasses import asdict, dataclass
@@ -256,6 +257,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"heldout-sitl: --seeds {args.seeds!r}: expected seeds >= 0 like 0,1,2,3,7 or 0-7", file=sys.stderr)
         return 2
+    base = Path(os.environ.get("FLY_CWD", os.getcwd()))     # relative paths as typed (the script changes dir)
+    args.out = args.out if args.out.is_absolute() else base / args.out
+    if args.runs_dir is not None and not args.runs_dir.is_absolute():
+        args.runs_dir = base / args.runs_dir
+    if args.from_runs is not None and not args.from_runs.is_absolute():
+        args.from_runs = base / args.from_runs
     crit = Criteria()
     rows = []
     if args.from_runs is not None:
