@@ -282,6 +282,17 @@ class Scenario:
                   for v in self.vehicles}
         return landing_offsets(layout, {v.name: v.radius_m for v in self.vehicles}, self.landing_clearance_m)
 
+    def landing_points(self, leader_plan, t_s: float) -> dict[str, np.ndarray]:
+        """Every vehicle's landing point (north, east) from where the formation hovers on ``leader_plan``
+        at ``t_s`` (``companion.core.landing.landing_points``: the slot targets on the leader's path,
+        separated by ``[formation].landing_clearance_m``)."""
+        from companion.core.landing import landing_points
+
+        layout = {v.name: ((v.slot.p_m, v.slot.q_m, v.slot.r_m) if v.slot is not None else (0.0, 0.0, 0.0))
+                  for v in self.vehicles}
+        return landing_points(leader_plan, t_s, layout, {v.name: v.radius_m for v in self.vehicles},
+                              self.landing_clearance_m)
+
     @property
     def ground_z_ned_m(self) -> float:
         """NED z of the ground (``-ground_alt_m``)."""

@@ -101,3 +101,30 @@ def test_a_vertical_column_lands_without_stacking():
     for a, b in itertools.combinations(ends, 2):   # clear of each other by the landing clearance
         d = float(np.hypot(*(ends[a][:2] - ends[b][:2])))
         assert d >= 0.7 + sc.landing_clearance_m - 0.3, (a, b, d)
+
+
+def test_landing_points_separate_where_the_formation_really_hovers_not_the_nominal_slots():
+    """A leader that descended to the goal: the follower 4 m behind it (along the path) hovers straight above
+    it, not 4 m behind. The nominal slots let it descend onto the leader; the landing points move it aside."""
+    from companion.core.elements import Element, Trajectory
+    from companion.core.follower import Slot, slot_target
+    from companion.core.landing import landing_offsets, landing_points, offset_to
+
+    plan = Trajectory(0.0, np.array([0.0, 0.0, -7.0]), 0.0,
+                      [Element(1.0, 0.0, 0.0, 12.0), Element(0.0, -1.0, 0.0, 4.0), Element(0.0, 0.0, 0.0, 1e4)])
+    t = 30.0
+    layout = {"leader": (0.0, 0.0, 0.0), "f1": (2.0, -2.0, 0.0), "f3": (4.0, 0.0, 1.2)}
+    radii = {n: 0.35 for n in layout}
+    lead = plan.sample(t).pos_ned_m
+    f3 = slot_target(plan, Slot(4.0, 0.0, 1.2), t).pos_ned_m
+    assert np.hypot(*(f3 - lead)[:2]) < 0.6          # above the leader, not 4 m behind
+    assert np.allclose(landing_offsets(layout, radii)["f3"], 0.0)   # the nominal rule: straight down
+    pts = landing_points(plan, t, layout, radii, clearance_m=0.5)
+    for a in layout:
+        for b in layout:
+            if a < b:
+                assert np.linalg.norm(pts[a] - pts[b]) >= 0.35 + 0.35 + 0.5 - 1e-6, (a, b, pts)
+    assert np.allclose(pts["leader"], lead[:2])      # the lowest keeps its footprint
+    # the offset a vehicle flies from where it really is (tracking error included) ends at its point
+    here, yaw = f3 + np.array([0.3, -0.2, 0.0]), 0.7
+    assert np.allclose(landing_point(here, yaw, offset_to(here, yaw, pts["f3"]))[:2], pts["f3"])

@@ -13,6 +13,12 @@ How to use it
    a plan that turns towards its landing point, flies there at its altitude and stops (a plain hover
    when its offset is zero); once the plan has ended it descends (the autopilot's LAND).
 
+With the leader's plan at hand (the formation flew it), :func:`landing_points` applies the same rule to
+where the formation really hovers (its slot targets on that plan, closer together than the nominal slots
+when the leader climbed or turned before the goal) and gives every vehicle its landing point;
+``offset_to(pos, yaw, point)`` is then the offset for :func:`landing_plan` (it also takes out the
+vehicle's tracking error: it lands at its point, not beside it).
+
 Rule
 ----
 Vehicles are placed lowest first (ties: the order given). A vehicle keeps its footprint when it is at
@@ -89,6 +95,66 @@ def landing_offsets(layout: Mapping[str, Sequence[float]], radii: Mapping[str, f
         placed[n] = spot
         out[n] = spot - home
     return out
+
+
+def landing_points(leader_plan: Trajectory, t_s: float, layout: Mapping[str, Sequence[float]],
+                   radii: Mapping[str, float], clearance_m: float = 0.5) -> dict[str, np.ndarray]:
+    """Where every vehicle lands (NED north, east), from where the formation really hovers at ``t_s``.
+
+    The slots are along the leader's path (``companion.core.follower.slot_target``: ``p`` metres of arc
+    length behind), so a formation whose leader climbed or turned before the goal hovers closer together
+    than its nominal ``(p, q, r)``: a follower 4 m behind a leader that descended to the goal hovers above
+    and about 1 m behind it, not 4 m. Landing offsets computed from the nominal slots would then let it
+    descend next to the leader. Here the layout is each vehicle's slot target on ``leader_plan`` at
+    ``t_s`` (the leader's own position for the leader), in the leader's heading frame, and
+    :func:`landing_offsets` separates the footprints of that layout. Every companion holds the same
+    leader plan (the one the leader publishes) and the formation hovers (the targets do not change with
+    ``t_s``), so all compute the same points without talking.
+
+    Parameters
+    ----------
+    leader_plan : Trajectory
+        The leader's plan with the path it flew (its published composite).
+    t_s : float
+        When the formation lands, s (on ``leader_plan``'s time axis).
+    layout : mapping name -> (p, q, r)
+        Every vehicle's slot, the leader ``(0, 0, 0)`` (order: the landing priority at equal heights).
+    radii : mapping name -> float
+    clearance_m : float
+        Horizontal surface gap kept between landed vehicles, m.
+
+    Returns
+    -------
+    dict name -> array (2,)
+        Landing point (north, east), m; a vehicle flies there at its altitude, then descends.
+    """
+    from companion.core.follower import Slot, slot_target
+
+    lead = leader_plan.sample(t_s)
+    c, s_ = math.cos(lead.yaw_rad), math.sin(lead.yaw_rad)
+    actual, target = {}, {}
+    for n, (p, q, r) in layout.items():
+        if abs(p) < 1e-9 and abs(q) < 1e-9 and abs(r) < 1e-9:
+            pos = np.asarray(lead.pos_ned_m, float)
+        else:
+            pos = np.asarray(slot_target(leader_plan, Slot(float(p), float(q), float(r)), t_s).pos_ned_m, float)
+        d = pos - np.asarray(lead.pos_ned_m, float)
+        fwd, right = d[0] * c + d[1] * s_, -d[0] * s_ + d[1] * c
+        actual[n] = (-fwd, right, -d[2])
+        target[n] = pos[:2]
+    offsets = landing_offsets(actual, radii, clearance_m)
+    out = {}
+    for n, off in offsets.items():
+        out[n] = target[n] + np.array([off[0] * c - off[1] * s_, off[0] * s_ + off[1] * c])
+    return out
+
+
+def offset_to(pos_ned_m, yaw_rad: float, point_ne_m) -> np.ndarray:
+    """The ``(forward_m, right_m)`` offset in the heading ``yaw_rad`` from ``pos_ned_m`` to the horizontal
+    point ``point_ne_m`` (the inverse of :func:`landing_point`)."""
+    d = np.asarray(point_ne_m, float)[:2] - np.asarray(pos_ned_m, float)[:2]
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c])
 
 
 def landing_point(pos_ned_m, yaw_rad: float, offset_fr_m) -> np.ndarray:

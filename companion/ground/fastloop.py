@@ -525,7 +525,8 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
     landing_t = None
     if settings.land and outcome is LoopOutcome.REACHED:
-        landing_t = _land(scenario, vehicles, next_rec, rec_dt, plans)
+        landing_t = _land(scenario, vehicles, next_rec, rec_dt, plans,
+                          None if acting["name"] is not None else history.composite())
     tracks = tuple(_finish_track(v.name, vehicles[v.name].samples) for v in scenario.vehicles)
     return FlightRecord(scenario, "fast", outcome, tracks, tuple(plans), tuple(solves), leader_initial,
                         None if leader_path is None else np.asarray(leader_path, float),
@@ -534,18 +535,25 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
 
 
 def _land(scenario: Scenario, vehicles: Mapping[str, "_Vehicle"], t_land: float, rec_dt: float,
-          plans: list) -> float:
+          plans: list, leader_plan: Trajectory | None = None) -> float:
     """The formation lands (``FastLoopSettings.land``): every vehicle flies its landing trajectory from
-    ``t_land`` (``companion.core.landing``: the scenario's landing offset, then the descent; stopped
-    vehicles straight down), recorded until the last one rests on the ground. Returns ``t_land``."""
-    from companion.core.landing import landing_trajectory
+    ``t_land`` (``companion.core.landing``: to its landing point on ``leader_plan``, ``Scenario.landing_points``,
+    as the companions do; without a leader plan the scenario's nominal landing offset; then the descent;
+    stopped vehicles straight down), recorded until the last one rests on the ground. Returns ``t_land``."""
+    from companion.core.landing import landing_trajectory, offset_to
 
     offsets = scenario.landing_offsets()
+    points = scenario.landing_points(leader_plan, t_land) if leader_plan is not None else None
     t_end = t_land
     for v in scenario.vehicles:
         veh = vehicles[v.name]
         st = veh.plan.sample(t_land)
-        off = np.zeros(2) if veh.stopped else offsets[v.name]
+        if veh.stopped:
+            off = np.zeros(2)
+        elif points is not None:
+            off = offset_to(st.pos_ned_m, st.yaw_rad, points[v.name])
+        else:
+            off = offsets[v.name]
         veh.plan = landing_trajectory(t_land, st.pos_ned_m, st.yaw_rad, off, scenario.ground_z_ned_m,
                                       limits=veh.plan.limits)
         plans.append(PlanRecord(v.name, t_land, veh.plan))

@@ -534,22 +534,45 @@ class Supervisor:
         """Before a normal landing, a vehicle of a vertical column moves sideways to its landing point
         (``Scenario.landing_offsets``, ``companion.core.landing``) in offboard, so that nobody lands onto
         another vehicle; vehicles with a clear footprint descend where they hover."""
-        from companion.core.landing import landing_plan
+        from companion.core.landing import landing_plan, offset_to
 
-        off = self.sc.landing_offsets().get(self.cfg.name)
-        if off is None or float(np.linalg.norm(off)) < 0.05:
-            return
         _, pos = self._world_state()[:2]
         if pos is None:
             return
         cur = self._plans[1]
         yaw = cur.sample(vt).yaw_rad if cur is not None else self.yaw0
+        point = self._landing_point(vt)
+        if point is not None:      # where the formation really hovers (its slot targets on the leader's path)
+            off = offset_to(pos, yaw, point)
+        else:                      # no leader plan at hand: the nominal slots
+            off = self.sc.landing_offsets().get(self.cfg.name)
+        if off is None or float(np.linalg.norm(off)) < 0.05:
+            return
         plan = landing_plan(vt, np.asarray(pos, float), yaw, off, limits=self.limits)
         self._plans = (cur, plan)
         t_move = float(plan.element_start_times_s[-1]) - vt + 1.0
         self.events.write("landing_move", t_v=vt, offset_m=[float(x) for x in off], move_s=t_move)
         self._wait(lambda: self.link.link_lost or self._stop_req.is_set()
                    or self.link.vehicle_time_unix_s() >= vt + t_move, t_move + 2.0, 0.05)
+
+    def _landing_point(self, vt: float):
+        """This vehicle's landing point (``Scenario.landing_points``) on the leader's plan the formation flew:
+        the leader's own composite, a follower's last received leader plan; None without one."""
+        if getattr(self, "acting_leader", None) not in (None, self.leader_name):
+            return None      # a successor leads: its reference is not the leader's plan
+        try:
+            if self.cfg.name == self.leader_name:
+                hist = getattr(self, "_history", None)
+                plan = hist.composite() if hist is not None else None
+            else:
+                rec = self.bus.last_received(self.leader_name, Kind.PLAN)
+                plan = rec.msg.trajectory if rec is not None else None
+            if plan is None:
+                return None
+            return self.sc.landing_points(plan, vt).get(self.cfg.name)
+        except (ValueError, AttributeError) as exc:     # no landing place, no bus: the nominal offsets
+            log.warning("landing point from the leader's plan: %s; landing on the nominal offsets", exc)
+            return None
 
     def _passive(self, link: MavlinkLink, why: str) -> Outcome:
         """Someone else flies the vehicle: never arm, take off or ask for control; publish its real state
