@@ -1,7 +1,8 @@
 """Held-out scenarios (``companion/ground/scenario_gen.py``) flown in the fast loop with the planners' defaults.
 
-Every flight must end with 0 collisions (vehicles, boxes, the ground), every vehicle at the goal, the
-smallest surface separation between vehicles at least the followers' ``r_a`` (less 5 cm for the
+Every flight (landing included: the fast loop flies the landing the companions fly) must end with 0
+collisions (vehicles, boxes, the ground), every vehicle at the goal, the smallest surface separation
+between vehicles at least the followers' ``r_a`` (less 5 cm for the
 sampling of the record) and the formation error within ``RMS_BOUND_M`` / ``MAX_BOUND_M`` (README,
 "Held-out scenarios"). The quick test flies two seeds; the 20-seed run (``HELD_OUT_SEEDS=20``, slow:
 ~15-25 min on 2 shared cores, so it is opt-in to keep the suite under 15 minutes) prints every seed's
@@ -24,7 +25,7 @@ SEP_SLACK_M = 0.05
 
 def fly(seed: int) -> tuple[list[str], dict]:
     """Problems (empty: success) and the metrics of the generated scenario ``seed``."""
-    f = fly_fast(loads(generate(seed), f"gen{seed}.toml"), record_dt_s=0.1)
+    f = fly_fast(loads(generate(seed), f"gen{seed}.toml"), record_dt_s=0.1, land=True)
     sc, rec, m = f.scenario, f.record, f.metrics
     r_a = sc.follower_settings().r_a_m
     bad = []

@@ -24,7 +24,7 @@ The JSON written (``--out``, default ``docs/results/generated-sitl.json``) holds
 criteria, one row per seed (``row_from_run_dir``) and the summary. ``--from-runs DIR`` rebuilds it from
 run directories already flown (``DIR/gen<seed>/`` as ``./scripts/fly`` writes them) without flying.
 
-Exit codes: 0 every seed passed, 1 a seed failed, 2 usage error.
+Exit codes: 0 every seed passed, 1 a seed failed, 2 usage error, 130 stopped (Ctrl-C, SIGTERM, SIGHUP).
 """
 from __future__ import annotations
 
@@ -277,11 +277,18 @@ def main(argv: list[str] | None = None) -> int:
             row["passed"] = not row["problems"]
             rows.append(row)
     else:
+        from companion.ground.lifetime import stop_on_signals
+
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         runs_dir = args.runs_dir or ROOT / "runs" / f"heldout-sitl-{stamp}"
-        for s in seeds:
-            rows.append(fly_seed_with_rerun(s, runs_dir.resolve(), crit))
-            print_table(rows[-1:])
+        try:
+            with stop_on_signals():     # SIGTERM/SIGHUP stop the flight like Ctrl-C: every process is stopped
+                for s in seeds:
+                    rows.append(fly_seed_with_rerun(s, runs_dir.resolve(), crit))
+                    print_table(rows[-1:])
+        except KeyboardInterrupt:
+            print("heldout-sitl: interrupted; every process was stopped", file=sys.stderr)
+            return 130
     print_table(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document(rows, crit), indent=2) + "\n")

@@ -30,7 +30,9 @@ Sequence (``CompanionService.run``)
 5. Start the attitude stream (``SetpointStreamer`` at ``stream.rate_hz``): the callback samples the
    current plan at vehicle time and ``SetpointController`` closes the loop on the measured world state
    (LOCAL_POSITION_NED + the latched frame offset); the hover-thrust estimator is fed while in control. Only after
-   the stream has run for ``offboard_after_s`` is OFFBOARD requested (``MavlinkLink.start_offboard``).
+   the stream has run for ``offboard_after_s`` is OFFBOARD requested (``MavlinkLink.start_offboard``);
+   a stream that has not yet run 1 s at the rate offboard needs (a starved computer) is waited for up to
+   ``offboard_stream_wait_s`` more before start-up gives up and lands.
 6. Formation. The leader waits (``StartupBudgets.leader_wait_s``) until every follower hovers at its start, then
    announces its initial plan starting ``start_delay_s`` later; that plan's ``t0`` is the formation's
    flight-time origin (``[[fault]].at_s`` counts from it). The planner thread re-plans every
@@ -126,6 +128,10 @@ class ServiceOptions:
         The operator asked to take control of a vehicle that is already flying (``--rejoin``).
     offboard_after_s : float
         The attitude stream runs this long before OFFBOARD is requested (>= 1 s, docs/MAVLINK.md B.4 and C).
+    offboard_stream_wait_s : float
+        After ``offboard_after_s``, how long start-up waits (local seconds) for the stream to have run 1 s
+        at the rate offboard needs (``min(20 Hz, stream.rate_hz / 2)``) before it gives up ("offboard
+        refused", the vehicle lands); 0: check once.
     start_delay_s : float
         Vehicle seconds between the leader's announcement of its initial plan and the plan's start.
     lookahead_s : float
@@ -145,6 +151,7 @@ class ServiceOptions:
     fleet_timeout_s: float = 180.0
     landing_timeout_s: float = 60.0
     offboard_after_s: float = 1.2
+    offboard_stream_wait_s: float = 5.0
     start_delay_s: float = 1.5
     lookahead_s: float = 0.1
     reset_m: float = 0.6

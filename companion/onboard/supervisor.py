@@ -252,11 +252,17 @@ class Supervisor:
         t_stream = self.clock()
         self.events.write("stream_started", rate_hz=self.cfg.stream.rate_hz)
         self._wait(lambda: self.clock() - t_stream >= self.opts.offboard_after_s, self.opts.offboard_after_s + 1)
+        min_rate_hz = min(20.0, 0.5 * self.cfg.stream.rate_hz)
+        if self.pers.needs_stream_before_offboard:   # a starved stream gets time to catch up, not a landing
+            t_wait = self.clock()
+            ok = self._wait(lambda: link.attitude_stream_ok(1.0, min_rate_hz) or link.link_lost
+                            or self._stop_req.is_set(), self.opts.offboard_stream_wait_s)
+            if self.clock() - t_wait > 0.1:
+                self.events.write("offboard_stream_wait", waited_s=self.clock() - t_wait, ok=ok)
         st = self.streamer.stats()
         self.events.write("offboard_requested", stream_s=self.clock() - t_stream, sent=st.sent)
         try:
-            link.start_offboard(timeout_s=3.0, min_stream_s=1.0,
-                                min_rate_hz=min(20.0, 0.5 * self.cfg.stream.rate_hz))
+            link.start_offboard(timeout_s=3.0, min_stream_s=1.0, min_rate_hz=min_rate_hz)
         except LinkError as exc:
             self.streamer.stop()
             raise StartupError(f"offboard refused: {exc}") from exc
