@@ -210,11 +210,11 @@ def _commit() -> str:
         return "unknown"
 
 
-def document(rows: list[dict[str, Any]], crit: Criteria) -> dict[str, Any]:
-    """The JSON written to ``--out``."""
+def document(rows: list[dict[str, Any]], crit: Criteria, commit: str | None = None) -> dict[str, Any]:
+    """The JSON written to ``--out`` (``commit``: the code flown, default the current HEAD)."""
     return {"what": "held-out scenarios (companion/ground/scenario_gen.py) flown in SITL with the planners' "
                     "defaults (companion/ground/heldout_sitl.py)",
-            "commit": _commit(), "measured_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M"),
+            "commit": commit or _commit(), "measured_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M"),
             "criteria": asdict(crit), "summary": summarise(rows), "runs": rows}
 
 
@@ -264,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.from_runs is not None and not args.from_runs.is_absolute():
         args.from_runs = base / args.from_runs
     crit = Criteria()
+    commit = _commit()        # the code that flies (read before: the tree may move on during the flights)
     rows = []
     if args.from_runs is not None:
         for s in seeds:
@@ -291,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
             return 130
     print_table(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(document(rows, crit), indent=2) + "\n")
+    args.out.write_text(json.dumps(document(rows, crit, commit), indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0 if all(r["passed"] for r in rows) else 1
 
