@@ -13,6 +13,7 @@ something the real link or bus does not have.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from types import SimpleNamespace
@@ -52,6 +53,7 @@ class FakeLink:
         self.params = dict(PARAMS)              # the autopilot's parameters (set_param changes them)
         self._claim_on_setpoint = False
         self.setpoints = 0
+        self.stream_ok_from_s = -math.inf     # the test's side: the stream counts as starved until then
         self.last_setpoint_s: float | None = None
 
     # -- faults the test injects --------------------------------------------------------------------
@@ -159,8 +161,12 @@ class FakeLink:
         self.pos_ned_m = np.array([0.0, 0.0, -float(alt_above_home_m)])
         self.landed, self.mode = LandedState.IN_AIR, FlightMode.HOLD
 
+    def attitude_stream_ok(self, min_duration_s: float = 1.0, min_rate_hz: float = 20.0) -> bool:
+        """Enough setpoints sent, and not before ``stream_ok_from_s`` (the test's starved stream)."""
+        return self.setpoints >= 10 and self.clock() >= self.stream_ok_from_s
+
     def start_offboard(self, timeout_s: float = 3.0, min_stream_s: float = 1.0, min_rate_hz: float = 20.0) -> None:
-        if self.setpoints < 10:
+        if not self.attitude_stream_ok(min_stream_s, min_rate_hz):
             raise LinkError("no attitude stream")
         self._cmd("offboard")
         self.mode, self._in_control = FlightMode.OFFBOARD, True

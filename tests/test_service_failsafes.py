@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
+import math
 import threading
 import time
 from pathlib import Path
@@ -50,7 +51,7 @@ class Harness:
     """f1's service on fakes, with the leader and f2 fed into the bus at 10 Hz until told otherwise."""
 
     def __init__(self, tmp_path: Path, failsafe: dict | None = None, geofence: Geofence | None = None,
-                 f2_alive: bool = True):
+                 f2_alive: bool = True, **opts_kw):
         sc = scenario.load(DATA / "sitl_trio.toml")
         paths = fleet_configs_for_scenario(sc, tmp_path / "fleet", port_base=24540,
                                            zenoh_endpoint="tcp/127.0.0.1:1", run_dir=tmp_path / "logs")
@@ -69,7 +70,7 @@ class Harness:
         self.f2_alive = f2_alive
         self.log_dir = tmp_path / "logs" / "f1"
         opts = ServiceOptions(self.log_dir, fleet_timeout_s=5.0, landing_timeout_s=5.0, offboard_after_s=0.3,
-                              start_delay_s=0.2)
+                              start_delay_s=0.2, **opts_kw)
         self.svc = _Service(cfg, sc, opts, link_factory=lambda: self.link, bus_factory=lambda: self.bus)
         self.feed_leader = threading.Event()
         self.feed_leader.set()
@@ -101,7 +102,7 @@ class Harness:
                 self.bus.put("f2", Kind.STATUS, StatusMsg("f2", vt, Phase.FORMATION, loss_action=LossAction.LAND))
             self._stop.wait(0.1)
 
-    def start(self) -> "Harness":
+    def start(self, until_formation: bool = True) -> "Harness":
         def run():
             try:
                 self.outcome = self.svc.run()
@@ -110,7 +111,8 @@ class Harness:
         self._threads = [threading.Thread(target=self._feeder, daemon=True), threading.Thread(target=run, daemon=True)]
         for th in self._threads:
             th.start()
-        assert self.wait(lambda: self.svc.phase is Phase.FORMATION, 15.0), f"never in formation: {self.svc.phase}"
+        if until_formation:
+            assert self.wait(lambda: self.svc.phase is Phase.FORMATION, 15.0), f"never in formation: {self.svc.phase}"
         return self
 
     def stop(self) -> None:
@@ -207,6 +209,27 @@ def test_fakes_match_the_real_classes():
         for attr in ("healthy", "vehicle_clock", "target_system", "clock"):
             if fake is FakeLink:
                 assert f"self.{attr}" in init_src or hasattr(real, attr), attr
+
+
+@pytest.mark.parametrize("wait_s", [3.0, 0.0])
+def test_a_starved_setpoint_stream_gets_time_before_offboard_and_only_then_start_up_gives_up(harness, wait_s,
+                                                                                            caplog):
+    """The stream has not yet run 1 s at the offboard rate when OFFBOARD is due (a starved computer): the
+    service waits up to ``offboard_stream_wait_s`` for it and flies; with no wait it refuses and lands."""
+    h = harness(offboard_stream_wait_s=wait_s)
+    h.link.stream_ok_from_s = math.inf                   # starved until released below
+    h.start(until_formation=False)
+    assert h.wait(lambda: h.link.setpoints >= 10, 15.0)
+    time.sleep(1.0)                                      # past offboard_after_s (0.3 s): still starved
+    h.link.stream_ok_from_s = h.link.clock()
+    if wait_s > 0:
+        assert h.wait(lambda: h.svc.phase is Phase.FORMATION, 15.0), h.svc.phase
+        waits = h.events("offboard_stream_wait")
+        assert waits and waits[0]["ok"] and waits[0]["waited_s"] > 0.5, waits
+        assert h.link.sent("offboard")
+    else:
+        assert h.finish() is not Outcome.LANDED
+        assert not h.link.sent("offboard") and "offboard refused" in caplog.text
 
 
 def test_mpc_failure_ladder_flies_the_tail_then_hovers_then_lands(harness):
