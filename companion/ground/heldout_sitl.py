@@ -24,6 +24,9 @@ The JSON written (``--out``, default ``docs/results/generated-sitl.json``) holds
 criteria, one row per seed (``row_from_run_dir``) and the summary. ``--from-runs DIR`` rebuilds it from
 run directories already flown (``DIR/gen<seed>/`` as ``./scripts/fly`` writes them) without flying.
 
+``--speedup K`` runs the simulator at K times real time (``./scripts/fly --speedup``): below 1 a loaded
+machine's companions get more CPU per simulated second (every row records its ``speedup``).
+
 Exit codes: 0 every seed passed, 1 a seed failed, 2 usage error, 130 stopped (Ctrl-C, SIGTERM, SIGHUP).
 """
 from __future__ import annotations
@@ -142,7 +145,7 @@ def starved(row: dict[str, Any], crit: Criteria) -> bool:
     return rtf is not None and rtf < crit.starved_rtf
 
 
-def fly_seed(seed: int, runs_dir: Path, crit: Criteria, attempt: int = 1) -> dict[str, Any]:
+def fly_seed(seed: int, runs_dir: Path, crit: Criteria, attempt: int = 1, speedup: float = 1.0) -> dict[str, Any]:
     """Write seed ``seed``'s scenario, fly it in SITL into ``runs_dir/gen<seed>[-<attempt>]/`` and return its
     judged row (``problems``, ``passed``). A flight the SITL driver aborts is a failed row, not an exception."""
     from companion import scenario
@@ -157,26 +160,27 @@ def fly_seed(seed: int, runs_dir: Path, crit: Criteria, attempt: int = 1) -> dic
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(path.read_text())
     try:
-        run = sitl.run(sc, out, sitl.SitlSettings())
+        run = sitl.run(sc, out, sitl.SitlSettings(speedup=speedup))
     except sitl.SitlError as exc:
         return {"seed": seed, "kind": kind_of(seed), "run_dir": str(out), "passed": False,
                 "problems": [f"the SITL flight failed: {exc}"], "sim_real_time_factor": None}
     m = sitl.sitl_metrics(run, report.compute_metrics(run.record))
     report.write_metrics(m, out / "metrics.json")
     row = row_from_run_dir(out, seed)
+    row["speedup"] = speedup
     row["problems"] = judge(row, crit)
     row["passed"] = not row["problems"]
     return row
 
 
-def fly_seed_with_rerun(seed: int, runs_dir: Path, crit: Criteria) -> dict[str, Any]:
+def fly_seed_with_rerun(seed: int, runs_dir: Path, crit: Criteria, speedup: float = 1.0) -> dict[str, Any]:
     """``fly_seed``, flown once more when it failed; both attempts kept."""
-    row = fly_seed(seed, runs_dir, crit)
+    row = fly_seed(seed, runs_dir, crit, speedup=speedup)
     row["starved"] = starved(row, crit)
     if row["passed"]:
         row["attempts"] = 1
         return row
-    again = fly_seed(seed, runs_dir, crit, attempt=2)
+    again = fly_seed(seed, runs_dir, crit, attempt=2, speedup=speedup)
     again["starved"] = starved(again, crit)
     again["attempts"] = 2
     again["first_attempt"] = {k: row.get(k) for k in ("problems", "sim_real_time_factor", "starved", "run_dir")}
@@ -249,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON file to write (default %(default)s)")
     p.add_argument("--runs-dir", type=Path, default=None,
                    help="where the scenarios and run directories go (default runs/heldout-sitl-<timestamp>)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="K",
+                   help="the simulator at K times real time (default 1; below 1 gives a loaded machine's "
+                        "companions more CPU per simulated second, as ./scripts/fly --speedup)")
     p.add_argument("--from-runs", type=Path, default=None, metavar="DIR",
                    help="do not fly: judge DIR/gen<seed>/ (run directories of ./scripts/fly --loop sitl)")
     args = p.parse_args(argv)
@@ -263,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
         args.runs_dir = base / args.runs_dir
     if args.from_runs is not None and not args.from_runs.is_absolute():
         args.from_runs = base / args.from_runs
+    if not 0 < args.speedup <= 10:
+        print(f"heldout-sitl: --speedup must be in (0, 10], got {args.speedup}", file=sys.stderr)
+        return 2
     crit = Criteria()
     commit = _commit()        # the code that flies (read before: the tree may move on during the flights)
     rows = []
@@ -285,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with stop_on_signals():     # SIGTERM/SIGHUP stop the flight like Ctrl-C: every process is stopped
                 for s in seeds:
-                    rows.append(fly_seed_with_rerun(s, runs_dir.resolve(), crit))
+                    rows.append(fly_seed_with_rerun(s, runs_dir.resolve(), crit, args.speedup))
                     print_table(rows[-1:])
         except KeyboardInterrupt:
             print("heldout-sitl: interrupted; every process was stopped", file=sys.stderr)
