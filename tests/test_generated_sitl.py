@@ -7,7 +7,8 @@ over real UDP MAVLink and real Zenoh at 1x real time (45-90 s of wall time each,
 out of the default suite. Every flight must touch nothing (ground truth over the whole run, take-off and
 landing included), bring every vehicle to the goal, land every vehicle with every companion exiting 0, keep
 the vehicles' surface gap at least ``r_a`` less ``Criteria.separation_margin_m`` and the formation error
-within the fast-loop held-out bounds. A failed flight is flown once more (a starved shared machine).
+within the fast-loop held-out bounds. A failed flight is flown once more (a starved shared machine);
+``HELD_OUT_SITL_SPEEDUP=0.5`` runs the simulator at half real time on a loaded machine.
 """
 from __future__ import annotations
 
@@ -82,9 +83,10 @@ def _seeds() -> tuple[int, ...]:
                            "45-90 s of wall time per seed)")
 def test_generated_scenarios_fly_in_sitl(tmp_path):
     crit = Criteria()
+    speedup = float(os.environ.get("HELD_OUT_SITL_SPEEDUP", "1"))
     rows = []
     for seed in _seeds():
-        row = heldout_sitl.fly_seed_with_rerun(seed, tmp_path, crit)
+        row = heldout_sitl.fly_seed_with_rerun(seed, tmp_path, crit, speedup)
         rows.append(row)
         heldout_sitl.print_table([row])
     failed = {r["seed"]: r["problems"] for r in rows if not r["passed"]}
