@@ -91,3 +91,14 @@ def test_generated_scenarios_fly_in_sitl(tmp_path):
         heldout_sitl.print_table([row])
     failed = {r["seed"]: r["problems"] for r in rows if not r["passed"]}
     assert not failed, failed
+
+
+def test_a_flight_is_starved_when_its_simulator_ran_slower_than_asked():
+    from companion.ground.heldout_sitl import starved
+
+    crit = Criteria()
+    assert not starved({"sim_real_time_factor": 0.99}, crit)
+    assert starved({"sim_real_time_factor": 0.6}, crit)
+    assert not starved({"sim_real_time_factor": 0.49, "speedup": 0.5}, crit)     # half real time, as asked
+    assert starved({"sim_real_time_factor": 0.36, "speedup": 0.5}, crit)
+    assert not starved({"sim_real_time_factor": None}, crit)

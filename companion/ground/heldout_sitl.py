@@ -139,10 +139,19 @@ def row_from_run_dir(run_dir: Path, seed: int) -> dict[str, Any]:
     }
 
 
+def _sim_rtf(run_dir: Path) -> float | None:
+    """The simulator's speed against real time from its ``truth.json`` (None when it wrote none)."""
+    try:
+        return json.loads((Path(run_dir) / "truth.json").read_text()).get("run", {}).get("real_time_factor")
+    except (OSError, ValueError):
+        return None
+
+
 def starved(row: dict[str, Any], crit: Criteria) -> bool:
-    """The simulator of this flight ran slower than ``crit.starved_rtf`` times real time."""
+    """The simulator of this flight ran slower than ``crit.starved_rtf`` times the speed asked for (real time
+    times ``speedup``)."""
     rtf = row.get("sim_real_time_factor")
-    return rtf is not None and rtf < crit.starved_rtf
+    return rtf is not None and rtf < crit.starved_rtf * float(row.get("speedup") or 1.0)
 
 
 def fly_seed(seed: int, runs_dir: Path, crit: Criteria, attempt: int = 1, speedup: float = 1.0) -> dict[str, Any]:
@@ -162,8 +171,8 @@ def fly_seed(seed: int, runs_dir: Path, crit: Criteria, attempt: int = 1, speedu
     try:
         run = sitl.run(sc, out, sitl.SitlSettings(speedup=speedup))
     except sitl.SitlError as exc:
-        return {"seed": seed, "kind": kind_of(seed), "run_dir": str(out), "passed": False,
-                "problems": [f"the SITL flight failed: {exc}"], "sim_real_time_factor": None}
+        return {"seed": seed, "kind": kind_of(seed), "run_dir": str(out), "passed": False, "speedup": speedup,
+                "problems": [f"the SITL flight failed: {exc}"], "sim_real_time_factor": _sim_rtf(out)}
     m = sitl.sitl_metrics(run, report.compute_metrics(run.record))
     report.write_metrics(m, out / "metrics.json")
     row = row_from_run_dir(out, seed)
