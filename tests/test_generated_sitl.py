@@ -102,3 +102,14 @@ def test_a_flight_is_starved_when_its_simulator_ran_slower_than_asked():
     assert not starved({"sim_real_time_factor": 0.49, "speedup": 0.5}, crit)     # half real time, as asked
     assert starved({"sim_real_time_factor": 0.36, "speedup": 0.5}, crit)
     assert not starved({"sim_real_time_factor": None}, crit)
+
+
+def test_sessions_merge_with_the_last_row_of_each_seed():
+    from companion.ground.heldout_sitl import merge
+
+    a = {"commit": "abc", "measured_utc": "1", "runs": [dict(_row(), seed=1, kind="gap", passed=False),
+                                                       dict(_row(), seed=2, kind="wall", passed=True)]}
+    b = {"commit": "abc", "measured_utc": "2", "runs": [dict(_row(), seed=1, kind="gap", passed=True)]}
+    d = merge([a, b])
+    assert d["commit"] == "abc" and [r["seed"] for r in d["runs"]] == [1, 2]
+    assert d["summary"]["passed"] == 2 and d["runs"][0]["measured_utc"] == "2"

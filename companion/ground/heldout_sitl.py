@@ -22,7 +22,8 @@ says whether the simulator ran slower than ``starved_rtf`` times real time, ``st
 kept (``attempts``, ``first_attempt``) and the second one judges the seed.
 The JSON written (``--out``, default ``docs/results/generated-sitl.json``) holds the commit, the date, the
 criteria, one row per seed (``row_from_run_dir``) and the summary. ``--from-runs DIR`` rebuilds it from
-run directories already flown (``DIR/gen<seed>/`` as ``./scripts/fly`` writes them) without flying.
+run directories already flown (``DIR/gen<seed>/`` as ``./scripts/fly`` writes them) without flying;
+``--merge A.json B.json`` joins sessions (the last row of each seed wins).
 
 ``--speedup K`` runs the simulator at K times real time (``./scripts/fly --speedup``): below 1 a loaded
 machine's companions get more CPU per simulated second (every row records its ``speedup``).
@@ -231,6 +232,21 @@ def document(rows: list[dict[str, Any]], crit: Criteria, commit: str | None = No
             "criteria": asdict(crit), "summary": summarise(rows), "runs": rows}
 
 
+def merge(docs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Documents of several sessions as one: the last row of every seed (in the order given), the summary
+    over those, every commit and date measured (``commit`` is one hash when all agree)."""
+    rows: dict[int, dict[str, Any]] = {}
+    for d in docs:
+        for r in d["runs"]:
+            rows[int(r["seed"])] = dict(r, commit=d["commit"], measured_utc=d["measured_utc"])
+    commits = sorted({d["commit"] for d in docs})
+    out = dict(docs[-1])
+    out.update(commit=commits[0] if len(commits) == 1 else commits,
+               measured_utc=sorted(d["measured_utc"] for d in docs), runs=list(rows.values()),
+               summary=summarise(list(rows.values())))
+    return out
+
+
 def _seeds(text: str) -> tuple[int, ...]:
     out = []
     for part in text.split(","):
@@ -265,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",
                    help="the simulator at K times real time (default 1; below 1 gives a loaded machine's "
                         "companions more CPU per simulated second, as ./scripts/fly --speedup)")
+    p.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="do not fly: merge documents written before (the last row of each seed wins) into --out")
     p.add_argument("--from-runs", type=Path, default=None, metavar="DIR",
                    help="do not fly: judge DIR/gen<seed>/ (run directories of ./scripts/fly --loop sitl)")
     args = p.parse_args(argv)
@@ -279,6 +297,13 @@ def main(argv: list[str] | None = None) -> int:
         args.runs_dir = base / args.runs_dir
     if args.from_runs is not None and not args.from_runs.is_absolute():
         args.from_runs = base / args.from_runs
+    if args.merge:
+        docs = [json.loads((p_ if p_.is_absolute() else base / p_).read_text()) for p_ in args.merge]
+        doc = merge(docs)
+        print_table(doc["runs"])
+        args.out.write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {args.out}")
+        return 0 if all(r["passed"] for r in doc["runs"]) else 1
     if not 0 < args.speedup <= 10:
         print(f"heldout-sitl: --speedup must be in (0, 10], got {args.speedup}", file=sys.stderr)
         return 2
