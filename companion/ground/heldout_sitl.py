@@ -137,6 +137,7 @@ def row_from_run_dir(run_dir: Path, seed: int) -> dict[str, Any]:
         "duration_s": m["duration_s"],
         "sim_real_time_factor": (m.get("sim_run") or {}).get("real_time_factor"),
         "sim_wall_s": (m.get("sim_run") or {}).get("wall_s"),
+        "speedup": (m.get("sim_run") or {}).get("speedup") or 1.0,
     }
 
 
