@@ -226,6 +226,25 @@ def test_hover_and_drift_back_at_the_goal_do_not_fail_a_correct_flight():
     assert path.s_m[-1] < 10.0 + 0.15
 
 
+def test_a_leader_drifting_back_while_it_descends_at_the_goal_does_not_mirror_the_side_slots():
+    """A held-out forest in SITL: the leader descended to the goal and drifted 0.26 m back on the way down;
+    the path's heading turned round there and the side slots were mirrored (final error exactly 2|q|)."""
+    from companion.ground.report import flown_path
+
+    t = np.arange(0.0, 20.0 + 1e-9, 0.05)
+    north = np.minimum(t, 10.0) - 0.3 * np.clip((t - 10.0) / 3.0, 0.0, 1.0)   # at the goal it drifts back ...
+    down = -7.5 + 4.5 * np.clip((t - 6.0) / 7.0, 0.0, 1.0)    # ... on the way down from 7.5 m to 3 m
+    lead = np.stack([north, np.zeros_like(t), down], 1)
+    path = flown_path(t, lead, 0.0)
+    psi = path.heading_at(path.s_m)
+    assert np.max(np.abs(psi)) < 0.3, psi                       # it flew north: never turned round
+    for t_end in (13.0, 20.0):
+        side = path.slot_targets(Slot(2.0, 2.0, 0.0), [t_end])[0]
+        assert side[1] == pytest.approx(2.0, abs=0.3), side      # the right-hand slot stays on the right
+    assert np.max(path.pos_ned_m[:, 0]) <= 10.0 + 1e-6 and np.all(np.diff(path.pos_ned_m[:, 0]) >= -1e-9)
+    assert path.pos_ned_m[-1][2] > -5.0                         # it kept (most of) the descent
+
+
 def test_flown_path_targets_agree_with_the_planned_slot_target():
     # the leader's finish check evaluates eq. 6.1 on its plan; the metric on the flown path: on a flight
     # that follows the plan (a right turn, a climb) they agree to a few centimetres (the path heading is

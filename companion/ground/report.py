@@ -158,8 +158,9 @@ def flown_path(t_s, pos_ned_m, start_yaw_rad: float, min_step_m: float = 0.05,
     ends; position noise; on a 1 m turn at 1 m/s the window moves the path by about a centimetre). A point is then kept when it lies at
     least ``min_step_m`` ahead of the last kept point along the direction of travel (the start heading
     for the first step). Hover jitter therefore adds (almost) no arc length, and a leader drifting back
-    (overshoot at the goal, wind) neither moves the path back nor turns its heading round: the slot
-    targets stay where the formation's path put them. No heading is taken from the velocity.
+    (overshoot at the goal, wind) neither moves the path back nor turns its heading round, also while it
+    descends there (a point behind the last one horizontally keeps only its height): the slot targets stay
+    where the formation's path put them. No heading is taken from the velocity.
     """
     t = np.asarray(t_s, float)
     raw = np.asarray(pos_ned_m, float)
@@ -173,14 +174,23 @@ def flown_path(t_s, pos_ned_m, start_yaw_rad: float, min_step_m: float = 0.05,
         pos = raw
     kept_t, kept = [float(t[0])], [pos[0]]
     direction = np.array([math.cos(start_yaw_rad), math.sin(start_yaw_rad), 0.0])
+    h_direction = direction[:2].copy()       # the last horizontal direction of travel
     for k in range(1, len(t)):
-        d = pos[k] - kept[-1]
+        p = pos[k]
+        if float((p[:2] - kept[-1][:2]) @ h_direction) < 0.0:
+            # horizontally backwards (a leader drifting back while it descends or climbs at the goal): the
+            # path keeps the height change but does not go back, so its heading is not turned round
+            p = np.array([kept[-1][0], kept[-1][1], p[2]])
+        d = p - kept[-1]
         dist = float(np.linalg.norm(d))
         if dist < min_step_m or float(d @ direction) < min_step_m * 0.5:
             continue
         direction = d / dist
+        h = float(np.hypot(d[0], d[1]))
+        if h >= 0.5 * min_step_m:
+            h_direction = d[:2] / h
         kept_t.append(float(t[k]))
-        kept.append(pos[k])
+        kept.append(p)
     kept = np.asarray(kept)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(kept, axis=0), axis=1))])
     return FlownPath(np.asarray(kept_t), s, kept, float(start_yaw_rad))
