@@ -28,6 +28,7 @@ from companion.onboard.mavlink_link import FlightMode as LinkMode, MavlinkLink
 from companion.core.lost import LossAction
 from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, StateMsg, StatusMsg
 from companion.onboard.service import CompanionService, Outcome, ServiceOptions
+from companion.onboard.supervisor import StartupError
 from companion.scenario import Role
 from tests.servicefakes import FakeBus, FakeLink, FakeMPC
 
@@ -78,6 +79,7 @@ class Harness:
         self.feed_f2.set()
         self._stop = threading.Event()
         self.outcome: Outcome | None = None
+        self.error: Exception | None = None
         self.t_end: float | None = None
         vt0 = self.link.vehicle_time_unix_s()
         p0 = sc.hover_start_ned_m("leader")
@@ -106,6 +108,8 @@ class Harness:
         def run():
             try:
                 self.outcome = self.svc.run()
+            except Exception as exc:          # what the service raised (python -m companion maps it to an exit code)
+                self.error = exc
             finally:
                 self.t_end = time.monotonic()
         self._threads = [threading.Thread(target=self._feeder, daemon=True), threading.Thread(target=run, daemon=True)]
@@ -228,8 +232,10 @@ def test_a_starved_setpoint_stream_gets_time_before_offboard_and_only_then_start
         assert waits and waits[0]["ok"] and waits[0]["waited_s"] > 0.5, waits
         assert h.link.sent("offboard")
     else:
-        assert h.finish() is not Outcome.LANDED
-        assert not h.link.sent("offboard") and "offboard refused" in caplog.text
+        assert h.finish() is None                         # no outcome: start-up failed ...
+        assert isinstance(h.error, StartupError) and "offboard refused" in str(h.error), h.error
+        assert not h.link.sent("offboard") and h.link.sent("land")   # ... after take-off: it landed
+        assert any(e["reason"].startswith("offboard refused") for e in h.events("startup_abort"))
 
 
 def test_mpc_failure_ladder_flies_the_tail_then_hovers_then_lands(harness):
