@@ -113,3 +113,8 @@ def test_sessions_merge_with_the_last_row_of_each_seed():
     d = merge([a, b])
     assert d["commit"] == "abc" and [r["seed"] for r in d["runs"]] == [1, 2]
     assert d["summary"]["passed"] == 2 and d["runs"][0]["measured_utc"] == "2"
+    c = {"commit": "def", "measured_utc": "3", "runs": [dict(_row(), seed=3, kind="turn", passed=True)]}
+    e = merge([merge([a, {**b, "commit": "xyz"}]), c])     # a merged document merges again
+    assert e["commit"] == ["abc", "def", "xyz"] and e["measured_utc"] == ["1", "2", "3"]
+    assert {r["seed"]: r["commit"] for r in e["runs"]} == {1: "xyz", 2: "abc", 3: "def"}
+    assert e["summary"]["passed"] == 3

@@ -236,14 +236,19 @@ def document(rows: list[dict[str, Any]], crit: Criteria, commit: str | None = No
 def merge(docs: list[dict[str, Any]]) -> dict[str, Any]:
     """Documents of several sessions as one: the last row of every seed (in the order given), the summary
     over those, every commit and date measured (``commit`` is one hash when all agree)."""
+    def many(x) -> list:           # a merged document holds lists already
+        return list(x) if isinstance(x, (list, tuple)) else [x]
+
     rows: dict[int, dict[str, Any]] = {}
     for d in docs:
         for r in d["runs"]:
-            rows[int(r["seed"])] = dict(r, commit=d["commit"], measured_utc=d["measured_utc"])
-    commits = sorted({d["commit"] for d in docs})
+            # a row merged before keeps the commit and time it was flown at
+            keep = "commit" in r and not isinstance(d["commit"], str)
+            rows[int(r["seed"])] = r if keep else dict(r, commit=d["commit"], measured_utc=d["measured_utc"])
+    commits = sorted({c for d in docs for c in many(d["commit"])})
     out = dict(docs[-1])
     out.update(commit=commits[0] if len(commits) == 1 else commits,
-               measured_utc=sorted(d["measured_utc"] for d in docs), runs=list(rows.values()),
+               measured_utc=sorted({t for d in docs for t in many(d["measured_utc"])}), runs=list(rows.values()),
                summary=summarise(list(rows.values())))
     return out
 
