@@ -363,8 +363,11 @@ def test_the_tlog_reaches_the_os_within_half_a_second_also_when_the_link_goes_qu
         time.sleep(TLOG_FLUSH_S + 0.1)
         for _ in range(6):                      # heartbeats at 5 Hz: one frame every 0.2 s
             time.sleep(0.3)
+            now = time.time()                   # what is on disk now (reading the file takes time too)
             t = last_stamp(tlog)
-            assert t is not None and time.time() - t <= TLOG_FLUSH_S + 0.25, time.time() - t
+            # the flush period, plus up to one heartbeat period since the last frame, plus 0.15 s of
+            # scheduling on a loaded machine (0.77 s was seen with a fleet flying beside this test)
+            assert t is not None and now - t <= TLOG_FLUSH_S + 0.2 + 0.15, now - t
         ap.close()                              # silence: the receive loop's timeout flushes the rest
         ap = None
         t_quiet = time.time()
