@@ -177,10 +177,11 @@ def test_live_values_then_a_killed_vehicle_is_lost_within_a_second_and_a_frozen_
             lead.publish_status(StatusMsg("leader", t, Phase.FORMATION, solve_ms=20.0, solve_status=SolveStatus.OK,
                                           link_age_s=0.02, setpoint_rate_hz=50.0))
 
-        def all_live():
+        def all_live():   # every vehicle healthy, and p_kill's first plan in (it can come after its state)
             publish_leader()
             snap = mon.tick()
-            return {r.name for r in snap.vehicles if r.health is Health.OK} == names
+            return ({r.name for r in snap.vehicles if r.health is Health.OK} == names
+                    and snap.row("p_kill").plan_seq is not None)
         assert _wait(all_live, 15.0, 0.05), mon.tick()
         snap = mon.tick()
         for r in snap.vehicles:
