@@ -283,20 +283,15 @@ def _eval(pc: _Pieces, idx: np.ndarray, tau: np.ndarray):
     """Closed-form state of piece ``idx`` at local time ``tau`` (arrays)."""
     psi0, om, vt0, at = pc.psi0[idx], pc.om[idx], pc.vt0[idx], pc.at[idx]
     vn0, an = pc.vn0[idx], pc.an[idx]
-    e1, e2 = _e1_e2(om * tau)
-    rot0 = np.exp(1j * psi0)
-    xy = pc.xy0[idx] + rot0 * (vt0 * tau * e1 + at * tau * tau * e2)
-    z = pc.z0[idx] - (vn0 * tau + 0.5 * an * tau * tau)
+    pos = _eval_pos(pc, idx, tau)
     psi = psi0 + om * tau
     rot = np.exp(1j * psi)
     vt = vt0 + at * tau
     vxy = vt * rot
     axy = at * rot + 1j * om * vt * rot  # tangential + centripetal (to the right for om > 0)
     n = np.size(tau)
-    pos = np.empty((n, 3))
     vel = np.empty((n, 3))
     acc = np.empty((n, 3))
-    pos[:, 0], pos[:, 1], pos[:, 2] = xy.real, xy.imag, z
     vel[:, 0], vel[:, 1], vel[:, 2] = vxy.real, vxy.imag, -(vn0 + an * tau)
     acc[:, 0], acc[:, 1], acc[:, 2] = axy.real, axy.imag, -an
     return pos, vel, acc, psi, om.copy()
