@@ -125,12 +125,17 @@ def test_clear_of_everything_the_requirement_is_r_a_and_braking_earns_no_allowan
     assert np.allclose(mpc.required_clearance(t, far, objs_fn), S.r_a_m)
 
 
-def test_when_the_mpc_fails_inside_a_region_its_fallback_is_a_checked_way_out(mpc):
+def _failed_solve_inside_region():
+    """A solve that fails (no iterations allowed) from inside f1's lost region: (t, state, obstacles, result)."""
     broken = FollowerMPC(dataclasses.replace(S, max_iter=0), SLOT, [])
     t = T_SEEN + 1.6
     st = _state(t, -0.8)
     obs = F.peer_obstacles([_f1(t)], t, CFG)
-    res = broken.solve(t, st, LEADER, obs.plans, obs.stopped_ned_m, None, regions=obs.boxes)
+    return t, st, obs, broken.solve(t, st, LEADER, obs.plans, obs.stopped_ned_m, None, regions=obs.boxes)
+
+
+def test_when_the_mpc_fails_inside_a_region_its_fallback_is_a_checked_way_out(mpc):
+    t, st, obs, res = _failed_solve_inside_region()
     assert res.status is SolveStatus.FALLBACK and "escape" in res.message
     end = res.trajectory.sample(res.trajectory.t_end_s).pos_ned_m
     assert _clearance_to(obs.boxes, end) > _clearance_to(obs.boxes, st.pos_ned_m) + 0.5   # it leaves
@@ -141,11 +146,7 @@ def test_when_the_mpc_fails_inside_a_region_its_fallback_is_a_checked_way_out(mp
 
 
 def test_while_solves_go_on_failing_inside_a_region_the_ladder_flies_the_way_out_instead_of_hovering(mpc):
-    broken = FollowerMPC(dataclasses.replace(S, max_iter=0), SLOT, [])
-    t = T_SEEN + 1.6
-    st = _state(t, -0.8)
-    obs = F.peer_obstacles([_f1(t)], t, CFG)
-    res = broken.solve(t, st, LEADER, obs.plans, obs.stopped_ned_m, None, regions=obs.boxes)
+    t, st, obs, res = _failed_solve_inside_region()
     late = F.Memory(last_good_t_s=t - CFG.tail_max_s - 1.0)           # the hover stage of the ladder
     out = F._after_solve(t, st, res.trajectory, late, res, True, CFG, None, "mpc")
     assert out.action is F.Action.HOVER and out.plan is res.trajectory and "way out" in out.reason
