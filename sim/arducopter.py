@@ -15,7 +15,9 @@ time, an argument. The behaviour (docs/SIMULATOR.md, "ArduCopter"):
   its own angle boost ``1/cos(tilt)``; after GUID_TIMEOUT without a setpoint: level (target quaternion
   reset to identity, as ArduPilot does) and hold altitude, no position hold;
 - GCS failsafe: FS_GCS_ENABLE != 0 and no HEARTBEAT from system MAV_GCS_SYSID for FS_GCS_TIMEOUT (once
-  one was heard) -> LAND (5, 4), RTL (1, 2, 3, 6) or BRAKE (7); disarm if landed;
+  one was heard) -> LAND (5, 4), RTL (1, 2, 3, 6) or BRAKE (7); disarm if landed; with FS_OPTIONS bit 4
+  (16, ArduCopter's default) nothing happens while the vehicle is in a pilot-controlled mode (STABILIZE,
+  LOITER, BRAKE: every mode but GUIDED, GUIDED_NOGPS, LAND and RTL);
 - land detector: on the ground for LAND_DETECT_S -> landed; LAND and RTL disarm at once when landed,
   other modes after DISARM_DELAY;
 - the hover throttle MOT_THST_HOVER is learnt in flight (MOT_HOVER_LEARN = 2), time constant 10 s.
@@ -66,6 +68,10 @@ class CopterMode(enum.IntEnum):
         return int(self.value)
 
 
+#: modes ArduCopter counts as "autopilot" modes (Mode::is_autopilot); the others are pilot-controlled
+AUTOPILOT_MODES = {CopterMode.GUIDED, CopterMode.GUIDED_NOGPS, CopterMode.LAND, CopterMode.RTL}
+#: FS_OPTIONS bit 4: continue in pilot-controlled modes on GCS failsafe
+FS_CONTINUE_PILOT_CONTROL = 16
 ARMABLE = {CopterMode.STABILIZE, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.BRAKE,
            CopterMode.GUIDED_NOGPS}
 ANGLE_MODES = {CopterMode.GUIDED, CopterMode.GUIDED_NOGPS}
@@ -84,6 +90,7 @@ def default_params(sysid: int, hover_param: float) -> dict[str, tuple[float, str
         "GUID_OPTIONS": (0.0, INT32),
         "FS_GCS_ENABLE": (0.0, INT8),
         "FS_GCS_TIMEOUT": (5.0, REAL32),
+        "FS_OPTIONS": (16.0, INT32),
         "RTL_ALT": (1500.0, INT16),
         "WPNAV_SPEED": (1000.0, REAL32),
         "WPNAV_SPEED_UP": (250.0, REAL32),
@@ -323,6 +330,9 @@ class ArduCopterStack(StackBase):
         if self.landed:
             self.events.append("GCS Failsafe: disarming")
             self._disarm()
+            return
+        if int(self.param("FS_OPTIONS")) & FS_CONTINUE_PILOT_CONTROL and self.mode not in AUTOPILOT_MODES:
+            self.events.append("GCS Failsafe - Continuing Pilot Control")
             return
         target = {4: CopterMode.LAND, 5: CopterMode.LAND, 7: CopterMode.BRAKE}.get(action, CopterMode.RTL)
         self.events.append(f"GCS Failsafe: {target.name}")

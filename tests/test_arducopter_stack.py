@@ -112,6 +112,24 @@ def test_gcs_failsafe_actions(action, mode):
     assert loop.t - t_hb == pytest.approx(fs.param("FS_GCS_TIMEOUT"), abs=2 * DT)
 
 
+@pytest.mark.parametrize("fs_options, mode_after", [(16.0, CopterMode.BRAKE), (0.0, CopterMode.LAND)])
+def test_gcs_failsafe_in_brake_continues_with_the_default_fs_options(fs_options, mode_after):
+    """ArduCopter's default FS_OPTIONS (bit 4) leaves a vehicle in BRAKE (pilot-controlled) hovering when the
+    companion's heartbeats stop; with the bit clear the failsafe lands it."""
+    loop = Loop()
+    fs = loop.fs
+    assert fs.param("FS_OPTIONS") == 16.0                 # ArduCopter's default
+    fs.set_param("FS_GCS_ENABLE", 5)
+    fs.set_param("FS_OPTIONS", fs_options)
+    fs.on_heartbeat(255, 0.0)
+    airborne(loop)
+    fs.request_mode(CopterMode.BRAKE, loop.pos, 0.0, loop.t)
+    fs.on_heartbeat(255, loop.t)
+    loop.run_for(fs.param("FS_GCS_TIMEOUT") + 1.0)
+    assert fs.mode == mode_after
+    assert ("GCS Failsafe - Continuing Pilot Control" in fs.events) == (fs_options == 16.0)
+
+
 def test_land_detector_needs_its_trigger_time_then_land_disarms():
     loop = Loop()
     airborne(loop, alt=1.0)

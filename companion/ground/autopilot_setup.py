@@ -35,8 +35,11 @@ OPERATOR_PARAMS: dict[str, dict[str, float]] = {
     # its peers model it (straight down), needs no operator, and never Returns through the formation
     "px4": {"COM_OBL_RC_ACT": 4.0, "COM_OF_LOSS_T": 1.0},
     # ArduCopter: heartbeat loss of the companion (MAV_GCS_SYSID = its sysid) -> Land after 2 s; the
-    # last attitude target is flown for at most GUID_TIMEOUT; GUID_OPTIONS bit 3: thrust means thrust
-    "ardupilot": {"FS_GCS_ENABLE": 5.0, "FS_GCS_TIMEOUT": 2.0, "GUID_TIMEOUT": 1.0, "GUID_OPTIONS": 8.0},
+    # last attitude target is flown for at most GUID_TIMEOUT; GUID_OPTIONS bit 3: thrust means thrust;
+    # FS_OPTIONS 0: the failsafe acts in every mode (the default 16 does nothing in BRAKE, through which
+    # the companion leaves control)
+    "ardupilot": {"FS_GCS_ENABLE": 5.0, "FS_GCS_TIMEOUT": 2.0, "GUID_TIMEOUT": 1.0, "GUID_OPTIONS": 8.0,
+                  "FS_OPTIONS": 0.0},
 }
 
 _INT_TYPES = (mavutil.mavlink.MAV_PARAM_TYPE_INT8, mavutil.mavlink.MAV_PARAM_TYPE_INT16,

@@ -144,12 +144,6 @@ class ArduCopterLauncher(AutopilotLauncher):
     autopilot = "ardupilot"
     loop = "ardupilot-sitl"
     BINARY = "build/sitl/bin/arducopter"
-    #: set besides ``autopilot_setup.operator_params``: FS_OPTIONS defaults to 16 (bit 4, "continue in
-    #: pilot-controlled modes on GCS failsafe"), and BRAKE, through which the companion leaves control
-    #: before LAND, counts as pilot-controlled: a companion killed then left the vehicle hovering in BRAKE
-    #: for good (measured: "GCS Failsafe - Continuing Pilot Control"). 0: the GCS failsafe lands it in
-    #: every mode.
-    extra_params = {"FS_OPTIONS": 0.0}
     DEFAULTS = "Tools/autotest/default_params/copter.parm"
 
     def __init__(self, build_dir, origin: GeoOrigin = GeoOrigin(), port_base: int = 14600):

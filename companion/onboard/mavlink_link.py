@@ -300,7 +300,7 @@ class ArduPilotPersonality(Personality):
     control_from_first_setpoint = True
     answers_unknown_params = False
     hover_thrust_param = "MOT_THST_HOVER"
-    failsafe_params = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "MAV_GCS_SYSID", "GUID_TIMEOUT", "RTL_ALT")
+    failsafe_params = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "MAV_GCS_SYSID", "GUID_TIMEOUT", "RTL_ALT", "FS_OPTIONS")
     thrust_params = ("GUID_OPTIONS",)
     extra_rates_hz = {mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0}
     #: GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb rate

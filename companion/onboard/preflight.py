@@ -11,7 +11,10 @@ PX4
 ArduPilot (ArduCopter)
     ``FS_GCS_ENABLE`` (0 off, 1/2/3/4/6 a kind of return, 5 Land, 7 Brake = hold), ``FS_GCS_TIMEOUT`` (s
     of heartbeat silence), ``MAV_GCS_SYSID`` (whose heartbeats count: must be the companion's system id),
-    ``GUID_TIMEOUT`` (s the last setpoint is flown before it levels), ``RTL_ALT`` (cm above home).
+    ``GUID_TIMEOUT`` (s the last setpoint is flown before it levels), ``RTL_ALT`` (cm above home),
+    ``FS_OPTIONS`` (bit 4, 16, the ArduCopter default: the GCS failsafe does nothing while the vehicle is in
+    a pilot-controlled mode such as BRAKE or LOITER; refused, because the companion leaves control through
+    BRAKE and a companion killed then would leave the vehicle hovering there for good).
 
 A return is accepted only when the return altitude clears every obstacle top and the formation's
 altitude band by ``return_clearance_m`` (``required_return_alt_m``). ``fixes`` gives the parameter values
@@ -39,6 +42,8 @@ ARDU_GCS_ACTION = {0: OffboardLossAction.NONE, 1: OffboardLossAction.RETURN, 2: 
                    3: OffboardLossAction.RETURN, 4: OffboardLossAction.RETURN, 5: OffboardLossAction.LAND,
                    6: OffboardLossAction.RETURN, 7: OffboardLossAction.HOLD}
 ARDU_GCS_VALUE = {OffboardLossAction.RETURN: 1, OffboardLossAction.LAND: 5, OffboardLossAction.HOLD: 7}
+#: ArduCopter FS_OPTIONS bit 4: "continue if in pilot controlled modes on GCS failsafe"
+ARDU_FS_CONTINUE_PILOT_CONTROL = 16
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,8 @@ class FailsafeReading:
         Return altitude above home, m (None: not read).
     missing : tuple of str
         Parameters that could not be read.
+    fs_options : int or None
+        ArduPilot FS_OPTIONS bitmask (None on PX4 or unread).
     """
 
     autopilot: str
@@ -78,6 +85,7 @@ class FailsafeReading:
     return_alt_param: str
     return_alt_m: float | None
     missing: tuple[str, ...] = ()
+    fs_options: int | None = None
 
     def describe(self) -> str:
         """One log line stating the real action (never a guess)."""
@@ -105,16 +113,17 @@ def read_failsafe(autopilot: str, params: Mapping[str, float]) -> FailsafeReadin
                                math.nan if to is None else to, None, None, "RTL_RETURN_ALT", get("RTL_RETURN_ALT"),
                                tuple(n for n in names if get(n) is None))
     if autopilot == "ardupilot":
-        names = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "MAV_GCS_SYSID", "GUID_TIMEOUT", "RTL_ALT")
+        names = ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "MAV_GCS_SYSID", "GUID_TIMEOUT", "RTL_ALT", "FS_OPTIONS")
         act = get("FS_GCS_ENABLE")
         action = ARDU_GCS_ACTION.get(int(act), OffboardLossAction.OTHER) if act is not None else OffboardLossAction.OTHER
         to = get("GUID_TIMEOUT")
         rtl = get("RTL_ALT")
         sysid = get("MAV_GCS_SYSID")
+        opts = get("FS_OPTIONS")
         return FailsafeReading("ardupilot", action, "FS_GCS_ENABLE", math.nan if act is None else act, "GUID_TIMEOUT",
                                math.nan if to is None else to, get("FS_GCS_TIMEOUT"),
                                None if sysid is None else int(sysid), "RTL_ALT", None if rtl is None else rtl / 100.0,
-                               tuple(n for n in names if get(n) is None))
+                               tuple(n for n in names if get(n) is None), None if opts is None else int(opts))
     raise ValueError(f"unknown autopilot {autopilot!r}")
 
 
@@ -182,6 +191,11 @@ def audit(r: FailsafeReading, limits: AuditLimits, required_return_alt_m: float,
                                f"the GCS failsafe watches system {r.gcs_sysid}'s heartbeats, not the companion's "
                                f"({source_system}): killing the companion would trigger nothing",
                                f"set MAV_GCS_SYSID = {source_system} (mavlink.source_system)"))
+        if r.fs_options is not None and r.fs_options & ARDU_FS_CONTINUE_PILOT_CONTROL:
+            out.append(Problem("FS_OPTIONS", float(r.fs_options),
+                               "bit 4 (16) set: the GCS failsafe does nothing while the vehicle is in a pilot-"
+                               "controlled mode (BRAKE, LOITER), and the companion leaves control through BRAKE",
+                               f"set FS_OPTIONS = {r.fs_options & ~ARDU_FS_CONTINUE_PILOT_CONTROL} (bit 4 clear)"))
     return out
 
 
@@ -203,6 +217,8 @@ def fixes(r: FailsafeReading, limits: AuditLimits, required_return_alt_m: float,
             out["FS_GCS_TIMEOUT"] = float(min(2.0, limits.gcs_loss_max_s))
         if r.gcs_sysid != source_system:
             out["MAV_GCS_SYSID"] = float(source_system)
+        if r.fs_options is not None and r.fs_options & ARDU_FS_CONTINUE_PILOT_CONTROL:
+            out["FS_OPTIONS"] = float(r.fs_options & ~ARDU_FS_CONTINUE_PILOT_CONTROL)
     return out
 
 
