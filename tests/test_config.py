@@ -151,6 +151,19 @@ def test_mpc_overrides_are_checked_and_layered_over_the_scenario(fleet):
     assert c.replan_period_s(sc) == 0.4
 
 
+def test_lost_overrides_reach_the_lost_peer_model_and_speeds_stay_the_limits(fleet):
+    from companion.onboard import safety
+
+    c = load_vehicle_config(fleet(vehicle_text=F1 + "[limits]\nv_xy_max_mps = 2.5\n[lost]\nkeep_s = 2.5\n"
+                                  "a_max_mps2 = 1.5\n"))
+    assert dict(c.lost) == {"keep_s": 2.5, "a_max_mps2": 1.5}
+    sc = c.load_scenario()
+    lost = safety.step_config(sc.goal.pos_ned_m, 0.5, c.timeouts, c.failsafe, c.limits, 1.0,
+                              lost_overrides=c.lost).lost
+    assert (lost.keep_s, lost.a_max_mps2, lost.v_xy_max_mps, lost.ground_z_ned_m) == (2.5, 1.5, 2.5, -1.0)
+    assert load_vehicle_config(fleet()).lost == {}
+
+
 def test_a_config_error_message_exactly(fleet):
     with pytest.raises(ConfigError) as e:
         load_vehicle_config(fleet(vehicle_text=F1.replace("80.0", "20")))
@@ -175,6 +188,10 @@ BAD = [
      "all.stream.kp", "unknown key"),
     ("unknown planner setting", FLEET, F1 + "[mpc.follower]\nn_elementz = 3\n", "f1", "mpc.follower.n_elementz",
      "unknown setting"),
+    ("lost peer speed set in [lost]", FLEET, F1 + "[lost]\nv_xy_max_mps = 2.0\n", "f1", "lost.v_xy_max_mps",
+     "[limits] v_xy_max_mps"),
+    ("unknown [lost] key", FLEET, F1 + "[lost]\nkeep_z = 1.0\n", "f1", "lost.keep_z", "unknown setting"),
+    ("bad [lost] value", FLEET, F1 + "[lost]\nkeep_s = -1.0\n", "f1", "lost", "keep_s"),
     ("missing required", FLEET, F1.replace('url = "udpin:127.0.0.1:14541"', ""), "f1", "mavlink.url", "missing"),
     ("missing home", FLEET, F1.replace("home = [-2.0, -2.0, 0.0]", ""), "f1", "home", "missing"),
     ("bad enum", FLEET, F1 + "[failsafe]\non_leader_lost = \"panic\"\n", "f1", "failsafe.on_leader_lost",

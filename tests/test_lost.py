@@ -42,6 +42,17 @@ def test_hold_stops_growing_once_the_failsafe_engages():
     assert np.isclose(a[0].hi_ned_m[0], P[0] + 2.0 * 1.4 + brake)
 
 
+@pytest.mark.parametrize("after_s, keep", [(None, 1.4), (1.0, 1.4), (2.0, 2.4), (0.0, 0.4)])
+def test_the_free_flight_lasts_the_peers_published_autopilot_timeout_plus_the_margin(after_s, keep):
+    """A peer whose autopilot acts 2 s after silence (ArduPilot FS_GCS_TIMEOUT = 2) flies on for 2.4 s, one
+    with PX4 COM_OF_LOSS_T = 1 s for 1.4 s; one that did not publish it for ``keep_s``."""
+    behaviour = LossBehaviour(LossAction.HOLD, after_s=after_s)
+    assert behaviour.keep_s(LIM) == pytest.approx(keep)
+    a = lost_region(P, None, 30.0, PeerMode.OFFBOARD, behaviour, LIM)[0]
+    brake = 2.0 ** 2 / (2 * 2.0)
+    assert np.isclose(a.hi_ned_m[0], P[0] + 2.0 * keep + brake)
+
+
 def test_unknown_action_never_stops_growing():
     a = lost_region(P, None, 3.0, PeerMode.OFFBOARD, LossBehaviour(), LIM)[0]
     b = lost_region(P, None, 30.0, PeerMode.OFFBOARD, LossBehaviour(), LIM)[0]

@@ -195,7 +195,11 @@ def test_status_carries_the_autopilots_loss_behaviour_and_rejects_bad_values():
     m = _status(loss_action=LossAction.RETURN, return_alt_m=5.0, home_ned_m=(1.0, -2.0, 0.0))
     assert StatusMsg.decode(m.encode()) == m
     assert StatusMsg.decode(_status().encode()).loss_action is LossAction.UNKNOWN   # default: not known
-    for bad in (dict(loss_action="return"), dict(return_alt_m=-1.0), dict(home_ned_m=(1.0, 2.0))):
+    timed = _status(loss_action=LossAction.LAND, loss_after_s=2.0)
+    assert StatusMsg.decode(timed.encode()).loss_after_s == 2.0
+    assert StatusMsg.decode(_status().encode()).loss_after_s is None                 # default: not known
+    for bad in (dict(loss_action="return"), dict(return_alt_m=-1.0), dict(home_ned_m=(1.0, 2.0)),
+                dict(loss_after_s=-0.5), dict(loss_after_s=float("nan")), dict(loss_after_s=1e9)):
         with pytest.raises(MessageError):
             _status(**bad)
     raw = m.encode().replace(b'"return"', b'"teleport"')

@@ -30,7 +30,7 @@ from companion.onboard.messages import Failsafe, FlightMode, Phase, PlanMsg, Sta
 from companion.onboard.service import CompanionService, Outcome, ServiceOptions
 from companion.onboard.supervisor import StartupError
 from companion.scenario import Role
-from tests.servicefakes import FakeBus, FakeLink, FakeMPC
+from tests.servicefakes import PARAMS, FakeBus, FakeLink, FakeMPC
 
 DATA = Path(__file__).parent / "data"
 
@@ -183,6 +183,7 @@ def test_a_silent_peer_is_avoided_where_its_autopilot_will_take_it_and_each_vehi
     # f1 publishes what its autopilot does on loss (the fake's COM_OBL_RC_ACT = 0: return at 5 m)
     st = h.bus.mine(Kind.STATUS)[-1]
     assert st.loss_action is LossAction.RETURN and st.return_alt_m == 5.0
+    assert st.loss_after_s == PARAMS["COM_OF_LOSS_T"]   # when its autopilot's failsafe engages
     assert st.home_ned_m == pytest.approx(tuple(h.cfg.home_ned_m))
     h.feed_f2.clear()                          # f2's companion dies: nothing more, liveliness gone
     h.bus.set_alive({"leader"})

@@ -13,7 +13,8 @@ Pure: the time since the peer was last seen is an argument.
 
 Model (:func:`lost_region`)
 ---------------------------
-- Free flight: until its failsafe engages (``keep_s`` after it was last seen; at once when it was already
+- Free flight: until its failsafe engages (its published autopilot timeout plus ``keep_margin_s``, else
+  ``keep_s``, after it was last seen; at once when it was already
   holding, landing or returning) the peer keeps its last attitude setpoint. With its last published plan
   known (and its last position within ``plan_tracking_m`` of it) it keeps the setpoint it was flying:
   from its published position and velocity on with the acceleration its setpoint layer last commanded
@@ -83,11 +84,23 @@ class LossBehaviour:
         Return altitude above its home, m (``RETURN`` only).
     home_ned_m : tuple of 3 floats or None
         Its home, world NED m (``RETURN`` only).
+    after_s : float or None
+        How long after its companion went silent its autopilot's failsafe engages, as its autopilot is
+        set (PX4 ``COM_OF_LOSS_T``, ArduPilot ``FS_GCS_TIMEOUT``), s; None: unknown
+        (``LostLimits.keep_s`` is assumed).
     """
 
     action: LossAction = LossAction.UNKNOWN
     return_alt_m: float | None = None
     home_ned_m: tuple[float, float, float] | None = None
+    after_s: float | None = None
+
+    def keep_s(self, limits: "LostLimits") -> float:
+        """How long it keeps flying its last setpoint before its failsafe engages, s: its published
+        ``after_s`` plus ``limits.keep_margin_s``, else ``limits.keep_s``."""
+        if self.after_s is None or not math.isfinite(self.after_s) or self.after_s < 0:
+            return limits.keep_s
+        return float(self.after_s) + limits.keep_margin_s
 
 
 @dataclass(frozen=True)
@@ -103,7 +116,13 @@ class LostLimits:
     ground_z_ned_m : float
         NED z of the ground (``-ground_alt_m``).
     keep_s : float
-        How long its autopilot keeps flying the last setpoint before the failsafe engages, s.
+        How long its autopilot keeps flying the last setpoint before the failsafe engages when the peer
+        did not publish its autopilot's timeout (``LossBehaviour.after_s``), s.
+    keep_margin_s : float
+        Added to a published timeout: how much later than its timeout the failsafe was seen to act, s.
+        0.4 s: PX4 SIH flew the last attitude setpoint for 1.41 s with ``COM_OF_LOSS_T`` = 1 s
+        (docs/AUTOPILOTS.md); ArduCopter SITL switched to LAND 1.4 s after the kill with
+        ``FS_GCS_TIMEOUT`` = 2 s (it counts the heartbeats already in flight), inside the margin.
     corridor_step_m : float
         Spacing of the boxes along a return corridor, m.
     lookahead_s : float
@@ -135,6 +154,7 @@ class LostLimits:
     a_max_mps2: float = 2.0
     ground_z_ned_m: float = 0.0
     keep_s: float = 1.4
+    keep_margin_s: float = 0.4
     corridor_step_m: float = 1.0
     lookahead_s: float = 2.5
     a_dev_mps2: float = 1.0
@@ -150,8 +170,8 @@ class LostLimits:
         for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"LostLimits.{k} must be > 0")
-        if not (self.keep_s >= 0 and self.lookahead_s >= 0):
-            raise ValueError("LostLimits.keep_s and lookahead_s must be >= 0")
+        if not (self.keep_s >= 0 and self.keep_margin_s >= 0 and self.lookahead_s >= 0):
+            raise ValueError("LostLimits.keep_s, keep_margin_s and lookahead_s must be >= 0")
 
 
 _MODE_ACTION = {PeerMode.HOLD: LossAction.HOLD, PeerMode.LAND: LossAction.LAND, PeerMode.RETURN: LossAction.RETURN}
@@ -168,7 +188,7 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
     if mode in _MODE_ACTION:
         action, t_fs = _MODE_ACTION[mode], 0.0          # already in its failsafe: it does that now
     elif mode is PeerMode.OFFBOARD:
-        action, t_fs = behaviour.action, limits.keep_s
+        action, t_fs = behaviour.action, behaviour.keep_s(limits)
     else:
         action, t_fs = LossAction.UNKNOWN, math.inf
     if action is LossAction.RETURN and (behaviour.return_alt_m is None or behaviour.home_ned_m is None):

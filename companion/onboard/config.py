@@ -31,9 +31,10 @@ Vehicle file (``config/fleets/<fleet>/f1.toml``)::
 The tables and their keys are the fields of the dataclasses below (``[mavlink]`` -> ``MavlinkConfig``,
 ``[limits]`` -> ``LimitsConfig`` with ``[limits.geofence]``, ``[mpc]`` with ``[mpc.leader]`` /
 ``[mpc.follower]`` / their ``.limits`` sub-tables, ``[stream]``, ``[zenoh]``, ``[timeouts]``,
-``[failsafe]``, ``[logging]``, ``[startup]`` -> ``StartupConfig``, ``[geodetic]`` -> ``origin = [lat_deg,
-lon_deg, alt_amsl_m]`` of the world frame and ``start_tol_xy_m`` / ``start_tol_z_m``, checked against the
-vehicle's GPS before take-off, ``frame_origin.GeoStartSettings``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
+``[failsafe]``, ``[lost]`` -> overrides of ``companion.core.lost.LostLimits``, ``[logging]``, ``[startup]``
+-> ``StartupConfig``, ``[geodetic]`` -> ``origin = [lat_deg, lon_deg, alt_amsl_m]`` of the world frame
+and ``start_tol_xy_m`` / ``start_tol_z_m``, checked against the vehicle's GPS before take-off,
+``frame_origin.GeoStartSettings``). Angles are given in degrees in the files (``*_deg``, ``*_degps``) and
 exposed in radians. Relative paths (``scenario``, ``logging.run_dir``, ``fleet_file``) are relative to
 the file that sets them.
 
@@ -551,6 +552,10 @@ class VehicleConfig:
         The fleet's scenario (obstacles, goal, formation, planner settings).
     limits, mpc, stream, zenoh, timeouts, failsafe, logging, startup
         See the classes.
+    lost : mapping
+        ``[lost]``: overrides of ``companion.core.lost.LostLimits`` (how a peer that went silent is modelled:
+        its braking deceleration, how long its autopilot keeps flying its last setpoint beyond the published
+        timeout, how far it may stray from its plan...); its speed limits are always ``[limits]``.
     files : tuple of Path
         The files this config was read from (vehicle file first).
     simulated : bool
@@ -578,6 +583,7 @@ class VehicleConfig:
     simulated: bool = False
     startup: StartupConfig = StartupConfig()
     geodetic: object = None     # frame_origin.GeoStartSettings, or None: no [geodetic] (local check only)
+    lost: Mapping[str, Any] = dataclasses.field(default_factory=lambda: MappingProxyType({}))   # [lost]: companion.core.lost.LostLimits overrides
 
     @property
     def home_ned_m(self) -> tuple[float, float, float]:
@@ -621,7 +627,10 @@ class VehicleConfig:
 
 _SECTIONS = {"mavlink", "limits", "limits.geofence", "mpc", "stream", "zenoh", "timeouts", "failsafe",
              "logging", "startup", "geodetic"}
-_OPEN_SECTIONS = ("mpc.leader", "mpc.follower")  # keys checked against the settings dataclasses
+_OPEN_SECTIONS = ("mpc.leader", "mpc.follower", "lost")  # keys checked against the settings dataclasses
+#: ``LostLimits`` fields ``[lost]`` may not set: they come from ``[limits]`` and the scenario's ground
+_LOST_FIXED = {"v_xy_max_mps": "[limits] v_xy_max_mps", "v_up_max_mps": "[limits] v_up_max_mps",
+               "v_down_max_mps": "[limits] v_down_max_mps", "ground_z_ned_m": "the scenario's [world] ground"}
 _TOP_LEAVES = {"name", "role", "slot", "home", "scenario"}
 _LEAVES = _TOP_LEAVES | {
     *(f"mavlink.{k}" for k in ("url", "baud", "source_system", "source_component", "autopilot",
@@ -1087,6 +1096,10 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
                   f"set startup.leader_wait_s > {need:g} or remove it (derived)")
 
     geodetic = _geodetic(L, home)
+    for k, what in _LOST_FIXED.items():
+        if (v := L.get(f"lost.{k}")) is not None:
+            _fail(v.file, v.key, "not settable here", f"remove it: a lost peer's {k} is {what}")
+    lost = _overrides(L, "lost", "companion.core.lost:LostLimits")
 
     level = L.string("logging.level", "INFO").upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
@@ -1104,7 +1117,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
     return VehicleConfig(fleet=fleet, name=name, role=role, type=type_name, slot=slot, mavlink=mav,
                          home_cfg=home, scenario_path=scenario_path, limits=limits, mpc=mpc, stream=stream,
                          zenoh=zen, timeouts=timeouts, failsafe=failsafe, logging=logcfg,
-                         files=(vpath, fpath), startup=startup, geodetic=geodetic)
+                         files=(vpath, fpath), startup=startup, geodetic=geodetic, lost=lost)
 
 
 def _geodetic(L: _Layers, home_cfg) -> object:

@@ -62,6 +62,7 @@ YAW_RATE_MAX_RADPS = 35.0
 ACC_MAX_MPS2 = 100.0
 ELEMENT_MAX_S = 1.0e6
 TIME_MAX_S = 1.0e11
+LOSS_AFTER_MAX_S = 3600.0    # an autopilot failsafe delay beyond an hour is not a setting but an error
 
 
 class MessageError(ValueError):
@@ -441,6 +442,10 @@ class StatusMsg:
         With ``RETURN``: its return altitude above its home, m (>= 0).
     home_ned_m : tuple of 3 floats or None
         With ``RETURN``: its home, world NED m.
+    loss_after_s : float or None
+        How long after this companion's setpoints (ArduPilot: heartbeats) stop the autopilot's failsafe
+        engages, s (PX4 ``COM_OF_LOSS_T``, ArduPilot ``FS_GCS_TIMEOUT``; read from the autopilot); None:
+        unknown (peers then assume ``LostLimits.keep_s``).
     """
 
     vehicle: str
@@ -458,6 +463,7 @@ class StatusMsg:
     home_ned_m: tuple[float, float, float] | None = None
     v: int = VERSION
     drops: tuple[tuple[str, int], ...] = ()
+    loss_after_s: float | None = None
     pub_seq: int = field(default=0, compare=False)
 
     def __post_init__(self):
@@ -483,6 +489,11 @@ class StatusMsg:
             _set(self, home_ned_m=_vec_within("home_ned_m", _vec3("home_ned_m", self.home_ned_m), POS_MAX_M))
         if self.return_alt_m is not None:
             _set(self, return_alt_m=float(self.return_alt_m))
+        if self.loss_after_s is not None:
+            x = _within("loss_after_s", _finite("loss_after_s", self.loss_after_s), LOSS_AFTER_MAX_S)
+            if x < 0:
+                raise MessageError(f"loss_after_s must be >= 0, got {x}")
+            _set(self, loss_after_s=float(x))
         vals = {"t_s": _within("t_s", _finite("t_s", self.t_s), TIME_MAX_S),
                 "setpoint_rate_hz": _finite("setpoint_rate_hz", self.setpoint_rate_hz)}
         for k in ("solve_ms", "link_age_s"):

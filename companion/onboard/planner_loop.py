@@ -58,7 +58,7 @@ def peer_views_from_bus(bus, names, now_s: float, leader_name: str | None = None
         ps = at_state(n) if at_state is not None and st is not None else None
         sts = bus.last_received(n, Kind.STATUS)
         loss = LossBehaviour() if sts is None else LossBehaviour(sts.msg.loss_action, sts.msg.return_alt_m,
-                                                                 sts.msg.home_ned_m)
+                                                                 sts.msg.home_ned_m, sts.msg.loss_after_s)
         out[n] = formation.PeerView(
             n, pos, None if st is None else now_s - st.recv_s, None if pl is None else pl.msg.trajectory,
             None if pl is None else now_s - pl.recv_s, alive=n in alive,

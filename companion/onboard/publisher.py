@@ -73,7 +73,8 @@ class Publisher:
                     self.bus.publish_status(StatusMsg(self.cfg.name, vt, self.phase, self.failsafe, solve_ms, status,
                                                       hb, max(0.0, self._rate_hz), st.overruns if st else 0,
                                                       self.detail[:200], self.loss.action, self.loss.return_alt_m,
-                                                      self.loss.home_ned_m, drops=self._drop_counts()))
+                                                      self.loss.home_ned_m, drops=self._drop_counts(),
+                                                      loss_after_s=self.loss.after_s))
                 self.events.write("status", t_v=vt, phase=self.phase.value, failsafe=self.failsafe.value,
                                   pos=pos, mode=tel.mode.name, armed=tel.armed, sp_rate_hz=round(rate, 2),
                                   sp_window_full=full_window, sent=sent, overruns=st.overruns if st else 0,

@@ -222,16 +222,17 @@ def decide(inp: SafetyInputs, timeouts: TimeoutsConfig) -> Decision:
 
 def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, failsafe: FailsafeConfig,
                 limits=None, ground_alt_m: float = 0.0, succession=(),
-                downwash: formation.Downwash | None = None) -> formation.StepConfig:
+                downwash: formation.Downwash | None = None, lost_overrides=None) -> formation.StepConfig:
     """The formation step's thresholds (``companion.core.formation.StepConfig``) from the config; a lost
-    peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``);
+    peer is assumed to have the fleet's ``[limits]`` speeds (``limits``: a ``LimitsConfig``) and the rest of
+    ``companion.core.lost.LostLimits`` from ``lost_overrides`` (the config's ``[lost]``);
     ``succession``: the follower order used with ``on_leader_lost = "succeed"``; ``downwash``: the
     scenario's downwash column (``formation.downwash_of``)."""
     from companion.core.lost import LostLimits
 
-    lost = LostLimits(ground_z_ned_m=-float(ground_alt_m)) if limits is None else LostLimits(
-        v_xy_max_mps=limits.v_xy_max_mps, v_up_max_mps=limits.v_up_max_mps, v_down_max_mps=limits.v_down_max_mps,
-        ground_z_ned_m=-float(ground_alt_m))
+    speeds = {} if limits is None else dict(v_xy_max_mps=limits.v_xy_max_mps, v_up_max_mps=limits.v_up_max_mps,
+                                            v_down_max_mps=limits.v_down_max_mps)
+    lost = LostLimits(**{**dict(lost_overrides or {}), **speeds, "ground_z_ned_m": -float(ground_alt_m)})
     return formation.StepConfig(
         tuple(float(x) for x in goal_ned_m), float(goal_radius_m), lost=lost, peer_stale_s=timeouts.peer_stale_s,
         plan_stale_s=timeouts.plan_stale_s, leader_lost_s=timeouts.leader_lost_s,

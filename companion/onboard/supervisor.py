@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+import math
 import time
 from typing import Callable
 
@@ -200,8 +201,11 @@ class Supervisor:
         ret_alt = reading.return_alt_m if action is LossAction.RETURN else None
         if action is LossAction.RETURN and ret_alt is None:
             log.warning("cannot read %s: peers will model a loss as unknown", reading.return_alt_param)
-        self.loss = LossBehaviour(action, ret_alt, tuple(float(x) for x in self.home) if ret_alt is not None else None)
-        self.events.write("loss_behaviour", action=action.value, return_alt_m=ret_alt)
+        after = reading.gcs_timeout_s if reading.autopilot == "ardupilot" else reading.setpoint_timeout_s
+        after = float(after) if after is not None and math.isfinite(after) and after >= 0 else None
+        self.loss = LossBehaviour(action, ret_alt, tuple(float(x) for x in self.home) if ret_alt is not None else None,
+                                  after)
+        self.events.write("loss_behaviour", action=action.value, return_alt_m=ret_alt, after_s=after)
 
     def _takeoff(self, link: MavlinkLink) -> None:
         b, pers, s = self.budgets, self.pers, self.cfg.startup
@@ -318,7 +322,7 @@ class Supervisor:
         self._step_cfg = safety.step_config(self.goal, self.sc.goal.radius_m, self.cfg.timeouts, self.cfg.failsafe,
                                             self.cfg.limits, self.sc.ground_alt_m,
                                             self.cfg.failsafe.succession or tuple(self.followers),
-                                            downwash=formation.downwash_of(self.sc))
+                                            downwash=formation.downwash_of(self.sc), lost_overrides=self.cfg.lost)
         self.acting_leader: str | None = None   # after a leader loss with succession: who leads now
         self._lead_mpc = None
         fault = next((f for f in self.sc.faults if f.kind is FaultKind.STOP and f.vehicle == self.cfg.name
