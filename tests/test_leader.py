@@ -365,3 +365,20 @@ def test_capped_solve_that_fails_the_check_falls_back_on_the_rejoined_warm_start
     assert np.linalg.norm(end - prev_end) < 1e-3
     clear, _ = _dense_clearance(rr.trajectory, [WALL])
     assert clear >= ST.r_a_m - 1e-3
+
+
+def test_a_constraint_that_does_not_evaluate_counts_as_violated_never_as_met():
+    """IPOPT's trial points can overflow the element polynomials (NaN); the violation measure must then
+    say "violated" (inf), so such an iterate is solved again or rejected, never taken as feasible."""
+    nlp = LeaderPlanner(ST, [WALL])._nlp(4)
+    w = nlp.pack([Element(1.0, 0.0, 0.0, 1.0)] * 4)
+    p = nlp.params(START, 0.0, 0.0, 0.0, GOAL, 0.0, -10.0, 0.0, [WALL])
+    assert all(math.isfinite(v) for v in nlp.violation(w, p))
+    g = np.asarray(nlp.f_g(w, p)).ravel()
+    g[0] = np.nan
+
+    class _NaNg:
+        def __call__(self, *_):
+            return g
+    nlp.f_g = _NaNg()
+    assert nlp.violation(w, p)[0] == math.inf

@@ -731,7 +731,10 @@ class _LeaderNlp:
         lbg = self.lbg if lbg is None else lbg
         ubg = self.ubg if ubg is None else ubg
         g = np.asarray(self.f_g(w, p)).ravel()
-        v = np.maximum(np.maximum(lbg - g, g - ubg), 0.0)
+        bad = ~np.isfinite(g)
+        with np.errstate(invalid="ignore"):
+            v = np.maximum(np.maximum(lbg - g, g - ubg), 0.0)
+        v = np.where(bad, np.inf, v)                     # a constraint that did not evaluate is violated
         return float(np.max(v[:-4])), float(np.max(v[-4:]))
 
     def pack(self, elements: Sequence[Element]) -> np.ndarray:
