@@ -368,8 +368,8 @@ def test_capped_solve_that_fails_the_check_falls_back_on_the_rejoined_warm_start
 
 
 def test_a_constraint_that_does_not_evaluate_counts_as_violated_never_as_met():
-    """IPOPT's trial points can overflow the element polynomials (NaN); the violation measure must then
-    say "violated" (inf), so such an iterate is solved again or rejected, never taken as feasible."""
+    """If the constraints do not evaluate (NaN, as CasADi reported for the objective in a held-out forest),
+    the violation measure says "violated" (inf): such an iterate is solved again or rejected, never feasible."""
     nlp = LeaderPlanner(ST, [WALL])._nlp(4)
     w = nlp.pack([Element(1.0, 0.0, 0.0, 1.0)] * 4)
     p = nlp.params(START, 0.0, 0.0, 0.0, GOAL, 0.0, -10.0, 0.0, [WALL])
