@@ -370,3 +370,32 @@ def test_the_mpc_sees_a_moving_vehicles_columns_where_its_plan_puts_them_at_ever
     for k, b in enumerate(obs.boxes, 1):
         assert np.array_equal(objs.centres[k], b.centers_at(ts))
         assert np.array_equal(b.centers_from(plan.sample_many(ts)[0]), b.centers_at(ts))
+
+
+def test_a_successor_stuck_beside_its_reference_flies_the_way_back_to_it():
+    """The successor went round a lost leader's region that covered the goal and hovers 3 m beside its
+    reference (it cannot fly sideways; its MPC settles there). After ``stuck_s`` without progress it flies
+    the visibility-graph recovery reference to the reference's position, as a stuck follower does."""
+    succ = F.StepConfig((20.0, 0.0, -2.5), 0.5, succession=("f1",))
+    at_goal = Trajectory.stop_from_state(_cruise(x0=19.0).sample(0.0), F.HOVER_S)   # the reference: a hover
+    lost = F.PeerView("leader", np.array([19.0, 0.0, -2.5]), 30.0, at_goal, 30.0, alive=False, is_leader=True)
+    beside = Trajectory(0.0, np.array([19.0, 3.0, -2.5]), 0.0, [Element(0.0, 0.0, 0.0, 100.0)])
+    refs = []
+
+    def solve_lead(ref, obs, prev):
+        refs.append(ref)
+        return Res(SolveStatus.OK, beside)
+
+    mem = F.Memory(last_good_t_s=39.5)
+    for k in range(12):
+        t = 40.0 + 0.5 * k
+        out = F.follower_step(t, beside.sample(t), beside, mem, succ, lost, [], lambda *a: Res(SolveStatus.OK, beside),
+                              me="f1", solve_lead=solve_lead)
+        mem = out.memory
+        assert out.action is F.Action.SUCCEED and out.acting_leader == "f1"
+    ts = [40.0 + 0.5 * k for k in range(12)]
+    gap = [float(np.linalg.norm(r.sample(t).pos_ned_m - beside.sample(t).pos_ned_m)) for r, t in zip(refs, ts)]
+    assert all(g > 2.5 for g in gap[:8])             # tracking its reference (3 m away) while not yet stuck
+    assert mem.recovery is not None and refs[-1] is mem.recovery and gap[-1] < 0.5   # then the way back
+    end = mem.recovery.sample(mem.recovery.t_end_s).pos_ned_m
+    assert np.linalg.norm(end - mem.reference.sample(mem.recovery.t_end_s).pos_ned_m) < 0.05   # to the reference

@@ -128,3 +128,21 @@ def test_landing_points_separate_where_the_formation_really_hovers_not_the_nomin
     # the offset a vehicle flies from where it really is (tracking error included) ends at its point
     here, yaw = f3 + np.array([0.3, -0.2, 0.0]), 0.7
     assert np.allclose(landing_point(here, yaw, offset_to(here, yaw, pts["f3"]))[:2], pts["f3"])
+
+
+def test_a_landing_point_inside_a_lost_peers_footprint_moves_just_clear_of_it():
+    """A dead leader that landed by its failsafe somewhere in its region (footprint 4 x 2 m round the
+    goal): the vehicle landing at the goal moves to the nearest ring point that keeps its radius plus the
+    clearance from the footprint, away from its centre; a clear point stays where it is."""
+    from companion.core.landing import clear_of_footprints
+
+    fp = [((8.0, 1.0), (12.0, 3.0))]
+    goal = np.array([9.0, 2.0])
+    got = clear_of_footprints(goal, 0.25, fp, 0.5)
+    gap = np.linalg.norm(np.maximum(np.maximum(np.array(fp[0][0]) - got, got - np.array(fp[0][1])), 0.0))
+    assert gap >= 0.75 - 1e-9
+    assert np.linalg.norm(got - goal) <= 2.0 + 1e-9             # the nearest ring that is clear (4 x 0.5 m)
+    assert np.array_equal(clear_of_footprints([20.0, 2.0], 0.25, fp, 0.5), [20.0, 2.0])
+    assert np.array_equal(clear_of_footprints(goal, 0.25, [], 0.5), goal)
+    with pytest.raises(ValueError, match="no landing place"):
+        clear_of_footprints(goal, 0.25, [((-100.0, -100.0), (100.0, 100.0))], 0.5)

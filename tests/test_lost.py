@@ -67,6 +67,27 @@ def test_land_goes_straight_down_to_the_ground():
     assert not _contains([box], P + [6.0, 0.0, 0.0])
 
 
+def test_once_a_landing_peer_must_be_down_only_the_ground_under_it_is_blocked():
+    """P is 3 m up; with the failsafe at keep_s = 1.4 s and up to 1 m/s climbing before it (4.4 m high),
+    a land delay of 4 s and 0.15 m/s it is down by 1.4 + 4 + 4.4 / 0.15 = 34.7 s: from then on its region
+    is the ground slab (the air above is free again); a region that spans that instant stays the column."""
+    b = LossBehaviour(LossAction.LAND)
+    t_down = 1.4 + LIM.land_delay_s + (3.0 + 1.0 * 1.4) / LIM.land_speed_min_mps
+    (col,) = lost_region(P, None, t_down - 0.1, PeerMode.OFFBOARD, b, LIM)
+    assert col.name == "lost: land" and _contains([col], P)
+    (span,) = lost_region(P, None, t_down + 2.5, PeerMode.OFFBOARD, b, LIM, from_age_s=t_down - 1.0)
+    assert span == lost_region(P, None, t_down + 2.5, PeerMode.OFFBOARD, b, LIM, from_age_s=0.0)[0]
+    assert _contains([span], P)
+    (down,) = lost_region(P, None, t_down + 2.5, PeerMode.OFFBOARD, b, LIM, from_age_s=t_down + 0.1)
+    assert down.name == "lost: landed" and not _contains([down], P)
+    assert down.lo_ned_m[2] == pytest.approx(-LIM.landed_height_m) and down.hi_ned_m[2] == 0.0
+    assert down.lo_ned_m[:2] == col.lo_ned_m[:2] and down.hi_ned_m[:2] == col.hi_ned_m[:2]   # same footprint
+    assert _contains([down], np.array([P[0], P[1], -0.1]))
+    # a peer of unknown action never lands in the model
+    (unk,) = lost_region(P, None, 100.0, PeerMode.OFFBOARD, LossBehaviour(), LIM, from_age_s=99.0)
+    assert _contains([unk], P)
+
+
 def test_return_climbs_flies_home_at_its_altitude_and_lands_there():
     home = (0.0, 0.0, 0.0)
     boxes = lost_region(P, None, 5.0, PeerMode.OFFBOARD, LossBehaviour(LossAction.RETURN, 5.0, home), LIM)
@@ -97,6 +118,20 @@ def test_a_silent_peer_becomes_its_region_in_the_formation_step():
     fresh = F.peer_obstacles([F.PeerView("f2", P, 0.2, None, 0.2, alive=False, mode=PeerMode.OFFBOARD)], 0, cfg)
     young = lost_region(P, None, 0.2 + LIM.lookahead_s, PeerMode.OFFBOARD, LossBehaviour(), LIM)
     assert fresh.regions == young   # just lost, unknown action: grows from where it was
+
+
+def test_a_peer_that_must_have_landed_leaves_the_air_above_it_free_in_the_formation_step():
+    """Once a silent peer that lands must be down (lost_region's LANDED_REGION), the step keeps only the
+    ground slab: no downwash column above or below it (it stands disarmed), so a successor can reach a goal
+    above where it landed."""
+    cfg = F.StepConfig((0, 0, 0), 0.5, lost=LIM, downwash=F.Downwash(depth_m=3.0))
+    flying = F.peer_obstacles([F.PeerView("leader", P, 4.0, None, 4.0, alive=False, mode=PeerMode.OFFBOARD,
+                                          loss=LossBehaviour(LossAction.LAND))], 10.0, cfg)
+    assert flying.regions[0].name == "lost: land" and flying.columns          # still descending: columns
+    late = F.peer_obstacles([F.PeerView("leader", P, 60.0, None, 60.0, alive=False, mode=PeerMode.OFFBOARD,
+                                        loss=LossBehaviour(LossAction.LAND))], 70.0, cfg)
+    assert [b.name for b in late.regions] == ["lost: landed"] and late.columns == ()
+    assert not _contains(late.regions + late.columns, np.array([P[0], P[1], -2.5]))   # the air above it
 
 
 def test_while_it_keeps_its_last_setpoint_a_peer_flies_on_along_its_last_plan():

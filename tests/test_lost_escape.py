@@ -150,6 +150,10 @@ def test_while_solves_go_on_failing_inside_a_region_the_ladder_flies_the_way_out
     late = F.Memory(last_good_t_s=t - CFG.tail_max_s - 1.0)           # the hover stage of the ladder
     out = F._after_solve(t, st, res.trajectory, late, res, True, CFG, None, "mpc")
     assert out.action is F.Action.HOVER and out.plan is res.trajectory and "way out" in out.reason
-    # ... and the landing stage still lands (the ladder stays bounded)
-    done = F.Memory(last_good_t_s=t - CFG.tail_max_s - CFG.hover_s - 1.0)
+    # ... and instead of landing into the region (where the lost vehicle may be landing) for escape_max_s
+    escaping = F.Memory(last_good_t_s=t - CFG.tail_max_s - CFG.hover_s - 1.0)
+    out = F._after_solve(t, st, res.trajectory, escaping, res, True, CFG, None, "mpc")
+    assert out.action is F.Action.HOVER and out.plan is res.trajectory and "not landing in it" in out.reason
+    # ... then the ladder lands (it stays bounded)
+    done = F.Memory(last_good_t_s=t - CFG.tail_max_s - CFG.hover_s - CFG.escape_max_s - 1.0)
     assert F._after_solve(t, st, res.trajectory, done, res, True, CFG, None, "mpc").action is F.Action.LAND

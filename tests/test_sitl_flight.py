@@ -8,7 +8,6 @@ while streaming, OFFBOARD requested only after >= 1 s of stream and never reject
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -184,18 +183,9 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
                      f"contacts {passing}, ground-truth contacts {run.truth['collisions']}")
 
 
+@pytest.mark.fleet
 @pytest.mark.network
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("SITL_SUCCESSION"), reason=(
-    "opt-in (SITL_SUCCESSION=1, ~60-100 s) until it has passed on a quiet machine, see the xfail reason"))
-@pytest.mark.xfail(strict=False, reason=(
-    "known limitation: every vehicle publishes the Land the SITL runner configures (no Return region any more) "
-    "and the successor no longer stops where the dead leader hovered; but the dead leader's Land region "
-    "(its last commanded acceleration kept for keep_s = 1.4 s within a_dev = 1.0 m/s^2, plus braking: about "
-    "1.6 m round its path) can cover the goal and f2's slot: in the one valid run of 5 at load 7-18 (the "
-    "others: the starved simulator, every companion lost its autopilot link) f1 took over 1.0 s after the kill "
-    "with 0 contacts but ended 3.9 m from the goal (the leader landed 1.1 m from it) and f2, inside the region, "
-    "landed by the failure ladder"))
 def test_leader_companion_killed_the_first_follower_leads_the_formation_to_the_goal(tmp_path):
     """Leader loss with succession end to end: the leader's companion is killed (SIGKILL) mid-flight; its
     autopilot flies its offboard-loss failsafe (Land, as the SITL runner configures it); f1, first in the
@@ -215,10 +205,16 @@ def test_leader_companion_killed_the_first_follower_leads_the_formation_to_the_g
     f2_succ = [e for e in run.events["f2"] if e["ev"] == "succession"]
     assert f2_succ and f2_succ[0]["acting_leader"] == "f1"
     assert run.truth["collisions"] == 0, run.truth["contacts"]
-    # f1 ended where the leader would have: in the goal zone (plus its tracking tolerance)
-    names = [v["name"] for v in run.truth["vehicles"]]
-    track = run.truth["track"][-1]
-    i = names.index("f1")
-    f1_end = track[1 + 3 * i: 4 + 3 * i]
+    # f1 ended the formation as the leader would (a normal landing), hovering in the goal zone (plus its
+    # tracking tolerance): it got past the dead leader's region once that vehicle must have landed
+    landing = next(e for e in run.events["f1"] if e["ev"] == "landing")
+    assert landing["normal"], landing
+    hover = [e for e in run.events["f1"] if e["ev"] == "status" and e["t_v"] <= landing["t_v"] and e.get("pos")][-1]
     goal = sc.goal.pos_ned_m
-    assert math.dist(f1_end[:2], goal[:2]) <= sc.goal.radius_m + sc.goal.follower_tolerance_m, f1_end
+    assert math.dist(hover["pos"], goal) <= sc.goal.radius_m + sc.goal.follower_tolerance_m, hover["pos"]
+    # ... and landed clear of where the dead leader may have landed (its region's footprint), as did f2
+    names = [v["name"] for v in run.truth["vehicles"]]
+    end = {n: run.truth["track"][-1][1 + 3 * k: 4 + 3 * k] for k, n in enumerate(names)}
+    gap = min(math.dist(end["leader"][:2], end[n][:2]) - sc.vehicle("leader").radius_m - sc.vehicle(n).radius_m
+              for n in ("f1", "f2"))
+    assert gap >= sc.landing_clearance_m, (end, gap)

@@ -70,7 +70,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from companion.core.elements import Trajectory, TrajState
-from companion.core.lost import LossBehaviour, LostLimits, PeerMode, lost_region
+from companion.core.lost import LANDED_REGION, LossBehaviour, LostLimits, PeerMode, lost_region
 from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
 
@@ -239,6 +239,10 @@ class StepConfig:
     tail_max_s, hover_s : float
         The failure ladder: fly the tail at most ``tail_max_s`` since the last good solve, then hover
         ``hover_s``, then land.
+    escape_max_s : float
+        Inside a lost peer's region or a downwash column the ladder flies the MPC's checked way out
+        instead of hovering, and instead of landing (a landing there descends where the lost vehicle may
+        be) for at most this much longer, s; then it lands.
     max_solve_s : float
         A slower solve counts as failed (``math.inf``: never; the fast loop, whose budgets are lifted).
     lost : LostLimits
@@ -271,6 +275,7 @@ class StepConfig:
     leader_lost_land_at_once: bool = False
     tail_max_s: float = 2.0
     hover_s: float = 5.0
+    escape_max_s: float = 15.0
     max_solve_s: float = math.inf
     lost: LostLimits = LostLimits()
     succession: tuple[str, ...] = ()
@@ -473,10 +478,11 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
                     t_seen = float(p.state_t_s)   # the plans' own time base
                 flown = p.state_plan if p.state_plan is not None else p.plan   # the plan flown when last seen
                 lost = lost_region(p.pos_ned_m, p.vel_ned_mps, age, p.mode, p.loss, cfg.lost,
-                                   plan=flown, t_seen_s=t_seen)
+                                   plan=flown, t_seen_s=t_seen, from_age_s=p.state_age_s)
                 regions.extend(lost)
                 for b in lost:
-                    columns.extend(downwash_columns(b.lo_ned_m, b.hi_ned_m, cfg.downwash, gz, 0.0, p.name))
+                    if b.name != LANDED_REGION:   # a landed vehicle stands disarmed: no downwash either way
+                        columns.extend(downwash_columns(b.lo_ned_m, b.hi_ned_m, cfg.downwash, gz, 0.0, p.name))
             else:
                 if p.pos_ned_m is not None:
                     at = np.asarray(p.pos_ned_m, float).reshape(3)
@@ -590,6 +596,9 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
                            "solves failing: flying the checked way out of a region it is in, not hovering there")
         plan, mem = _hover(mem, state, current.limits)
         return StepOut(act, plan, mem, res, True, "solves failing: hovering")
+    if _is_escape(res) and since is not None and since <= cfg.tail_max_s + cfg.hover_s + cfg.escape_max_s:
+        return StepOut(Action.HOVER, res.trajectory, replace(mem, hovering=False), res, True,
+                       "solves failing: flying the checked way out of a region it is in, not landing in it")
     return StepOut(act, None, mem, res, True, "solves failing: landing")
 
 
@@ -801,14 +810,22 @@ def _succession_step(t_s, state, current, mem, cfg, leader, peers, solve, me, so
     if acting == me:
         if solve_lead is None:
             raise ValueError("follower_step: succession needs solve_lead")
+        from companion.core.follower import Slot
+
+        if mem.reference is None:   # just took over: a recovery towards its old slot no longer applies
+            mem = replace(mem, recovery=None, recovery_t_s=None, stuck_err_m=None, stuck_t_s=None)
         ref = mem.reference if mem.reference is not None else leader.plan
         ref = _braked_reference(t_s, _on_to_goal(t_s, ref, cfg, boxes), cfg)
         mem = replace(mem, reference=ref)
         obs = peer_obstacles(everyone, t_s, cfg)
-        res = solve_lead(ref, obs, mem.previous)
+        # dead ends as a follower's: stuck beside its reference (it went round a lost vehicle's region that
+        # covered the goal, and cannot fly sideways) it flies the visibility-graph way back to it
+        mem = _watch_dead_end(t_s, state, mem, cfg, ref, Slot(0.0, 0.0, 0.0), boxes)
+        res = solve_lead(mem.recovery if mem.recovery is not None else ref, obs, mem.previous)
         failed = solve_failed(res.status, float(res.solve_time_s), cfg.max_solve_s)
         out = _after_solve(t_s, state, current, mem, res, failed, cfg, None if failed else res.trajectory,
-                           "leading after the leader loss")
+                           "leading after the leader loss" if mem.recovery is None
+                           else "leading after the leader loss: recovering to the reference")
         act = Action.SUCCEED if out.action is Action.REPLAN else out.action
         return replace(out, action=act, obstacles=obs, lead_plan=ref, acting_leader=me,
                        reason=out.reason if act is not Action.SUCCEED else f"leader lost: {me} leads")

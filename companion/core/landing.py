@@ -149,6 +149,40 @@ def landing_points(leader_plan: Trajectory, t_s: float, layout: Mapping[str, Seq
     return out
 
 
+def clear_of_footprints(point_ne_m, radius_m: float, footprints: Sequence[tuple[Sequence[float], Sequence[float]]],
+                        clearance_m: float = 0.5) -> np.ndarray:
+    """The landing point nearest ``point_ne_m`` that keeps ``radius_m + clearance_m`` from every footprint.
+
+    ``footprints``: horizontal rectangles ``(lo_ne, hi_ne)`` where other vehicles may stand (a lost peer
+    that landed somewhere in its region, ``companion.core.lost``), already widened by their radius. The
+    point itself when it is clear; otherwise the first clear point on rings of ``clearance_m`` steps round
+    it, trying first the direction away from the footprints' centre (12 directions per ring). Raises
+    ``ValueError`` when nothing within ``_MAX_RINGS`` rings is clear.
+    """
+    p0 = np.asarray(point_ne_m, float)[:2]
+    rects = [(np.asarray(lo, float)[:2], np.asarray(hi, float)[:2]) for lo, hi in footprints]
+    need = float(radius_m) + float(clearance_m)
+
+    def free(xy):
+        return all(float(np.linalg.norm(np.maximum(np.maximum(lo - xy, xy - hi), 0.0))) >= need - 1e-9
+                   for lo, hi in rects)
+
+    if free(p0):
+        return p0
+    if not clearance_m > 0:
+        raise ValueError(f"landing clearance must be > 0, got {clearance_m}")
+    centre = np.mean([0.5 * (lo + hi) for lo, hi in rects], axis=0)
+    away = p0 - centre
+    a0 = math.atan2(away[1], away[0]) if np.linalg.norm(away) > 1e-6 else 0.0
+    for k in range(1, _MAX_RINGS + 1):
+        for j in sorted(range(_DIRECTIONS), key=lambda j: min(j, _DIRECTIONS - j)):
+            a = a0 + 2 * math.pi * j / _DIRECTIONS
+            cand = p0 + k * clearance_m * np.array([math.cos(a), math.sin(a)])
+            if free(cand):
+                return cand
+    raise ValueError(f"no landing place clear of the footprints within {_MAX_RINGS * clearance_m} m")
+
+
 def offset_to(pos_ned_m, yaw_rad: float, point_ne_m) -> np.ndarray:
     """The ``(forward_m, right_m)`` offset in the heading ``yaw_rad`` from ``pos_ned_m`` to the horizontal
     point ``point_ne_m`` (the inverse of :func:`landing_point`)."""

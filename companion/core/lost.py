@@ -27,7 +27,9 @@ Model (:func:`lost_region`)
   per second. An unknown action (or a mode a pilot chose) never stops the growth.
 - Then the failsafe, from that free-flight box plus its braking distance (``v^2 / (2 a_max)``: from its
   plan's velocity plus the deviation, axis by axis, when its plan is known; else from ``v_xy_max``):
-  ``HOLD`` stays there; ``LAND`` extends the box down to the ground; ``RETURN`` extends it up to the return
+  ``HOLD`` stays there; ``LAND`` extends the box down to the ground, and once it must be down (the
+  failsafe's start plus ``land_delay_s`` plus its height over ``land_speed_min_mps``) the box is only the
+  ground slab under it (``landed_height_m``): a landed vehicle no longer blocks the air above it; ``RETURN`` extends it up to the return
   altitude, adds a corridor of boxes along the straight line home at that altitude and the landing column
   at home.
 """
@@ -40,6 +42,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.obstacles import Box
+
+
+#: the name of a landing peer's region once it must be on the ground (no downwash: its motors are off)
+LANDED_REGION = "lost: landed"
 
 
 class LossAction(enum.Enum):
@@ -146,6 +152,14 @@ class LostLimits:
         (:func:`last_command_mps2`).
     a_cmd_max_mps2 : float
         Horizontal acceleration its setpoint layer can command (its tilt limit), m/s^2.
+    land_delay_s, land_speed_min_mps : float
+        A landing failsafe starts descending at most ``land_delay_s`` after it engages (ArduCopter's
+        failsafe LAND hovers 4 s first) and descends at least ``land_speed_min_mps`` on average down to
+        the ground. Measured (docs/AUTOPILOTS.md, from about 2.5 m): PX4 SIH stood within 0.3 m of the
+        ground 14.3 s after its companion was killed, ArduCopter SITL 10.4 s; the defaults (4 s, 0.15 m/s)
+        give 23 s.
+    landed_height_m : float
+        How high above the ground a landed vehicle's centre may be, m (its region once it must be down).
     """
 
     v_xy_max_mps: float = 3.0
@@ -165,23 +179,31 @@ class LostLimits:
     kv_xy_ps: float = 2.5
     kv_z_ps: float = 3.5
     a_cmd_max_mps2: float = 3.6
+    land_delay_s: float = 4.0
+    land_speed_min_mps: float = 0.15
+    landed_height_m: float = 0.3
 
     def __post_init__(self):
-        for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
+        for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m",
+                  "land_speed_min_mps"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"LostLimits.{k} must be > 0")
-        if not (self.keep_s >= 0 and self.keep_margin_s >= 0 and self.lookahead_s >= 0):
-            raise ValueError("LostLimits.keep_s, keep_margin_s and lookahead_s must be >= 0")
+        if not (self.keep_s >= 0 and self.keep_margin_s >= 0 and self.lookahead_s >= 0 and self.land_delay_s >= 0
+                and self.landed_height_m >= 0):
+            raise ValueError("LostLimits.keep_s, keep_margin_s, lookahead_s, land_delay_s and landed_height_m "
+                             "must be >= 0")
 
 
 _MODE_ACTION = {PeerMode.HOLD: LossAction.HOLD, PeerMode.LAND: LossAction.LAND, PeerMode.RETURN: LossAction.RETURN}
 
 
 def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour: LossBehaviour,
-                limits: LostLimits, plan=None, t_seen_s: float | None = None) -> tuple[Box, ...]:
-    """Boxes of centre positions a peer last seen ``age_s`` ago at ``pos_ned_m`` may occupy from now on
-    (see the module docstring). ``plan`` (a ``Trajectory``) and ``t_seen_s`` (when it was last seen):
-    its last published plan, followed while it keeps its last setpoint."""
+                limits: LostLimits, plan=None, t_seen_s: float | None = None,
+                from_age_s: float | None = None) -> tuple[Box, ...]:
+    """Boxes of centre positions a peer last seen at ``pos_ned_m`` may occupy at any time from
+    ``from_age_s`` (default ``age_s``) until ``age_s`` after it was seen (see the module docstring).
+    ``plan`` (a ``Trajectory``) and ``t_seen_s`` (when it was last seen): its last published plan, followed
+    while it keeps its last setpoint."""
     p = np.asarray(pos_ned_m, float).reshape(3)
     v = np.zeros(3) if vel_ned_mps is None else np.asarray(vel_ned_mps, float).reshape(3)
     age = math.inf if age_s is None or not math.isfinite(age_s) else max(0.0, float(age_s))
@@ -235,7 +257,13 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
     if action is LossAction.HOLD:
         return (_box(lo, hi, limits, "lost: hold"),)
     if action is LossAction.LAND:
-        hi[2] = max(hi[2], limits.ground_z_ned_m)
+        gz = limits.ground_z_ned_m
+        hi[2] = max(hi[2], gz)
+        t_down = t_fs + limits.land_delay_s + max(0.0, gz - float(lo[2])) / limits.land_speed_min_mps
+        start = age if from_age_s is None or not math.isfinite(from_age_s) else max(0.0, float(from_age_s))
+        if math.isfinite(t_fs) and start >= t_down:
+            lo[2], hi[2] = gz - limits.landed_height_m, gz
+            return (_box(lo, hi, limits, LANDED_REGION),)
         return (_box(lo, hi, limits, "lost: land"),)
     home = np.asarray(behaviour.home_ned_m, float)
     ret_z = min(home[2] - float(behaviour.return_alt_m), lo[2])   # PX4: never descends to return

@@ -372,6 +372,9 @@ class FailsafeConfig:
         Fly the last good plan's tail at most this long, s (default 2.0).
     mpc_hover_s : float
         Then hover this long before landing, s (default 5.0).
+    mpc_escape_max_s : float
+        Inside a lost peer's region or a downwash column the checked way out is flown instead of the
+        hover and, for at most this much longer, instead of the landing, s (default 15.0).
     on_peer_lost : PeerLostAction
         ``"stopped_obstacle"``.
     geofence_land_after_s : float
@@ -406,6 +409,7 @@ class FailsafeConfig:
     on_mpc_failure: MpcFailureAction = MpcFailureAction.TAIL_THEN_HOVER_THEN_LAND
     mpc_tail_max_s: float = 2.0
     mpc_hover_s: float = 5.0
+    mpc_escape_max_s: float = 15.0
     on_peer_lost: PeerLostAction = PeerLostAction.STOPPED_OBSTACLE
     geofence_land_after_s: float = 5.0
     succession: tuple[str, ...] = ()
@@ -1074,6 +1078,7 @@ def _build(L: _Layers, fleet: str, type_name: str | None, vpath: Path, fpath: Pa
         on_mpc_failure=L.choice("failsafe.on_mpc_failure", MpcFailureAction, fs_defaults.on_mpc_failure),
         mpc_tail_max_s=L.number("failsafe.mpc_tail_max_s", 2.0, lo=0, hi=60, unit="s"),
         mpc_hover_s=L.number("failsafe.mpc_hover_s", 5.0, lo=0, hi=600, unit="s"),
+        mpc_escape_max_s=L.number("failsafe.mpc_escape_max_s", 15.0, lo=0, hi=600, unit="s"),
         on_peer_lost=L.choice("failsafe.on_peer_lost", PeerLostAction, fs_defaults.on_peer_lost),
         geofence_land_after_s=L.number("failsafe.geofence_land_after_s", 5.0, lo=0, hi=600, unit="s"),
         succession=L.names("failsafe.succession"),

@@ -204,6 +204,7 @@ class PlannerLoop:
         """Act on one formation step: log it (what it saw, what it chose and why) and its solve, adopt its
         plan, report its decision, ask to land."""
         self._mem = out.memory
+        self.lost_regions = tuple(out.obstacles.regions)   # where silent peers may be (landing keeps off them)
         self._log_step(out, vt, t_plan, views)
         if out.result is not None:
             self._log_solve(t_plan, out.result, used=not out.failed)

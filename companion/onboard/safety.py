@@ -238,7 +238,8 @@ def step_config(goal_ned_m, goal_radius_m: float, timeouts: TimeoutsConfig, fail
         plan_stale_s=timeouts.plan_stale_s, leader_lost_s=timeouts.leader_lost_s,
         leader_lost_land_after_s=failsafe.leader_lost_land_after_s,
         leader_lost_land_at_once=failsafe.on_leader_lost is LeaderLostAction.LAND,
-        tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, max_solve_s=timeouts.max_solve_s,
+        tail_max_s=failsafe.mpc_tail_max_s, hover_s=failsafe.mpc_hover_s, escape_max_s=failsafe.mpc_escape_max_s,
+        max_solve_s=timeouts.max_solve_s,
         succession=tuple(succession) if failsafe.on_leader_lost is LeaderLostAction.SUCCEED else (),
         downwash=formation.Downwash() if downwash is None else downwash)
 

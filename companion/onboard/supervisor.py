@@ -556,6 +556,7 @@ class Supervisor:
             off = offset_to(pos, yaw, point)
         else:                      # no leader plan at hand: the nominal slots
             off = self.sc.landing_offsets().get(self.cfg.name)
+        off = self._clear_of_lost(pos, yaw, np.zeros(2) if off is None else off)
         if off is None or float(np.linalg.norm(off)) < 0.05:
             return
         plan = landing_plan(vt, np.asarray(pos, float), yaw, off, limits=self.limits)
@@ -564,6 +565,31 @@ class Supervisor:
         self.events.write("landing_move", t_v=vt, offset_m=[float(x) for x in off], move_s=t_move)
         self._wait(lambda: self.link.link_lost or self._stop_req.is_set()
                    or self.link.vehicle_time_unix_s() >= vt + t_move, t_move + 2.0, 0.05)
+
+    def _clear_of_lost(self, pos, yaw: float, off):
+        """The landing offset moved, if needed, so that the vehicle lands clear of where a silent peer may
+        stand (its lost region's footprint, widened by the largest vehicle radius; e.g. a dead leader that
+        landed by its failsafe near the goal). Unchanged when nothing is lost or nothing is clear."""
+        from companion.core.landing import clear_of_footprints, landing_point, offset_to
+
+        regions = [b for b in getattr(self, "lost_regions", ()) if b.name.startswith("lost")]
+        if not regions:
+            return off
+        r_other = max(v.radius_m for v in self.sc.vehicles)
+        prints = [(np.asarray(b.lo_ned_m[:2]) - r_other, np.asarray(b.hi_ned_m[:2]) + r_other) for b in regions]
+        want = landing_point(pos, yaw, off)[:2]
+        try:
+            got = clear_of_footprints(want, self.sc.vehicle(self.cfg.name).radius_m, prints,
+                                      self.sc.landing_clearance_m)
+        except ValueError as exc:
+            log.warning("landing point: %s; landing where planned", exc)
+            return off
+        if float(np.linalg.norm(got - want)) > 1e-6:
+            self.events.write("landing_clear_of_lost", planned=[float(x) for x in want], point=[float(x) for x in got],
+                              regions=[b.name for b in regions])
+            log.info("landing %.1f m from the planned point, clear of a lost peer's region",
+                     float(np.linalg.norm(got - want)))
+        return offset_to(pos, yaw, got)
 
     def _landing_point(self, vt: float):
         """This vehicle's landing point (``Scenario.landing_points``) on the leader's plan the formation flew:
