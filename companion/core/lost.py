@@ -29,8 +29,8 @@ Model (:func:`lost_region`)
   plan's velocity plus the deviation, axis by axis, when its plan is known; else from ``v_xy_max``):
   ``HOLD`` stays there; ``LAND`` extends the box down to the ground, and once it must be down (the
   failsafe's start plus ``land_delay_s`` plus its height over ``land_speed_min_mps``) the box is only the
-  ground slab under it (``landed_height_m``): a landed vehicle no longer blocks the air above it; ``RETURN`` extends it up to the return
-  altitude, adds a corridor of boxes along the straight line home at that altitude and the landing column
+  ground slab under it (``landed_height_m``): a landed vehicle no longer blocks the air above it;
+  ``RETURN`` extends it up to the return altitude, adds a corridor of boxes along the straight line home at that altitude and the landing column
   at home.
 """
 from __future__ import annotations
@@ -128,7 +128,7 @@ class LostLimits:
         Added to a published timeout: how much later than its timeout the failsafe was seen to act, s.
         0.4 s: PX4 SIH flew the last attitude setpoint for 1.41 s with ``COM_OF_LOSS_T`` = 1 s
         (docs/AUTOPILOTS.md); ArduCopter SITL switched to LAND 1.4 s after the kill with
-        ``FS_GCS_TIMEOUT`` = 2 s (it counts the heartbeats already in flight), inside the margin.
+        ``FS_GCS_TIMEOUT`` = 2 s (docs/AUTOPILOTS.md), before its timeout.
     corridor_step_m : float
         Spacing of the boxes along a return corridor, m.
     lookahead_s : float
