@@ -308,3 +308,18 @@ def test_a_fallback_tail_that_fails_the_clearance_now_escalates_to_a_checked_sto
     # without the blocker the tail passes the same check and is flown
     ok = broken.solve(t2, first.trajectory.sample(t2), leader, previous=first)
     assert ok.status is SolveStatus.FALLBACK
+
+
+@pytest.mark.parametrize("seed", [1002, 1003])
+def test_the_symmetry_bend_never_starts_the_solver_deeper_in_an_object_than_the_warm_start(seed):
+    """The benchmark's N = 10 closed loops whose early re-plans once failed (the bend for an object dead
+    ahead ran the warm start into a box beside it; the solver hit its iteration cap inside the penalty and
+    the plan failed the check): every re-plan is now a checked plan, within well under the cap."""
+    from companion.ground.bench import closed_loop
+
+    s = FollowerSettings(n_elements=10)
+    rec = closed_loop(s, 6, 3, 10, seed=seed)
+    assert all(r["status"] in (SolveStatus.OK, SolveStatus.SUBOPTIMAL) for r in rec), \
+        [(r["status"], r["iters"]) for r in rec]
+    assert min(r["clear"] for r in rec) >= s.r_a_m - 1e-3
+    assert max(r["iters"] for r in rec) < s.max_iter

@@ -998,7 +998,7 @@ class FollowerMPC:
         lateral = float((objs.centres[o, j] - pos[j]) @ right)
         if abs(lateral) > 0.1:
             return guess, g_traj  # not a symmetric blockage: the solver picks the side itself
-        guess = seed
+        guess_in, guess = guess, seed
         turn = 1.0 if abs(lateral) < 0.05 else -math.copysign(1.0, lateral)
         k_close = min(int((flat_t[j] - t_s) // s.dt_s), len(guess) - 1)
         n_turn = max(1, (k_close + 1) // 2)
@@ -1006,7 +1006,13 @@ class FollowerMPC:
         new = [Element(e.v_tau_mps, e.v_nu_mps, om if k < n_turn else (-om if k < 2 * n_turn else e.omega_radps),
                        e.duration_s) for k, e in enumerate(guess)]
         new = [self._clip(e) for e in new]
-        return new, Trajectory(t_s, state.pos_ned_m, state.yaw_rad, new, v0t, v0n, s.limits)
+        b_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, new, v0t, v0n, s.limits)
+        # a bend that runs deeper into an object (another one, beside the blockage) than the warm start
+        # does is no help: the solver then starts far inside the penalty and spends its iterations there
+        if float(objs.clearance(b_traj.positions_many(flat_t)).min()) < \
+                float(objs.clearance(g_traj.positions_many(flat_t)).min()):
+            return guess_in, g_traj
+        return new, b_traj
 
     # -- detour guesses round a blocking object --------------------------------------------------
     def _detour_elements(self, t_s, state, leader_plan, objs, flat_t, tgt, previous):
