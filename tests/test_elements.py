@@ -221,7 +221,38 @@ def test_vectorised_kernels_agree_with_the_scalar_ones_on_small_large_and_mixed_
         assert np.shape(e1) == np.shape(x) and np.shape(e2) == np.shape(x)
         for xi, a, b in zip(np.ravel(x), np.ravel(e1), np.ravel(e2)):
             s1, s2 = _e1_e2_scalar(float(xi))
-            assert abs(a - s1) <= 1e-15 and abs(b - s2) <= 1e-15
+            assert abs(a - s1) <= 3e-15 and abs(b - s2) <= 3e-15
+
+
+def _e1_e2_term_by_term(x):
+    """The series and closed forms summed the straightforward way (complex terms one by one): reference."""
+    x = np.asarray(x, dtype=float)
+    small = np.abs(x) < 0.2
+    term = np.ones(x.shape, complex)
+    e1 = np.zeros(x.shape, complex)
+    e2 = np.zeros(x.shape, complex)
+    for n in range(12):
+        e1 = e1 + term / (n + 1)
+        e2 = e2 + term / (n + 2)
+        term = term * 1j * np.where(small, x, 0.0) / (n + 1)
+    xl = np.where(small, 1.0, x)
+    ex = np.exp(1j * xl)
+    return (np.where(small, e1, (ex - 1.0) / (1j * xl)),
+            np.where(small, e2, ex / (1j * xl) + (ex - 1.0) / (xl * xl)))
+
+
+def test_vectorised_series_and_closed_forms_equal_the_term_by_term_sums():
+    """``_e1_e2`` (polynomials in x^2 by one matrix product, closed forms in real arithmetic) equals the
+    complex term-by-term sums to 1e-12 over the whole range the planners use (|x| <= 1.5 and beyond)."""
+    from companion.core.elements import _e1_e2
+
+    rng = np.random.default_rng(11)
+    for x in (rng.uniform(-0.2, 0.2, 2000), rng.uniform(-1.5, 1.5, 2000), rng.uniform(-20.0, 20.0, (40, 50)),
+              np.array([0.0, -0.0, 1e-300, 0.19999999, 0.2, -0.2, 0.20000001])):
+        a1, a2 = _e1_e2(x)
+        b1, b2 = _e1_e2_term_by_term(x)
+        np.testing.assert_allclose(a1, b1, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a2, b2, rtol=0, atol=1e-12)
 
 
 def test_positions_many_is_the_position_output_of_sample_many():

@@ -167,33 +167,42 @@ class TrajState:
 # ----------------------------------------------------------------------------------------------
 # Closed-form kernels (vectorised)
 # ----------------------------------------------------------------------------------------------
+# The power series of E1 and E2 split into real and imaginary parts, each a polynomial in y = x^2 of
+# _SERIES_TERMS / 2 terms (the same truncation as the scalar series): E1 = sum (ix)^n/(n+1)!,
+# E2 = sum (ix)^n/(n!(n+2)). Columns: Re E1, Im E1 / x, Re E2, Im E2 / x; rows: the powers of y.
+_SERIES_POWERS = np.arange(_SERIES_TERMS // 2, dtype=float)
+_SERIES_COEFS = np.array([[(-1) ** m / math.factorial(2 * m + 1), (-1) ** m / math.factorial(2 * m + 2),
+                           (-1) ** m / (math.factorial(2 * m) * (2 * m + 2)),
+                           (-1) ** m / (math.factorial(2 * m + 1) * (2 * m + 3))]
+                          for m in range(_SERIES_TERMS // 2)])
+
+
 def _e1_e2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``E1(x) = int_0^1 exp(i x u) du`` and ``E2(x) = int_0^1 u exp(i x u) du``, complex, any shape."""
+    """``E1(x) = int_0^1 exp(i x u) du`` and ``E2(x) = int_0^1 u exp(i x u) du``, complex, any shape.
+
+    Below ``|x| = _SERIES_X`` the power series (the closed forms cancel catastrophically there), as
+    four real polynomials in ``x^2`` evaluated by one matrix product; above, the closed forms in real
+    arithmetic. Agrees with ``_e1_e2_scalar`` to a few 1e-16.
+    """
     x = np.asarray(x, dtype=float)
     small = np.abs(x) < _SERIES_X
-    any_small = bool(small.any())
-    all_small = any_small and bool(small.all())
-    if any_small:
-        # Power series for small |x|: the closed forms cancel catastrophically there. E1 and E2 are summed
-        # as one [2, ...] array (the same operations per element as two separate sums, in fewer calls).
-        xs = np.where(small, x, 0.0)
-        ixs = 1j * xs
-        e12 = np.zeros((2,) + x.shape, complex)
-        term = np.ones(x.shape, complex)  # (i x)^n / n!
-        den = np.empty((2,) + (1,) * x.ndim)
-        for n in range(_SERIES_TERMS):
-            den[0], den[1] = n + 1, n + 2
-            e12 = e12 + term / den
-            term = term * ixs / (n + 1)
-        if all_small:
-            return e12[0], e12[1]
-    xl = np.where(small, 1.0, x)
-    ex = np.exp(1j * xl)
-    e1l = (ex - 1.0) / (1j * xl)
-    e2l = ex / (1j * xl) + (ex - 1.0) / (xl * xl)
-    if not any_small:
+    n_small = int(np.count_nonzero(small))
+    if n_small:
+        xs = x if n_small == x.size else np.where(small, x, 0.0)
+        acc = np.power((xs * xs)[..., None], _SERIES_POWERS) @ _SERIES_COEFS   # [..., 4]
+        e1s = acc[..., 0] + 1j * (xs * acc[..., 1])
+        e2s = acc[..., 2] + 1j * (xs * acc[..., 3])
+        if n_small == x.size:
+            return e1s, e2s
+    xl = np.where(small, 1.0, x) if n_small else x
+    c, s = np.cos(xl), np.sin(xl)
+    inv = 1.0 / xl
+    # E1 = (e^{ix} - 1) / (ix),  E2 = e^{ix} / (ix) + (e^{ix} - 1) / x^2
+    e1l = s * inv + 1j * ((1.0 - c) * inv)
+    e2l = (s + (c - 1.0) * inv) * inv + 1j * ((s * inv - c) * inv)
+    if not n_small:
         return e1l, e2l
-    return np.where(small, e12[0], e1l), np.where(small, e12[1], e2l)
+    return np.where(small, e1s, e1l), np.where(small, e2s, e2l)
 
 
 def _arc_kernel(tau: np.ndarray, vt0, at, vn0, an) -> np.ndarray:

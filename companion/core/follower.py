@@ -535,6 +535,36 @@ class _Problem:
     lift_x: np.ndarray = None   # decision indices of the lifted sample positions (order of the "lift" rows)
     compiled: bool = False      # the solver runs compiled functions from the on-disk cache
     library: str | None = None  # that shared object
+    g_eval: object = None       # the constraint function to evaluate numerically: the compiled one if any
+
+
+class _InPlace:
+    """A CasADi function evaluated in place on numpy arrays (``Function.buffer``).
+
+    Calling a CasADi function from Python converts every argument to a ``DM`` and every result back,
+    ~0.2 ms a call for the follower's vectors; a buffer evaluates on fixed numpy arrays instead. One per
+    ``FollowerMPC`` (a buffer holds its own solver memory, so followers in different threads do not
+    share one). ``__call__`` returns the result arrays themselves: copy what must outlive the next call.
+    """
+
+    def __init__(self, fn):
+        self._buf, self._eval = fn.buffer()
+        self.args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args) -> list:
+        for dst, a in zip(self.args, args):
+            dst[:] = a
+        self._eval()
+        return self.res
+
+    def stats(self) -> dict:
+        """The statistics of the last evaluation (``Function.stats`` of this buffer's memory)."""
+        return self._buf.stats()
 
 
 _CACHE: dict = {}
@@ -716,9 +746,15 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop", compiled: CompiledF
     log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s, %s", N, W.numel(), G.numel(), build,
              f"compiled ({library})" if library is not None else ("jit" if s.jit else "interpreted"))
     lift_x = np.array([ui.start + _NC + i for ui in u_index for i in range(nu - _NC)], int)
+    g_eval = g_fun
+    if library is not None:
+        try:  # the same expression compiled (the library holds the solver's nlp_g(x, p) -> g)
+            g_eval = ca.external("nlp_g", str(library))
+        except Exception as exc:  # noqa: BLE001 - interpreted then
+            log.warning("compiled nlp_g of %s could not be loaded (%s): interpreted", library, exc)
     return _Problem(solver, f_fun, g_fun, W.numel(), G.numel(), P.numel(), np.array(lbg), np.array(ubg),
                     x_index, u_index, layout, build, f_fun, spf, np.array(kind), lift_x,
-                    library is not None, str(library) if library is not None else None)
+                    library is not None, str(library) if library is not None else None, g_eval)
 
 
 def get_problem(s: FollowerSettings, solver_name: str = "fatrop",
@@ -788,6 +824,8 @@ class FollowerMPC:
         self._slot_memo = None
         self._traj_memo: dict = {}
         self._ix: dict | None = None
+        self._solver_call: _InPlace | None = None   # built on first use (see ``_InPlace``)
+        self._g_call: _InPlace | None = None
 
     # -- times ---------------------------------------------------------------------------------
     def _sample_times(self, t_s: float) -> np.ndarray:
@@ -963,10 +1001,12 @@ class FollowerMPC:
         """
         pr = self.problem
         ix = self._layout()
+        if self._g_call is None:
+            self._g_call = _InPlace(pr.g_eval)
         w = np.array(w0, float)
-        g = np.asarray(pr.nlp_g(w, p)).ravel()
+        g = self._g_call(w, p)[0]
         w[pr.lift_x] -= g[ix["g_lift"]]
-        g = np.asarray(pr.nlp_g(w, p)).ravel()
+        g = self._g_call(w, p)[0]
         for col, rows in ((ix["x_pen"], ix["g_pen"]), (ix["x_fd"], ix["g_fd"])):
             need = float(np.max(g[rows] + w[col[0]], initial=0.0))  # constraint rows: value - m
             w[col] = np.clip(need, lbx[col], ubx[col])
@@ -1149,11 +1189,15 @@ class FollowerMPC:
     # -- solve -------------------------------------------------------------------------------------
     def _run(self, inst: _Instance):
         pr = self.problem
-        sol = pr.solver(x0=inst.w0, p=inst.p, lbx=inst.lbx, ubx=inst.ubx, lbg=inst.lbg, ubg=inst.ubg)
-        st = pr.solver.stats()
-        w = np.asarray(sol["x"]).ravel()
-        return w, float(sol["f"]), bool(st.get("success", False)), int(st.get("iter_count", 0) or 0), \
-            str(st.get("return_status", ""))
+        if self._solver_call is None:
+            assert pr.solver.name_in() == ["x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"]
+            self._solver_call = _InPlace(pr.solver)
+        call = self._solver_call
+        # inputs x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 (no multiplier warm start: zeros)
+        res = call(inst.w0, inst.p, inst.lbx, inst.ubx, inst.lbg, inst.ubg, 0.0, 0.0)
+        st = call.stats()
+        return res[0].copy(), float(res[1][0]), bool(st.get("success", False)), \
+            int(st.get("iter_count", 0) or 0), str(st.get("return_status", ""))
 
     def elements_from_w(self, w: np.ndarray) -> list[Element]:
         s, pr = self.settings, self.problem
