@@ -252,3 +252,53 @@ def test_ground_contact_is_a_collision_in_the_metrics():
     m = compute_metrics(rec)
     assert m["min_ground_clearance_m"] == pytest.approx(-0.13 - 0.35)
     assert [c["a"] for c in m["collisions"] if c["kind"] == "ground"] == ["f1"]
+
+
+def test_metrics_give_each_vehicles_in_flight_solve_wall_and_cpu_time():
+    """Every re-plan is timed around the planner call (wall and the planner thread's CPU time): the metrics
+    give both per vehicle, over the same re-plans, and the CPU time never exceeds the wall time."""
+    sc = loads(PAIR, "pair.toml")
+    f = fly_fast(sc, record_dt_s=0.1, time_limit_s=6.0)
+    rec, m = f.record, f.metrics
+    replans = [s for s in rec.solves if s.kind == "replan"]
+    for name in ("leader", "f1"):
+        mine = [s for s in replans if s.vehicle == name]
+        assert mine, name
+        assert all(0.0 < s.cpu_time_s <= s.wall_time_s + 5e-4 for s in mine), \
+            [(s.cpu_time_s, s.wall_time_s) for s in mine]
+        # the planner's own solve time is inside the timed call
+        assert all(s.solve_time_s <= s.wall_time_s + 5e-4 for s in mine)
+        wall, cpu = m["solve_wall_ms_by_vehicle"][name], m["solve_cpu_ms_by_vehicle"][name]
+        assert wall["n"] == cpu["n"] == len(mine)
+        for k in ("p50", "p99", "max"):
+            assert 0.0 < cpu[k] <= wall[k] + 0.5, (name, k, cpu, wall)
+        assert wall["max"] == pytest.approx(max(s.wall_time_s for s in mine) * 1e3)
+    initial = [s for s in rec.solves if s.kind == "initial"]
+    assert initial and 0.0 < initial[0].cpu_time_s <= initial[0].wall_time_s + 5e-4
+
+
+def test_the_solve_timer_tells_waiting_from_work():
+    """A call that waits (here: sleeps, as a planner thread starved of CPU does) shows wall >> CPU; a call
+    that computes shows CPU close to its wall time only when it had a core, so only CPU > 0 is asserted."""
+    import time
+
+    from companion.onboard.solve_timing import SolveTimer
+
+    timer = SolveTimer()
+    assert timer.take() is None
+    assert timer.wrap(lambda x: x + 1)(1) == 2
+    spent = timer.take()
+    assert spent is not None and 0.0 <= spent.cpu_s <= spent.wall_s and timer.take() is None
+    timer.wrap(time.sleep)(0.05)
+    waited = timer.take()
+    assert waited.wall_s >= 0.05 and waited.cpu_s < 0.02
+    timer.wrap(lambda: sum(i * i for i in range(200000)))()
+    worked = timer.take()
+    assert 0.0 < worked.cpu_s <= worked.wall_s
+
+    def boom():
+        raise RuntimeError("solver crashed")
+
+    with pytest.raises(RuntimeError):
+        timer.wrap(boom)()
+    assert timer.take() is not None   # timed also when the planner raises

@@ -322,6 +322,16 @@ def test_every_run_folder_holds_what_each_vehicle_decided_and_why(flight):
                 assert any(s["new_plan"] for s in by_t.get(p["t_plan"], [])), p["seq"]
         for s in (s for s in solves if s["kind"] != "initial"):   # every re-plan solve belongs to a logged step
             assert s["status"] and s["solve_ms"] >= 0 and any(st["solved"] for st in by_t.get(s["t_v"], [])), s
+        for s in (s for s in solves if s["kind"] != "non_solve"):   # each planner call timed around it
+            assert 0.0 < s["cpu_ms"] <= s["wall_ms"] + 0.5 and s["solve_ms"] <= s["wall_ms"] + 0.5, s
+    # and the flight's metrics give them per vehicle (wall >> CPU would be the planner starved of a core)
+    from companion.ground.report import compute_metrics
+
+    m = compute_metrics(run.record)
+    for v in sc.vehicles:
+        wall, cpu = m["solve_wall_ms_by_vehicle"][v.name], m["solve_cpu_ms_by_vehicle"][v.name]
+        assert wall["n"] == cpu["n"] > 0 and all(0.0 < cpu[k] <= wall[k] + 0.5 for k in ("p50", "p99", "max")), \
+            (v.name, wall, cpu)
         for d in (e for e in ev if e["ev"] == "decision"):
             assert d["reason"] and d["action"] and d["failsafe"], d
         if v.name != "f2":

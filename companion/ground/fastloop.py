@@ -51,6 +51,7 @@ from companion.core.history import History
 from companion.core.lost import LostLimits, PeerMode
 from companion.core.results import SolveStatus
 from companion.onboard import codecache
+from companion.onboard.solve_timing import SolveTimer
 from companion.scenario import FaultKind, Role, Scenario, Slot
 
 log = logging.getLogger(__name__)
@@ -146,6 +147,8 @@ class SolveRecord:
     min_clearance_m: float
     message: str = ""
     kind: str = "replan"   # "initial" (the leader's one-off plan), "replan", "non_solve" (arriving: no optimisation)
+    wall_time_s: float = math.nan   # the planner call timed around it by its caller (``SolveTimer``); nan: untimed
+    cpu_time_s: float = math.nan    # the calling thread's CPU time over that call
 
 
 @dataclass(frozen=True)
@@ -344,10 +347,15 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     solves: list[SolveRecord] = []
     stop_times: dict[str, float] = {}
 
+    timer = SolveTimer()   # wall and CPU time of every planner call (SolveRecord.wall_time_s / cpu_time_s)
+
     def record_solve(name, t, res, kind=None):
+        spent = timer.take()
         solves.append(SolveRecord(name, t, res.status, float(res.solve_time_s), int(res.iterations),
                                   float(getattr(res, "min_clearance_m", math.nan)),
-                                  str(getattr(res, "message", "")), kind or solve_kind(res)))
+                                  str(getattr(res, "message", "")), kind or solve_kind(res),
+                                  math.nan if spent is None else spent.wall_s,
+                                  math.nan if spent is None else spent.cpu_s))
 
     def perturbed(st: TrajState) -> TrajState:
         if settings.tracking_noise_m <= 0:
@@ -362,7 +370,7 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
     # every plan, companion.core.obstacles.windowed_boxes); the time base is the flight's (box epoch 0)
     planner = LeaderPlanner(ls, scenario.obstacles)
     p0, yaw0 = starts[leader_name]
-    res = planner.initial_plan(0.0, p0, yaw0, goal)
+    res = timer.wrap(planner.initial_plan)(0.0, p0, yaw0, goal)
     record_solve(leader_name, 0.0, res, "initial")
     leader_initial = getattr(res, "initial_trajectory", None)
     leader_path = getattr(res, "path_ned_m", None)
@@ -431,8 +439,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
         if not leader.stopped and t >= next_leader - 1e-9:
             next_leader += lp
             st = perturbed(leader.plan.sample(t))
+            timer.take()
             out = formation.leader_step(t, st, leader.plan, leader.memory, step_cfg,
-                                        lambda: planner.replan(t, st, leader.plan, goal),
+                                        timer.wrap(lambda: planner.replan(t, st, leader.plan, goal)),
                                         check_tail=lambda tail: planner.check(tail, goal))
             leader.memory = out.memory
             if out.result is not None:
@@ -470,8 +479,9 @@ def run(scenario: Scenario, settings: FastLoopSettings = FastLoopSettings(),
                     return veh.lead_mpc.solve(t, st, ref, obs.plans, obs.stopped_ned_m, previous,
                                               regions=obs.boxes)
 
-                out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers, solve,
-                                              me=v.name, solve_lead=solve_lead,
+                timer.take()
+                out = formation.follower_step(t, st, veh.plan, veh.memory, step_cfg, leader_view, peers,
+                                              timer.wrap(solve), me=v.name, solve_lead=timer.wrap(solve_lead),
                                               slot=veh.mpc.slot, boxes=scenario.obstacles)
                 veh.published = out.lead_plan
                 if out.acting_leader is not None and out.acting_leader != acting["name"]:

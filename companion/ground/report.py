@@ -51,6 +51,12 @@ Slot targets (``all_reached_goal``, formation errors)
     planner call for both roles. The leader's one-off initial plan (``initial_plan_ms``) and the calls that
     ran no optimisation (the leader arriving: ``n_non_solves``) are kept out of them; the per-role split
     is in ``solve_ms_by_role``.
+``solve_wall_ms_by_vehicle`` / ``solve_cpu_ms_by_vehicle``
+    Per vehicle, ``{"n", "p50", "p99", "max"}`` (ms) of its re-plans' wall-clock time and the planner
+    thread's CPU time (``time.thread_time``), both measured around each planner call by the flight loop
+    (``companion.onboard.solve_timing``; the SITL companions log them as the ``solve`` events' ``wall_ms``
+    and ``cpu_ms``). Wall well above CPU means the planner waited for a core (an overloaded computer),
+    not that the solve was slow; CPU never exceeds wall.
 """
 from __future__ import annotations
 
@@ -316,6 +322,17 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         if len(x):
             by_role[r.value] = {"n": int(len(x)), "p50": float(np.percentile(x, 50)),
                                 "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+    # per vehicle: the re-plans' wall and thread CPU time measured around each planner call by its caller
+    # (wall >> CPU: the planner thread waited for a core; alike: the solve itself took that long)
+    timed: dict[str, dict[str, dict]] = {"wall": {}, "cpu": {}}
+    for v in sc.vehicles:
+        mine = [s for s in replans if s.vehicle == v.name]
+        for key, attr in (("wall", "wall_time_s"), ("cpu", "cpu_time_s")):
+            x = np.array([getattr(s, attr, math.nan) for s in mine], float) * 1e3
+            x = x[np.isfinite(x)]
+            if len(x):
+                timed[key][v.name] = {"n": int(len(x)), "p50": float(np.percentile(x, 50)),
+                                      "p99": float(np.percentile(x, 99)), "max": float(x.max())}
     statuses: dict[str, int] = {}
     for s in rec.solves:
         statuses[s.status.value] = statuses.get(s.status.value, 0) + 1
@@ -353,6 +370,8 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
         "solve_ms_p50": float(np.percentile(st, 50)) if len(st) else None,
         "solve_ms_p99": float(np.percentile(st, 99)) if len(st) else None,
         "solve_ms_by_role": by_role,
+        "solve_wall_ms_by_vehicle": timed["wall"],
+        "solve_cpu_ms_by_vehicle": timed["cpu"],
         "solve_status_counts": statuses,
         "n_solves": int(len(st)),
         "initial_plan_ms": float(initial[0].solve_time_s * 1e3) if initial else None,

@@ -647,7 +647,9 @@ def build_record(sc: Scenario, truth: dict, events: dict, wall_s: float, loop: s
                 ts = e["t_v"] - t0_v if e["t_v"] > 1e6 else 0.0   # the leader's initial plan is solved at 0
                 solves.append(SolveRecord(name, ts, SolveStatus(e["status"]), e["solve_ms"] / 1e3, e["iterations"],
                                           math.nan if e.get("min_clearance_m") is None else e["min_clearance_m"],
-                                          e.get("message", ""), e.get("kind", "replan")))
+                                          e.get("message", ""), e.get("kind", "replan"),
+                                          math.nan if e.get("wall_ms") is None else e["wall_ms"] / 1e3,
+                                          math.nan if e.get("cpu_ms") is None else e["cpu_ms"] / 1e3))
             elif e["ev"] == "fault":
                 stops[name] = e["t_v"] - t0_v
     plans.sort(key=lambda p: p.t_s)

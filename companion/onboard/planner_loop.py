@@ -25,6 +25,7 @@ from companion.core.lost import LossBehaviour, PeerMode
 from companion.onboard import codecache, safety
 from companion.onboard.bus import Kind
 from companion.onboard.events import _clean, traj_b64
+from companion.onboard.solve_timing import SolveTimer
 from companion.core.elements import Trajectory, TrajState
 from companion.onboard.messages import FlightMode, Phase
 from companion.onboard.supervisor import StartupError
@@ -99,7 +100,7 @@ class PlannerLoop:
             ls = cfg.leader_settings(sc)
             self.limits = ls.limits
             self.planner = LeaderPlanner(ls, sc.obstacles)
-            res = self.planner.initial_plan(0.0, self.hover_target, self.yaw0, self.goal)
+            res = self._timer().wrap(self.planner.initial_plan)(0.0, self.hover_target, self.yaw0, self.goal)
             self._log_solve(0.0, res, used=res.status.usable, kind="initial")
             if not res.status.usable or res.trajectory is None:
                 raise StartupError(f"the leader found no initial plan: {res.status.value} {res.message}")
@@ -183,11 +184,23 @@ class PlannerLoop:
         self.plan_seq += 1
         self.events.write("plan", t_v=vt, t_plan=t_plan, seq=self.plan_seq, why=why, traj=traj_b64(traj))
 
+    def _timer(self) -> SolveTimer:
+        """The planner thread's ``SolveTimer``: every planner call goes through its ``wrap``."""
+        if getattr(self, "solve_timer", None) is None:
+            self.solve_timer = SolveTimer()
+        return self.solve_timer
+
     def _log_solve(self, t_plan: float, res, used: bool, kind: str | None = None) -> None:
+        """The JSONL ``solve`` event: the planner's result and its own ``solve_ms``, and the wall and thread
+        CPU time of the planner call measured around it here (``wall_ms``/``cpu_ms``; null when the step
+        made no call, e.g. the leader arriving)."""
         self.last_solve = (float(res.solve_time_s), res.status)
         kind = kind or ("replan" if getattr(res, "solved", True) else "non_solve")
+        spent = self._timer().take()
         self.events.write("solve", t_v=t_plan, kind=kind, status=res.status.value,
                           solve_ms=float(res.solve_time_s) * 1e3,
+                          wall_ms=None if spent is None else spent.wall_s * 1e3,
+                          cpu_ms=None if spent is None else spent.cpu_s * 1e3,
                           iterations=int(res.iterations), min_clearance_m=_clean(getattr(res, "min_clearance_m", None)),
                           message=str(getattr(res, "message", ""))[:200], used=used)
 
@@ -252,8 +265,9 @@ class PlannerLoop:
     def _leader_tick(self, vt: float, t_plan: float) -> None:
         cur = self._plans[1]
         st, reset = self._plan_start_state(t_plan) if t_plan >= cur.t0_s else (cur.sample(t_plan), False)
+        self._timer().take()   # only this step's call is logged with its solve
         out = formation.leader_step(t_plan, st, cur, self._mem, self._step_cfg,
-                                    lambda: self.planner.replan(t_plan, st, cur, self.goal),
+                                    self._timer().wrap(lambda: self.planner.replan(t_plan, st, cur, self.goal)),
                                     # off its plan (a reset, > reset_m): not the plan it flies; the ladder
                                     check_tail=None if reset else lambda tail: self.planner.check(tail, self.goal))
         self._apply_step(out, vt, t_plan, "replan")
@@ -337,8 +351,10 @@ class PlannerLoop:
             return self._leading_mpc().solve(t_plan, st, ref, obs.plans, obs.stopped_ned_m, previous,
                                              regions=obs.boxes)
 
-        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers, solve,
-                                      me=self.cfg.name, solve_lead=solve_lead,
+        timer = self._timer()
+        timer.take()   # only this step's call is logged with its solve
+        out = formation.follower_step(t_plan, st, self._plans[1], self._mem, self._step_cfg, leader, peers,
+                                      timer.wrap(solve), me=self.cfg.name, solve_lead=timer.wrap(solve_lead),
                                       slot=self._recovery_slot(), boxes=self.sc.obstacles)   # dead ends
         self._apply_step(out, vt, t_plan, "mpc" + (" (reset to measured)" if reset else ""), views)
         if out.acting_leader != self.acting_leader and out.acting_leader is not None:

@@ -106,6 +106,7 @@ from companion.onboard.setpoint import (HoverThrustEstimator, SetpointController
 from companion.onboard.planner_loop import (PlannerLoop, _round_or_none, neighbours_from_bus,  # noqa: F401
                                             peer_views_from_bus)
 from companion.onboard.publisher import Publisher
+from companion.onboard.solve_timing import SolveTimer
 from companion.onboard.supervisor import (HOVER_S, TELEMETRY_RATES_HZ, Outcome,  # noqa: F401
                                           ServiceError, StartupError, Supervisor)
 
@@ -228,6 +229,7 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         self.plan_republished = 0
         self._plan_rep_last: Trajectory | None = None
         self.last_solve: tuple[float, SolveStatus] | None = None
+        self.solve_timer = SolveTimer()   # wall and CPU time of each planner call (the solve events)
         self._last_decision = None
         self._composite: Trajectory | None = None
         self._sp_last_t = None
