@@ -324,6 +324,11 @@ def test_every_run_folder_holds_what_each_vehicle_decided_and_why(flight):
             assert s["status"] and s["solve_ms"] >= 0 and any(st["solved"] for st in by_t.get(s["t_v"], [])), s
         for s in (s for s in solves if s["kind"] != "non_solve"):   # each planner call timed around it
             assert 0.0 < s["cpu_ms"] <= s["wall_ms"] + 0.5 and s["solve_ms"] <= s["wall_ms"] + 0.5, s
+        for d in (e for e in ev if e["ev"] == "decision"):
+            assert d["reason"] and d["action"] and d["failsafe"], d
+        if v.name != "f2":
+            land = next(e for e in ev if e["ev"] == "landing")
+            assert land["detail"] and land["detail"] != "ok", land
     # and the flight's metrics give them per vehicle (wall >> CPU would be the planner starved of a core)
     from companion.ground.report import compute_metrics
 
@@ -332,11 +337,6 @@ def test_every_run_folder_holds_what_each_vehicle_decided_and_why(flight):
         wall, cpu = m["solve_wall_ms_by_vehicle"][v.name], m["solve_cpu_ms_by_vehicle"][v.name]
         assert wall["n"] == cpu["n"] > 0 and all(0.0 < cpu[k] <= wall[k] + 0.5 for k in ("p50", "p99", "max")), \
             (v.name, wall, cpu)
-        for d in (e for e in ev if e["ev"] == "decision"):
-            assert d["reason"] and d["action"] and d["failsafe"], d
-        if v.name != "f2":
-            land = next(e for e in ev if e["ev"] == "landing")
-            assert land["detail"] and land["detail"] != "ok", land
     # f1 saw f2 die: its steps show f2 leaving the predicted obstacles for a lost one's region
     f1 = [e for e in _jsonl(out / "logs" / "f1" / "f1.jsonl") if e["ev"] == "step"]
     assert any(s["peers"]["f2"]["use"] == "predicted" for s in f1)
