@@ -264,3 +264,21 @@ def test_positions_many_is_the_position_output_of_sample_many():
         ts = np.sort(rng.uniform(0.0, tr.t_end_s + 2.0, 37))   # before the start, during, after the end
         assert np.array_equal(tr.positions_many(ts), tr.sample_many(ts)[0])
         assert np.array_equal(tr.positions_many(2.0), tr.sample_many([2.0])[0])
+
+
+def test_times_at_arc_length_is_time_at_arc_length_of_every_value():
+    """The vectorised inverse arc length gives exactly the scalar one's times: before the start, on cruise
+    and ramp pieces, past the end, and ``inf`` for a trajectory that ends stopped short of the distance."""
+    rng = np.random.default_rng(21)
+    for _ in range(300):
+        els = [Element(rng.uniform(0, 2) * (rng.random() > 0.1), rng.uniform(-1, 1) * (rng.random() > 0.5),
+                       rng.uniform(-1, 1) * (rng.random() > 0.5), rng.uniform(0.1, 2))
+               for _ in range(int(rng.integers(0, 6)))]
+        tr = _traj(els, t0_s=1.0, v0_tau_mps=rng.uniform(0, 2) * (rng.random() > 0.3),
+                   v0_nu_mps=rng.uniform(-1, 1) * (rng.random() > 0.5))
+        total = float(tr.arc_length_at(tr.t_end_s + 1.0))
+        s = np.concatenate([rng.uniform(-1.0, 1.5 * total + 1.0, 40), [0.0, -0.0, total]])
+        expect = np.array([tr.time_at_arc_length(v) for v in s])
+        assert np.array_equal(tr.times_at_arc_length(s), expect)
+    stopped = _traj([Element(0.0, 0.0, 0.0, 1.0)], t0_s=0.0, v0_tau_mps=0.0, v0_nu_mps=0.0)
+    assert np.array_equal(stopped.times_at_arc_length([0.5, 0.0]), [math.inf, 0.0])

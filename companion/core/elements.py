@@ -550,6 +550,31 @@ class Trajectory:
             tau = nt
         return float(pc.t_start[k] + tau)
 
+    def times_at_arc_length(self, s_m) -> np.ndarray:
+        """``time_at_arc_length`` of every value of ``s_m`` (array), s: the same values, vectorised over
+        the constant-speed pieces (a closed form); values on speed ramps take the scalar root-finder."""
+        s = np.atleast_1d(np.asarray(s_m, float))
+        pc = self._pc
+        out = np.full(s.shape, self.t0_s)
+        pos = s > 0.0
+        if not pos.any():
+            return out
+        k = np.maximum(np.searchsorted(pc.s0, s, side="left") - 1, 0)
+        const = pos & (pc.at[k] == 0.0) & (pc.an[k] == 0.0)
+        if const.any():
+            kc = k[const]
+            # math.hypot per piece: the scalar version's rounding (np.hypot can differ in the last bit)
+            sp = np.array([math.hypot(a, b) for a, b in zip(pc.vt0.tolist(), pc.vn0.tolist())])[kc]
+            dur = pc.dur[kc]
+            moving = sp > 0.0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                run = pc.t_start[kc] + np.minimum((s[const] - pc.s0[kc]) / np.where(moving, sp, 1.0), dur)
+            stopped = np.where(np.isfinite(dur), pc.t_start[kc] + dur, np.inf)
+            out[const] = np.where(moving, run, stopped)
+        for i in np.nonzero(pos & ~const)[0]:
+            out[i] = self.time_at_arc_length(float(s[i]))
+        return out
+
     # -- derived trajectories --------------------------------------------------------------------
     def shifted_tail(self, t_s: float, extend_s: float = 1.0) -> "Trajectory":
         """The rest of the plan from absolute time ``t_s``: flies exactly like ``self`` from there on.

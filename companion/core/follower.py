@@ -177,7 +177,7 @@ def slot_positions(leader: Trajectory, slot: Slot, ts) -> np.ndarray:
     ts = np.atleast_1d(np.asarray(ts, float))
     s_p = np.asarray(leader.arc_length_at(ts)) - slot.p_m
     back = s_p < 0.0
-    t_p = np.array([leader.time_at_arc_length(v) if v > 0 else leader.t0_s for v in s_p])
+    t_p = leader.times_at_arc_length(s_p)
     pos, _, _, yaw, _ = leader.sample_many(t_p)
     if np.any(back):
         psi0 = leader.yaw0_rad
@@ -205,8 +205,8 @@ def seed_elements(leader: Trajectory, slot: Slot, t_s: float, n: int, dt_s: floa
         for k, v in zip(np.nonzero(back)[0], vel):
             # TrajState.v_nu_mps is climb (positive up): -vel_d
             out[k] = Element(float(np.linalg.norm(v[:2])), float(-v[2]), 0.0, dt_s)
-    for k in np.nonzero(~back)[0]:
-        t_p = leader.time_at_arc_length(float(s_p[k]))
+    ahead = np.nonzero(~back)[0]
+    for k, t_p in zip(ahead, leader.times_at_arc_length(s_p[ahead]).tolist()):
         e = leader.elements[leader.element_index_at(t_p)] if t_p < leader.t_end_s else leader.elements[-1]
         out[k] = Element(e.v_tau_mps - slot.q_m * e.omega_radps, e.v_nu_mps, e.omega_radps, dt_s)
     return out
