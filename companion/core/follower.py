@@ -929,8 +929,9 @@ class FollowerMPC:
                                                      leader_plan)
             g_samples = g_traj.sample_many(flat_t)  # element starts are every S-th sample
         # -- choose the nearest objects per stage (from the guess, or given)
+        g_clr = None if g_samples is None else objs.clearance(g_samples[0])   # exact clearances of the guess
         if slots is None:
-            slots = self._nearest(objs, g_samples[0])
+            slots = self._nearest(objs, g_samples[0], g_clr)
         ix = self._layout()
         tgt = self._slot_positions(leader_plan, flat_t) if tgt is None else np.asarray(tgt, float)
         seed = self._seed(leader_plan, t_s)
@@ -968,10 +969,11 @@ class FollowerMPC:
         if w_guess is None:
             w0 = np.zeros(pr.n_x)
             g_pos_all, yaw = g_samples[0], g_samples[3][::S]
+            clr = g_clr
             if pos_guess is not None:  # positions given (a detour): the states start there
                 g_pos_all = np.asarray(pos_guess, float)
+                clr = objs.clearance(g_pos_all)
             pos = g_pos_all[::S]
-            clr = objs.clearance(g_pos_all)
             pen0 = min(float(np.max(self._pen(clr), initial=0.0)), pen_max) if clr.size else 0.0
             dev0 = min(float(np.max(np.linalg.norm(g_pos_all - tgt, axis=1))), fd_bound)
             ctl = np.array([(e.v_tau_mps, e.v_nu_mps, e.omega_radps) for e in guess[:N]], float)
@@ -1023,16 +1025,17 @@ class FollowerMPC:
         s = self.settings
         if objs.centres.shape[0] == 0:
             return guess, g_traj
+        if any(abs(e.omega_radps) > 0.1 * s.omega_max_radps for e in guess[:2]):
+            return guess, g_traj  # already turning: keep the warm start
         # detect on the leader-derived seed flown from here (the previous plan may already be braking)
         seed = [self._clip(e) for e in self._seed(leader_plan, t_s)]
-        s_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
+        s_traj = g_traj if seed == list(guess) else \
+            Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
         pos = s_traj.positions_many(flat_t)
         clr = objs.clearance(pos)
         o, j = np.unravel_index(np.argmin(clr), clr.shape)
         if clr[o, j] >= s.r_a_m + s.moving_margin_m or j == 0:
             return guess, g_traj
-        if any(abs(e.omega_radps) > 0.1 * s.omega_max_radps for e in guess[:2]):
-            return guess, g_traj  # already turning: keep the warm start
         yaw = s_traj.sample_many([flat_t[j]])[3][0]
         right = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
         lateral = float((objs.centres[o, j] - pos[j]) @ right)
