@@ -407,8 +407,9 @@ class _Objects:
         if self.centres.shape[0] == 0:
             return np.full((0, pos.shape[0]), np.inf)
         d = np.abs(pos[None, :, :] - self.centres) - self.half[:, None, :]
-        outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
-        inside = np.minimum(np.max(d, axis=-1), 0.0)
+        m = np.maximum(d, 0.0)
+        outside = np.sqrt(np.add.reduce(m * m, axis=-1))   # np.linalg.norm(m, axis=-1), without its overhead
+        inside = np.minimum(d.max(axis=-1), 0.0)
         return outside + inside - self.radius[:, None]
 
 
