@@ -294,7 +294,7 @@ class Supervisor:
         late_s = t0_v - e_v
         if late_s > 0.05:
             self.planner.set_motion_epoch(-late_s)    # flight time 0 = t0_v
-            again = self.planner.initial_plan(0.0, self.hover_target, self.yaw0, self.goal)
+            again = self._timer().wrap(self.planner.initial_plan)(0.0, self.hover_target, self.yaw0, self.goal)
             self._log_solve(0.0, again, used=again.status.usable, kind="initial")
             if again.status.usable and again.trajectory is not None:
                 res = again
