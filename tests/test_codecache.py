@@ -63,6 +63,12 @@ def test_compiled_once_then_loaded_by_another_process_with_identical_plans(cache
     lib = Path(mpc_c.problem.library)
     assert lib.parent == cache and lib.exists()
     assert not list(cache.glob("*.c")) and not list(cache.glob("*.lock"))   # only the object stays
+    # the warm start's constraint evaluations use the object's compiled nlp_g: the same values
+    pr = mpc_c.problem
+    assert pr.g_eval is not pr.nlp_g
+    rng = np.random.default_rng(5)
+    w, p = rng.normal(size=pr.n_x), rng.normal(size=pr.n_p)
+    np.testing.assert_allclose(pr.g_eval(w, p).full(), pr.nlp_g(w, p).full(), rtol=1e-12, atol=1e-12)
     mtime = lib.stat().st_mtime_ns
     # another process with the same structure loads it and compiles nothing
     other = _load_in_new_process(cache.parent)

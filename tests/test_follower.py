@@ -323,3 +323,26 @@ def test_the_symmetry_bend_never_starts_the_solver_deeper_in_an_object_than_the_
         [(r["status"], r["iters"]) for r in rec]
     assert min(r["clear"] for r in rec) >= s.r_a_m - 1e-3
     assert max(r["iters"] for r in rec) < s.max_iter
+
+
+def test_the_in_place_solver_call_is_the_ordinary_call():
+    """``_InPlace`` (the solver evaluated on fixed numpy buffers) returns what calling the CasADi function
+    returns: the same solution, objective and statistics, call after call (the buffers are reused)."""
+    from companion.core.follower import _InPlace
+
+    leader = straight_leader(v=0.8)
+    mpc = FollowerMPC(S3, Slot(1.5, 1.0, 0.0), [Box((3.0, 0.5, -2.4), (3.4, 1.2, -1.6), "b")])
+    t = 3.0
+    st = slot_target(leader, mpc.slot, t)
+    state = TrajState(t, st.pos_ned_m + np.array([-0.4, 0.3, 0.0]), st.vel_ned_mps, np.zeros(3), 0.0, 0.0)
+    first = mpc.solve(t, state, leader)
+    second = mpc.solve(t + 0.5, first.trajectory.sample(t + 0.5), leader, previous=first)
+    call = _InPlace(mpc.problem.solver)
+    inst = mpc.last_instances[0]   # the second solve's instance
+    for _ in range(2):
+        res = call(inst.w0, inst.p, inst.lbx, inst.ubx, inst.lbg, inst.ubg, 0.0, 0.0)
+        got = (res[0].copy(), float(res[1][0]), call.stats()["iter_count"])
+        ref = mpc.problem.solver(x0=inst.w0, p=inst.p, lbx=inst.lbx, ubx=inst.ubx, lbg=inst.lbg, ubg=inst.ubg)
+        assert np.array_equal(got[0], ref["x"].full().ravel()) and got[1] == float(ref["f"])
+        assert got[2] == mpc.problem.solver.stats()["iter_count"]
+    assert second.status.usable and second.iterations > 0
