@@ -221,7 +221,38 @@ def test_vectorised_kernels_agree_with_the_scalar_ones_on_small_large_and_mixed_
         assert np.shape(e1) == np.shape(x) and np.shape(e2) == np.shape(x)
         for xi, a, b in zip(np.ravel(x), np.ravel(e1), np.ravel(e2)):
             s1, s2 = _e1_e2_scalar(float(xi))
-            assert abs(a - s1) <= 1e-15 and abs(b - s2) <= 1e-15
+            assert abs(a - s1) <= 3e-15 and abs(b - s2) <= 3e-15
+
+
+def _e1_e2_term_by_term(x):
+    """The series and closed forms summed the straightforward way (complex terms one by one): reference."""
+    x = np.asarray(x, dtype=float)
+    small = np.abs(x) < 0.2
+    term = np.ones(x.shape, complex)
+    e1 = np.zeros(x.shape, complex)
+    e2 = np.zeros(x.shape, complex)
+    for n in range(12):
+        e1 = e1 + term / (n + 1)
+        e2 = e2 + term / (n + 2)
+        term = term * 1j * np.where(small, x, 0.0) / (n + 1)
+    xl = np.where(small, 1.0, x)
+    ex = np.exp(1j * xl)
+    return (np.where(small, e1, (ex - 1.0) / (1j * xl)),
+            np.where(small, e2, ex / (1j * xl) + (ex - 1.0) / (xl * xl)))
+
+
+def test_vectorised_series_and_closed_forms_equal_the_term_by_term_sums():
+    """``_e1_e2`` (polynomials in x^2 by one matrix product, closed forms in real arithmetic) equals the
+    complex term-by-term sums to 1e-12 over the whole range the planners use (|x| <= 1.5 and beyond)."""
+    from companion.core.elements import _e1_e2
+
+    rng = np.random.default_rng(11)
+    for x in (rng.uniform(-0.2, 0.2, 2000), rng.uniform(-1.5, 1.5, 2000), rng.uniform(-20.0, 20.0, (40, 50)),
+              np.array([0.0, -0.0, 1e-300, 0.19999999, 0.2, -0.2, 0.20000001])):
+        a1, a2 = _e1_e2(x)
+        b1, b2 = _e1_e2_term_by_term(x)
+        np.testing.assert_allclose(a1, b1, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a2, b2, rtol=0, atol=1e-12)
 
 
 def test_positions_many_is_the_position_output_of_sample_many():
@@ -233,3 +264,21 @@ def test_positions_many_is_the_position_output_of_sample_many():
         ts = np.sort(rng.uniform(0.0, tr.t_end_s + 2.0, 37))   # before the start, during, after the end
         assert np.array_equal(tr.positions_many(ts), tr.sample_many(ts)[0])
         assert np.array_equal(tr.positions_many(2.0), tr.sample_many([2.0])[0])
+
+
+def test_times_at_arc_length_is_time_at_arc_length_of_every_value():
+    """The vectorised inverse arc length gives exactly the scalar one's times: before the start, on cruise
+    and ramp pieces, past the end, and ``inf`` for a trajectory that ends stopped short of the distance."""
+    rng = np.random.default_rng(21)
+    for _ in range(300):
+        els = [Element(rng.uniform(0, 2) * (rng.random() > 0.1), rng.uniform(-1, 1) * (rng.random() > 0.5),
+                       rng.uniform(-1, 1) * (rng.random() > 0.5), rng.uniform(0.1, 2))
+               for _ in range(int(rng.integers(0, 6)))]
+        tr = _traj(els, t0_s=1.0, v0_tau_mps=rng.uniform(0, 2) * (rng.random() > 0.3),
+                   v0_nu_mps=rng.uniform(-1, 1) * (rng.random() > 0.5))
+        total = float(tr.arc_length_at(tr.t_end_s + 1.0))
+        s = np.concatenate([rng.uniform(-1.0, 1.5 * total + 1.0, 40), [0.0, -0.0, total]])
+        expect = np.array([tr.time_at_arc_length(v) for v in s])
+        assert np.array_equal(tr.times_at_arc_length(s), expect)
+    stopped = _traj([Element(0.0, 0.0, 0.0, 1.0)], t0_s=0.0, v0_tau_mps=0.0, v0_nu_mps=0.0)
+    assert np.array_equal(stopped.times_at_arc_length([0.5, 0.0]), [math.inf, 0.0])

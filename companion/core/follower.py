@@ -177,7 +177,7 @@ def slot_positions(leader: Trajectory, slot: Slot, ts) -> np.ndarray:
     ts = np.atleast_1d(np.asarray(ts, float))
     s_p = np.asarray(leader.arc_length_at(ts)) - slot.p_m
     back = s_p < 0.0
-    t_p = np.array([leader.time_at_arc_length(v) if v > 0 else leader.t0_s for v in s_p])
+    t_p = leader.times_at_arc_length(s_p)
     pos, _, _, yaw, _ = leader.sample_many(t_p)
     if np.any(back):
         psi0 = leader.yaw0_rad
@@ -205,8 +205,8 @@ def seed_elements(leader: Trajectory, slot: Slot, t_s: float, n: int, dt_s: floa
         for k, v in zip(np.nonzero(back)[0], vel):
             # TrajState.v_nu_mps is climb (positive up): -vel_d
             out[k] = Element(float(np.linalg.norm(v[:2])), float(-v[2]), 0.0, dt_s)
-    for k in np.nonzero(~back)[0]:
-        t_p = leader.time_at_arc_length(float(s_p[k]))
+    ahead = np.nonzero(~back)[0]
+    for k, t_p in zip(ahead, leader.times_at_arc_length(s_p[ahead]).tolist()):
         e = leader.elements[leader.element_index_at(t_p)] if t_p < leader.t_end_s else leader.elements[-1]
         out[k] = Element(e.v_tau_mps - slot.q_m * e.omega_radps, e.v_nu_mps, e.omega_radps, dt_s)
     return out
@@ -407,8 +407,9 @@ class _Objects:
         if self.centres.shape[0] == 0:
             return np.full((0, pos.shape[0]), np.inf)
         d = np.abs(pos[None, :, :] - self.centres) - self.half[:, None, :]
-        outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
-        inside = np.minimum(np.max(d, axis=-1), 0.0)
+        m = np.maximum(d, 0.0)
+        outside = np.sqrt(np.add.reduce(m * m, axis=-1))   # np.linalg.norm(m, axis=-1), without its overhead
+        inside = np.minimum(d.max(axis=-1), 0.0)
         return outside + inside - self.radius[:, None]
 
 
@@ -535,6 +536,36 @@ class _Problem:
     lift_x: np.ndarray = None   # decision indices of the lifted sample positions (order of the "lift" rows)
     compiled: bool = False      # the solver runs compiled functions from the on-disk cache
     library: str | None = None  # that shared object
+    g_eval: object = None       # the constraint function to evaluate numerically: the compiled one if any
+
+
+class _InPlace:
+    """A CasADi function evaluated in place on numpy arrays (``Function.buffer``).
+
+    Calling a CasADi function from Python converts every argument to a ``DM`` and every result back,
+    ~0.2 ms a call for the follower's vectors; a buffer evaluates on fixed numpy arrays instead. One per
+    ``FollowerMPC`` (a buffer holds its own solver memory, so followers in different threads do not
+    share one). ``__call__`` returns the result arrays themselves: copy what must outlive the next call.
+    """
+
+    def __init__(self, fn):
+        self._buf, self._eval = fn.buffer()
+        self.args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args) -> list:
+        for dst, a in zip(self.args, args):
+            dst[:] = a
+        self._eval()
+        return self.res
+
+    def stats(self) -> dict:
+        """The statistics of the last evaluation (``Function.stats`` of this buffer's memory)."""
+        return self._buf.stats()
 
 
 _CACHE: dict = {}
@@ -716,9 +747,15 @@ def _build(s: FollowerSettings, solver_name: str = "fatrop", compiled: CompiledF
     log.info("follower NLP built: N=%d, %d variables, %d constraints, %.2f s, %s", N, W.numel(), G.numel(), build,
              f"compiled ({library})" if library is not None else ("jit" if s.jit else "interpreted"))
     lift_x = np.array([ui.start + _NC + i for ui in u_index for i in range(nu - _NC)], int)
+    g_eval = g_fun
+    if library is not None:
+        try:  # the same expression compiled (the library holds the solver's nlp_g(x, p) -> g)
+            g_eval = ca.external("nlp_g", str(library))
+        except Exception as exc:  # noqa: BLE001 - interpreted then
+            log.warning("compiled nlp_g of %s could not be loaded (%s): interpreted", library, exc)
     return _Problem(solver, f_fun, g_fun, W.numel(), G.numel(), P.numel(), np.array(lbg), np.array(ubg),
                     x_index, u_index, layout, build, f_fun, spf, np.array(kind), lift_x,
-                    library is not None, str(library) if library is not None else None)
+                    library is not None, str(library) if library is not None else None, g_eval)
 
 
 def get_problem(s: FollowerSettings, solver_name: str = "fatrop",
@@ -788,6 +825,8 @@ class FollowerMPC:
         self._slot_memo = None
         self._traj_memo: dict = {}
         self._ix: dict | None = None
+        self._solver_call: _InPlace | None = None   # built on first use (see ``_InPlace``)
+        self._g_call: _InPlace | None = None
 
     # -- times ---------------------------------------------------------------------------------
     def _sample_times(self, t_s: float) -> np.ndarray:
@@ -891,8 +930,9 @@ class FollowerMPC:
                                                      leader_plan)
             g_samples = g_traj.sample_many(flat_t)  # element starts are every S-th sample
         # -- choose the nearest objects per stage (from the guess, or given)
+        g_clr = None if g_samples is None else objs.clearance(g_samples[0])   # exact clearances of the guess
         if slots is None:
-            slots = self._nearest(objs, g_samples[0])
+            slots = self._nearest(objs, g_samples[0], g_clr)
         ix = self._layout()
         tgt = self._slot_positions(leader_plan, flat_t) if tgt is None else np.asarray(tgt, float)
         seed = self._seed(leader_plan, t_s)
@@ -930,10 +970,11 @@ class FollowerMPC:
         if w_guess is None:
             w0 = np.zeros(pr.n_x)
             g_pos_all, yaw = g_samples[0], g_samples[3][::S]
+            clr = g_clr
             if pos_guess is not None:  # positions given (a detour): the states start there
                 g_pos_all = np.asarray(pos_guess, float)
+                clr = objs.clearance(g_pos_all)
             pos = g_pos_all[::S]
-            clr = objs.clearance(g_pos_all)
             pen0 = min(float(np.max(self._pen(clr), initial=0.0)), pen_max) if clr.size else 0.0
             dev0 = min(float(np.max(np.linalg.norm(g_pos_all - tgt, axis=1))), fd_bound)
             ctl = np.array([(e.v_tau_mps, e.v_nu_mps, e.omega_radps) for e in guess[:N]], float)
@@ -963,10 +1004,12 @@ class FollowerMPC:
         """
         pr = self.problem
         ix = self._layout()
+        if self._g_call is None:
+            self._g_call = _InPlace(pr.g_eval)
         w = np.array(w0, float)
-        g = np.asarray(pr.nlp_g(w, p)).ravel()
+        g = self._g_call(w, p)[0]
         w[pr.lift_x] -= g[ix["g_lift"]]
-        g = np.asarray(pr.nlp_g(w, p)).ravel()
+        g = self._g_call(w, p)[0]
         for col, rows in ((ix["x_pen"], ix["g_pen"]), (ix["x_fd"], ix["g_fd"])):
             need = float(np.max(g[rows] + w[col[0]], initial=0.0))  # constraint rows: value - m
             w[col] = np.clip(need, lbx[col], ubx[col])
@@ -983,22 +1026,23 @@ class FollowerMPC:
         s = self.settings
         if objs.centres.shape[0] == 0:
             return guess, g_traj
+        if any(abs(e.omega_radps) > 0.1 * s.omega_max_radps for e in guess[:2]):
+            return guess, g_traj  # already turning: keep the warm start
         # detect on the leader-derived seed flown from here (the previous plan may already be braking)
         seed = [self._clip(e) for e in self._seed(leader_plan, t_s)]
-        s_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
+        s_traj = g_traj if seed == list(guess) else \
+            Trajectory(t_s, state.pos_ned_m, state.yaw_rad, seed, v0t, v0n, s.limits)
         pos = s_traj.positions_many(flat_t)
         clr = objs.clearance(pos)
         o, j = np.unravel_index(np.argmin(clr), clr.shape)
         if clr[o, j] >= s.r_a_m + s.moving_margin_m or j == 0:
             return guess, g_traj
-        if any(abs(e.omega_radps) > 0.1 * s.omega_max_radps for e in guess[:2]):
-            return guess, g_traj  # already turning: keep the warm start
         yaw = s_traj.sample_many([flat_t[j]])[3][0]
         right = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
         lateral = float((objs.centres[o, j] - pos[j]) @ right)
         if abs(lateral) > 0.1:
             return guess, g_traj  # not a symmetric blockage: the solver picks the side itself
-        guess = seed
+        guess_in, guess = guess, seed
         turn = 1.0 if abs(lateral) < 0.05 else -math.copysign(1.0, lateral)
         k_close = min(int((flat_t[j] - t_s) // s.dt_s), len(guess) - 1)
         n_turn = max(1, (k_close + 1) // 2)
@@ -1006,7 +1050,13 @@ class FollowerMPC:
         new = [Element(e.v_tau_mps, e.v_nu_mps, om if k < n_turn else (-om if k < 2 * n_turn else e.omega_radps),
                        e.duration_s) for k, e in enumerate(guess)]
         new = [self._clip(e) for e in new]
-        return new, Trajectory(t_s, state.pos_ned_m, state.yaw_rad, new, v0t, v0n, s.limits)
+        b_traj = Trajectory(t_s, state.pos_ned_m, state.yaw_rad, new, v0t, v0n, s.limits)
+        # a bend that runs deeper into an object (another one, beside the blockage) than the warm start
+        # does is no help: the solver then starts far inside the penalty and spends its iterations there
+        if float(objs.clearance(b_traj.positions_many(flat_t)).min()) < \
+                float(objs.clearance(g_traj.positions_many(flat_t)).min()):
+            return guess_in, g_traj
+        return new, b_traj
 
     # -- detour guesses round a blocking object --------------------------------------------------
     def _detour_elements(self, t_s, state, leader_plan, objs, flat_t, tgt, previous):
@@ -1143,11 +1193,15 @@ class FollowerMPC:
     # -- solve -------------------------------------------------------------------------------------
     def _run(self, inst: _Instance):
         pr = self.problem
-        sol = pr.solver(x0=inst.w0, p=inst.p, lbx=inst.lbx, ubx=inst.ubx, lbg=inst.lbg, ubg=inst.ubg)
-        st = pr.solver.stats()
-        w = np.asarray(sol["x"]).ravel()
-        return w, float(sol["f"]), bool(st.get("success", False)), int(st.get("iter_count", 0) or 0), \
-            str(st.get("return_status", ""))
+        if self._solver_call is None:
+            assert pr.solver.name_in() == ["x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"]
+            self._solver_call = _InPlace(pr.solver)
+        call = self._solver_call
+        # inputs x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0 (no multiplier warm start: zeros)
+        res = call(inst.w0, inst.p, inst.lbx, inst.ubx, inst.lbg, inst.ubg, 0.0, 0.0)
+        st = call.stats()
+        return res[0].copy(), float(res[1][0]), bool(st.get("success", False)), \
+            int(st.get("iter_count", 0) or 0), str(st.get("return_status", ""))
 
     def elements_from_w(self, w: np.ndarray) -> list[Element]:
         s, pr = self.settings, self.problem
