@@ -64,6 +64,25 @@ def test_a_reboot_is_recognised_only_with_consistent_frames_and_a_heartbeat():
     assert v[-1] is TimeVerdict.OK
 
 
+def test_bursts_of_forged_near_zero_frames_between_genuine_ones_never_reboot():
+    """Six consistent near-zero frames and a heartbeat squeezed between two genuine 50 Hz frames (what a
+    fuzzer sending 150 datagrams a second from the autopilot's address produced) are not a reboot: the old
+    boot's stream is still there within reboot_confirm_s."""
+    g = TimeBootGuard()
+    for i in range(100):
+        t = i * 0.02
+        assert g.check(300.0 + t, t) is TimeVerdict.OK
+        for k in range(6):
+            if k == 2:
+                g.heartbeat()                     # a forged heartbeat inside the burst
+            assert g.check(0.1 + k * 0.002, t + 0.001 + k * 0.002) is not TimeVerdict.REBOOT
+    assert g.reboots == 0
+    # the old stream stops and the near-zero one goes on: a reboot after reboot_confirm_s
+    v = _feed(g, 0.2, 2.0, 40, hb_every=5)
+    assert TimeVerdict.REBOOT in v and g.reboots == 1
+    assert v.index(TimeVerdict.REBOOT) * 0.02 >= TimeGuardSettings().reboot_confirm_s - 1e-9
+
+
 def test_forged_near_zero_frames_interleaved_with_the_genuine_stream_never_reboot():
     g = TimeBootGuard()
     for i in range(200):

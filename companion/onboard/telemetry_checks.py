@@ -133,6 +133,12 @@ class TimeGuardSettings:
         A time_boot below this after a larger one may be a reboot.
     reboot_confirm_n : int
         Consecutive, mutually consistent near-zero times (one of them in a HEARTBEAT) that confirm it.
+    reboot_confirm_s : float
+        ... spread over at least this much local time, with no plausible frame of the old boot among
+        them: a burst of forged frames between two genuine ones never confirms a reboot (a fuzzed burst
+        of 137 datagrams in 0.9 s from the autopilot's address did, and the genuine telemetry was then
+        dropped as jumps until the guard caught up), while a rebooted autopilot, whose old stream has
+        stopped, is recognised this much later.
     """
 
     reorder_slack_s: float = 0.5
@@ -140,6 +146,7 @@ class TimeGuardSettings:
     jump_slack_s: float = 2.0
     reboot_boot_max_s: float = 60.0
     reboot_confirm_n: int = 5
+    reboot_confirm_s: float = 0.5
 
 
 class TimeBootGuard:
@@ -185,7 +192,8 @@ class TimeBootGuard:
                 self._cand_hb = False
             self._cand.append((local_s, max(time_boot_s, self._cand[-1][1] if self._cand else time_boot_s)))
             self._cand_hb = self._cand_hb or is_heartbeat
-            if len(self._cand) >= self.s.reboot_confirm_n and self._cand_hb:
+            if (len(self._cand) >= self.s.reboot_confirm_n and self._cand_hb
+                    and self._cand[-1][0] - self._cand[0][0] >= self.s.reboot_confirm_s):
                 self._last = self._cand[-1]
                 self._cand.clear()
                 self._cand_hb = False
