@@ -27,7 +27,9 @@ Peers (:func:`classify_peer`, :func:`peer_obstacles`)
 Leader: goal braking
     The leader's plans end at the goal at cruise speed. As soon as braking within its limits would stop
     it inside ``goal_radius_m`` of the goal (or it is inside, or its plan has run out) it brakes to a
-    hover (``BRAKE_AT_GOAL``) and stops re-planning (``AT_GOAL`` from then on).
+    hover (``BRAKE_AT_GOAL``) and stops re-planning (``AT_GOAL`` from then on). The brake
+    (:func:`goal_brake`) flies the current plan on until braking from it stops nearest the goal, so the
+    leader stops at the goal, not anywhere up to ``goal_radius_m`` short of it.
 Failed solves (the ladder)
     A solve fails when its plan is not usable, is a ``FALLBACK`` (the previous plan's tail; for the
     leader only once less than ``tail_max_s`` of it remains) or it took longer than ``max_solve_s``.
@@ -69,7 +71,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from companion.core.elements import Trajectory, TrajState
+from companion.core.elements import Element, Trajectory, TrajState
 from companion.core.lost import LossBehaviour, LostLimits, PeerMode, lost_region
 from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
@@ -597,6 +599,55 @@ def _after_solve(t_s: float, state: TrajState, current: Trajectory, mem: Memory,
 # the steps
 
 
+GOAL_BRAKE_LOOKAHEAD_S = 2.0   # the goal brake may start this long after the step, on the current plan
+GOAL_BRAKE_STEP_S = 0.02       # resolution of the goal brake's start time, s
+
+
+def goal_brake(t_s: float, state: TrajState, current: Trajectory, goal_ned_m,
+               lookahead_s: float = GOAL_BRAKE_LOOKAHEAD_S, step_s: float = GOAL_BRAKE_STEP_S) -> Trajectory:
+    """The goal brake: a stop-and-hover that stops as near the goal as the plan being flown allows.
+
+    Braking at once from ``state`` stops wherever the step happened to find the stopping point inside
+    the goal zone: with a re-plan period of 0.5 s at 1.2 m/s that is anywhere up to the zone's radius
+    short of the goal. Instead the plan being flown is followed on from ``t_s`` to the time ``t_b`` (in
+    ``[t_s, min(t_s + lookahead_s, current.t_end_s)]``, resolution ``step_s``) from which braking within
+    the transition limits stops nearest the goal, and the brake starts there. When ``state`` is not on
+    ``current`` (a reset to the measured state) or the plan has run out, the brake starts at once.
+
+    Returns
+    -------
+    Trajectory
+        Starts at ``t_s`` from ``state``; ends in a hover of ``HOVER_S``.
+    """
+    goal = np.asarray(goal_ned_m, float)
+    now = Trajectory.stop_from_state(state, HOVER_S, current.limits)
+    if not (current.t0_s <= t_s < current.t_end_s) or not current.elements:
+        return now
+    on = current.sample(t_s)
+    if (float(np.linalg.norm(on.pos_ned_m - np.asarray(state.pos_ned_m, float))) > 1e-6
+            or float(np.linalg.norm(on.vel_ned_mps - np.asarray(state.vel_ned_mps, float))) > 1e-6):
+        return now
+    t_hi = min(t_s + lookahead_s, current.t_end_s)
+    ts = np.append(np.arange(t_s, t_hi, step_s), t_hi)
+    stops = [Trajectory.stop_from_state(current.sample(float(tb)), HOVER_S, current.limits) for tb in ts]
+    d = [float(np.linalg.norm(b.sample(b.t0_s + 30.0).pos_ned_m - goal)) for b in stops]
+    k = int(np.argmin(d))
+    if k == 0:
+        return now
+    t_b = float(ts[k])
+    tail = current.shifted_tail(t_s)
+    cut, t = [], t_s
+    for e in tail.elements:
+        if t + e.duration_s >= t_b - 1e-9:
+            if t_b - t > 1e-9:
+                cut.append(Element(e.v_tau_mps, e.v_nu_mps, e.omega_radps, t_b - t))
+            break
+        cut.append(e)
+        t += e.duration_s
+    return Trajectory(t_s, tail.pos0_ned_m, tail.yaw0_rad, tuple(cut) + (Element(0.0, 0.0, 0.0, HOVER_S),),
+                      tail.v0_tau_mps, tail.v0_nu_mps, current.limits)
+
+
 def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, cfg: StepConfig,
                 solve: Callable[[], object],
                 check_tail: Callable[[Trajectory], tuple[bool, float, str]] | None = None) -> StepOut:
@@ -629,8 +680,8 @@ def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, 
     stop_at = brake.sample(t_s + 30.0).pos_ned_m
     if (np.linalg.norm(stop_at - goal) <= cfg.goal_radius_m or np.linalg.norm(state.pos_ned_m - goal)
             <= cfg.goal_radius_m or t_s >= current.t_end_s):
-        return StepOut(Action.BRAKE_AT_GOAL, brake, replace(mem, at_goal=True, hovering=True),
-                       reason="goal: brake to a hover")
+        return StepOut(Action.BRAKE_AT_GOAL, goal_brake(t_s, state, current, goal),
+                       replace(mem, at_goal=True, hovering=True), reason="goal: brake to a hover")
     res = solve()
     if check_tail is not None:
         res = late_leader_result(res, t_s, current, cfg.max_solve_s, check_tail)
@@ -703,7 +754,7 @@ def _braked_reference(t_s: float, ref: Trajectory, cfg: StepConfig) -> Trajector
     if (np.linalg.norm(brake.sample(t_s + 30.0).pos_ned_m - goal) <= cfg.goal_radius_m
             or np.linalg.norm(st.pos_ned_m - goal) <= cfg.goal_radius_m or t_s >= ref.t_end_s):
         h = History(ref)
-        h.adopt(t_s, brake)
+        h.adopt(t_s, goal_brake(t_s, st, ref, goal))
         return h.composite()
     return ref
 

@@ -29,16 +29,17 @@ Metrics (all from the recorded tracks, independent of what the planners believed
     ``downwash_depth_m`` (:func:`downwash_time_s`; from the ground truth in SITL). ``follower_downwash_s``
     is the largest of the followers' (the quantity a flight asserts 0 for).
 ``all_reached_goal``
-    At the end of the flight the leader is within ``goal.radius_m`` (r_goal_max) of the goal, and every
-    follower that was not stopped by a fault is within ``goal.follower_tolerance_m`` of its slot target
-    (thesis eq. 6.1 evaluated on the leader's flown path at the final time). Stopped vehicles are excluded
-    (listed in ``stopped``).
+    At the end of the flight the leader is within ``goal.radius_m`` of the goal, and every follower that
+    was not stopped by a fault is within ``goal.follower_tolerance_m`` of its slot target (thesis eq. 6.1
+    on the leader's flown path up to the final time). Stopped vehicles are excluded (listed in
+    ``stopped``). This is ``companion.core.arrival.arrival``, the function the leader's finish check
+    calls on its own state history and its followers' states, here on the ground-truth tracks:
+    ``leader_goal_distance_m`` and ``final_slot_error_m`` are its distances.
 Slot targets (``all_reached_goal``, formation errors)
-    Thesis eq. 6.1 on the leader's *flown path* (:func:`flown_path`): ``p`` metres of arc behind the
-    leader's progress along it, ``q`` right of the path's heading there, ``r`` up. Hover jitter adds no
-    arc length and a drift back at the goal neither moves the targets nor turns their heading, which is
-    taken from the path, never from the velocity. The leader's own finish check (slot targets on its
-    planned path, ``companion.core.follower.slot_target``) agrees with these to the tracking error.
+    Thesis eq. 6.1 on the leader's *flown path* (``companion.core.arrival.flown_path``): ``p`` metres of
+    arc behind the leader's progress along it, ``q`` right of the path's heading there, ``r`` up. Hover
+    jitter adds no arc length and a drift back at the goal neither moves the targets nor turns their
+    heading, which is taken from the path, never from the velocity.
 ``formation_error_rms_m`` / ``formation_error_max_m``
     Distance of each active follower to its slot target, pooled over all followers and over the *cruise
     phase*: from the start until the leader first enters the goal zone (the final settling is excluded;
@@ -57,15 +58,15 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.ground.fastloop import FlightRecord
+from companion.core.arrival import FlownPath, arrival, flown_path  # noqa: F401 - re-exported
 from companion.core.frames import ned_to_cfg
-from companion.scenario import Role, Slot
+from companion.scenario import Role
 
 log = logging.getLogger(__name__)
 
@@ -79,121 +80,7 @@ _FOLLOWER_COLOURS = ["tab:red", "tab:green", "tab:purple", "tab:orange", "tab:cy
 # slot targets from the leader's flown path
 
 
-@dataclass(frozen=True)
-class FlownPath:
-    """The leader's flown path as a polyline parametrised by arc length (see :func:`flown_path`).
-
-    Attributes
-    ----------
-    t_s : ndarray, shape (k,)
-        Times at which the kept points were reached, s (increasing).
-    s_m : ndarray, shape (k,)
-        Arc length at the kept points, m (increasing).
-    pos_ned_m : ndarray, shape (k, 3)
-        The kept points, NED m.
-    start_yaw_rad : float
-        Heading the path is extended with before its start, rad.
-    """
-
-    t_s: np.ndarray
-    s_m: np.ndarray
-    pos_ned_m: np.ndarray
-    start_yaw_rad: float
-
-    def arc_length_at(self, t_s) -> np.ndarray:
-        """Progress along the path at time(s) ``t_s``, m (constant while the leader makes no progress)."""
-        return np.interp(t_s, self.t_s, self.s_m)
-
-    def point_at(self, s_m) -> np.ndarray:
-        """Point(s) at arc length ``s_m`` (n,) -> (n, 3); before 0 the path goes straight back along the
-        start heading, after its end it stays at the last point."""
-        s_m = np.atleast_1d(np.asarray(s_m, float))
-        out = np.stack([np.interp(np.clip(s_m, 0.0, self.s_m[-1]), self.s_m, self.pos_ned_m[:, i])
-                        for i in range(3)], axis=1)
-        back = s_m < 0.0
-        if np.any(back):
-            h = np.array([math.cos(self.start_yaw_rad), math.sin(self.start_yaw_rad), 0.0])
-            out[back] = self.pos_ned_m[0] + s_m[back, None] * h
-        return out
-
-    def heading_at(self, s_m, half_window_m: float = 0.15) -> np.ndarray:
-        """Horizontal heading of the path at arc length(s) ``s_m``, rad.
-
-        The direction of the chord between the points ``half_window_m`` before and after (the tangent at
-        the chord's middle on an arc; averages position noise); where the horizontal chord is shorter than
-        ``half_window_m`` (a vertical piece, or the path's end) the window widens backwards; before the
-        path's start and on a path without horizontal progress, the start heading.
-        """
-        s_m = np.atleast_1d(np.asarray(s_m, float))
-        out = np.full(len(s_m), float(self.start_yaw_rad))
-        for i, s in enumerate(s_m):
-            if s < 0.0:
-                continue
-            lo, hi = s - half_window_m, min(s + half_window_m, float(self.s_m[-1]))
-            while True:
-                a, b = self.point_at([max(lo, 0.0), hi])
-                d = b[:2] - a[:2]
-                if math.hypot(*d) >= half_window_m or lo <= 0.0:
-                    break
-                lo -= half_window_m
-            if math.hypot(*d) > 1e-6:
-                out[i] = math.atan2(d[1], d[0])
-        return out
-
-    def slot_targets(self, slot: Slot, t_s) -> np.ndarray:
-        """Thesis eq. 6.1 on the flown path: ``p`` metres of arc behind the leader's progress at ``t_s``,
-        ``q`` to the right of the path's heading there, ``r`` up; shape (n, 3)."""
-        s_back = self.arc_length_at(np.atleast_1d(np.asarray(t_s, float))) - slot.p_m
-        base = self.point_at(s_back)
-        psi = self.heading_at(s_back)
-        return base + np.stack([-slot.q_m * np.sin(psi), slot.q_m * np.cos(psi), np.full(len(psi), -slot.r_m)],
-                               axis=1)
-
-
-def flown_path(t_s, pos_ned_m, start_yaw_rad: float, min_step_m: float = 0.05,
-               smooth_s: float = 0.4) -> FlownPath:
-    """The leader's flown path from its recorded track, robust to hover jitter and drift at the goal.
-
-    The positions are first averaged over a centred window of ``smooth_s`` (narrower at the track's
-    ends; position noise; on a 1 m turn at 1 m/s the window moves the path by about a centimetre). A point is then kept when it lies at
-    least ``min_step_m`` ahead of the last kept point along the direction of travel (the start heading
-    for the first step). Hover jitter therefore adds (almost) no arc length, and a leader drifting back
-    (overshoot at the goal, wind) neither moves the path back nor turns its heading round, also while it
-    descends there (a point behind the last one horizontally keeps only its height): the slot targets stay
-    where the formation's path put them. No heading is taken from the velocity.
-    """
-    t = np.asarray(t_s, float)
-    raw = np.asarray(pos_ned_m, float)
-    if smooth_s > 0 and len(t) > 2:
-        c = np.vstack([np.zeros((1, 3)), np.cumsum(raw, axis=0)])
-        hw = np.minimum.reduce([np.full(len(t), smooth_s / 2), t - t[0], t[-1] - t])  # symmetric at the ends
-        lo = np.searchsorted(t, t - hw - 1e-9, side="left")
-        hi = np.searchsorted(t, t + hw + 1e-9, side="right")
-        pos = (c[hi] - c[lo]) / (hi - lo)[:, None]
-    else:
-        pos = raw
-    kept_t, kept = [float(t[0])], [pos[0]]
-    direction = np.array([math.cos(start_yaw_rad), math.sin(start_yaw_rad), 0.0])
-    h_direction = direction[:2].copy()       # the last horizontal direction of travel
-    for k in range(1, len(t)):
-        p = pos[k]
-        if float((p[:2] - kept[-1][:2]) @ h_direction) < 0.0:
-            # horizontally backwards (a leader drifting back while it descends or climbs at the goal): the
-            # path keeps the height change but does not go back, so its heading is not turned round
-            p = np.array([kept[-1][0], kept[-1][1], p[2]])
-        d = p - kept[-1]
-        dist = float(np.linalg.norm(d))
-        if dist < min_step_m or float(d @ direction) < min_step_m * 0.5:
-            continue
-        direction = d / dist
-        h = float(np.hypot(d[0], d[1]))
-        if h >= 0.5 * min_step_m:
-            h_direction = d[:2] / h
-        kept_t.append(float(t[k]))
-        kept.append(p)
-    kept = np.asarray(kept)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(kept, axis=0), axis=1))])
-    return FlownPath(np.asarray(kept_t), s, kept, float(start_yaw_rad))
+# FlownPath / flown_path live in companion.core.arrival (the leader's finish check uses them too)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -290,18 +177,15 @@ def compute_metrics(rec: FlightRecord) -> dict[str, Any]:
             return len(tr.t_s) - 1
         return max(int(np.searchsorted(tr.t_s, landing_t - 1e-9)) - 1, 0)
 
-    leader_goal_d = float(np.linalg.norm(lt.pos_ned_m[last(lt)] - goal))
-    reached = {sc.leader.name: leader_goal_d <= sc.goal.radius_m}
-    leader_path = leader_flown_path(rec)
-    final_slot_err = {}
-    for v in sc.followers:
-        if v.name in rec.stop_times_s:
-            continue
-        tr = rec.track(v.name)
-        k = last(tr)
-        tgt = leader_path.slot_targets(v.slot, tr.t_s[k])[0]
-        final_slot_err[v.name] = float(np.linalg.norm(tr.pos_ned_m[k] - tgt))
-        reached[v.name] = final_slot_err[v.name] <= sc.goal.follower_tolerance_m
+    # the leader's finish check's definition (companion.core.arrival), on the ground truth at the end
+    kl = last(lt)
+    fin = arrival(float(lt.t_s[kl]), lt.t_s[:kl + 1], lt.pos_ned_m[:kl + 1], sc.start_yaw_rad, goal,
+                  sc.goal.radius_m, {v.name: (rec.track(v.name).pos_ned_m[last(rec.track(v.name))], v.slot)
+                                     for v in sc.followers if v.name not in rec.stop_times_s},
+                  sc.goal.follower_tolerance_m)
+    leader_goal_d = fin.leader_goal_distance_m
+    reached = {sc.leader.name: fin.leader_arrived, **fin.follower_arrived}
+    final_slot_err = dict(fin.slot_error_m)
     ferr = formation_errors(rec)
     pooled = np.concatenate([e for e in ferr.values()]) if ferr else np.zeros(0)
 
