@@ -370,3 +370,31 @@ def test_the_mpc_sees_a_moving_vehicles_columns_where_its_plan_puts_them_at_ever
     for k, b in enumerate(obs.boxes, 1):
         assert np.array_equal(objs.centres[k], b.centers_at(ts))
         assert np.array_equal(b.centers_from(plan.sample_many(ts)[0]), b.centers_at(ts))
+
+
+@pytest.mark.parametrize("t_step", [19.3, 19.45, 19.6, 19.7])
+def test_the_goal_brake_stops_at_the_goal_wherever_the_step_found_the_stopping_point(t_step):
+    # 1 m/s straight at the goal (20 m): a step every 0.5 s sees the stopping point enter the 0.5 m zone
+    # anywhere up to 0.5 m short; braking at once stopped there, the goal brake flies on to the goal
+    cur = _cruise()
+    st = cur.sample(t_step)
+    now = Trajectory.stop_from_state(st, 10.0, cur.limits).sample(t_step + 30.0).pos_ned_m
+    out = F.leader_step(t_step, st, cur, F.Memory(last_good_t_s=0.0), CFG, lambda: pytest.fail("solved"))
+    assert out.action is F.Action.BRAKE_AT_GOAL
+    stop = out.plan.sample(t_step + 30.0)
+    assert np.linalg.norm(stop.vel_ned_mps) < 1e-6
+    assert np.linalg.norm(stop.pos_ned_m - np.array(CFG.goal_ned_m)) < 0.03      # at the goal, not short
+    assert np.linalg.norm(now - np.array(CFG.goal_ned_m)) > 0.04                 # braking at once: short
+    # it flies the plan being flown until it brakes: the same positions up to the brake
+    for t in np.arange(t_step, 19.74, 0.01):      # (braking from 19.75 s stops at 20 m)
+        assert np.allclose(out.plan.sample(t).pos_ned_m, cur.sample(t).pos_ned_m, atol=1e-9)
+
+
+def test_the_goal_brake_off_the_plan_brakes_at_once():
+    cur = _cruise()
+    st = cur.sample(19.6)
+    off = F.TrajState(st.t_s, st.pos_ned_m + np.array([0.0, 0.3, 0.0]), st.vel_ned_mps, st.acc_ned_mps2,
+                      st.yaw_rad, st.yaw_rate_radps)
+    b = F.goal_brake(19.6, off, cur, CFG.goal_ned_m)
+    now = Trajectory.stop_from_state(off, 10.0, cur.limits)
+    assert np.allclose(b.sample(19.6 + 30.0).pos_ned_m, now.sample(19.6 + 30.0).pos_ned_m)

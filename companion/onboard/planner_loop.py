@@ -6,7 +6,8 @@ anything connects; ``_planner_loop`` calls ``_plan_tick`` every ``replan_period_
 which runs the pure formation step (``companion.core.formation.leader_step`` / ``follower_step``) on the
 latest states and plans from the bus (``peer_views_from_bus``), adopts its plan, logs its solve and
 decision and asks the supervisor to land on a landing action. The leader keeps its flown history
-(``core.history.History``) and decides when the formation has finished (``_check_finish``); a follower
+(``core.history.History``) and decides when the formation has finished (``_check_finish``, with
+``companion.core.arrival``: the metrics' definition, on its own state history); a follower
 that succeeds a lost leader flies the leader's last plan and finishes the formation as the leader would.
 The plan keeper thread (``_plan_keeper``) re-sends the plan being flown when the planner has published
 none for ``timeouts.plan_heartbeat_s`` (a long solve), until that plan runs out.
@@ -21,6 +22,7 @@ import time
 import numpy as np
 
 from companion.core import formation
+from companion.core.arrival import arrival
 from companion.core.lost import LossBehaviour, PeerMode
 from companion.onboard import codecache, safety
 from companion.onboard.bus import Kind
@@ -270,21 +272,42 @@ class PlannerLoop:
         self._send_plan(vt, self._history.composite())
 
     def _check_finish(self, vt: float, comp: Trajectory | None = None, names=None) -> None:
+        """The leader's finish check (every step at the goal): ``finish`` ``reached`` once the formation
+        has arrived (``companion.core.arrival.arrival``: the leader within ``goal.radius_m`` of the goal
+        by its own state, every follower still predicted within ``goal.follower_tolerance_m`` of its slot
+        target on the leader's flown path, from its own state history) continuously for ``goal.settle_s``;
+        ``time_limit`` after ``goal.time_limit_s``. Followers that are stopped, stale or lost are not
+        waited for. A successor (``comp``: the reference it leads on) takes the slot targets on that
+        reference and checks its own position itself (``_check_succession_finish``). Logs ``arrival``
+        whenever the answer changes, with the distances."""
         from companion.core.follower import Slot as MpcSlot, slot_target
 
         if self.finish_reason is not None:
             return
-        comp = self._history.composite() if comp is None else comp
         names = self.followers if names is None else names
         nb = neighbours_from_bus(self.bus, names, self.clock(), self.cfg.timeouts)
-        settled = True
-        for v in self.sc.followers:
-            if v.name not in names or nb.uses.get(v.name) is not formation.PeerUse.PREDICTED:
-                continue   # stopped, stale or lost: not waited for
-            st = self.bus.last_received(v.name, Kind.STATE)
-            tgt = slot_target(comp, MpcSlot(v.slot.p_m, v.slot.q_m, v.slot.r_m), vt).pos_ned_m
-            if float(np.linalg.norm(np.asarray(st.msg.pos_ned_m) - tgt)) > self.sc.goal.follower_tolerance_m:
-                settled = False
+        waited = {v.name: (np.asarray(self.bus.last_received(v.name, Kind.STATE).msg.pos_ned_m, float), v.slot)
+                  for v in self.sc.followers
+                  if v.name in names and nb.uses.get(v.name) is formation.PeerUse.PREDICTED}
+        tol = self.sc.goal.follower_tolerance_m
+        if comp is None:
+            track = list(self._own_track)
+            if not track:
+                settled, detail = False, {"why": "no state of its own yet"}
+            else:
+                a = arrival(vt, np.array([x[0] for x in track]), np.array([x[1] for x in track]),
+                            self.sc.start_yaw_rad, self.goal, self.sc.goal.radius_m, waited, tol)
+                settled = a.all_arrived
+                detail = {"leader_goal_distance_m": round(a.leader_goal_distance_m, 3),
+                          "slot_error_m": {n: round(e, 3) for n, e in a.slot_error_m.items()}}
+        else:
+            err = {n: float(np.linalg.norm(pos - slot_target(comp, MpcSlot(s.p_m, s.q_m, s.r_m), vt).pos_ned_m))
+                   for n, (pos, s) in waited.items()}
+            settled = all(e <= tol for e in err.values())
+            detail = {"slot_error_m": {n: round(e, 3) for n, e in err.items()}}
+        if settled != getattr(self, "_arrived_last", None):
+            self._arrived_last = settled
+            self.events.write("arrival", t_v=vt, arrived=settled, **detail)
         if settled:
             self._settled_since = vt if self._settled_since is None else self._settled_since
             if vt - self._settled_since >= self.sc.goal.settle_s:
@@ -294,7 +317,7 @@ class PlannerLoop:
         if self.finish_reason is None and vt - self.t_formation0 > self.sc.goal.time_limit_s:
             self.finish_reason = "time_limit"
         if self.finish_reason is not None:
-            self.events.write("finish", t_v=vt, reason=self.finish_reason)
+            self.events.write("finish", t_v=vt, reason=self.finish_reason, **detail)
 
     def _in_vehicle_time(self, boxes):
         """``boxes`` with the moving ones' epoch in vehicle time (``motion_epoch_v``): the MPC samples them

@@ -3,9 +3,10 @@
 ``Publisher`` is one part of ``CompanionService`` (``companion/onboard/service.py``): the publisher
 thread (``_publisher``) sends the vehicle's world state at ``state_rate_hz`` and its status (phase,
 failsafe, solve time and status, link age, setpoint rate, loss behaviour, drop counters) every
-``state_rate_hz / status_rate_hz`` states; ``_publish_plan`` sends a new plan, ``_publish_failure`` a
-thread failure at once. A silent vehicle (``stop`` fault) publishes nothing; a stale position is never
-published as current.
+``state_rate_hz / status_rate_hz`` states, and keeps the vehicle's own fresh states from the formation
+start on (``_own_track``: the leader's flown path for its finish check); ``_publish_plan`` sends a new
+plan, ``_publish_failure`` a thread failure at once. A silent vehicle (``stop`` fault) publishes
+nothing; a stale position is never published as current.
 """
 from __future__ import annotations
 
@@ -50,6 +51,9 @@ class Publisher:
             tel, pos, vel, yaw = self._world_state()
             vt = tel.vehicle_time_unix_s
             fresh = pos is not None and vt is not None and tel.pos_age_s <= self.opts.pos_max_age_s
+            t0 = self.t_formation0
+            if fresh and t0 is not None and vt >= t0:
+                self._own_track.append((float(vt), pos.copy()))   # the flown path (finish check)
             if not self.silent and fresh:
                 # a stale position is never published as if it were current (peers age it by arrival)
                 self.bus.publish_state(StateMsg(self.cfg.name, vt, pos, vel, yaw, self.cfg.role,

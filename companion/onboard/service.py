@@ -40,10 +40,12 @@ Sequence (``CompanionService.run``)
    fast loop: it brakes to a hover once its stopping point is inside the goal zone), the followers
    ``FollowerMPC.solve`` with the leader's trajectory and every other vehicle as an obstacle, both through
    the formation step shared with the fast loop (``companion.core.formation``).
-7. End. The leader, hovering at the goal, waits until every active follower is within
-   ``goal.follower_tolerance_m`` of its slot for ``goal.settle_s`` (or the time limit), then switches to
-   phase LANDING; followers land when they see the leader's LANDING/LANDED phase. Landing: HOLD, then
-   LAND, wait until disarmed.
+7. End. The leader, hovering at the goal, waits until it is itself within ``goal.radius_m`` of the goal
+   and every active follower within ``goal.follower_tolerance_m`` of its slot target on the leader's
+   flown path (``companion.core.arrival.arrival`` on its own state history and the followers' latest
+   states: the definition the flight metrics use), continuously for ``goal.settle_s`` (or the time
+   limit), then switches to phase LANDING; followers land when they see the leader's LANDING/LANDED
+   phase. Landing: HOLD, then LAND, wait until disarmed.
 
 The leader's flown history (design choice)
 -------------------------------------------
@@ -220,6 +222,9 @@ class CompanionService(Supervisor, PlannerLoop, Publisher):
         self.silent = False               # stop fault: publish nothing at all
         self.publish_plans = True
         self.t_formation0: float | None = None
+        # (vehicle time s, world NED m) of this vehicle's fresh states from the formation start on: the
+        # leader's flown path for its finish check (companion.core.arrival); appended by the publisher
+        self._own_track: list[tuple[float, np.ndarray]] = []
         self.finish_reason: str | None = None    # leader: why the fleet lands
         self.land_request: tuple[Failsafe, str] | None = None
         self.plan_seq = 0
