@@ -27,6 +27,7 @@ What it models
   ``+ r`` of their slot), yaw ``[formation].start_yaw_deg``. Take-off is the SITL loop's job.
 - End: the leader is within ``goal.radius_m`` of the goal and every active follower within
   ``goal.follower_tolerance_m`` of its slot target, continuously for ``goal.settle_s``; or the time limit.
+  (``companion.core.arrival``, as the leader's companion and the metrics decide it.)
   With ``FastLoopSettings.land`` the formation then lands (landing offsets, descent) and the record
   goes on until every vehicle rests on the ground.
 
@@ -46,6 +47,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from companion.core import formation
+from companion.core.arrival import arrival
 from companion.core.elements import Trajectory, TrajState
 from companion.core.history import History
 from companion.core.lost import LostLimits, PeerMode
@@ -579,19 +581,17 @@ def _without_wall_budget(settings, name: str, budget_s: float = 1.0e3):
 
 
 def _all_arrived(scenario: Scenario, vehicles, leader_hist, t: float, d_goal: float) -> bool:
+    """The leader's finish check of the service (``companion.core.arrival``, the metrics' definition) on
+    the leader's recorded track and the active followers' positions at ``t``."""
     if d_goal > scenario.goal.radius_m:
         return False
-    th, ph, yh = leader_hist()
+    th, ph, _ = leader_hist()
     if len(th) < 2:
         return False
-    for v in scenario.followers:
-        veh = vehicles[v.name]
-        if veh.stopped:
-            continue
-        target = slot_target_from_track(th, ph, yh, v.slot, t)
-        if np.linalg.norm(veh.plan.sample(t).pos_ned_m - target) > scenario.goal.follower_tolerance_m:
-            return False
-    return True
+    followers = {v.name: (vehicles[v.name].plan.sample(t).pos_ned_m, v.slot) for v in scenario.followers
+                 if not vehicles[v.name].stopped}
+    return arrival(t, th, ph, scenario.start_yaw_rad, scenario.goal.pos_ned_m, scenario.goal.radius_m,
+                   followers, scenario.goal.follower_tolerance_m).all_arrived
 
 
 def _all_arrived_after_succession(scenario: Scenario, vehicles, succ, t: float, d_goal: float) -> bool:
