@@ -37,7 +37,7 @@ Sequence (``CompanionService.run``)
    announces its initial plan starting ``start_delay_s`` later; that plan's ``t0`` is the formation's
    flight-time origin (``[[fault]].at_s`` counts from it). The planner thread re-plans every
    ``replan_period_s`` of vehicle time: the leader ``LeaderPlanner.replan`` (with the goal braking of the
-   fast loop: it brakes to a hover once its stopping point is inside the goal zone), the followers
+   fast loop: once its stopping point is inside the goal zone it brakes to a hover at the goal), the followers
    ``FollowerMPC.solve`` with the leader's trajectory and every other vehicle as an obstacle, both through
    the formation step shared with the fast loop (``companion.core.formation``).
 7. End. The leader, hovering at the goal, waits until it is itself within ``goal.radius_m`` of the goal
