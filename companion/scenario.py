@@ -44,10 +44,13 @@ The file format is the shared one of ``docs/ARCHITECTURE.md`` (the simulator rea
     another vehicle's column (on a straight path).
 ``[goal]``
     ``position = [x, y, alt]`` (config frame), ``radius_m`` (> 0): the leader has arrived when it is within
-    this distance of the goal (thesis r_goal_max). ``follower_tolerance_m`` (> 0, default 1.0): a follower
-    has arrived when it is within this distance of its slot target. ``time_limit_s`` (> 0, default 120):
-    give up after this much simulated flight time. ``settle_s`` (>= 0, default 2): everybody must stay
-    arrived this long before the flight counts as finished.
+    this distance of the goal (the goal zone; the leader planner's ``r_goal_max_m``, how far from the goal
+    its plan may end, should be smaller). ``follower_tolerance_m`` (> 0, default 1.0): a follower has
+    arrived when it is within this distance of its slot target on the leader's flown path.
+    ``time_limit_s`` (> 0, default 120): give up after this much simulated flight time. ``settle_s``
+    (>= 0, default 2): everybody must stay arrived this long before the flight counts as finished. The
+    leader's finish check, the fast loop and the metrics all decide "arrived" with
+    ``companion.core.arrival.arrival`` on these keys.
 ``[planner]``
     ``leader_period_s`` (> 0, default 0.5): leader re-plan period; ``follower_period_s`` (> 0, default
     0.5): follower MPC period. ``[planner.leader]`` and ``[planner.follower]``: fields of
