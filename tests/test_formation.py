@@ -398,3 +398,23 @@ def test_the_goal_brake_off_the_plan_brakes_at_once():
     b = F.goal_brake(19.6, off, cur, CFG.goal_ned_m)
     now = Trajectory.stop_from_state(off, 10.0, cur.limits)
     assert np.allclose(b.sample(19.6 + 30.0).pos_ned_m, now.sample(19.6 + 30.0).pos_ned_m)
+
+
+@pytest.mark.parametrize("phase_s", [0.0, 0.1, 0.2, 0.3, 0.4])
+@pytest.mark.parametrize("v_mps", [1.0, 1.5, 2.0])
+def test_a_leader_stepping_every_half_second_stops_at_the_goal_whatever_the_step_phase(phase_s, v_mps):
+    # at 2 m/s the stopping point moves 1 m per step, as far as the 0.5 m zone is wide: a step that
+    # waited for the stopping point to be inside could find it past the goal; the goal brake does not wait
+    cur = _cruise(v=v_mps, dur=40.0)
+    mem = F.Memory(last_good_t_s=0.0)
+    t = 1.0 + phase_s
+    while True:
+        out = F.leader_step(t, cur.sample(t), cur, mem, CFG, lambda: Res(SolveStatus.OK, cur.shifted_tail(t)))
+        if out.action is F.Action.BRAKE_AT_GOAL:
+            break
+        assert out.action is F.Action.REPLAN and t < 30.0
+        mem = out.memory
+        t += 0.5
+    stop = out.plan.sample(t + 30.0)
+    assert np.linalg.norm(stop.vel_ned_mps) < 1e-6
+    assert np.linalg.norm(stop.pos_ned_m - np.array(CFG.goal_ned_m)) < 0.05

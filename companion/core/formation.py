@@ -27,9 +27,10 @@ Peers (:func:`classify_peer`, :func:`peer_obstacles`)
 Leader: goal braking
     The leader's plans end at the goal at cruise speed. As soon as braking within its limits would stop
     it inside ``goal_radius_m`` of the goal (or it is inside, or its plan has run out) it brakes to a
-    hover (``BRAKE_AT_GOAL``) and stops re-planning (``AT_GOAL`` from then on). The brake
-    (:func:`goal_brake`) flies the current plan on until braking from it stops nearest the goal, so the
-    leader stops at the goal, not anywhere up to ``goal_radius_m`` short of it.
+    hover (``BRAKE_AT_GOAL``) and stops re-planning (``AT_GOAL`` from then on); so it does, too, when the
+    best moment to brake for the goal comes within ``goal_brake_window_s`` (a later step would miss it).
+    The brake (:func:`goal_brake`) flies the current plan on until braking from it stops nearest the
+    goal, so the leader stops at the goal, not anywhere up to ``goal_radius_m`` short of it or past it.
 Failed solves (the ladder)
     A solve fails when its plan is not usable, is a ``FALLBACK`` (the previous plan's tail; for the
     leader only once less than ``tail_max_s`` of it remains) or it took longer than ``max_solve_s``.
@@ -262,6 +263,10 @@ class StepConfig:
         ``recover_max_s``.
     downwash : Downwash
         The exclusion column below every other vehicle (``Downwash``; depth 0 turns it off).
+    goal_brake_window_s : float
+        The leader brakes for the goal at this step when the best moment to start braking
+        (:func:`goal_brake`) comes within this time, s: longer than the leader's re-plan period (a later
+        step would be too late), default 1.0.
     """
 
     goal_ned_m: tuple[float, float, float]
@@ -285,12 +290,13 @@ class StepConfig:
     recover_clearance_m: float = 0.9
     recover_max_s: float = 60.0
     downwash: Downwash = Downwash()
+    goal_brake_window_s: float = 1.0
 
     def __post_init__(self):
         for name in ("goal_radius_m", "peer_stale_s", "plan_stale_s", "leader_lost_s",
                      "leader_lost_land_after_s", "tail_max_s", "hover_s", "max_solve_s", "stuck_s",
                      "stuck_err_m", "stuck_progress_m", "stuck_speed_mps", "recover_done_m", "recover_speed_mps",
-                     "recover_clearance_m", "recover_max_s"):
+                     "recover_clearance_m", "recover_max_s", "goal_brake_window_s"):
             v = getattr(self, name)
             if not v >= 0:
                 raise ValueError(f"StepConfig.{name} must be >= 0, got {v}")
@@ -603,38 +609,55 @@ GOAL_BRAKE_LOOKAHEAD_S = 2.0   # the goal brake may start this long after the st
 GOAL_BRAKE_STEP_S = 0.02       # resolution of the goal brake's start time, s
 
 
+def goal_brake_start(t_s: float, state: TrajState, current: Trajectory, goal_ned_m,
+                     lookahead_s: float = GOAL_BRAKE_LOOKAHEAD_S,
+                     step_s: float = GOAL_BRAKE_STEP_S) -> tuple[float, float] | None:
+    """When to start braking on ``current`` to stop nearest the goal: ``(t_b, distance_m)``.
+
+    ``t_b`` in ``[t_s, min(t_s + lookahead_s, current.t_end_s)]`` (resolution ``step_s``) is the start
+    from which braking within the transition limits stops nearest ``goal_ned_m``, ``distance_m`` that stop's
+    distance to the goal. ``None`` when ``state`` is not on ``current`` (a reset to the measured state) or
+    the plan has run out: braking can then only start at once.
+    """
+    if not (current.t0_s <= t_s < current.t_end_s) or not current.elements:
+        return None
+    on = current.sample(t_s)
+    if (float(np.linalg.norm(on.pos_ned_m - np.asarray(state.pos_ned_m, float))) > 1e-6
+            or float(np.linalg.norm(on.vel_ned_mps - np.asarray(state.vel_ned_mps, float))) > 1e-6):
+        return None
+    goal = np.asarray(goal_ned_m, float)
+    t_hi = min(t_s + lookahead_s, current.t_end_s)
+    ts = np.append(np.arange(t_s, t_hi, step_s), t_hi)
+    d = []
+    for tb in ts:
+        b = Trajectory.stop_from_state(current.sample(float(tb)), HOVER_S, current.limits)
+        d.append(float(np.linalg.norm(b.sample(b.t0_s + 30.0).pos_ned_m - goal)))
+    k = int(np.argmin(d))
+    return float(ts[k]), d[k]
+
+
 def goal_brake(t_s: float, state: TrajState, current: Trajectory, goal_ned_m,
-               lookahead_s: float = GOAL_BRAKE_LOOKAHEAD_S, step_s: float = GOAL_BRAKE_STEP_S) -> Trajectory:
+               lookahead_s: float = GOAL_BRAKE_LOOKAHEAD_S, step_s: float = GOAL_BRAKE_STEP_S,
+               start: tuple[float, float] | None = None) -> Trajectory:
     """The goal brake: a stop-and-hover that stops as near the goal as the plan being flown allows.
 
     Braking at once from ``state`` stops wherever the step happened to find the stopping point inside
     the goal zone: with a re-plan period of 0.5 s at 1.2 m/s that is anywhere up to the zone's radius
-    short of the goal. Instead the plan being flown is followed on from ``t_s`` to the time ``t_b`` (in
-    ``[t_s, min(t_s + lookahead_s, current.t_end_s)]``, resolution ``step_s``) from which braking within
-    the transition limits stops nearest the goal, and the brake starts there. When ``state`` is not on
-    ``current`` (a reset to the measured state) or the plan has run out, the brake starts at once.
+    short of the goal. Instead the plan being flown is followed on from ``t_s`` to the time ``t_b`` from
+    which braking stops nearest the goal (:func:`goal_brake_start`; ``start``: its answer if known), and
+    the brake starts there. When ``state`` is not on ``current`` (a reset to the measured state) or the
+    plan has run out, the brake starts at once.
 
     Returns
     -------
     Trajectory
         Starts at ``t_s`` from ``state``; ends in a hover of ``HOVER_S``.
     """
-    goal = np.asarray(goal_ned_m, float)
     now = Trajectory.stop_from_state(state, HOVER_S, current.limits)
-    if not (current.t0_s <= t_s < current.t_end_s) or not current.elements:
+    start = goal_brake_start(t_s, state, current, goal_ned_m, lookahead_s, step_s) if start is None else start
+    if start is None or start[0] <= t_s + 1e-9:
         return now
-    on = current.sample(t_s)
-    if (float(np.linalg.norm(on.pos_ned_m - np.asarray(state.pos_ned_m, float))) > 1e-6
-            or float(np.linalg.norm(on.vel_ned_mps - np.asarray(state.vel_ned_mps, float))) > 1e-6):
-        return now
-    t_hi = min(t_s + lookahead_s, current.t_end_s)
-    ts = np.append(np.arange(t_s, t_hi, step_s), t_hi)
-    stops = [Trajectory.stop_from_state(current.sample(float(tb)), HOVER_S, current.limits) for tb in ts]
-    d = [float(np.linalg.norm(b.sample(b.t0_s + 30.0).pos_ned_m - goal)) for b in stops]
-    k = int(np.argmin(d))
-    if k == 0:
-        return now
-    t_b = float(ts[k])
+    t_b = start[0]
     tail = current.shifted_tail(t_s)
     cut, t = [], t_s
     for e in tail.elements:
@@ -678,9 +701,18 @@ def leader_step(t_s: float, state: TrajState, current: Trajectory, mem: Memory, 
     goal = np.asarray(cfg.goal_ned_m, float)
     brake = Trajectory.stop_from_state(state, HOVER_S, current.limits)
     stop_at = brake.sample(t_s + 30.0).pos_ned_m
-    if (np.linalg.norm(stop_at - goal) <= cfg.goal_radius_m or np.linalg.norm(state.pos_ned_m - goal)
-            <= cfg.goal_radius_m or t_s >= current.t_end_s):
-        return StepOut(Action.BRAKE_AT_GOAL, goal_brake(t_s, state, current, goal),
+    inside = (np.linalg.norm(stop_at - goal) <= cfg.goal_radius_m or np.linalg.norm(state.pos_ned_m - goal)
+              <= cfg.goal_radius_m or t_s >= current.t_end_s)
+    start = None
+    reach_m = float(np.linalg.norm(stop_at - state.pos_ned_m)) + float(np.linalg.norm(state.vel_ned_mps)) * (
+        cfg.goal_brake_window_s + 0.1)
+    if inside or np.linalg.norm(state.pos_ned_m - goal) <= cfg.goal_radius_m + reach_m:
+        # the best moment to brake comes before a later step could take it: brake now (from then)
+        start = goal_brake_start(t_s, state, current, goal)
+        inside = inside or (start is not None and start[1] <= cfg.goal_radius_m
+                            and start[0] - t_s < cfg.goal_brake_window_s)
+    if inside:
+        return StepOut(Action.BRAKE_AT_GOAL, goal_brake(t_s, state, current, goal, start=start),
                        replace(mem, at_goal=True, hovering=True), reason="goal: brake to a hover")
     res = solve()
     if check_tail is not None:
