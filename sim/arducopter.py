@@ -93,6 +93,11 @@ def default_params(sysid: int, hover_param: float) -> dict[str, tuple[float, str
         "ANGLE_MAX": (3000.0, INT16),
         "DISARM_DELAY": (10.0, INT8),
         "WPNAV_RADIUS": (200.0, REAL32),
+        # braking of a LOITER / BRAKE / GUIDED stop entered at speed (sim.braking): horizontal deceleration
+        # and jerk, vertical acceleration (cm/s^2, cm/s^3)
+        "LOIT_BRK_ACCEL": (250.0, REAL32),
+        "LOIT_BRK_JERK": (500.0, REAL32),
+        "PILOT_ACCEL_Z": (250.0, INT16),
     }
 
 
@@ -159,6 +164,7 @@ class ArduCopterStack(StackBase):
         self.guided = "hold"
         self.att_sp = None
         self.pos_sp = None
+        self._start_braking()   # a hold entered at speed brakes to the stop point ahead (sim.braking)
         if mode == CopterMode.GUIDED_NOGPS:
             self.guided = "angle"
             self.last_setpoint_s = t_s
@@ -372,19 +378,27 @@ class ArduCopterStack(StackBase):
             return Command(np.eye(3), sp.rates_radps, True, thrust)
         return Command(quat_to_rotmat(sp.quat_wxyz), sp.rates_radps if sp.rates_used else _ZERO3, False, thrust)
 
-    def _vel_sp(self, pos, target):
-        return velocity_setpoint(pos, target, np.zeros(3), self.param("WPNAV_SPEED") / 100,
+    def _vel_sp(self, pos, target, vel_ff=_ZERO3):
+        return velocity_setpoint(pos, target, vel_ff, self.param("WPNAV_SPEED") / 100,
                                  self.param("WPNAV_SPEED_UP") / 100, self.param("WPNAV_SPEED_DN") / 100,
                                  self._gains())
 
+    def _hold(self, t_s, pos, vel):
+        """A position hold's velocity setpoint and acceleration feed-forward (braking first, sim.braking)."""
+        a_z = self.param("PILOT_ACCEL_Z") / 100
+        return self._braking_setpoint(t_s, pos, vel, self.param("LOIT_BRK_ACCEL") / 100, a_z, a_z,
+                                      self.param("LOIT_BRK_JERK") / 100, self._vel_sp)
+
     def _position(self, t_s, dt_s, pos, vel) -> Command:
         yaw_sp = self.hold_yaw
+        acc_ff = None
         mode = self.mode
         if mode == CopterMode.GUIDED and self.guided == "takeoff":
             vel_sp = self._vel_sp(pos, self.hold_target)
             if abs(pos[2] - self.hold_target[2]) < 0.1:
                 self.events.append("Takeoff complete")
                 self.guided = "hold"
+                self._start_braking()
         elif mode == CopterMode.GUIDED and self.guided in ("pos", "vel") and self.pos_sp is not None:
             sp = self.pos_sp
             if math.isfinite(sp.yaw_rad):
@@ -397,7 +411,8 @@ class ArduCopterStack(StackBase):
                 self.events.append("Guided: velocity setpoint timed out, stopping")
                 self.guided = "hold"
                 self.hold_target = pos.copy()
-                vel_sp = self._vel_sp(pos, self.hold_target)
+                self._start_braking()
+                vel_sp, acc_ff = self._hold(t_s, pos, vel)
             else:
                 vel_sp = np.array(sp.vel_ned_mps, float)
         elif mode == CopterMode.LAND or (mode == CopterMode.RTL and self.rtl_phase == "land"):
@@ -420,9 +435,10 @@ class ArduCopterStack(StackBase):
                 if np.hypot(*(pos[:2] - home_xy)) < self.param("WPNAV_RADIUS") / 100:
                     self.rtl_phase = "land"
             vel_sp = self._vel_sp(pos, target)
-        else:   # GUIDED hold, LOITER, BRAKE: hold the captured position
-            vel_sp = self._vel_sp(pos, self.hold_target)
-        R_des, thr = thrust_from_velocity(vel, vel_sp, yaw_sp, self.thr_hover, dt_s, self.pc_state, self._gains())
+        else:   # GUIDED hold, LOITER, BRAKE: brake to the stop point ahead of where it was entered, hold it
+            vel_sp, acc_ff = self._hold(t_s, pos, vel)
+        R_des, thr = thrust_from_velocity(vel, vel_sp, yaw_sp, self.thr_hover, dt_s, self.pc_state, self._gains(),
+                                          acc_ff_ned_mps2=acc_ff)
         self.last_thrust = thr
         return Command(R_des, _ZERO3, False, thr)
 

@@ -83,6 +83,12 @@ def default_params(sysid: int, hover_frac: float) -> dict[str, tuple[float, str]
         "COM_DISARM_PRFLT": (10.0, REAL32),
         "RTL_RETURN_ALT": (5.0, REAL32),
         "NAV_ACC_RAD": (0.3, REAL32),
+        # braking decelerations of a Hold / Position entry at speed (sim.braking): horizontal, and the
+        # upward / downward acceleration that brakes a descent / a climb
+        "MPC_ACC_HOR": (3.0, REAL32),
+        "MPC_ACC_UP_MAX": (4.0, REAL32),
+        "MPC_ACC_DOWN_MAX": (3.0, REAL32),
+        "MPC_JERK_AUTO": (4.0, REAL32),       # how fast that deceleration is reached and released
     }
 
 
@@ -141,6 +147,7 @@ class FlightStack(StackBase):
         if mode in (Mode.LOITER, Mode.POSCTL):
             self.hold_target = np.array(pos_ned_m, float)
             self.hold_yaw = yaw_rad
+            self._start_braking()   # it brakes to the stop point ahead (sim.braking)
         elif mode == Mode.RTL:
             self.rtl_phase = "climb"
         elif mode == Mode.LAND:
@@ -301,6 +308,7 @@ class FlightStack(StackBase):
     def _auto(self, t_s, dt_s, pos, vel, yaw) -> Command:
         hover = self.param("MPC_THR_HOVER")
         yaw_sp = self.hold_yaw
+        acc_ff = None
         if self.mode == Mode.TAKEOFF:
             target = self.takeoff_target
             vel_sp = self._vel_sp(pos, target, np.zeros(3))
@@ -309,7 +317,9 @@ class FlightStack(StackBase):
                 self.events.append("Takeoff complete, holding")
                 self._set_mode(Mode.LOITER, target, yaw_sp, t_s)
         elif self.mode in (Mode.LOITER, Mode.POSCTL):
-            vel_sp = self._vel_sp(pos, self.hold_target, np.zeros(3))
+            vel_sp, acc_ff = self._braking_setpoint(t_s, pos, vel, self.param("MPC_ACC_HOR"),
+                                                    self.param("MPC_ACC_UP_MAX"), self.param("MPC_ACC_DOWN_MAX"),
+                                                    self.param("MPC_JERK_AUTO"), self._vel_sp)
         elif self.mode == Mode.LAND:
             vel_sp = self._vel_sp(pos, self.hold_target, np.zeros(3))
             vel_sp[2] = self.param("MPC_LAND_SPEED")
@@ -331,5 +341,6 @@ class FlightStack(StackBase):
                 vel_sp[2] = self.param("MPC_LAND_SPEED")
             else:
                 vel_sp = self._vel_sp(pos, target, np.zeros(3))
-        R_des, thr = thrust_from_velocity(vel, vel_sp, yaw_sp, hover, dt_s, self.pc_state, self._gains())
+        R_des, thr = thrust_from_velocity(vel, vel_sp, yaw_sp, hover, dt_s, self.pc_state, self._gains(),
+                                          acc_ff_ned_mps2=acc_ff)
         return Command(R_des, np.zeros(3), False, thr)

@@ -24,9 +24,16 @@ from typing import ClassVar
 import numpy as np
 
 from .autopilot import PositionControllerState, PositionGains
+from .braking import BrakingPath
 
 #: The position controller's period (50 Hz, as PX4's and ArduCopter's), s; the attitude loop runs every tick.
 POS_CTRL_PERIOD_S = 0.02
+#: A hold's braking feed-forward is the braking reference's acceleration this far ahead (about the lag of
+#: the attitude loop), s.
+BRAKE_PREVIEW_S = 0.25
+#: A hold that has braked past its stop point holds where its speed along the braking direction first fell
+#: to this once the reference was at rest, m/s (it does not fly back to the stop point).
+BRAKE_REST_MPS = 0.05
 REAL32, INT32 = "REAL32", "INT32"
 INT8, INT16 = "INT8", "INT16"
 INT_KINDS = (INT8, INT16, INT32)
@@ -145,6 +152,10 @@ class StackBase:
         self.last_thrust = 0.0
         self.hold_target: np.ndarray | None = None
         self.hold_yaw = 0.0
+        self.brake: BrakingPath | None = None   # the braking reference of a hold entered at speed
+        self._brake_pending = False
+        self._brake_shift = np.zeros(3)
+        self._brake_settled = [False, False]
         self.rtl_phase = "climb"
         self.pc_state = PositionControllerState.zero()
         self.failsafe = False
@@ -277,6 +288,45 @@ class StackBase:
         if tilt != self.gains.tilt_max_rad:
             self.gains = replace(self.gains, tilt_max_rad=tilt)
         return self.gains
+
+    def _start_braking(self) -> None:
+        """A hold mode was entered at ``hold_target``: its first position tick starts the braking reference
+        from there with the velocity then (:meth:`_braking_setpoint`)."""
+        self.brake = None
+        self._brake_pending = True
+
+    def _braking_setpoint(self, t_s: float, pos_ned_m, vel_ned_mps, acc_xy_mps2: float, acc_up_mps2: float,
+                          acc_down_mps2: float, jerk_mps3: float, vel_sp_fn):
+        """The velocity setpoint and acceleration feed-forward of a hold: along the braking reference
+        (:mod:`sim.braking`) to the stop point ahead, then holding it.
+
+        On the first tick after :meth:`_start_braking` the reference starts at ``hold_target`` with
+        ``vel_ned_mps``, and ``hold_target`` becomes its stop point. The acceleration feed-forward is the
+        reference's :data:`BRAKE_PREVIEW_S` ahead (the attitude loop's lag), and the reference never
+        stays behind the vehicle along the braking direction (horizontal and vertical apart): when the
+        vehicle brakes later than the reference, the reference and the stop point move up to it, so the
+        vehicle never flies back. ``vel_sp_fn(pos, target, vel_ff)``: the stack's position-to-velocity law.
+        """
+        pos = np.asarray(pos_ned_m, float)
+        if self._brake_pending or self.brake is None:
+            start = self.hold_target if self.hold_target is not None else pos
+            self.brake = BrakingPath.start(start, vel_ned_mps, t_s, acc_xy_mps2, acc_up_mps2, acc_down_mps2,
+                                            jerk_mps3)
+            self._brake_shift = np.zeros(3)
+            self._brake_settled = [False, False]
+            self._brake_pending = False
+        ref_p, ref_v, _ = self.brake.sample(t_s)
+        ref_a = self.brake.sample(t_s + BRAKE_PREVIEW_S)[2]
+        vel = np.asarray(vel_ned_mps, float)
+        for k, e in enumerate(self.brake.directions()):
+            ahead = float((pos - ref_p - self._brake_shift) @ e)
+            if (not self._brake_settled[k] and t_s >= self.brake.t_stop_s
+                    and float(vel @ e) <= BRAKE_REST_MPS):
+                self._brake_settled[k] = True     # at rest along e: hold there if past the stop point
+                if ahead > 0.0:
+                    self._brake_shift = self._brake_shift + ahead * e
+        self.hold_target = self.brake.stop_ned_m + self._brake_shift
+        return vel_sp_fn(pos, ref_p + self._brake_shift, ref_v), ref_a
 
     def _position_tick(self, t_s: float, pos_ned_m, vel_ned_mps, yaw_rad: float) -> Command:
         """The position controller's command: recomputed every :data:`POS_CTRL_PERIOD_S` or at once when
