@@ -7,7 +7,17 @@ import numpy as np
 import pytest
 
 from companion.core import formation as F
-from companion.core.lost import LossAction, LossBehaviour, LostLimits, PeerMode, lost_region, px4_loss_action
+from companion.core.lost import (
+    LossAction,
+    LossBehaviour,
+    LostLimits,
+    PeerMode,
+    hold_braking_distance_m,
+    hold_region,
+    hold_stop_ned_m,
+    lost_region,
+    px4_loss_action,
+)
 
 LIM = LostLimits(v_xy_max_mps=2.0, v_up_max_mps=1.0, v_down_max_mps=0.5, a_max_mps2=2.0, ground_z_ned_m=0.0,
                  keep_s=1.4)
@@ -72,6 +82,59 @@ def test_return_climbs_flies_home_at_its_altitude_and_lands_there():
 def test_a_peer_already_holding_stays_a_point_where_it_went_silent():
     (box,) = lost_region(P, np.zeros(3), 20.0, PeerMode.HOLD, LossBehaviour(LossAction.RETURN, 5.0, (0, 0, 0)), LIM)
     assert np.allclose(box.lo_ned_m, P) and np.allclose(box.hi_ned_m, P)
+
+
+def test_a_peer_holding_at_speed_stops_ahead_and_never_behind_where_it_was_heard():
+    """The autopilot brakes to the stop point ahead (it does not fly back to where it switched)."""
+    v = np.array([1.6, 1.2, 0.0])                      # 2 m/s
+    (box,) = lost_region(P, v, 20.0, PeerMode.HOLD, LossBehaviour(LossAction.HOLD), LIM)
+    stop = hold_stop_ned_m(P, v, LIM)
+    d = hold_braking_distance_m(2.0, LIM.hold_acc_xy_mps2, LIM.hold_jerk_mps3) + LIM.hold_lag_s * 2.0
+    assert d == pytest.approx(4.0 / 5.0 + 2.0 * 2.5 / 8.0 + 0.2)
+    np.testing.assert_allclose(stop, P + [0.8 * d, 0.6 * d, 0.0])
+    np.testing.assert_allclose(box.lo_ned_m, P)       # nothing behind it
+    np.testing.assert_allclose(box.hi_ned_m, stop)
+    assert box == hold_region(P, v, LIM, "lost: hold")
+    # a climb brakes upwards; at rest it is a point
+    (up,) = lost_region(P, np.array([0.0, 0.0, -1.0]), 5.0, PeerMode.HOLD, LossBehaviour(LossAction.HOLD), LIM)
+    assert up.hi_ned_m[2] == pytest.approx(P[2]) and up.lo_ned_m[2] < P[2] - 0.3
+    np.testing.assert_allclose(hold_stop_ned_m(P, None, LIM), P)
+    assert hold_braking_distance_m(0.5, 2.5, 4.0) == pytest.approx(0.5 * (0.5 / 4.0) ** 0.5)   # below a^2/j
+
+
+@pytest.mark.parametrize("speed", [0.5, 1.3, 2.4, 4.0])
+def test_the_predicted_stop_covers_the_simulators_px4_and_arducopter_hold(speed):
+    """The default braking model stops no shorter than either autopilot personality of the simulator,
+    with their measured tracking lag (sim/braking.py: up to 0.07 s * v beyond its stop point)."""
+    from sim.arducopter import default_params as ap_params
+    from sim.braking import stop_point_ned_m
+    from sim.flightstack import default_params as px4_params
+
+    v = np.array([speed, 0.0, 0.0])
+    mine = hold_stop_ned_m(np.zeros(3), v, LostLimits())[0]
+    px4 = {k: val for k, (val, _) in px4_params(1, 0.5).items()}
+    ap = {k: val for k, (val, _) in ap_params(1, 0.39).items()}
+    sims = [stop_point_ned_m(np.zeros(3), v, px4["MPC_ACC_HOR"], px4["MPC_ACC_UP_MAX"], px4["MPC_ACC_DOWN_MAX"],
+                             px4["MPC_JERK_AUTO"])[0],
+            stop_point_ned_m(np.zeros(3), v, ap["LOIT_BRK_ACCEL"] / 100, ap["PILOT_ACCEL_Z"] / 100,
+                             ap["PILOT_ACCEL_Z"] / 100, ap["LOIT_BRK_JERK"] / 100)[0]]
+    for s in sims:
+        assert s + 0.07 * speed <= mine <= s + 0.7 * speed   # covers it, not wildly further
+
+
+def test_a_peer_heard_holding_while_moving_is_its_braking_box_at_rest_a_point():
+    cfg = F.StepConfig((0, 0, 0), 0.5, lost=LIM)
+    v = np.array([2.0, 0.0, 0.0])
+    braking = F.PeerView("f2", P, 0.05, None, 1.0, planning=False, vel_ned_mps=v, mode=PeerMode.HOLD)
+    obs = F.peer_obstacles([braking], 10.0, cfg)
+    assert obs.uses["f2"] is F.PeerUse.STOPPED_OBSTACLE and not obs.stopped_ned_m
+    assert obs.regions == (hold_region(P, v, LIM),)
+    assert obs.columns                                  # its downwash column covers the box
+    still = F.PeerView("f2", P, 0.05, None, 1.0, planning=False, vel_ned_mps=np.zeros(3), mode=PeerMode.HOLD)
+    obs = F.peer_obstacles([still], 10.0, cfg)
+    assert not obs.regions and np.allclose(obs.stopped_ned_m, [P])
+    other = F.PeerView("f2", P, 0.05, None, 1.0, planning=False, vel_ned_mps=v, mode=PeerMode.LAND)
+    assert np.allclose(F.peer_obstacles([other], 10.0, cfg).stopped_ned_m, [P])   # landing: as before
 
 
 def test_a_silent_peer_becomes_its_region_in_the_formation_step():

@@ -23,7 +23,9 @@ Peers (:func:`classify_peer`, :func:`peer_obstacles`)
     Every other vehicle is an obstacle to a follower, the leader included. A peer whose state is fresh (``<= peer_stale_s``), whose liveliness token exists, which is flying its
     formation and whose plan is fresh (``<= plan_stale_s``) is ``PREDICTED``: its published plan is a
     moving obstacle. A peer heard before but stale, dead, stopped or without a fresh plan is a
-    ``STOPPED_OBSTACLE`` at its last known position. A peer never heard is ``UNKNOWN`` (nothing to avoid).
+    ``STOPPED_OBSTACLE`` at its last known position (one heard holding while still moving: the box from there
+    to its braking stop point ahead, ``companion.core.lost.hold_region``). A peer never heard is
+    ``UNKNOWN`` (nothing to avoid).
 Leader: goal braking
     The leader's plans end at the goal at cruise speed. As soon as braking within its limits would stop
     it inside ``goal_radius_m`` of the goal (or it is inside, or its plan has run out) it brakes to a
@@ -70,7 +72,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from companion.core.elements import Trajectory, TrajState
-from companion.core.lost import LossBehaviour, LostLimits, PeerMode, lost_region
+from companion.core.lost import LossBehaviour, LostLimits, PeerMode, hold_region, lost_region
 from companion.core.obstacles import Box
 from companion.core.results import SolveStatus
 
@@ -446,11 +448,23 @@ def classify_peer(state_age_s: float | None, plan_age_s: float | None, alive: bo
     return PeerUse.PREDICTED if fresh else PeerUse.STOPPED_OBSTACLE
 
 
+#: a heard peer slower than this is at rest (m/s): a stopped obstacle at its position
+AT_REST_MPS = 0.05
+
+
+def _moving(vel_ned_mps) -> bool:
+    if vel_ned_mps is None:
+        return False
+    v = np.asarray(vel_ned_mps, float).reshape(3)
+    return bool(np.all(np.isfinite(v)) and np.linalg.norm(v) > AT_REST_MPS)
+
+
 def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Obstacles:
     """The obstacles the peers make at time ``t_s`` (see the module docstring).
 
     A peer still heard but not planning (stopped, holding, landing) is a stopped obstacle at its latest
-    position. A *silent* peer (state stale or liveliness gone) is modelled by what its autopilot will do
+    position; one heard holding while still moving is braking to its stop point ahead, the box from its
+    position to that point (``companion.core.lost.hold_region``). A *silent* peer (state stale or liveliness gone) is modelled by what its autopilot will do
     (``companion.core.lost.lost_region``: boxes growing with the time since it was last heard, following its
     published offboard-loss action and the plan it was flying then, ``PeerView.state_plan``). A peer that published a plan but never a state stands where that
     plan put it when it was published.
@@ -477,6 +491,11 @@ def peer_obstacles(peers: Sequence[PeerView], t_s: float, cfg: StepConfig) -> Ob
                 regions.extend(lost)
                 for b in lost:
                     columns.extend(downwash_columns(b.lo_ned_m, b.hi_ned_m, cfg.downwash, gz, 0.0, p.name))
+            elif p.pos_ned_m is not None and p.mode is PeerMode.HOLD and _moving(p.vel_ned_mps):
+                # heard holding while still moving: braking to its stop point ahead (companion.core.lost)
+                box = hold_region(p.pos_ned_m, p.vel_ned_mps, cfg.lost)
+                regions.append(box)
+                columns.extend(downwash_columns(box.lo_ned_m, box.hi_ned_m, cfg.downwash, gz, 0.0, p.name))
             else:
                 if p.pos_ned_m is not None:
                     at = np.asarray(p.pos_ned_m, float).reshape(3)

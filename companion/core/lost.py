@@ -29,6 +29,11 @@ Model (:func:`lost_region`)
   ``HOLD`` stays there; ``LAND`` extends the box down to the ground; ``RETURN`` extends it up to the return
   altitude, adds a corridor of boxes along the straight line home at that altitude and the landing column
   at home.
+- A peer already holding when last heard (heard still or silent) is braking to the stop point ahead of it
+  and stays there: a real autopilot entering hold at speed computes that point from its velocity and
+  its braking deceleration and jerk and brakes smoothly to it, without coming back (PX4 Hold, ArduCopter
+  LOITER / BRAKE; the project simulator does the same, docs/SIMULATOR.md "Hold at speed"). Its region is
+  the box from where it was heard to :func:`hold_stop_ned_m` (:func:`hold_region`).
 """
 from __future__ import annotations
 
@@ -121,6 +126,15 @@ class LostLimits:
         deviation"); followers under load are often 0.5 m off theirs.
     state_error_m : float
         How far its true position may be from its published one (estimate and age), m.
+    hold_acc_xy_mps2, hold_acc_z_mps2, hold_jerk_mps3 : float
+        How a peer braking in its hold decelerates (horizontally, vertically, m/s^2) and how fast it
+        reaches that deceleration (m/s^3): its stop point is ahead by :func:`hold_braking_distance_m`.
+        The softest of the autopilots flown: ArduCopter's LOIT_BRK_ACCEL / PILOT_ACCEL_Z (2.5 m/s^2)
+        and PX4's MPC_JERK_AUTO (4 m/s^3) defaults (PX4's MPC_ACC_HOR is 3 m/s^2, ArduCopter's
+        LOIT_BRK_JERK 5 m/s^3: they stop shorter).
+    hold_lag_s : float
+        How far past that point its tracking lag may take it, as seconds at its speed: the project
+        simulator's hold stops up to ``0.07 s * v`` beyond it (tests/test_sim_hold_braking.py).
     kp_xy_ps2, kp_z_ps2, kv_xy_ps, kv_z_ps : float
         The setpoint layer's feedback gains (``companion.onboard.setpoint.SetpointGains``): with them its
         last commanded acceleration is its plan's plus the feedback on its error then
@@ -140,6 +154,10 @@ class LostLimits:
     a_dev_mps2: float = 1.0
     plan_tracking_m: float = 0.75
     state_error_m: float = 0.1
+    hold_acc_xy_mps2: float = 2.5
+    hold_acc_z_mps2: float = 2.5
+    hold_jerk_mps3: float = 4.0
+    hold_lag_s: float = 0.1
     kp_xy_ps2: float = 2.0
     kp_z_ps2: float = 3.0
     kv_xy_ps: float = 2.5
@@ -150,8 +168,11 @@ class LostLimits:
         for k in ("v_xy_max_mps", "v_up_max_mps", "v_down_max_mps", "a_max_mps2", "corridor_step_m"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"LostLimits.{k} must be > 0")
-        if not (self.keep_s >= 0 and self.lookahead_s >= 0):
-            raise ValueError("LostLimits.keep_s and lookahead_s must be >= 0")
+        if not (self.keep_s >= 0 and self.lookahead_s >= 0 and self.hold_lag_s >= 0):
+            raise ValueError("LostLimits.keep_s, lookahead_s and hold_lag_s must be >= 0")
+        for k in ("hold_acc_xy_mps2", "hold_acc_z_mps2", "hold_jerk_mps3"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"LostLimits.{k} must be > 0")
 
 
 _MODE_ACTION = {PeerMode.HOLD: LossAction.HOLD, PeerMode.LAND: LossAction.LAND, PeerMode.RETURN: LossAction.RETURN}
@@ -175,6 +196,8 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
         action = LossAction.UNKNOWN
     if action is LossAction.UNKNOWN:
         t_fs = math.inf
+    if mode is PeerMode.HOLD:   # already holding: braking to its stop point ahead, then there
+        return (hold_region(p, v, limits, "lost: hold"),)
     t_free = min(age, t_fs)
     if not math.isfinite(t_free):
         t_free = 1.0e4   # "for ever": far beyond any formation
@@ -232,6 +255,48 @@ def lost_region(pos_ned_m, vel_ned_mps, age_s: float, mode: PeerMode, behaviour:
                       np.array([home_xy[0] + half_xy[0], home_xy[1] + half_xy[1], limits.ground_z_ned_m]),
                       limits, "lost: return landing"))
     return tuple(boxes)
+
+
+def hold_braking_distance_m(speed_mps: float, acc_mps2: float, jerk_mps3: float) -> float:
+    """How far a vehicle at ``speed_mps`` travels braking to rest with its deceleration ``acc_mps2``
+    reached and released at ``jerk_mps3``: ``v^2 / (2 a) + v a / (2 j)`` when ``v >= a^2 / j``, else (too
+    slow to reach ``a``) ``v sqrt(v / j)``, m."""
+    v = max(float(speed_mps), 0.0)
+    if v == 0.0:
+        return 0.0
+    if v >= acc_mps2 * acc_mps2 / jerk_mps3:
+        return v * v / (2.0 * acc_mps2) + v * acc_mps2 / (2.0 * jerk_mps3)
+    return v * math.sqrt(v / jerk_mps3)
+
+
+def hold_stop_ned_m(pos_ned_m, vel_ned_mps, limits: LostLimits) -> np.ndarray:
+    """Where a peer heard holding at ``pos_ned_m`` with ``vel_ned_mps`` (``None``: at rest) comes to rest:
+    ahead along its horizontal velocity by :func:`hold_braking_distance_m` (``hold_acc_xy_mps2``) plus
+    ``hold_lag_s`` at its speed, vertically the same with ``hold_acc_z_mps2``; world NED m."""
+    p = np.asarray(pos_ned_m, float).reshape(3)
+    if vel_ned_mps is None:
+        return p.copy()
+    v = np.asarray(vel_ned_mps, float).reshape(3)
+    if not np.all(np.isfinite(v)):
+        return p.copy()
+    out = p.copy()
+    h = float(np.hypot(v[0], v[1]))
+    if h > 0.0:
+        d = hold_braking_distance_m(h, limits.hold_acc_xy_mps2, limits.hold_jerk_mps3) + limits.hold_lag_s * h
+        out[:2] += v[:2] / h * d
+    if v[2] != 0.0:
+        d = (hold_braking_distance_m(abs(v[2]), limits.hold_acc_z_mps2, limits.hold_jerk_mps3)
+             + limits.hold_lag_s * abs(v[2]))
+        out[2] += math.copysign(d, v[2])
+    return out
+
+
+def hold_region(pos_ned_m, vel_ned_mps, limits: LostLimits, name: str = "hold: braking") -> Box:
+    """The box of centre positions a peer heard holding may occupy from now on: from where it was heard
+    to its stop point (:func:`hold_stop_ned_m`; a point when it was at rest)."""
+    p = np.asarray(pos_ned_m, float).reshape(3)
+    q = hold_stop_ned_m(p, vel_ned_mps, limits)
+    return _box(np.minimum(p, q), np.maximum(p, q), limits, name)
 
 
 def last_command_mps2(seen, pos_ned_m, vel_ned_mps, limits: LostLimits) -> np.ndarray:
