@@ -163,25 +163,16 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
     assert set(m["stopped"]) == {"f2"} and m["stopped"]["f2"] == pytest.approx(6.0, abs=0.6)
     f2 = next(e for e in run.events["f2"] if e["ev"] == "silent")   # stopped publishing, at rest
     assert f2["pos"] is not None
-    # every contact other than the passing follower's with the stopped one fails the test
-    passing = [c for c in m["collisions"] if c["kind"] == "vehicle" and {c["a"], c["b"]} == {"f1", "f2"}]
-    assert [c for c in m["collisions"] if c not in passing] == [], m["collisions"]
-    assert run.truth["collisions"] == 0 or passing, run.truth["collisions"]   # no other ground-truth contact
+    assert m["collisions"] == [], m["collisions"]
+    assert run.truth["collisions"] == 0, run.truth["collisions"]
     assert m["all_reached_goal"], m["reached_goal"]
     assert run.record.outcome is LoopOutcome.REACHED
     _stream_before_offboard(run)
-    # no contact, and the clearance bound of the scenario's [expect.sitl] (r_a minus the tracking margin
-    # measured over repeated SITL runs). Known defect, not yet met (README "Clearance under load"): the
-    # passing f1 came within 0.02-0.09 m (surface) of the stopped f2 in quiet runs and touched it (-0.01,
-    # -0.03 m) in two of about ten runs on 2026-12-15. Cause found: the simulator's PX4 Hold flies back to
-    # where it switched to Hold (real PX4 brakes to a point ahead), towards f1, which models a vehicle
-    # heard holding as a point. Reported as an expected failure with the numbers until that is fixed;
-    # anything else above still fails.
+    # the passing f1 keeps r_a (surface to surface) from the stopped f2 in the simulator's ground truth,
+    # tracking error included (README "Clearance under load": f2's Hold brakes to a stop point ahead and
+    # f1 models it there; clearance_runs at 2 busy loops: 0.39-0.90 m)
     gap = report.follower_surface_gap_m(sc, m)
-    bound = sc.follower_settings().r_a_m - sc.expect_for("sitl").surface_margin_m
-    if passing or gap is None or gap < bound:
-        pytest.xfail(f"known (clearance under tracking error): f1-f2 surface gap {gap} m (bound {bound:.2f}), "
-                     f"contacts {passing}, ground-truth contacts {run.truth['collisions']}")
+    assert gap is not None and gap >= sc.follower_settings().r_a_m, (gap, m["min_separation_pair"])
 
 
 @pytest.mark.network
