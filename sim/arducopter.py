@@ -398,7 +398,7 @@ class ArduCopterStack(StackBase):
             if abs(pos[2] - self.hold_target[2]) < 0.1:
                 self.events.append("Takeoff complete")
                 self.guided = "hold"
-                self._start_braking()
+                self._start_braking(at_target=True)   # the climb ends at rest at the take-off altitude
         elif mode == CopterMode.GUIDED and self.guided in ("pos", "vel") and self.pos_sp is not None:
             sp = self.pos_sp
             if math.isfinite(sp.yaw_rad):

@@ -316,6 +316,7 @@ class FlightStack(StackBase):
             if abs(pos[2] - target[2]) < 0.15:
                 self.events.append("Takeoff complete, holding")
                 self._set_mode(Mode.LOITER, target, yaw_sp, t_s)
+                self._start_braking(at_target=True)   # the climb ends at rest at the take-off altitude
         elif self.mode in (Mode.LOITER, Mode.POSCTL):
             vel_sp, acc_ff = self._braking_setpoint(t_s, pos, vel, self.param("MPC_ACC_HOR"),
                                                     self.param("MPC_ACC_UP_MAX"), self.param("MPC_ACC_DOWN_MAX"),

@@ -154,6 +154,7 @@ class StackBase:
         self.hold_yaw = 0.0
         self.brake: BrakingPath | None = None   # the braking reference of a hold entered at speed
         self._brake_pending = False
+        self._brake_at_target = False
         self._brake_shift = np.zeros(3)
         self._brake_settled = [False, False]
         self.rtl_phase = "climb"
@@ -289,11 +290,13 @@ class StackBase:
             self.gains = replace(self.gains, tilt_max_rad=tilt)
         return self.gains
 
-    def _start_braking(self) -> None:
+    def _start_braking(self, at_target: bool = False) -> None:
         """A hold mode was entered at ``hold_target``: its first position tick starts the braking reference
-        from there with the velocity then (:meth:`_braking_setpoint`)."""
+        from there with the velocity then (:meth:`_braking_setpoint`). ``at_target``: hold ``hold_target``
+        itself, no braking (the end of a take-off, a trajectory that already ends at rest there)."""
         self.brake = None
         self._brake_pending = True
+        self._brake_at_target = at_target
 
     def _braking_setpoint(self, t_s: float, pos_ned_m, vel_ned_mps, acc_xy_mps2: float, acc_up_mps2: float,
                           acc_down_mps2: float, jerk_mps3: float, vel_sp_fn):
@@ -310,8 +313,8 @@ class StackBase:
         pos = np.asarray(pos_ned_m, float)
         if self._brake_pending or self.brake is None:
             start = self.hold_target if self.hold_target is not None else pos
-            self.brake = BrakingPath.start(start, vel_ned_mps, t_s, acc_xy_mps2, acc_up_mps2, acc_down_mps2,
-                                            jerk_mps3)
+            v0 = np.zeros(3) if self._brake_at_target else vel_ned_mps
+            self.brake = BrakingPath.start(start, v0, t_s, acc_xy_mps2, acc_up_mps2, acc_down_mps2, jerk_mps3)
             self._brake_shift = np.zeros(3)
             self._brake_settled = [False, False]
             self._brake_pending = False

@@ -181,3 +181,16 @@ def test_braking_path_at_rest_is_its_entry_point():
         np.testing.assert_array_equal(pos, p0)
         assert not vel.any() and not acc.any()
     np.testing.assert_array_equal(BrakingPath.start(p0, np.full(3, np.nan), 0.0, 3.0, 4.0, 3.0).stop_ned_m, p0)
+
+
+@pytest.mark.parametrize("px4", [True, False])
+def test_a_take_off_ends_holding_its_altitude_not_braking_past_it(px4):
+    """The climb already ends at rest at the take-off altitude: the hold after it keeps that altitude."""
+    lp = Loop(px4)
+    lp.run_for(0.6)
+    if not px4:
+        assert lp.fs.request_mode(CopterMode.GUIDED, lp.pos, 0.0, lp.t) == Verdict.ACCEPTED
+    assert lp.fs.request_arm(True, False, lp.t) == Verdict.ACCEPTED
+    assert lp.fs.request_takeoff(3.0, lp.pos, 0.0, lp.t) == Verdict.ACCEPTED
+    lp.run_for(8.0)
+    assert -lp.pos[2] == pytest.approx(3.0, abs=0.05) and abs(lp.vel[2]) < 0.05
