@@ -31,8 +31,8 @@ POS_CTRL_PERIOD_S = 0.02
 #: A hold's braking feed-forward is the braking reference's acceleration this far ahead (about the lag of
 #: the attitude loop), s.
 BRAKE_PREVIEW_S = 0.25
-#: A hold that has braked past its stop point holds where its speed along the braking direction first fell
-#: to this once the reference was at rest, m/s (it does not fly back to the stop point).
+#: A braking hold is at rest along a braking direction once the reference is at rest and the vehicle's
+#: speed along it is at most this, m/s; from then on it holds that point.
 BRAKE_REST_MPS = 0.05
 REAL32, INT32 = "REAL32", "INT32"
 INT8, INT16 = "INT8", "INT16"
@@ -305,10 +305,13 @@ class StackBase:
 
         On the first tick after :meth:`_start_braking` the reference starts at ``hold_target`` with
         ``vel_ned_mps``, and ``hold_target`` becomes its stop point. The acceleration feed-forward is the
-        reference's :data:`BRAKE_PREVIEW_S` ahead (the attitude loop's lag), and the reference never
-        stays behind the vehicle along the braking direction (horizontal and vertical apart): when the
-        vehicle brakes later than the reference, the reference and the stop point move up to it, so the
-        vehicle never flies back. ``vel_sp_fn(pos, target, vel_ff)``: the stack's position-to-velocity law.
+        reference's :data:`BRAKE_PREVIEW_S` ahead (the attitude loop's lag). Until the vehicle has come to
+        rest along a braking direction (horizontal and vertical apart) it is never commanded back along
+        it, and once the reference is at rest a vehicle past the stop point stops where it is (the stop
+        point moves up to it): a vehicle that brakes later than the reference (its tracking lag, or a hold
+        entered while accelerating) does not fly back. At rest (its speed along the direction at most
+        :data:`BRAKE_REST_MPS`) the hold is a plain position hold of that point.
+        ``vel_sp_fn(pos, target, vel_ff)``: the stack's position-to-velocity law.
         """
         pos = np.asarray(pos_ned_m, float)
         if self._brake_pending or self.brake is None:
@@ -321,15 +324,28 @@ class StackBase:
         ref_p, ref_v, _ = self.brake.sample(t_s)
         ref_a = self.brake.sample(t_s + BRAKE_PREVIEW_S)[2]
         vel = np.asarray(vel_ned_mps, float)
-        for k, e in enumerate(self.brake.directions()):
+        ref_at_rest = t_s >= self.brake.t_stop_s
+        dirs = self.brake.directions()
+        for k, e in enumerate(dirs):
+            if self._brake_settled[k] or not ref_at_rest:
+                continue
             ahead = float((pos - ref_p - self._brake_shift) @ e)
-            if (not self._brake_settled[k] and t_s >= self.brake.t_stop_s
-                    and float(vel @ e) <= BRAKE_REST_MPS):
-                self._brake_settled[k] = True     # at rest along e: hold there if past the stop point
-                if ahead > 0.0:
-                    self._brake_shift = self._brake_shift + ahead * e
+            if ahead > 0.0:                       # past the stop point: it stops where it is
+                self._brake_shift = self._brake_shift + ahead * e
+            if float(vel @ e) <= BRAKE_REST_MPS:
+                self._brake_settled[k] = True     # at rest along e: from now on a plain hold there
         self.hold_target = self.brake.stop_ned_m + self._brake_shift
-        return vel_sp_fn(pos, ref_p + self._brake_shift, ref_v), ref_a
+        vel_sp = np.array(vel_sp_fn(pos, ref_p + self._brake_shift, ref_v), float)
+        for k, e in enumerate(dirs):
+            if self._brake_settled[k]:
+                continue
+            back = float(vel_sp @ e)
+            if back < 0.0:
+                vel_sp = vel_sp - back * e        # until at rest, never commanded back along e
+                ff = float(ref_a @ e)
+                if ff < 0.0:
+                    ref_a = ref_a - ff * e        # nor braked harder than its speed asks for
+        return vel_sp, ref_a
 
     def _position_tick(self, t_s: float, pos_ned_m, vel_ned_mps, yaw_rad: float) -> Command:
         """The position controller's command: recomputed every :data:`POS_CTRL_PERIOD_S` or at once when

@@ -194,3 +194,22 @@ def test_a_take_off_ends_holding_its_altitude_not_braking_past_it(px4):
     assert lp.fs.request_takeoff(3.0, lp.pos, 0.0, lp.t) == Verdict.ACCEPTED
     lp.run_for(8.0)
     assert -lp.pos[2] == pytest.approx(3.0, abs=0.05) and abs(lp.vel[2]) < 0.05
+
+
+@pytest.mark.parametrize("px4", [True, False])
+def test_a_hold_entered_while_accelerating_does_not_fly_back(px4):
+    """Entered 0.5 s into a 2.5 m/s velocity step (still accelerating hard, tilted forward): the vehicle
+    overruns the reference but stops where it can and holds there, without coming back (in SITL a
+    follower's stop fault switched it to hold like this and it flew back 0.27 m towards the one behind)."""
+    lp = cruising(px4, [0.0, 0.0, 0.0])
+    v = np.array([2.5, 0.0, 0.0])
+
+    def stream(loop):
+        loop.fs.on_position_setpoint(PositionSetpoint(loop.t, np.full(3, np.nan), v, 0.0))
+
+    lp.run_for(0.5, stream)
+    assert 0.5 < lp.vel[0] < 2.0
+    along, predicted_m, _ = brake(lp, Mode.LOITER if px4 else CopterMode.LOITER)
+    assert fly_back_m(along) <= 0.1    # the velocity loop's lag from full braking (was 0.23-0.26 m)
+    assert along[-1] >= predicted_m - 0.05
+    assert np.linalg.norm(lp.vel) < 0.1
