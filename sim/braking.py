@@ -13,8 +13,10 @@ and acceleration as feed-forward for the position controller; it ends at rest at
 
 horizontally with ``v = |v0_xy|`` and the horizontal deceleration, vertically with ``|vz0|`` and the
 deceleration braking a climb or a descent. The flight stacks track it with a little lag (their
-attitude loop): they stop up to about ``0.07 s * v`` beyond that point, never short of it, and do not
-come back (``StackBase._braking_setpoint``; measured in tests/test_sim_hold_braking.py).
+attitude loop): from steady flight they stop up to about ``0.07 s * v`` beyond that point, never short
+of it, and come back at most a few centimetres; a hold entered while still accelerating overruns it
+further and comes back up to 0.1 m (``StackBase._braking_setpoint``; measured in
+tests/test_sim_hold_braking.py, docs/SIMULATOR.md "Hold at speed").
 A hold entered at rest is a plain position hold at ``p0``. Pure code: times are arguments.
 
 Use: ``path = BrakingPath.start(p0, v0, t_s, acc_xy_mps2, acc_up_mps2, acc_down_mps2, jerk_mps3)`` on entry, then
