@@ -170,7 +170,7 @@ def test_follower_failure_the_stopped_vehicle_is_passed_without_contact(tmp_path
     _stream_before_offboard(run)
     # the passing f1 keeps r_a (surface to surface) from the stopped f2 in the simulator's ground truth,
     # tracking error included (README "Clearance under load": f2's Hold brakes to a stop point ahead and
-    # f1 models it there; clearance_runs at 2 busy loops: 0.39-0.90 m)
+    # f1 models it there; clearance_runs at 2 busy loops: 0.28-1.18 m)
     gap = report.follower_surface_gap_m(sc, m)
     assert gap is not None and gap >= sc.follower_settings().r_a_m, (gap, m["min_separation_pair"])
 
