@@ -24,9 +24,16 @@ from typing import ClassVar
 import numpy as np
 
 from .autopilot import PositionControllerState, PositionGains
+from .braking import BrakingPath
 
 #: The position controller's period (50 Hz, as PX4's and ArduCopter's), s; the attitude loop runs every tick.
 POS_CTRL_PERIOD_S = 0.02
+#: A hold's braking feed-forward is the braking reference's acceleration this far ahead (about the lag of
+#: the attitude loop), s.
+BRAKE_PREVIEW_S = 0.25
+#: A braking hold is at rest along a braking direction once the reference is at rest and the vehicle's
+#: speed along it is at most this, m/s; from then on it holds that point.
+BRAKE_REST_MPS = 0.05
 REAL32, INT32 = "REAL32", "INT32"
 INT8, INT16 = "INT8", "INT16"
 INT_KINDS = (INT8, INT16, INT32)
@@ -145,6 +152,11 @@ class StackBase:
         self.last_thrust = 0.0
         self.hold_target: np.ndarray | None = None
         self.hold_yaw = 0.0
+        self.brake: BrakingPath | None = None   # the braking reference of a hold entered at speed
+        self._brake_pending = False
+        self._brake_at_target = False
+        self._brake_shift = np.zeros(3)
+        self._brake_settled = [False, False]
         self.rtl_phase = "climb"
         self.pc_state = PositionControllerState.zero()
         self.failsafe = False
@@ -277,6 +289,63 @@ class StackBase:
         if tilt != self.gains.tilt_max_rad:
             self.gains = replace(self.gains, tilt_max_rad=tilt)
         return self.gains
+
+    def _start_braking(self, at_target: bool = False) -> None:
+        """A hold mode was entered at ``hold_target``: its first position tick starts the braking reference
+        from there with the velocity then (:meth:`_braking_setpoint`). ``at_target``: hold ``hold_target``
+        itself, no braking (the end of a take-off, a trajectory that already ends at rest there)."""
+        self.brake = None
+        self._brake_pending = True
+        self._brake_at_target = at_target
+
+    def _braking_setpoint(self, t_s: float, pos_ned_m, vel_ned_mps, acc_xy_mps2: float, acc_up_mps2: float,
+                          acc_down_mps2: float, jerk_mps3: float, vel_sp_fn):
+        """The velocity setpoint and acceleration feed-forward of a hold: along the braking reference
+        (:mod:`sim.braking`) to the stop point ahead, then holding it.
+
+        On the first tick after :meth:`_start_braking` the reference starts at ``hold_target`` with
+        ``vel_ned_mps``, and ``hold_target`` becomes its stop point. The acceleration feed-forward is the
+        reference's :data:`BRAKE_PREVIEW_S` ahead (the attitude loop's lag). Until the vehicle has come to
+        rest along a braking direction (horizontal and vertical apart) it is never commanded back along
+        it, and once the reference is at rest a vehicle past the stop point stops where it is (the stop
+        point moves up to it): a vehicle that brakes later than the reference (its tracking lag, or a hold
+        entered while accelerating) does not fly back. At rest (its speed along the direction at most
+        :data:`BRAKE_REST_MPS`) the hold is a plain position hold of that point.
+        ``vel_sp_fn(pos, target, vel_ff)``: the stack's position-to-velocity law.
+        """
+        pos = np.asarray(pos_ned_m, float)
+        if self._brake_pending or self.brake is None:
+            start = self.hold_target if self.hold_target is not None else pos
+            v0 = np.zeros(3) if self._brake_at_target else vel_ned_mps
+            self.brake = BrakingPath.start(start, v0, t_s, acc_xy_mps2, acc_up_mps2, acc_down_mps2, jerk_mps3)
+            self._brake_shift = np.zeros(3)
+            self._brake_settled = [False, False]
+            self._brake_pending = False
+        ref_p, ref_v, _ = self.brake.sample(t_s)
+        ref_a = self.brake.sample(t_s + BRAKE_PREVIEW_S)[2]
+        vel = np.asarray(vel_ned_mps, float)
+        ref_at_rest = t_s >= self.brake.t_stop_s
+        dirs = self.brake.directions()
+        for k, e in enumerate(dirs):
+            if self._brake_settled[k] or not ref_at_rest:
+                continue
+            ahead = float((pos - ref_p - self._brake_shift) @ e)
+            if ahead > 0.0:                       # past the stop point: it stops where it is
+                self._brake_shift = self._brake_shift + ahead * e
+            if float(vel @ e) <= BRAKE_REST_MPS:
+                self._brake_settled[k] = True     # at rest along e: from now on a plain hold there
+        self.hold_target = self.brake.stop_ned_m + self._brake_shift
+        vel_sp = np.array(vel_sp_fn(pos, ref_p + self._brake_shift, ref_v), float)
+        for k, e in enumerate(dirs):
+            if self._brake_settled[k]:
+                continue
+            back = float(vel_sp @ e)
+            if back < 0.0:
+                vel_sp = vel_sp - back * e        # until at rest, never commanded back along e
+                ff = float(ref_a @ e)
+                if ff < 0.0:
+                    ref_a = ref_a - ff * e        # nor braked harder than its speed asks for
+        return vel_sp, ref_a
 
     def _position_tick(self, t_s: float, pos_ned_m, vel_ned_mps, yaw_rad: float) -> Command:
         """The position controller's command: recomputed every :data:`POS_CTRL_PERIOD_S` or at once when
