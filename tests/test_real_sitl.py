@@ -106,6 +106,8 @@ def _fly_real(loop: str, flag: str, build: str, out: Path, *extra: str) -> tuple
                           flag, build, "--quiet", "--out", str(out), *extra], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=600)
     m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]    # judged and summarised, never a crash
+    assert res.returncode in (0, 1), (res.returncode, res.stderr[-3000:])
     return res.returncode, m | {"_stdout": res.stdout[-3000:]}
 
 

@@ -209,8 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rec = _fly_fast(sc, settings, console, quiet=args.quiet)
         m = report.write_report(rec, out, safety_radius_m=safety)
-    problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m,
-                                          expect=sc.expect_for(args.loop))
+    # real autopilots are judged by the scenario's own [expect] (issue-8 targets), the built-in loops by theirs
+    expect = sc.expect_for(args.loop) if args.loop in ("fast", "sitl") else sc.expect
+    problems = report.check_expectations(rec, m, unseen_margin_m=sc.formation_radius_m, expect=expect)
     _summary(console, m, problems, out)
     ok = rec.outcome is fastloop.LoopOutcome.REACHED and not problems
     return EXIT_OK if ok else EXIT_FAILED
