@@ -6,45 +6,20 @@ import numpy as np
 import pytest
 
 from sim.arducopter import LAND_DETECT_S, ArduCopterStack, CopterMode
-from sim.autopilot import ATTITUDE_PRESETS, attitude_control
+from sim.autopilot import ATTITUDE_PRESETS
 from sim.estimator import EstimatorError, EstimatorErrorConfig, origin_offset_ned_m
 from sim.flightstack import Verdict
-from sim.physics import G_MPS2, Plant, QuadParams, quat_to_rotmat_batch
+from sim.physics import G_MPS2, QuadParams
+from stackloop import StackLoop
 
 P = QuadParams(max_thrust_n=QuadParams().mass_kg * G_MPS2 / 0.37)   # the ArduPilot personality's airframe
 DT = 0.004
 
 
-class Loop:
+class Loop(StackLoop):
     def __init__(self, start=(0.0, 0.0, 0.0)):
-        self.plant = Plant(P, Plant.at_rest([start]))
-        self.fs = ArduCopterStack(1, np.array(start, float), 0.39, home_delay_s=0.2, ready_delay_s=0.4)
-        self.t = 0.0
-
-    def step(self, n=1):
-        for _ in range(n):
-            X = self.plant.X
-            c = self.fs.update(self.t, DT, X[0, 0:3], X[0, 3:6], X[0, 6:10], bool(self.plant.on_ground[0]))
-            R = quat_to_rotmat_batch(X[:, 6:10])
-            M = attitude_control(R, X[:, 10:13], c.R_des[None], c.rates_des[None], np.array([c.use_rates]),
-                                 self.plant.inertia, ATTITUDE_PRESETS["realistic"])
-            if not self.fs.armed:
-                M[:] = 0.0
-            self.plant.step(DT, np.array([c.thrust]), M)
-            self.t += DT
-
-    def run_for(self, seconds):
-        self.step(round(seconds / DT))
-
-    def run_until(self, cond, limit_s):
-        end = self.t + limit_s
-        while not cond() and self.t < end:
-            self.step()
-        return cond()
-
-    @property
-    def pos(self):
-        return self.plant.X[0, 0:3]
+        super().__init__(ArduCopterStack(1, np.array(start, float), 0.39, home_delay_s=0.2, ready_delay_s=0.4), P,
+                         ATTITUDE_PRESETS["realistic"], start, DT)
 
 
 def airborne(loop: Loop, alt=3.0):

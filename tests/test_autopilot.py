@@ -4,9 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from sim.autopilot import AttitudeGains, attitude_control
+from sim.autopilot import AttitudeGains
 from sim.flightstack import AttitudeSetpoint, FlightStack, LandedState, Mode, Verdict
-from sim.physics import Plant, QuadParams, quat_to_rotmat_batch
+from sim.physics import QuadParams
+from stackloop import StackLoop
 
 P = QuadParams()
 DT = 0.004
@@ -16,35 +17,12 @@ def quat_roll(roll):
     return np.array([math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0])
 
 
-class Loop:
+class Loop(StackLoop):
     """Flight stack + inner loop + plant for one vehicle, stepped in sim time."""
 
     def __init__(self, start=(0.0, 0.0, 0.0)):
-        self.plant = Plant(P, Plant.at_rest([start]))
-        self.fs = FlightStack(1, np.array(start, float), P.hover_thrust_fraction, home_delay_s=0.5)
-        self.t = 0.0
-
-    def step(self, n=1):
-        for _ in range(n):
-            X = self.plant.X
-            c = self.fs.update(self.t, DT, X[0, 0:3], X[0, 3:6], X[0, 6:10], bool(self.plant.on_ground[0]))
-            R = quat_to_rotmat_batch(X[:, 6:10])
-            M = attitude_control(R, X[:, 10:13], c.R_des[None], c.rates_des[None], np.array([c.use_rates]),
-                                 self.plant.inertia, AttitudeGains())
-            if not self.fs.armed:
-                M[:] = 0.0
-            self.plant.step(DT, np.array([c.thrust]), M)
-            self.t += DT
-
-    def run_for(self, seconds, each=None):
-        for _ in range(round(seconds / DT)):
-            if each:
-                each(self)
-            self.step()
-
-    @property
-    def pos(self):
-        return self.plant.X[0, 0:3]
+        super().__init__(FlightStack(1, np.array(start, float), P.hover_thrust_fraction, home_delay_s=0.5), P,
+                         AttitudeGains(), start, DT)
 
     @property
     def roll(self):

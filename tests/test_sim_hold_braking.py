@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from sim.arducopter import ArduCopterStack, CopterMode
-from sim.autopilot import ATTITUDE_PRESETS, ATTITUDE_RESPONSE_DEFAULT, attitude_control
+from sim.autopilot import ATTITUDE_PRESETS, ATTITUDE_RESPONSE_DEFAULT
 from sim.braking import BrakingPath, braking_distance_m, stop_point_ned_m
 from sim.flightstack import FlightStack, Mode, PositionSetpoint, Verdict
-from sim.physics import G_MPS2, Plant, QuadParams, quat_to_rotmat_batch
+from sim.physics import G_MPS2, QuadParams
+from stackloop import StackLoop
 
 DT = 0.004
 GAINS = ATTITUDE_PRESETS[ATTITUDE_RESPONSE_DEFAULT]
@@ -18,43 +19,17 @@ GAINS = ATTITUDE_PRESETS[ATTITUDE_RESPONSE_DEFAULT]
 FLY_BACK_TOL_M = 0.05
 
 
-class Loop:
+class Loop(StackLoop):
     """One flight stack + the default inner loop + plant, stepped in sim time."""
 
     def __init__(self, px4: bool):
         if px4:
-            self.P = QuadParams()
-            self.fs = FlightStack(1, np.zeros(3), self.P.hover_thrust_fraction, home_delay_s=0.5)
+            params = QuadParams()
+            fs = FlightStack(1, np.zeros(3), params.hover_thrust_fraction, home_delay_s=0.5)
         else:
-            self.P = QuadParams(max_thrust_n=QuadParams().mass_kg * G_MPS2 / 0.37)
-            self.fs = ArduCopterStack(1, np.zeros(3), 0.39, home_delay_s=0.2, ready_delay_s=0.4)
-        self.plant = Plant(self.P, Plant.at_rest([(0.0, 0.0, 0.0)]))
-        self.t = 0.0
-
-    def step(self):
-        X = self.plant.X
-        c = self.fs.update(self.t, DT, X[0, 0:3], X[0, 3:6], X[0, 6:10], bool(self.plant.on_ground[0]))
-        R = quat_to_rotmat_batch(X[:, 6:10])
-        M = attitude_control(R, X[:, 10:13], c.R_des[None], c.rates_des[None], np.array([c.use_rates]),
-                             self.plant.inertia, GAINS)
-        if not self.fs.armed:
-            M[:] = 0.0
-        self.plant.step(DT, np.array([c.thrust]), M)
-        self.t += DT
-
-    def run_for(self, seconds, each=None):
-        for _ in range(round(seconds / DT)):
-            if each:
-                each(self)
-            self.step()
-
-    @property
-    def pos(self):
-        return self.plant.X[0, 0:3].copy()
-
-    @property
-    def vel(self):
-        return self.plant.X[0, 3:6].copy()
+            params = QuadParams(max_thrust_n=QuadParams().mass_kg * G_MPS2 / 0.37)
+            fs = ArduCopterStack(1, np.zeros(3), 0.39, home_delay_s=0.2, ready_delay_s=0.4)
+        super().__init__(fs, params, GAINS, dt=DT)
 
 
 def cruising(px4: bool, vel_ned_mps) -> Loop:
