@@ -555,9 +555,9 @@ class Supervisor:
         if point is not None:      # where the formation really hovers (its slot targets on the leader's path)
             off = offset_to(pos, yaw, point)
         else:                      # no leader plan at hand: the nominal slots
-            off = self.sc.landing_offsets().get(self.cfg.name)
-        off = self._clear_of_lost(pos, yaw, np.zeros(2) if off is None else off)
-        if off is None or float(np.linalg.norm(off)) < 0.05:
+            off = self.sc.landing_offsets().get(self.cfg.name, np.zeros(2))
+        off = self._clear_of_lost(pos, yaw, off)
+        if float(np.linalg.norm(off)) < 0.05:
             return
         plan = landing_plan(vt, np.asarray(pos, float), yaw, off, limits=self.limits)
         self._plans = (cur, plan)
@@ -572,7 +572,7 @@ class Supervisor:
         landed by its failsafe near the goal). Unchanged when nothing is lost or nothing is clear."""
         from companion.core.landing import clear_of_footprints, landing_point, offset_to
 
-        regions = [b for b in getattr(self, "lost_regions", ()) if b.name.startswith("lost")]
+        regions = [b for b in getattr(self, "lost_regions", ()) if b.name.startswith("lost")]   # silent peers
         if not regions:
             return off
         r_other = max(v.radius_m for v in self.sc.vehicles)
